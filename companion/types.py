@@ -1,0 +1,129 @@
+"""Typed records passed between the stages (DESIGN.md data flow).
+
+All values SI: metres, seconds, radians, m/s; pixels only where the name says so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One image from a FrameSource."""
+
+    index: int  # 0-based index in the stream
+    t: float  # capture time, seconds on the monotonic clock (or video time in replay)
+    image: np.ndarray  # H x W x 3 uint8, BGR as OpenCV delivers it
+
+
+@dataclass(frozen=True)
+class Attitude:
+    """Vehicle attitude and body rates at time t (from the autopilot's ATTITUDE)."""
+
+    t: float  # seconds, same clock as Frame.t
+    roll: float
+    pitch: float
+    yaw: float
+    p: float  # body rates, rad/s
+    q: float
+    r: float
+
+
+@dataclass(frozen=True)
+class SupervisorVerdict:
+    """Seed 000 section VI, split into the two verdicts the gate needs."""
+
+    image_usable: bool  # not murk, blackout, whiteout, frozen or corrupt
+    pattern_present: bool  # the patterned line is visible (sigma/rho rule)
+    reason: str = ""  # short word when a verdict is False, for the status line
+
+
+@dataclass(frozen=True)
+class LineFix:
+    """Geometric feature abstraction of the line (seed 000 section IV)."""
+
+    ok: bool
+    alpha_rad: float = float("nan")  # image-plane slant of the line from the image x axis
+    midpoint_px: tuple[float, float] = (float("nan"), float("nan"))
+    offset_m: float = float("nan")  # line_offset_m, DESIGN.md signs
+    angle_rad: float = float("nan")  # line_angle_rad, DESIGN.md signs
+    n_centroids: int = 0
+
+
+@dataclass(frozen=True)
+class LineRate:
+    """Template-matching rate along the line (seed 000 section V)."""
+
+    ok: bool
+    disp_px: tuple[float, float] = (0.0, 0.0)  # image displacement per frame (x right, y down)
+    u: float = float("nan")  # body-frame velocity, m/s
+    v: float = float("nan")
+    correlation: float = 0.0
+
+
+@dataclass(frozen=True)
+class AltimeterFix:
+    """Laser triangulation (seed 001 section 4)."""
+
+    ok: bool
+    altitude_m: float = float("nan")  # camera to seabed along the vertical
+    quality: int = 0  # 0..100
+    n_spots: int = 0
+    plane: tuple[float, float, float] = (0.0, 0.0, float("nan"))  # Z = aX + bY + c, eq. 7
+    slope_rad: float = float("nan")  # seabed maximum slope
+    slope_dir_rad: float = float("nan")  # its orientation in the camera frame
+    area_altitude_m: float = float("nan")  # eq. 8 cross-check
+    spots_px: tuple[tuple[float, float], ...] = ()  # per laser, NaN where not found
+
+
+@dataclass(frozen=True)
+class TokenVelocity:
+    """Motion from token displacements (seed 001 sections 5-6), body frame."""
+
+    ok: bool
+    u: float = float("nan")
+    v: float = float("nan")
+    w: float = float("nan")
+    cov: np.ndarray = field(default_factory=lambda: np.full((2, 2), np.nan))  # of (u, v)
+    n_tokens: int = 0
+    n_inliers: int = 0
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """Everything the vision sensor measured on one frame."""
+
+    index: int
+    t: float
+    dt: float  # seconds since the previous processed frame (0 on the first)
+    verdict: SupervisorVerdict
+    line: LineFix
+    rate: LineRate
+    altimeter: AltimeterFix
+    tokens: TokenVelocity
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The fused, gated output for one frame, consumed by the bridge and by replay."""
+
+    index: int
+    t: float
+    dt: float
+    u: float  # body velocity, m/s (FRD)
+    v: float
+    altitude_m: float
+    cov_uv: np.ndarray  # 2 x 2, (m/s)^2
+    var_altitude: float  # m^2
+    speed_ok: bool  # gate open for VISION_SPEED_ESTIMATE / VISION_POSITION_DELTA
+    altitude_ok: bool  # gate open for DISTANCE_SENSOR
+    altitude_quality: int  # 1..100 when altitude_ok
+    line_ok: bool  # line errors valid (pattern present and line fixed)
+    line_offset_m: float
+    line_angle_rad: float
+    supervisor_ok: bool  # pattern present in a usable image
+    reset_counter: int  # increases when the speed estimate restarts after a gap
+    confidence: int  # 0..100
