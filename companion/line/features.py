@@ -1,0 +1,449 @@
+"""Geometric feature abstraction of the patterned line (seed 000, section IV, steps A-K).
+
+The cycle: A grey image, B adaptive threshold, C two erosions and a dilation, D contours,
+E size filter and count, F centroids, G confidence zone, H least-squares line, I
+statistical correction, J zone adaptation, K next frame.
+
+Coordinates. Steps A-F run on a downscaled image (``LineParams.scale``); the centroids
+are mapped back to full-resolution pixels and undistorted (``CameraModel.normalize``),
+and steps G-J work in *undistorted full-resolution pixels* ``u = fx x_n + cx``,
+``v = fy y_n + cy`` so that a straight seabed line is a straight image line whatever the
+lens distortion. ``LineFix.alpha_rad`` is the slant of the line in that plane from the
+image x axis (image y down, so positive is clockwise on screen), in (-pi/2, pi/2];
+``LineFix.midpoint_px`` is the midpoint of the visible stretch (the fitted line clipped
+by the frame) in real, distorted image pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from companion.camera import CameraModel, line_errors
+from companion.params import param
+from companion.types import LineFix
+
+CORRECTIONS = ("forgetting", "affine")
+
+
+@dataclass(frozen=True)
+class LineParams:
+    scale: float = param(
+        0.5, "image scale steps A-F work at (1 = full resolution)", choices=(1.0, 0.5, 0.25)
+    )
+    grey_weights: list[float] = param(
+        [0.5, 0.5, 0.0],
+        "weights of the B, G, R channels in the grey image (step A); red is left out: the "
+        "water absorbs it and the laser spots are red",
+        lo=0.0, hi=1.0, shape=(3,),
+    )
+    threshold_window_m: float = param(
+        0.16, "side of the local-background window of the threshold (step B), metres on "
+        "the seabed", lo=0.01, hi=2.0,
+    )
+    threshold_ratio: float = param(
+        1.35, "a pixel is a speckle when brighter than this times its local background "
+        "mean plus threshold_offset (step B)", lo=1.0, hi=5.0,
+    )
+    threshold_offset: float = param(
+        10.0, "grey levels added to the scaled local mean (step B)", lo=0.0, hi=255.0
+    )
+    kernel_px: int = param(
+        3, "side of the square structuring element of step C, working-scale pixels",
+        lo=3, hi=9,
+    )
+    patch_length_m: float = param(
+        0.03, "expected length of a white patch along the line, metres", lo=0.002, hi=1.0
+    )
+    patch_width_m: float = param(
+        0.04, "expected width of a white patch across the line (the rope's), metres",
+        lo=0.002, hi=1.0,
+    )
+    area_min_frac: float = param(
+        0.12, "smallest contour area kept, as a fraction of the expected patch area "
+        "(step E)", lo=0.0, hi=1.0,
+    )
+    area_max_frac: float = param(
+        3.0, "largest contour area kept, as a multiple of the expected patch area (step E)",
+        lo=1.0, hi=100.0,
+    )
+    compactness_min: float = param(
+        0.35, "smallest 4 pi area / perimeter^2 of a kept contour (thin caustic filaments "
+        "score low; step E)", lo=0.0, hi=1.0,
+    )
+    min_contours: int = param(
+        2, "fewest contours for a fix (step E); the fit needs one pair (step H)", lo=2, hi=50
+    )
+    acquire_inliers: int = param(
+        3, "fewest collinear centroids to acquire the line on a whole-image search "
+        "(first frame or after a reset)", lo=2, hi=50,
+    )
+    acquire_tol_px: float = param(
+        6.0, "collinearity tolerance of the whole-image search, full-resolution pixels",
+        lo=0.5, hi=100.0,
+    )
+    zone_gain: float = param(
+        1.5, "confidence-zone half-width as a multiple of the square root of the mean "
+        "speckle area (step J)", lo=0.1, hi=20.0,
+    )
+    zone_min_px: float = param(
+        8.0, "smallest confidence-zone half-width, full-resolution pixels", lo=1.0, hi=1000.0
+    )
+    zone_max_px: float = param(
+        60.0, "largest confidence-zone half-width, full-resolution pixels", lo=1.0, hi=2000.0
+    )
+    zone_growth: float = param(
+        1.5, "factor the zone widens by after a frame without a fix", lo=1.0, hi=10.0
+    )
+    max_misses: int = param(
+        5, "frames without a fix before the zone is the whole image again", lo=1, hi=1000
+    )
+    correction: str = param(
+        "forgetting", "statistical correction of step I: exponentially weighted least "
+        "squares over past centroids, or affine averaging of the line parameters",
+        choices=CORRECTIONS,
+    )
+    forgetting_factor: float = param(
+        0.4, "forgetting factor lambda of step I b: weight of the past cycles' centroids",
+        lo=0.0, hi=0.99,
+    )
+    affine_lambda: float = param(
+        0.7, "affine parameter lambda of step I a: weight of the present cycle's line",
+        lo=0.01, hi=1.0,
+    )
+    nominal_altitude_m: float = param(
+        0.8, "altitude assumed for the size bounds while none is measured, metres",
+        lo=0.05, hi=20.0,
+    )
+
+    def __post_init__(self) -> None:
+        if self.zone_min_px > self.zone_max_px:
+            raise ValueError("zone_min_px must not exceed zone_max_px")
+
+
+@dataclass(frozen=True)
+class Line:
+    """A line in undistorted full-resolution pixels: point ``c`` and unit direction ``d``."""
+
+    c: np.ndarray
+    d: np.ndarray
+
+    @property
+    def normal(self) -> np.ndarray:
+        return np.array([-self.d[1], self.d[0]])
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        return np.abs((points - self.c) @ self.normal)
+
+
+# --- steps A-F: plain functions on arrays -------------------------------------------------
+
+def grey_image(image_bgr: np.ndarray, weights: list[float], scale: float) -> np.ndarray:
+    """Step A: downscale (area average, which also averages the noise) and weigh channels."""
+    img = image_bgr
+    if scale != 1.0:
+        h, w = img.shape[:2]
+        img = cv2.resize(img, (int(w * scale), int(h * scale)), interpolation=cv2.INTER_AREA)
+    if img.ndim == 2:
+        return img
+    total = sum(weights) or 1.0
+    m = np.array([[w / total for w in weights]], dtype=np.float32)
+    return cv2.transform(img, m)
+
+
+def threshold_speckles(grey: np.ndarray, window_px: int, ratio: float, offset: float
+                       ) -> np.ndarray:
+    """Step B: a pixel is white when ``grey > ratio * local_mean + offset``.
+
+    The local mean is a box filter over ``window_px`` (about two patch periods), so the
+    threshold follows slow light gradients and a global change of light, which scales
+    grey and mean alike; caustic ridges, only a little brighter than their surroundings,
+    stay below it.
+    """
+    window = max(3, window_px | 1)
+    mean = cv2.blur(grey, (window, window))
+    thr = cv2.convertScaleAbs(mean, alpha=ratio, beta=offset)
+    return cv2.compare(grey, thr, cv2.CMP_GT)
+
+
+def morphological_filter(mask: np.ndarray, kernel_px: int) -> np.ndarray:
+    """Step C: two successive erosions, then one dilation (small caustic speckles vanish)."""
+    kernel = np.ones((kernel_px, kernel_px), np.uint8)
+    return cv2.dilate(cv2.erode(mask, kernel, iterations=2), kernel)
+
+
+def speckle_contours(mask: np.ndarray, area_range: tuple[float, float], compactness_min: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Steps D-F: contours, removal of small/large/holed/thin ones, centroids.
+
+    D: ``cv2.findContours`` on the filtered mask (the boundary it traces is the
+    morphological gradient, dilation minus erosion, kept as point sequences), with the
+    two-level hierarchy so that a speckle with a black interior (a caustic ring) is
+    recognised: the patches are totally white. E: area bounds and compactness
+    ``4 pi A / P^2``. F: centroids from the contour moments.
+    Returns centroids (N, 2) and areas (N,) in the mask's pixels.
+    """
+    contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    lo, hi = area_range
+    cents, areas = [], []
+    for i, cnt in enumerate(contours):
+        nxt, prev, child, parent = hierarchy[0, i]
+        if parent >= 0 or child >= 0 or len(cnt) < 3:
+            continue  # a hole, or a speckle with a hole
+        m = cv2.moments(cnt)
+        area = m["m00"]
+        if not lo <= area <= hi:
+            continue
+        perimeter = cv2.arcLength(cnt, True)
+        if 4.0 * np.pi * area < compactness_min * perimeter * perimeter:
+            continue
+        cents.append((m["m10"] / area, m["m01"] / area))
+        areas.append(area)
+    return np.asarray(cents, float).reshape(-1, 2), np.asarray(areas, float)
+
+
+# --- steps G-J ----------------------------------------------------------------------------
+
+def fit_line_moments(s: np.ndarray) -> Line | None:
+    """Step H: total least squares line from weighted moments (n, Sx, Sy, Sxx, Sxy, Syy).
+
+    The direction is the principal eigenvector of the scatter matrix, so vertical lines
+    are as well conditioned as horizontal ones.
+    """
+    n, sx, sy, sxx, sxy, syy = s
+    if n <= 0:
+        return None
+    c = np.array([sx / n, sy / n])
+    cxx = sxx / n - c[0] ** 2
+    cxy = sxy / n - c[0] * c[1]
+    cyy = syy / n - c[1] ** 2
+    theta = 0.5 * np.arctan2(2.0 * cxy, cxx - cyy)
+    if cxx + cyy <= 1e-9:
+        return None
+    return Line(c, np.array([np.cos(theta), np.sin(theta)]))
+
+
+def moments(points: np.ndarray) -> np.ndarray:
+    x, y = points[:, 0], points[:, 1]
+    return np.array([len(x), x.sum(), y.sum(), (x * x).sum(), (x * y).sum(), (y * y).sum()])
+
+
+def fit_line(points: np.ndarray) -> Line | None:
+    return fit_line_moments(moments(points)) if len(points) >= 2 else None
+
+
+def acquire_line(points: np.ndarray, tol: float, min_inliers: int) -> np.ndarray | None:
+    """Step G on the first frame: the pair of centroids whose line gathers most inliers.
+
+    Exhaustive over pairs (a handful of centroids); ties go to the smaller residual.
+    Returns the inlier flags, or None if no line has ``min_inliers``.
+    """
+    n = len(points)
+    if n < max(2, min_inliers):
+        return None
+    i, j = np.triu_indices(n, 1)
+    d = points[j] - points[i]
+    norm = np.hypot(d[:, 0], d[:, 1])
+    good = norm > 1e-6
+    i, j, d, norm = i[good], j[good], d[good], norm[good]
+    nrm = np.column_stack((-d[:, 1], d[:, 0])) / norm[:, None]
+    dist = np.abs(np.einsum("pk,pnk->pn", nrm, points[None, :, :] - points[i][:, None, :]))
+    inl = dist <= tol
+    count = inl.sum(axis=1)
+    resid = np.where(inl, dist, 0.0).sum(axis=1)
+    best = np.lexsort((resid, -count))[0]
+    if count[best] < min_inliers:
+        return None
+    return inl[best]
+
+
+def reject_outliers(points: np.ndarray, line: Line, tol: float) -> np.ndarray:
+    """Flags of the points within ``tol`` of a line or 3 median residuals, whichever is more."""
+    r = line.distance(points)
+    return r <= max(tol, 3.0 * float(np.median(r)))
+
+
+def clip_to_frame(line: Line, width: float, height: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """End points of the visible stretch: the line clipped by the frame rectangle."""
+    ts = []
+    for axis, hi in ((0, width - 1.0), (1, height - 1.0)):
+        if abs(line.d[axis]) > 1e-12:
+            for bound in (0.0, hi):
+                t = (bound - line.c[axis]) / line.d[axis]
+                p = line.c + t * line.d
+                if -1e-6 <= p[0] <= width - 1 + 1e-6 and -1e-6 <= p[1] <= height - 1 + 1e-6:
+                    ts.append(t)
+    if len(ts) < 2:
+        return None
+    t0, t1 = min(ts), max(ts)
+    if t1 - t0 < 1.0:
+        return None
+    return line.c + t0 * line.d, line.c + t1 * line.d
+
+
+def slant(d: np.ndarray) -> float:
+    """Image-plane slant of a direction from the image x axis, in (-pi/2, pi/2]."""
+    a = float(np.arctan2(d[1], d[0]))
+    if a > np.pi / 2:
+        a -= np.pi
+    elif a <= -np.pi / 2:
+        a += np.pi
+    return a
+
+
+class LineDetector:
+    """Seed 000 section IV as a per-frame estimator of the line (steps A-K).
+
+    ``update(image_bgr, altitude_m)`` runs one cycle and returns a LineFix; ``reset()``
+    forgets the confidence zone and the statistical correction (the supervisor asks for
+    it when the pattern is found again after a loss). After ``max_misses`` frames without
+    a fix the zone becomes the whole image by itself.
+    """
+
+    def __init__(self, params: LineParams, camera: CameraModel):
+        self.params = params
+        self.camera = camera
+        self.reset()
+
+    def reset(self) -> None:
+        self.zone: Line | None = None  # centre line of the confidence zone (step G)
+        self.zone_half_width = self.params.zone_max_px
+        self.misses = 0
+        self._moments: np.ndarray | None = None  # step I b accumulator
+        self._line: Line | None = None  # corrected line (step I)
+        self.centroids = np.empty((0, 2))  # last frame's centroids, undistorted pixels
+        self.flags = np.zeros(0, bool)  # ... and which were in the zone
+
+    # -- one cycle ---------------------------------------------------------------------
+    def update(self, image_bgr: np.ndarray, altitude_m: float) -> LineFix:
+        p = self.params
+        cam = self.camera.params
+        alt_ok = bool(np.isfinite(altitude_m) and altitude_m > 0)
+        alt = float(altitude_m) if alt_ok else p.nominal_altitude_m
+        s = p.scale
+        px_per_m = 0.5 * (cam.fx + cam.fy) * s / alt  # working-scale pixels per seabed metre
+
+        grey = grey_image(image_bgr, p.grey_weights, s)  # A
+        mask = threshold_speckles(  # B
+            grey, int(round(p.threshold_window_m * px_per_m)), p.threshold_ratio,
+            p.threshold_offset,
+        )
+        mask = morphological_filter(mask, p.kernel_px)  # C
+        expected = p.patch_length_m * p.patch_width_m * px_per_m**2
+        cents, areas = speckle_contours(  # D, E, F
+            mask, (p.area_min_frac * expected, p.area_max_frac * expected), p.compactness_min
+        )
+        if len(cents) < p.min_contours:
+            return self._miss()
+        full = (cents + 0.5) / s - 0.5
+        xn = self.camera.normalize(full)
+        pts = np.column_stack((xn[:, 0] * cam.fx + cam.cx, xn[:, 1] * cam.fy + cam.cy))
+        self.centroids = pts
+
+        flags = self._confidence_zone(pts)  # G
+        if flags is None or flags.sum() < 2:
+            return self._miss()
+        raw = fit_line(pts[flags])  # H
+        if raw is None:
+            return self._miss()
+        keep = reject_outliers(pts[flags], raw, p.acquire_tol_px)
+        idx = np.flatnonzero(flags)
+        flags[idx[~keep]] = False
+        if flags.sum() < 2:
+            return self._miss()
+        self.flags = flags
+        line = self._correct(pts[flags])  # I
+        if line is None:
+            return self._miss()
+        full_area = areas[flags] / (s * s)
+        self._adapt_zone(line, full_area)  # J
+        return self._fix(line, int(flags.sum()), alt if alt_ok else float("nan"))
+
+    # -- step G ------------------------------------------------------------------------
+    def _confidence_zone(self, pts: np.ndarray) -> np.ndarray | None:
+        p = self.params
+        if self.zone is None:
+            return acquire_line(pts, p.acquire_tol_px, p.acquire_inliers)
+        flags = self.zone.distance(pts) <= self.zone_half_width
+        return flags
+
+    # -- step I ------------------------------------------------------------------------
+    def _correct(self, pts: np.ndarray) -> Line | None:
+        p = self.params
+        if p.correction == "forgetting":
+            # Exponentially weighted total least squares over the past cycles' centroids:
+            # a cycle's centroids weigh lambda^k after k cycles.
+            m = moments(pts)
+            if self._moments is not None:
+                m = m + p.forgetting_factor * self._moments
+            line = fit_line_moments(m)
+            if line is not None:
+                self._moments = m
+        else:
+            raw = fit_line(pts)
+            line = raw if self._line is None or raw is None else affine_average(
+                raw, self._line, p.affine_lambda
+            )
+        self._line = line
+        return line
+
+    # -- step J ------------------------------------------------------------------------
+    def _adapt_zone(self, line: Line, areas_full_px: np.ndarray) -> None:
+        p = self.params
+        half = p.zone_gain * float(np.sqrt(np.mean(areas_full_px)))
+        self.zone_half_width = float(np.clip(half, p.zone_min_px, p.zone_max_px))
+        self.zone = line
+        self.misses = 0
+
+    def _miss(self) -> LineFix:
+        """Step K without a fix: widen the zone; after ``max_misses`` forget it."""
+        p = self.params
+        self.misses += 1
+        self.flags = np.zeros(len(self.centroids), bool)
+        self.zone_half_width = min(self.zone_half_width * p.zone_growth, p.zone_max_px)
+        if self.misses >= p.max_misses:
+            self.reset()
+            self.misses = p.max_misses
+        return LineFix(ok=False)
+
+    # -- output ------------------------------------------------------------------------
+    def _fix(self, line: Line, n: int, altitude_m: float) -> LineFix:
+        cam = self.camera.params
+        ends = clip_to_frame(line, cam.width, cam.height)
+        if ends is None:
+            return self._miss()
+        e0, e1 = ends
+        und = np.array([e0, e1, 0.5 * (e0 + e1)])
+        norm = np.column_stack(((und[:, 0] - cam.cx) / cam.fx, (und[:, 1] - cam.cy) / cam.fy,
+                                np.ones(3)))
+        pix = self.camera.project(norm) if self.camera.has_distortion else und
+        offset = angle = float("nan")
+        if np.isfinite(altitude_m):
+            body = self.camera.seabed_point_body(pix[:2], altitude_m)
+            offset, angle = line_errors(body[0], body[1])
+        return LineFix(
+            ok=True, alpha_rad=slant(line.d), midpoint_px=(float(pix[2, 0]), float(pix[2, 1])),
+            offset_m=offset, angle_rad=angle, n_centroids=n,
+        )
+
+
+def affine_average(raw: Line, prev: Line, lam: float) -> Line:
+    """Step I a: ``x_hat = lam x + (1 - lam) x_hat_prev`` on the line's normal parameters.
+
+    The parameters are the normal angle and the signed distance from the previous line's
+    point; the raw direction is first flipped to the same sense as the previous one.
+    """
+    d = raw.d if raw.d @ prev.d >= 0 else -raw.d
+    phi_raw = np.arctan2(d[1], d[0])
+    phi_prev = np.arctan2(prev.d[1], prev.d[0])
+    dphi = (phi_raw - phi_prev + np.pi) % (2 * np.pi) - np.pi
+    phi = phi_prev + lam * dphi
+    n_new = np.array([-np.sin(phi), np.cos(phi)])
+    # Offsets of both lines measured at the raw centroid, along the blended normal.
+    rho_raw = raw.c @ n_new
+    rho_prev = prev.c @ n_new
+    rho = lam * rho_raw + (1.0 - lam) * rho_prev
+    c = raw.c + (rho - rho_raw) * n_new
+    return Line(c, np.array([np.cos(phi), np.sin(phi)]))

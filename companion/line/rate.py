@@ -1,0 +1,225 @@
+"""Rate of the image along the line by template matching (seed 000, section V).
+
+Each cycle (section V.D): the previous cycle's template is searched for in a search zone
+of the new frame (step D, ``cv2.matchTemplate`` with TM_CCOEFF_NORMED); the displacement
+is the position of the correlation maximum, refined to sub-pixel by a parabola through
+the 3x3 neighbourhood (step E); a maximum-difference filter bounds the jump from the
+previous value (step F); when the line position is bad the value is averaged with the
+previous one, then the forgetting-factor filter ``v = lam v_prev + (1 - lam) v`` smooths
+it (step G); a new template is cut where the confidence zone attracts it (step H).
+
+Time-scale correction (section V.B): when the line crosses the frame from top to bottom
+the template sits at a constant height just beneath the horizontal middle line, on the
+line; when it cuts a side border the template glides vertically with the centre of the
+visible stretch.
+
+The search is centred on the prediction from the previous displacement and its radius is
+kept below half a patch period at the current altitude: the line is self-similar along
+its length. Displacements are in full-resolution pixels per frame (x right, y down);
+u, v follow from the altitude, dt and the camera model: the seabed moves in the image
+opposite to the camera, ``V_cam = -d(x_n, y_n) Z / dt``, rotated to the body frame with
+``CameraModel.R_body_cam``. Image motion from rotation is not removed here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from companion.camera import CameraModel
+from companion.line.features import grey_image
+from companion.params import param
+from companion.types import LineFix, LineRate
+
+
+@dataclass(frozen=True)
+class RateParams:
+    scale: float = param(
+        0.5, "image scale the matching works at (1 = full resolution)", choices=(1.0, 0.5, 0.25)
+    )
+    grey_weights: list[float] = param(
+        [0.5, 0.5, 0.0], "weights of the B, G, R channels in the grey image", lo=0.0, hi=1.0,
+        shape=(3,),
+    )
+    template_px: int = param(
+        64, "side of the square template (moving window), full-resolution pixels", lo=8, hi=512
+    )
+    search_px: float = param(
+        40.0, "largest search radius around the predicted position, full-resolution pixels",
+        lo=1.0, hi=512.0,
+    )
+    patch_period_m: float = param(
+        0.08, "shortest spacing of the line's patches, metres: the search radius stays "
+        "below half of it", lo=0.005, hi=5.0,
+    )
+    below_middle: float = param(
+        0.1, "height of the template beneath the horizontal middle line, as a fraction of "
+        "the image height (time-scale correction)", lo=0.0, hi=0.45,
+    )
+    min_template_std: float = param(
+        6.0, "smallest grey-level standard deviation of a template (a flat one correlates "
+        "everywhere)", lo=0.0, hi=128.0,
+    )
+    min_correlation: float = param(
+        0.5, "smallest correlation maximum accepted as a match", lo=-1.0, hi=1.0
+    )
+    max_difference_px: float = param(
+        8.0, "largest change of the displacement from the previous value, full-resolution "
+        "pixels per frame (maximum-difference filter)", lo=0.1, hi=1000.0,
+    )
+    forgetting_factor: float = param(
+        0.5, "forgetting factor lambda of the rate filter: weight of the previous value",
+        lo=0.0, hi=0.99,
+    )
+
+
+def parabolic_peak(res: np.ndarray, loc: tuple[int, int]) -> tuple[float, float]:
+    """Sub-pixel position of a correlation maximum: one parabola per axis on the 3x3."""
+    x, y = loc
+    off = []
+    for a, b, c in ((res[y, x - 1], res[y, x], res[y, x + 1]),
+                    (res[y - 1, x], res[y, x], res[y + 1, x])):
+        den = a - 2.0 * b + c
+        off.append(0.5 * (a - c) / den if den < 0 else 0.0)
+    return x + float(np.clip(off[0], -0.5, 0.5)), y + float(np.clip(off[1], -0.5, 0.5))
+
+
+def match(grey: np.ndarray, template: np.ndarray, centre: np.ndarray, radius: int
+          ) -> tuple[np.ndarray, float] | None:
+    """Steps D-E: where the template's centre went, searched within ``radius`` of ``centre``.
+
+    Returns the sub-pixel centre and the correlation maximum, or None when the search zone
+    leaves the image or the maximum lies on its border (the true one may be outside).
+    """
+    th, tw = template.shape
+    x0 = int(round(centre[0] - tw / 2)) - radius
+    y0 = int(round(centre[1] - th / 2)) - radius
+    x1, y1 = x0 + tw + 2 * radius, y0 + th + 2 * radius
+    h, w = grey.shape
+    x0c, y0c, x1c, y1c = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if x1c - x0c < tw + 2 or y1c - y0c < th + 2:
+        return None
+    res = cv2.matchTemplate(grey[y0c:y1c, x0c:x1c], template, cv2.TM_CCOEFF_NORMED)
+    _, peak, _, loc = cv2.minMaxLoc(res)
+    if not (0 < loc[0] < res.shape[1] - 1 and 0 < loc[1] < res.shape[0] - 1):
+        return None
+    sx, sy = parabolic_peak(res, loc)
+    return np.array([x0c + sx + tw / 2, y0c + sy + th / 2]), float(peak)
+
+
+class LineRateEstimator:
+    """Seed 000 section V: the template-matching rate estimator, one ``update`` per frame."""
+
+    def __init__(self, params: RateParams, camera: CameraModel):
+        self.params = params
+        self.camera = camera
+        self.reset()
+
+    def reset(self) -> None:
+        self.template: np.ndarray | None = None
+        self.centre: np.ndarray | None = None  # template centre, working-scale pixels
+        self.disp: np.ndarray | None = None  # filtered displacement, full-res px/frame
+
+    def update(self, image_bgr: np.ndarray, line: LineFix, altitude_m: float, dt: float
+               ) -> LineRate:
+        p = self.params
+        s = p.scale
+        grey = grey_image(image_bgr, p.grey_weights, s)
+        measured = self._measure(grey, altitude_m)
+        result = LineRate(ok=False)
+        found = None
+        if measured is not None:
+            raw, corr, found = measured
+            disp = self._filter(raw, line.ok)
+            result = LineRate(
+                ok=True, disp_px=(float(disp[0]), float(disp[1])), correlation=corr,
+                **self._velocity((found + 0.5) / s - 0.5, disp, altitude_m, dt),
+            )
+        self._select_template(grey, line, found)
+        return result
+
+    # -- steps D, E --------------------------------------------------------------------
+    def _measure(self, grey: np.ndarray, altitude_m: float
+                 ) -> tuple[np.ndarray, float, np.ndarray] | None:
+        p = self.params
+        if self.template is None or self.centre is None:
+            return None
+        s = p.scale
+        cam = self.camera.params
+        radius = p.search_px
+        if np.isfinite(altitude_m) and altitude_m > 0:
+            period_px = p.patch_period_m * 0.5 * (cam.fx + cam.fy) / altitude_m
+            radius = min(radius, 0.45 * period_px)
+        predicted = self.disp if self.disp is not None else np.zeros(2)
+        hit = match(grey, self.template, self.centre + predicted * s, max(2, int(radius * s)))
+        if hit is None or hit[1] < p.min_correlation:
+            return None
+        found, corr = hit
+        return (found - self.centre) / s, corr, found
+
+    # -- steps F, G --------------------------------------------------------------------
+    def _filter(self, raw: np.ndarray, line_ok: bool) -> np.ndarray:
+        p = self.params
+        prev = self.disp
+        if prev is None:
+            self.disp = raw
+            return raw
+        jump = raw - prev
+        size = float(np.hypot(*jump))
+        if size > p.max_difference_px:  # maximum-difference filter
+            raw = prev + jump * (p.max_difference_px / size)
+        if not line_ok:  # a bad position estimate: average with the previous value
+            raw = 0.5 * (raw + prev)
+        self.disp = p.forgetting_factor * prev + (1.0 - p.forgetting_factor) * raw
+        return self.disp
+
+    def _velocity(self, at_px: np.ndarray, disp: np.ndarray, altitude_m: float, dt: float
+                  ) -> dict[str, float]:
+        if not (dt > 0 and np.isfinite(altitude_m) and altitude_m > 0):
+            return {}
+        xn = self.camera.normalize(np.array([at_px - disp / 2, at_px + disp / 2]))
+        v_cam = -(xn[1] - xn[0]) * altitude_m / dt
+        v_body = self.camera.R_body_cam @ np.array([v_cam[0], v_cam[1], 0.0])
+        return {"u": float(v_body[0]), "v": float(v_body[1])}
+
+    # -- step H ------------------------------------------------------------------------
+    def _select_template(self, grey: np.ndarray, line: LineFix, found: np.ndarray | None
+                         ) -> None:
+        p = self.params
+        s = p.scale
+        h, w = grey.shape
+        centre = self._attracted_centre(line, h / s, w / s)
+        if centre is not None:
+            centre = centre * s
+        elif found is not None:
+            centre = found  # no line: keep following the matched content
+        self.template = None
+        if centre is None:
+            return
+        half = max(4, int(p.template_px * s) // 2)
+        cx = int(np.clip(round(centre[0]), half, w - half))
+        cy = int(np.clip(round(centre[1]), half, h - half))
+        tpl = grey[cy - half:cy + half, cx - half:cx + half]
+        if tpl.shape != (2 * half, 2 * half) or float(tpl.std()) < p.min_template_std:
+            return
+        self.template = tpl.copy()
+        self.centre = np.array([cx, cy], float)
+
+    def _attracted_centre(self, line: LineFix, height: float, width: float
+                          ) -> np.ndarray | None:
+        """Template centre on the line (full-res pixels), per the time-scale correction."""
+        if not line.ok:
+            return None
+        mid = np.asarray(line.midpoint_px, float)
+        d = np.array([np.cos(line.alpha_rad), np.sin(line.alpha_rad)])
+        y = height / 2 + self.params.below_middle * height
+        if abs(d[1]) > 1e-6:
+            x = mid[0] + (y - mid[1]) * d[0] / d[1]
+            # The line cuts top and bottom when it crosses y = 0 and y = H inside the frame.
+            x_top = mid[0] + (0 - mid[1]) * d[0] / d[1]
+            x_bot = mid[0] + (height - 1 - mid[1]) * d[0] / d[1]
+            if 0 <= x_top <= width - 1 and 0 <= x_bot <= width - 1:
+                return np.array([x, y])
+        return mid  # a side border is cut: glide with the centre of the visible stretch

@@ -1,0 +1,139 @@
+"""The vision sensor and the fusion for one frame: what `run` and `replay` share."""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from companion.camera import CameraModel
+from companion.config import Config
+from companion.fusion import Fusion
+from companion.lasers import LaserAltimeter
+from companion.line.features import LineDetector
+from companion.line.rate import LineRateEstimator
+from companion.motion import MotionEstimator
+from companion.sources import frame_problem
+from companion.supervisor import Supervisor
+from companion.tokens import TokenTracker
+from companion.types import (
+    AltimeterFix,
+    Attitude,
+    Estimate,
+    Frame,
+    LineFix,
+    LineRate,
+    Measurement,
+    SupervisorVerdict,
+    TokenVelocity,
+)
+
+DEFAULT_ALTITUDE_M = 1.0  # used for the line geometry only until the lasers give one
+
+
+class VisionSensor:
+    """Supervisor, line (seed 000) and lasers + tokens + motion (seed 001) on one frame."""
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+        self.camera = CameraModel(config.camera)
+        self.supervisor = Supervisor(config.supervisor)
+        self.line = LineDetector(config.line, self.camera)
+        self.rate = LineRateEstimator(config.rate, self.camera)
+        self.altimeter = LaserAltimeter(config.altimeter, self.camera, config.lasers)
+        self.tokens = TokenTracker(config.tokens, self.camera)
+        self.motion = MotionEstimator(config.motion, self.camera)
+        self.stage_seconds: dict[str, float] = defaultdict(float)
+        self._t: float | None = None
+        self._pattern_was_present = False
+
+    def _timed(self, stage: str, fn, *args, **kwargs):
+        t0 = time.perf_counter()
+        out = fn(*args, **kwargs)
+        self.stage_seconds[stage] += time.perf_counter() - t0
+        return out
+
+    def measure(self, frame: Frame, *, altitude_prior: float | None,
+                heave_w: float | None, attitude: Attitude | None) -> Measurement:
+        dt = 0.0 if self._t is None else max(frame.t - self._t, 0.0)
+        self._t = frame.t
+        problem = frame_problem(frame.image, self.config.camera.width,
+                                self.config.camera.height)
+        if problem is not None:
+            return self._unusable(frame, dt, f"corrupt: {problem}")
+        image = frame.image
+
+        alt = self._timed("lasers", self.altimeter.update, image)
+        altitude = alt.altitude_m if alt.ok else (altitude_prior or DEFAULT_ALTITUDE_M)
+        line = self._timed("line", self.line.update, image, altitude)
+        verdict = self._timed("supervisor", self.supervisor.update, image, line)
+        if not verdict.image_usable:
+            return self._unusable(frame, dt, verdict.reason, verdict)
+
+        if verdict.pattern_present and not self._pattern_was_present:
+            self.rate.reset()  # section VI: estimators restart once the pattern is found
+        self._pattern_was_present = verdict.pattern_present
+        if verdict.pattern_present:
+            rate = self._timed("rate", self.rate.update, image, line, altitude, dt)
+        else:
+            rate = LineRate(ok=False)
+            line = LineFix(ok=False)
+
+        exclude = [p for p in alt.spots_px if np.all(np.isfinite(p))]
+        pairs = self._timed("tokens", self.tokens.update, image, exclude_px=exclude)
+        rates = None if attitude is None else (attitude.p, attitude.q, attitude.r)
+        plane = alt.plane if alt.ok and alt.n_spots >= 3 else None
+        tokens = self._timed(
+            "motion", self.motion.update, pairs, dt, plane=plane, altitude=altitude,
+            heave_w=heave_w, rates=rates,
+        )
+        return Measurement(frame.index, frame.t, dt, verdict, line, rate, alt, tokens)
+
+    def _unusable(self, frame: Frame, dt: float, reason: str,
+                  verdict: SupervisorVerdict | None = None) -> Measurement:
+        self.tokens.reset()
+        self.rate.reset()
+        self.line.reset()
+        self._pattern_was_present = False
+        verdict = verdict or SupervisorVerdict(False, False, reason)
+        return Measurement(frame.index, frame.t, dt, verdict, LineFix(ok=False),
+                           LineRate(ok=False), AltimeterFix(ok=False), TokenVelocity(ok=False))
+
+
+class Pipeline:
+    """VisionSensor followed by Fusion: one Estimate per frame."""
+
+    def __init__(self, config: Config) -> None:
+        self.sensor = VisionSensor(config)
+        self.fusion = Fusion(config.fusion)
+        self._last_plane: tuple[float, float, float] | None = None
+
+    def process(self, frame: Frame, attitude: Attitude | None = None
+                ) -> tuple[Measurement, Estimate]:
+        m = self.sensor.measure(
+            frame, altitude_prior=self.fusion.altitude, heave_w=self._heave(),
+            attitude=attitude,
+        )
+        t0 = time.perf_counter()
+        estimate = self.fusion.update(m)
+        self.sensor.stage_seconds["fusion"] += time.perf_counter() - t0
+        self._last_plane = m.altimeter.plane if m.altimeter.ok else None
+        return m, estimate
+
+    def _heave(self) -> float | None:
+        """Camera-z speed w from the altitude rate (Caccia section 6: w ~ -dZ/dt).
+
+        Over a sloping seabed Z = aX + bY + c the plane's c also changes with the
+        horizontal motion: dc/dt = a u_c + b v_c - w, so w = a u_c + b v_c - dc/dt.
+        """
+        rate = self.fusion.altitude_rate
+        if rate is None:
+            return None
+        w = -rate
+        plane = self._last_plane
+        if plane is not None and self.fusion.speed_initialised:
+            u, v = self.fusion.kf.x[0, 0], self.fusion.kf.x[1, 0]
+            vc = self.sensor.camera.R_body_cam.T @ np.array([u, v, 0.0])
+            w += plane[0] * vc[0] + plane[1] * vc[1]
+        return float(w)

@@ -1,0 +1,102 @@
+"""Recording of the processed camera stream, so that a dive can be replayed exactly.
+
+A recording is ``NAME.avi`` (lossless FFV1, so replay sees the same pixels), the sidecar
+``NAME.frames.csv`` (per frame: capture time and the autopilot's attitude used for it)
+and ``NAME.config.toml`` (the effective configuration). ``companion replay NAME.avi``
+reads the sidecar when it is there and then reproduces the live numbers.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import time
+from pathlib import Path
+
+import cv2
+
+from companion.config import Config, dump_toml
+from companion.types import Attitude, Frame
+
+log = logging.getLogger("companion.recording")
+
+SIDECAR_FIELDS = ["index", "t", "roll", "pitch", "yaw", "p", "q", "r"]
+
+
+def sidecar_path(video: Path) -> Path:
+    return video.with_suffix(".frames.csv")
+
+
+class Recorder:
+    def __init__(self, directory: Path, config: Config) -> None:
+        self.config = config
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        self.video_path = directory / f"dive-{stamp}.avi"
+        self._writer: cv2.VideoWriter | None = None
+        self._csv = None
+        self._rows = None
+        self._failed = False
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            self.video_path.with_suffix(".config.toml").write_text(dump_toml(config))
+            self._csv = open(sidecar_path(self.video_path), "w", newline="")  # noqa: SIM115
+            self._rows = csv.writer(self._csv)
+            self._rows.writerow(SIDECAR_FIELDS)
+        except OSError as e:
+            self._fail(e)
+
+    def _fail(self, e: Exception) -> None:
+        if not self._failed:
+            log.error("recording to %s stopped: %s; the sensor keeps running",
+                      self.video_path.parent, e)
+        self._failed = True
+        self.close()
+
+    def write(self, frame: Frame, attitude: Attitude | None) -> None:
+        if self._failed or self._rows is None:
+            return
+        try:
+            if self._writer is None:
+                h, w = frame.image.shape[:2]
+                self._writer = cv2.VideoWriter(
+                    str(self.video_path), cv2.VideoWriter_fourcc(*"FFV1"),
+                    self.config.camera.fps, (w, h),
+                )
+                if not self._writer.isOpened():
+                    raise OSError("cannot open the video writer")
+            self._writer.write(frame.image)
+            a = attitude
+            att = ["", "", "", "", "", ""] if a is None else [
+                f"{x:.6f}" for x in (a.roll, a.pitch, a.yaw, a.p, a.q, a.r)]
+            self._rows.writerow([frame.index, f"{frame.t:.6f}", *att])
+            self._csv.flush()
+        except (OSError, cv2.error) as e:
+            self._fail(e)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+        if self._csv is not None:
+            try:
+                self._csv.close()
+            except OSError:
+                pass
+            self._csv = None
+            self._rows = None
+
+
+def read_sidecar(video: Path) -> list[tuple[float, Attitude | None]] | None:
+    """Per-frame (capture time, attitude) of a recording, None if it has no sidecar."""
+    path = sidecar_path(video)
+    if not path.is_file():
+        return None
+    out: list[tuple[float, Attitude | None]] = []
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            t = float(row["t"])
+            att = None
+            if row["roll"]:
+                att = Attitude(t, *(float(row[k]) for k in SIDECAR_FIELDS[2:]))
+            out.append((t, att))
+    return out

@@ -1,0 +1,178 @@
+"""`companion run`: capture, vision sensor, fusion, gate and MAVLink bridge as a service.
+
+Capture runs in its own thread (latest frame wins); this loop processes each new frame,
+hands the estimate to the bridge (which never blocks), pings the systemd watchdog from
+here — so a stalled pipeline, or a source stuck inside its driver, gets restarted — and
+writes a status line every few seconds.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from companion.config import Config
+from companion.pipeline import Pipeline
+from companion.recording import Recorder
+from companion.sdnotify import Notifier
+from companion.sources import Capture, open_source
+from companion.types import Estimate
+from mavlink_bridge import MavlinkBridge
+
+log = logging.getLogger("companion")
+
+
+class LatencyWindow:
+    """Capture-to-send latencies of the last status interval, for p50/p99."""
+
+    def __init__(self) -> None:
+        self.samples: list[float] = []
+
+    def add(self, seconds: float) -> None:
+        self.samples.append(seconds)
+
+    def take(self) -> tuple[float, float]:
+        if not self.samples:
+            return float("nan"), float("nan")
+        a = np.asarray(self.samples) * 1e3
+        self.samples = []
+        return float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+def _closed_estimate(t: float, index: int, reset_counter: int) -> Estimate:
+    nan = float("nan")
+    return Estimate(
+        index=index, t=t, dt=0.0, u=nan, v=nan, altitude_m=nan,
+        cov_uv=np.full((2, 2), nan), var_altitude=nan, speed_ok=False, altitude_ok=False,
+        altitude_quality=1, line_ok=False, line_offset_m=nan, line_angle_rad=nan,
+        supervisor_ok=False, reset_counter=reset_counter, confidence=0,
+    )
+
+
+class Service:
+    def __init__(self, config: Config, *, verbose: bool = False) -> None:
+        self.config = config
+        self.verbose = verbose
+        self.stop_event = threading.Event()
+        svc = config.service
+        if svc.opencv_threads:
+            cv2.setNumThreads(svc.opencv_threads)
+        self.source = open_source(svc.source, config.camera, svc)
+        self.pipeline = Pipeline(config)
+        self.capture = Capture(self.source, svc)
+        self.bridge = MavlinkBridge(
+            config.mavlink, connection=svc.mavlink,
+            tlog_path=Path(svc.tlog) if svc.tlog else None,
+            distance_limits_m=self.pipeline.sensor.altimeter.distance_limits(),
+        )
+        self.recorder = Recorder(Path(svc.record_dir), config) if svc.record_dir else None
+        self.notifier = Notifier()
+        self.latency = LatencyWindow()
+        self.processed = 0
+        self.skipped = 0
+
+    def request_stop(self, *_: object) -> None:
+        self.stop_event.set()
+
+    def run(self) -> int:
+        svc = self.config.service
+        self.bridge.start()
+        self.capture.start()
+        ready = False
+        last_status = last_watchdog = time.monotonic()
+        last_frame_t = time.monotonic()
+        frames_at_status = 0
+        state = "starting"
+        reset_counter = 0
+        try:
+            while not self.stop_event.is_set():
+                frame = self.capture.latest(timeout=0.1)
+                now = time.monotonic()
+                if frame is not None:
+                    last_frame_t = now
+                    attitude = self.bridge.attitude_at(frame.t)
+                    m, est = self.pipeline.process(frame, attitude)
+                    if not m.verdict.image_usable and m.verdict.reason.startswith("corrupt"):
+                        self.skipped += 1
+                    self.bridge.submit(est)
+                    reset_counter = est.reset_counter
+                    self.latency.add(time.monotonic() - frame.t)
+                    if self.recorder is not None:
+                        self.recorder.write(frame, attitude)
+                    self.processed += 1
+                    state = self._state(est, m.verdict.reason)
+                    self.bridge.set_health(est.speed_ok or est.altitude_ok, state)
+                    if not ready:
+                        ready = True
+                        self.notifier.notify("READY=1", f"STATUS={state}")
+                        log.info("first frame processed from %s; sending on %s",
+                                 self.source.name, svc.mavlink)
+                elif now - last_frame_t > svc.frame_timeout_s:
+                    state = "camera lost" if not self.capture.stats.finished else "end of video"
+                    self.bridge.submit(_closed_estimate(now, -1, reset_counter))
+                    self.bridge.set_health(False, state)
+                    if self.capture.stats.finished:
+                        break
+                if self._pipeline_alive(now, frame is not None, last_frame_t) and \
+                        self.notifier.watchdog_interval_s is not None and \
+                        now - last_watchdog >= self.notifier.watchdog_interval_s:
+                    self.notifier.notify("WATCHDOG=1")
+                    last_watchdog = now
+                if now - last_status >= svc.status_interval_s:
+                    line = self._status_line(state, now - last_status, frames_at_status)
+                    frames_at_status = self.processed
+                    last_status = now
+                    log.info("%s", line)
+                    self.notifier.notify(f"STATUS={line}")
+        finally:
+            self.notifier.notify("STOPPING=1")
+            self.capture.stop(timeout=0.5)
+            self.bridge.close(timeout=1.0)
+            if self.recorder is not None:
+                self.recorder.close()
+            self.notifier.close()
+            log.info("stopped after %d frames", self.processed)
+        return 0
+
+    def _pipeline_alive(self, now: float, got_frame: bool, last_frame_t: float) -> bool:
+        """Watchdog condition: frames flow, or the capture thread is visibly retrying."""
+        return got_frame or (self.capture.stats.lost and self.capture.alive(now))
+
+    @staticmethod
+    def _state(est: Estimate, reason: str) -> str:
+        if est.speed_ok:
+            return "delivering" + (" line" if est.line_ok else "")
+        return f"gate closed ({reason})" if reason else "gate closed"
+
+    def _status_line(self, state: str, interval: float, frames_before: int) -> str:
+        fps = (self.processed - frames_before) / max(interval, 1e-6)
+        p50, p99 = self.latency.take()
+        st = self.bridge.stats()
+        sent = st.get("sent", {})
+        sent_s = ",".join(f"{k}:{v}" for k, v in sorted(sent.items()))
+        cs = self.capture.stats
+        line = (
+            f"status fps={fps:.1f} latency_ms_p50={p50:.1f} latency_ms_p99={p99:.1f} "
+            f"state=\"{state}\" dropped={cs.dropped} skipped={self.skipped} "
+            f"camera={'lost' if cs.lost else 'ok'} link={'up' if st.get('link_up') else 'down'} "
+            f"sent={sent_s or '-'}"
+        )
+        if self.verbose:
+            stages = self.pipeline.sensor.stage_seconds
+            per = {k: 1e3 * v / max(self.processed, 1) for k, v in stages.items()}
+            line += " stage_ms=" + ",".join(f"{k}:{v:.2f}" for k, v in per.items())
+            line += f" reopens={cs.reopens} bridge={st}"
+        return line
+
+
+def run_service(config: Config, *, verbose: bool = False) -> int:
+    service = Service(config, verbose=verbose)
+    signal.signal(signal.SIGTERM, service.request_stop)
+    signal.signal(signal.SIGINT, service.request_stop)
+    return service.run()

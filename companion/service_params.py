@@ -1,0 +1,52 @@
+"""Parameters of the service loop (config section [service])."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from companion.params import param
+
+
+@dataclass(frozen=True)
+class ServiceParams:
+    source: str = param(
+        "synthetic", "frame source: camera:N, /dev/videoN, a stream URL, a video file, "
+        "or synthetic[:SCENARIO]"
+    )
+    mavlink: str = param(
+        "udpout:127.0.0.1:14550", "pymavlink connection string to the autopilot "
+        "(udpout:, udpin:, tcp:, or DEVICE,BAUD)"
+    )
+    tlog: str = param(
+        "", "tlog path for every MAVLink message sent and received; empty for none"
+    )
+    record_dir: str = param(
+        "", "directory for recordings of the processed camera stream (lossless video "
+        "plus frame times and attitude) to replay later; empty for none"
+    )
+    status_interval_s: float = param(5.0, "seconds between status lines", lo=0.5, hi=3600)
+    frame_timeout_s: float = param(
+        1.0, "seconds without a frame before the camera counts as lost", lo=0.05, hi=60
+    )
+    reopen_backoff_min_s: float = param(
+        0.5, "first wait before reopening a lost camera, seconds", lo=0.01, hi=60
+    )
+    reopen_backoff_max_s: float = param(
+        8.0, "longest wait between camera reopen attempts, seconds", lo=0.1, hi=600
+    )
+    realtime: bool = param(
+        True, "play video files and the synthetic scene at their frame rate (false: as "
+        "fast as frames can be processed)"
+    )
+    exposure: float = param(
+        -1.0, "camera exposure (cv2.CAP_PROP_EXPOSURE); -1 leaves the camera's automatic "
+        "exposure", lo=-1.0, hi=100000
+    )
+    opencv_threads: int = param(
+        1, "OpenCV worker threads for the vision pipeline (0 = OpenCV's default)", lo=0,
+        hi=64,
+    )
+
+    def __post_init__(self) -> None:
+        if self.reopen_backoff_max_s < self.reopen_backoff_min_s:
+            raise ValueError("reopen_backoff_max_s must be >= reopen_backoff_min_s")

@@ -1,0 +1,120 @@
+"""Named scenarios: trajectory, seabed, camera and the perturbations with their strengths."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.camera import CameraParams, LaserParams
+from companion.sim.trajectory import Trajectory
+from companion.sim.world import LinePath, Seabed
+
+
+@dataclass(frozen=True)
+class Perturbations:
+    noise_sigma: float = 1.5  # sensor noise, DN (std at mid-grey)
+    # Light: gain steps (t_start, gain) held until the next step; gamma 1 + amp sin(2 pi t/T).
+    gain_steps: tuple[tuple[float, float], ...] = ()
+    gamma_amp: float = 0.0
+    gamma_period_s: float = 4.0
+    # Vehicle lights: fall-off strength 0..1 around where the lights point; the centre sits
+    # at f * offset / Z from the principal point (it moves with altitude) and can swing.
+    vignetting: float = 0.15
+    light_offset_m: tuple[float, float] = (0.0, -0.08)  # camera frame (x right, y down)
+    light_swing_m: float = 0.0
+    light_swing_period_s: float = 3.0
+    caustics: float = 0.0  # strength of the moving bright network, 0..2
+    caustic_speed_mps: float = 0.12
+    turbidity_per_m: float = 0.0  # haze: veil fraction 1 - exp(-2 c h)
+    blur_px: float = 0.0  # forward-scatter blur, Gaussian sigma at 1 m altitude
+    haze_bgr: tuple[float, float, float] = (120.0, 125.0, 35.0)
+    exposure_s: float = 0.0  # motion blur from the image motion during the exposure
+    # Frames [start, end) with nothing usable: "haze", "black" or "white".
+    murk: tuple[tuple[int, int, str], ...] = ()
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    n_frames: int = 300
+    fps: float = 30.0
+    camera: CameraParams = field(default_factory=CameraParams)
+    lasers: LaserParams = field(default_factory=LaserParams)
+    trajectory: Trajectory = field(default_factory=Trajectory)
+    path: LinePath = field(default_factory=LinePath)
+    seabed: Seabed = field(default_factory=Seabed)
+    perturbations: Perturbations = field(default_factory=Perturbations)
+
+
+_deg = np.radians
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in [
+        Scenario(
+            "clear",
+            "altitude 0.6-1.0 m, surge 0.2-0.4 m/s along the line, offset +-10 cm, "
+            "angle +-15 deg, mild sensor noise only",
+        ),
+        Scenario(
+            "turbid",
+            "blur, haze and contrast loss at ~0.7 m",
+            trajectory=Trajectory(altitude_m=0.7, altitude_amp_m=0.1),
+            perturbations=Perturbations(turbidity_per_m=0.5, blur_px=2.0, noise_sigma=2.5),
+        ),
+        Scenario(
+            "caustics",
+            "strong moving caustics",
+            perturbations=Perturbations(caustics=1.5),
+        ),
+        Scenario(
+            "light_change",
+            "sudden gain steps x0.5 / x1.6, gamma changes, moving vignetting",
+            perturbations=Perturbations(
+                gain_steps=((2.0, 0.5), (4.0, 1.0), (6.0, 1.6), (8.0, 1.0)),
+                gamma_amp=0.3, vignetting=0.6, light_swing_m=0.08,
+            ),
+        ),
+        Scenario(
+            "line_loss",
+            "the vehicle sways off the line for stretches (~30 % of frames out of view)",
+            n_frames=450,
+            trajectory=Trajectory(excursions=((2.0, 5.5, 0.9), (9.0, 12.5, -0.9))),
+        ),
+        Scenario(
+            "slope",
+            "10 deg seabed slope across the track, mild barrel distortion",
+            camera=CameraParams(distortion=[-0.08, 0.02, 0.0, 0.0, 0.0]),
+            seabed=Seabed(slope_rad=float(_deg(10.0)), downhill_rad=0.3 + np.pi / 2),
+        ),
+        Scenario(
+            "fast",
+            "surge ~1.0 m/s with motion blur",
+            trajectory=Trajectory(surge_mps=1.0, surge_amp_mps=0.15, yaw_amp_rad=float(_deg(6))),
+            perturbations=Perturbations(exposure_s=0.006),
+        ),
+        Scenario(
+            "altitude_sweep",
+            "altitude 0.5 -> 1.5 -> 0.5 m",
+            trajectory=Trajectory(altitude_m=1.0, altitude_amp_m=0.5, altitude_period_s=10.0),
+        ),
+        Scenario(
+            "wobble",
+            "yaw oscillation +-15 deg at 6 s (peak rate 16 deg/s), roll/pitch +-3 deg",
+            trajectory=Trajectory(
+                yaw_amp_rad=float(_deg(15.0)), roll_amp_rad=float(_deg(3.0)),
+                pitch_amp_rad=float(_deg(3.0)),
+            ),
+        ),
+        Scenario(
+            "murk",
+            "stretches of murk frames (haze, blackout, whiteout) between good frames",
+            perturbations=Perturbations(
+                murk=((45, 75, "haze"), (120, 135, "black"), (190, 205, "white"),
+                      (250, 270, "haze")),
+            ),
+        ),
+    ]
+}

@@ -1,0 +1,122 @@
+"""Seamless (periodic) world textures: the seabed albedo and the caustic network.
+
+Both are tileable so that the renderer can map them with ``cv2.BORDER_WRAP``: every
+octave of value noise is built from a periodic lattice, ripples have an integer number of
+wavelengths per tile and pebbles near an edge are drawn again on the opposite side.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+SEABED_TEXEL_M = 0.0015  # metres per texel of the seabed texture
+SEABED_SIZE = 4096  # texels per side (period 6.1 m)
+CAUSTIC_TEXEL_M = 0.002
+CAUSTIC_SIZE = 512  # period 1.02 m
+
+
+def periodic_noise(rng: np.random.Generator, size: int, cell: int) -> np.ndarray:
+    """Zero-mean, unit-range value noise of lattice spacing ``cell`` texels, period ``size``.
+
+    A random lattice (size/cell)^2 is padded by wrapping and enlarged with bicubic
+    interpolation, so the result tiles exactly.
+    """
+    if cell <= 1:
+        return rng.random((size, size), dtype=np.float32) - 0.5
+    n = size // cell
+    pad = 2
+    lattice = rng.random((n, n), dtype=np.float32) - 0.5
+    big = cv2.resize(
+        np.pad(lattice, pad, mode="wrap"), ((n + 2 * pad) * cell,) * 2,
+        interpolation=cv2.INTER_CUBIC,
+    )
+    return big[pad * cell : pad * cell + size, pad * cell : pad * cell + size]
+
+
+def fractal_noise(
+    rng: np.random.Generator, size: int, cells: list[int], exponent: float
+) -> np.ndarray:
+    """Sum of octaves with amplitude ``cell**exponent``, normalised to unit std."""
+    out = np.zeros((size, size), np.float32)
+    for cell in cells:
+        out += periodic_noise(rng, size, cell) * np.float32(cell**exponent)
+    out -= out.mean()
+    out /= out.std()
+    return out
+
+
+def _smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    t = np.clip((x - lo) / (hi - lo), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def _draw_pebbles(img: np.ndarray, rng: np.random.Generator, density: np.ndarray) -> None:
+    """Scatter small stones (ellipses with a soft shadow), wrapped across the tile edges."""
+    size = img.shape[0]
+    n_try = int(size * size / 400)
+    pos = rng.random((n_try, 2)) * size
+    keep = rng.random(n_try) < density[pos[:, 1].astype(int), pos[:, 0].astype(int)]
+    pos = pos[keep]
+    m = len(pos)
+    # Radii 1-20 mm, many small and few large.
+    radius = np.minimum(1.0 + rng.pareto(2.2, m) * 2.0, 13.0)
+    aspect = rng.uniform(0.5, 1.0, m)
+    angle = rng.uniform(0, 180, m)
+    tone = rng.uniform(0.35, 1.25, m)
+    hue = rng.normal(0.0, 0.08, (m, 3))
+    base = np.array([120.0, 140.0, 150.0])
+    for (x, y), r, a, ang, t, h in zip(pos, radius, aspect, angle, tone, hue, strict=True):
+        axes = (max(1, int(round(r))), max(1, int(round(r * a))))
+        colour = tuple(float(c) for c in base * t * (1.0 + h))
+        shadow = tuple(float(c) for c in base * 0.3)
+        for dx in (-size, 0, size):
+            for dy in (-size, 0, size):
+                cx, cy = x + dx, y + dy
+                if -20 < cx < size + 20 and -20 < cy < size + 20:
+                    c = (int(cx), int(cy))
+                    cv2.ellipse(img, (c[0] + 1, c[1] + 1), axes, ang, 0, 360, shadow, -1)
+                    cv2.ellipse(img, c, axes, ang, 0, 360, colour, -1, cv2.LINE_AA)
+
+
+@lru_cache(maxsize=2)
+def seabed_texture(seed: int, size: int = SEABED_SIZE) -> np.ndarray:
+    """Natural-looking seabed albedo under white light, BGR uint8, periodic.
+
+    Sand with multi-scale grain and ripples, darker silt/weed patches, gravel fields.
+    Octave amplitudes grow slowly with scale (``cell**0.3``) so that every scale from one
+    texel (1.5 mm) to ~1 m carries texture for correlation templates.
+    """
+    rng = np.random.default_rng([seed, 1])
+    lum = fractal_noise(rng, size, [1, 2, 4, 8, 16, 32, 64, 128, 256, 512], 0.3)
+    patches = _smoothstep(fractal_noise(rng, size, [256, 512, 1024], 0.8), 0.3, 1.1)
+    gravel = _smoothstep(fractal_noise(rng, size, [128, 256, 512], 0.8), -0.2, 1.2)
+    warp = fractal_noise(rng, size, [256, 512], 1.0)
+    ii = np.arange(size, dtype=np.float32)
+    phase = (2 * np.pi / size) * (61.0 * ii[None, :] + 17.0 * ii[:, None])
+    ripples = np.sin(phase + 1.5 * warp).astype(np.float32)
+
+    sand = np.array([150.0, 185.0, 205.0], np.float32)
+    silt = np.array([90.0, 112.0, 104.0], np.float32)
+    colour = sand[None, None, :] + patches[..., None] * (silt - sand)[None, None, :]
+    shade = 1.0 + 0.16 * lum + 0.07 * ripples * (1.0 - patches)
+    img = colour * shade[..., None]
+    _draw_pebbles(img, rng, 0.9 * gravel * (1.0 - 0.7 * patches))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@lru_cache(maxsize=4)
+def caustic_texture(seed: int, size: int = CAUSTIC_SIZE) -> np.ndarray:
+    """Bright thin network (ridged noise), float32 in [0, 1], periodic, two layers (2, S, S).
+
+    Caustics are the zero crossings of a band-limited field: ``(1 - |n|)**12`` is bright
+    along the crossings and dark inside the cells (cells ~10-15 cm on the seabed).
+    """
+    rng = np.random.default_rng([seed, 2])
+    layers = []
+    for cells in ([32, 64], [64, 128]):
+        n = fractal_noise(rng, size, cells, 1.0)
+        layers.append(np.clip(1.0 - np.abs(n) / 1.2, 0.0, 1.0) ** 12)
+    return np.stack(layers).astype(np.float32)
