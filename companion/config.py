@@ -27,7 +27,7 @@ SECTIONS: dict[str, str] = {
     "tokens": "companion.tokens:TokenParams",
     "motion": "companion.motion:MotionParams",
     "fusion": "companion.fusion:FusionParams",
-    "mavlink": "mavlink_bridge.params:MavlinkParams",
+    "mavlink": "mavlink_bridge.config:MavlinkParams",
     "service": "companion.service_params:ServiceParams",
 }
 

@@ -35,7 +35,7 @@ H_ALT = np.array([[0.0, 0.0, 1.0, 0.0]])
 @dataclass(frozen=True)
 class FusionParams:
     accel_noise_mps2: float = param(
-        0.3, "horizontal acceleration noise of the process model, m/s^2 per sqrt(s)",
+        0.1, "horizontal acceleration noise of the process model, m/s^2 per sqrt(s)",
         lo=1e-4, hi=100,
     )
     vertical_accel_noise_mps2: float = param(

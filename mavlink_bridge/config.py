@@ -60,7 +60,9 @@ class MavlinkParams:
         3.0, "autopilot HEARTBEAT gap that counts as link lost / autopilot rebooted, s",
         lo=0.5, hi=60.0,
     )
-    reconnect_min_s: float = param(0.1, "first reconnect delay after a link error, s", lo=0.01, hi=10)
+    reconnect_min_s: float = param(
+        0.1, "first reconnect delay after a link error, s", lo=0.01, hi=10
+    )
     reconnect_max_s: float = param(1.0, "reconnect delay cap (doubling backoff), s", lo=0.05, hi=60)
     serial_write_timeout_s: float = param(
         0.05, "serial write timeout: a stalled port drops the message, s", lo=0.001, hi=1.0

@@ -155,16 +155,18 @@ def grey_image(image_bgr: np.ndarray, weights: list[float], scale: float) -> np.
 
 def threshold_speckles(grey: np.ndarray, window_px: int, ratio: float, offset: float
                        ) -> np.ndarray:
-    """Step B: a pixel is white when ``grey > ratio * local_mean + offset``.
+    """Step B: white where ``grey > ratio * local_mean + offset * global_mean / 128``.
 
     The local mean is a box filter over ``window_px`` (about two patch periods), so the
-    threshold follows slow light gradients and a global change of light, which scales
-    grey and mean alike; caustic ridges, only a little brighter than their surroundings,
-    stay below it.
+    threshold follows slow light gradients; the offset (a floor against noise in dark
+    areas) scales with the global mean, so a global change of light, which scales grey
+    and both means alike, leaves the mask unchanged. Caustic ridges, only a little
+    brighter than their surroundings, stay below it.
     """
     window = max(3, window_px | 1)
     mean = cv2.blur(grey, (window, window))
-    thr = cv2.convertScaleAbs(mean, alpha=ratio, beta=offset)
+    beta = offset * float(cv2.mean(grey)[0]) / 128.0
+    thr = cv2.convertScaleAbs(mean, alpha=ratio, beta=beta)
     return cv2.compare(grey, thr, cv2.CMP_GT)
 
 

@@ -18,28 +18,34 @@ CAUSTIC_TEXEL_M = 0.002
 CAUSTIC_SIZE = 512  # period 1.02 m
 
 
-def periodic_noise(rng: np.random.Generator, size: int, cell: int) -> np.ndarray:
-    """Zero-mean, unit-range value noise of lattice spacing ``cell`` texels, period ``size``.
+def upsample_periodic(img: np.ndarray, factor: int) -> np.ndarray:
+    """Bicubic enlargement of a periodic image by an integer factor, keeping it periodic.
 
-    A random lattice (size/cell)^2 is padded by wrapping and enlarged with bicubic
-    interpolation, so the result tiles exactly.
+    The image is padded by wrapping before resizing, so the interpolation across the
+    tile edges uses the opposite side and the result tiles exactly.
     """
-    if cell <= 1:
-        return rng.random((size, size), dtype=np.float32) - 0.5
-    n = size // cell
+    if factor == 1:
+        return img
     pad = 2
-    lattice = rng.random((n, n), dtype=np.float32) - 0.5
+    h, w = img.shape[:2]
     big = cv2.resize(
-        np.pad(lattice, pad, mode="wrap"), ((n + 2 * pad) * cell,) * 2,
-        interpolation=cv2.INTER_CUBIC,
+        np.pad(img, [(pad, pad), (pad, pad)] + [(0, 0)] * (img.ndim - 2), mode="wrap"),
+        ((w + 2 * pad) * factor, (h + 2 * pad) * factor), interpolation=cv2.INTER_CUBIC,
     )
-    return big[pad * cell : pad * cell + size, pad * cell : pad * cell + size]
+    o = pad * factor
+    return big[o : o + h * factor, o : o + w * factor]
+
+
+def periodic_noise(rng: np.random.Generator, size: int, cell: int) -> np.ndarray:
+    """Zero-mean value noise of lattice spacing ``cell`` texels and period ``size``."""
+    lattice = rng.random((size // cell,) * 2, dtype=np.float32) - np.float32(0.5)
+    return upsample_periodic(lattice, cell)
 
 
 def fractal_noise(
     rng: np.random.Generator, size: int, cells: list[int], exponent: float
 ) -> np.ndarray:
-    """Sum of octaves with amplitude ``cell**exponent``, normalised to unit std."""
+    """Sum of octaves with amplitude ``cell**exponent``, normalised to zero mean, unit std."""
     out = np.zeros((size, size), np.float32)
     for cell in cells:
         out += periodic_noise(rng, size, cell) * np.float32(cell**exponent)
@@ -65,19 +71,20 @@ def _draw_pebbles(img: np.ndarray, rng: np.random.Generator, density: np.ndarray
     radius = np.minimum(1.0 + rng.pareto(2.2, m) * 2.0, 13.0)
     aspect = rng.uniform(0.5, 1.0, m)
     angle = rng.uniform(0, 180, m)
-    tone = rng.uniform(0.35, 1.25, m)
+    tone = rng.uniform(0.55, 1.5, m)
     hue = rng.normal(0.0, 0.08, (m, 3))
-    base = np.array([120.0, 140.0, 150.0])
+    base = np.array([105.0, 125.0, 135.0])
     for (x, y), r, a, ang, t, h in zip(pos, radius, aspect, angle, tone, hue, strict=True):
         axes = (max(1, int(round(r))), max(1, int(round(r * a))))
         colour = tuple(float(c) for c in base * t * (1.0 + h))
-        shadow = tuple(float(c) for c in base * 0.3)
+        shadow = tuple(float(c) for c in base * 0.45)
         for dx in (-size, 0, size):
             for dy in (-size, 0, size):
                 cx, cy = x + dx, y + dy
                 if -20 < cx < size + 20 and -20 < cy < size + 20:
                     c = (int(cx), int(cy))
-                    cv2.ellipse(img, (c[0] + 1, c[1] + 1), axes, ang, 0, 360, shadow, -1)
+                    cv2.ellipse(img, (c[0] + 1, c[1] + 1), axes, ang, 0, 360, shadow, -1,
+                                cv2.LINE_AA)
                     cv2.ellipse(img, c, axes, ang, 0, 360, colour, -1, cv2.LINE_AA)
 
 
@@ -85,25 +92,30 @@ def _draw_pebbles(img: np.ndarray, rng: np.random.Generator, density: np.ndarray
 def seabed_texture(seed: int, size: int = SEABED_SIZE) -> np.ndarray:
     """Natural-looking seabed albedo under white light, BGR uint8, periodic.
 
-    Sand with multi-scale grain and ripples, darker silt/weed patches, gravel fields.
-    Octave amplitudes grow slowly with scale (``cell**0.3``) so that every scale from one
-    texel (1.5 mm) to ~1 m carries texture for correlation templates.
+    Sand with multi-scale grain and ripples (~10 cm), darker silt/weed patches, gravel
+    fields. The scales above 16 texels are built on a 1/4 grid and enlarged; the grain
+    (1-8 texels, 1.5-12 mm) is added at full resolution with a 9 % std, so that every
+    scale carries texture for correlation templates at 0.4-1.5 m altitude.
     """
     rng = np.random.default_rng([seed, 1])
-    lum = fractal_noise(rng, size, [1, 2, 4, 8, 16, 32, 64, 128, 256, 512], 0.3)
-    patches = _smoothstep(fractal_noise(rng, size, [256, 512, 1024], 0.8), 0.3, 1.1)
-    gravel = _smoothstep(fractal_noise(rng, size, [128, 256, 512], 0.8), -0.2, 1.2)
-    warp = fractal_noise(rng, size, [256, 512], 1.0)
-    ii = np.arange(size, dtype=np.float32)
-    phase = (2 * np.pi / size) * (61.0 * ii[None, :] + 17.0 * ii[:, None])
+    n = size // 4
+    coarse = fractal_noise(rng, n, [4, 8, 16, 32, 64, 128], 0.4)
+    patches = _smoothstep(fractal_noise(rng, n, [64, 128, 256], 0.8), 0.3, 1.1)
+    gravel = _smoothstep(fractal_noise(rng, n, [32, 64, 128], 0.8), -0.2, 1.2)
+    warp = fractal_noise(rng, n, [64, 128], 1.0)
+    ii = np.arange(n, dtype=np.float32)
+    phase = (2 * np.pi / n) * (61.0 * ii[None, :] + 17.0 * ii[:, None])
     ripples = np.sin(phase + 1.5 * warp).astype(np.float32)
 
-    sand = np.array([150.0, 185.0, 205.0], np.float32)
-    silt = np.array([90.0, 112.0, 104.0], np.float32)
-    colour = sand[None, None, :] + patches[..., None] * (silt - sand)[None, None, :]
-    shade = 1.0 + 0.16 * lum + 0.07 * ripples * (1.0 - patches)
-    img = colour * shade[..., None]
-    _draw_pebbles(img, rng, 0.9 * gravel * (1.0 - 0.7 * patches))
+    sand = np.array([110.0, 135.0, 150.0], np.float32)
+    silt = np.array([66.0, 84.0, 80.0], np.float32)
+    colour = sand + patches[..., None] * (silt - sand)
+    colour *= (1.0 + 0.14 * coarse + 0.08 * ripples * (1.0 - patches))[..., None]
+    img = upsample_periodic(colour, 4)
+    grain = fractal_noise(rng, size, [1, 2, 4, 8], 0.3)
+    img *= (1.0 + 0.09 * grain)[..., None]
+    density = upsample_periodic(0.9 * gravel * (1.0 - 0.7 * patches), 4)
+    _draw_pebbles(img, rng, density)
     return np.clip(img, 0, 255).astype(np.uint8)
 
 

@@ -72,7 +72,7 @@ class VehicleMotion:
         tr = self.trajectory
         w = 2 * np.pi / tr.surge_period_s
         xi = tr.surge_mps * t + tr.surge_amp_mps / w * (1 - np.cos(w * t))
-        e = tr.sway_bias_m + tr.sway_amp_m * np.sin(2 * np.pi * t / tr.sway_period_s)
+        e = tr.sway_bias_m + tr.sway_amp_m * np.sin(2 * np.pi * t / tr.sway_period_s + 0.7)
         e += sum(a * _ramp(t, t0, t1) for t0, t1, a in tr.excursions)
         xy = self.path.to_ned(np.array([xi, float(self.path.f(xi)) + e]))
         h = tr.altitude_m - tr.altitude_amp_m * np.cos(2 * np.pi * t / tr.altitude_period_s)

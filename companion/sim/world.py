@@ -76,7 +76,7 @@ class LinePath:
         return np.asarray(xi_eta, float) @ self.rotation.T
 
     def points(self, xi: np.ndarray, lateral_m: float = 0.0) -> np.ndarray:
-        """NED (x, y) of the path at ``xi``, shifted ``lateral_m`` to the right (starboard of the path direction)."""
+        """NED (x, y) of the path at ``xi``, ``lateral_m`` to the right of its direction."""
         eta = self.f(xi)
         d = self.f(xi, 1)
         norm = np.hypot(1.0, d)

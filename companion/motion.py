@@ -1,0 +1,175 @@
+"""Motion from token displacements (Caccia, seed 001, section 6).
+
+The camera translates by ``d = (dx, dy, dz)`` (camera frame) over the frame interval.
+A seabed point at normalized image coordinates ``x`` in the previous frame and depth
+``Z'`` in the current one moves in the image by (eq. 11, finite form, pure translation):
+
+    Z' (x' - x) = -dx + x dz,     Z' (y' - y) = -dy + y dz,
+
+which is exact for a finite translation when ``Z'`` is the point's depth in the current
+frame. Each token's depth comes from the laser plane ``Z = aX + bY + c`` measured on the
+current frame (eq. 6: ``Z = c / (1 - a x - b y)`` in normalized coordinates). With the
+heave known, the least-squares translation is the mean of the tokens' estimates (eq. 16);
+without it the 2N equations are solved for (u, v, w) (eq. 17).
+
+Derotation: with the body rates over the interval the camera's rotation ``R = exp([w dt]x)``
+(camera-frame rates ``w = R_body_cam^T (p, q, r)``) is removed exactly from the current
+observation: the ray ``r' = (x', y', 1)`` becomes ``R r'`` and its depth ``Z' (R r')_z``.
+To first order this subtracts the pinhole rotational flow ``dx_rot = x y wx - (1 + x^2) wy +
+y wz``, ``dy_rot = (1 + y^2) wx - x y wy - x wz`` (times dt).
+
+Robustness: iteratively reweighted least squares with Tukey's biweight, scale from the
+median absolute deviation, started from the median of the tokens' estimates (eq. 16 with
+unit weights is the first step). The covariance comes from the weighted residuals and the
+number of inliers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from companion.camera import CameraModel
+from companion.params import param
+from companion.types import TokenVelocity
+
+_TUKEY_C = 4.685  # biweight constant for 95 % efficiency under Gaussian noise
+
+
+@dataclass(frozen=True)
+class MotionParams:
+    min_tokens: int = param(4, "no estimate below this many tokens (inliers)", lo=1, hi=1000)
+    irls_iterations: int = param(6, "reweighting iterations of the robust fit", lo=0, hi=50)
+    min_scale_px: float = param(
+        0.05, "floor of the robust residual scale, pixels (noise of a sub-pixel match)",
+        lo=1e-4, hi=10.0,
+    )
+
+
+def token_depths(xy: np.ndarray, plane: tuple[float, float, float]) -> np.ndarray:
+    """Depth of the seabed seen at normalized coordinates ``xy`` (eq. 6)."""
+    a, b, c = plane
+    return c / (1.0 - a * xy[:, 0] - b * xy[:, 1])
+
+
+def derotate(xy: np.ndarray, depth: np.ndarray, omega_cam: np.ndarray | None, dt: float
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Current normalized points and depths seen from the previous frame's orientation."""
+    if omega_cam is None:
+        return xy, depth
+    R, _ = cv2.Rodrigues(np.asarray(omega_cam, dtype=float) * dt)
+    rays = np.column_stack((xy, np.ones(len(xy)))) @ R.T
+    return rays[:, :2] / rays[:, 2:3], depth * rays[:, 2]
+
+
+def translation_system(xy_prev: np.ndarray, xy_cur: np.ndarray, depth: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of ``A d = b`` for the displacement ``d`` (eq. 17, finite form), 2 per token.
+
+    Rows are interleaved: token i's x-equation at 2i, its y-equation at 2i + 1.
+    """
+    n = len(xy_prev)
+    A = np.zeros((2 * n, 3))
+    A[0::2, 0] = -1.0
+    A[1::2, 1] = -1.0
+    A[0::2, 2] = xy_prev[:, 0]
+    A[1::2, 2] = xy_prev[:, 1]
+    b = ((xy_cur - xy_prev) * depth[:, None]).reshape(-1)
+    return A, b
+
+
+def tukey_weights(r: np.ndarray, scale: float) -> np.ndarray:
+    u = r / (_TUKEY_C * scale)
+    return np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+
+
+def robust_translation(A: np.ndarray, b: np.ndarray, d0: np.ndarray, N: np.ndarray,
+                       iterations: int, min_scale: float
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tukey-IRLS solution of ``A (d0 + N s) = b`` over s, per-token weights.
+
+    ``d0`` fixes the known part of ``d`` (the heave, eq. 16) and the columns of ``N``
+    span the unknown part (eq. 16: dx, dy; eq. 17: dx, dy, dz). Returns ``d``, its
+    covariance and the per-token weights.
+    """
+    An, bn = A @ N, b - A @ d0
+    n_tok = len(b) // 2
+    # Start from the per-token medians: eq. 16 made robust (eq. 17 starts with dz = 0).
+    w_tok = np.ones(n_tok)
+    k = An.shape[1]
+    blocks = An.reshape(n_tok, 2, k)[:, :, :2]
+    per_token = np.linalg.solve(blocks, bn.reshape(n_tok, 2, 1))[:, :, 0]
+    s = np.zeros(k)
+    s[:2] = np.median(per_token, axis=0)
+    for _ in range(iterations + 1):
+        r = (bn - An @ s).reshape(-1, 2)
+        r_tok = np.hypot(r[:, 0], r[:, 1])
+        scale = max(1.4826 * float(np.median(r_tok)), min_scale)
+        w_tok = tukey_weights(r_tok, scale)
+        if w_tok.sum() < 1e-9:
+            break
+        w = np.repeat(w_tok, 2)
+        AtW = An.T * w
+        s = np.linalg.solve(AtW @ An, AtW @ bn)
+    r = bn - An @ s
+    w = np.repeat(w_tok, 2)
+    dof = max(float(w.sum()) - An.shape[1], 1.0)
+    sigma2 = float((w * r * r).sum()) / dof
+    AtW = An.T * w
+    cov_s = sigma2 * np.linalg.inv(AtW @ An + 1e-18 * np.eye(An.shape[1]))
+    return d0 + N @ s, N @ cov_s @ N.T, w_tok
+
+
+class MotionEstimator:
+    """Translational velocity of the vehicle from token pairs, laser depth and heave."""
+
+    def __init__(self, params: MotionParams, camera: CameraModel):
+        self.params = params
+        self.camera = camera
+        self.R = camera.R_body_cam
+
+    def update(self, pairs: np.ndarray, dt: float,
+               plane: tuple[float, float, float] | float,
+               heave_w: float | None = None,
+               rates: tuple[float, float, float] | None = None) -> TokenVelocity:
+        """Body-frame (u, v, w) from this frame's token pairs (see the module docstring).
+
+        ``pairs`` (N, 2, 2) pixels (previous, current) as TokenTracker returns them;
+        ``plane`` the current frame's laser plane ``(a, b, c)`` in the camera frame, or the
+        scene depth (a level seabed); ``heave_w`` the body heave (m/s, down positive, e.g.
+        minus the altitude's rate), or None to solve for it (eq. 17); ``rates`` the body
+        angular rates (p, q, r) over the interval, or None for no derotation.
+        """
+        p = self.params
+        pairs = np.asarray(pairs, dtype=float).reshape(-1, 2, 2)
+        n = len(pairs)
+        if n < p.min_tokens or not dt > 0:
+            return TokenVelocity(ok=False, n_tokens=n)
+        if np.isscalar(plane):
+            plane = (0.0, 0.0, float(plane))
+        if not np.all(np.isfinite(plane)) or plane[2] <= 0:
+            return TokenVelocity(ok=False, n_tokens=n)
+        xy_prev = self.camera.normalize(pairs[:, 0])
+        xy_cur = self.camera.normalize(pairs[:, 1])
+        depth = token_depths(xy_cur, plane)
+        omega = None if rates is None else self.R.T @ np.asarray(rates, dtype=float)
+        xy_cur, depth = derotate(xy_cur, depth, omega, dt)
+        A, b = translation_system(xy_prev, xy_cur, depth)
+        if heave_w is None:  # eq. 17: all three components unknown
+            d0, N = np.zeros(3), np.eye(3)
+        else:  # eq. 16: the body heave fixes one direction of the camera displacement
+            e = self.R[2]  # body z expressed in the camera frame
+            d0 = e * float(heave_w) * dt
+            N = np.linalg.svd(e[None, :])[2][1:].T
+        f = 0.5 * (self.camera.params.fx + self.camera.params.fy)
+        min_scale = p.min_scale_px / f * float(np.median(depth))
+        d, cov, w_tok = robust_translation(A, b, d0, N, p.irls_iterations, min_scale)
+        inliers = int(np.count_nonzero(w_tok > 0))
+        if inliers < p.min_tokens:
+            return TokenVelocity(ok=False, n_tokens=n, n_inliers=inliers)
+        vel = self.R @ d / dt
+        cov_body = self.R @ cov @ self.R.T / dt**2
+        return TokenVelocity(ok=True, u=float(vel[0]), v=float(vel[1]), w=float(vel[2]),
+                             cov=cov_body[:2, :2].copy(), n_tokens=n, n_inliers=inliers)

@@ -1,0 +1,118 @@
+"""Image-formation stages after the geometry: light, water, blur, spots, sensor, murk.
+
+All stages work on float32 BGR images in digital numbers (0-255 scale, linear) except the
+final :func:`sensor`, which adds noise, quantises and applies the camera gamma.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+# Seawater: per-channel (B, G, R) transmission at the reference round trip 2 x 0.8 m and
+# attenuation per metre of extra path; red is strongly absorbed.
+WATER_TINT_BGR = np.array([0.95, 1.0, 0.3], np.float32)
+WATER_ATTENUATION_BGR = np.array([0.04, 0.07, 0.35], np.float32)
+LASER_BGR = np.array([40.0, 60.0, 185.0], np.float32)  # spot peak added at 1 m, DN
+LASER_DOT_M = 0.0025  # laser dot radius (Gaussian sigma) on the seabed
+
+
+def water_tint(altitude_m: float) -> np.ndarray:
+    """Per-channel transmission for the light path lamp -> seabed -> camera (2 h)."""
+    return WATER_TINT_BGR * np.exp(-WATER_ATTENUATION_BGR * (2.0 * altitude_m - 1.6))
+
+
+def illumination(
+    shape: tuple[int, int], centre_px: tuple[float, float], strength: float, sigma_px: float
+) -> np.ndarray:
+    """Fall-off of the vehicle's lights around ``centre_px`` (1 at the centre), HxW float32.
+
+    Computed on a 1/8 grid and enlarged: the field is smooth.
+    """
+    h, w = shape
+    if strength <= 0:
+        return np.ones(shape, np.float32)
+    s = 8
+    ys = (np.arange(0, h + s, s, dtype=np.float32) - centre_px[1])[:, None]
+    xs = (np.arange(0, w + s, s, dtype=np.float32) - centre_px[0])[None, :]
+    small = 1.0 - strength * (1.0 - np.exp(-(xs * xs + ys * ys) / (2.0 * sigma_px**2)))
+    big = cv2.resize(small.astype(np.float32), (xs.shape[1] * s, ys.shape[0] * s),
+                     interpolation=cv2.INTER_LINEAR)
+    return big[s // 2 : s // 2 + h, s // 2 : s // 2 + w]
+
+
+def add_haze(img: np.ndarray, veil: float, haze_bgr: tuple[float, float, float]) -> None:
+    """Backscatter veil: ``img * (1 - veil) + haze * veil`` (contrast loss), in place."""
+    if veil <= 0:
+        return
+    img *= np.float32(1.0 - veil)
+    img += np.asarray(haze_bgr, np.float32) * np.float32(veil)
+
+
+def add_spots(img: np.ndarray, centres_px: np.ndarray, sigmas_px: np.ndarray,
+              amplitude_bgr: np.ndarray) -> None:
+    """Add Gaussian laser spots (peak ``amplitude_bgr``) at sub-pixel centres, in place."""
+    h, w = img.shape[:2]
+    for (x, y), s in zip(centres_px, sigmas_px, strict=True):
+        if not (np.isfinite(x) and np.isfinite(y)):
+            continue
+        rad = int(np.ceil(4 * s))
+        x0, x1 = max(int(x) - rad, 0), min(int(x) + rad + 2, w)
+        y0, y1 = max(int(y) - rad, 0), min(int(y) + rad + 2, h)
+        if x0 >= x1 or y0 >= y1:
+            continue
+        gx = np.exp(-((np.arange(x0, x1) - x) ** 2) / (2 * s * s)).astype(np.float32)
+        gy = np.exp(-((np.arange(y0, y1) - y) ** 2) / (2 * s * s)).astype(np.float32)
+        img[y0:y1, x0:x1] += (gy[:, None] * gx[None, :])[..., None] * amplitude_bgr
+
+
+def motion_blur(img: np.ndarray, displacement_px: np.ndarray) -> np.ndarray:
+    """Blur along the image motion during the exposure (a line kernel)."""
+    length = float(np.hypot(*displacement_px))
+    if length < 0.5:
+        return img
+    k = 2 * int(np.ceil(length / 2)) + 1
+    kernel = np.zeros((k, k), np.float32)
+    c = (k - 1) / 2.0
+    dx, dy = displacement_px / 2.0
+    shift = 4
+    p0 = (int(round((c - dx) * 16)), int(round((c - dy) * 16)))
+    p1 = (int(round((c + dx) * 16)), int(round((c + dy) * 16)))
+    cv2.line(kernel, p0, p1, 1.0, 1, cv2.LINE_AA, shift)
+    kernel /= kernel.sum()
+    return cv2.filter2D(img, -1, kernel, borderType=cv2.BORDER_REFLECT)
+
+
+def sensor(img: np.ndarray, rng: np.random.Generator, sigma: float, gamma: float) -> np.ndarray:
+    """Signal-dependent noise (std ``sigma`` at mid-grey), quantisation, camera gamma."""
+    if sigma > 0:
+        noise = rng.random(img.shape, dtype=np.float32)
+        noise -= 0.5
+        # Uniform noise scaled to unit std, growing with the signal (shot noise).
+        noise *= np.float32(sigma * np.sqrt(12.0)) * (0.5 + img * np.float32(1 / 256))
+        img += noise
+    out = np.clip(img, 0, 255, out=img).astype(np.uint8)
+    if gamma != 1.0:
+        lut = (255.0 * (np.arange(256) / 255.0) ** gamma).round().astype(np.uint8)
+        out = cv2.LUT(out, lut)
+    return out
+
+
+def murk_image(kind: str, shape: tuple[int, int], rng: np.random.Generator,
+               haze_bgr: tuple[float, float, float]) -> np.ndarray:
+    """A frame with nothing usable: near-uniform haze, blackout or whiteout, BGR uint8."""
+    h, w = shape
+    blotch = cv2.resize(rng.random((6, 8), dtype=np.float32), (w, h),
+                        interpolation=cv2.INTER_CUBIC)[..., None]
+    if kind == "haze":
+        img = np.asarray(haze_bgr, np.float32) * (0.9 + 0.2 * blotch)
+        sigma = 2.0
+    elif kind == "black":
+        img = np.full((h, w, 3), 3.0, np.float32) + 2.0 * blotch
+        sigma = 1.5
+    elif kind == "white":
+        img = np.full((h, w, 3), 248.0, np.float32) + 6.0 * blotch
+        sigma = 1.5
+    else:
+        raise ValueError(f"unknown murk kind {kind!r}")
+    return sensor(np.ascontiguousarray(img, np.float32), rng, sigma, 1.0)

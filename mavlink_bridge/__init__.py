@@ -1,0 +1,6 @@
+"""Everything MAVLink: the link to the autopilot, message encoding, attitude, the tlog."""
+
+from mavlink_bridge.bridge import MavlinkBridge
+from mavlink_bridge.config import MavlinkConfigError, MavlinkParams
+
+__all__ = ["MavlinkBridge", "MavlinkConfigError", "MavlinkParams"]

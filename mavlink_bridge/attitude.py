@@ -1,0 +1,104 @@
+"""The autopilot's ATTITUDE history, on the companion's monotonic clock.
+
+Each ATTITUDE carries the autopilot's ``time_boot_ms``. A sample's local time is
+``time_boot + offset``, with ``offset`` the smallest ``arrival - time_boot`` seen over the
+last ``OFFSET_WINDOW_S`` (the sample that travelled fastest bounds the transport delay
+best), so the history is free of the link's jitter and latency. ``at(t)`` interpolates
+linearly between the two samples around ``t`` (yaw unwrapped) and refuses to answer when
+the nearest sample is further than the timeout from ``t``. ``time_boot_ms`` going backwards
+(by more than ``REBOOT_TOLERANCE_MS``, to ignore reordered datagrams) means the autopilot
+rebooted: the history is cleared.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import threading
+from collections import deque
+
+from companion.types import Attitude
+
+OFFSET_WINDOW_S = 10.0
+REBOOT_TOLERANCE_MS = 100
+MAX_SAMPLES = 1024
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class AttitudeHistory:
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._boot: deque[float] = deque(maxlen=MAX_SAMPLES)  # time_boot, seconds, sorted
+        self._values: deque[tuple[float, ...]] = deque(maxlen=MAX_SAMPLES)
+        self._offsets: deque[tuple[float, float]] = deque()  # (arrival, arrival - time_boot)
+        self._last_boot_ms: int | None = None
+
+    def clear(self) -> None:
+        with self._lock:
+            self._boot.clear()
+            self._values.clear()
+            self._offsets.clear()
+            self._last_boot_ms = None
+
+    def check_boot_time(self, time_boot_ms: int) -> bool:
+        """True (and the history cleared) if ``time_boot_ms`` went backwards: a reboot."""
+        with self._lock:
+            last = self._last_boot_ms
+            if last is not None and time_boot_ms + REBOOT_TOLERANCE_MS < last:
+                self._boot.clear()
+                self._values.clear()
+                self._offsets.clear()
+                self._last_boot_ms = time_boot_ms
+                return True
+            if last is None or time_boot_ms > last:
+                self._last_boot_ms = time_boot_ms
+            return False
+
+    def add(self, time_boot_ms: int, arrival: float, rpy: tuple[float, float, float],
+            pqr: tuple[float, float, float]) -> bool:
+        """Store one ATTITUDE received at ``arrival`` (monotonic s). True if it shows a reboot."""
+        rebooted = self.check_boot_time(time_boot_ms)
+        boot = time_boot_ms * 1e-3
+        with self._lock:
+            offsets = self._offsets
+            offsets.append((arrival, arrival - boot))
+            while offsets and offsets[0][0] < arrival - OFFSET_WINDOW_S:
+                offsets.popleft()
+            if self._boot and boot <= self._boot[-1]:
+                return rebooted  # duplicate or reordered sample
+            self._boot.append(boot)
+            self._values.append((*rpy, *pqr))
+        return rebooted
+
+    def offset(self) -> float | None:
+        """Local monotonic time minus autopilot boot time, seconds (None before a sample)."""
+        with self._lock:
+            return min(o for _, o in self._offsets) if self._offsets else None
+
+    def at(self, t: float, timeout: float) -> Attitude | None:
+        """Attitude at local time ``t``, or None if no sample lies within ``timeout`` of it."""
+        with self._lock:
+            if not self._boot:
+                return None
+            offset = min(o for _, o in self._offsets)
+            b = t - offset
+            boot = self._boot
+            i = bisect.bisect_left(boot, b)
+            if i == 0 or i == len(boot):
+                j = 0 if i == 0 else len(boot) - 1
+                if abs(boot[j] - b) > timeout:
+                    return None
+                return Attitude(boot[j] + offset, *self._values[j])
+            b0, b1 = boot[i - 1], boot[i]
+            if min(b - b0, b1 - b) > timeout:
+                return None
+            v0, v1 = self._values[i - 1], self._values[i]
+        w = (b - b0) / (b1 - b0)
+        roll = v0[0] + w * (v1[0] - v0[0])
+        pitch = v0[1] + w * (v1[1] - v0[1])
+        yaw = _wrap(v0[2] + w * _wrap(v1[2] - v0[2]))
+        rates = [v0[k] + w * (v1[k] - v0[k]) for k in (3, 4, 5)]
+        return Attitude(t, roll, pitch, yaw, *rates)

@@ -1,0 +1,398 @@
+"""The MAVLink bridge: what the service loop hands estimates to and asks attitude from.
+
+``submit()`` only appends to a bounded queue and pokes the I/O thread through a socket
+pair, so a stalled or vanished link can never delay the vision loop. One I/O thread owns
+the :class:`Link`: it reads (HEARTBEAT, ATTITUDE, SYSTEM_TIME, STATUSTEXT, COMMAND_ACK),
+drains the queue (the VISION_POSITION_DELTA accumulator sees every frame; for the other
+messages the newest estimate wins), and sends each message type when its minimum interval
+has elapsed, so an estimate goes out as soon as its rate allows.
+
+Autopilot: the first HEARTBEAT from a component that is not a GCS, onboard controller,
+gimbal or ADS-B unit and whose autopilot is not MAV_AUTOPILOT_INVALID; with
+``source_system = 0`` its system id becomes ours. A HEARTBEAT gap longer than
+``heartbeat_timeout_s`` or ATTITUDE/SYSTEM_TIME time_boot_ms going backwards (a reboot)
+clears the attitude history and re-requests ATTITUDE (MAV_CMD_SET_MESSAGE_INTERVAL, sent
+whenever ATTITUDE arrives at less than half the wanted rate, at most every 2 s).
+
+HEARTBEAT system_status: ACTIVE while set_health(True), STANDBY before the sensor ever
+delivered, CRITICAL once it stopped delivering. A new health text goes out as STATUSTEXT
+(at most one per second).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import socket
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from companion.types import Attitude, Estimate
+from mavlink_bridge import messages
+from mavlink_bridge.attitude import AttitudeHistory
+from mavlink_bridge.config import MavlinkConfigError, MavlinkParams
+from mavlink_bridge.link import Link
+from mavlink_bridge.signing import load_signing_key
+from mavlink_bridge.tlog import TlogWriter
+from mavlink_bridge.transport import check_connection
+
+log = logging.getLogger("mavlink_bridge")
+
+_NOT_AUTOPILOT_TYPES = {
+    mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_TYPE_GIMBAL,
+    mavlink2.MAV_TYPE_ADSB,
+}
+ATTITUDE_REQUEST_PERIOD_S = 2.0
+STATUSTEXT_PERIOD_S = 1.0
+QUEUE_LEN = 256
+HOUSEKEEPING_S = 0.1
+
+
+class _Rate:
+    """Minimum interval between two sends of one message type."""
+
+    def __init__(self, hz: float) -> None:
+        self.period = 1.0 / hz
+        self.last = -math.inf
+
+    def ready(self, now: float) -> bool:
+        return now - self.last >= self.period
+
+    def next(self) -> float:
+        return self.last + self.period
+
+
+class MavlinkBridge:
+    def __init__(self, params: MavlinkParams, connection: str = "udpout:127.0.0.1:14550",
+                 tlog_path: Path | str | None = None,
+                 distance_limits_m: tuple[float, float] = (0.2, 3.0)) -> None:
+        check_connection(connection)
+        lo, hi = distance_limits_m
+        if not 0.0 <= lo < hi <= 655.0:
+            raise MavlinkConfigError(f"distance limits {distance_limits_m} m: need 0 <= min < max")
+        self.params = params
+        self.connection = connection
+        self.tlog_path = None if tlog_path is None else Path(tlog_path)
+        self._key = load_signing_key(params.signing_key_file) if params.signing_key_file else None
+        self._limits_cm = (int(round(lo * 100)), int(round(hi * 100)))
+        self._t0 = time.monotonic()
+        self._lock = threading.Lock()
+        self._queue: deque[tuple[float, Estimate]] = deque(maxlen=QUEUE_LEN)
+        self._submitted = 0
+        self._health = (False, "starting")
+        self._attitude = AttitudeHistory()
+        self._stop = threading.Event()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._thread: threading.Thread | None = None
+        self._link: Link | None = None
+        self._tlog: TlogWriter | None = None
+        self._stats: dict[str, int] = {}
+        self._target: tuple[int, int] | None = None
+        self._autopilot_lost = False
+        self._link_up = False
+
+    # --- the vision loop's side -------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the I/O thread; the link is opened there, so this returns at once."""
+        if self._thread is not None:
+            return
+        self._thread = threading.Thread(target=self._run, name="mavlink_bridge", daemon=True)
+        self._thread.start()
+
+    def submit(self, estimate: Estimate) -> None:
+        """Hand over one estimate; never blocks on the link."""
+        with self._lock:
+            if len(self._queue) == QUEUE_LEN:
+                self._stats["queue_overflows"] = self._stats.get("queue_overflows", 0) + 1
+            self._queue.append((time.monotonic(), estimate))
+            self._submitted += 1
+        self._wake()
+
+    def set_health(self, delivering: bool, text: str) -> None:
+        with self._lock:
+            self._health = (bool(delivering), str(text))
+        self._wake()
+
+    def attitude_at(self, t: float) -> Attitude | None:
+        """The autopilot's attitude at monotonic time ``t``; None if none or stale."""
+        return self._attitude.at(t, self.params.attitude_timeout_s)
+
+    def stats(self) -> dict:
+        link = self._link.snapshot() if self._link is not None else {"sent": {}, "received": {}}
+        with self._lock:
+            own = dict(self._stats)
+            submitted = self._submitted
+            health = self._health
+        return {
+            "link_up": self._link_up,
+            "autopilot": self._target,
+            "submitted": submitted,
+            "delivering": health[0],
+            "status_text": health[1],
+            **own,
+            **link,
+            "tlog": self._tlog.state() if self._tlog is not None else {"enabled": False},
+        }
+
+    def close(self, timeout: float = 1.0) -> None:
+        """Stop the I/O thread and flush the tlog, within ``timeout`` seconds."""
+        self._stop.set()
+        self._wake()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+        else:
+            self._shutdown()
+        for s in (self._wake_r, self._wake_w):
+            try:
+                s.close()
+            except OSError:
+                pass
+
+    def _wake(self) -> None:
+        try:
+            self._wake_w.send(b"\0")
+        except OSError:
+            pass  # already woken (buffer full) or closed
+
+    def _bump(self, key: str) -> None:
+        with self._lock:
+            self._stats[key] = self._stats.get(key, 0) + 1
+
+    # --- the I/O thread ---------------------------------------------------------------
+
+    def _run(self) -> None:
+        p = self.params
+        if self.tlog_path is not None:
+            self._tlog = TlogWriter(self.tlog_path, p.tlog_max_bytes, p.tlog_max_total_bytes)
+        self._link = Link(
+            self.connection, source_system=p.source_system or 1,
+            source_component=p.source_component, write_timeout_s=p.serial_write_timeout_s,
+            reconnect_min_s=p.reconnect_min_s, reconnect_max_s=p.reconnect_max_s,
+            signing_key=self._key, tlog=self._tlog,
+        )
+        self._rates = {
+            "heartbeat": _Rate(p.heartbeat_rate_hz), "speed": _Rate(p.vision_rate_hz),
+            "delta": _Rate(p.vision_rate_hz), "distance": _Rate(p.distance_rate_hz),
+            "named": _Rate(p.named_rate_hz), "line_lost": _Rate(p.line_lost_rate_hz),
+            "statustext": _Rate(1.0 / STATUSTEXT_PERIOD_S),
+        }
+        self._delta = messages.PositionDelta()
+        self._latest: tuple[float, Estimate] | None = None
+        self._fresh = {"speed": False, "distance": False, "named": False}
+        self._last_speed_t = -math.inf
+        self._line_seen = False
+        self._ever_delivered = False
+        self._sent_text = ""
+        self._last_hb_rx = -math.inf
+        self._first_hb_rx = -math.inf
+        self._attitude_rx: deque[float] = deque(maxlen=512)
+        self._last_att_request = -math.inf
+        try:
+            while not self._stop.is_set():
+                self._step()
+        except Exception:  # the thread must not die silently
+            log.exception("MAVLink bridge I/O thread failed")
+        finally:
+            self._shutdown()
+
+    def _shutdown(self) -> None:
+        if self._link is not None:
+            self._link.close()
+        if self._tlog is not None:
+            self._tlog.close()
+
+    def _step(self) -> None:
+        link = self._link
+        now = time.monotonic()
+        link.ensure_open(now)
+        timeout = max(0.0, min(self._next_deadline(now), now + HOUSEKEEPING_S) - now)
+        for msg in link.wait(timeout, self._wake_r.fileno()):
+            self._handle(msg)
+        try:
+            while self._wake_r.recv(4096):
+                pass
+        except OSError:
+            pass
+        now = time.monotonic()
+        self._check_autopilot(now)
+        self._drain(now)
+        self._send_due(now)
+        if self._tlog is not None:
+            self._tlog.maybe_flush()
+
+    def _next_deadline(self, now: float) -> float:
+        r = self._rates
+        deadline = r["heartbeat"].next()
+        pending = [self._fresh["speed"] and "speed", self._delta.ready() and "delta",
+                   self._fresh["distance"] and "distance", self._fresh["named"] and "named"]
+        for name in filter(None, pending):
+            deadline = min(deadline, r[name].next())
+        return deadline
+
+    # --- incoming ---------------------------------------------------------------------
+
+    def _handle(self, msg) -> None:
+        now = time.monotonic()
+        kind = msg.get_type()
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if kind == "HEARTBEAT":
+            self._on_heartbeat(msg, src, now)
+        elif self._target is not None and src[0] != self._target[0]:
+            return
+        elif kind == "ATTITUDE":
+            if self._attitude.add(msg.time_boot_ms, now, (msg.roll, msg.pitch, msg.yaw),
+                                  (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
+                self._on_reboot("ATTITUDE time_boot_ms went backwards")
+            self._attitude_rx.append(now)
+        elif kind == "SYSTEM_TIME":
+            if self._attitude.check_boot_time(msg.time_boot_ms):
+                self._on_reboot("SYSTEM_TIME time_boot_ms went backwards")
+        elif kind == "STATUSTEXT":
+            level = logging.WARNING if msg.severity <= mavlink2.MAV_SEVERITY_WARNING else (
+                logging.INFO)
+            log.log(level, "autopilot: %s", msg.text)
+        elif kind == "COMMAND_ACK" and msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self._bump("attitude_request_acks")
+
+    def _on_heartbeat(self, msg, src: tuple[int, int], now: float) -> None:
+        if msg.type in _NOT_AUTOPILOT_TYPES or msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
+            return
+        if self._target is None:
+            self._target = src
+            if self.params.source_system == 0:
+                self._link.mav.srcSystem = src[0]
+            log.info("autopilot: system %d component %d", *src)
+        elif src != self._target:
+            return
+        if self._autopilot_lost or now - self._last_hb_rx > self.params.heartbeat_timeout_s:
+            if self._last_hb_rx > -math.inf:
+                self._on_reboot("heartbeat gap")
+            self._first_hb_rx = now
+            if self._autopilot_lost:
+                log.info("autopilot heartbeat back")
+            self._autopilot_lost = False
+        self._last_hb_rx = now
+        self._link_up = True
+
+    def _on_reboot(self, why: str) -> None:
+        log.warning("autopilot restarted or link gap (%s): attitude history cleared", why)
+        self._bump("autopilot_resets")
+        self._attitude.clear()
+        self._attitude_rx.clear()
+        self._last_att_request = -math.inf
+
+    def _check_autopilot(self, now: float) -> None:
+        if not self._link.is_open:
+            self._link_up = False
+        if self._target is None or self._autopilot_lost:
+            return
+        if now - self._last_hb_rx > self.params.heartbeat_timeout_s:
+            log.warning("autopilot heartbeat lost for %.1f s", now - self._last_hb_rx)
+            self._autopilot_lost = True
+            self._link_up = False
+            self._attitude.clear()
+            self._attitude_rx.clear()
+            return
+        hz = self.params.attitude_interval_hz
+        if hz <= 0 or now - self._first_hb_rx < 1.0:
+            return
+        recent = sum(1 for t in self._attitude_rx if t > now - ATTITUDE_REQUEST_PERIOD_S)
+        if (recent < 0.5 * hz * ATTITUDE_REQUEST_PERIOD_S
+                and now - self._last_att_request >= ATTITUDE_REQUEST_PERIOD_S):
+            self._last_att_request = now
+            if self._link.send(messages.set_message_interval(
+                    self._target, mavlink2.MAVLINK_MSG_ID_ATTITUDE, hz)):
+                self._bump("attitude_requests")
+
+    # --- outgoing ---------------------------------------------------------------------
+
+    def _drain(self, now: float) -> None:
+        with self._lock:
+            items = list(self._queue)
+            self._queue.clear()
+        for arrival, est in items:
+            if self.params.send_position_delta:
+                self._delta.add(est, self.attitude_at)
+            if self._line_seen and not est.line_ok:
+                self._rates["line_lost"].last = -math.inf  # tell the loss at once
+            self._line_seen = est.line_ok
+            self._latest = (arrival, est)
+            self._fresh = {"speed": True, "distance": True, "named": est.line_ok}
+
+    def _time_boot_ms(self, now: float) -> int:
+        return int((now - self._t0) * 1000.0)
+
+    def _send(self, msg) -> bool:
+        return self._link.send(msg)
+
+    def _send_due(self, now: float) -> None:
+        p, r = self.params, self._rates
+        if r["heartbeat"].ready(now):
+            r["heartbeat"].last = now
+            self._send(messages.heartbeat(self._system_status()))
+        self._send_statustext(now)
+        latest = self._latest
+        fresh = latest is not None and now - latest[0] <= p.estimate_timeout_s
+        est = latest[1] if latest is not None else None
+        boot_ms = self._time_boot_ms(now)
+        if self._fresh["speed"] and r["speed"].ready(now):
+            self._fresh["speed"] = False
+            if p.send_speed_estimate and fresh and self._speed_sendable(est):
+                att = self.attitude_at(est.t)
+                if att is None:
+                    self._bump("speed_no_attitude")
+                elif self._send(messages.speed_estimate(est, att, p.heave_sigma_mps ** 2)):
+                    r["speed"].last = now
+                    self._last_speed_t = est.t
+        if p.send_position_delta and self._delta.ready() and r["delta"].ready(now):
+            r["delta"].last = now
+            self._send(self._delta.take())
+        if self._fresh["distance"] and r["distance"].ready(now):
+            self._fresh["distance"] = False
+            if p.send_distance_sensor and fresh:
+                r["distance"].last = now
+                self._send(messages.distance_sensor(est, boot_ms, self._limits_cm,
+                                                    p.rangefinder_orientation))
+        if not p.send_line_errors:
+            return
+        if fresh and est.line_ok:
+            if self._fresh["named"] and r["named"].ready(now):
+                self._fresh["named"] = False
+                r["named"].last = now
+                self._send(messages.named_value(boot_ms, p.name_line_offset, est.line_offset_m))
+                self._send(messages.named_value(boot_ms, p.name_line_angle, est.line_angle_rad))
+                self._send(messages.named_value(boot_ms, p.name_line_ok, 1.0))
+        elif r["line_lost"].ready(now):
+            r["line_lost"].last = now
+            self._fresh["named"] = False
+            self._send(messages.named_value(boot_ms, p.name_line_ok, 0.0))
+
+    def _speed_sendable(self, est: Estimate) -> bool:
+        return (est.speed_ok and math.isfinite(est.u) and math.isfinite(est.v)
+                and est.t - self._last_speed_t >= messages.MIN_SAMPLE_INTERVAL_S)
+
+    def _system_status(self) -> int:
+        with self._lock:
+            delivering = self._health[0]
+        if delivering:
+            self._ever_delivered = True
+            return mavlink2.MAV_STATE_ACTIVE
+        return mavlink2.MAV_STATE_CRITICAL if self._ever_delivered else mavlink2.MAV_STATE_STANDBY
+
+    def _send_statustext(self, now: float) -> None:
+        with self._lock:
+            delivering, text = self._health
+        if text == self._sent_text or not self._rates["statustext"].ready(now):
+            return
+        severity = mavlink2.MAV_SEVERITY_INFO if delivering else mavlink2.MAV_SEVERITY_WARNING
+        if self._send(messages.statustext(severity, text)):
+            self._rates["statustext"].last = now
+            self._sent_text = text

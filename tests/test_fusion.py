@@ -1,0 +1,131 @@
+"""Fusion and gate on measurement sequences with known truth and noise."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.fusion import Fusion, FusionParams, chi2_quantile
+from companion.types import (
+    AltimeterFix,
+    LineFix,
+    LineRate,
+    Measurement,
+    SupervisorVerdict,
+    TokenVelocity,
+)
+
+DT = 1 / 30
+
+
+def truth(t: float) -> tuple[float, float, float]:
+    return 0.3 + 0.1 * np.sin(0.5 * t), 0.05 * np.cos(0.7 * t), 0.8 + 0.1 * np.sin(0.3 * t)
+
+
+def measurement(i: int, t: float, rng, *, usable=True, tokens=True, line=True,
+                token_sigma=0.01, line_sigma=0.03, outlier=False) -> Measurement:
+    u, v, h = truth(t)
+    tv = TokenVelocity(ok=False)
+    if tokens:
+        zu, zv = u + rng.normal(0, token_sigma), v + rng.normal(0, token_sigma)
+        if outlier:
+            zu += 1.0
+        tv = TokenVelocity(ok=True, u=zu, v=zv, w=0.0, cov=np.eye(2) * token_sigma**2,
+                           n_tokens=20, n_inliers=20)
+    rate = LineRate(ok=False)
+    if line:
+        rate = LineRate(ok=True, u=u + rng.normal(0, line_sigma), v=v + rng.normal(0, line_sigma))
+    alt = AltimeterFix(ok=True, altitude_m=h + rng.normal(0, 0.002), quality=100, n_spots=4)
+    verdict = SupervisorVerdict(image_usable=usable, pattern_present=usable and line)
+    return Measurement(i, t, DT, verdict, LineFix(ok=line, offset_m=0.0, angle_rad=0.0),
+                       rate, alt if usable else AltimeterFix(ok=False), tv)
+
+
+def simulate(n, make, params=None):
+    rng = np.random.default_rng(1)
+    f = Fusion(params or FusionParams(line_rate_sigma_mps=0.03))
+    return f, [f.update(make(i, i * DT, rng)) for i in range(n)]
+
+
+def test_chi2_quantiles_match_tables():
+    assert chi2_quantile(0.95, 1) == pytest.approx(3.841, abs=1e-3)
+    assert chi2_quantile(0.999, 2) == pytest.approx(13.816, abs=1e-3)
+
+
+def test_fused_velocity_beats_each_channel_and_is_consistent():
+    n = 600
+    f, est = simulate(n, lambda i, t, rng: measurement(i, t, rng))
+    rng = np.random.default_rng(1)
+    err, err_tok, nees = [], [], []
+    for i, e in enumerate(est[30:], start=30):
+        u, v, _ = truth(i * DT)
+        d = np.array([e.u - u, e.v - v])
+        err.append(d)
+        nees.append(float(d @ np.linalg.solve(e.cov_uv, d)))
+        assert e.speed_ok
+    del rng
+    rmse = float(np.sqrt(np.mean(np.sum(np.square(err), axis=1) / 2)))
+    assert rmse < 0.01 * 0.8  # at least 20 % below the best channel's sigma of 1 cm/s
+    lo, hi = 0.0506, 7.378  # 95 % two-sided band of chi-square with 2 dof
+    inside = np.mean([(lo <= x <= hi) for x in nees])
+    assert inside >= 0.90, inside
+    del err_tok
+
+
+def test_altitude_fused_to_millimetres():
+    f, est = simulate(300, lambda i, t, rng: measurement(i, t, rng))
+    errs = [e.altitude_m - truth(i * DT)[2] for i, e in enumerate(est) if i > 10]
+    assert np.sqrt(np.mean(np.square(errs))) < 0.002
+    assert all(e.altitude_ok for e in est[1:])
+
+
+def test_outlier_rejected_by_innovation_gate():
+    f, est = simulate(200, lambda i, t, rng: measurement(i, t, rng, outlier=(i == 100)))
+    u_true = truth(100 * DT)[0]
+    assert abs(est[100].u - u_true) < 0.05  # the 1 m/s jump did not get in
+    assert est[100].reset_counter == 0
+
+
+def test_channel_rejected_many_times_reinitialises():
+    def make(i, t, rng):
+        m = measurement(i, t, rng, line=False)
+        if i >= 100:  # the truth jumps by 1 m/s (e.g. after a collision): believe it
+            tv = m.tokens
+            m = Measurement(m.index, m.t, m.dt, m.verdict, m.line, m.rate, m.altimeter,
+                            TokenVelocity(ok=True, u=tv.u + 1.0, v=tv.v, w=0.0, cov=tv.cov,
+                                          n_tokens=20, n_inliers=20))
+        return m
+
+    p = FusionParams(max_rejections=5)
+    f, est = simulate(200, make, p)
+    assert abs(est[150].u - (truth(150 * DT)[0] + 1.0)) < 0.03
+    assert est[-1].reset_counter == 1
+
+
+def test_gate_closes_on_murk_and_reset_counter_counts_reacquisitions():
+    murk = set(range(60, 75)) | set(range(120, 121)) | set(range(200, 230))
+    f, est = simulate(300, lambda i, t, rng: measurement(i, t, rng, usable=i not in murk))
+    for i, e in enumerate(est):
+        if i in murk:
+            assert not e.speed_ok and not e.altitude_ok and not e.supervisor_ok
+    assert est[59].speed_ok and est[80].speed_ok
+    assert est[0].reset_counter == 0
+    assert est[80].reset_counter == 1
+    assert est[130].reset_counter == 2
+    assert est[-1].reset_counter == 3
+
+
+def test_speed_keeps_flowing_without_the_line():
+    f, est = simulate(200, lambda i, t, rng: measurement(i, t, rng, line=(i < 50)))
+    assert all(e.speed_ok for e in est[50:])
+    assert not any(e.line_ok for e in est[50:])
+    assert est[-1].reset_counter == 0
+
+
+def test_no_velocity_channel_closes_the_speed_gate_after_max_gap():
+    f, est = simulate(100, lambda i, t, rng: measurement(i, t, rng, tokens=i < 40,
+                                                         line=False))
+    gap = FusionParams().max_gap_s
+    open_until = max(i for i, e in enumerate(est) if e.speed_ok)
+    assert 0 < (open_until - 39) * DT <= gap + 1e-9  # coasts a little, never past the gap
+    assert est[-1].altitude_ok  # altitude is a separate gate

@@ -1,0 +1,213 @@
+"""The line sensor (seed 000 sections IV-V) against ground truth.
+
+Two sources: a small world drawn here (a straight rope with patches on a textured
+seabed, seen through an exact affine camera at altitude Z), for unit tests of each step,
+and the project's synthetic scene (companion.sim) for the acceptance numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+
+from companion.camera import CameraModel, CameraParams
+from companion.line import LineDetector, LineParams, LineRateEstimator, RateParams
+from companion.line.features import (
+    acquire_line,
+    affine_average,
+    fit_line,
+    grey_image,
+    morphological_filter,
+    speckle_contours,
+    threshold_speckles,
+)
+
+CAM = CameraModel(CameraParams())
+RES = 0.001  # world canvas: metres per pixel
+
+
+class World:
+    """A 2 m x 2 m seabed (NED x up the canvas, y to the right) with a straight line."""
+
+    def __init__(self, angle: float, lateral: float = 0.0, seed: int = 0,
+                 caustics: float = 0.0):
+        rng = np.random.default_rng(seed)
+        n = int(2.0 / RES)
+        tex = cv2.resize(rng.normal(0, 1, (n // 8, n // 8)).astype(np.float32), (n, n),
+                         interpolation=cv2.INTER_CUBIC)
+        fine = cv2.GaussianBlur(rng.normal(0, 1, (n, n)).astype(np.float32), (0, 0), 2)
+        grey = 100 + 18 * tex / tex.std() + 10 * fine / fine.std()
+        if caustics:
+            c = cv2.resize(rng.normal(0, 1, (n // 60, n // 60)).astype(np.float32), (n, n),
+                           interpolation=cv2.INTER_CUBIC)
+            grey *= 1 + caustics * np.exp(-((c / 0.12) ** 2))
+        self.img = np.dstack([grey * 1.0, grey * 0.9, grey * 0.35]).astype(np.float32)
+        self.d = np.array([np.cos(angle), np.sin(angle)])  # line direction, NED
+        self.p0 = np.array([0.0, lateral])  # a point of the line, NED
+        nrm = np.array([-self.d[1], self.d[0]])
+        for a, b, w, col in [(-3, 3, 0.02, (30, 28, 12))] + [
+            (t - 0.015, t + 0.015, 0.02, (235, 230, 110)) for t in np.arange(-3, 3, 0.09)
+        ]:
+            quad = [self.p0 + a * self.d + w * nrm, self.p0 + b * self.d + w * nrm,
+                    self.p0 + b * self.d - w * nrm, self.p0 + a * self.d - w * nrm]
+            px = np.array([self._canvas(q) for q in quad])
+            cv2.fillPoly(self.img, [np.round(px * 16).astype(np.int32)], col, cv2.LINE_AA, 4)
+
+    @staticmethod
+    def _canvas(xy: np.ndarray) -> np.ndarray:
+        return np.array([(xy[1] + 1.0) / RES, (1.0 - xy[0]) / RES])
+
+    def render(self, pos: np.ndarray, z: float, seed: int = 0, gain: float = 1.0
+               ) -> np.ndarray:
+        """The camera (yaw 0, level, default mount) at NED ``pos`` and altitude ``z``."""
+        p = CAM.params
+        a = z / (p.fx * RES)
+        col0, row0 = self._canvas(pos)
+        m = np.array([[a, 0, col0 - a * p.cx], [0, a, row0 - a * p.cy]])
+        out = cv2.warpAffine(self.img, m, (p.width, p.height),
+                             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        noise = np.random.default_rng(seed).normal(0, 2.5, out.shape)
+        return np.clip(out * gain + noise, 0, 255).astype(np.uint8)
+
+    def truth(self, pos: np.ndarray) -> tuple[float, float]:
+        nrm = np.array([-self.d[1], self.d[0]])
+        offset = float((self.p0 - pos) @ nrm)
+        angle = float(np.arctan2(self.d[1], self.d[0]))
+        return offset, angle
+
+
+@pytest.fixture(scope="module")
+def world() -> World:
+    return World(angle=0.15, lateral=0.04)
+
+
+# --- steps, one by one ------------------------------------------------------------------
+
+def test_threshold_ignores_global_light_change(world):
+    img = world.render(np.array([0.0, 0.0]), 0.8)
+    masks = [morphological_filter(
+        threshold_speckles(grey_image(g, [0.5, 0.5, 0], 0.5), 49, 1.35, 10), 3)
+        for g in (img, (img * 0.45).astype(np.uint8))]
+    a, b = (m > 0 for m in masks)
+    assert a.sum() > 500
+    assert (a ^ b).sum() < 0.15 * a.sum()
+
+
+def test_morphology_removes_small_speckles():
+    mask = np.zeros((100, 100), np.uint8)
+    mask[10:30, 10:24] = 255  # a patch
+    mask[50:53, 50:53] = 255  # a caustic speckle
+    out = morphological_filter(mask, 3)
+    assert out[20, 17] and not out[51, 51]
+
+
+def test_contours_reject_rings_and_filaments():
+    mask = np.zeros((120, 120), np.uint8)
+    mask[10:30, 10:24] = 255  # patch
+    cv2.circle(mask, (80, 80), 15, 255, 4)  # ring with a black interior
+    mask[60:63, 5:60] = 255  # filament
+    cents, areas = speckle_contours(mask, (50, 2000), 0.35)
+    assert len(cents) == 1
+    assert np.allclose(cents[0], [16.5, 19.5], atol=0.6)
+
+
+def test_total_least_squares_and_acquisition():
+    t = np.linspace(-100, 100, 7)
+    pts = np.column_stack((300 + 0 * t, 240 + t))  # vertical
+    line = fit_line(pts)
+    assert abs(abs(line.d[1]) - 1) < 1e-9
+    outliers = np.array([[50.0, 60.0], [500.0, 400.0]])
+    flags = acquire_line(np.vstack((pts, outliers)), 3.0, 3)
+    assert flags.tolist() == [True] * 7 + [False, False]
+
+
+def test_affine_average_blends_parameters():
+    a = fit_line(np.array([[0.0, 0.0], [10.0, 0.0]]))
+    b = fit_line(np.array([[0.0, 2.0], [-10.0, 2.0]]))  # opposite sense, 2 px away
+    m = affine_average(b, a, 0.5)
+    assert abs(m.d[1]) < 1e-9
+    assert abs(m.c[1] - 1.0) < 1e-9
+
+
+# --- the detector on the drawn world ----------------------------------------------------
+
+@pytest.mark.parametrize("z", [0.5, 0.8, 1.2])
+def test_detector_geometry(world, z):
+    det = LineDetector(LineParams(), CAM)
+    errs = []
+    for k in range(6):
+        pos = np.array([0.03 * k, 0.01 * k])
+        fix = det.update(world.render(pos, z, seed=k), z)
+        assert fix.ok
+        off, ang = world.truth(pos)
+        errs.append((fix.offset_m - off, fix.angle_rad - ang))
+    e = np.array(errs)
+    assert np.abs(e[:, 0]).max() < 0.004
+    assert np.degrees(np.abs(e[:, 1]).max()) < 0.6
+
+
+def test_detector_signs():
+    """Line to starboard and turned to starboard: both errors positive (DESIGN.md)."""
+    w = World(angle=0.3, lateral=0.1, seed=1)
+    det = LineDetector(LineParams(), CAM)
+    for _ in range(2):
+        fix = det.update(w.render(np.zeros(2), 0.8), 0.8)
+    assert fix.offset_m > 0.08 and fix.angle_rad > 0.25
+    # In the image the line lies right of the centre, and leans right toward the top.
+    assert fix.midpoint_px[0] > CAM.params.cx
+    assert fix.alpha_rad < 0
+
+
+def test_detector_reports_nothing_without_line():
+    w = World(angle=0.0, lateral=1.5, seed=2, caustics=0.8)  # line far out of view
+    det = LineDetector(LineParams(), CAM)
+    fixes = [det.update(w.render(np.array([0.05 * k, 0.0]), 0.8, seed=k), 0.8)
+             for k in range(8)]
+    assert not any(f.ok for f in fixes)
+
+
+def test_detector_under_caustics_and_light_change():
+    w = World(angle=-0.2, lateral=-0.05, seed=3, caustics=0.6)
+    det = LineDetector(LineParams(), CAM)
+    errs = []
+    for k in range(10):
+        pos = np.array([0.02 * k, 0.0])
+        gain = 1.0 if k < 5 else 0.5  # sudden light drop
+        fix = det.update(w.render(pos, 0.8, seed=k, gain=gain), 0.8)
+        assert fix.ok
+        off, ang = w.truth(pos)
+        errs.append((fix.offset_m - off, fix.angle_rad - ang))
+    e = np.array(errs)
+    assert np.sqrt((e[:, 0] ** 2).mean()) < 0.01
+    assert np.degrees(np.sqrt((e[:, 1] ** 2).mean())) < 1.0
+
+
+def test_rate_along_the_line(world):
+    """Forward at 0.3 m/s and sideways at 0.05 m/s, 30 fps, altitude 0.8 m."""
+    rate = LineRateEstimator(RateParams(), CAM)
+    det = LineDetector(LineParams(), CAM)
+    dt = 1 / 30
+    vel = np.array([0.3, 0.05])
+    out = []
+    for k in range(20):
+        img = world.render(vel * dt * k, 0.8, seed=k)
+        fix = det.update(img, 0.8)
+        out.append(rate.update(img, fix, 0.8, dt))
+    got = np.array([(r.u, r.v) for r in out[5:] if r.ok])
+    assert len(got) == 15
+    assert np.abs(got.mean(axis=0) - vel).max() < 0.01
+    # Image content moves toward the bottom when the vehicle goes forward.
+    assert out[-1].disp_px[1] > 0
+
+
+def test_rate_rejects_flat_template():
+    flat = np.full((480, 640, 3), 90, np.uint8)
+    rate = LineRateEstimator(RateParams(), CAM)
+    fix = dataclasses.replace(
+        LineDetector(LineParams(), CAM).update(flat, 0.8), ok=True, alpha_rad=np.pi / 2,
+        midpoint_px=(320.0, 240.0),
+    )
+    assert not any(rate.update(flat, fix, 0.8, 1 / 30).ok for _ in range(3))

@@ -1,0 +1,84 @@
+"""The histogram supervisor (seed 000 section VI): image usability and pattern presence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.supervisor import Supervisor, SupervisorParams, roi_stats
+from companion.types import LineFix
+
+LINE = LineFix(ok=True, alpha_rad=np.pi / 2, midpoint_px=(320.0, 240.0), n_centroids=5)
+
+
+def seabed(seed: int = 0, mean: float = 100.0, texture: float = 14.0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    grey = mean + texture * rng.standard_normal((120, 160))
+    grey = np.kron(grey, np.ones((4, 4)))[:480, :640] + rng.normal(0, 2, (480, 640))
+    return np.clip(np.dstack([grey, grey, 0.4 * grey]), 0, 255).astype(np.uint8)
+
+
+def with_rope(img: np.ndarray) -> np.ndarray:
+    out = img.copy()
+    out[:, 300:340] = (25, 25, 10)
+    for y in range(0, 480, 60):
+        out[y:y + 25, 300:340] = (235, 235, 100)
+    return out
+
+
+def test_roi_stats_units():
+    flat = np.full((20, 20), 100, np.uint8)
+    s = roi_stats(flat, 8)
+    assert (s.mode, s.rho, s.median, s.sigma) == (100, 1.0, 100.0, 0.0)
+    half = np.zeros((20, 20), np.uint8)
+    half[:, 10:] = 200
+    s = roi_stats(half, 8)
+    assert s.rho == 0.5 and s.sigma == pytest.approx(100.0)
+
+
+def test_pattern_present_only_with_the_rope():
+    sup = Supervisor(SupervisorParams())
+    v = sup.update(with_rope(seabed(1)), LINE)
+    assert v.image_usable and v.pattern_present
+    v = sup.update(seabed(2), LINE)  # a false fix on bare seabed
+    assert v.image_usable and not v.pattern_present
+    v = sup.update(with_rope(seabed(3)), LineFix(ok=False))
+    assert v.image_usable and not v.pattern_present
+
+
+def test_reacquired_after_a_loss():
+    sup = Supervisor(SupervisorParams())
+    seen = []
+    for k, present in enumerate([True, True, False, False, True, True]):
+        img = with_rope(seabed(k)) if present else seabed(k)
+        sup.update(img, LINE)
+        seen.append(sup.reacquired)
+    assert seen == [True, False, False, False, True, False]
+
+
+@pytest.mark.parametrize(
+    "image, reason",
+    [
+        (np.zeros((480, 640), np.uint8), "corrupt"),  # grey, wrong shape
+        (np.zeros((480, 640, 3), np.float32), "corrupt"),
+        (np.full((480, 640, 3), np.nan, np.float64), "corrupt"),
+        (np.full((480, 640, 3), 77, np.uint8), "corrupt"),  # one value
+        (None, "corrupt"),
+        ((seabed(4) * 0.08).astype(np.uint8), "dark"),
+        (np.clip(seabed(5).astype(int) + 200, 0, 255).astype(np.uint8), "bright"),
+        (seabed(6, mean=120, texture=0.3), "murk"),
+    ],
+)
+def test_unusable_images(image, reason):
+    v = Supervisor(SupervisorParams()).update(image, LINE)
+    assert not v.image_usable and not v.pattern_present
+    assert v.reason == reason
+
+
+def test_frozen_frame():
+    sup = Supervisor(SupervisorParams())
+    img = with_rope(seabed(7))
+    assert sup.update(img, LINE).image_usable
+    v = sup.update(img.copy(), LINE)
+    assert not v.image_usable and v.reason == "frozen"
+    assert sup.update(with_rope(seabed(8)), LINE).pattern_present
