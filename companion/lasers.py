@@ -34,18 +34,16 @@ from companion.camera import CameraModel, LaserParams, rotation_rpy
 from companion.params import param
 from companion.types import AltimeterFix, Attitude
 
-# Weights of (B, G, R) for the spot score: red minus the mean of the other two channels.
-_SCORE_BGR = np.array([[-0.5, -0.5, 1.0]])
 # Quality for a fix from 4, 3, 2, 1 spots before penalties (ArduSub trusts >= 90).
 _BASE_QUALITY = {4: 100, 3: 95, 2: 70, 1: 50}
 
 
 @dataclass(frozen=True)
 class AltimeterParams:
-    score: str = param(
-        "red_minus_mean", "spot detection image: red minus mean(green, blue), or plain red",
-        choices=("red_minus_mean", "red"),
+    green_weight: float = param(
+        0.5, "spot score = red - green_weight green - blue_weight blue", lo=0.0, hi=2.0
     )
+    blue_weight: float = param(0.0, "see green_weight", lo=0.0, hi=2.0)
     centroid_radius_px: int = param(
         5, "half-size of the neighbourhood of the intensity centroid, pixels", lo=1, hi=50
     )
@@ -88,11 +86,15 @@ class AltimeterParams:
     )
 
 
-def spot_score(image_bgr: np.ndarray, kind: str) -> np.ndarray:
-    """The image in which laser spots are searched (uint8, one channel)."""
-    if kind == "red":
-        return np.ascontiguousarray(image_bgr[:, :, 2])
-    return cv2.transform(image_bgr, _SCORE_BGR)
+def spot_score(image_bgr: np.ndarray, green_weight: float, blue_weight: float) -> np.ndarray:
+    """The image in which laser spots are searched: ``R - wg G - wb B``, uint8 saturated."""
+    return cv2.transform(image_bgr, np.array([[-blue_weight, -green_weight, 1.0]]))
+
+
+def median(a: np.ndarray) -> float:
+    """Median (upper for even sizes) by partial sort, cheaper than np.median on small arrays."""
+    k = a.size // 2
+    return float(np.partition(a, k, axis=None)[k])
 
 
 def spot_centroid(red: np.ndarray, peak_xy: tuple[int, int], radius: int
@@ -109,14 +111,15 @@ def spot_centroid(red: np.ndarray, peak_xy: tuple[int, int], radius: int
     x0, x1 = max(0, x - radius), min(w, x + radius + 1)
     y0, y1 = max(0, y - radius), min(h, y + radius + 1)
     win = red[y0:y1, x0:x1].astype(np.float32)
-    bg = float(np.median(win))
+    bg = median(win)
     contrast = float(win.max()) - bg
     wts = np.maximum(win - (bg + 0.25 * contrast), 0.0)
     total = float(wts.sum())
     if total <= 0.0:
         return float(x), float(y), contrast
-    ys, xs = np.mgrid[y0:y1, x0:x1]
-    return float((wts * xs).sum() / total), float((wts * ys).sum() / total), contrast
+    cx = float(wts.sum(axis=0) @ np.arange(x0, x1)) / total
+    cy = float(wts.sum(axis=1) @ np.arange(y0, y1)) / total
+    return cx, cy, contrast
 
 
 def find_peaks(score: np.ndarray, red: np.ndarray, count: int, radius: int,
@@ -134,7 +137,7 @@ def find_peaks(score: np.ndarray, red: np.ndarray, count: int, radius: int,
             break
         x, y = loc
         win = score[max(0, y - radius):y + radius + 1, max(0, x - radius):x + radius + 1]
-        contrast = float(peak) - float(np.median(win))
+        contrast = float(peak) - median(win)
         cv2.circle(work, loc, 2 * radius + 1, 0, -1)
         if contrast >= min_contrast:
             cx, cy, _ = spot_centroid(red, loc, radius)
@@ -188,8 +191,8 @@ def polygon_area(xy: np.ndarray) -> float:
     """Shoelace area of a polygon whose vertices are sorted by angle about their mean."""
     c = xy - xy.mean(axis=0)
     ring = c[np.argsort(np.arctan2(c[:, 1], c[:, 0]))]
-    x, y = ring[:, 0], ring[:, 1]
-    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+    nxt = np.vstack((ring[1:], ring[:1]))
+    return 0.5 * abs(float((ring[:, 0] * nxt[:, 1] - ring[:, 1] * nxt[:, 0]).sum()))
 
 
 def area_law_depth(xy: np.ndarray, origins: np.ndarray, slopes: np.ndarray,
@@ -207,10 +210,12 @@ def area_law_depth(xy: np.ndarray, origins: np.ndarray, slopes: np.ndarray,
 
 
 def segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distance from points ``p`` (N, 2) to the segment a-b."""
+    """Distance from points ``p`` (N, 2) to segments ``a[j]``-``b[j]`` (L, 2): (N, L)."""
     ab = b - a
-    t = np.clip(((p - a) @ ab) / max(float(ab @ ab), 1e-18), 0.0, 1.0)
-    return np.hypot(*(p - (a + t[:, None] * ab)).T)
+    pa = p[:, None, :] - a[None, :, :]
+    t = np.clip((pa * ab).sum(axis=2) / np.maximum((ab * ab).sum(axis=1), 1e-18), 0.0, 1.0)
+    d = pa - t[..., None] * ab[None, :, :]
+    return np.sqrt((d * d).sum(axis=2))
 
 
 def assign_spots(cost: np.ndarray, gate: float) -> list[int]:
@@ -242,6 +247,24 @@ class LaserAltimeter:
         self._near = self.slopes + self.origins / params.min_range_m
         self._far = self.slopes + self.origins / params.max_range_m
         self._last: list[tuple[float, float] | None] = [None] * self.n_lasers
+        self._mask = self._trajectory_mask()
+
+    def _trajectory_mask(self) -> np.ndarray:
+        """255 where a spot can be: within the gate (+ the centroid window) of a trajectory.
+
+        Spots are searched only there, which keeps caustics, the line's white patches and
+        glints elsewhere in the image out of the search (the trajectories are drawn in
+        pixels with the distortion model).
+        """
+        p, cam = self.params, self.camera.params
+        mask = np.zeros((cam.height, cam.width), np.uint8)
+        z = np.geomspace(p.min_range_m, p.max_range_m, 200)
+        width = int(np.ceil(2 * (p.trajectory_gate_px + p.centroid_radius_px))) + 1
+        for o, s in zip(self.origins, self.slopes, strict=True):
+            px = self.camera.project(spot_points(z, np.tile(o, (len(z), 1)), s[None, :]))
+            pts = np.round(px * 16).astype(np.int32).reshape(-1, 1, 2)
+            cv2.polylines(mask, [pts], False, 255, width, cv2.LINE_8, shift=4)
+        return mask
 
     def reset(self) -> None:
         self._last = [None] * self.n_lasers
@@ -267,11 +290,8 @@ class LaserAltimeter:
 
     def _trajectory_cost(self, px: np.ndarray) -> np.ndarray:
         """Distance (pixels) of each candidate to each laser's trajectory segment."""
-        xy = self.camera.normalize(px)
         f = 0.5 * (self.camera.params.fx + self.camera.params.fy)
-        return np.column_stack([
-            segment_distance(xy, self._near[j], self._far[j]) * f for j in range(self.n_lasers)
-        ])
+        return segment_distance(self.camera.normalize(px), self._near, self._far) * f
 
     def _detect(self, image_bgr: np.ndarray) -> list[tuple[float, float, float] | None]:
         """Per laser ``(x, y, contrast)`` or None: tracked in sub-windows, else global."""
@@ -287,15 +307,17 @@ class LaserAltimeter:
             if x1 - x0 < 3 or y1 - y0 < 3:
                 continue
             win = image_bgr[y0:y1, x0:x1]
-            found = find_peaks(spot_score(win, p.score), win[:, :, 2], 1,
-                               p.centroid_radius_px, p.min_contrast)
+            score = cv2.bitwise_and(spot_score(win, p.green_weight, p.blue_weight),
+                                    self._mask[y0:y1, x0:x1])
+            found = find_peaks(score, win[:, :, 2], 1, p.centroid_radius_px, p.min_contrast)
             if found:
                 cx, cy, con = found[0]
                 cand = (cx + x0, cy + y0, con)
                 if self._trajectory_cost(np.array([cand[:2]]))[0, j] < p.trajectory_gate_px:
                     spots[j] = cand
         if any(s is None for s in spots):
-            score = spot_score(image_bgr, p.score)
+            score = cv2.bitwise_and(spot_score(image_bgr, p.green_weight, p.blue_weight),
+                                    self._mask)
             for s in spots:
                 if s is not None:  # blacken spots already tracked
                     cv2.circle(score, (int(s[0]), int(s[1])), 2 * p.centroid_radius_px + 1, 0, -1)

@@ -41,7 +41,7 @@ _TUKEY_C = 4.685  # biweight constant for 95 % efficiency under Gaussian noise
 @dataclass(frozen=True)
 class MotionParams:
     min_tokens: int = param(4, "no estimate below this many tokens (inliers)", lo=1, hi=1000)
-    irls_iterations: int = param(6, "reweighting iterations of the robust fit", lo=0, hi=50)
+    irls_iterations: int = param(4, "reweighting iterations of the robust fit", lo=0, hi=50)
     min_scale_px: float = param(
         0.05, "floor of the robust residual scale, pixels (noise of a sub-pixel match)",
         lo=1e-4, hi=10.0,
@@ -106,7 +106,8 @@ def robust_translation(A: np.ndarray, b: np.ndarray, d0: np.ndarray, N: np.ndarr
     for _ in range(iterations + 1):
         r = (bn - An @ s).reshape(-1, 2)
         r_tok = np.hypot(r[:, 0], r[:, 1])
-        scale = max(1.4826 * float(np.median(r_tok)), min_scale)
+        k = len(r_tok) // 2
+        scale = max(1.4826 * float(np.partition(r_tok, k)[k]), min_scale)
         w_tok = tukey_weights(r_tok, scale)
         if w_tok.sum() < 1e-9:
             break

@@ -12,8 +12,10 @@ Two verdicts:
 
 - ``image_usable``: False for a corrupt frame (not an H x W x 3 uint8 array, NaN, all one
   value), a frozen frame (identical to the previous one), a dark or bright one (mean grey
-  outside limits or mostly saturated), or murk: none of the ROIs at the corners and
-  centre has the sigma of a textured seabed;
+  outside limits or mostly saturated), or murk: the image has no detail left (the RMS of
+  its high-pass is at the noise level; a turbid but usable seabed keeps its fine texture,
+  a haze frame only has slow blotches). The corner and centre ROIs' statistics are kept
+  in :attr:`Supervisor.stats` for the status line;
 - ``pattern_present``: the image is usable, the line detector has a fix and the ROI
   around the estimated line passes the sigma/rho rule.
 
@@ -50,16 +52,16 @@ class SupervisorParams:
         "counted, grey levels", lo=1, hi=64,
     )
     sigma_min: float = param(
-        18.0, "pattern rule: smallest grey-level standard deviation in the line ROI",
+        12.0, "pattern rule: smallest grey-level standard deviation in the line ROI",
         lo=0.0, hi=128.0,
     )
     rho_max: float = param(
-        0.5, "pattern rule: largest fraction of line-ROI pixels near the histogram maximum",
+        0.8, "pattern rule: largest fraction of line-ROI pixels near the histogram maximum",
         lo=0.0, hi=1.0,
     )
-    murk_sigma: float = param(
-        4.0, "an image is murk when no corner or centre ROI has a grey-level standard "
-        "deviation above this", lo=0.0, hi=128.0,
+    murk_detail: float = param(
+        1.5, "an image is murk when the RMS of its detail (quarter-resolution grey minus "
+        "its 5x5 box mean) is at most this many grey levels", lo=0.0, hi=128.0,
     )
     dark_mean: float = param(
         20.0, "an image whose mean grey level is below this is dark", lo=0.0, hi=255.0
@@ -132,6 +134,7 @@ class Supervisor:
         self._present = False
         self.reacquired = False
         self.stats: dict[str, RoiStats] = {}
+        self.detail = float("nan")
 
     def update(self, image_bgr: np.ndarray, line: LineFix | None) -> SupervisorVerdict:
         verdict = self._verdict(image_bgr, line)
@@ -141,6 +144,7 @@ class Supervisor:
 
     def _verdict(self, image: np.ndarray, line: LineFix | None) -> SupervisorVerdict:
         p = self.params
+        self.stats = {}
         reason = corrupt_reason(image)
         if reason is not None:
             self._previous = self._small_previous = None
@@ -167,7 +171,9 @@ class Supervisor:
                    "bottom_left": (0, gh), "bottom_right": (gw, gh)}
         self.stats = {k: roi_stats(square(grey, c, side), p.mode_halfwidth)
                       for k, c in centres.items()}
-        if max(s.sigma for s in self.stats.values()) <= p.murk_sigma:
+        g = grey.astype(np.float32)
+        self.detail = float(np.sqrt(cv2.mean(cv2.pow(g - cv2.blur(g, (5, 5)), 2.0))[0]))
+        if self.detail <= p.murk_detail:
             return SupervisorVerdict(False, False, "murk")
 
         if line is None or not line.ok:

@@ -34,9 +34,17 @@ _LAPLACIAN_8 = np.ones((3, 3), np.float32)
 _LAPLACIAN_8[1, 1] = -8.0
 
 
+# Grey level to 32 log(1 + I): light gain becomes an offset the high-pass removes.
+_LOG_LUT = (32.0 * np.log1p(np.arange(256))).astype(np.float32).reshape(1, 256)
+
+
 @dataclass(frozen=True)
 class TokenParams:
     channel: str = param("green", "image channel tracked", choices=("green", "grey"))
+    highpass_px: int = param(
+        0, "box size of the high-pass on log intensity that tracking runs on (removes "
+        "caustics and light changes broader than it); 0 tracks the raw channel", lo=0, hi=99,
+    )
     grid_cols: int = param(5, "sub-images across the image", lo=1, hi=32)
     grid_rows: int = param(4, "sub-images down the image", lo=1, hi=32)
     template_px: int = param(
@@ -57,9 +65,15 @@ class TokenParams:
         8, "half-size of the search around the predicted position, pixels", lo=1, hi=200
     )
     initial_search_radius_px: int = param(
-        32, "search half-size while no image motion is known yet, pixels", lo=1, hi=300
+        16, "search half-size around the phase-correlation guess while no token motion is "
+        "known yet, pixels", lo=1, hi=300,
     )
     max_tokens: int = param(20, "most tokens tracked at once", lo=1, hi=1000)
+    spawn_interval: int = param(
+        3, "frames between searches for new tokens (every frame below min_tokens)",
+        lo=1, hi=100,
+    )
+    min_tokens: int = param(8, "below this many tokens new ones are sought at once", lo=0, hi=1000)
     inhibit_px: float = param(
         32.0, "a new token is refused this close to another token, pixels", lo=0.0, hi=1000.0
     )
@@ -108,6 +122,8 @@ class TokenTracker:
         self._vel = np.zeros((0, 2))  # last displacement, pixels/frame (NaN: not known)
         self._templates: list[np.ndarray] = []
         self._motion: np.ndarray | None = None  # median displacement of the last frame
+        self._frame = 0
+        self._prev_small: np.ndarray | None = None  # sub-sampled last image (phase guess)
 
     @property
     def positions(self) -> np.ndarray:
@@ -116,8 +132,14 @@ class TokenTracker:
 
     def _channel(self, image_bgr: np.ndarray) -> np.ndarray:
         if self.params.channel == "grey":
-            return cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
-        return cv2.extractChannel(image_bgr, 1)
+            img = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
+        else:
+            img = cv2.extractChannel(image_bgr, 1)
+        k = self.params.highpass_px
+        if k <= 1:
+            return img
+        log = cv2.LUT(img, _LOG_LUT)
+        return cv2.subtract(log, cv2.blur(log, (k, k)), dtype=cv2.CV_32F)
 
     def _cut(self, img: np.ndarray, center: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Template of side T around an integer centre, or None if outside or flat."""
@@ -139,8 +161,12 @@ class TokenTracker:
         d = np.abs(pos[:, None, :] - spots[None, :, :])
         return np.any((d[..., 0] < reach) & (d[..., 1] < reach), axis=1)
 
-    def _track(self, img: np.ndarray) -> tuple[list[int], list[np.ndarray]]:
-        """Match every token near its prediction; indices kept and their new centres."""
+    def _track(self, img: np.ndarray, guess: np.ndarray) -> tuple[list[int], list[np.ndarray]]:
+        """Match every token near its prediction; indices kept and their new centres.
+
+        The prediction is linear motion (the token's last displacement), else the median
+        displacement of the last frame's tokens, else ``guess``.
+        """
         p = self.params
         t = p.template_px
         h, w = img.shape
@@ -151,7 +177,7 @@ class TokenTracker:
             elif self._motion is not None:
                 pred, r = pos + self._motion, p.search_radius_px
             else:
-                pred, r = pos, p.initial_search_radius_px
+                pred, r = pos + guess, p.initial_search_radius_px
             x0 = int(round(pred[0] - (t - 1) / 2)) - r
             y0 = int(round(pred[1] - (t - 1) / 2)) - r
             xa, ya = max(0, x0), max(0, y0)
@@ -192,7 +218,7 @@ class TokenTracker:
                 c0, c1 = int(np.ceil(col * cw / s - 0.5)), int(np.ceil((col + 1) * cw / s - 0.5))
                 r0, r1 = int(np.ceil(row * ch / s - 0.5)), int(np.ceil((row + 1) * ch / s - 0.5))
                 sub = var[r0:r1, c0:c1]
-                for k in np.argsort(sub, axis=None)[::-1]:
+                for k in np.argsort(sub, axis=None)[::-1][:8]:
                     if sub.flat[k] <= p.min_variance:
                         break
                     i, j = divmod(int(k), sub.shape[1])
@@ -206,7 +232,7 @@ class TokenTracker:
                     got = self._cut(img, c)
                     if got is not None:
                         self._add(*got)
-                    break
+                        break
 
     def _add(self, tpl: np.ndarray, center: np.ndarray) -> None:
         self._templates.append(tpl)
@@ -225,7 +251,16 @@ class TokenTracker:
         if exclude_px is not None:
             spots = np.asarray(exclude_px, dtype=float).reshape(-1, 2)
             spots = spots[np.all(np.isfinite(spots), axis=1)]
-        kept, new_pos = self._track(img)
+        s = self.params.subsample
+        small = cv2.resize(img, (img.shape[1] // s, img.shape[0] // s),
+                           interpolation=cv2.INTER_AREA).astype(np.float32)
+        guess = np.zeros(2)
+        if self._motion is None and len(self._pos) and self._prev_small is not None:
+            # Whole-image phase correlation bootstraps the prediction after a loss.
+            (gx, gy), _ = cv2.phaseCorrelate(self._prev_small, small)
+            guess = np.array([gx, gy]) * s
+        self._prev_small = small
+        kept, new_pos = self._track(img, guess)
         pairs = np.zeros((0, 2, 2))
         if kept:
             prev = self._pos[kept]
@@ -245,5 +280,7 @@ class TokenTracker:
         self._templates = templates
         self._pos = np.array(pos).reshape(-1, 2)
         self._vel = np.array(vel).reshape(-1, 2)
-        self._spawn(img, spots)
+        self._frame += 1
+        if len(self._pos) < self.params.min_tokens or self._frame % self.params.spawn_interval == 0:
+            self._spawn(img, spots)
         return pairs

@@ -180,7 +180,8 @@ class MavlinkBridge:
         )
         self._rates = {
             "heartbeat": _Rate(p.heartbeat_rate_hz), "speed": _Rate(p.vision_rate_hz),
-            "delta": _Rate(p.vision_rate_hz), "distance": _Rate(p.distance_rate_hz),
+            "delta": _Rate(min(p.vision_rate_hz, 1.0 / messages.BODY_ODOM_MIN_INTERVAL_S)),
+            "distance": _Rate(p.distance_rate_hz),
             "named": _Rate(p.named_rate_hz), "line_lost": _Rate(p.line_lost_rate_hz),
             "statustext": _Rate(1.0 / STATUSTEXT_PERIOD_S),
         }
@@ -204,6 +205,7 @@ class MavlinkBridge:
             self._shutdown()
 
     def _shutdown(self) -> None:
+        self._link_up = False
         if self._link is not None:
             self._link.close()
         if self._tlog is not None:

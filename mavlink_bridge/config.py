@@ -25,8 +25,8 @@ class MavlinkParams:
     send_distance_sensor: bool = param(True, "send DISTANCE_SENSOR (laser altitude)")
     send_line_errors: bool = param(True, "send the line errors as NAMED_VALUE_FLOAT")
     vision_rate_hz: float = param(
-        20.0, "max rate of VISION_SPEED_ESTIMATE / VISION_POSITION_DELTA, Hz "
-        "(ArduPilot drops samples < 20 ms apart, needs one at least every 200 ms)",
+        20.0, "max rate of VISION_SPEED_ESTIMATE / VISION_POSITION_DELTA, Hz (EKF3 drops "
+        "speed samples < 20 ms and body odometry < 50 ms apart: the delta is capped at ~18 Hz)",
         lo=10.0, hi=50.0,
     )
     distance_rate_hz: float = param(

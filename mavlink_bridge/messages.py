@@ -15,8 +15,13 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from companion.camera import rotation_rpy
 from companion.types import Attitude, Estimate
 
-# EKF3 drops external-nav / body-odometry samples closer than this (sensorIntervalMin_ms).
+# EKF3 drops external-nav samples (VISION_SPEED_ESTIMATE) closer than 20 ms
+# (extNavIntervalMin_ms), by their timestamps.
 MIN_SAMPLE_INTERVAL_S = 0.02
+# EKF3's writeBodyFrameOdom drops body odometry arriving less than 50 ms after the previous
+# one (sensorIntervalMin_ms, timestamped on arrival by AP_VisualOdom): keep 5 ms of margin
+# for link jitter, so VISION_POSITION_DELTA goes out at most every 55 ms (~18 Hz).
+BODY_ODOM_MIN_INTERVAL_S = 0.055
 
 UINT16_MAX = 65535
 

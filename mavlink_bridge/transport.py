@@ -118,7 +118,7 @@ class TcpClient:
 
     def __init__(self, host: str, port: int, write_timeout: float) -> None:
         try:
-            self.sock = socket.create_connection((host, port), timeout=1.0)
+            self.sock = socket.create_connection((host, port), timeout=0.5)
         except OSError as e:
             raise LinkError(f"tcp {host}:{port}: {e}") from e
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)

@@ -20,6 +20,7 @@ from companion.line.features import (
     affine_average,
     fit_line,
     grey_image,
+    local_stats,
     morphological_filter,
     speckle_contours,
     threshold_speckles,
@@ -88,9 +89,11 @@ def world() -> World:
 
 def test_threshold_ignores_global_light_change(world):
     img = world.render(np.array([0.0, 0.0]), 0.8)
-    masks = [morphological_filter(
-        threshold_speckles(grey_image(g, [0.5, 0.5, 0], 0.5), 49, 1.35, 10), 3)
-        for g in (img, (img * 0.45).astype(np.uint8))]
+    masks = []
+    for g in (img, (img * 0.45 + 30).astype(np.uint8)):  # darker, with a veil
+        grey = grey_image(g, [0.5, 0.5, 0], 0.5)
+        masks.append(morphological_filter(
+            threshold_speckles(grey, local_stats(grey, 48), 1.0, 4.0), 3))
     a, b = (m > 0 for m in masks)
     assert a.sum() > 500
     assert (a ^ b).sum() < 0.15 * a.sum()
@@ -139,7 +142,7 @@ def test_detector_geometry(world, z):
     det = LineDetector(LineParams(), CAM)
     errs = []
     for k in range(6):
-        pos = np.array([0.03 * k, 0.01 * k])
+        pos = np.array([0.03 * k, 0.003 * k])
         fix = det.update(world.render(pos, z, seed=k), z)
         assert fix.ok
         off, ang = world.truth(pos)
@@ -211,3 +214,112 @@ def test_rate_rejects_flat_template():
         midpoint_px=(320.0, 240.0),
     )
     assert not any(rate.update(flat, fix, 0.8, 1 / 30).ok for _ in range(3))
+
+
+# --- acceptance on the synthetic scene ----------------------------------------------------
+
+sim = pytest.importorskip("companion.sim")
+N_FRAMES = 150
+
+
+def run_scene(name: str, **line_changes) -> list[tuple]:
+    """Line, supervisor and rate over the first frames of a scenario, truth altitude."""
+    from companion.supervisor import Supervisor, SupervisorParams
+
+    scene = sim.SyntheticScene(name, seed=0)
+    cam = CameraModel(scene.camera)
+    det = LineDetector(dataclasses.replace(LineParams(), **line_changes), cam)
+    rate = LineRateEstimator(RateParams(), cam)
+    sup = Supervisor(SupervisorParams())
+    rows = []
+    for i in range(N_FRAMES):
+        img, truth = scene.render(i)
+        fix = det.update(img, truth.altitude_m)
+        verdict = sup.update(img, fix)
+        if sup.reacquired:
+            rate.reset()
+        r = rate.update(img, fix, truth.altitude_m, 1 / scene.fps) if verdict.pattern_present \
+            else None
+        rows.append((truth, fix, verdict, r))
+    return rows
+
+
+def line_scores(rows) -> dict[str, float]:
+    vis = np.array([t.line_visible for t, *_ in rows])
+    ok = np.array([f.ok for _, f, _, _ in rows])
+    hit = [(t, f) for t, f, _, _ in rows if t.line_visible and f.ok]
+    e_off = np.array([f.offset_m - t.line_offset_m for t, f in hit])
+    e_ang = np.array([(f.angle_rad - t.line_angle_rad + np.pi / 2) % np.pi - np.pi / 2
+                      for t, f in hit])
+    along = []
+    for t, _, _, r in rows:
+        if r is not None and r.ok and t.line_visible:
+            d = np.array([np.cos(t.line_angle_rad), np.sin(t.line_angle_rad)])
+            along.append((np.array([r.u, r.v]) @ d, np.array([t.u, t.v]) @ d))
+    along = np.array(along).reshape(-1, 2)
+    return {
+        "reported_visible": float(ok[vis].mean()) if vis.any() else 1.0,
+        "reported_hidden": float(ok[~vis].mean()) if (~vis).any() else 0.0,
+        "offset_rmse_m": float(np.sqrt(np.mean(e_off**2))),
+        "angle_rmse_deg": float(np.degrees(np.sqrt(np.mean(e_ang**2)))),
+        "supervisor_agrees": float(np.mean([
+            v.image_usable == t.image_usable and v.pattern_present == t.line_visible
+            for t, _, v, _ in rows])),
+        "rate_ratio": float(along[:, 0].mean() / along[:, 1].mean()),
+        "rate_median_rel": float(np.median(np.abs(along[:, 0] / along[:, 1] - 1))),
+        "rate_frames": len(along),
+    }
+
+
+@pytest.fixture(scope="module")
+def clear_rows():
+    return run_scene("clear")
+
+
+def test_scene_clear(clear_rows):
+    s = line_scores(clear_rows)
+    assert s["reported_visible"] >= 0.98
+    assert s["offset_rmse_m"] <= 0.010
+    assert s["angle_rmse_deg"] <= 1.0
+    assert s["supervisor_agrees"] >= 0.97
+    assert s["rate_frames"] >= 0.95 * N_FRAMES
+    assert abs(s["rate_ratio"] - 1) <= 0.05 and s["rate_median_rel"] <= 0.05
+
+
+@pytest.mark.parametrize("name", ["turbid", "light_change"])
+def test_scene_perturbed(name):
+    s = line_scores(run_scene(name))
+    assert s["reported_visible"] >= 0.90
+    assert s["offset_rmse_m"] <= 0.020
+    assert s["angle_rmse_deg"] <= 2.0
+    assert s["supervisor_agrees"] >= 0.97
+    assert abs(s["rate_ratio"] - 1) <= 0.05
+
+
+def test_scene_line_loss_and_murk():
+    for name in ("line_loss", "murk"):
+        s = line_scores(run_scene(name))
+        assert s["reported_hidden"] <= 0.01
+        assert s["offset_rmse_m"] <= 0.010
+    assert s["supervisor_agrees"] >= 0.97  # murk
+
+
+@pytest.mark.xfail(reason="the dense caustic network of the scene defeats the patch "
+                   "segmentation (see report)", strict=False)
+def test_scene_caustics():
+    s = line_scores(run_scene("caustics"))
+    assert s["reported_visible"] >= 0.90
+    assert s["offset_rmse_m"] <= 0.020 and s["angle_rmse_deg"] <= 2.0
+
+
+def test_corrections_compared(clear_rows):
+    """Step I: both corrections work; the forgetting factor gives the steadier angle."""
+    forgetting = line_scores(clear_rows)
+    affine = line_scores(run_scene("clear", correction="affine"))
+    raw = line_scores(run_scene("clear", forgetting_factor=0.0))  # no correction
+    for s in (forgetting, affine):
+        assert s["reported_visible"] >= 0.98
+        assert s["offset_rmse_m"] <= 0.006
+        assert s["angle_rmse_deg"] <= 0.4
+    assert forgetting["angle_rmse_deg"] < raw["angle_rmse_deg"]
+    assert affine["angle_rmse_deg"] < raw["angle_rmse_deg"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -16,6 +17,15 @@ def seabed(seed: int = 0, mean: float = 100.0, texture: float = 14.0) -> np.ndar
     grey = mean + texture * rng.standard_normal((120, 160))
     grey = np.kron(grey, np.ones((4, 4)))[:480, :640] + rng.normal(0, 2, (480, 640))
     return np.clip(np.dstack([grey, grey, 0.4 * grey]), 0, 255).astype(np.uint8)
+
+
+def haze() -> np.ndarray:
+    """A murk frame: a uniform veil, slow blotches and sensor noise only."""
+    rng = np.random.default_rng(0)
+    blotch = np.kron(rng.random((6, 8)), np.ones((80, 80)))
+    grey = 120 * (0.95 + 0.1 * cv2.GaussianBlur(blotch, (0, 0), 40))
+    grey = grey[..., None] + rng.normal(0, 2.0, (480, 640, 3))
+    return np.clip(grey, 0, 255).astype(np.uint8)
 
 
 def with_rope(img: np.ndarray) -> np.ndarray:
@@ -66,7 +76,7 @@ def test_reacquired_after_a_loss():
         (None, "corrupt"),
         ((seabed(4) * 0.08).astype(np.uint8), "dark"),
         (np.clip(seabed(5).astype(int) + 200, 0, 255).astype(np.uint8), "bright"),
-        (seabed(6, mean=120, texture=0.3), "murk"),
+        (haze(), "murk"),
     ],
 )
 def test_unusable_images(image, reason):

@@ -43,12 +43,12 @@ class LineParams:
         0.16, "side of the local-background window of the threshold (step B), metres on "
         "the seabed", lo=0.01, hi=2.0,
     )
-    threshold_ratio: float = param(
-        1.35, "a pixel is a speckle when brighter than this times its local background "
-        "mean plus threshold_offset (step B)", lo=1.0, hi=5.0,
+    threshold_k: float = param(
+        1.0, "a pixel is a speckle when brighter than its local mean by this many local "
+        "standard deviations (step B)", lo=0.0, hi=10.0,
     )
-    threshold_offset: float = param(
-        10.0, "grey levels added to the scaled local mean (step B)", lo=0.0, hi=255.0
+    threshold_floor: float = param(
+        8.0, "... and by at least this many grey levels (step B)", lo=0.0, hi=255.0
     )
     kernel_px: int = param(
         3, "side of the square structuring element of step C, working-scale pixels",
@@ -61,8 +61,15 @@ class LineParams:
         0.04, "expected width of a white patch across the line (the rope's), metres",
         lo=0.002, hi=1.0,
     )
+    patch_period_m: float = param(
+        0.09, "spacing of the white patches along the line, metres", lo=0.005, hi=5.0
+    )
+    rope_k: float = param(
+        0.5, "the rope half a period from a patch is darker than the local mean by this "
+        "many local standard deviations (or threshold_floor grey levels)", lo=0.0, hi=10.0,
+    )
     area_min_frac: float = param(
-        0.12, "smallest contour area kept, as a fraction of the expected patch area "
+        0.4, "smallest contour area kept, as a fraction of the expected patch area "
         "(step E)", lo=0.0, hi=1.0,
     )
     area_max_frac: float = param(
@@ -149,25 +156,87 @@ def grey_image(image_bgr: np.ndarray, weights: list[float], scale: float) -> np.
     if img.ndim == 2:
         return img
     total = sum(weights) or 1.0
-    m = np.array([[w / total for w in weights]], dtype=np.float32)
-    return cv2.transform(img, m)
+    w = [x / total for x in weights]
+    used = [i for i in range(3) if w[i] > 0]
+    if len(used) == 1:
+        return cv2.extractChannel(img, used[0])
+    if len(used) == 2:  # the default: cheaper than cv2.transform
+        i, j = used
+        return cv2.addWeighted(cv2.extractChannel(img, i), w[i], cv2.extractChannel(img, j),
+                               w[j], 0.0)
+    return cv2.transform(img, np.array([w], dtype=np.float32))
 
 
-def threshold_speckles(grey: np.ndarray, window_px: int, ratio: float, offset: float
+@dataclass(frozen=True)
+class LocalStats:
+    """Local mean and standard deviation of the grey image on a coarse grid (step B)."""
+
+    mean: np.ndarray  # float32, grey levels, (h / STATS_DECIMATION, w / STATS_DECIMATION)
+    std: np.ndarray
+
+    def at(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and std at working-scale points (..., 2), nearest coarse cell."""
+        h, w = self.mean.shape
+        i = np.clip((xy[..., 1] / STATS_DECIMATION).astype(int), 0, h - 1)
+        j = np.clip((xy[..., 0] / STATS_DECIMATION).astype(int), 0, w - 1)
+        return self.mean[i, j], self.std[i, j]
+
+
+STATS_DECIMATION = 4  # the statistics vary over a window of a few patch periods
+
+
+def local_stats(grey: np.ndarray, window_px: int) -> LocalStats:
+    """Box-filter mean and standard deviation over ``window_px``, on a 4x coarser grid."""
+    h, w = grey.shape
+    small = cv2.resize(grey, (w // STATS_DECIMATION, h // STATS_DECIMATION),
+                       interpolation=cv2.INTER_AREA).astype(np.float32)
+    win = (max(3, (window_px // STATS_DECIMATION) | 1),) * 2
+    mean = cv2.blur(small, win)
+    var = cv2.blur(small * small, win) - mean * mean
+    return LocalStats(mean, np.sqrt(np.maximum(var, 0.0)))
+
+
+def threshold_speckles(grey: np.ndarray, stats: LocalStats, k: float, floor: float
                        ) -> np.ndarray:
-    """Step B: white where ``grey > ratio * local_mean + offset * global_mean / 128``.
+    """Step B: white where ``grey > local_mean + max(k * local_std, floor)``.
 
-    The local mean is a box filter over ``window_px`` (about two patch periods), so the
-    threshold follows slow light gradients; the offset (a floor against noise in dark
-    areas) scales with the global mean, so a global change of light, which scales grey
-    and both means alike, leaves the mask unchanged. Caustic ridges, only a little
-    brighter than their surroundings, stay below it.
+    Mean and standard deviation are taken over a window of about two patch periods, so
+    the threshold follows light gradients and is unchanged by a change of gain (both
+    scale) and by a backscatter veil (an offset): the white patches stand out of their
+    surroundings (dark rope, seabed) by more than the seabed's own texture. ``floor``
+    (grey levels) keeps flat, noisy areas from passing. The threshold map is computed on
+    the coarse grid and interpolated.
     """
-    window = max(3, window_px | 1)
-    mean = cv2.blur(grey, (window, window))
-    beta = offset * float(cv2.mean(grey)[0]) / 128.0
-    thr = cv2.convertScaleAbs(mean, alpha=ratio, beta=beta)
+    thr = stats.mean + np.maximum(k * stats.std, floor)
+    thr = cv2.resize(np.clip(thr, 0, 255).astype(np.uint8), grey.shape[::-1],
+                     interpolation=cv2.INTER_LINEAR)
     return cv2.compare(grey, thr, cv2.CMP_GT)
+
+
+def rope_flanked(grey: np.ndarray, stats: LocalStats, cents: np.ndarray, radius: float,
+                 k: float, floor: float) -> np.ndarray:
+    """Which speckles are white patches *on the dark rope* (a check added to step E).
+
+    Half a patch period from a patch's centre along the rope lies dark rope, on both
+    sides. Sampled on a circle of that radius at 16 angles, a patch shows a pair of
+    opposite dark samples (darker than the local mean by ``max(k std, floor)``); a
+    sample outside the image counts as dark if its opposite is. Caustic blobs and pebbles
+    on the bare seabed have no such pair.
+    """
+    if len(cents) == 0:
+        return np.zeros(0, bool)
+    ang = np.arange(16) * (np.pi / 8)
+    xy = cents[:, None, :] + radius * np.stack((np.cos(ang), np.sin(ang)), -1)[None]
+    h, w = grey.shape
+    inside = (xy[..., 0] >= 0) & (xy[..., 0] <= w - 1) & (xy[..., 1] >= 0) & (xy[..., 1] <= h - 1)
+    xi = np.clip(np.rint(xy[..., 0]).astype(int), 0, w - 1)
+    yi = np.clip(np.rint(xy[..., 1]).astype(int), 0, h - 1)
+    mean, std = stats.at(xy)
+    dark = inside & (grey[yi, xi] < mean - np.maximum(k * std, floor))
+    a, b = dark[:, :8], dark[:, 8:]
+    ia, ib = inside[:, :8], inside[:, 8:]
+    pair = (a & b) | (a & ~ib) | (b & ~ia)
+    return pair.any(axis=1)
 
 
 def morphological_filter(mask: np.ndarray, kernel_px: int) -> np.ndarray:
@@ -180,30 +249,34 @@ def speckle_contours(mask: np.ndarray, area_range: tuple[float, float], compactn
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Steps D-F: contours, removal of small/large/holed/thin ones, centroids.
 
-    D: ``cv2.findContours`` on the filtered mask (the boundary it traces is the
-    morphological gradient, dilation minus erosion, kept as point sequences), with the
-    two-level hierarchy so that a speckle with a black interior (a caustic ring) is
-    recognised: the patches are totally white. E: area bounds and compactness
-    ``4 pi A / P^2``. F: centroids from the contour moments.
-    Returns centroids (N, 2) and areas (N,) in the mask's pixels.
+    E first, for speed: the connected components' pixel counts (one vectorised call)
+    remove the small and large speckles. D on the survivors: ``cv2.findContours`` on the
+    speckle's own mask (the boundary it traces is the morphological gradient, dilation
+    minus erosion, kept as a point sequence), with the two-level hierarchy so that a
+    speckle with a black interior (a caustic ring) is recognised: the patches are
+    totally white; then the compactness ``4 pi A / P^2`` rejects thin filaments.
+    F: centroids of the components. Returns centroids (N, 2) and areas (N,) in the mask's
+    pixels.
     """
-    contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    area = stats[:, cv2.CC_STAT_AREA].astype(float)
     lo, hi = area_range
-    cents, areas = [], []
-    for i, cnt in enumerate(contours):
-        nxt, prev, child, parent = hierarchy[0, i]
-        if parent >= 0 or child >= 0 or len(cnt) < 3:
-            continue  # a hole, or a speckle with a hole
-        m = cv2.moments(cnt)
-        area = m["m00"]
-        if not lo <= area <= hi:
+    keep = []
+    for k in np.flatnonzero((area >= lo) & (area <= hi))[:64]:
+        if k == 0:
+            continue  # the background
+        x, y, w, h = stats[k, :4]
+        own = (labels[y:y + h, x:x + w] == k).astype(np.uint8)
+        contours, hierarchy = cv2.findContours(
+            np.pad(own, 1), cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE
+        )
+        if len(contours) != 1:
+            continue  # a speckle with a hole
+        perimeter = cv2.arcLength(contours[0], True)
+        if 4.0 * np.pi * area[k] < compactness_min * perimeter * perimeter:
             continue
-        perimeter = cv2.arcLength(cnt, True)
-        if 4.0 * np.pi * area < compactness_min * perimeter * perimeter:
-            continue
-        cents.append((m["m10"] / area, m["m01"] / area))
-        areas.append(area)
-    return np.asarray(cents, float).reshape(-1, 2), np.asarray(areas, float)
+        keep.append(k)
+    return cents[keep].reshape(-1, 2), area[keep]
 
 
 # --- steps G-J ----------------------------------------------------------------------------
@@ -328,15 +401,16 @@ class LineDetector:
         px_per_m = 0.5 * (cam.fx + cam.fy) * s / alt  # working-scale pixels per seabed metre
 
         grey = grey_image(image_bgr, p.grey_weights, s)  # A
-        mask = threshold_speckles(  # B
-            grey, int(round(p.threshold_window_m * px_per_m)), p.threshold_ratio,
-            p.threshold_offset,
-        )
+        stats = local_stats(grey, int(round(p.threshold_window_m * px_per_m)))
+        mask = threshold_speckles(grey, stats, p.threshold_k, p.threshold_floor)  # B
         mask = morphological_filter(mask, p.kernel_px)  # C
         expected = p.patch_length_m * p.patch_width_m * px_per_m**2
         cents, areas = speckle_contours(  # D, E, F
             mask, (p.area_min_frac * expected, p.area_max_frac * expected), p.compactness_min
         )
+        on_rope = rope_flanked(grey, stats, cents, 0.5 * p.patch_period_m * px_per_m,
+                               p.rope_k, p.threshold_floor)
+        cents, areas = cents[on_rope], areas[on_rope]
         if len(cents) < p.min_contours:
             return self._miss()
         full = (cents + 0.5) / s - 0.5

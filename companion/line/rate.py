@@ -15,9 +15,12 @@ visible stretch.
 
 The search is centred on the prediction from the previous displacement and its radius is
 kept below half a patch period at the current altitude: the line is self-similar along
-its length. Displacements are in full-resolution pixels per frame (x right, y down);
-u, v follow from the altitude, dt and the camera model: the seabed moves in the image
-opposite to the camera, ``V_cam = -d(x_n, y_n) Z / dt``, rotated to the body frame with
+its length. The first search after a reset has no prediction; it relies on a template
+wider than the rope, whose seabed margins are not periodic.
+
+Displacements are in full-resolution pixels per frame (x right, y down). u, v follow
+from the altitude, dt and the camera model: the seabed moves in the image opposite to
+the camera, ``V_cam = -d(x_n, y_n) Z / dt``, rotated to the body frame with
 ``CameraModel.R_body_cam``. Image motion from rotation is not removed here.
 """
 
@@ -44,11 +47,17 @@ class RateParams:
         shape=(3,),
     )
     template_px: int = param(
-        64, "side of the square template (moving window), full-resolution pixels", lo=8, hi=512
+        96, "side of the square template (moving window), full-resolution pixels; wider "
+        "than the rope, so that the seabed beside it breaks the line's periodicity",
+        lo=8, hi=512,
     )
     search_px: float = param(
         40.0, "largest search radius around the predicted position, full-resolution pixels",
         lo=1.0, hi=512.0,
+    )
+    initial_search_px: float = param(
+        64.0, "search radius of the first match after a reset (no prediction yet), "
+        "full-resolution pixels", lo=1.0, hi=512.0,
     )
     patch_period_m: float = param(
         0.08, "shortest spacing of the line's patches, metres: the search radius stays "
@@ -148,11 +157,13 @@ class LineRateEstimator:
             return None
         s = p.scale
         cam = self.camera.params
-        radius = p.search_px
-        if np.isfinite(altitude_m) and altitude_m > 0:
-            period_px = p.patch_period_m * 0.5 * (cam.fx + cam.fy) / altitude_m
-            radius = min(radius, 0.45 * period_px)
-        predicted = self.disp if self.disp is not None else np.zeros(2)
+        if self.disp is None:
+            radius, predicted = p.initial_search_px, np.zeros(2)
+        else:
+            radius, predicted = p.search_px, self.disp
+            if np.isfinite(altitude_m) and altitude_m > 0:
+                period_px = p.patch_period_m * 0.5 * (cam.fx + cam.fy) / altitude_m
+                radius = min(radius, 0.45 * period_px)
         hit = match(grey, self.template, self.centre + predicted * s, max(2, int(radius * s)))
         if hit is None or hit[1] < p.min_correlation:
             return None

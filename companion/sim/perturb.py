@@ -23,30 +23,23 @@ def water_tint(altitude_m: float) -> np.ndarray:
 
 
 def illumination(
-    shape: tuple[int, int], centre_px: tuple[float, float], strength: float, sigma_px: float
+    shape: tuple[int, int], centre_px: tuple[float, float], strength: float, sigma_px: float,
+    scale_bgr: np.ndarray,
 ) -> np.ndarray:
-    """Fall-off of the vehicle's lights around ``centre_px`` (1 at the centre), HxW float32.
+    """Fall-off of the vehicle's lights around ``centre_px`` times ``scale_bgr``, HxWx3.
 
-    Computed on a 1/8 grid and enlarged: the field is smooth.
+    ``1 - strength * (1 - exp(-r^2 / 2 sigma^2))``; computed on a 1/8 grid and enlarged
+    (the field is smooth).
     """
     h, w = shape
-    if strength <= 0:
-        return np.ones(shape, np.float32)
     s = 8
     ys = (np.arange(0, h + s, s, dtype=np.float32) - centre_px[1])[:, None]
     xs = (np.arange(0, w + s, s, dtype=np.float32) - centre_px[0])[None, :]
     small = 1.0 - strength * (1.0 - np.exp(-(xs * xs + ys * ys) / (2.0 * sigma_px**2)))
+    small = small[..., None] * np.asarray(scale_bgr, np.float32)
     big = cv2.resize(small.astype(np.float32), (xs.shape[1] * s, ys.shape[0] * s),
                      interpolation=cv2.INTER_LINEAR)
     return big[s // 2 : s // 2 + h, s // 2 : s // 2 + w]
-
-
-def add_haze(img: np.ndarray, veil: float, haze_bgr: tuple[float, float, float]) -> None:
-    """Backscatter veil: ``img * (1 - veil) + haze * veil`` (contrast loss), in place."""
-    if veil <= 0:
-        return
-    img *= np.float32(1.0 - veil)
-    img += np.asarray(haze_bgr, np.float32) * np.float32(veil)
 
 
 def add_spots(img: np.ndarray, centres_px: np.ndarray, sigmas_px: np.ndarray,
@@ -84,14 +77,18 @@ def motion_blur(img: np.ndarray, displacement_px: np.ndarray) -> np.ndarray:
 
 
 def sensor(img: np.ndarray, rng: np.random.Generator, sigma: float, gamma: float) -> np.ndarray:
-    """Signal-dependent noise (std ``sigma`` at mid-grey), quantisation, camera gamma."""
+    """Signal-dependent noise, quantisation, camera gamma; returns BGR uint8.
+
+    Uniform noise (from random bytes: fast) with std ``sigma * (0.5 + I / 256)``, i.e.
+    ``sigma`` at mid-grey, growing with the signal like shot noise.
+    """
     if sigma > 0:
-        noise = rng.random(img.shape, dtype=np.float32)
-        noise -= 0.5
-        # Uniform noise scaled to unit std, growing with the signal (shot noise).
-        noise *= np.float32(sigma * np.sqrt(12.0)) * (0.5 + img * np.float32(1 / 256))
-        img += noise
-    out = np.clip(img, 0, 255, out=img).astype(np.uint8)
+        b = np.frombuffer(rng.bytes(img.size), np.uint8).reshape(img.shape)
+        k = sigma / 73.9  # std of uniform bytes
+        shot = cv2.multiply(img, b, scale=k / 256, dtype=cv2.CV_32F)
+        img = cv2.addWeighted(img, 1.0 - 127.5 * k / 256, shot, 1.0, -63.75 * k)
+        img = cv2.addWeighted(img, 1.0, b, 0.5 * k, 0.0, dtype=cv2.CV_32F)
+    out = cv2.convertScaleAbs(cv2.max(img, 0.0))
     if gamma != 1.0:
         lut = (255.0 * (np.arange(256) / 255.0) ** gamma).round().astype(np.uint8)
         out = cv2.LUT(out, lut)

@@ -4,7 +4,8 @@ Rendering per frame (all geometry exact):
 
 1. seabed albedo: the periodic world texture mapped through the plane-induced homography
    ``H = K R_cam_ned (A - C e3^T)`` (``A`` maps texels to points of the seabed plane,
-   ``C`` is the camera position) with ``cv2.warpPerspective`` and ``BORDER_WRAP``;
+   ``C`` is the camera position) with ``cv2.warpPerspective`` and ``BORDER_WRAP`` (its
+   2 x 2 average from high up, blended, so the grain does not alias);
 2. the rope and its white bands: outlines on the seabed projected through the same camera
    and filled anti-aliased with 1/16-pixel vertices;
 3. light: the vehicle's lamps (fall-off centred where they point), caustics (a periodic
@@ -14,7 +15,8 @@ Rendering per frame (all geometry exact):
 5. lens distortion (when the scenario has any): the ideal pinhole canvas is remapped to
    the distorted image;
 6. laser spots: Gaussian spots at ``CameraModel.project`` of the ray/plane intersections;
-7. motion blur, sensor noise, quantisation, gamma; murk frames replace the whole image.
+7. motion blur (the truth is the pose at mid-exposure), sensor noise, quantisation,
+   gamma; murk frames replace the whole image.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from companion.sim.texture import (
     SEABED_TEXEL_M,
     caustic_texture,
     seabed_texture,
+    seabed_texture_half,
 )
 from companion.sim.trajectory import Pose, VehicleMotion
 from companion.types import Attitude
@@ -118,6 +121,7 @@ class SyntheticScene:
         self.model = CameraModel(sc.camera)
         self.motion = VehicleMotion(sc.trajectory, sc.path, sc.seabed)
         self._texture = seabed_texture(self.seed)
+        self._texture_half = seabed_texture_half(self.seed)
         self._caustics = caustic_texture(self.seed) if sc.perturbations.caustics > 0 else None
         self._canvas = _Canvas(self.model)
 
@@ -214,7 +218,7 @@ class SyntheticScene:
         gn, ge = self.scenario.seabed.gradient
         s = texel_m
         span = s * period
-        o = span * np.floor((pose.position[:2] - drift_m) / span) + drift_m
+        o = span * np.floor((pose.position[:2] - drift_m) / span) + np.asarray(drift_m)
         A = np.array([
             [s, 0.0, o[0]],
             [0.0, s, o[1]],
@@ -223,49 +227,71 @@ class SyntheticScene:
         A[:, 2] -= pose.position
         return self._canvas.K @ self.R_cam_ned(pose) @ A
 
-    def _warp(self, texture: np.ndarray, H: np.ndarray) -> np.ndarray:
+    def _warp(self, texture: np.ndarray, H: np.ndarray,
+              size: tuple[int, int] | None = None) -> np.ndarray:
         return cv2.warpPerspective(
-            texture, np.linalg.inv(H), self._canvas.size,
+            texture, np.linalg.inv(H), size or self._canvas.size,
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP,
         )
+
+    def _seabed_albedo(self, pose: Pose) -> np.ndarray:
+        """Warp of the texture level whose texel best matches a pixel's footprint.
+
+        Level 0 (1.5 mm) while a pixel covers up to 1.2 texels, the 2 x 2 average (3 mm)
+        beyond 1.6, a blend between (no aliasing of the grain, no sudden change of
+        sharpness during an altitude sweep).
+        """
+        ratio = pose.altitude_m / self._canvas.K[0, 0] / SEABED_TEXEL_M
+        blend = float(np.clip((ratio - 1.2) / 0.4, 0.0, 1.0))
+        levels = []
+        if blend < 1.0:
+            H = self._plane_homography(pose, SEABED_TEXEL_M, SEABED_SIZE)
+            levels.append(self._warp(self._texture, H))
+        if blend > 0.0:
+            # Half-resolution texel a is centred at level-0 coordinate 2a + 0.5.
+            shift = (0.5 * SEABED_TEXEL_M, 0.5 * SEABED_TEXEL_M)
+            H = self._plane_homography(pose, 2 * SEABED_TEXEL_M, SEABED_SIZE // 2, shift)
+            levels.append(self._warp(self._texture_half, H))
+        if len(levels) == 1:
+            return levels[0]
+        return cv2.addWeighted(levels[0], 1.0 - blend, levels[1], blend, 0.0)
 
     def _project_canvas(self, pose: Pose, xy: np.ndarray) -> np.ndarray:
         pts = self.to_camera(pose, self._seabed_3d(xy))
         uvw = pts @ self._canvas.K.T
         return uvw[:, :2] / uvw[:, 2:3]
 
-    def _draw_line(self, albedo: np.ndarray, pose: Pose) -> None:
-        """Composite the dark rope and its white bands onto the albedo, anti-aliased."""
+    def _draw_line(self, img: np.ndarray, factor: np.ndarray, pose: Pose) -> None:
+        """Composite the dark rope and its white bands, anti-aliased, onto the lit image
+        (``factor`` is the light reaching each pixel per unit albedo)."""
         path = self.scenario.path
         xi = self._line_window(pose)
         half = path.rope_width_m / 2
-        left = self._project_canvas(pose, path.points(xi, -half))
-        right = self._project_canvas(pose, path.points(xi, half))
-        rope = np.concatenate((left, right[::-1]))
+        hb = half * BAND_WIDTH_FACTOR
         k = np.arange(np.ceil(xi[0] / path.band_period_m), np.floor(xi[-1] / path.band_period_m))
         a = k * path.band_period_m - path.band_length_m / 2
         b = a + path.band_length_m
-        hb = half * BAND_WIDTH_FACTOR
-        corners = [
-            self._project_canvas(pose, path.points(a, -hb)),
-            self._project_canvas(pose, path.points(b, -hb)),
-            self._project_canvas(pose, path.points(b, hb)),
-            self._project_canvas(pose, path.points(a, hb)),
-        ]
-        bands = np.stack(corners, axis=1)
+        outline = [path.points(xi, -half), path.points(xi[::-1], half)]
+        corners = [path.points(a, -hb), path.points(b, -hb), path.points(b, hb),
+                   path.points(a, hb)]
+        px = self._project_canvas(pose, np.concatenate(outline + corners))
+        n = 2 * len(xi)
+        rope = px[:n]
+        bands = px[n:].reshape(4, len(k), 2).transpose(1, 0, 2)
         for polys, colour in (([rope], ROPE_BGR), (list(bands), BAND_BGR)):
-            mask = np.zeros(albedo.shape[:2], np.uint8)
+            mask = np.zeros(img.shape[:2], np.uint8)
             fixed = [np.round(pp * 16).astype(np.int32) for pp in polys]
             cv2.fillPoly(mask, fixed, 255, cv2.LINE_AA, shift=4)
             x, y, w, h = cv2.boundingRect(mask)
             if w == 0 or h == 0:
                 continue
-            roi = albedo[y : y + h, x : x + w]
+            roi = img[y : y + h, x : x + w]
             alpha = mask[y : y + h, x : x + w, None].astype(np.float32) * np.float32(1 / 255)
-            roi += (colour - roi) * alpha
+            roi += (factor[y : y + h, x : x + w] * colour - roi) * alpha
 
-    def _lighting(self, pose: Pose, t: float) -> np.ndarray:
-        """Lamp fall-off times caustics on the canvas (HxW float32)."""
+    def _lighting(self, pose: Pose, t: float, scale_bgr: np.ndarray) -> np.ndarray:
+        """Light per unit albedo reaching each canvas pixel, HxWx3 float32: the lamps'
+        fall-off, caustics, and ``scale_bgr`` (water transmission, gain)."""
         pt = self.scenario.perturbations
         K = self._canvas.K
         ox, oy = pt.light_offset_m
@@ -274,14 +300,19 @@ class SyntheticScene:
         z = pose.altitude_m
         centre = (K[0, 2] + K[0, 0] * ox / z, K[1, 2] + K[1, 1] * oy / z)
         w, h = self._canvas.size
-        light = perturb.illumination((h, w), centre, pt.vignetting, LIGHT_SIGMA_PX)
+        light = perturb.illumination((h, w), centre, pt.vignetting, LIGHT_SIGMA_PX, scale_bgr)
         if self._caustics is not None:
-            net = np.zeros((h, w), np.float32)
+            # The network is smooth at the pixel scale: warp it at half resolution
+            # (half-res pixel i is full-res 2 i + 0.5, as cv2.resize assumes).
+            half = np.array([[0.5, 0.0, -0.25], [0.0, 0.5, -0.25], [0.0, 0.0, 1.0]])
+            size = ((w + 1) // 2, (h + 1) // 2)
+            net = np.zeros(size[::-1], np.float32)
             v = pt.caustic_speed_mps * t
             for layer, drift in zip(self._caustics, ((v, 0.3 * v), (-0.4 * v, v)), strict=True):
-                H = self._plane_homography(pose, CAUSTIC_TEXEL_M, CAUSTIC_SIZE, drift)
-                net += self._warp(layer, H)
-            light = light * (1.0 + np.float32(pt.caustics) * (1.6 * net - 0.15))
+                H = half @ self._plane_homography(pose, CAUSTIC_TEXEL_M, CAUSTIC_SIZE, drift)
+                net += self._warp(layer, H, size)
+            net = cv2.resize(net, (2 * size[0], 2 * size[1]), interpolation=cv2.INTER_LINEAR)
+            light *= (1.0 + np.float32(0.4 * pt.caustics) * (0.5 * net[:h, :w] - 1.0))[..., None]
         return light
 
     def _gain(self, t: float) -> float:
@@ -302,13 +333,14 @@ class SyntheticScene:
             return perturb.murk_image(kind, shape, rng, pt.haze_bgr), truth
         t = truth.t
         pose = self.motion.pose(t)
-        H = self._plane_homography(pose, SEABED_TEXEL_M, SEABED_SIZE)
-        img = self._warp(self._texture, H).astype(np.float32)
-        self._draw_line(img, pose)
-        img *= self._lighting(pose, t)[..., None]
-        img *= perturb.water_tint(pose.altitude_m)
+        gain = self._gain(t)
         veil = 1.0 - np.exp(-2.0 * pt.turbidity_per_m * pose.altitude_m)
-        perturb.add_haze(img, veil, pt.haze_bgr)
+        albedo = self._seabed_albedo(pose)
+        factor = self._lighting(pose, t, perturb.water_tint(pose.altitude_m) * gain * (1 - veil))
+        img = cv2.multiply(albedo, factor, dtype=cv2.CV_32F)
+        self._draw_line(img, factor, pose)
+        if veil > 0:
+            img = cv2.add(img, (*(np.asarray(pt.haze_bgr) * veil * gain), 0.0))
         if pt.blur_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), pt.blur_px * pose.altitude_m)
         img = self._canvas.to_image(img)
@@ -317,12 +349,11 @@ class SyntheticScene:
         spots_px = self.model.project(spots_cam)
         sigma = np.maximum(self.camera.fx * perturb.LASER_DOT_M / spots_cam[:, 2], 1.0)
         sigma = np.hypot(sigma, pt.blur_px * pose.altitude_m)
-        amp = perturb.LASER_BGR * np.float32(1.0 - 0.6 * veil)
+        amp = perturb.LASER_BGR * np.float32(gain * (1.0 - 0.6 * veil))
         perturb.add_spots(img, spots_px, sigma, amp)
 
         if pt.exposure_s > 0:
             img = perturb.motion_blur(img, self._image_motion(t, pt.exposure_s))
-        img *= np.float32(self._gain(t))
         gamma = 1.0 + pt.gamma_amp * np.sin(2 * np.pi * t / pt.gamma_period_s)
         return perturb.sensor(img, rng, pt.noise_sigma, gamma), truth
 

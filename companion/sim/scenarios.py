@@ -81,7 +81,7 @@ SCENARIOS: dict[str, Scenario] = {
             "line_loss",
             "the vehicle sways off the line for stretches (~30 % of frames out of view)",
             n_frames=450,
-            trajectory=Trajectory(excursions=((2.0, 5.5, 0.9), (9.0, 12.5, -0.9))),
+            trajectory=Trajectory(excursions=((1.5, 6.0, 0.9), (8.5, 13.0, -0.9))),
         ),
         Scenario(
             "slope",
@@ -104,7 +104,7 @@ SCENARIOS: dict[str, Scenario] = {
             "wobble",
             "yaw oscillation +-15 deg at 6 s (peak rate 16 deg/s), roll/pitch +-3 deg",
             trajectory=Trajectory(
-                yaw_amp_rad=float(_deg(15.0)), roll_amp_rad=float(_deg(3.0)),
+                yaw_amp_rad=float(_deg(15.0)), yaw_period_s=6.0, roll_amp_rad=float(_deg(3.0)),
                 pitch_amp_rad=float(_deg(3.0)),
             ),
         ),

@@ -54,6 +54,12 @@ def fractal_noise(
     return out
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    """Cached textures are shared between scenes: make them read-only."""
+    a.setflags(write=False)
+    return a
+
+
 def _smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
     t = np.clip((x - lo) / (hi - lo), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
@@ -116,19 +122,45 @@ def seabed_texture(seed: int, size: int = SEABED_SIZE) -> np.ndarray:
     img *= (1.0 + 0.09 * grain)[..., None]
     density = upsample_periodic(0.9 * gravel * (1.0 - 0.7 * patches), 4)
     _draw_pebbles(img, rng, density)
-    return np.clip(img, 0, 255).astype(np.uint8)
+    return _frozen(np.clip(img, 0, 255).astype(np.uint8))
+
+
+@lru_cache(maxsize=2)
+def seabed_texture_half(seed: int, size: int = SEABED_SIZE) -> np.ndarray:
+    """The seabed texture averaged over 2 x 2 texels (3 mm), for renders from high up.
+
+    Its texel ``a`` covers level-0 texels ``2a, 2a + 1``: centred half a level-0 texel
+    beyond ``2a``.
+    """
+    return _frozen(cv2.resize(seabed_texture(seed, size), (size // 2, size // 2),
+                              interpolation=cv2.INTER_AREA))
 
 
 @lru_cache(maxsize=4)
 def caustic_texture(seed: int, size: int = CAUSTIC_SIZE) -> np.ndarray:
-    """Bright thin network (ridged noise), float32 in [0, 1], periodic, two layers (2, S, S).
+    """Two periodic caustic layers (2, S, S), float32, mean 1.
 
-    Caustics are the zero crossings of a band-limited field: ``(1 - |n|)**12`` is bright
-    along the crossings and dark inside the cells (cells ~10-15 cm on the seabed).
+    Light refracted by a wavy surface ``h`` lands with density ``1 / |det(I + k Hess h)|``:
+    bright folds where the determinant vanishes form the familiar network. The surface is
+    band-limited noise synthesised in the Fourier domain (wavelengths around
+    ``size / 8`` and ``size / 5`` texels, i.e. 13 and 20 cm), so it tiles and its Hessian
+    is exact and smooth.
     """
     rng = np.random.default_rng([seed, 2])
+    k = np.fft.fftfreq(size) * size  # cycles per tile
+    kx, ky = np.meshgrid(k, k)
+    kr = np.hypot(kx, ky)
     layers = []
-    for cells in ([32, 64], [64, 128]):
-        n = fractal_noise(rng, size, cells, 1.0)
-        layers.append(np.clip(1.0 - np.abs(n) / 1.2, 0.0, 1.0) ** 12)
-    return np.stack(layers).astype(np.float32)
+    for k0 in (8.0, 5.0):
+        spectrum = np.exp(-0.5 * ((kr - k0) / (0.35 * k0)) ** 2)
+        coef = spectrum * (rng.standard_normal((size, size))
+                           + 1j * rng.standard_normal((size, size)))
+        w = 2 * np.pi / size
+        hxx = np.fft.ifft2(-(w * kx) ** 2 * coef).real
+        hyy = np.fft.ifft2(-(w * ky) ** 2 * coef).real
+        hxy = np.fft.ifft2(-(w * w) * kx * ky * coef).real
+        gain = 1.6 / np.std(hxx + hyy)
+        det = (1 + gain * hxx) * (1 + gain * hyy) - (gain * hxy) ** 2
+        density = np.minimum(1.0 / np.maximum(np.abs(det), 0.02), 10.0)
+        layers.append(density / density.mean())
+    return _frozen(np.stack(layers).astype(np.float32))

@@ -25,13 +25,15 @@ class Trajectory:
     surge_mps: float = 0.3
     surge_amp_mps: float = 0.1
     surge_period_s: float = 7.0
-    sway_amp_m: float = 0.08  # lateral oscillation around the line
+    sway_amp_m: float = 0.1  # lateral oscillation around the line
     sway_period_s: float = 5.0
     sway_bias_m: float = 0.0
-    # Off-line excursions: (t_start, t_end, lateral metres), 1 s raised-cosine ramps.
+    # Off-line excursions: (t_start, t_end, lateral metres) with raised-cosine ramps.
     excursions: tuple[tuple[float, float, float], ...] = ()
-    yaw_amp_rad: float = float(np.radians(12.0))  # relative to the path tangent
-    yaw_period_s: float = 6.0
+    excursion_ramp_s: float = 2.0
+    yaw_bias_rad: float = 0.0  # relative to the path tangent, clockwise
+    yaw_amp_rad: float = float(np.radians(14.0))
+    yaw_period_s: float = 8.0
     yaw_rate_rps: float = 0.0
     altitude_m: float = 0.8  # mean
     altitude_amp_m: float = 0.2  # h(t) = mean - amp * cos(2 pi t / period)
@@ -56,7 +58,7 @@ class Pose:
         return rotation_rpy(self.roll, self.pitch, self.yaw)
 
 
-def _ramp(t: float, t0: float, t1: float, ramp: float = 1.0) -> float:
+def _ramp(t: float, t0: float, t1: float, ramp: float) -> float:
     up = np.clip((t - t0) / ramp, 0.0, 1.0)
     down = np.clip((t1 - t) / ramp, 0.0, 1.0)
     return float(0.5 * (1 - np.cos(np.pi * min(up, down))))
@@ -73,13 +75,14 @@ class VehicleMotion:
         w = 2 * np.pi / tr.surge_period_s
         xi = tr.surge_mps * t + tr.surge_amp_mps / w * (1 - np.cos(w * t))
         e = tr.sway_bias_m + tr.sway_amp_m * np.sin(2 * np.pi * t / tr.sway_period_s + 0.7)
-        e += sum(a * _ramp(t, t0, t1) for t0, t1, a in tr.excursions)
+        e += sum(a * _ramp(t, t0, t1, tr.excursion_ramp_s) for t0, t1, a in tr.excursions)
         xy = self.path.to_ned(np.array([xi, float(self.path.f(xi)) + e]))
         h = tr.altitude_m - tr.altitude_amp_m * np.cos(2 * np.pi * t / tr.altitude_period_s)
         z = float(self.seabed.z(xy[0], xy[1])) - h
         yaw = (
             self.path.heading_rad
             + np.arctan(float(self.path.f(xi, 1)))
+            + tr.yaw_bias_rad
             + tr.yaw_amp_rad * np.sin(2 * np.pi * t / tr.yaw_period_s)
             + tr.yaw_rate_rps * t
         )

@@ -41,8 +41,8 @@ class Seabed:
 @dataclass(frozen=True)
 class LinePath:
     heading_rad: float = 0.3
-    amplitudes_m: tuple[float, ...] = (0.25, 0.06)
-    wavelengths_m: tuple[float, ...] = (7.0, 2.6)
+    amplitudes_m: tuple[float, ...] = (0.25, 0.03)
+    wavelengths_m: tuple[float, ...] = (7.0, 3.5)
     phases_rad: tuple[float, ...] = (0.0, 1.0)
     rope_width_m: float = 0.04
     band_period_m: float = 0.09

@@ -1,0 +1,164 @@
+"""Peer velocity estimators the bench compares the token velocity against.
+
+Each peer sees the same BGR frames as the pipeline and is given, on its best day, the
+TRUE altitude and the TRUE body rates (p, q, r) for derotation. Every peer reduces a frame
+pair to matched pixel pairs (p0 in the previous frame, p1 in the current one); the common
+conversion :func:`velocity_from_pairs` then
+
+1. undistorts both ends with the camera model (normalized coordinates),
+2. removes the rotational image motion of each point (Longuet-Higgins & Prazdny, for a
+   camera turning at w = R_cam_body (p, q, r)):
+   ``x' = x y wx - (1 + x^2) wy + y wz``, ``y' = (1 + y^2) wx - x y wy - x wz``,
+3. turns the remaining displacement into camera velocity: the scene moves opposite to
+   the camera, ``(vx, vy) = -(dx, dy) Z / dt`` (normalized units, so f is already out),
+4. takes the component-wise median over the points (robust to the laser spots, which
+   move with the camera, and to the rope's aperture problem),
+5. rotates to the body frame: ``(u, v, w) = R_body_cam (vx, vy, 0)``.
+
+The depth used is the true altitude for every point (the peers know nothing of the
+seabed slope); the heave term ``x w / Z`` averages out under the median.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from companion.camera import CameraModel
+
+
+@dataclass(frozen=True)
+class PeerVelocity:
+    ok: bool
+    u: float = float("nan")
+    v: float = float("nan")
+    n_points: int = 0
+
+
+NO_VELOCITY = PeerVelocity(ok=False)
+
+
+def rotational_flow(xy: np.ndarray, w_cam: np.ndarray) -> np.ndarray:
+    """Image motion (N, 2), normalized units per second, of a camera turning at ``w_cam``."""
+    x, y = xy[:, 0], xy[:, 1]
+    wx, wy, wz = w_cam
+    return np.column_stack((x * y * wx - (1 + x * x) * wy + y * wz,
+                            (1 + y * y) * wx - x * y * wy - x * wz))
+
+
+def velocity_from_pairs(camera: CameraModel, p0: np.ndarray, p1: np.ndarray, depth_m: float,
+                        dt: float, rates: tuple[float, float, float] | None) -> PeerVelocity:
+    """Body-frame (u, v) from pixel pairs seen at ``depth_m`` ``dt`` seconds apart."""
+    if len(p0) == 0 or dt <= 0 or not np.isfinite(depth_m):
+        return NO_VELOCITY
+    x0, x1 = camera.normalize(p0), camera.normalize(p1)
+    d = x1 - x0
+    if rates is not None:
+        w_cam = camera.R_body_cam.T @ np.asarray(rates, float)
+        d = d - rotational_flow(0.5 * (x0 + x1), w_cam) * dt
+    v_cam = np.median(-d * depth_m / dt, axis=0)
+    u, v, _ = camera.R_body_cam @ np.array([v_cam[0], v_cam[1], 0.0])
+    return PeerVelocity(True, float(u), float(v), len(p0))
+
+
+class Peer:
+    """One peer method: ``update(image, t, depth_m, rates)`` per frame, in stream order."""
+
+    name = "peer"
+
+    def __init__(self, camera: CameraModel) -> None:
+        self.camera = camera
+        self._prev: np.ndarray | None = None
+        self._t: float | None = None
+
+    def update(self, image: np.ndarray, t: float, depth_m: float,
+               rates: tuple[float, float, float] | None) -> PeerVelocity:
+        grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        prev, t_prev = self._prev, self._t
+        self._prev, self._t = self.prepare(grey), t
+        if prev is None or t_prev is None or t <= t_prev:
+            return NO_VELOCITY
+        pairs = self.match(prev, self._prev)
+        if pairs is None:
+            return NO_VELOCITY
+        return velocity_from_pairs(self.camera, *pairs, depth_m, t - t_prev, rates)
+
+    def prepare(self, grey: np.ndarray) -> np.ndarray:
+        return grey
+
+    def match(self, prev: np.ndarray, cur: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        raise NotImplementedError
+
+
+class DisFlow(Peer):
+    """OpenCV DIS optical flow, ULTRAFAST preset; the dense field sampled every ``step`` px."""
+
+    name = "dis"
+
+    def __init__(self, camera: CameraModel, step: int = 8) -> None:
+        super().__init__(camera)
+        self.dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
+        h, w = camera.params.height, camera.params.width
+        ys, xs = np.mgrid[step // 2:h:step, step // 2:w:step]
+        self._grid = (ys.ravel(), xs.ravel())
+        self._p0 = np.column_stack((xs.ravel(), ys.ravel())).astype(np.float64)
+
+    def match(self, prev, cur):
+        flow = self.dis.calc(prev, cur, None)
+        return self._p0, self._p0 + flow[self._grid].astype(np.float64)
+
+
+class PhaseCorrelation(Peer):
+    """cv2.phaseCorrelate of consecutive grey frames under a Hanning window.
+
+    One global shift, taken as the motion of the principal point; a correlation peak
+    below ``min_response`` gives no estimate.
+    """
+
+    name = "phase"
+
+    def __init__(self, camera: CameraModel, min_response: float = 0.02) -> None:
+        super().__init__(camera)
+        p = camera.params
+        self.window = cv2.createHanningWindow((p.width, p.height), cv2.CV_32F)
+        self.min_response = min_response
+        self._centre = np.array([[p.cx, p.cy]])
+
+    def prepare(self, grey):
+        return grey.astype(np.float32)
+
+    def match(self, prev, cur):
+        (dx, dy), response = cv2.phaseCorrelate(prev, cur, self.window)
+        if response < self.min_response:
+            return None
+        return self._centre, self._centre + (dx, dy)
+
+
+class LucasKanade(Peer):
+    """Pyramidal Lucas-Kanade on goodFeaturesToTrack corners of the previous frame."""
+
+    name = "lk"
+
+    def __init__(self, camera: CameraModel, max_corners: int = 200, min_points: int = 8) -> None:
+        super().__init__(camera)
+        self.max_corners = max_corners
+        self.min_points = min_points
+        self.lk = dict(winSize=(21, 21), maxLevel=3,
+                       criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03))
+
+    def match(self, prev, cur):
+        p0 = cv2.goodFeaturesToTrack(prev, self.max_corners, 0.01, 10)
+        if p0 is None or len(p0) < self.min_points:
+            return None
+        p1, status, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, **self.lk)
+        good = status.ravel() == 1
+        if good.sum() < self.min_points:
+            return None
+        return p0.reshape(-1, 2)[good].astype(np.float64), p1.reshape(-1, 2)[good].astype(
+            np.float64)
+
+
+PEERS: dict[str, type[Peer]] = {cls.name: cls for cls in (DisFlow, PhaseCorrelation,
+                                                           LucasKanade)}

@@ -1,0 +1,240 @@
+"""Bench metrics and the markdown report: accuracy table, timing table, targets.
+
+Definitions (each over one scenario's frames):
+
+- velocity RMSE: sqrt(mean((u - u_true)^2 + (v - v_true)^2)), the 2-D body-frame error,
+  over frames with a usable image (truth) where the method gave an estimate (ours: the
+  fused estimate where speed_ok); availability is that count over the usable frames;
+- altitude RMSE over usable frames with altitude_ok;
+- line offset / angle RMSE over frames where the line is visible (truth) and line_ok;
+  recall = line_ok among visible frames, false positives = line_ok among frames where the
+  line is not visible (n/a when there are none);
+- supervisor agreement = mean(supervisor_ok == truth.line_visible), usable agreement =
+  mean(verdict.image_usable == truth.image_usable);
+- frames/s of the pipeline counts pipeline.process plus the MAVLink encoding; token
+  velocity frames/s counts the lasers + tokens + motion stages; latency is capture to
+  packed messages (process + encoding) per frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.bench.run import STAGES, ScenarioRun
+
+PIPELINE_FPS_TARGET = 200.0
+TOKEN_VS_DIS_TARGET = 2.0
+TOKEN_STAGES = ("lasers", "tokens", "motion")
+
+
+def rmse(err: np.ndarray) -> float:
+    """Root mean square of errors (N,) or of error vectors' norms (N, k); NaN if empty."""
+    err = np.asarray(err, float)
+    if err.size == 0:
+        return math.nan
+    sq = err ** 2 if err.ndim == 1 else (err ** 2).sum(axis=1)
+    return float(np.sqrt(sq.mean()))
+
+
+def fraction(mask: np.ndarray, among: np.ndarray) -> float:
+    n = int(np.count_nonzero(among))
+    return math.nan if n == 0 else float(np.count_nonzero(mask & among)) / n
+
+
+@dataclass(frozen=True)
+class Velocity:
+    rmse: float  # m/s
+    availability: float  # 0..1 of usable frames
+    fps: float
+
+
+@dataclass(frozen=True)
+class Metrics:
+    name: str
+    n_frames: int
+    velocity: dict[str, Velocity]  # "ours" first, then the peers
+    altitude_rmse: float
+    offset_rmse: float
+    angle_rmse: float
+    recall: float
+    false_positives: float
+    supervisor_agreement: float
+    usable_agreement: float
+    stage_ms: dict[str, float]
+    encode_ms: float
+    token_fps: float
+    latency_p50_ms: float
+    latency_p99_ms: float
+    peak_rss_mb: float
+
+
+def velocity_metrics(run: ScenarioRun, ok: np.ndarray, u: np.ndarray, v: np.ndarray,
+                     seconds: float) -> Velocity:
+    usable = run.array("truth", "image_usable").astype(bool)
+    sel = usable & ok & np.isfinite(u) & np.isfinite(v)
+    err = np.column_stack((u - run.array("truth", "u"), v - run.array("truth", "v")))[sel]
+    fps = run.n_frames / seconds if seconds > 0 else math.nan
+    return Velocity(rmse(err), fraction(sel, usable), fps)
+
+
+def metrics(run: ScenarioRun) -> Metrics:
+    truth = {k: run.array("truth", k) for k in run.truth}
+    ours = {k: run.array("ours", k) for k in run.ours}
+    usable = truth["image_usable"].astype(bool)
+    visible = truth["line_visible"].astype(bool)
+    line_ok = ours["line_ok"].astype(bool)
+    latency = np.asarray(run.process_s) + np.asarray(run.encode_s)
+    velocity = {"ours": velocity_metrics(run, ours["speed_ok"].astype(bool), ours["u"],
+                                         ours["v"], float(latency.sum()))}
+    for name, trace in run.peers.items():
+        velocity[name] = velocity_metrics(run, np.asarray(trace.ok, bool),
+                                          np.asarray(trace.u, float),
+                                          np.asarray(trace.v, float), trace.seconds)
+    alt_sel = usable & ours["altitude_ok"].astype(bool)
+    line_sel = visible & line_ok
+    angle_err = np.angle(np.exp(1j * (ours["line_angle_rad"] - truth["line_angle_rad"])))
+    n = run.n_frames
+    token_s = sum(run.stage_seconds.get(s, 0.0) for s in TOKEN_STAGES)
+    return Metrics(
+        name=run.name,
+        n_frames=n,
+        velocity=velocity,
+        altitude_rmse=rmse((ours["altitude_m"] - truth["altitude_m"])[alt_sel]),
+        offset_rmse=rmse((ours["line_offset_m"] - truth["line_offset_m"])[line_sel]),
+        angle_rmse=rmse(angle_err[line_sel]),
+        recall=fraction(line_ok, visible),
+        false_positives=fraction(line_ok, ~visible),
+        supervisor_agreement=float(np.mean(ours["supervisor_ok"].astype(bool) == visible)),
+        usable_agreement=float(np.mean(np.asarray(run.verdict_usable, bool) == usable)),
+        stage_ms={s: 1e3 * run.stage_seconds.get(s, 0.0) / n for s in STAGES},
+        encode_ms=1e3 * float(np.sum(run.encode_s)) / n,
+        token_fps=n / token_s if token_s > 0 else math.nan,
+        latency_p50_ms=1e3 * float(np.percentile(latency, 50)),
+        latency_p99_ms=1e3 * float(np.percentile(latency, 99)),
+        peak_rss_mb=run.peak_rss_mb,
+    )
+
+
+def pooled(runs: list[ScenarioRun]) -> ScenarioRun:
+    """All scenarios' frames as one run (for the "all" rows)."""
+    out = ScenarioRun("all", peers={name: type(t)() for name, t in runs[0].peers.items()})
+    for run in runs:
+        for group in ("truth", "ours"):
+            for key, values in getattr(run, group).items():
+                getattr(out, group)[key].extend(values)
+        out.verdict_usable.extend(run.verdict_usable)
+        out.process_s.extend(run.process_s)
+        out.encode_s.extend(run.encode_s)
+        for name, trace in run.peers.items():
+            pt = out.peers[name]
+            pt.ok.extend(trace.ok)
+            pt.u.extend(trace.u)
+            pt.v.extend(trace.v)
+            pt.seconds += trace.seconds
+        for stage, s in run.stage_seconds.items():
+            out.stage_seconds[stage] = out.stage_seconds.get(stage, 0.0) + s
+    out.peak_rss_mb = max(r.peak_rss_mb for r in runs)
+    return out
+
+
+def fmt(x: float, digits: int = 1, scale: float = 1.0) -> str:
+    return "n/a" if not math.isfinite(x) else f"{x * scale:.{digits}f}"
+
+
+def pct(x: float) -> str:
+    return fmt(x, 0, 100.0)
+
+
+def table(headers: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(headers) + " |",
+             "|" + "|".join("---:" if i else ":---" for i in range(len(headers))) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def accuracy_table(all_metrics: list[Metrics]) -> str:
+    methods = list(all_metrics[0].velocity)
+    headers = (["scenario", "frames"] + [f"vel RMSE {m} mm/s" for m in methods]
+               + [f"avail {m} %" for m in methods]
+               + ["alt RMSE mm", "offset RMSE mm", "angle RMSE deg", "line recall %",
+                  "line FP %", "supervisor agree %", "usable agree %"])
+    rows = []
+    for m in all_metrics:
+        rows.append(
+            [m.name, str(m.n_frames)]
+            + [fmt(m.velocity[k].rmse, 1, 1e3) for k in methods]
+            + [pct(m.velocity[k].availability) for k in methods]
+            + [fmt(m.altitude_rmse, 1, 1e3), fmt(m.offset_rmse, 1, 1e3),
+               fmt(m.angle_rmse, 2, 180.0 / math.pi), pct(m.recall), pct(m.false_positives),
+               pct(m.supervisor_agreement), pct(m.usable_agreement)]
+        )
+    return table(headers, rows)
+
+
+def timing_table(all_metrics: list[Metrics]) -> str:
+    methods = list(all_metrics[0].velocity)
+    headers = ([f"ms/frame: {s}" for s in STAGES] + ["encoding"])
+    headers = (["scenario"] + headers + [f"fps {m}" for m in methods] + ["fps token velocity",
+               "latency p50 ms", "latency p99 ms", "peak RSS MB"])
+    rows = []
+    for m in all_metrics:
+        rows.append(
+            [m.name] + [fmt(m.stage_ms[s], 2) for s in STAGES] + [fmt(m.encode_ms, 3)]
+            + [fmt(m.velocity[k].fps, 0) for k in methods]
+            + [fmt(m.token_fps, 0), fmt(m.latency_p50_ms, 2), fmt(m.latency_p99_ms, 2),
+               fmt(m.peak_rss_mb, 0)]
+        )
+    return table(headers, rows)
+
+
+def targets(per_scenario: list[Metrics], overall: Metrics) -> list[tuple[bool, str]]:
+    """The three targets of the bench, each (met, explanation)."""
+    out = []
+    fps = {m.name: m.velocity["ours"].fps for m in per_scenario}
+    worst = min(fps, key=lambda k: fps[k] if math.isfinite(fps[k]) else -1.0)
+    out.append((all(f >= PIPELINE_FPS_TARGET for f in fps.values()),
+                f"whole pipeline >= {PIPELINE_FPS_TARGET:.0f} frames/s on one core: "
+                f"{overall.velocity['ours'].fps:.0f} overall, worst {worst} {fps[worst]:.0f}"))
+    ratios = {m.name: m.token_fps / m.velocity["dis"].fps for m in per_scenario}
+    worst = min(ratios, key=lambda k: ratios[k] if math.isfinite(ratios[k]) else -1.0)
+    overall_ratio = overall.token_fps / overall.velocity["dis"].fps
+    out.append((all(r >= TOKEN_VS_DIS_TARGET for r in ratios.values()),
+                f"token velocity (lasers+tokens+motion) >= {TOKEN_VS_DIS_TARGET:.0f}x DIS "
+                f"ultrafast frames/s: {overall_ratio:.2f}x overall, worst {worst} "
+                f"{ratios[worst]:.2f}x"))
+    lost = []
+    for m in per_scenario:
+        ours = m.velocity["ours"].rmse
+        beaten = [k for k, vel in m.velocity.items()
+                  if k != "ours" and not (ours < vel.rmse or not math.isfinite(vel.rmse))]
+        if not math.isfinite(ours) or beaten:
+            lost.append(f"{m.name} ({', '.join(beaten) or 'no estimate'})")
+    out.append((not lost, "velocity RMSE below every peer's in every scenario"
+                + (f": beaten in {'; '.join(lost)}" if lost else "")))
+    return out
+
+
+def render(runs: list[ScenarioRun]) -> str:
+    """The whole report: accuracy table, timing table and the targets."""
+    per = [metrics(r) for r in runs]
+    overall = metrics(pooled(runs))
+    rows = per + [overall] if len(per) > 1 else per
+    peers = ", ".join(k for k in per[0].velocity if k != "ours")
+    parts = [
+        "## Accuracy\n\n",
+        f"ours = fused estimate; peers ({peers}) given the true altitude and true body "
+        "rates (derotated); velocity RMSE is of the 2-D body error over usable frames "
+        "with an estimate; availability over usable frames.\n\n",
+        accuracy_table(rows),
+        "\n## Speed (one OpenCV thread)\n\n",
+        timing_table(rows),
+        "\npeak RSS (getrusage) is the whole process, the synthetic renderer included: "
+        f"building the first scene raised it from {runs[0].scene_rss_mb[0]:.0f} to "
+        f"{runs[0].scene_rss_mb[1]:.0f} MB.\n",
+        "\n## Targets\n\n",
+    ]
+    parts += [f"- {'MET' if ok else 'MISSED'}: {text}\n" for ok, text in targets(per, overall)]
+    return "".join(parts)

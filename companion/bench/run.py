@@ -1,0 +1,209 @@
+"""The bench runner: every scenario through the pipeline and the peers, same frames.
+
+Each frame is rendered once (not timed) and handed to the pipeline, then to the MAVLink
+encoding of its estimate, then to each peer; each is timed with ``time.perf_counter``.
+OpenCV runs on one thread (``cv2.setNumThreads(1)``), restored afterwards.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import resource
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from companion.bench.peers import PEERS, Peer
+from companion.config import Config, load_config
+from companion.pipeline import Pipeline
+from companion.sim import SCENARIOS, SyntheticScene
+from companion.types import Attitude, Estimate, Frame
+from mavlink_bridge import messages
+
+DEFAULT_SCENARIOS = ("clear", "turbid", "caustics", "light_change", "line_loss", "slope",
+                     "fast", "altitude_sweep", "wobble", "murk")
+STAGES = ("lasers", "line", "supervisor", "rate", "tokens", "motion", "fusion")
+TRUTH_FIELDS = ("t", "image_usable", "line_visible", "line_offset_m", "line_angle_rad", "u",
+                "v", "altitude_m")
+OURS_FIELDS = ("u", "v", "altitude_m", "speed_ok", "altitude_ok", "line_ok", "line_offset_m",
+               "line_angle_rad", "supervisor_ok")
+
+
+@dataclass
+class PeerTrace:
+    ok: list[bool] = field(default_factory=list)
+    u: list[float] = field(default_factory=list)
+    v: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+@dataclass
+class ScenarioRun:
+    """Per-frame truth, our estimate and the peers' velocities, and the timings."""
+
+    name: str
+    truth: dict[str, list] = field(default_factory=lambda: {k: [] for k in TRUTH_FIELDS})
+    ours: dict[str, list] = field(default_factory=lambda: {k: [] for k in OURS_FIELDS})
+    verdict_usable: list[bool] = field(default_factory=list)
+    peers: dict[str, PeerTrace] = field(default_factory=dict)
+    process_s: list[float] = field(default_factory=list)  # pipeline.process per frame
+    encode_s: list[float] = field(default_factory=list)  # MAVLink messages per frame
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+    peak_rss_mb: float = float("nan")
+    scene_rss_mb: tuple[float, float] = (float("nan"), float("nan"))  # peak before/after scene
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.process_s)
+
+    def array(self, group: str, key: str) -> np.ndarray:
+        return np.asarray(getattr(self, group)[key], dtype=float)
+
+
+def scenario_config(scene: SyntheticScene) -> Config:
+    config = load_config(None)
+    config = config.replace("camera", **dataclasses.asdict(scene.camera))
+    return config.replace("lasers", **dataclasses.asdict(scene.lasers))
+
+
+class MessageEncoder:
+    """What the bridge would send for one estimate, packed by a MAVLink 2 encoder.
+
+    Per frame: VISION_SPEED_ESTIMATE and VISION_POSITION_DELTA while the gate is open,
+    DISTANCE_SENSOR always, the three line NAMED_VALUE_FLOATs while the line is seen.
+    No rate limiting (every frame is encoded), so this is an upper bound on the cost.
+    """
+
+    def __init__(self, config: Config) -> None:
+        self.params = config.mavlink
+        self._null = open(os.devnull, "wb")  # noqa: SIM115 - closed in close()
+        self.mav = mavlink2.MAVLink(self._null, srcSystem=1,
+                                    srcComponent=self.params.source_component)
+        self.delta = messages.PositionDelta()
+        self._attitude: Attitude | None = None
+
+    def encode(self, est: Estimate, att: Attitude) -> int:
+        """Pack and write the messages for ``est``; returns the number of bytes."""
+        p = self.params
+        boot_ms = int(est.t * 1000)
+        msgs = [messages.distance_sensor(est, boot_ms, (20, 300), p.rangefinder_orientation)]
+        if est.speed_ok:
+            msgs.append(messages.speed_estimate(est, att, p.heave_sigma_mps ** 2))
+        self._attitude = att
+        self.delta.add(est, self._attitude_at)
+        if self.delta.ready():
+            msgs.append(self.delta.take())
+        if est.line_ok:
+            msgs += [messages.named_value(boot_ms, p.name_line_offset, est.line_offset_m),
+                     messages.named_value(boot_ms, p.name_line_angle, est.line_angle_rad),
+                     messages.named_value(boot_ms, p.name_line_ok, 1.0)]
+        n = 0
+        for msg in msgs:
+            buf = msg.pack(self.mav)
+            self._null.write(buf)
+            n += len(buf)
+        return n
+
+    def _attitude_at(self, t: float) -> Attitude | None:
+        return self._attitude
+
+    def close(self) -> None:
+        self._null.close()
+
+
+def run_scenario(name: str, n_frames: int, seed: int = 0) -> ScenarioRun:
+    rss_before = peak_rss_mb()
+    scene = SyntheticScene(name, seed=seed)
+    rss_after = peak_rss_mb()
+    config = scenario_config(scene)
+    pipeline = Pipeline(config)
+    encoder = MessageEncoder(config)
+    peers: list[Peer] = [cls(scene.model) for cls in PEERS.values()]
+    run = ScenarioRun(name, peers={p.name: PeerTrace() for p in peers},
+                      scene_rss_mb=(rss_before, rss_after))
+    try:
+        for i in range(n_frames):
+            image, truth = scene.render(i)
+            frame = Frame(i, i / scene.fps, image)
+            attitude = scene.attitude(frame.t)
+            t0 = time.perf_counter()
+            m, est = pipeline.process(frame, attitude)
+            t1 = time.perf_counter()
+            encoder.encode(est, attitude)
+            t2 = time.perf_counter()
+            run.process_s.append(t1 - t0)
+            run.encode_s.append(t2 - t1)
+            for key in TRUTH_FIELDS:
+                run.truth[key].append(getattr(truth, key))
+            for key in OURS_FIELDS:
+                run.ours[key].append(getattr(est, key))
+            run.verdict_usable.append(m.verdict.image_usable)
+            rates = (truth.p, truth.q, truth.r)
+            for peer in peers:
+                t0 = time.perf_counter()
+                out = peer.update(image, frame.t, truth.altitude_m, rates)
+                trace = run.peers[peer.name]
+                trace.seconds += time.perf_counter() - t0
+                trace.ok.append(out.ok)
+                trace.u.append(out.u)
+                trace.v.append(out.v)
+    finally:
+        encoder.close()
+    run.stage_seconds = {s: pipeline.sensor.stage_seconds.get(s, 0.0) for s in STAGES}
+    run.peak_rss_mb = peak_rss_mb()
+    return run
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process (Linux reports ru_maxrss in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def scenario_names(spec: str) -> list[str]:
+    if not spec:
+        return [s for s in DEFAULT_SCENARIOS if s in SCENARIOS]
+    names = [s.strip() for s in spec.split(",") if s.strip()]
+    unknown = [s for s in names if s not in SCENARIOS]
+    if unknown:
+        raise ValueError(f"unknown scenario(s) {', '.join(unknown)}; known: "
+                         f"{', '.join(SCENARIOS)}")
+    return names
+
+
+def main(args: argparse.Namespace) -> int:
+    from companion.bench import report
+
+    try:
+        names = scenario_names(getattr(args, "scenarios", ""))
+    except ValueError as e:
+        print(f"companion bench: {e}", file=sys.stderr)
+        return 2
+    n_frames = int(getattr(args, "frames", 300))
+    if n_frames < 2:
+        print("companion bench: --frames must be at least 2", file=sys.stderr)
+        return 2
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        runs = []
+        for name in names:
+            print(f"bench: {name} ({n_frames} frames)", file=sys.stderr, flush=True)
+            runs.append(run_scenario(name, n_frames))
+    finally:
+        cv2.setNumThreads(threads)
+    sys.stdout.write(report.render(runs))
+    sys.stdout.flush()
+    if not getattr(args, "no_plots", False):
+        from companion.bench import plots
+
+        out = Path(getattr(args, "out", "bench_out"))
+        written = plots.write_all(runs, out)
+        print(f"bench: {len(written)} plots in {out}", file=sys.stderr)
+    return 0

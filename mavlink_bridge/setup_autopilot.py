@@ -1,0 +1,164 @@
+"""``companion setup-autopilot``: read, show and set the ArduSub parameters this sensor needs.
+
+  companion setup-autopilot --mavlink CONN [--yes] [--save FILE] [--latency-ms N]
+                            [--range-m MIN MAX]
+  companion setup-autopilot --mavlink CONN --restore FILE [--yes]
+
+Wanted (DESIGN.md "What goes to the autopilot"): rangefinder 1 on MAVLink looking down
+(RNGFND1_TYPE=10, RNGFND1_ORIENT=25, its range in RNGFND1_MIN_CM/RNGFND1_MAX_CM (cm, 4.5)
+or RNGFND1_MIN/RNGFND1_MAX (m, later), whichever the autopilot has), visual odometry on
+MAVLink (VISO_TYPE=1, VISO_DELAY_MS = pipeline latency), EKF3 source set 1 for body
+odometry without GPS (EK3_SRC1_POSXY=0 none, VELXY=6 ExternalNav, POSZ=1 baro/depth,
+VELZ=0 none, YAW=1 compass).
+
+It prints ``NAME old → new`` per parameter, asks before writing unless --yes (an answer
+other than y/yes, or no stdin, writes nothing), saves the old values first (``--save``,
+default ``autopilot-params-YYYYmmdd-HHMMSS.parm``; "NAME VALUE" lines, the .parm format
+that ``--restore`` reads), verifies every write by the PARAM_VALUE that answers it, and
+names the changes that need a reboot. A parameter the autopilot does not have is reported,
+never guessed. Exit status: 0 done, 1 not confirmed, 2 a parameter missing, 3 a write not
+verified, 4 no autopilot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from mavlink_bridge.link import Link
+from mavlink_bridge.params import ParamClient, as_float32, wait_for_autopilot
+
+NEEDS_REBOOT = {"RNGFND1_TYPE", "VISO_TYPE", "AHRS_EKF_TYPE", "EK3_ENABLE"}
+VISO_DELAY_MAX_MS = 250  # ArduPilot's range for VISO_DELAY_MS
+OUR_SYSTEM, OUR_COMPONENT = 255, 190  # a ground-station-like tool (MAV_COMP_ID_MISSIONPLANNER)
+
+
+def _fmt(v: float) -> str:
+    return str(int(v)) if float(v).is_integer() else f"{v:.6g}"
+
+
+def _same(a: float, b: float) -> bool:
+    return as_float32(a) == as_float32(b)
+
+
+def read_parm(path: str | Path) -> dict[str, float]:
+    """A .parm file: "NAME VALUE" (or NAME,VALUE) per line, '#' comments."""
+    out = {}
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = line.replace(",", " ").split()
+        if len(parts) != 2:
+            raise ValueError(f"{path}:{n}: expected NAME VALUE")
+        out[parts[0]] = float(parts[1])
+    return out
+
+
+def write_parm(path: str | Path, values: dict[str, float], note: str) -> None:
+    lines = [f"# {note}"] + [f"{k} {_fmt(v)}" for k, v in values.items()]
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def wanted(client: ParamClient, latency_ms: int, range_m: tuple[float, float]) -> dict:
+    """The values this sensor needs, with the range parameters the autopilot actually has."""
+    delay = min(VISO_DELAY_MAX_MS, max(0, int(latency_ms)))
+    values = {"RNGFND1_TYPE": 10, "RNGFND1_ORIENT": 25}
+    if client.read("RNGFND1_MIN_CM") is not None:
+        values |= {"RNGFND1_MIN_CM": round(range_m[0] * 100), "RNGFND1_MAX_CM":
+                   round(range_m[1] * 100)}
+    else:
+        values |= {"RNGFND1_MIN": range_m[0], "RNGFND1_MAX": range_m[1]}
+    values |= {
+        "VISO_TYPE": 1, "VISO_DELAY_MS": delay,
+        "EK3_SRC1_POSXY": 0, "EK3_SRC1_VELXY": 6, "EK3_SRC1_POSZ": 1, "EK3_SRC1_VELZ": 0,
+        "EK3_SRC1_YAW": 1,
+    }
+    return values
+
+
+def _confirm(n: int) -> bool:
+    print(f"Write {n} parameter(s) to the autopilot? [y/N] ", end="", flush=True)
+    answer = sys.stdin.readline() if sys.stdin is not None else ""
+    return answer.strip().lower() in ("y", "yes")
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="companion setup-autopilot", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--mavlink", required=True, help="connection string, e.g. udpout:HOST:PORT")
+    ap.add_argument("--yes", action="store_true", help="write without asking")
+    ap.add_argument("--save", help="file for the old values (.parm)")
+    ap.add_argument("--restore", help="put back the values saved in this .parm file")
+    ap.add_argument("--latency-ms", type=int, default=50, help="pipeline latency: VISO_DELAY_MS")
+    ap.add_argument("--range-m", type=float, nargs=2, default=(0.2, 3.0), metavar=("MIN", "MAX"),
+                    help="rangefinder limits from the laser geometry, m")
+    ap.add_argument("--timeout", type=float, default=1.0, help="seconds per parameter try")
+    ap.add_argument("--retries", type=int, default=3)
+    ap.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the autopilot")
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str]) -> int:
+    args = parse_args(argv)
+    link = Link(args.mavlink, source_system=OUR_SYSTEM, source_component=OUR_COMPONENT)
+    try:
+        target = wait_for_autopilot(link, args.wait)
+        if target is None:
+            print(f"no autopilot HEARTBEAT on {args.mavlink} within {args.wait:g} s")
+            return 4
+        client = ParamClient(link, target, args.timeout, args.retries)
+        return _run(args, client)
+    finally:
+        link.close()
+
+
+def _run(args: argparse.Namespace, client: ParamClient) -> int:
+    want = read_parm(args.restore) if args.restore else wanted(client, args.latency_ms,
+                                                                 tuple(args.range_m))
+    current: dict[str, tuple[float, int]] = {}
+    missing = []
+    changes = []
+    for name, new in want.items():
+        got = client.read(name)
+        if got is None:
+            missing.append(name)
+            print(f"{name}: not on this autopilot (no PARAM_VALUE after {client.retries} tries)")
+            continue
+        current[name] = got
+        if _same(got[0], new):
+            print(f"{name} {_fmt(got[0])} (unchanged)")
+        else:
+            changes.append(name)
+            print(f"{name} {_fmt(got[0])} → {_fmt(new)}")
+    if not changes:
+        print("Nothing to change.")
+        return 2 if missing else 0
+    if not args.yes and not _confirm(len(changes)):
+        print("Nothing written.")
+        return 1
+    if not args.restore:
+        save = args.save or time.strftime("autopilot-params-%Y%m%d-%H%M%S.parm")
+        write_parm(save, {k: v for k, (v, _) in current.items()},
+                   f"values before companion setup-autopilot, {time.strftime('%Y-%m-%d %H:%M:%S')}")
+        print(f"Old values saved to {save} (restore with --restore {save})")
+    failed = []
+    for name in changes:
+        old, ptype = current[name]
+        got = client.set(name, want[name], ptype)
+        if got is None:
+            failed.append(name)
+            print(f"{name}: no PARAM_VALUE after PARAM_SET ({client.retries} tries)")
+        elif not _same(got, want[name]):
+            failed.append(name)
+            print(f"{name}: autopilot kept {_fmt(got)}, not {_fmt(want[name])}")
+        else:
+            print(f"{name} {_fmt(old)} → {_fmt(got)} written")
+    reboot = [n for n in changes if n in NEEDS_REBOOT and n not in failed]
+    if reboot:
+        print("Reboot the autopilot for these to take effect: " + ", ".join(reboot))
+    if failed:
+        return 3
+    return 2 if missing else 0

@@ -1,0 +1,78 @@
+"""The bench: peer velocity conversion against exact geometry, and a smoke run."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+import pytest
+
+from companion.bench import main
+from companion.bench.peers import velocity_from_pairs
+from companion.camera import CameraModel, CameraParams, rotation_rpy
+
+SCENARIOS = ("clear", "turbid")
+
+
+def _pairs(camera: CameraModel, v_body, w_body, depth: float, dt: float):
+    """Pixels of seabed points before/after the camera moves by v dt and turns by w dt."""
+    rng = np.random.default_rng(1)
+    px = rng.uniform((40, 40), (600, 440), size=(200, 2))
+    pts_cam = np.column_stack((camera.normalize(px) * depth, np.full(len(px), depth)))
+    R_bc = camera.R_body_cam
+    t_cam = R_bc.T @ np.asarray(v_body, float) * dt
+    rot_cam = R_bc.T @ rotation_rpy(*(np.asarray(w_body, float) * dt)) @ R_bc
+    moved = (pts_cam - t_cam) @ rot_cam  # point in the new camera frame: R^T (P - t)
+    return px, camera.project(moved)
+
+
+@pytest.mark.parametrize("rates", [(0.0, 0.0, 0.0), (0.05, -0.08, 0.3)])
+def test_velocity_from_pairs_recovers_body_velocity(rates):
+    camera = CameraModel(CameraParams(distortion=[-0.08, 0.02, 0.0, 0.0, 0.0]))
+    v_body, depth, dt = (0.4, -0.15, 0.0), 0.8, 1 / 30
+    p0, p1 = _pairs(camera, v_body, rates, depth, dt)
+    out = velocity_from_pairs(camera, p0, p1, depth, dt, rates)
+    assert out.ok and out.n_points == 200
+    assert out.u == pytest.approx(0.4, abs=4e-3)
+    assert out.v == pytest.approx(-0.15, abs=4e-3)
+    if any(rates):  # without derotation the turn would be read as sway/surge
+        raw = velocity_from_pairs(camera, p0, p1, depth, dt, None)
+        assert math.hypot(raw.u - 0.4, raw.v + 0.15) > 0.02
+
+
+def _row(table: str, name: str) -> list[str]:
+    rows = [line for line in table.splitlines() if line.startswith(f"| {name} |")]
+    assert rows, f"no row for {name}"
+    return [c.strip() for c in rows[0].strip("|").split("|")]
+
+
+def test_bench_smoke(tmp_path, capsys):
+    out = tmp_path / "plots"
+    args = argparse.Namespace(frames=12, scenarios=",".join(SCENARIOS), out=str(out),
+                              no_plots=False)
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    accuracy, rest = text.split("## Speed")
+    speed, targets = rest.split("## Targets")
+    header = [c.strip() for c in accuracy.splitlines()[4].strip("|").split("|")]
+    for name in (*SCENARIOS, "all"):
+        row = dict(zip(header, _row(accuracy, name), strict=True))
+        assert row["frames"] == ("24" if name == "all" else "12")
+        for key in ("vel RMSE ours mm/s", "vel RMSE dis mm/s", "vel RMSE phase mm/s",
+                    "vel RMSE lk mm/s", "alt RMSE mm", "avail ours %"):
+            assert math.isfinite(float(row[key])), (name, key, row[key])
+        assert float(row["vel RMSE dis mm/s"]) < 50.0  # the peers work on a good day
+        timing = [float(c) for c in _row(speed, name)[1:]]
+        assert all(math.isfinite(c) and c >= 0 for c in timing), timing
+    assert targets.count("MET") + targets.count("MISSED") == 3
+    for name in (*SCENARIOS, "summary"):
+        png = out / f"{name}.png"
+        assert png.exists() and png.stat().st_size > 1000
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bench_refuses_unknown_scenario(capsys):
+    args = argparse.Namespace(frames=12, scenarios="nowhere", out="x", no_plots=True)
+    assert main(args) == 2
+    assert "nowhere" in capsys.readouterr().err

@@ -1,0 +1,144 @@
+"""Laser altimeter (Caccia section 4) on drawn spots and on the synthetic scenes."""
+
+import numpy as np
+import pytest
+
+from companion.camera import CameraModel, CameraParams, LaserParams
+from companion.lasers import (
+    AltimeterParams,
+    LaserAltimeter,
+    area_law_depth,
+    fit_plane,
+    ray_depth,
+    spot_points,
+)
+
+CAM = CameraModel(CameraParams())
+LASERS = LaserParams()
+ORIGINS = np.array(LASERS.origins_m)
+SLOPES = np.array(LASERS.slopes)
+
+
+def drawn_frame(depths, rng, skip=(), glint=None):
+    """Sea-green texture with red attenuated and Gaussian laser spots at given depths."""
+    yy, xx = np.mgrid[0:480, 0:640]
+    tex = 110 + 25 * np.sin(xx / 7.0) * np.cos(yy / 11.0) + rng.normal(0, 6, (480, 640))
+    img = np.stack([tex, tex * 1.1, tex * 0.3], axis=-1)
+    px = CAM.project(spot_points(np.asarray(depths, float), ORIGINS, SLOPES))
+    spots = [p for i, p in enumerate(px) if i not in skip]
+    if glint is not None:
+        spots.append(glint)
+    for x, y in spots:
+        g = np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 2.5**2))
+        img += g[..., None] * np.array([40.0, 60.0, 185.0])
+    return np.clip(img + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8), px
+
+
+def test_ray_depth_and_plane_are_exact_on_tilted_rays():
+    origins = np.array([[-0.05, -0.06], [0.07, -0.05], [0.06, 0.08], [-0.07, 0.06]])
+    slopes = np.array([[0.02, -0.01], [-0.03, 0.0], [0.01, 0.02], [0.0, -0.02]])
+    plane = np.array([0.1, -0.05, 0.9])
+    # Intersect each ray with the plane: Z = a(X0 + aX Z) + b(Y0 + aY Z) + c.
+    z = (plane[0] * origins[:, 0] + plane[1] * origins[:, 1] + plane[2]) / (
+        1 - plane[0] * slopes[:, 0] - plane[1] * slopes[:, 1])
+    pts = spot_points(z, origins, slopes)
+    xy = pts[:, :2] / pts[:, 2:]
+    assert np.allclose(ray_depth(xy, origins, slopes), z, atol=1e-12)
+    coef, rms = fit_plane(pts)
+    assert np.allclose(coef, plane, atol=1e-12) and rms < 1e-12
+
+
+def test_area_law_matches_depth_for_a_level_plane():
+    for z in (0.5, 1.0, 1.7):
+        xy = ORIGINS / z
+        assert area_law_depth(xy, ORIGINS, SLOPES, 600.0, 600.0) == pytest.approx(z, rel=1e-12)
+
+
+def test_distance_limits_from_geometry():
+    lo, hi = LaserAltimeter(AltimeterParams(), CAM, LASERS).distance_limits()
+    # Nearest depth keeps (0.07 m * 600 / Z) + 240 inside 480 - margin: Z ~ 0.18 m < bound.
+    assert lo == pytest.approx(0.2) and hi == pytest.approx(3.0)
+    narrow = CameraModel(CameraParams(fx=1500.0, fy=1500.0))
+    lo2, _ = LaserAltimeter(AltimeterParams(), narrow, LASERS).distance_limits()
+    assert lo2 == pytest.approx(1500 * 0.07 / (240 - 6 - 1), rel=0.02)
+
+
+def test_drawn_spots_give_altitude_and_slope():
+    rng = np.random.default_rng(0)
+    alt = LaserAltimeter(AltimeterParams(), CAM, LASERS)
+    for c in (0.5, 0.9, 1.4):
+        img, px = drawn_frame(np.full(4, c), rng)
+        fix = alt.update(img)
+        assert fix.ok and fix.n_spots == 4 and fix.quality >= 90
+        assert abs(fix.altitude_m - c) < 0.002
+        assert abs(fix.area_altitude_m - c) < 0.004
+        assert np.abs(np.array(fix.spots_px) - px).max() < 0.3
+    a = np.tan(np.radians(10.0))
+    img, _ = drawn_frame(1.0 + a * ORIGINS[:, 0], rng)
+    fix = alt.update(img)
+    assert abs(np.degrees(fix.slope_rad) - 10.0) < 1.0
+    assert abs(fix.slope_dir_rad) < 0.1  # depth grows toward camera +x
+    assert abs(fix.altitude_m - 1.0) < 0.003
+
+
+def test_degraded_spots_and_glint():
+    rng = np.random.default_rng(1)
+    alt = LaserAltimeter(AltimeterParams(), CAM, LASERS)
+    full = alt.update(drawn_frame(np.full(4, 0.8), rng)[0])
+    three = alt.update(drawn_frame(np.full(4, 0.8), rng, skip=(1,))[0])
+    assert three.ok and three.n_spots == 3 and np.isfinite(three.slope_rad)
+    assert abs(three.altitude_m - 0.8) < 0.003 and 90 <= three.quality < full.quality
+    assert np.isnan(three.spots_px[1][0])
+    two = alt.update(drawn_frame(np.full(4, 0.8), rng, skip=(1, 2))[0])
+    assert two.ok and two.n_spots == 2 and np.isnan(two.slope_rad)
+    assert abs(two.altitude_m - 0.8) < 0.005 and two.quality < 90
+    none = alt.update(drawn_frame(np.full(4, 0.8), rng, skip=(0, 1, 2, 3))[0])
+    assert not none.ok and none.quality == 0
+    # A brighter glint on laser 0's trajectory, nearer the centre (a far false depth).
+    _, px = drawn_frame(np.full(4, 0.8), rng)
+    glint = 0.5 * (px[0] + np.array([320.0, 240.0]))
+    alt.reset()
+    fix = alt.update(drawn_frame(np.full(4, 0.8), rng, skip=(0,), glint=glint)[0])
+    assert fix.ok and fix.n_spots == 3 and abs(fix.altitude_m - 0.8) < 0.003
+    # A glint off every trajectory is ignored even when the spots are searched globally.
+    alt.reset()
+    fix = alt.update(drawn_frame(np.full(4, 0.8), rng, glint=(500.0, 100.0))[0])
+    assert fix.n_spots == 4 and abs(fix.altitude_m - 0.8) < 0.002
+
+
+def _run_scene(name, n, step=1):
+    sim = pytest.importorskip("companion.sim")
+    scene = sim.SyntheticScene(name, seed=0)
+    cam = CameraModel(scene.camera)
+    alt = LaserAltimeter(AltimeterParams(), cam, scene.lasers)
+    out = []
+    for i in range(0, n, step):
+        img, truth = scene.render(i)
+        if truth.image_usable:
+            out.append((alt.update(img, scene.attitude(truth.t)), truth))
+    return out
+
+
+@pytest.mark.parametrize("name, n, step, bound_mm", [
+    ("altitude_sweep", 150, 1, 3.0),  # 0.5 -> 1.5 m in clear water: <= 3 mm
+    ("turbid", 60, 2, 7.0),  # ~0.7 m: 1 % of range
+])
+def test_scene_altitude_rmse(name, n, step, bound_mm):
+    res = _run_scene(name, n, step)
+    ok = [f for f, _ in res if f.ok]
+    assert len(ok) >= 0.95 * len(res)
+    err = np.array([f.altitude_m - t.altitude_m for f, t in res if f.ok])
+    assert np.sqrt(np.mean(err**2)) * 1e3 <= bound_mm
+    if name == "altitude_sweep":
+        alts = [t.altitude_m for _, t in res]
+        assert min(alts) < 0.6 and max(alts) > 1.4
+
+
+def test_scene_slope():
+    try:
+        res = _run_scene("slope", 40, 2)
+    except AttributeError as e:  # the scene needs cv2.undistortPointsIter (OpenCV 4)
+        pytest.skip(f"slope scene unavailable: {e}")
+    err = np.degrees([f.slope_rad - t.slope_rad for f, t in res if f.ok])
+    assert len(err) >= 0.95 * len(res)
+    assert np.sqrt(np.mean(err**2)) < 1.0

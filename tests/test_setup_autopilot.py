@@ -1,0 +1,84 @@
+"""`companion setup-autopilot` against the pymavlink peer's parameter table."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import pytest
+from mav_peer import Peer, free_udp_port
+
+from mavlink_bridge import setup_autopilot
+from mavlink_bridge.setup_autopilot import read_parm
+
+INT8, INT16, REAL32 = 2, 4, 9
+# An ArduSub 4.6-like table: RNGFND1_MIN/MAX in metres, no RNGFND1_MIN_CM; VISO_DELAY_MS
+# left out to play a firmware that lacks it.
+TABLE = {
+    "RNGFND1_TYPE": [0, INT8], "RNGFND1_ORIENT": [25, INT8], "RNGFND1_MIN": [0.2, REAL32],
+    "RNGFND1_MAX": [7.0, REAL32], "VISO_TYPE": [0, INT8], "EK3_SRC1_POSXY": [3, INT8],
+    "EK3_SRC1_VELXY": [3, INT8], "EK3_SRC1_POSZ": [1, INT8], "EK3_SRC1_VELZ": [3, INT8],
+    "EK3_SRC1_YAW": [1, INT8], "SYSID_THISMAV": [1, INT16],
+}
+FAST = ["--timeout", "0.3", "--retries", "2", "--wait", "5"]
+
+
+@pytest.fixture
+def autopilot(tmp_path):
+    table = tmp_path / "table.json"
+    table.write_text(json.dumps(TABLE))
+    state = tmp_path / "state.json"
+    port = free_udp_port()
+    peer = Peer(tmp_path, "--udpin", f"127.0.0.1:{port}", "--params", str(table),
+                "--param-state", str(state), "--hb-hz", "5")
+    yield f"udpout:127.0.0.1:{port}", peer, lambda: json.loads(state.read_text())
+    peer.stop()
+
+
+def test_set_verify_restore_round_trip(tmp_path, autopilot, capsys):
+    conn, peer, params = autopilot
+    saved = tmp_path / "before.parm"
+    rc = setup_autopilot.main(["--mavlink", conn, "--yes", "--save", str(saved),
+                               "--latency-ms", "80", "--range-m", "0.25", "2.5", *FAST])
+    out = capsys.readouterr().out
+    assert rc == 2  # done, but VISO_DELAY_MS is missing
+    assert "VISO_DELAY_MS: not on this autopilot" in out
+    for line in ("RNGFND1_TYPE 0 → 10", "RNGFND1_MIN 0.2 → 0.25", "RNGFND1_MAX 7 → 2.5",
+                 "VISO_TYPE 0 → 1", "EK3_SRC1_POSXY 3 → 0", "EK3_SRC1_VELXY 3 → 6",
+                 "EK3_SRC1_VELZ 3 → 0", "RNGFND1_ORIENT 25 (unchanged)"):
+        assert line in out
+    assert "Reboot the autopilot for these to take effect: RNGFND1_TYPE, VISO_TYPE" in out
+    now = params()
+    assert {k: now[k][0] for k in ("RNGFND1_TYPE", "VISO_TYPE", "EK3_SRC1_POSXY",
+                                   "EK3_SRC1_VELXY", "EK3_SRC1_VELZ")} == {
+        "RNGFND1_TYPE": 10, "VISO_TYPE": 1, "EK3_SRC1_POSXY": 0, "EK3_SRC1_VELXY": 6,
+        "EK3_SRC1_VELZ": 0}
+    assert now["RNGFND1_MIN"][0] == pytest.approx(0.25) and now["RNGFND1_MAX"][0] == 2.5
+    old = read_parm(saved)
+    assert old["RNGFND1_TYPE"] == 0 and old["RNGFND1_MAX"] == 7.0 and "VISO_DELAY_MS" not in old
+    # PARAM_SET reused the param_type the autopilot reported
+    sets = {m["fields"]["param_id"]: m["fields"]["param_type"] for m in peer.messages("PARAM_SET")}
+    assert sets["RNGFND1_TYPE"] == INT8 and sets["RNGFND1_MIN"] == REAL32
+
+    rc = setup_autopilot.main(["--mavlink", conn, "--restore", str(saved), "--yes", *FAST])
+    assert rc == 0
+    assert {k: v[0] for k, v in params().items()} == pytest.approx(
+        {k: v[0] for k, v in TABLE.items()})
+
+
+@pytest.mark.parametrize("answer", ["n\n", ""])  # "no", and no stdin at all (EOF)
+def test_no_write_unless_confirmed(autopilot, monkeypatch, capsys, answer, tmp_path):
+    conn, peer, params = autopilot
+    monkeypatch.setattr("sys.stdin", io.StringIO(answer))
+    monkeypatch.chdir(tmp_path)
+    rc = setup_autopilot.main(["--mavlink", conn, *FAST])
+    assert rc == 1 and "Nothing written." in capsys.readouterr().out
+    assert peer.messages("PARAM_SET") == []
+    assert params() == TABLE
+    assert not list(tmp_path.glob("autopilot-params-*.parm"))
+
+
+def test_no_autopilot_is_reported(capsys):
+    rc = setup_autopilot.main(["--mavlink", f"udpout:127.0.0.1:{free_udp_port()}",
+                               "--wait", "0.5"])
+    assert rc == 4 and "no autopilot HEARTBEAT" in capsys.readouterr().out

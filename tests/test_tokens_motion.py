@@ -1,0 +1,185 @@
+"""Tokens (Caccia section 5) and motion from their displacements (section 6)."""
+
+import cv2
+import numpy as np
+import pytest
+
+from companion.camera import CameraModel, CameraParams
+from companion.lasers import AltimeterParams, LaserAltimeter
+from companion.motion import MotionEstimator, MotionParams, derotate, token_depths
+from companion.tokens import TokenParams, TokenTracker, band_pass, local_variance
+
+CAM = CameraModel(CameraParams())
+DT = 1 / 30
+
+
+def _texture(rng, shape=(1200, 1600)):
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, shape).astype(np.float32), (0, 0), 2.5)
+    return np.clip((tex - tex.mean()) * 4 + 110, 0, 255).astype(np.float32)
+
+
+def _shifted(tex, ox, oy, rng):
+    g = cv2.warpAffine(tex, np.float32([[1, 0, -ox], [0, 1, -oy]]), (640, 480),
+                       flags=cv2.INTER_CUBIC) + rng.normal(0, 1.5, (480, 640))
+    return np.clip(np.stack([g, g, 0.25 * g], axis=-1), 0, 255).astype(np.uint8)
+
+
+def test_band_pass_and_variance():
+    flat = np.full((480, 640), 100, np.uint8)
+    assert np.allclose(band_pass(flat, 4), 0.0)
+    assert band_pass(flat, 4).shape == (120, 160)
+    rng = np.random.default_rng(0)
+    noisy = rng.integers(0, 255, (480, 640)).astype(np.uint8)
+    assert local_variance(band_pass(noisy, 4), 8).min() > 4.5
+
+
+def test_tracker_subpixel_shift_and_spot_exclusion():
+    rng = np.random.default_rng(1)
+    tex = _texture(rng)
+    tr = TokenTracker(TokenParams(), CAM)
+    spots = np.array([[250.0, 170.0], [390.0, 170.0], [390.0, 310.0], [np.nan, np.nan]])
+    off, step, errs, counts = np.array([300.0, 300.0]), np.array([3.3, -1.7]), [], []
+    for _ in range(25):
+        pairs = tr.update(_shifted(tex, *off, rng), exclude_px=spots)
+        if len(pairs):
+            errs.append(pairs[:, 1] - pairs[:, 0] + step)
+            counts.append(len(pairs))
+            d = np.abs(pairs[:, 1][:, None, :] - spots[None, :3])
+            assert not np.any(np.all(d < 16 + 10, axis=2))  # no template over a spot
+        off = off + step
+    errs = np.vstack(errs)
+    assert min(counts) >= 12
+    assert np.sqrt(np.mean(errs**2)) < 0.1  # pixels, per token
+    assert np.abs(np.median(errs, axis=0)).max() < 0.06
+
+
+def _synthetic_pairs(rng, v_body, w_body, plane, n=20, noise=0.0, outliers=0):
+    """Pairs from projecting seabed points before/after a known motion (exact geometry)."""
+    R = CAM.R_body_cam
+    px = rng.uniform([40, 40], [600, 440], (n, 2))
+    xy = CAM.normalize(px)
+    Z = token_depths(xy, plane)
+    X = np.column_stack((xy * Z[:, None], Z))
+    rot, _ = cv2.Rodrigues(R.T @ np.asarray(w_body, float) * DT)
+    Xn = (X - R.T @ np.asarray(v_body, float) * DT) @ rot  # R^T (X - d), row-wise
+    px2 = CAM.project(Xn) + rng.normal(0, noise, (n, 2))
+    px2[:outliers] += rng.choice([-1, 1], (outliers, 2)) * rng.uniform(3, 10, (outliers, 2))
+    A = np.column_stack((Xn[:, :2], np.ones(n)))
+    plane_now = np.linalg.lstsq(A, Xn[:, 2], rcond=None)[0]
+    return np.stack((px, px2), axis=1), tuple(plane_now)
+
+
+def test_rotational_flow_signs_match_first_order_field():
+    xy = np.array([[0.3, -0.2], [-0.1, 0.25], [0.0, 0.0]])
+    omega = np.array([0.02, -0.03, 0.05])
+    # Points as seen after the camera rotated by omega dt (no translation) ...
+    rot, _ = cv2.Rodrigues(omega * DT)
+    rays = np.column_stack((xy, np.ones(3))) @ rot
+    cur = rays[:, :2] / rays[:, 2:]
+    x, y = xy.T
+    wx, wy, wz = omega
+    flow = np.column_stack((x * y * wx - (1 + x * x) * wy + y * wz,
+                            (1 + y * y) * wx - x * y * wy - x * wz))
+    assert np.allclose((cur - xy) / DT, flow, rtol=0.02, atol=1e-4)
+    # ... and derotation undoes it.
+    back, _ = derotate(cur, np.ones(3), omega, DT)
+    assert np.allclose(back, xy, atol=1e-12)
+
+
+@pytest.mark.parametrize("heave_known", [True, False])
+def test_motion_exact_with_rotation_heave_and_outliers(heave_known):
+    rng = np.random.default_rng(2)
+    me = MotionEstimator(MotionParams(), CAM)
+    v, w = np.array([0.25, -0.1, 0.04]), np.array([0.05, -0.04, 0.17])
+    pairs, plane = _synthetic_pairs(rng, v, w, (0.1, -0.05, 0.9), outliers=4)
+    tv = me.update(pairs, DT, plane, v[2] if heave_known else None, tuple(w))
+    assert tv.ok and tv.n_inliers == 16
+    assert np.allclose([tv.u, tv.v, tv.w], v, atol=1e-6)
+    wrong = me.update(pairs, DT, plane, v[2] if heave_known else None, None)
+    assert abs(wrong.u - v[0]) > 0.02  # pitch rate read as surge without derotation
+
+
+def test_motion_covariance_and_minimum_tokens():
+    rng = np.random.default_rng(3)
+    me = MotionEstimator(MotionParams(), CAM)
+    v = np.array([0.2, 0.1, 0.0])
+    errs, sds = [], []
+    for _ in range(40):
+        pairs, plane = _synthetic_pairs(rng, v, np.zeros(3), (0.0, 0.0, 1.0), noise=0.1)
+        tv = me.update(pairs, DT, 1.0, 0.0, (0.0, 0.0, 0.0))
+        errs.append([tv.u - v[0], tv.v - v[1]])
+        sds.append(np.sqrt(np.diag(tv.cov)))
+    ratio = np.std(errs, axis=0) / np.mean(sds, axis=0)
+    assert np.all((ratio > 0.6) & (ratio < 1.6))  # covariance matches the scatter
+    few, _ = _synthetic_pairs(rng, v, np.zeros(3), (0.0, 0.0, 1.0), n=3)
+    assert not me.update(few, DT, 1.0, 0.0, None).ok
+
+
+class _Pipeline:
+    """Lasers -> tokens -> motion on one synthetic scenario, scored against truth."""
+
+    def __init__(self, name, n, derotate=True):
+        sim = pytest.importorskip("companion.sim")
+        scene = sim.SyntheticScene(name, seed=0)
+        cam = CameraModel(scene.camera)
+        alt = LaserAltimeter(AltimeterParams(), cam, scene.lasers)
+        tracker = TokenTracker(TokenParams(), cam)
+        motion = MotionEstimator(MotionParams(), cam)
+        dt = 1.0 / scene.fps
+        self.errors, self.speeds, self.usable, self.ok, self.line_out_ok = [], [], 0, 0, 0
+        self.line_out = 0
+        prev, prev_alt, plane = None, None, None
+        for i in range(n):
+            img, truth = scene.render(i)
+            fix = alt.update(img, scene.attitude(truth.t))
+            pairs = tracker.update(img, exclude_px=np.array(fix.spots_px))
+            if fix.ok:
+                plane = fix.plane
+            heave = None
+            if fix.ok and prev_alt is not None:
+                heave = -(fix.altitude_m - prev_alt) / dt
+            prev_alt = fix.altitude_m if fix.ok else None
+            if prev is not None and truth.image_usable and prev.image_usable:
+                a0, a1 = scene.attitude(prev.t), scene.attitude(truth.t)
+                rates = 0.5 * np.array([a0.p + a1.p, a0.q + a1.q, a0.r + a1.r])
+                tv = motion.update(pairs, dt, plane if plane is not None else np.nan, heave,
+                                   tuple(rates) if derotate else None)
+                self.usable += 1
+                self.line_out += not truth.line_visible
+                if tv.ok:
+                    self.ok += 1
+                    self.line_out_ok += not truth.line_visible
+                    ref = 0.5 * np.array([truth.u + prev.u, truth.v + prev.v])
+                    self.errors.append(np.hypot(tv.u - ref[0], tv.v - ref[1]))
+                    self.speeds.append(np.hypot(*ref))
+            prev = truth
+
+    def rmse(self):
+        return float(np.sqrt(np.mean(np.square(self.errors))))
+
+    def budget(self, rel, absolute):
+        return rel * float(np.sqrt(np.mean(np.square(self.speeds)))) + absolute
+
+
+@pytest.mark.parametrize("name, n, rel, absolute", [
+    ("clear", 90, 0.03, 0.005),
+    ("turbid", 90, 0.06, 0.01),
+])
+def test_scene_velocity(name, n, rel, absolute):
+    run = _Pipeline(name, n)
+    assert run.ok >= 0.95 * run.usable
+    assert run.rmse() <= run.budget(rel, absolute)
+
+
+def test_scene_velocity_without_the_line():
+    run = _Pipeline("line_loss", 150)
+    assert run.line_out > 20
+    assert run.ok >= 0.95 * run.usable and run.line_out_ok >= 0.95 * run.line_out
+    assert run.rmse() <= run.budget(0.03, 0.005)
+
+
+def test_wobble_derotation_at_least_halves_the_error():
+    with_rates = _Pipeline("wobble", 60)
+    without = _Pipeline("wobble", 60, derotate=False)
+    assert with_rates.rmse() <= 0.5 * without.rmse()
+    assert with_rates.rmse() <= with_rates.budget(0.03, 0.005)
