@@ -105,7 +105,8 @@ def build_section(name: str, values: dict[str, Any]) -> Any:
     try:
         return cls(**kwargs)
     except ValueError as e:  # cross-key checks in __post_init__
-        raise ConfigError(f"[{name}]: {e}") from None
+        text = str(e)
+        raise ConfigError(text if text.startswith(f"[{name}]") else f"[{name}] {text}") from None
 
 
 def _check(key: str, value: Any, hint: Any, meta: typing.Mapping[str, Any]) -> Any:

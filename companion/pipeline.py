@@ -83,10 +83,10 @@ class VisionSensor:
         exclude = [p for p in alt.spots_px if np.all(np.isfinite(p))]
         pairs = self._timed("tokens", self.tokens.update, image, exclude_px=exclude)
         rates = None if attitude is None else (attitude.p, attitude.q, attitude.r)
-        plane = alt.plane if alt.ok and alt.n_spots >= 3 else None
+        plane = alt.plane if alt.ok and alt.n_spots >= 3 else altitude
         tokens = self._timed(
-            "motion", self.motion.update, pairs, dt, plane=plane, altitude=altitude,
-            heave_w=heave_w, rates=rates,
+            "motion", self.motion.update, pairs, dt, plane=plane, heave_w=heave_w,
+            rates=rates,
         )
         return Measurement(frame.index, frame.t, dt, verdict, line, rate, alt, tokens)
 

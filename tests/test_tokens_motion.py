@@ -183,3 +183,10 @@ def test_wobble_derotation_at_least_halves_the_error():
     without = _Pipeline("wobble", 60, derotate=False)
     assert with_rates.rmse() <= 0.5 * without.rmse()
     assert with_rates.rmse() <= with_rates.budget(0.03, 0.005)
+
+
+@pytest.mark.xfail(strict=True, reason="tokens follow the drifting caustic folds (~3 px/frame)")
+def test_scene_velocity_under_caustics():
+    run = _Pipeline("caustics", 60)
+    assert run.ok >= 0.95 * run.usable
+    assert run.rmse() <= run.budget(0.06, 0.01)
