@@ -16,7 +16,9 @@ conversion :func:`velocity_from_pairs` then
 5. rotates to the body frame: ``(u, v, w) = R_body_cam (vx, vy, 0)``.
 
 The depth used is the true altitude for every point (the peers know nothing of the
-seabed slope); the heave term ``x w / Z`` averages out under the median.
+seabed slope); the heave term ``x w / Z`` averages out under the median. The peers have
+no supervisor of their own, so they are also told the true ``image_usable``: a pair with
+an unusable frame in it gives no estimate (instead of garbage after murk).
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ def velocity_from_pairs(camera: CameraModel, p0: np.ndarray, p1: np.ndarray, dep
 
 
 class Peer:
-    """One peer method: ``update(image, t, depth_m, rates)`` per frame, in stream order."""
+    """One peer method: ``update(image, t, depth_m, rates, usable)`` per frame, in order."""
 
     name = "peer"
 
@@ -74,7 +76,10 @@ class Peer:
         self._t: float | None = None
 
     def update(self, image: np.ndarray, t: float, depth_m: float,
-               rates: tuple[float, float, float] | None) -> PeerVelocity:
+               rates: tuple[float, float, float] | None, usable: bool = True) -> PeerVelocity:
+        if not usable:
+            self._prev = self._t = None
+            return NO_VELOCITY
         grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         prev, t_prev = self._prev, self._t
         self._prev, self._t = self.prepare(grey), t

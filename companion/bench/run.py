@@ -148,7 +148,7 @@ def run_scenario(name: str, n_frames: int, seed: int = 0) -> ScenarioRun:
             rates = (truth.p, truth.q, truth.r)
             for peer in peers:
                 t0 = time.perf_counter()
-                out = peer.update(image, frame.t, truth.altitude_m, rates)
+                out = peer.update(image, frame.t, truth.altitude_m, rates, truth.image_usable)
                 trace = run.peers[peer.name]
                 trace.seconds += time.perf_counter() - t0
                 trace.ok.append(out.ok)

@@ -83,6 +83,10 @@ class LineParams:
     min_contours: int = param(
         2, "fewest contours for a fix (step E); the fit needs one pair (step H)", lo=2, hi=50
     )
+    min_span: float = param(
+        0.25, "shortest stretch of line between the outermost centroids used, as a fraction "
+        "of the image height: a line just cutting a corner is not reported", lo=0.0, hi=1.0,
+    )
     acquire_inliers: int = param(
         3, "fewest collinear centroids to acquire the line on a whole-image search "
         "(first frame or after a reset)", lo=2, hi=50,
@@ -340,6 +344,12 @@ def reject_outliers(points: np.ndarray, line: Line, tol: float) -> np.ndarray:
     return r <= max(tol, 3.0 * float(np.median(r)))
 
 
+def span(points: np.ndarray, line: Line) -> float:
+    """Extent of the points along the line, pixels."""
+    t = (points - line.c) @ line.d
+    return float(t.max() - t.min())
+
+
 def clip_to_frame(line: Line, width: float, height: float) -> tuple[np.ndarray, np.ndarray] | None:
     """End points of the visible stretch: the line clipped by the frame rectangle."""
     ts = []
@@ -427,7 +437,7 @@ class LineDetector:
         keep = reject_outliers(pts[flags], raw, p.acquire_tol_px)
         idx = np.flatnonzero(flags)
         flags[idx[~keep]] = False
-        if flags.sum() < 2:
+        if flags.sum() < 2 or span(pts[flags], raw) < p.min_span * cam.height:
             return self._miss()
         self.flags = flags
         line = self._correct(pts[flags])  # I
