@@ -16,6 +16,7 @@ class Notifier:
         self._sock: socket.socket | None = None
         if self._addr:
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            self._sock.setblocking(False)  # a full queue must drop a ping, not stall the loop
         usec = os.environ.get("WATCHDOG_USEC", "")
         pid = os.environ.get("WATCHDOG_PID", "")
         enabled = usec.isdigit() and (not pid or pid == str(os.getpid()))

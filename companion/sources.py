@@ -133,7 +133,21 @@ class SyntheticSource:
 
 
 def open_source(spec: str, camera: CameraParams, service: ServiceParams) -> FrameSource:
-    """A source from its command-line spelling (DESIGN.md ``--source``)."""
+    """A source from its command-line spelling (DESIGN.md ``--source``).
+
+    ``SOURCE?faults=PLAN`` wraps the source in :class:`companion.faults.FaultySource`
+    (fault injection for tests and for rehearsing failures on the bench).
+    """
+    spec, _, plan = spec.partition("?faults=")
+    source = _open_plain(spec, camera, service)
+    if plan:
+        from companion.faults import FaultySource
+
+        return FaultySource(source, plan)
+    return source
+
+
+def _open_plain(spec: str, camera: CameraParams, service: ServiceParams) -> FrameSource:
     if spec == "synthetic" or spec.startswith("synthetic:"):
         return SyntheticSource(spec.partition(":")[2] or "clear", service)
     if spec.startswith("camera:"):

@@ -131,6 +131,7 @@ class MavlinkBridge:
             submitted = self._submitted
             health = self._health
         return {
+            "link_open": self._link is not None and self._link.is_open,
             "link_up": self._link_up,
             "autopilot": self._target,
             "submitted": submitted,

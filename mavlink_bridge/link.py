@@ -116,6 +116,7 @@ class Link:
         except LinkError as e:
             self._fail(e)
             return False
+        self._note_unreachable()
         if not ok:
             self._count("dropped_writes")
             return False
@@ -134,6 +135,7 @@ class Link:
         except LinkError as e:
             self._fail(e)
             return []
+        self._note_unreachable()
         out = []
         for chunk in chunks:
             out.extend(self._parse(chunk))
@@ -142,6 +144,14 @@ class Link:
         if out:
             self._peer_alive()
         return out
+
+    def _note_unreachable(self) -> None:
+        """A UDP peer that is not listening: logged once per outage, sending goes on."""
+        if getattr(self.transport, "unreachable", False) and not self._outage_logged:
+            self._count("link_errors")
+            log.warning("MAVLink link %s down: nobody listens at the peer; still sending",
+                        self.connection)
+            self._outage_logged = True
 
     def _parse(self, chunk: bytes) -> list[mavlink2.MAVLink_message]:
         msgs = self.mav.parse_buffer(chunk) or []

@@ -1,7 +1,8 @@
 """Byte transports behind pymavlink-style connection strings.
 
 ``udpout:HOST:PORT`` (we send first; a connected UDP socket, so a vanished peer shows up as
-ECONNREFUSED), ``udpin:HOST:PORT`` / ``udp:HOST:PORT`` (bind, answer the last sender),
+ECONNREFUSED — reported through ``unreachable`` while sending goes on, since a UDP
+"connection" has nothing to reopen and the datagrams may still reach a peer that listens), ``udpin:HOST:PORT`` / ``udp:HOST:PORT`` (bind, answer the last sender),
 ``tcp:HOST:PORT`` (client), and serial ``DEVICE[,BAUD]`` (pyserial, default 115200 baud).
 
 Own transports rather than mavutil's: mavutil swallows send errors and writes to serial
@@ -34,6 +35,7 @@ class UdpOut:
     datagram = True
 
     def __init__(self, host: str, port: int) -> None:
+        self.unreachable = False  # the last ICMP said nobody listens on the peer's port
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
         try:
@@ -50,19 +52,27 @@ class UdpOut:
         while True:
             try:
                 out.append(self.sock.recv(UDP_MAX))
+                self.unreachable = False
             except BlockingIOError:
                 return out
-            except OSError as e:  # ECONNREFUSED: the peer's port is closed
+            except ConnectionRefusedError:  # ICMP port unreachable for an earlier datagram
+                self.unreachable = True
+                return out
+            except OSError as e:
                 raise LinkError(f"udpout receive: {e}") from e
 
     def write(self, buf: bytes) -> bool:
-        try:
-            self.sock.send(buf)
-            return True
-        except BlockingIOError:
-            return False
-        except OSError as e:
-            raise LinkError(f"udpout send: {e}") from e
+        for _ in range(2):  # a refused send only reports an earlier datagram's ICMP: retry
+            try:
+                self.sock.send(buf)
+                return True
+            except BlockingIOError:
+                return False
+            except ConnectionRefusedError:
+                self.unreachable = True
+            except OSError as e:
+                raise LinkError(f"udpout send: {e}") from e
+        return False
 
     def close(self) -> None:
         self.sock.close()

@@ -10,9 +10,12 @@ import pytest
 
 from companion.bench import main
 from companion.bench.peers import velocity_from_pairs
+from companion.bench.report import metrics
+from companion.bench.run import PeerTrace, ScenarioRun
 from companion.camera import CameraModel, CameraParams, rotation_rpy
 
 SCENARIOS = ("clear", "turbid")
+nan = math.nan
 
 
 def _pairs(camera: CameraModel, v_body, w_body, depth: float, dt: float):
@@ -41,6 +44,35 @@ def test_velocity_from_pairs_recovers_body_velocity(rates):
         assert math.hypot(raw.u - 0.4, raw.v + 0.15) > 0.02
 
 
+def test_metrics_definitions():
+    """RMSE over usable frames with an estimate, recall/FP split on line visibility."""
+    run = ScenarioRun("x", peers={"dis": PeerTrace([True, True, True, False], [0.1, 0.4, 9.0, 0.0],
+                                                   [0.0, 0.0, 9.0, 0.0], 0.2)})
+    run.truth.update(t=[0, 1, 2, 3], image_usable=[True, True, False, True],
+                     line_visible=[True, False, False, True], line_offset_m=[0.1, nan, nan, 0.2],
+                     line_angle_rad=[0.0, nan, nan, 0.1], u=[0.0, 0.3, 0.0, 0.0],
+                     v=[0.0] * 4, altitude_m=[1.0] * 4)
+    run.ours.update(u=[0.03, 0.3, 5.0, 0.0], v=[0.04, 0.0, 5.0, 0.0], altitude_m=[1.1, 1.0, 5, 1],
+                    speed_ok=[True, True, True, False], altitude_ok=[True] * 4,
+                    line_ok=[True, True, False, False], line_offset_m=[0.13, 0.0, nan, nan],
+                    line_angle_rad=[0.0, 0.0, nan, nan], supervisor_ok=[True, True, False, True])
+    run.verdict_usable[:] = [True, True, True, True]
+    run.tokens = PeerTrace([False] * 4, [nan] * 4, [nan] * 4, 0.1)
+    run.process_s[:] = run.encode_s[:] = [0.01] * 4
+    run.stage_seconds = {"line": 0.04}
+    m = metrics(run)
+    assert m.velocity["ours"].rmse == pytest.approx(math.sqrt(0.05 ** 2 / 2))
+    assert m.velocity["ours"].availability == pytest.approx(2 / 3)
+    assert m.velocity["dis"].rmse == pytest.approx(0.1)
+    assert m.velocity["dis"].fps == pytest.approx(20.0)
+    assert math.isnan(m.velocity["tokens"].rmse) and m.velocity["tokens"].availability == 0
+    assert m.altitude_rmse == pytest.approx(0.1 / math.sqrt(3))
+    assert m.offset_rmse == pytest.approx(0.03)
+    assert m.recall == 0.5 and m.false_positives == 0.5
+    assert m.supervisor_agreement == 0.75 and m.usable_agreement == 0.75
+    assert m.stage_ms["line"] == pytest.approx(10.0) and m.latency_p50_ms == pytest.approx(20.0)
+
+
 def _row(table: str, name: str) -> list[str]:
     rows = [line for line in table.splitlines() if line.startswith(f"| {name} |")]
     assert rows, f"no row for {name}"
@@ -59,8 +91,8 @@ def test_bench_smoke(tmp_path, capsys):
     for name in (*SCENARIOS, "all"):
         row = dict(zip(header, _row(accuracy, name), strict=True))
         assert row["frames"] == ("24" if name == "all" else "12")
-        for key in ("vel RMSE ours mm/s", "vel RMSE dis mm/s", "vel RMSE phase mm/s",
-                    "vel RMSE lk mm/s", "alt RMSE mm", "avail ours %"):
+        for key in ("vel RMSE ours mm/s", "vel RMSE tokens mm/s", "vel RMSE dis mm/s",
+                    "vel RMSE phase mm/s", "vel RMSE lk mm/s", "alt RMSE mm", "avail ours %"):
             assert math.isfinite(float(row[key])), (name, key, row[key])
         assert float(row["vel RMSE dis mm/s"]) < 50.0  # the peers work on a good day
         timing = [float(c) for c in _row(speed, name)[1:]]

@@ -16,7 +16,7 @@ import pytest
 from companion.camera import CameraModel, CameraParams
 from companion.line import LineDetector, LineParams, LineRateEstimator, RateParams
 from companion.line.features import (
-    acquire_line,
+    acquire_lines,
     affine_average,
     fit_line,
     grey_image,
@@ -123,8 +123,8 @@ def test_total_least_squares_and_acquisition():
     line = fit_line(pts)
     assert abs(abs(line.d[1]) - 1) < 1e-9
     outliers = np.array([[50.0, 60.0], [500.0, 400.0]])
-    flags = acquire_line(np.vstack((pts, outliers)), 3.0, 3)
-    assert flags.tolist() == [True] * 7 + [False, False]
+    flags = acquire_lines(np.vstack((pts, outliers)), 3.0, 3)
+    assert flags[0].tolist() == [True] * 7 + [False, False]
 
 
 def test_affine_average_blends_parameters():

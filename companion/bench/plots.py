@@ -1,8 +1,8 @@
 """Bench plots (matplotlib, Agg, PNG): one figure per scenario and one summary bar chart.
 
-Per scenario: u and v (ours, the peers, the truth), altitude and line offset against
-time, with the frames where our speed gate is closed (speed_ok false) shaded. Summary:
-velocity RMSE per scenario and frames/s per method, ours against the peers.
+Per scenario: u and v (ours, the raw token velocity, the peers, the truth), altitude and
+line offset against time, with the frames where our speed gate is closed (speed_ok false)
+shaded. Summary: velocity RMSE per scenario and frames/s per method, against the peers.
 """
 
 from __future__ import annotations
@@ -43,6 +43,8 @@ def scenario_figure(run: ScenarioRun, path: Path) -> Path:
         for name, trace in run.peers.items():
             ax.plot(t, np.where(trace.ok, getattr(trace, key), np.nan), lw=0.8, alpha=0.7,
                     label=name)
+        ax.plot(t, np.where(run.tokens.ok, getattr(run.tokens, key), np.nan), "m:", lw=1.0,
+                label="tokens (raw)")
         ax.plot(t, np.where(speed_ok, ours[key], np.nan), "r-", lw=1.2, label="ours")
         ax.set_ylabel(label)
     axes[2].plot(t, run.array("truth", "altitude_m"), "k-", lw=2, label="truth")
@@ -87,9 +89,7 @@ def summary_figure(runs: list[ScenarioRun], path: Path) -> Path:
     ax0.grid(axis="y", alpha=0.3)
     frames = sum(m.n_frames for m in per)
     fps = [frames / sum(m.n_frames / m.velocity[name].fps for m in per) for name in methods]
-    labels = methods + ["token velocity"]
-    fps.append(frames / sum(m.n_frames / m.token_fps for m in per))
-    ax1.bar(labels, fps, color=[f"C{i}" for i in range(len(labels))])
+    ax1.bar(methods, fps, color=[f"C{i}" for i in range(len(methods))])
     ax1.set_ylabel("frames/s (one thread)")
     ax1.grid(axis="y", alpha=0.3)
     fig.tight_layout()

@@ -12,7 +12,7 @@ Definitions (each over one scenario's frames):
 - supervisor agreement = mean(supervisor_ok == truth.line_visible), usable agreement =
   mean(verdict.image_usable == truth.image_usable);
 - frames/s of the pipeline counts pipeline.process plus the MAVLink encoding; token
-  velocity frames/s counts the lasers + tokens + motion stages; latency is capture to
+  velocity ("tokens") frames/s counts the lasers + tokens + motion stages; latency is capture to
   packed messages (process + encoding) per frame.
 """
 
@@ -23,11 +23,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.bench.run import STAGES, ScenarioRun
+from companion.bench.run import STAGES, PeerTrace, ScenarioRun
 
 PIPELINE_FPS_TARGET = 200.0
 TOKEN_VS_DIS_TARGET = 2.0
 TOKEN_STAGES = ("lasers", "tokens", "motion")
+OURS = ("ours", "tokens")  # the fused estimate and the raw token velocity it fuses
 
 
 def rmse(err: np.ndarray) -> float:
@@ -65,7 +66,6 @@ class Metrics:
     usable_agreement: float
     stage_ms: dict[str, float]
     encode_ms: float
-    token_fps: float
     latency_p50_ms: float
     latency_p99_ms: float
     peak_rss_mb: float
@@ -87,8 +87,15 @@ def metrics(run: ScenarioRun) -> Metrics:
     visible = truth["line_visible"].astype(bool)
     line_ok = ours["line_ok"].astype(bool)
     latency = np.asarray(run.process_s) + np.asarray(run.encode_s)
-    velocity = {"ours": velocity_metrics(run, ours["speed_ok"].astype(bool), ours["u"],
-                                         ours["v"], float(latency.sum()))}
+    n = run.n_frames
+    token_s = sum(run.stage_seconds.get(s, 0.0) for s in TOKEN_STAGES)
+    velocity = {
+        "ours": velocity_metrics(run, ours["speed_ok"].astype(bool), ours["u"], ours["v"],
+                                 float(latency.sum())),
+        "tokens": velocity_metrics(run, np.asarray(run.tokens.ok, bool),
+                                   np.asarray(run.tokens.u, float),
+                                   np.asarray(run.tokens.v, float), token_s),
+    }
     for name, trace in run.peers.items():
         velocity[name] = velocity_metrics(run, np.asarray(trace.ok, bool),
                                           np.asarray(trace.u, float),
@@ -96,8 +103,6 @@ def metrics(run: ScenarioRun) -> Metrics:
     alt_sel = usable & ours["altitude_ok"].astype(bool)
     line_sel = visible & line_ok
     angle_err = np.angle(np.exp(1j * (ours["line_angle_rad"] - truth["line_angle_rad"])))
-    n = run.n_frames
-    token_s = sum(run.stage_seconds.get(s, 0.0) for s in TOKEN_STAGES)
     return Metrics(
         name=run.name,
         n_frames=n,
@@ -111,29 +116,32 @@ def metrics(run: ScenarioRun) -> Metrics:
         usable_agreement=float(np.mean(np.asarray(run.verdict_usable, bool) == usable)),
         stage_ms={s: 1e3 * run.stage_seconds.get(s, 0.0) / n for s in STAGES},
         encode_ms=1e3 * float(np.sum(run.encode_s)) / n,
-        token_fps=n / token_s if token_s > 0 else math.nan,
         latency_p50_ms=1e3 * float(np.percentile(latency, 50)),
         latency_p99_ms=1e3 * float(np.percentile(latency, 99)),
         peak_rss_mb=run.peak_rss_mb,
     )
 
 
+def _extend(dst: PeerTrace, src: PeerTrace) -> None:
+    dst.ok.extend(src.ok)
+    dst.u.extend(src.u)
+    dst.v.extend(src.v)
+    dst.seconds += src.seconds
+
+
 def pooled(runs: list[ScenarioRun]) -> ScenarioRun:
     """All scenarios' frames as one run (for the "all" rows)."""
-    out = ScenarioRun("all", peers={name: type(t)() for name, t in runs[0].peers.items()})
+    out = ScenarioRun("all", peers={name: PeerTrace() for name in runs[0].peers})
     for run in runs:
         for group in ("truth", "ours"):
             for key, values in getattr(run, group).items():
                 getattr(out, group)[key].extend(values)
         out.verdict_usable.extend(run.verdict_usable)
+        _extend(out.tokens, run.tokens)
         out.process_s.extend(run.process_s)
         out.encode_s.extend(run.encode_s)
         for name, trace in run.peers.items():
-            pt = out.peers[name]
-            pt.ok.extend(trace.ok)
-            pt.u.extend(trace.u)
-            pt.v.extend(trace.v)
-            pt.seconds += trace.seconds
+            _extend(out.peers[name], trace)
         for stage, s in run.stage_seconds.items():
             out.stage_seconds[stage] = out.stage_seconds.get(stage, 0.0) + s
     out.peak_rss_mb = max(r.peak_rss_mb for r in runs)
@@ -176,16 +184,15 @@ def accuracy_table(all_metrics: list[Metrics]) -> str:
 
 def timing_table(all_metrics: list[Metrics]) -> str:
     methods = list(all_metrics[0].velocity)
-    headers = ([f"ms/frame: {s}" for s in STAGES] + ["encoding"])
-    headers = (["scenario"] + headers + [f"fps {m}" for m in methods] + ["fps token velocity",
-               "latency p50 ms", "latency p99 ms", "peak RSS MB"])
+    headers = (["scenario"] + [f"ms/frame: {s}" for s in STAGES] + ["encoding"]
+               + [f"fps {m}" for m in methods]
+               + ["latency p50 ms", "latency p99 ms", "peak RSS MB"])
     rows = []
     for m in all_metrics:
         rows.append(
             [m.name] + [fmt(m.stage_ms[s], 2) for s in STAGES] + [fmt(m.encode_ms, 3)]
             + [fmt(m.velocity[k].fps, 0) for k in methods]
-            + [fmt(m.token_fps, 0), fmt(m.latency_p50_ms, 2), fmt(m.latency_p99_ms, 2),
-               fmt(m.peak_rss_mb, 0)]
+            + [fmt(m.latency_p50_ms, 2), fmt(m.latency_p99_ms, 2), fmt(m.peak_rss_mb, 0)]
         )
     return table(headers, rows)
 
@@ -198,9 +205,9 @@ def targets(per_scenario: list[Metrics], overall: Metrics) -> list[tuple[bool, s
     out.append((all(f >= PIPELINE_FPS_TARGET for f in fps.values()),
                 f"whole pipeline >= {PIPELINE_FPS_TARGET:.0f} frames/s on one core: "
                 f"{overall.velocity['ours'].fps:.0f} overall, worst {worst} {fps[worst]:.0f}"))
-    ratios = {m.name: m.token_fps / m.velocity["dis"].fps for m in per_scenario}
+    ratios = {m.name: m.velocity["tokens"].fps / m.velocity["dis"].fps for m in per_scenario}
     worst = min(ratios, key=lambda k: ratios[k] if math.isfinite(ratios[k]) else -1.0)
-    overall_ratio = overall.token_fps / overall.velocity["dis"].fps
+    overall_ratio = overall.velocity["tokens"].fps / overall.velocity["dis"].fps
     out.append((all(r >= TOKEN_VS_DIS_TARGET for r in ratios.values()),
                 f"token velocity (lasers+tokens+motion) >= {TOKEN_VS_DIS_TARGET:.0f}x DIS "
                 f"ultrafast frames/s: {overall_ratio:.2f}x overall, worst {worst} "
@@ -209,7 +216,7 @@ def targets(per_scenario: list[Metrics], overall: Metrics) -> list[tuple[bool, s
     for m in per_scenario:
         ours = m.velocity["ours"].rmse
         beaten = [k for k, vel in m.velocity.items()
-                  if k != "ours" and not (ours < vel.rmse or not math.isfinite(vel.rmse))]
+                  if k not in OURS and not (ours < vel.rmse or not math.isfinite(vel.rmse))]
         if not math.isfinite(ours) or beaten:
             lost.append(f"{m.name} ({', '.join(beaten) or 'no estimate'})")
     out.append((not lost, "velocity RMSE below every peer's in every scenario"
@@ -222,10 +229,11 @@ def render(runs: list[ScenarioRun]) -> str:
     per = [metrics(r) for r in runs]
     overall = metrics(pooled(runs))
     rows = per + [overall] if len(per) > 1 else per
-    peers = ", ".join(k for k in per[0].velocity if k != "ours")
+    peers = ", ".join(k for k in per[0].velocity if k not in OURS)
     parts = [
         "## Accuracy\n\n",
-        f"ours = fused estimate; peers ({peers}) given the true altitude and true body "
+        "ours = fused estimate (speed_ok), tokens = the raw token velocity (Measurement."
+        f"tokens.ok, unfused, a diagnostic); peers ({peers}) given the true altitude and true body "
         "rates (derotated); velocity RMSE is of the 2-D body error over usable frames "
         "with an estimate; availability over usable frames.\n\n",
         accuracy_table(rows),

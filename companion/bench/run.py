@@ -52,6 +52,7 @@ class ScenarioRun:
     truth: dict[str, list] = field(default_factory=lambda: {k: [] for k in TRUTH_FIELDS})
     ours: dict[str, list] = field(default_factory=lambda: {k: [] for k in OURS_FIELDS})
     verdict_usable: list[bool] = field(default_factory=list)
+    tokens: PeerTrace = field(default_factory=PeerTrace)  # the raw token velocity, unfused
     peers: dict[str, PeerTrace] = field(default_factory=dict)
     process_s: list[float] = field(default_factory=list)  # pipeline.process per frame
     encode_s: list[float] = field(default_factory=list)  # MAVLink messages per frame
@@ -145,6 +146,9 @@ def run_scenario(name: str, n_frames: int, seed: int = 0) -> ScenarioRun:
             for key in OURS_FIELDS:
                 run.ours[key].append(getattr(est, key))
             run.verdict_usable.append(m.verdict.image_usable)
+            run.tokens.ok.append(m.tokens.ok)
+            run.tokens.u.append(m.tokens.u)
+            run.tokens.v.append(m.tokens.v)
             rates = (truth.p, truth.q, truth.r)
             for peer in peers:
                 t0 = time.perf_counter()

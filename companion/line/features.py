@@ -21,9 +21,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from companion.camera import CameraModel, line_errors
+from companion.camera import CameraModel, line_errors, rotation_rpy
 from companion.params import param
-from companion.types import LineFix
+from companion.types import Attitude, LineFix
 
 CORRECTIONS = ("forgetting", "affine")
 
@@ -124,6 +124,17 @@ class LineParams:
         0.7, "affine parameter lambda of step I a: weight of the present cycle's line",
         lo=0.01, hi=1.0,
     )
+    rope_ratio: float = param(
+        0.6, "a rope sample is darker than this fraction of the patch's centre (step E) "
+        "or of the seabed beside it (line check)", lo=0.05, hi=1.0,
+    )
+    rope_support_min: float = param(
+        0.35, "smallest fraction of a line's visible stretch that must run along a dark "
+        "band of the rope's width (the rope covers ~2/3 of it)", lo=0.0, hi=1.0,
+    )
+    acquire_candidates: int = param(
+        5, "candidate lines of step G checked for rope support, best first", lo=1, hi=50,
+    )
     nominal_altitude_m: float = param(
         0.8, "altitude assumed for the size bounds while none is measured, metres",
         lo=0.05, hi=20.0,
@@ -177,6 +188,7 @@ class LocalStats:
 
     mean: np.ndarray  # float32, grey levels, (h / STATS_DECIMATION, w / STATS_DECIMATION)
     std: np.ndarray
+    black: float  # black level: the darkest coarse cell (the rope, or the veil over it)
 
     def at(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean and std at working-scale points (..., 2), nearest coarse cell."""
@@ -186,6 +198,7 @@ class LocalStats:
         return self.mean[i, j], self.std[i, j]
 
 
+ROPE_STEP_PX = 6.0  # spacing of the rope-support samples, full-resolution pixels
 STATS_DECIMATION = 4  # the statistics vary over a window of a few patch periods
 
 
@@ -197,7 +210,7 @@ def local_stats(grey: np.ndarray, window_px: int) -> LocalStats:
     win = (max(3, (window_px // STATS_DECIMATION) | 1),) * 2
     mean = cv2.blur(small, win)
     var = cv2.blur(small * small, win) - mean * mean
-    return LocalStats(mean, np.sqrt(np.maximum(var, 0.0)))
+    return LocalStats(mean, np.sqrt(np.maximum(var, 0.0)), float(small.min()))
 
 
 def threshold_speckles(grey: np.ndarray, stats: LocalStats, k: float, floor: float
@@ -217,18 +230,23 @@ def threshold_speckles(grey: np.ndarray, stats: LocalStats, k: float, floor: flo
     return cv2.compare(grey, thr, cv2.CMP_GT)
 
 
-def rope_flanked(grey: np.ndarray, stats: LocalStats, cents: np.ndarray, radius: float,
-                 k: float, floor: float) -> np.ndarray:
-    """Which speckles are white patches *on the dark rope* (a check added to step E).
+def rope_axes(grey: np.ndarray, stats: LocalStats, cents: np.ndarray, radius: float,
+              k: float, floor: float, ratio: float) -> np.ndarray:
+    """Along which axes each speckle is a white patch *on the dark rope* (added to step E).
 
     Half a patch period from a patch's centre along the rope lies dark rope, on both
     sides. Sampled on a circle of that radius at 16 angles, a patch shows a pair of
-    opposite dark samples (darker than the local mean by ``max(k std, floor)``); a
-    sample outside the image counts as dark if its opposite is. Caustic blobs and pebbles
-    on the bare seabed have no such pair.
+    opposite dark samples: darker than the local mean by ``max(k std, floor)`` and than
+    ``ratio`` times the speckle's own centre (the rope and the patch share the light, so
+    a patch on a caustic-lit stretch still has a dark rope beside it while a caustic
+    blob on the seabed is flanked by seabed about as bright as the dark cells); a sample
+    outside the image counts as dark if its opposite is. Returns flags (N, 8): axis
+    ``a`` (direction ``a pi / 8`` in image pixels) has such a pair. Caustic blobs and
+    pebbles on the bare seabed mostly have none, and a pair of speckles is only taken
+    for a stretch of line when its direction is one of both speckles' axes.
     """
     if len(cents) == 0:
-        return np.zeros(0, bool)
+        return np.zeros((0, 8), bool)
     ang = np.arange(16) * (np.pi / 8)
     xy = cents[:, None, :] + radius * np.stack((np.cos(ang), np.sin(ang)), -1)[None]
     h, w = grey.shape
@@ -236,11 +254,59 @@ def rope_flanked(grey: np.ndarray, stats: LocalStats, cents: np.ndarray, radius:
     xi = np.clip(np.rint(xy[..., 0]).astype(int), 0, w - 1)
     yi = np.clip(np.rint(xy[..., 1]).astype(int), 0, h - 1)
     mean, std = stats.at(xy)
-    dark = inside & (grey[yi, xi] < mean - np.maximum(k * std, floor))
+    ci = np.clip(np.rint(cents).astype(int), 0, [w - 1, h - 1])
+    centre = grey[ci[:, 1], ci[:, 0]].astype(float)[:, None]
+    g = grey[yi, xi]
+    dark = inside & (g < mean - np.maximum(k * std, floor)) & (g < ratio * centre)
     a, b = dark[:, :8], dark[:, 8:]
     ia, ib = inside[:, :8], inside[:, 8:]
-    pair = (a & b) | (a & ~ib) | (b & ~ia)
-    return pair.any(axis=1)
+    return (a & b) | (a & ~ib) | (b & ~ia)
+
+
+def axis_of(d: np.ndarray) -> np.ndarray:
+    """Nearest of the 8 sampling axes of :func:`rope_axes` to image directions (..., 2)."""
+    return np.rint(np.arctan2(d[..., 1], d[..., 0]) / (np.pi / 8)).astype(int) % 8
+
+
+def on_axis(axes: np.ndarray, idx: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """Whether speckles ``idx`` have a rope pair on ``axis`` or a neighbouring axis."""
+    return axes[idx, axis] | axes[idx, (axis + 1) % 8] | axes[idx, (axis - 1) % 8]
+
+
+def rope_points(grey: np.ndarray, centre_ws: np.ndarray, normal_ws: np.ndarray,
+                side_px: float, ratio: float, floor: float, black: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Centres of the dark rope across a candidate line (added to steps G-H).
+
+    ``centre_ws`` (M, 2) are points along the candidate line and ``normal_ws`` its unit
+    normal, working-scale pixels. At offset ``o`` across the line (whole pixels up to
+    ``side_px / 2``) a point is *rope* when it is darker than ``ratio`` times (and by
+    ``floor`` grey levels than) both points ``side_px`` to either side, grey levels
+    counted above the image's ``black`` level (which removes a backscatter veil): it lies
+    on a dark band about the rope's width. The rope's centre at that station is the mean
+    of its rope offsets. On the patterned line the rope covers (period - patch length) /
+    period of the stretch (two thirds); a chain of caustic blobs, or bright speckles on
+    the bare seabed, has no dark band running along it. Returns the rope centres (K, 2)
+    and the number of stations inside the image.
+    """
+    h, w = grey.shape
+    reach = max(1, int(side_px / 2))
+    off = np.arange(-reach, reach + 1, dtype=float)
+    c = centre_ws[:, None, :] + off[None, :, None] * normal_ws  # (M, O, 2)
+    pts = np.stack((c, c + side_px * normal_ws, c - side_px * normal_ws))  # (3, M, O, 2)
+    inside = ((pts[..., 0] >= 0) & (pts[..., 0] <= w - 1) & (pts[..., 1] >= 0)
+              & (pts[..., 1] <= h - 1)).all(axis=(0, 2))
+    if inside.sum() < 4:
+        return np.empty((0, 2)), 0
+    p = np.rint(pts[:, inside]).astype(int)
+    g = grey[p[..., 1], p[..., 0]].astype(np.float32) - np.float32(black)
+    side = np.minimum(g[1], g[2])
+    rope = (g[0] < ratio * side) & (g[0] < side - floor)  # (M', O)
+    count = rope.sum(axis=1)
+    found = count > 0
+    o = (rope * off).sum(axis=1)[found] / count[found]
+    centres = centre_ws[inside][found] + o[:, None] * normal_ws
+    return centres, int(inside.sum())
 
 
 def morphological_filter(mask: np.ndarray, kernel_px: int) -> np.ndarray:
@@ -313,29 +379,43 @@ def fit_line(points: np.ndarray) -> Line | None:
     return fit_line_moments(moments(points)) if len(points) >= 2 else None
 
 
-def acquire_line(points: np.ndarray, tol: float, min_inliers: int) -> np.ndarray | None:
-    """Step G on the first frame: the pair of centroids whose line gathers most inliers.
+def acquire_lines(points: np.ndarray, tol: float, min_inliers: int,
+                  axes: np.ndarray | None = None, n_best: int = 3) -> list[np.ndarray]:
+    """Step G on the first frame: the pairs of centroids whose lines gather most inliers.
 
-    Exhaustive over pairs (a handful of centroids); ties go to the smaller residual.
-    Returns the inlier flags, or None if no line has ``min_inliers``.
+    Exhaustive over pairs (a handful of centroids); ties go to the smaller residual. With
+    the speckles' rope ``axes`` (:func:`rope_axes`) a pair, and an inlier, counts only when
+    the line runs along one of the speckle's rope axes. Returns the inlier flags of up to
+    ``n_best`` lines with ``min_inliers``, best first, each from a different pair.
     """
     n = len(points)
     if n < max(2, min_inliers):
-        return None
+        return []
     i, j = np.triu_indices(n, 1)
     d = points[j] - points[i]
     norm = np.hypot(d[:, 0], d[:, 1])
     good = norm > 1e-6
-    i, j, d, norm = i[good], j[good], d[good], norm[good]
+    ax = axis_of(d)
+    if axes is not None:
+        good &= on_axis(axes, i, ax) & on_axis(axes, j, ax)
+    i, d, norm, ax = i[good], d[good], norm[good], ax[good]
+    if len(i) == 0:
+        return []
     nrm = np.column_stack((-d[:, 1], d[:, 0])) / norm[:, None]
     dist = np.abs(np.einsum("pk,pnk->pn", nrm, points[None, :, :] - points[i][:, None, :]))
     inl = dist <= tol
+    if axes is not None:
+        inl &= on_axis(axes, np.arange(n)[None, :], ax[:, None])
     count = inl.sum(axis=1)
     resid = np.where(inl, dist, 0.0).sum(axis=1)
-    best = np.lexsort((resid, -count))[0]
-    if count[best] < min_inliers:
-        return None
-    return inl[best]
+    order = np.lexsort((resid, -count))
+    out: list[np.ndarray] = []
+    for k in order:
+        if count[k] < min_inliers or len(out) >= n_best:
+            break
+        if not any((inl[k] == o).all() for o in out):
+            out.append(inl[k])
+    return out
 
 
 def reject_outliers(points: np.ndarray, line: Line, tol: float) -> np.ndarray:
@@ -402,7 +482,11 @@ class LineDetector:
         self.flags = np.zeros(0, bool)  # ... and which were in the zone
 
     # -- one cycle ---------------------------------------------------------------------
-    def update(self, image_bgr: np.ndarray, altitude_m: float) -> LineFix:
+    def update(self, image_bgr: np.ndarray, altitude_m: float,
+               attitude: Attitude | None = None) -> LineFix:
+        """One cycle A-J. With the vehicle's ``attitude`` (roll, pitch) the rays are
+        levelled before they meet the seabed, so the line errors are those of the level
+        frame (DESIGN.md); without it the camera is taken as level."""
         p = self.params
         cam = self.camera.params
         alt_ok = bool(np.isfinite(altitude_m) and altitude_m > 0)
@@ -418,9 +502,10 @@ class LineDetector:
         cents, areas = speckle_contours(  # D, E, F
             mask, (p.area_min_frac * expected, p.area_max_frac * expected), p.compactness_min
         )
-        on_rope = rope_flanked(grey, stats, cents, 0.5 * p.patch_period_m * px_per_m,
-                               p.rope_k, p.threshold_floor)
-        cents, areas = cents[on_rope], areas[on_rope]
+        axes = rope_axes(grey, stats, cents, 0.5 * p.patch_period_m * px_per_m,
+                         p.rope_k, p.threshold_floor, p.rope_ratio)
+        on_rope = axes.any(axis=1)
+        cents, areas, axes = cents[on_rope], areas[on_rope], axes[on_rope]
         if len(cents) < p.min_contours:
             return self._miss()
         full = (cents + 0.5) / s - 0.5
@@ -428,32 +513,83 @@ class LineDetector:
         pts = np.column_stack((xn[:, 0] * cam.fx + cam.cx, xn[:, 1] * cam.fy + cam.cy))
         self.centroids = pts
 
-        flags = self._confidence_zone(pts)  # G
-        if flags is None or flags.sum() < 2:
-            return self._miss()
-        raw = fit_line(pts[flags])  # H
-        if raw is None:
-            return self._miss()
-        keep = reject_outliers(pts[flags], raw, p.acquire_tol_px)
-        idx = np.flatnonzero(flags)
-        flags[idx[~keep]] = False
-        if flags.sum() < 2 or span(pts[flags], raw) < p.min_span * cam.height:
+        side_px = p.patch_width_m * px_per_m
+        for flags in self._confidence_zone(pts, axes):  # G
+            raw = fit_line(pts[flags])  # H
+            if raw is None:
+                continue
+            keep = reject_outliers(pts[flags], raw, p.acquire_tol_px)
+            idx = np.flatnonzero(flags)
+            flags[idx[~keep]] = False
+            if flags.sum() < 2:
+                continue
+            rope, support = self._rope_points(grey, stats, raw, side_px)
+            used = np.vstack((pts[flags], rope))
+            if support >= p.rope_support_min and span(used, raw) >= p.min_span * cam.height:
+                break
+        else:
             return self._miss()
         self.flags = flags
-        line = self._correct(pts[flags])  # I
+        line = self._correct(used)  # I
         if line is None:
             return self._miss()
         full_area = areas[flags] / (s * s)
         self._adapt_zone(line, full_area)  # J
-        return self._fix(line, int(flags.sum()), alt if alt_ok else float("nan"))
+        return self._fix(line, int(flags.sum()), alt if alt_ok else float("nan"), attitude)
 
     # -- step G ------------------------------------------------------------------------
-    def _confidence_zone(self, pts: np.ndarray) -> np.ndarray | None:
+    def _confidence_zone(self, pts: np.ndarray, axes: np.ndarray) -> list[np.ndarray]:
+        """Candidate inlier sets, best first: the best few lines through pairs of the
+        zone's centroids, or of all centroids on a whole-image search (first frame or
+        after a reset), which then need ``acquire_inliers``."""
         p = self.params
         if self.zone is None:
-            return acquire_line(pts, p.acquire_tol_px, p.acquire_inliers)
-        flags = self.zone.distance(pts) <= self.zone_half_width
-        return flags
+            return acquire_lines(pts, p.acquire_tol_px, p.acquire_inliers, axes,
+                                 p.acquire_candidates)
+        idx = np.flatnonzero(self.zone.distance(pts) <= self.zone_half_width)
+        found = acquire_lines(pts[idx], p.acquire_tol_px, 2, axes[idx], p.acquire_candidates)
+        out = []
+        for inl in found:
+            flags = np.zeros(len(pts), bool)
+            flags[idx[inl]] = True
+            out.append(flags)
+        return out
+
+    def _rope_points(self, grey: np.ndarray, stats: LocalStats, line: Line, side_px: float
+                     ) -> tuple[np.ndarray, float]:
+        """:func:`rope_points` along a line in undistorted full-resolution pixels: the
+        rope centres within ``acquire_tol_px`` of the line fitted through them, in the
+        same coordinates, and their fraction of the stations (the rope support). A
+        dark band under a caustic-lit patch chain gives scattered centres."""
+        p = self.params
+        cam = self.camera.params
+        ends = clip_to_frame(line, cam.width, cam.height)
+        if ends is None:
+            return np.empty((0, 2)), 0.0
+        e0, e1 = ends
+        n = max(2, int(np.hypot(*(e1 - e0)) / ROPE_STEP_PX))
+        und = e0 + np.linspace(0.0, 1.0, n)[:, None] * (e1 - e0)
+        ws = (self._distorted(und) + 0.5) * p.scale - 0.5
+        rope, stations = rope_points(grey, ws, line.normal, side_px, p.rope_ratio,
+                                     p.threshold_floor, stats.black)
+        if len(rope) < 2:
+            return np.empty((0, 2)), 0.0
+        xn = self.camera.normalize((rope + 0.5) / p.scale - 0.5)
+        rope = np.column_stack((xn[:, 0] * cam.fx + cam.cx, xn[:, 1] * cam.fy + cam.cy))
+        fit = fit_line(rope)
+        if fit is None:
+            return np.empty((0, 2)), 0.0
+        rope = rope[fit.distance(rope) <= p.acquire_tol_px]
+        return rope, len(rope) / stations
+
+    def _distorted(self, und: np.ndarray) -> np.ndarray:
+        """Undistorted full-resolution pixels to real (distorted) pixels."""
+        if not self.camera.has_distortion:
+            return und
+        cam = self.camera.params
+        rays = np.column_stack(((und[:, 0] - cam.cx) / cam.fx, (und[:, 1] - cam.cy) / cam.fy,
+                                np.ones(len(und))))
+        return self.camera.project(rays)
 
     # -- step I ------------------------------------------------------------------------
     def _correct(self, pts: np.ndarray) -> Line | None:
@@ -495,24 +631,40 @@ class LineDetector:
         return LineFix(ok=False)
 
     # -- output ------------------------------------------------------------------------
-    def _fix(self, line: Line, n: int, altitude_m: float) -> LineFix:
+    def _fix(self, line: Line, n: int, altitude_m: float, attitude: Attitude | None
+             ) -> LineFix:
         cam = self.camera.params
         ends = clip_to_frame(line, cam.width, cam.height)
         if ends is None:
             return self._miss()
         e0, e1 = ends
-        und = np.array([e0, e1, 0.5 * (e0 + e1)])
-        norm = np.column_stack(((und[:, 0] - cam.cx) / cam.fx, (und[:, 1] - cam.cy) / cam.fy,
-                                np.ones(3)))
-        pix = self.camera.project(norm) if self.camera.has_distortion else und
+        mid = self._distorted(0.5 * (e0 + e1)[None])[0]
         offset = angle = float("nan")
         if np.isfinite(altitude_m):
-            body = self.camera.seabed_point_body(pix[:2], altitude_m)
-            offset, angle = line_errors(body[0], body[1])
+            level = level_seabed_points(np.array([e0, e1]), self.camera, altitude_m, attitude)
+            offset, angle = line_errors(level[0], level[1])
         return LineFix(
-            ok=True, alpha_rad=slant(line.d), midpoint_px=(float(pix[2, 0]), float(pix[2, 1])),
+            ok=True, alpha_rad=slant(line.d), midpoint_px=(float(mid[0]), float(mid[1])),
             offset_m=offset, angle_rad=angle, n_centroids=n,
         )
+
+
+def level_seabed_points(und_px: np.ndarray, camera: CameraModel, altitude_m: float,
+                        attitude: Attitude | None) -> np.ndarray:
+    """Seabed points (N, 3) seen at undistorted pixels, in the vehicle's level frame.
+
+    The camera rays are rotated to the body frame (``R_body_cam``), then to the level
+    (yaw-only) frame with ``R_level_body = rotation_rpy(roll, pitch, 0)``, and met with
+    the horizontal plane ``altitude_m`` below the camera. Level attitude when None.
+    """
+    cam = camera.params
+    rays = np.column_stack(((und_px[:, 0] - cam.cx) / cam.fx, (und_px[:, 1] - cam.cy) / cam.fy,
+                            np.ones(len(und_px))))
+    R = camera.R_body_cam
+    if attitude is not None:
+        R = rotation_rpy(attitude.roll, attitude.pitch, 0.0) @ R
+    level = rays @ R.T
+    return level * (altitude_m / level[:, 2:3])
 
 
 def affine_average(raw: Line, prev: Line, lam: float) -> Line:

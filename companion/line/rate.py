@@ -21,7 +21,14 @@ wider than the rope, whose seabed margins are not periodic.
 Displacements are in full-resolution pixels per frame (x right, y down). u, v follow
 from the altitude, dt and the camera model: the seabed moves in the image opposite to
 the camera, ``V_cam = -d(x_n, y_n) Z / dt``, rotated to the body frame with
-``CameraModel.R_body_cam``. Image motion from rotation is not removed here.
+``CameraModel.R_body_cam``.
+
+Derotation (added to the paper, which assumes a level, non-turning camera): with the
+body rates ``(p, q, r)`` the camera turns by ``w dt`` over the interval (camera-frame
+rates ``w = R_body_cam^T (p, q, r)``); the image motion this causes at the template's
+position (the pinhole rotational flow, exact via ``companion.motion.derotate``) is
+subtracted from each raw displacement before the filters, and added to the prediction
+of the search. ``LineRate.disp_px`` is then the translational displacement.
 """
 
 from __future__ import annotations
@@ -33,6 +40,7 @@ import numpy as np
 
 from companion.camera import CameraModel
 from companion.line.features import grey_image
+from companion.motion import derotate
 from companion.params import param
 from companion.types import LineFix, LineRate
 
@@ -131,17 +139,21 @@ class LineRateEstimator:
         self.centre: np.ndarray | None = None  # template centre, working-scale pixels
         self.disp: np.ndarray | None = None  # filtered displacement, full-res px/frame
 
-    def update(self, image_bgr: np.ndarray, line: LineFix, altitude_m: float, dt: float
-               ) -> LineRate:
+    def update(self, image_bgr: np.ndarray, line: LineFix, altitude_m: float, dt: float,
+               rates: tuple[float, float, float] | None = None) -> LineRate:
+        """One cycle D-H; ``rates`` are the body rates (p, q, r), rad/s, for derotation."""
         p = self.params
         s = p.scale
         grey = grey_image(image_bgr, p.grey_weights, s)
-        measured = self._measure(grey, altitude_m)
+        rot = np.zeros(2)
+        if rates is not None and dt > 0 and self.centre is not None:
+            rot = self._rotational_flow((self.centre + 0.5) / s - 0.5, rates, dt)
+        measured = self._measure(grey, altitude_m, rot)
         result = LineRate(ok=False)
         found = None
         if measured is not None:
             raw, corr, found = measured
-            disp = self._filter(raw, line.ok)
+            disp = self._filter(raw - rot, line.ok)
             result = LineRate(
                 ok=True, disp_px=(float(disp[0]), float(disp[1])), correlation=corr,
                 **self._velocity((found + 0.5) / s - 0.5, disp, altitude_m, dt),
@@ -150,7 +162,22 @@ class LineRateEstimator:
         return result
 
     # -- steps D, E --------------------------------------------------------------------
-    def _measure(self, grey: np.ndarray, altitude_m: float
+    def _rotational_flow(self, at_px: np.ndarray, rates: tuple[float, float, float],
+                         dt: float) -> np.ndarray:
+        """Image displacement (full-res px) over ``dt`` of the point seen at ``at_px``
+        in the previous frame, caused by the camera's rotation alone."""
+        omega = self.camera.R_body_cam.T @ np.asarray(rates, float)
+        xn = self.camera.normalize(at_px[None])
+        # derotate maps current rays to the previous orientation; the inverse rotation
+        # maps a previous ray to where it appears now.
+        now, _ = derotate(xn, np.ones(1), -omega, dt)
+        cam = self.camera.params
+        if self.camera.has_distortion:
+            ends = self.camera.project(np.column_stack((np.vstack((xn, now)), np.ones(2))))
+            return ends[1] - ends[0]
+        return (now[0] - xn[0]) * np.array([cam.fx, cam.fy])
+
+    def _measure(self, grey: np.ndarray, altitude_m: float, rot: np.ndarray
                  ) -> tuple[np.ndarray, float, np.ndarray] | None:
         p = self.params
         if self.template is None or self.centre is None:
@@ -158,9 +185,9 @@ class LineRateEstimator:
         s = p.scale
         cam = self.camera.params
         if self.disp is None:
-            radius, predicted = p.initial_search_px, np.zeros(2)
+            radius, predicted = p.initial_search_px, rot
         else:
-            radius, predicted = p.search_px, self.disp
+            radius, predicted = p.search_px, self.disp + rot
             if np.isfinite(altitude_m) and altitude_m > 0:
                 period_px = p.patch_period_m * 0.5 * (cam.fx + cam.fy) / altitude_m
                 radius = min(radius, 0.45 * period_px)
