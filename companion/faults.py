@@ -10,17 +10,21 @@ was first opened; without END a fault lasts to the end. Kinds:
 - ``black``, ``white``: all-black or saturated frames;
 - ``repeat``: the same frame delivered again and again (a frozen sensor).
 
-It rehearses on the bench what a cable fault does at sea, and the fault tests use it.
+It rehearses on the bench what a cable fault does at sea, and the fault tests use it: the
+plan's clock origin is logged as ``fault plan armed at monotonic T`` (seconds).
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from companion.sources import FrameSource, SourceError
+
+log = logging.getLogger("companion.faults")
 
 KINDS = ("vanish", "freeze", "empty", "truncated", "wrongsize", "grey", "float", "black",
          "white", "repeat")
@@ -72,6 +76,9 @@ class FaultySource:
     def _t(self) -> float:
         if self._t0 is None:
             self._t0 = time.monotonic()
+            # CLOCK_MONOTONIC is system-wide: a test places the windows on its own clock
+            log.warning("fault plan armed at monotonic %.6f: %s", self._t0,
+                        ", ".join(f"{f.kind}@{f.start_s:g}-{f.end_s:g}" for f in self.faults))
         return time.monotonic() - self._t0
 
     def _active(self, kind: str) -> Fault | None:

@@ -1,9 +1,14 @@
 """Kalman fusion of token velocity, line-template velocity and laser altitude, and the gate.
 
-State ``x = [u, v, h, h_dot]``: body-frame surge and sway (m/s), altitude above the
-seabed (m) and its rate (m/s, positive up). Process model: u and v a random walk (white
-acceleration of spectral density ``accel_noise**2``), h a constant-velocity model (white
-vertical acceleration), predicted with the real interval between frames.
+State ``x = [u, v, a_u, a_v, h, h_dot]``: body-frame surge and sway (m/s) and their
+rates (m/s^2), altitude above the seabed (m) and its rate (m/s, positive up). Process
+model: constant acceleration for (u, v) driven by white jerk, constant velocity for h
+driven by white vertical acceleration, predicted with the real interval between frames.
+
+The token and line-template velocities are displacements over the frame interval
+divided by it, i.e. the *mean* velocity over [t - dt, t]; with constant acceleration that
+is ``u - a_u dt / 2``, which is the measurement row used, so the fused velocity is the
+one at the frame's time, without the half-frame lag of the raw channels.
 
 Each channel is an optional measurement on any frame and is gated on its innovation's
 Mahalanobis distance before the update — the paper's "maximum difference" filter (seed
@@ -28,15 +33,23 @@ from filterpy.kalman import KalmanFilter
 from companion.params import param
 from companion.types import Estimate, Measurement
 
-H_VEL = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
-H_ALT = np.array([[0.0, 0.0, 1.0, 0.0]])
+H_ALT = np.array([[0.0, 0.0, 0.0, 0.0, 1.0, 0.0]])
+VEL, ACC, ALT = slice(0, 2), slice(2, 4), slice(4, 6)
+
+
+def h_mean_velocity(dt: float) -> np.ndarray:
+    """Measurement matrix of the mean velocity over the last interval dt."""
+    H = np.zeros((2, 6))
+    H[0, 0] = H[1, 1] = 1.0
+    H[0, 2] = H[1, 3] = -dt / 2.0
+    return H
 
 
 @dataclass(frozen=True)
 class FusionParams:
-    accel_noise_mps2: float = param(
-        0.1, "horizontal acceleration noise of the process model, m/s^2 per sqrt(s)",
-        lo=1e-4, hi=100,
+    jerk_noise_mps3: float = param(
+        0.1, "horizontal jerk noise of the process model, m/s^3 per sqrt(s)",
+        lo=1e-4, hi=1000,
     )
     vertical_accel_noise_mps2: float = param(
         0.2, "vertical acceleration noise of the altitude model, m/s^2 per sqrt(s)",
@@ -48,7 +61,7 @@ class FusionParams:
     )
     use_line_rate: bool = param(True, "fuse the line-template velocity")
     line_rate_sigma_mps: float = param(
-        0.03, "standard deviation of the line-template velocity, m/s", lo=1e-4, hi=10
+        0.01, "standard deviation of the line-template velocity, m/s", lo=1e-4, hi=10
     )
     altitude_sigma_m: float = param(
         0.002, "standard deviation of a laser altitude of quality 100, m (grows as "
@@ -96,137 +109,156 @@ class Fusion:
         self.params = params
         self._gate = {1: chi2_quantile(params.gate_probability, 1),
                       2: chi2_quantile(params.gate_probability, 2)}
-        self.kf = KalmanFilter(dim_x=4, dim_z=2)
+        self.kf = KalmanFilter(dim_x=6, dim_z=2)
         self.reset_counter = 0
         self._t: float | None = None
         self._vel_t: float | None = None  # time of the last accepted velocity update
         self._alt_t: float | None = None
         self._vel_ever_open = False
         self._rejections = {"tokens": 0, "line_rate": 0, "altitude": 0}
+        self._accepted_t: dict[str, float] = {}
+        self.channels_to_reset: set[str] = set()  # estimators the caller should restart
         self.last_quality = 0
         self.nis: dict[str, float] = {}
 
     # -- filter steps -------------------------------------------------------------
     def _predict(self, dt: float) -> None:
-        qh = self.params.accel_noise_mps2**2 * dt
-        qv = self.params.vertical_accel_noise_mps2**2
-        F = np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, dt], [0, 0, 0, 1]], float)
-        Q = np.zeros((4, 4))
-        Q[0, 0] = Q[1, 1] = qh
-        Q[2:, 2:] = qv * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+        block = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+        F = np.eye(6)
+        F[0, 2] = F[1, 3] = F[4, 5] = dt
+        Q = np.zeros((6, 6))
+        qj = self.params.jerk_noise_mps3**2
+        for i in (0, 1):  # (u, a_u) and (v, a_v)
+            idx = np.ix_([i, i + 2], [i, i + 2])
+            Q[idx] = qj * block
+        Q[ALT, ALT] = self.params.vertical_accel_noise_mps2**2 * block
         self.kf.predict(F=F, Q=Q)
 
     def _init_velocity(self, z: np.ndarray, R: np.ndarray) -> None:
-        self.kf.x[0:2, 0] = z
-        self.kf.P[0:2, :] = 0.0
-        self.kf.P[:, 0:2] = 0.0
-        self.kf.P[0:2, 0:2] = R
+        self.kf.x[0:4, 0] = (z[0], z[1], 0.0, 0.0)
+        self.kf.P[0:4, :] = 0.0
+        self.kf.P[:, 0:4] = 0.0
+        self.kf.P[VEL, VEL] = R
+        self.kf.P[ACC, ACC] = np.eye(2) * 0.25  # (0.5 m/s^2)^2: unknown at start
 
     def _init_altitude(self, h: float, var: float) -> None:
-        self.kf.x[2, 0] = h
-        self.kf.x[3, 0] = 0.0
-        self.kf.P[2:, :] = 0.0
-        self.kf.P[:, 2:] = 0.0
-        self.kf.P[2, 2] = var
-        self.kf.P[3, 3] = 0.25  # (0.5 m/s)^2: the altitude rate is unknown at start
+        self.kf.x[4:6, 0] = (h, 0.0)
+        self.kf.P[ALT, :] = 0.0
+        self.kf.P[:, ALT] = 0.0
+        self.kf.P[4, 4] = var
+        self.kf.P[5, 5] = 0.25  # (0.5 m/s)^2: the altitude rate is unknown at start
 
-    def _gated_update(self, channel: str, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> bool:
-        """Kalman update if the innovation passes the chi-square gate."""
+    def _gated_update(self, channel: str, z: np.ndarray, R: np.ndarray, H: np.ndarray,
+                      t: float) -> bool:
+        """Kalman update if the innovation passes the chi-square gate.
+
+        A channel rejected ``max_rejections`` times in a row is re-initialised: when another
+        channel kept the state supported meanwhile, the channel's own estimator is at
+        fault and is named in :attr:`channels_to_reset`; when nothing else supported it,
+        the truth moved away from the model and the state restarts from this channel.
+        """
         y = z - (H @ self.kf.x)[:, 0]
         S = H @ self.kf.P @ H.T + R
         d2 = float(y @ np.linalg.solve(S, y))
         self.nis[channel] = d2
-        if d2 > self._gate[len(z)]:
-            self._rejections[channel] += 1
-            if self._rejections[channel] < self.params.max_rejections:
-                return False
-            # The channel has disagreed too long: believe it and restart from it.
-            if H is H_ALT:
-                self._init_altitude(float(z[0]), float(R[0, 0]))
-            else:
-                self._init_velocity(z, R)
-                self.reset_counter += 1
-        else:
+        if d2 <= self._gate[len(z)]:
             self.kf.update(z.reshape(-1, 1), R=R, H=H)
+            self._rejections[channel] = 0
+            self._accepted_t[channel] = t
+            return True
+        self._rejections[channel] += 1
+        if self._rejections[channel] < self.params.max_rejections:
+            return False
         self._rejections[channel] = 0
+        others = [c for c, ct in self._accepted_t.items()
+                  if c != channel and c != "altitude" and channel != "altitude"
+                  and t - ct <= self.params.max_gap_s]
+        if others:
+            self.channels_to_reset.add(channel)
+            return False
+        if channel == "altitude":
+            self._init_altitude(float(z[0]), float(R[0, 0]))
+        else:
+            self._init_velocity(z, R)
+            self.reset_counter += 1
+        self._accepted_t[channel] = t
         return True
+
+    def _velocity_channels(self, m: Measurement) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        p = self.params
+        out = []
+        if m.tokens.ok:
+            cov = np.asarray(m.tokens.cov, float)
+            if not np.all(np.isfinite(cov)):
+                cov = np.eye(2) * p.line_rate_sigma_mps**2
+            out.append(("tokens", np.array([m.tokens.u, m.tokens.v]),
+                        cov + np.eye(2) * p.token_sigma_floor_mps**2))
+        if p.use_line_rate and m.rate.ok and m.verdict.pattern_present:
+            out.append(("line_rate", np.array([m.rate.u, m.rate.v]),
+                        np.eye(2) * p.line_rate_sigma_mps**2))
+        return [c for c in out if np.all(np.isfinite(c[1]))]
 
     # -- per frame ------------------------------------------------------------------
     def update(self, m: Measurement) -> Estimate:
+        """Predict to the frame's time, update with what it measured, apply the gate."""
         p = self.params
+        self.channels_to_reset = set()
         if self._t is not None and m.t > self._t:
             self._predict(m.t - self._t)
         self._t = m.t
         usable = m.verdict.image_usable
-
-        vel_open_before = self._speed_open(m.t)
-        velocities = []
-        if usable and m.tokens.ok:
-            cov = np.asarray(m.tokens.cov, float)
-            floor = p.token_sigma_floor_mps**2
-            cov = cov + np.eye(2) * floor if np.all(np.isfinite(cov)) else np.eye(2) * 0.01
-            velocities.append(("tokens", np.array([m.tokens.u, m.tokens.v]), cov))
-        if usable and p.use_line_rate and m.rate.ok and m.verdict.pattern_present:
-            velocities.append(
-                ("line_rate", np.array([m.rate.u, m.rate.v]),
-                 np.eye(2) * p.line_rate_sigma_mps**2)
-            )
-        for channel, z, R in velocities:
-            if not np.all(np.isfinite(z)):
-                continue
-            if self._vel_t is None or m.t - self._vel_t > p.max_gap_s:
-                self._init_velocity(z, R)
-                if self._vel_ever_open:
-                    self.reset_counter += 1
-                self._rejections[channel] = 0
-                self._vel_t = m.t
-            elif self._gated_update(channel, z, R, H_VEL):
-                self._vel_t = m.t
-
-        alt = m.altimeter
-        if usable and alt.ok and np.isfinite(alt.altitude_m) and alt.quality > 0:
-            var = (p.altitude_sigma_m * 100.0 / max(alt.quality, 1)) ** 2
-            if self._alt_t is None or m.t - self._alt_t > p.max_gap_s:
-                self._init_altitude(alt.altitude_m, var)
-                self._alt_t = m.t
-            elif self._gated_update("altitude", np.array([alt.altitude_m]),
-                                    np.array([[var]]), H_ALT):
-                self._alt_t = m.t
-            self.last_quality = alt.quality
+        if not usable:
+            self._vel_t = None  # a gap: the next velocity restarts the estimate
+        else:
+            H = h_mean_velocity(m.dt)
+            for channel, z, R in self._velocity_channels(m):
+                if self._vel_t is None or m.t - self._vel_t > p.max_gap_s:
+                    self._init_velocity(z, R)
+                    if self._vel_ever_open:
+                        self.reset_counter += 1
+                    self._rejections[channel] = 0
+                    self._accepted_t[channel] = self._vel_t = m.t
+                elif self._gated_update(channel, z, R, H, m.t):
+                    self._vel_t = m.t
+            alt = m.altimeter
+            if alt.ok and np.isfinite(alt.altitude_m) and alt.quality > 0:
+                var = (p.altitude_sigma_m * 100.0 / alt.quality) ** 2
+                z = np.array([alt.altitude_m])
+                if self._alt_t is None or m.t - self._alt_t > p.max_gap_s:
+                    self._init_altitude(alt.altitude_m, var)
+                    self._alt_t = m.t
+                elif self._gated_update("altitude", z, np.array([[var]]), H_ALT, m.t):
+                    self._alt_t = m.t
+                self.last_quality = alt.quality
 
         speed_ok = usable and self._speed_open(m.t)
-        if speed_ok:
-            self._vel_ever_open = True
-        elif vel_open_before and not usable:
-            self._vel_t = None  # a gap: the next measurement restarts the estimate
+        self._vel_ever_open |= speed_ok
         altitude_ok = (
             usable and self._alt_t is not None and m.t - self._alt_t <= p.max_gap_s
-            and math.sqrt(self.kf.P[2, 2]) <= p.max_altitude_sigma_m
+            and math.sqrt(self.kf.P[4, 4]) <= p.max_altitude_sigma_m
         )
-
         x = self.kf.x[:, 0]
-        cov_uv = self.kf.P[0:2, 0:2].copy()
+        cov_uv = self.kf.P[VEL, VEL].copy()
         sigma = math.sqrt(max(np.linalg.eigvalsh(cov_uv).max(), 0.0))
-        confidence = int(round(100 * max(0.0, 1 - sigma / p.max_speed_sigma_mps))) \
-            if speed_ok else 0
+        confidence = round(100 * max(0.0, 1 - sigma / p.max_speed_sigma_mps)) if speed_ok else 0
         line_ok = bool(usable and m.verdict.pattern_present and m.line.ok)
         return Estimate(
             index=m.index, t=m.t, dt=m.dt,
-            u=float(x[0]), v=float(x[1]), altitude_m=float(x[2]),
-            cov_uv=cov_uv, var_altitude=float(self.kf.P[2, 2]),
+            u=float(x[0]), v=float(x[1]), altitude_m=float(x[4]),
+            cov_uv=cov_uv, var_altitude=float(self.kf.P[4, 4]),
             speed_ok=bool(speed_ok), altitude_ok=bool(altitude_ok),
             altitude_quality=int(min(max(self.last_quality, 1), 100)),
             line_ok=line_ok,
             line_offset_m=m.line.offset_m if line_ok else float("nan"),
             line_angle_rad=m.line.angle_rad if line_ok else float("nan"),
             supervisor_ok=bool(usable and m.verdict.pattern_present),
-            reset_counter=self.reset_counter, confidence=confidence,
+            reset_counter=self.reset_counter, confidence=int(confidence),
         )
 
     def _speed_open(self, t: float) -> bool:
         if self._vel_t is None or t - self._vel_t > self.params.max_gap_s:
             return False
-        sigma2 = float(np.linalg.eigvalsh(self.kf.P[0:2, 0:2]).max())
+        sigma2 = float(np.linalg.eigvalsh(self.kf.P[VEL, VEL]).max())
         return sigma2 <= self.params.max_speed_sigma_mps**2
 
     @property
@@ -236,8 +268,8 @@ class Fusion:
     @property
     def altitude_rate(self) -> float | None:
         """Fused altitude rate (m/s, up positive), None before the first altitude."""
-        return None if self._alt_t is None else float(self.kf.x[3, 0])
+        return None if self._alt_t is None else float(self.kf.x[5, 0])
 
     @property
     def altitude(self) -> float | None:
-        return None if self._alt_t is None else float(self.kf.x[2, 0])
+        return None if self._alt_t is None else float(self.kf.x[4, 0])

@@ -130,6 +130,9 @@ class MotionEstimator:
         self.params = params
         self.camera = camera
         self.R = camera.R_body_cam
+        self._e = self.R[2]  # body z expressed in the camera frame
+        self._N_heave = np.linalg.svd(self._e[None, :])[2][1:].T  # its orthogonal complement
+        self._f = 0.5 * (camera.params.fx + camera.params.fy)
 
     def update(self, pairs: np.ndarray, dt: float,
                plane: tuple[float, float, float] | float,
@@ -152,8 +155,8 @@ class MotionEstimator:
             plane = (0.0, 0.0, float(plane))
         if not np.all(np.isfinite(plane)) or plane[2] <= 0:
             return TokenVelocity(ok=False, n_tokens=n)
-        xy_prev = self.camera.normalize(pairs[:, 0])
-        xy_cur = self.camera.normalize(pairs[:, 1])
+        xy = self.camera.normalize(pairs.reshape(-1, 2)).reshape(n, 2, 2)
+        xy_prev, xy_cur = xy[:, 0], xy[:, 1]
         depth = token_depths(xy_cur, plane)
         omega = None if rates is None else self.R.T @ np.asarray(rates, dtype=float)
         xy_cur, depth = derotate(xy_cur, depth, omega, dt)
@@ -161,11 +164,8 @@ class MotionEstimator:
         if heave_w is None:  # eq. 17: all three components unknown
             d0, N = np.zeros(3), np.eye(3)
         else:  # eq. 16: the body heave fixes one direction of the camera displacement
-            e = self.R[2]  # body z expressed in the camera frame
-            d0 = e * float(heave_w) * dt
-            N = np.linalg.svd(e[None, :])[2][1:].T
-        f = 0.5 * (self.camera.params.fx + self.camera.params.fy)
-        min_scale = p.min_scale_px / f * float(np.median(depth))
+            d0, N = self._e * float(heave_w) * dt, self._N_heave
+        min_scale = p.min_scale_px / self._f * float(np.median(depth))
         d, cov, w_tok = robust_translation(A, b, d0, N, p.irls_iterations, min_scale)
         inliers = int(np.count_nonzero(w_tok > 0))
         if inliers < p.min_tokens:

@@ -64,9 +64,9 @@ class VisionSensor:
             return self._unusable(frame, dt, f"corrupt: {problem}")
         image = frame.image
 
-        alt = self._timed("lasers", self.altimeter.update, image)
+        alt = self._timed("lasers", self.altimeter.update, image, attitude)
         altitude = alt.altitude_m if alt.ok else (altitude_prior or DEFAULT_ALTITUDE_M)
-        line = self._timed("line", self.line.update, image, altitude)
+        line = self._timed("line", self.line.update, image, altitude, attitude=attitude)
         verdict = self._timed("supervisor", self.supervisor.update, image, line)
         if not verdict.image_usable:
             return self._unusable(frame, dt, verdict.reason, verdict)
@@ -74,15 +74,15 @@ class VisionSensor:
         if verdict.pattern_present and not self._pattern_was_present:
             self.rate.reset()  # section VI: estimators restart once the pattern is found
         self._pattern_was_present = verdict.pattern_present
+        rates = None if attitude is None else (attitude.p, attitude.q, attitude.r)
         if verdict.pattern_present:
-            rate = self._timed("rate", self.rate.update, image, line, altitude, dt)
+            rate = self._timed("rate", self.rate.update, image, line, altitude, dt, rates=rates)
         else:
             rate = LineRate(ok=False)
             line = LineFix(ok=False)
 
         exclude = [p for p in alt.spots_px if np.all(np.isfinite(p))]
         pairs = self._timed("tokens", self.tokens.update, image, exclude_px=exclude)
-        rates = None if attitude is None else (attitude.p, attitude.q, attitude.r)
         plane = alt.plane if alt.ok and alt.n_spots >= 3 else altitude
         tokens = self._timed(
             "motion", self.motion.update, pairs, dt, plane=plane, heave_w=heave_w,
@@ -118,6 +118,10 @@ class Pipeline:
         t0 = time.perf_counter()
         estimate = self.fusion.update(m)
         self.sensor.stage_seconds["fusion"] += time.perf_counter() - t0
+        if "line_rate" in self.fusion.channels_to_reset:
+            self.sensor.rate.reset()
+        if "tokens" in self.fusion.channels_to_reset:
+            self.sensor.tokens.reset()
         self._last_plane = m.altimeter.plane if m.altimeter.ok else None
         return m, estimate
 

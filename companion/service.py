@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -23,9 +24,11 @@ from companion.recording import Recorder
 from companion.sdnotify import Notifier
 from companion.sources import Capture, open_source
 from companion.types import Estimate
-from mavlink_bridge import MavlinkBridge
+from mavlink_bridge import MavlinkBridge, MavlinkConfigError
 
 log = logging.getLogger("companion")
+
+EXIT_CONFIG = 2  # as companion.cli: a configuration the service cannot use
 
 
 class LatencyWindow:
@@ -172,7 +175,11 @@ class Service:
 
 
 def run_service(config: Config, *, verbose: bool = False) -> int:
-    service = Service(config, verbose=verbose)
+    try:
+        service = Service(config, verbose=verbose)
+    except MavlinkConfigError as e:  # a bad connection string or signing key file
+        print(f"companion: {e}", file=sys.stderr)
+        return EXIT_CONFIG
     signal.signal(signal.SIGTERM, service.request_stop)
     signal.signal(signal.SIGINT, service.request_stop)
     return service.run()

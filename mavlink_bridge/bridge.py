@@ -70,7 +70,10 @@ class MavlinkBridge:
     def __init__(self, params: MavlinkParams, connection: str = "udpout:127.0.0.1:14550",
                  tlog_path: Path | str | None = None,
                  distance_limits_m: tuple[float, float] = (0.2, 3.0)) -> None:
-        check_connection(connection)
+        try:
+            check_connection(connection)
+        except ValueError as e:
+            raise MavlinkConfigError(str(e)) from None
         lo, hi = distance_limits_m
         if not 0.0 <= lo < hi <= 655.0:
             raise MavlinkConfigError(f"distance limits {distance_limits_m} m: need 0 <= min < max")

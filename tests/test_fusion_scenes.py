@@ -1,0 +1,110 @@
+"""Fusion and gate on the synthetic scenes against ground truth (issue: Kalman fusion).
+
+Each raw channel measures the mean velocity over the frame interval and is scored
+against the truth averaged over that interval; the fused estimate is the velocity at
+the frame's time and is scored against the truth at that time. Each is judged on the
+claim it makes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from companion.config import load_config
+from companion.fusion import Fusion
+from companion.pipeline import Pipeline
+from companion.sim import SyntheticScene
+from companion.types import Frame
+
+N = 180
+
+
+def run(name: str, n: int = N):
+    scene = SyntheticScene(name, seed=0)
+    config = (load_config(None).replace("camera", **dataclasses.asdict(scene.camera))
+              .replace("lasers", **dataclasses.asdict(scene.lasers)))
+    pipeline = Pipeline(config)
+    rows = []
+    for i in range(n):
+        image, truth = scene.render(i)
+        m, e = pipeline.process(Frame(i, truth.t, image), scene.attitude(truth.t))
+        rows.append((truth, m, e))
+    return rows
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return {name: run(name) for name in ("clear", "turbid", "caustics", "murk")}
+
+
+def rmse(errors) -> float:
+    e = np.asarray(errors, float)
+    return float(np.sqrt(np.mean(np.sum(e**2, axis=1)))) if len(e) else float("inf")
+
+
+def channel_errors(rows):
+    fused, tokens, rate = [], [], []
+    for (prev, _, _), (truth, m, e) in zip(rows, rows[1:], strict=False):
+        mean_u, mean_v = (prev.u + truth.u) / 2, (prev.v + truth.v) / 2
+        if m.tokens.ok:
+            tokens.append((m.tokens.u - mean_u, m.tokens.v - mean_v))
+        if m.rate.ok:
+            rate.append((m.rate.u - mean_u, m.rate.v - mean_v))
+        if e.speed_ok and truth.image_usable:
+            fused.append((e.u - truth.u, e.v - truth.v))
+    return rmse(fused), rmse(tokens), rmse(rate)
+
+
+@pytest.mark.parametrize("name", ["turbid", "caustics"])
+def test_fused_velocity_20_percent_below_best_channel(scenes, name):
+    fused, tokens, rate = channel_errors(scenes[name])
+    assert fused <= 0.8 * min(tokens, rate), (fused, tokens, rate)
+
+
+def test_fused_velocity_no_worse_in_clear_water(scenes):
+    fused, tokens, rate = channel_errors(scenes["clear"])
+    assert fused <= min(tokens, rate), (fused, tokens, rate)
+
+
+def test_filter_is_consistent_in_clear_water(scenes):
+    nees = []
+    for truth, _, e in scenes["clear"][10:]:
+        if e.speed_ok:
+            d = np.array([e.u - truth.u, e.v - truth.v])
+            nees.append(float(d @ np.linalg.solve(e.cov_uv, d)))
+    lo, hi = 0.0506, 7.378  # chi-square, 2 dof, 2.5 % and 97.5 %
+    inside = np.mean([(lo <= x <= hi) for x in nees])
+    assert len(nees) > 150 and inside >= 0.90, inside
+
+
+def test_no_speed_during_murk_and_one_reset_per_reacquisition(scenes):
+    rows = scenes["murk"]
+    usable = np.array([t.image_usable for t, _, _ in rows])
+    assert (~usable).sum() > 10 and usable.sum() > 10
+    for truth, _, e in rows:
+        if not truth.image_usable:
+            assert not e.speed_ok and not e.altitude_ok
+    gaps = int(np.sum(usable[1:] & ~usable[:-1]))  # re-acquisitions after murk
+    resets = [e.reset_counter for _, _, e in rows]
+    assert resets[-1] == gaps >= 1
+    assert all(b - a in (0, 1) for a, b in zip(resets, resets[1:], strict=False))
+    after = [e.speed_ok for (_, _, e), ok in zip(rows, usable, strict=False) if ok]
+    assert np.mean(after) >= 0.95  # speed flows again right after each gap
+
+
+def test_measurement_timing_uses_real_intervals(scenes):
+    """Dropped frames: the filter predicts over the real interval, never a fixed dt."""
+    rows = scenes["clear"]
+    f = Fusion(load_config(None).fusion)
+    errs = []
+    for k, (truth, m, _) in enumerate(rows):
+        if k % 3 == 1:
+            continue  # every third frame lost: dt alternates 1/30 and 2/30 s
+        e = f.update(m)
+        if e.speed_ok and k > 10:
+            errs.append((e.u - truth.u, e.v - truth.v))
+    fused_all, tokens, _ = channel_errors(rows)
+    assert rmse(errs) < 1.5 * max(fused_all, 1e-3)
