@@ -19,7 +19,9 @@ from companion.params import param
 class CameraParams:
     width: int = param(640, "image width, pixels", lo=16, hi=8192)
     height: int = param(480, "image height, pixels", lo=16, hi=8192)
-    fps: float = param(30.0, "frame rate used when the source gives none, frames/s", lo=0.1, hi=1000)
+    fps: float = param(
+        30.0, "frame rate used when the source gives none, frames/s", lo=0.1, hi=1000
+    )
     fx: float = param(600.0, "focal length along x, pixels", lo=1.0, hi=1e5)
     fy: float = param(600.0, "focal length along y, pixels", lo=1.0, hi=1e5)
     cx: float = param(320.0, "principal point x, pixels", lo=0.0, hi=8192)

@@ -66,9 +66,10 @@ class Recorder:
                     raise OSError("cannot open the video writer")
             self._writer.write(frame.image)
             a = attitude
-            att = ["", "", "", "", "", ""] if a is None else [
-                f"{x:.6f}" for x in (a.roll, a.pitch, a.yaw, a.p, a.q, a.r)]
-            self._rows.writerow([frame.index, f"{frame.t:.6f}", *att])
+            # repr: the full float, so that replay computes with the very same numbers
+            att = [""] * 6 if a is None else [repr(x) for x in (a.roll, a.pitch, a.yaw, a.p,
+                                                                 a.q, a.r)]
+            self._rows.writerow([frame.index, repr(frame.t), *att])
             self._csv.flush()
         except (OSError, cv2.error) as e:
             self._fail(e)

@@ -30,6 +30,7 @@ CSV_COLUMNS = [
     "image_usable", "reason", "reset_counter", "confidence", "altitude_quality",
     "tokens_ok", "tokens_u_mps", "tokens_v_mps", "n_tokens",
     "rate_ok", "rate_u_mps", "rate_v_mps", "laser_ok", "laser_altitude_m", "n_spots",
+    "capture_t",
 ]
 
 
@@ -59,7 +60,7 @@ def csv_row(time_s: float, m: Measurement, e: Estimate) -> list[str]:
         str(e.confidence), str(e.altitude_quality if e.altitude_ok else 0),
         str(int(tk.ok)), _num(tk.u, tk.ok), _num(tk.v, tk.ok), str(tk.n_tokens),
         str(int(rt.ok)), _num(rt.u, rt.ok), _num(rt.v, rt.ok),
-        str(int(al.ok)), _num(al.altitude_m, al.ok), str(al.n_spots),
+        str(int(al.ok)), _num(al.altitude_m, al.ok), str(al.n_spots), f"{m.t:.6f}",
     ]
 
 

@@ -49,6 +49,8 @@ from companion.params import param
 _LAPLACIAN_8 = np.ones((3, 3), np.float32)
 _LAPLACIAN_8[1, 1] = -8.0
 
+_TRIES = 32  # best-variance pixels tried per sub-image
+
 # Grey level to 255 log(1 + I) / log(256): light gain becomes an offset, in 8 bits.
 _LOG_LUT = np.round(255.0 * np.log1p(np.arange(256)) / np.log(256.0)).astype(np.uint8)
 
@@ -286,7 +288,7 @@ class TokenTracker:
                 c0, c1 = int(np.ceil(col * cw / s - 0.5)), int(np.ceil((col + 1) * cw / s - 0.5))
                 r0, r1 = int(np.ceil(row * ch / s - 0.5)), int(np.ceil((row + 1) * ch / s - 0.5))
                 sub = var[r0:r1, c0:c1].ravel()
-                best = np.argpartition(sub, -8)[-8:] if sub.size > 8 else np.arange(sub.size)
+                best = np.argpartition(sub, -_TRIES)[-_TRIES:] if sub.size > _TRIES else np.arange(sub.size)
                 best = best[np.argsort(sub[best])[::-1]]
                 best = best[sub[best] > p.min_variance]
                 i, j = np.divmod(best, c1 - c0)

@@ -2,5 +2,6 @@
 
 from mavlink_bridge.bridge import MavlinkBridge
 from mavlink_bridge.config import MavlinkConfigError, MavlinkParams
+from mavlink_bridge.offline import OfflineRecorder
 
-__all__ = ["MavlinkBridge", "MavlinkConfigError", "MavlinkParams"]
+__all__ = ["MavlinkBridge", "MavlinkConfigError", "MavlinkParams", "OfflineRecorder"]

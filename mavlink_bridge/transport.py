@@ -2,7 +2,8 @@
 
 ``udpout:HOST:PORT`` (we send first; a connected UDP socket, so a vanished peer shows up as
 ECONNREFUSED — reported through ``unreachable`` while sending goes on, since a UDP
-"connection" has nothing to reopen and the datagrams may still reach a peer that listens), ``udpin:HOST:PORT`` / ``udp:HOST:PORT`` (bind, answer the last sender),
+"connection" has nothing to reopen and the datagrams may still reach a peer that listens),
+``udpin:HOST:PORT`` / ``udp:HOST:PORT`` (bind, answer the last sender),
 ``tcp:HOST:PORT`` (client), and serial ``DEVICE[,BAUD]`` (pyserial, default 115200 baud).
 
 Own transports rather than mavutil's: mavutil swallows send errors and writes to serial

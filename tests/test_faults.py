@@ -118,7 +118,7 @@ CAMERA_PLAN = [
 ]
 CORRUPT = {"empty", "truncated", "wrongsize", "grey", "float", "black", "white"}
 IN_FLIGHT_S = 0.15  # a frame captured just before a window may still go out
-RESUME_S = 1.2  # the gate reopens within this after a window ends (reopen: + backoff)
+RESUME_S = 0.5  # the gate reopens within this after a window ends (measured: ~0.06 s)
 
 
 def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
@@ -145,11 +145,12 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
     ok_before = t0 + 1.5  # the gate is open 1.5 s after the source opened
     for kind, a, b in CAMERA_PLAN:
         wa, wb = t0 + a + IN_FLIGHT_S, t0 + b
-        # the gate was open and delivering before the window, with one reset_counter
+        # the gate was open and delivering before the window (20 Hz, 18 Hz)
         gap = between(vse, ok_before, t0 + a)
-        assert len(gap) >= 10, (kind, len(gap))
-        assert len(between(vpd, ok_before, t0 + a)) >= 8, kind
-        resets.append({m["fields"]["reset_counter"] for m in gap})
+        span = t0 + a - ok_before
+        assert len(gap) >= 12 * span, (kind, len(gap), span)
+        assert len(between(vpd, ok_before, t0 + a)) >= 10 * span, kind
+        resets.append([m["fields"]["reset_counter"] for m in gap])
         # closed while the fault lasts
         assert not between(vse, wa, wb), kind
         assert not between(vpd, wa, wb), kind
@@ -161,13 +162,15 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
         assert all(m["fields"]["system_status"] != MAV_STATE_ACTIVE for m in in_window), kind
         ok_before = t0 + b + RESUME_S
     gap = between(vse, ok_before, end)
-    assert len(gap) >= 10
-    resets.append({m["fields"]["reset_counter"] for m in gap})
+    assert len(gap) >= 12 * (end - ok_before)
+    resets.append([m["fields"]["reset_counter"] for m in gap])
     assert hb_in_windows >= 6  # HEARTBEAT said "not delivering" during the windows
-    # one reset_counter per stretch of delivery, exactly one more after each gap
-    assert all(len(r) == 1 for r in resets), resets
-    values = [r.pop() for r in resets]
-    assert values == list(range(values[0], values[0] + len(values))), values
+    # exactly one more reset_counter across each gap
+    steps = [after[0] - before[-1] for before, after in zip(resets, resets[1:])]
+    assert steps == [1] * len(steps), resets
+    # and the estimates that resume are right: the clear scenario's surge is 0.15-0.45 m/s
+    xs = [m["fields"]["x"] for m in vse]
+    assert all(0.0 < x < 0.8 for x in xs), [round(x, 2) for x in xs if not 0.0 < x < 0.8]
 
     lines = status_lines(svc)
     skipped = int(status_value(lines[-1], "skipped"))
@@ -179,3 +182,211 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
     assert "camera lost" in texts
     assert {"gate closed (corrupt: empty)", "gate closed (corrupt: dtype float32)"} <= texts
     assert "reopened" in svc.stderr
+
+
+# --- link and autopilot --------------------------------------------------------------
+
+def tlog_packets(path: Path) -> list[tuple[float, bytes]]:
+    """(unix time, packet) of every complete record; stops at a torn last record."""
+    data = path.read_bytes()
+    out, i = [], 0
+    while i + 8 + 12 <= len(data) and data[i + 8] == 0xFD:
+        size = 12 + data[i + 9] + (13 if data[i + 10] & 0x01 else 0)
+        if i + 8 + size > len(data):
+            break
+        out.append((struct.unpack(">Q", data[i:i + 8])[0] * 1e-6, data[i + 8:i + 8 + size]))
+        i += 8 + size
+    return out
+
+
+def tlog_messages(path: Path) -> list[tuple[float, object]]:
+    mav = mavlink2.MAVLink(None)
+    mav.robust_parsing = True
+    out = []
+    for t, packet in tlog_packets(path):
+        for m in mav.parse_buffer(packet) or []:
+            out.append((t, m))
+    return out
+
+
+def test_udp_peer_gone_10s_returns_as_rebooted_autopilot_then_sigkill(tmp_path, procs):
+    """Link gone 10 s, autopilot back with a reset boot time and no ATTITUDE stream."""
+    port = free_udp_port()
+    p1 = peer(tmp_path, procs, port, "--attitude-hz", "50", "--boot-ms-start", "5000000")
+    tlog = tmp_path / "run.tlog"
+    svc = service(tmp_path, procs, "--source", "synthetic:clear", "--mavlink",
+                  f"udpout:127.0.0.1:{port}", "--tlog", str(tlog))
+    assert wait_for(lambda: len(p1.messages("VISION_SPEED_ESTIMATE")) > 40, 40.0, 0.1), \
+        svc.stderr[-3000:]
+    rss_before = rss_kb(svc.proc.pid)
+    p1.stop()
+    gone_unix, gone = time.time(), time.monotonic()
+    sleep_until(gone + 10.0, svc)
+    rss_gone = rss_kb(svc.proc.pid)
+    # the autopilot rebooted: boot time back near 0, ATTITUDE only once requested, yaw 90
+    p2 = peer(tmp_path, procs, port, "--attitude-hz", "0", "--yaw-deg", "90", name="peer2")
+    back = time.monotonic()
+    assert wait_for(lambda: len(p2.messages("VISION_SPEED_ESTIMATE")) > 20, 15.0, 0.1), \
+        svc.stderr[-3000:]
+    rss_back = rss_kb(svc.proc.pid)
+    sleep_until(time.monotonic() + 1.0, svc)
+    assert svc.proc.poll() is None
+    kill_unix = time.time()
+    code, _ = svc.stop(signal.SIGKILL)
+    assert code == -signal.SIGKILL
+
+    # streams re-requested from the rebooted autopilot, and nothing sent before its ATTITUDE
+    requests = [m for m in p2.messages("COMMAND_LONG")
+                if m["fields"]["command"] == 511 and int(m["fields"]["param1"]) == 30]
+    assert requests, "SET_MESSAGE_INTERVAL(ATTITUDE) not sent again after the reboot"
+    vse2 = p2.messages("VISION_SPEED_ESTIMATE")
+    assert vse2[0]["mono"] > requests[0]["mono"]
+    assert vse2[0]["mono"] - back < 8.0
+    for m in vse2:  # rotated with the new yaw (90 deg: surge points east), never the old 0
+        assert abs(m["fields"]["x"]) < 0.1 and 0.1 < m["fields"]["y"] < 0.8, m["fields"]
+    # in the tlog: no VISION_SPEED_ESTIMATE while no ATTITUDE was fresh
+    msgs = tlog_messages(tlog)
+    first_att2 = min(t for t, m in msgs if m.get_type() == "ATTITUDE" and t > gone_unix)
+    stale = [t for t, m in msgs if m.get_type() == "VISION_SPEED_ESTIMATE"
+             and gone_unix + 0.3 < t < first_att2]
+    assert not stale, f"{len(stale)} VISION_SPEED_ESTIMATE sent while ATTITUDE was absent"
+    # the link kept its memory bounded while nobody listened
+    assert rss_gone - rss_before < 8_000 and rss_back - rss_before < 10_000, \
+        (rss_before, rss_gone, rss_back)
+    lines = status_lines(svc)
+    assert any(status_value(line, "link") == "down" for line in lines)
+    assert status_value(lines[-1], "link") == "up"
+    assert "heartbeat lost" in svc.stderr and "attitude history cleared" in svc.stderr
+    assert "Traceback" not in svc.stderr
+    # SIGKILL: the tlog is readable to the end and misses at most the last second
+    n = tlog_records(tlog)
+    assert len(mavlogdump(tlog)) == n
+    assert tlog_packets(tlog)[-1][0] > kill_unix - 1.0
+
+
+def pty_peer(tmp: Path, procs: list, link: Path, name: str) -> Peer:
+    p = Peer(tmp, "--pty", "--attitude-hz", "50", "--duration", "300", name=name)
+    procs.append(p)
+    tmp_link = link.with_suffix(".new")
+    tmp_link.unlink(missing_ok=True)
+    tmp_link.symlink_to(p.address)
+    os.replace(tmp_link, link)  # the device path the service uses now names the new pty
+    return p
+
+
+def test_serial_pty_closed_and_reopened(tmp_path, procs):
+    device = tmp_path / "ttyAP"
+    p1 = pty_peer(tmp_path, procs, device, "pty1")
+    svc = service(tmp_path, procs, "--source", "synthetic:clear", "--mavlink",
+                  f"{device},115200")
+    assert wait_for(lambda: len(p1.messages("VISION_SPEED_ESTIMATE")) > 20, 40.0, 0.1), \
+        svc.stderr[-3000:]
+    p1.stop()  # the autopilot's end of the cable goes away
+    sleep_until(time.monotonic() + 3.0, svc)
+    p2 = pty_peer(tmp_path, procs, device, "pty2")
+    back = time.monotonic()
+    assert wait_for(lambda: len(p2.messages("VISION_SPEED_ESTIMATE")) > 20, 15.0, 0.1), \
+        svc.stderr[-3000:]
+    assert p2.messages("VISION_SPEED_ESTIMATE")[0]["mono"] - back < 6.0
+    assert p2.messages("DISTANCE_SENSOR") and p2.messages("HEARTBEAT")
+    stop_cleanly(svc)
+    assert "link" in svc.stderr and "down" in svc.stderr
+
+
+class TcpAutopilot:
+    """A TCP server in the test: counts the MAVLink messages of each connection."""
+
+    def __init__(self) -> None:
+        self.port = 0
+        self.conns: list[dict[str, int]] = []
+        self.reading = threading.Event()
+        self.reading.set()
+        self._stop = threading.Event()
+        self._conn: socket.socket | None = None
+        self.listen()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def listen(self) -> None:
+        self._srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self._srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._srv.bind(("127.0.0.1", self.port))
+        self.port = self._srv.getsockname()[1]
+        self._srv.listen(1)
+        self._srv.settimeout(0.1)
+
+    def unlisten(self) -> None:
+        self._srv.close()
+
+    def reset(self) -> None:
+        """Abort the current connection with an RST."""
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+            conn.close()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            if self._conn is None:
+                try:
+                    conn, _ = self._srv.accept()
+                except OSError:  # timeout, or not listening
+                    time.sleep(0.05)
+                    continue
+                conn.settimeout(0.1)
+                self._conn, counts = conn, {}
+                mav = mavlink2.MAVLink(None)
+                mav.robust_parsing = True
+                self.conns.append(counts)
+            if not self.reading.is_set():
+                time.sleep(0.05)
+                continue
+            try:
+                data = self._conn.recv(65536)
+            except TimeoutError:
+                continue
+            except (OSError, AttributeError):
+                self._conn = None
+                continue
+            if not data:
+                self._conn = None
+                continue
+            for m in mav.parse_buffer(data) or []:
+                counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.reset()
+        self._srv.close()
+
+
+def test_tcp_reset_refused_and_stalled_reconnects_with_bounded_memory(tmp_path, procs):
+    ap = TcpAutopilot()
+    try:
+        svc = service(tmp_path, procs, "--source", "synthetic:clear", "--mavlink",
+                      f"tcp:127.0.0.1:{ap.port}")
+        assert wait_for(lambda: ap.conns and ap.conns[0].get("DISTANCE_SENSOR", 0) > 10,
+                        40.0, 0.1), svc.stderr[-3000:]
+        rss0 = rss_kb(svc.proc.pid)
+        ap.unlisten()
+        ap.reset()  # connection reset by peer, and nobody listens for 3 s
+        sleep_until(time.monotonic() + 3.0, svc)
+        ap.listen()
+        assert wait_for(lambda: len(ap.conns) >= 2 and ap.conns[1].get("DISTANCE_SENSOR", 0)
+                        > 10, 10.0, 0.1), svc.stderr[-3000:]
+        assert ap.conns[1].get("HEARTBEAT", 0) >= 1
+        ap.reading.clear()  # the peer stops reading: the socket buffers fill up
+        sleep_until(time.monotonic() + 4.0, svc)
+        rss_stalled = rss_kb(svc.proc.pid)
+        before = sum(ap.conns[-1].values())
+        ap.reading.set()
+        assert wait_for(lambda: sum(ap.conns[-1].values()) > before + 100, 10.0, 0.1)
+        assert wait_for(lambda: ap.conns[-1].get("DISTANCE_SENSOR", 0) > 60, 10.0, 0.1)
+        lines = status_lines(svc)
+        assert float(status_value(lines[-1], "fps")) > 20  # the vision loop never waited
+        stop_cleanly(svc)
+    finally:
+        ap.close()
+    assert rss_stalled - rss0 < 8_000, (rss0, rss_stalled)
+    assert "connection" in svc.stderr.lower()
