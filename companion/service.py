@@ -149,8 +149,9 @@ class Service:
 
     @staticmethod
     def _state(est: Estimate, reason: str) -> str:
+        # Kept coarse: each change of this text goes to the autopilot as a STATUSTEXT.
         if est.speed_ok:
-            return "delivering" + (" line" if est.line_ok else "")
+            return "delivering"
         return f"gate closed ({reason})" if reason else "gate closed"
 
     def _status_line(self, state: str, interval: float, frames_before: int) -> str:
