@@ -129,3 +129,24 @@ def test_no_velocity_channel_closes_the_speed_gate_after_max_gap():
     open_until = max(i for i, e in enumerate(est) if e.speed_ok)
     assert 0 < (open_until - 39) * DT <= gap + 1e-9  # coasts a little, never past the gap
     assert est[-1].altitude_ok  # altitude is a separate gate
+
+
+def test_a_channel_disagreeing_with_a_supported_state_is_the_one_reset():
+    def make(i, t, rng):
+        m = measurement(i, t, rng)
+        if i >= 100:  # the line template locks onto the wrong patch: +0.3 m/s
+            r = m.rate
+            m = Measurement(m.index, m.t, m.dt, m.verdict, m.line,
+                            LineRate(ok=True, u=r.u + 0.3, v=r.v), m.altimeter, m.tokens)
+        return m
+
+    rng = np.random.default_rng(1)
+    f = Fusion(FusionParams(max_rejections=5))
+    resets = []
+    for i in range(200):
+        e = f.update(make(i, i * DT, rng))
+        resets.append("line_rate" in f.channels_to_reset)
+        assert "tokens" not in f.channels_to_reset
+    assert any(resets[100:110]) and not any(resets[:100])
+    assert e.reset_counter == 0  # the fused state was never thrown away
+    assert abs(e.u - truth(199 * DT)[0]) < 0.01

@@ -110,3 +110,30 @@ def test_recorded_run_replays_to_the_live_numbers(tmp_path):
         assert abs(float(row["u_mps"]) - m["fields"]["x"]) < 1e-5  # yaw 0: north = surge
         assert abs(float(row["v_mps"]) - m["fields"]["y"]) < 1e-5
     assert matched >= 0.9 * len(live)
+
+
+def test_progress_bar_on_a_terminal(tmp_path):
+    import os
+    import pty
+
+    out = tmp_path / "s"
+    assert companion("simulate", "--scenario", "clear", "--out", str(out), "--frames",
+                     "20").returncode == 0
+    master, slave = pty.openpty()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "companion", "replay", str(out / "video.avi"), "--config",
+         str(out / "config.toml"), "--csv", str(tmp_path / "o.csv")],
+        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=slave)
+    os.close(slave)
+    seen = b""
+    while True:
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:
+            break
+        if not chunk:
+            break
+        seen += chunk
+    os.close(master)
+    assert proc.wait(120) == 0
+    assert b"\r[" in seen and b"20/20 frames" in seen
