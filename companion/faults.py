@@ -70,6 +70,10 @@ class FaultySource:
         self._last: np.ndarray | None = None
 
     @property
+    def last_t(self) -> float:
+        return self.inner.last_t
+
+    @property
     def finished(self) -> bool:
         return getattr(self.inner, "finished", False)
 

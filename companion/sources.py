@@ -31,12 +31,51 @@ class SourceError(RuntimeError):
 
 
 class FrameSource(Protocol):
+    """``read`` returns the next image or None; ``last_t`` is that image's capture time
+    on the monotonic clock (what the velocity's dt and the MAVLink ``usec`` are made of)."""
+
     name: str
     fps: float
+    last_t: float
 
     def open(self) -> None: ...
     def read(self) -> np.ndarray | None: ...
     def close(self) -> None: ...
+
+
+class FrameClock:
+    """Capture times of a source that plays at its own frame rate (a file, the scene).
+
+    Frame i is stamped ``t0 + i / fps`` — the time the camera would have taken it — and,
+    when ``realtime``, delivered no earlier than that. A consumer that falls more than a
+    second behind restarts the clock rather than being fed a backlog.
+    """
+
+    def __init__(self, fps: float, realtime: bool) -> None:
+        self.fps = fps
+        self.realtime = realtime
+        self.start()
+
+    def start(self) -> None:
+        self.t0 = time.monotonic()
+        self.i = 0
+
+    def due(self) -> int:
+        """Index of the frame a live camera would be delivering now."""
+        return max(self.i, int((time.monotonic() - self.t0) * self.fps))
+
+    def stamp(self, index: int) -> float:
+        """Wait for frame ``index`` (when realtime) and return its capture time."""
+        t = self.t0 + index / self.fps
+        if self.realtime:
+            delay = t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -1.0:
+                self.t0, index = time.monotonic(), 0
+                t = self.t0
+        self.i = index + 1
+        return t
 
 
 class VideoCaptureSource:
@@ -56,8 +95,9 @@ class VideoCaptureSource:
         self.is_file = is_file
         self.fps = camera.fps
         self.finished = False
+        self.last_t = 0.0
         self._cap: cv2.VideoCapture | None = None
-        self._next_t = 0.0
+        self._clock: FrameClock | None = None
 
     def open(self) -> None:
         cap = cv2.VideoCapture(self.target)
@@ -74,21 +114,18 @@ class VideoCaptureSource:
         fps = cap.get(cv2.CAP_PROP_FPS)
         self.fps = fps if fps and 0 < fps < 1000 else self.camera.fps
         self._cap = cap
-        self._next_t = time.monotonic()
+        self._clock = FrameClock(self.fps, self.service.realtime) if self.is_file else None
 
     def read(self) -> np.ndarray | None:
         if self._cap is None:
             return None
-        if self.is_file and self.service.realtime:
-            delay = self._next_t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            self._next_t = max(self._next_t + 1.0 / self.fps, time.monotonic() - 1.0)
         ok, image = self._cap.read()
         if not ok:
             if self.is_file:
                 self.finished = True
             return None
+        clock = self._clock
+        self.last_t = time.monotonic() if clock is None else clock.stamp(clock.i)
         return image
 
     def close(self) -> None:
@@ -111,21 +148,19 @@ class SyntheticSource:
         self.name = f"synthetic:{scenario}"
         self.fps = self.scene.fps
         self.finished = False
-        self.service = service
-        self._i = 0
-        self._next_t = 0.0
+        self.last_t = 0.0
+        self._clock = FrameClock(self.fps, service.realtime)
 
     def open(self) -> None:
-        self._next_t = time.monotonic()
+        self._clock.start()
 
     def read(self) -> np.ndarray | None:
-        if self.service.realtime:
-            delay = self._next_t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            self._next_t = max(self._next_t + 1.0 / self.fps, time.monotonic() - 1.0)
-        image, _ = self.scene.render(self._i)
-        self._i += 1
+        # Like a camera, the scene runs on while we are busy: render the frame that is
+        # due now (skipping the ones missed), stamped with the time it was "taken".
+        clock = self._clock
+        index = clock.due() if clock.realtime else clock.i
+        self.last_t = clock.stamp(index)
+        image, _ = self.scene.render(index)
         return image
 
     def close(self) -> None:
@@ -234,7 +269,7 @@ class Capture:
             return self._frame
 
     def _publish(self, image: np.ndarray) -> None:
-        frame = Frame(index=self._index, t=time.monotonic(), image=image)
+        frame = Frame(index=self._index, t=self.source.last_t, image=image)
         self._index += 1
         with self._cond:
             if self.lossless:

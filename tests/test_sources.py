@@ -1,0 +1,87 @@
+"""Frame sources and the capture thread: frame times, latest-frame-wins, end of file."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from companion.camera import CameraParams
+from companion.service_params import ServiceParams
+from companion.sources import Capture, SourceError, frame_problem, open_source
+
+
+def test_synthetic_frames_are_stamped_on_the_scene_clock():
+    src = open_source("synthetic:clear", CameraParams(), ServiceParams(realtime=True))
+    src.open()
+    stamps = []
+    for _ in range(6):
+        src.read()
+        stamps.append(src.last_t)
+        time.sleep(0.05)  # a slow consumer: the scene runs on and frames are skipped
+    steps = np.diff(stamps) * src.fps
+    assert np.allclose(steps, np.round(steps), atol=1e-6)  # whole frame periods
+    assert steps.min() >= 1 and steps.max() >= 2
+
+
+def test_capture_keeps_only_the_newest_frame():
+    cap = Capture(open_source("synthetic:clear", CameraParams(), ServiceParams()),
+                  ServiceParams())
+    cap.start()
+    try:
+        first = cap.latest(timeout=10.0)
+        assert first is not None
+        time.sleep(0.5)  # ~15 frames arrive meanwhile; only the newest is kept
+        newest = cap.latest(timeout=1.0)
+        assert newest is not None and newest.index > first.index
+        assert cap.stats.dropped >= 5
+        periods = (newest.t - first.t) * 30.0
+        assert periods >= 5 and abs(periods - round(periods)) < 1e-6
+    finally:
+        cap.stop()
+
+
+def test_video_file_plays_every_frame_then_finishes(tmp_path):
+    path = tmp_path / "v.avi"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 25.0, (64, 48))
+    for i in range(10):
+        w.write(np.full((48, 64, 3), i * 20, np.uint8))
+    w.release()
+    svc = ServiceParams(realtime=False)
+    cap = Capture(open_source(str(path), CameraParams(), svc), svc, lossless=True)
+    cap.start()
+    frames = []
+    try:
+        while (f := cap.latest(timeout=2.0)) is not None:
+            frames.append(f)
+    finally:
+        cap.stop()
+    assert [f.index for f in frames] == list(range(10))
+    assert np.allclose(np.diff([f.t for f in frames]), 1 / 25.0)
+    assert cap.stats.finished
+
+
+def test_bad_specs_are_refused_with_their_name():
+    with pytest.raises(SourceError, match="camera index"):
+        open_source("camera:x", CameraParams(), ServiceParams())
+    with pytest.raises(SourceError, match="nosuch"):
+        open_source("synthetic:nosuch", CameraParams(), ServiceParams())
+    with pytest.raises(SourceError, match="faults"):
+        open_source("synthetic:clear?faults=melt@1", CameraParams(), ServiceParams())
+
+
+@pytest.mark.parametrize(
+    ("image", "why"),
+    [
+        (None, "empty"),
+        (np.zeros((0, 0, 3), np.uint8), "empty"),
+        (np.zeros((480, 640, 3), np.float32), "dtype"),
+        (np.zeros((480, 640), np.uint8), "shape"),
+        (np.zeros((240, 320, 3), np.uint8), "size"),
+    ],
+)
+def test_frame_problems_are_named(image, why):
+    assert why in frame_problem(image, 640, 480)
+    assert frame_problem(np.zeros((480, 640, 3), np.uint8), 640, 480) is None
