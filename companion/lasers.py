@@ -299,6 +299,7 @@ class LaserAltimeter:
         h, w = image_bgr.shape[:2]
         spots: list[tuple[float, float, float] | None] = [None] * self.n_lasers
         r = p.search_radius_px
+        tracked: dict[int, tuple[float, float, float]] = {}
         for j, last in enumerate(self._last):
             if last is None:
                 continue
@@ -312,8 +313,11 @@ class LaserAltimeter:
             found = find_peaks(score, win[:, :, 2], 1, p.centroid_radius_px, p.min_contrast)
             if found:
                 cx, cy, con = found[0]
-                cand = (cx + x0, cy + y0, con)
-                if self._trajectory_cost(np.array([cand[:2]]))[0, j] < p.trajectory_gate_px:
+                tracked[j] = (cx + x0, cy + y0, con)
+        if tracked:  # one trajectory test for all tracked spots
+            cost = self._trajectory_cost(np.array([c[:2] for c in tracked.values()]))
+            for k, (j, cand) in enumerate(tracked.items()):
+                if cost[k, j] < p.trajectory_gate_px:
                     spots[j] = cand
         if any(s is None for s in spots):
             score = cv2.bitwise_and(spot_score(image_bgr, p.green_weight, p.blue_weight),

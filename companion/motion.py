@@ -18,10 +18,13 @@ observation: the ray ``r' = (x', y', 1)`` becomes ``R r'`` and its depth ``Z' (R
 To first order this subtracts the pinhole rotational flow ``dx_rot = x y wx - (1 + x^2) wy +
 y wz``, ``dy_rot = (1 + y^2) wx - x y wy - x wz`` (times dt).
 
-Robustness: iteratively reweighted least squares with Tukey's biweight, scale from the
-median absolute deviation, started from the median of the tokens' estimates (eq. 16 with
-unit weights is the first step). The covariance comes from the weighted residuals and the
-number of inliers.
+Robustness (added to the paper): the start is an exhaustive RANSAC over the single-token
+solutions of eq. 16 (one token suffices, as the paper notes), the hypothesis most tokens
+agree with within ``consensus_px`` — the rigid seabed when its tokens are the largest
+coherent group, even if another group (tokens caught by drifting caustics) moves
+coherently too; then iteratively reweighted least squares with Tukey's biweight, scale
+from the median absolute deviation. The covariance comes from the weighted residuals and
+the number of inliers.
 """
 
 from __future__ import annotations
@@ -42,6 +45,10 @@ _TUKEY_C = 4.685  # biweight constant for 95 % efficiency under Gaussian noise
 class MotionParams:
     min_tokens: int = param(4, "no estimate below this many tokens (inliers)", lo=1, hi=1000)
     irls_iterations: int = param(4, "reweighting iterations of the robust fit", lo=0, hi=50)
+    consensus_px: float = param(
+        1.0, "RANSAC start: tokens whose displacements agree within this, pixels, support "
+        "one rigid-seabed hypothesis", lo=0.01, hi=50.0,
+    )
     min_scale_px: float = param(
         0.05, "floor of the robust residual scale, pixels (noise of a sub-pixel match)",
         lo=1e-4, hi=10.0,
@@ -86,31 +93,46 @@ def tukey_weights(r: np.ndarray, scale: float) -> np.ndarray:
 
 
 def robust_translation(A: np.ndarray, b: np.ndarray, d0: np.ndarray, N: np.ndarray,
-                       iterations: int, min_scale: float
+                       iterations: int, min_scale: float, consensus: float
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Tukey-IRLS solution of ``A (d0 + N s) = b`` over s, per-token weights.
 
     ``d0`` fixes the known part of ``d`` (the heave, eq. 16) and the columns of ``N``
     span the unknown part (eq. 16: dx, dy; eq. 17: dx, dy, dz). Returns ``d``, its
-    covariance and the per-token weights.
+    covariance and the per-token weights. ``consensus`` is the RANSAC inlier distance in
+    the units of ``b``.
     """
     An, bn = A @ N, b - A @ d0
     n_tok = len(b) // 2
-    # Start from the per-token medians: eq. 16 made robust (eq. 17 starts with dz = 0).
-    w_tok = np.ones(n_tok)
+    # Start: every token alone gives the rigid-seabed translation (eq. 16 with one token,
+    # eq. 17 with dz = 0); the hypothesis most tokens agree with within ``consensus``
+    # wins (exhaustive RANSAC), and the mean of its supporters starts the reweighting.
+    # Other coherent groups (tokens following the caustic layers) then get zero weight,
+    # even when together they outnumber the seabed's tokens.
     k = An.shape[1]
     blocks = An.reshape(n_tok, 2, k)[:, :, :2]
     per_token = np.linalg.solve(blocks, bn.reshape(n_tok, 2, 1))[:, :, 0]
+    d2 = ((per_token[:, None, :] - per_token[None, :, :]) ** 2).sum(axis=2)
+    support = d2 < consensus**2
+    count = support.sum(axis=1) - np.sqrt(d2).sum(axis=1) * 1e-9 / consensus  # ties: tighter
     s = np.zeros(k)
-    s[:2] = np.median(per_token, axis=0)
+    active = support[int(np.argmax(count))]
+    s[:2] = per_token[active].mean(axis=0)
+    w_prev = None
     for _ in range(iterations + 1):
         r = (bn - An @ s).reshape(-1, 2)
         r_tok = np.hypot(r[:, 0], r[:, 1])
-        k = len(r_tok) // 2
-        scale = max(1.4826 * float(np.partition(r_tok, k)[k]), min_scale)
+        # Scale from the tokens in the fit (a majority of outliers must not inflate it).
+        r_in = r_tok[active]
+        scale = max(1.4826 * float(np.partition(r_in, len(r_in) // 2)[len(r_in) // 2]),
+                    min_scale)
         w_tok = tukey_weights(r_tok, scale)
+        active = w_tok > 0
         if w_tok.sum() < 1e-9:
             break
+        if w_prev is not None and np.abs(w_tok - w_prev).max() < 1e-3:
+            break  # converged: s already solves with these weights
+        w_prev = w_tok
         w = np.repeat(w_tok, 2)
         AtW = An.T * w
         s = np.linalg.solve(AtW @ An, AtW @ bn)
@@ -165,8 +187,9 @@ class MotionEstimator:
             d0, N = np.zeros(3), np.eye(3)
         else:  # eq. 16: the body heave fixes one direction of the camera displacement
             d0, N = self._e * float(heave_w) * dt, self._N_heave
-        min_scale = p.min_scale_px / self._f * float(np.median(depth))
-        d, cov, w_tok = robust_translation(A, b, d0, N, p.irls_iterations, min_scale)
+        px_to_b = float(np.partition(depth, n // 2)[n // 2]) / self._f  # a pixel, in b's units
+        d, cov, w_tok = robust_translation(A, b, d0, N, p.irls_iterations,
+                                           p.min_scale_px * px_to_b, p.consensus_px * px_to_b)
         inliers = int(np.count_nonzero(w_tok > 0))
         if inliers < p.min_tokens:
             return TokenVelocity(ok=False, n_tokens=n, n_inliers=inliers)

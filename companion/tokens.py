@@ -19,9 +19,10 @@ displacement between two consecutive frames only.
 
 The tracking image (added to the paper, which tracks raw intensity):
 
-1. the green channel (underwater the red is dark and carries the laser spots), averaged
-   and sub-sampled by ``track_subsample`` (eq. 9 with S = 2): a quarter of the pixels to
-   filter and correlate, the sub-pixel peak keeps the precision;
+1. the green channel (underwater the red is dark and carries the laser spots), optionally
+   averaged and sub-sampled by ``track_subsample`` (eq. 9): the default 1 keeps full
+   resolution, a per-token precision of ~0.09 px; 2 is ~1.3x faster at ~0.14 px, which
+   made the velocity 2.5x less accurate in clear water — precision was chosen;
 2. log intensity: the light (lamps' fall-off, gain steps, caustics) multiplies the
    seabed's albedo, the log makes it an additive layer;
 3. grey opening (erosion then dilation) of the log image by a ``ridge_px`` square: it
@@ -32,7 +33,10 @@ The tracking image (added to the paper, which tracks raw intensity):
    and any slow illumination change, so the correlation sees the albedo only.
 
 Without 3 and 4 the templates of highest contrast under caustics are the folds, and the
-tokens follow the folds at the surface's speed.
+tokens follow the folds at the surface's speed. Detection (eqs. 9-10) runs on the same
+tracking image, so the tokens chosen are those of highest seabed contrast. Tokens that
+still follow a caustic layer move coherently but not with the seabed: the motion
+estimator's RANSAC start (companion.motion) leaves them out.
 """
 
 from __future__ import annotations
@@ -59,7 +63,7 @@ _LOG_LUT = np.round(255.0 * np.log1p(np.arange(256)) / np.log(256.0)).astype(np.
 class TokenParams:
     channel: str = param("green", "image channel tracked", choices=("green", "grey"))
     track_subsample: int = param(
-        2, "averaging and sub-sampling of the tracking image (eq. 9), 1 = full resolution",
+        1, "averaging and sub-sampling of the tracking image (eq. 9), 1 = full resolution",
         lo=1, hi=4,
     )
     ridge_px: int = param(
@@ -155,14 +159,15 @@ def tracking_image(channel: np.ndarray, subsample: int, ridge_px: int, highpass_
     return img.astype(np.float32)
 
 
-def parabolic_peak(c: np.ndarray, x: int, y: int) -> tuple[float, float]:
-    """Sub-pixel offset of the correlation peak at (x, y) by 1-D parabolas in x and y."""
-    def vertex(cm: float, c0: float, cp: float) -> float:
-        den = cm - 2.0 * c0 + cp
-        return 0.5 * (cm - cp) / den if den < 0 else 0.0
-
-    return (vertex(c[y, x - 1], c[y, x], c[y, x + 1]),
-            vertex(c[y - 1, x], c[y, x], c[y + 1, x]))
+def parabolic_peaks(patches: np.ndarray) -> np.ndarray:
+    """Sub-pixel offsets (N, 2) of correlation peaks from their 3x3 neighbourhoods (N, 3, 3),
+    by 1-D parabolas through the peak and its neighbours in x and in y."""
+    c0 = patches[:, 1, 1]
+    cm = np.stack((patches[:, 1, 0], patches[:, 0, 1]), axis=1)
+    cp = np.stack((patches[:, 1, 2], patches[:, 2, 1]), axis=1)
+    den = cm - 2.0 * c0[:, None] + cp
+    safe = np.where(den < 0, den, -1.0)
+    return np.where(den < 0, 0.5 * (cm - cp) / safe, 0.0)
 
 
 class TokenTracker:
@@ -221,7 +226,7 @@ class TokenTracker:
         tpl = img[y0:y0 + t, x0:x0 + t]
         if float(cv2.meanStdDev(tpl)[1][0, 0]) < self.params.min_template_std:
             return None
-        return tpl.copy(), np.array([x0 + (t - 1) / 2, y0 + (t - 1) / 2])
+        return tpl, np.array([x0 + (t - 1) / 2, y0 + (t - 1) / 2])  # a view: img is not reused
 
     def _near_spot(self, pos: np.ndarray, spots: np.ndarray) -> np.ndarray:
         """Which positions (N, 2) have a template overlapping a spot's neighbourhood."""
@@ -232,7 +237,7 @@ class TokenTracker:
         return np.any((d[..., 0] < reach) & (d[..., 1] < reach), axis=1)
 
     def _track(self, img: np.ndarray, guess: np.ndarray | None
-               ) -> tuple[list[int], list[list[float]]]:
+               ) -> tuple[list[int], np.ndarray]:
         """Match every token near its prediction; indices kept and their new centres.
 
         The prediction is linear motion (the token's last displacement), else the median
@@ -245,7 +250,7 @@ class TokenTracker:
         radius = np.where(known, self._r, self._r if self._motion is not None else self._r0)
         step = np.where(known[:, None], self._vel, fallback if fallback is not None else 0.0)
         corner = np.rint(self._pos + step - (t - 1) / 2).astype(int) - radius[:, None]
-        kept, new_pos = [], []
+        kept, corners, patches = [], [], []
         thr = self.params.min_correlation
         for i, ((x0, y0), r) in enumerate(zip(corner.tolist(), radius.tolist(), strict=True)):
             xa, ya = max(0, x0), max(0, y0)
@@ -258,10 +263,12 @@ class TokenTracker:
                 continue
             if mx == 0 or my == 0 or mx == corr.shape[1] - 1 or my == corr.shape[0] - 1:
                 continue  # peak on the search border: the true one may lie outside
-            dx, dy = parabolic_peak(corr, mx, my)
             kept.append(i)
-            new_pos.append([xa + mx + dx + (t - 1) / 2, ya + my + dy + (t - 1) / 2])
-        return kept, new_pos
+            corners.append((xa + mx, ya + my))
+            patches.append(corr[my - 1:my + 2, mx - 1:mx + 2])
+        if not kept:
+            return [], np.zeros((0, 2))
+        return kept, np.array(corners) + parabolic_peaks(np.array(patches)) + (t - 1) / 2
 
     def _spawn(self, img: np.ndarray, spots: np.ndarray) -> None:
         """Seek a new token in every sub-image holding no token and no laser spot.
@@ -279,6 +286,13 @@ class TokenTracker:
         s, t = self._sub, self._t
         var = local_variance(band_pass(img, s), max(1, t // s))
         half = (t - 1) / 2 + 1
+        # Only centres whose template lies inside the image compete (the filters' borders
+        # are artificial).
+        cy = np.arange(var.shape[0]) * s + s / 2 - 0.5
+        cx = np.arange(var.shape[1]) * s + s / 2 - 0.5
+        inside = ((cy >= half) & (cy <= h - 1 - half))[:, None] \
+            & ((cx >= half) & (cx <= w - 1 - half))[None, :]
+        var = np.where(inside, var, -1.0)
         inhibit2 = (p.inhibit_px / self._s) ** 2
         for row in range(p.grid_rows):
             for col in range(p.grid_cols):
@@ -287,14 +301,15 @@ class TokenTracker:
                 # Sub-sampled pixels whose window centre (tracking image) is in the cell.
                 c0, c1 = int(np.ceil(col * cw / s - 0.5)), int(np.ceil((col + 1) * cw / s - 0.5))
                 r0, r1 = int(np.ceil(row * ch / s - 0.5)), int(np.ceil((row + 1) * ch / s - 0.5))
-                sub = var[r0:r1, c0:c1].ravel()
-                best = np.argpartition(sub, -_TRIES)[-_TRIES:] if sub.size > _TRIES else np.arange(sub.size)
+                block = var[r0:r1, c0:c1]
+                sub = block.ravel()
+                best = np.argpartition(sub, -_TRIES)[-_TRIES:] if sub.size > _TRIES \
+                    else np.arange(sub.size)
                 best = best[np.argsort(sub[best])[::-1]]
                 best = best[sub[best] > p.min_variance]
-                i, j = np.divmod(best, c1 - c0)
+                i, j = np.divmod(best, block.shape[1])
                 cand = np.column_stack(((c0 + j) * s + s / 2 - 0.5, (r0 + i) * s + s / 2 - 0.5))
-                inside = np.all((cand >= half) & (cand <= np.array([w, h]) - 1 - half), axis=1)
-                cand = cand[inside & ~self._near_spot(cand, spots)]
+                cand = cand[~self._near_spot(cand, spots)]
                 if len(self._pos) and len(cand):
                     d2 = ((cand[:, None, :] - self._pos[None, :, :]) ** 2).sum(axis=2)
                     cand = cand[d2.min(axis=1) >= inhibit2]
@@ -336,14 +351,16 @@ class TokenTracker:
         guess = self._phase_guess(img)
         self._prev_img = img
         kept, new_pos = self._track(img, guess) if len(self._pos) else ([], [])
-        pairs = np.zeros((0, 2, 2))
-        if kept:
-            pairs = np.stack((self._pos[kept], np.array(new_pos)), axis=1)
-            pairs = pairs[~self._near_spot(pairs[:, 1], spots)]
-        self._motion = np.median(pairs[:, 1] - pairs[:, 0], axis=0) if len(pairs) else None
+        idx, cur = np.array(kept, dtype=int), np.array(new_pos).reshape(-1, 2)
+        keep = ~self._near_spot(cur, spots)
+        idx, cur = idx[keep], cur[keep]
+        pairs = np.stack((self._pos[idx].reshape(-1, 2), cur), axis=1)
+        # Median displacement (the upper one for an even count): the fallback prediction.
+        d = np.sort(pairs[:, 1] - pairs[:, 0], axis=0)
+        self._motion = d[len(d) // 2] if len(d) else None
         templates, pos, vel = [], [], []
         for prev_c, cur_c in pairs:
-            got = self._cut(img, cur_c)
+            got = self._cut(img, cur_c)  # the template is cut again at the new place
             if got is not None:
                 templates.append(got[0])
                 pos.append(got[1])

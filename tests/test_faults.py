@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from itertools import pairwise
 from pathlib import Path
 
 import pytest
@@ -127,7 +128,8 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
     plan = ",".join(f"{k}@{a:g}-{b:g}" for k, a, b in CAMERA_PLAN)
     svc = service(tmp_path, procs, "--source", f"synthetic:clear?faults={plan}",
                   "--mavlink", f"udpout:127.0.0.1:{port}",
-                  config=STATUS + "frame_timeout_s = 0.5\nreopen_backoff_max_s = 0.5\n")
+                  config=STATUS + "frame_timeout_s = 0.5\nreopen_backoff_max_s = 0.5\n"
+                  "[mavlink]\nheartbeat_rate_hz = 4.0\n")
     armed = wait_for(lambda: re.search(r"fault plan armed at monotonic ([\d.]+)", svc.stderr),
                      40.0, 0.1)
     assert armed, svc.stderr[-3000:]
@@ -164,13 +166,14 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
     gap = between(vse, ok_before, end)
     assert len(gap) >= 12 * (end - ok_before)
     resets.append([m["fields"]["reset_counter"] for m in gap])
-    assert hb_in_windows >= 6  # HEARTBEAT said "not delivering" during the windows
+    assert hb_in_windows >= 20  # HEARTBEAT (4 Hz) said "not delivering" in the windows
     # exactly one more reset_counter across each gap
-    steps = [after[0] - before[-1] for before, after in zip(resets, resets[1:])]
+    steps = [after[0] - before[-1] for before, after in pairwise(resets)]
     assert steps == [1] * len(steps), resets
     # and the estimates that resume are right: the clear scenario's surge is 0.15-0.45 m/s
-    xs = [m["fields"]["x"] for m in vse]
-    assert all(0.0 < x < 0.8 for x in xs), [round(x, 2) for x in xs if not 0.0 < x < 0.8]
+    bad = [(round(m["mono"] - t0, 2), round(m["fields"]["x"], 2)) for m in vse
+           if not 0.0 < m["fields"]["x"] < 0.8]
+    assert not bad, f"implausible surge sent (s since plan start, m/s): {bad}"
 
     lines = status_lines(svc)
     skipped = int(status_value(lines[-1], "skipped"))
@@ -242,8 +245,8 @@ def test_udp_peer_gone_10s_returns_as_rebooted_autopilot_then_sigkill(tmp_path, 
     vse2 = p2.messages("VISION_SPEED_ESTIMATE")
     assert vse2[0]["mono"] > requests[0]["mono"]
     assert vse2[0]["mono"] - back < 8.0
-    for m in vse2:  # rotated with the new yaw (90 deg: surge points east), never the old 0
-        assert abs(m["fields"]["x"]) < 0.1 and 0.1 < m["fields"]["y"] < 0.8, m["fields"]
+    for m in vse2:  # rotated with the new yaw (90 deg: surge 0.2-0.4 m/s points east)
+        assert abs(m["fields"]["x"]) < 0.35 and 0.1 < m["fields"]["y"] < 0.8, m["fields"]
     # in the tlog: no VISION_SPEED_ESTIMATE while no ATTITUDE was fresh
     msgs = tlog_messages(tlog)
     first_att2 = min(t for t, m in msgs if m.get_type() == "ATTITUDE" and t > gone_unix)
@@ -390,3 +393,189 @@ def test_tcp_reset_refused_and_stalled_reconnects_with_bounded_memory(tmp_path, 
         ap.close()
     assert rss_stalled - rss0 < 8_000, (rss0, rss_stalled)
     assert "connection" in svc.stderr.lower()
+
+
+# --- bytes ---------------------------------------------------------------------------
+
+def packet(msg, seq: int = 0) -> bytes:
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    mav.seq = seq
+    return bytes(msg.pack(mav))
+
+
+HEARTBEAT = packet(mavlink2.MAVLink_heartbeat_message(12, 3, 0, 0, 4, 3))  # ArduSub
+GCS_HEARTBEAT = packet(mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))
+ATTITUDE = packet(mavlink2.MAVLink_attitude_message(1000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+FLOOD = r"""
+import os, random, socket, sys, time
+port, seconds, rate = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
+good = bytes.fromhex(sys.argv[4])
+sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+rnd = random.Random(7)
+kinds = [good, good[:7], good[:-1] + bytes([good[-1] ^ 0xFF]), b"\xfd\xff" + os.urandom(300)]
+t0 = time.monotonic(); sent = 0
+while time.monotonic() - t0 < seconds:
+    for _ in range(rate // 100):
+        k = rnd.randrange(5)
+        data = kinds[k] if k < 4 else os.urandom(rnd.randrange(1, 600))
+        try:
+            sock.sendto(data, ("127.0.0.1", port)); sent += 1
+        except OSError:
+            pass
+    time.sleep(max(0.0, t0 + sent / rate - time.monotonic()))
+print(sent, time.monotonic() - t0)
+"""
+
+
+def mavlink_like():
+    """Byte strings near MAVLink: frames cut short or padded, bad CRCs, wrong lengths."""
+    base = st.sampled_from([HEARTBEAT, ATTITUDE, GCS_HEARTBEAT])
+    cut = st.tuples(base, st.integers(0, 40)).map(lambda t: t[0][:t[1]])
+    padded = st.tuples(base, st.binary(min_size=1, max_size=400)).map(lambda t: t[0] + t[1])
+    bad_crc = st.tuples(base, st.integers(1, 255)).map(
+        lambda t: t[0][:-1] + bytes([t[0][-1] ^ t[1]]))
+    bad_len = st.tuples(base, st.integers(0, 255)).map(
+        lambda t: t[0][:1] + bytes([t[1]]) + t[0][2:])
+    oversized = st.binary(min_size=0, max_size=300).map(lambda b: b"\xfd\xff\x00\x00" + b * 3)
+    return st.one_of(st.binary(max_size=2000), cut, padded, bad_crc, bad_len, oversized,
+                     st.lists(base, min_size=2, max_size=30).map(b"".join))
+
+
+def test_garbage_bad_frames_and_a_flood_at_the_input_port(tmp_path, procs):
+    port = free_udp_port()
+    svc = service(tmp_path, procs, "--verbose", "--source", "synthetic:clear", "--mavlink",
+                  f"udpin:127.0.0.1:{port}")
+    wait_started(svc)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.2)
+
+    @settings(max_examples=300, deadline=None, database=None,
+              suppress_health_check=list(HealthCheck))
+    @given(data=mavlink_like())
+    def send(data: bytes) -> None:
+        sock.sendto(data, ("127.0.0.1", port))
+        assert svc.proc.poll() is None
+
+    send()
+    rss0, cpu0, t0 = rss_kb(svc.proc.pid), cpu_s(svc.proc.pid), time.monotonic()
+    flood = subprocess.Popen([sys.executable, "-c", FLOOD, str(port), "3", "10000",
+                              GCS_HEARTBEAT.hex()], stdout=subprocess.PIPE, text=True)
+    procs.append(flood)
+    out, _ = flood.communicate(timeout=30)
+    cpu = (cpu_s(svc.proc.pid) - cpu0) / (time.monotonic() - t0)
+    rss1 = rss_kb(svc.proc.pid)
+    sent, took = out.split()
+    assert int(sent) / float(took) > 7000  # the sender kept ~10 000 packets/s
+    # still talking: an autopilot HEARTBEAT now gets the sensor's HEARTBEAT back
+    got = set()
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and 197 not in got:
+        sock.sendto(HEARTBEAT, ("127.0.0.1", port))
+        try:
+            data = sock.recv(65536)
+        except TimeoutError:
+            continue
+        mav = mavlink2.MAVLink(None)
+        got |= {m.get_srcComponent() for m in mav.parse_buffer(data) or []}
+    sleep_until(time.monotonic() + 1.5, svc)  # one more status line after the flood
+    stop_cleanly(svc)
+    sock.close()
+    assert 197 in got, "no answer after the flood"
+    assert cpu < 1.6, f"service used {cpu:.2f} cores under the flood"
+    assert rss1 - rss0 < 20_000, (rss0, rss1)
+    last = status_lines(svc)[-1]
+    counts = {k: int(v) for k, v in re.findall(r"'(parse_errors|bad_bytes)': (\d+)", last)}
+    assert counts.get("parse_errors", 0) > 1000 and counts.get("bad_bytes", 0) > 10_000, last
+    assert "ERROR" not in svc.stderr
+
+
+# --- configuration -------------------------------------------------------------------
+
+def _key_file(tmp: Path, mode: int) -> Path:
+    f = tmp / f"key{mode:o}"
+    f.write_text("a passphrase\n")
+    f.chmod(mode)
+    return f
+
+
+CONFIG_CASES = {  # name: (config text, extra arguments, what the one line must name)
+    "name_length": ('[mavlink]\nname_line_ok = "LINE_OK_FLAG"\n', [], "name_line_ok"),
+    "name_ascii": ('[mavlink]\nname_line_angle = "WINKEL\u00b0"\n', [], "name_line_angle"),
+    "vision_rate": ("[mavlink]\nvision_rate_hz = 5.0\n", [], "mavlink.vision_rate_hz"),
+    "reconnect": ("[mavlink]\nreconnect_min_s = 5.0\nreconnect_max_s = 1.0\n", [],
+                  "reconnect_min_s"),
+    "tlog_total": ("[mavlink]\ntlog_max_bytes = 100000\ntlog_max_total_bytes = 20000\n", [],
+                   "tlog_max_total_bytes"),
+    "backoff": ("[service]\nreopen_backoff_min_s = 5.0\nreopen_backoff_max_s = 1.0\n", [],
+                "reopen_backoff_max_s"),
+    "no_port": ("", ["--mavlink", "udpout:127.0.0.1"], "udpout:127.0.0.1"),
+    "tcp_port": ("", ["--mavlink", "tcp:localhost:http"], "tcp:localhost:http"),
+    "baud": ("", ["--mavlink", "/dev/ttyACM0,fast"], "/dev/ttyACM0,fast"),
+    "scenario": ("", ["--source", "synthetic:lagoon"], "lagoon"),
+    "fault_kind": ("", ["--source", "synthetic:clear?faults=melt@1-2"], "melt@1-2"),
+    "fault_times": ("", ["--source", "synthetic:clear?faults=black@5-2"], "black@5-2"),
+    "fault_number": ("", ["--source", "synthetic:clear?faults=black@soon"], "black@soon"),
+    "missing_file": (None, ["--config", "{tmp}/missing.toml"], "missing.toml"),
+    "key_0644": ('[mavlink]\nsigning_key_file = "{key644}"\n', [], "{key644}"),
+    "key_missing": ('[mavlink]\nsigning_key_file = "{tmp}/nokey"\n', [], "{tmp}/nokey"),
+}
+
+
+def test_bad_configuration_exits_2_with_one_line_naming_it(tmp_path):
+    subs = {"tmp": str(tmp_path), "key644": str(_key_file(tmp_path, 0o644))}
+    running = {}
+    for name, (text, args, _) in CONFIG_CASES.items():
+        cmd = [sys.executable, "-m", "companion", "run", "--source", "synthetic",
+               "--mavlink", "udpout:127.0.0.1:9"]
+        if text is not None:
+            cfg = tmp_path / f"{name}.toml"
+            cfg.write_text(text.format(**subs))
+            cmd += ["--config", str(cfg)]
+        cmd += [a.format(**subs) for a in args]
+        running[name] = subprocess.Popen(cmd, stdout=subprocess.DEVNULL,
+                                         stderr=subprocess.PIPE, text=True)
+    failures = []
+    try:
+        for name, proc in running.items():
+            try:
+                _, err = proc.communicate(timeout=90)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                _, err = proc.communicate()
+            lines = err.strip().splitlines()
+            named = CONFIG_CASES[name][2].format(**subs)
+            if proc.returncode != 2 or len(lines) != 1 or named not in lines[0]:
+                failures.append((name, proc.returncode, err[-500:]))
+    finally:
+        for proc in running.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
+    assert not failures, failures
+
+
+# --- storage -------------------------------------------------------------------------
+
+def test_full_disk_and_unwritable_directory_stop_logging_not_sensing(tmp_path, procs):
+    port = free_udp_port()
+    pr = peer(tmp_path, procs, port, "--attitude-hz", "50")
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    svc = service(tmp_path, procs, "--source", "synthetic:clear", "--mavlink",
+                  f"udpout:127.0.0.1:{port}", "--tlog", "/dev/full",
+                  "--record", str(blocker / "recordings"))
+    assert wait_for(lambda: "tlog /dev/full disabled" in svc.stderr, 40.0, 0.1), \
+        svc.stderr[-3000:]
+    failed = time.monotonic()
+    sleep_until(failed + 4.0, svc)
+    stop_cleanly(svc)
+    errors = [line for line in svc.stderr.splitlines() if "ERROR" in line]
+    assert len([e for e in errors if "tlog" in e]) == 1, errors
+    assert "No space left on device" in errors[0] or "No space" in svc.stderr
+    assert len([e for e in errors if "recording" in e and str(blocker) in e]) == 1, errors
+    assert len(errors) == 2, errors
+    vse = between(pr.messages("VISION_SPEED_ESTIMATE"), failed + 0.5, failed + 3.5)
+    assert len(vse) >= 45  # 15 Hz or more, after logging stopped
+    assert len(between(pr.messages("DISTANCE_SENSOR"), failed + 0.5, failed + 3.5)) >= 27

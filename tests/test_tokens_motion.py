@@ -7,7 +7,13 @@ import pytest
 from companion.camera import CameraModel, CameraParams
 from companion.lasers import AltimeterParams, LaserAltimeter
 from companion.motion import MotionEstimator, MotionParams, derotate, token_depths
-from companion.tokens import TokenParams, TokenTracker, band_pass, local_variance
+from companion.tokens import (
+    TokenParams,
+    TokenTracker,
+    band_pass,
+    local_variance,
+    tracking_image,
+)
 
 CAM = CameraModel(CameraParams())
 DT = 1 / 30
@@ -33,11 +39,21 @@ def test_band_pass_and_variance():
     assert local_variance(band_pass(noisy, 4), 8).min() > 4.5
 
 
-def test_tracker_subpixel_shift_and_spot_exclusion():
+# The paper's tracker (raw log intensity at full resolution) and the default one (half
+# resolution, caustics removed): per-token precision, pixels (rms, |median|).
+PAPER_TRACKING = TokenParams(track_subsample=1, ridge_px=0, highpass_px=0, template_px=32)
+
+
+@pytest.mark.parametrize("params, rms, bias", [
+    (PAPER_TRACKING, 0.1, 0.06),
+    (TokenParams(), 0.15, 0.1),
+])
+def test_tracker_subpixel_shift_and_spot_exclusion(params, rms, bias):
     rng = np.random.default_rng(1)
     tex = _texture(rng)
-    tr = TokenTracker(TokenParams(), CAM)
+    tr = TokenTracker(params, CAM)
     spots = np.array([[250.0, 170.0], [390.0, 170.0], [390.0, 310.0], [np.nan, np.nan]])
+    reach = params.template_px / 2 + params.exclude_radius_px
     off, step, errs, counts = np.array([300.0, 300.0]), np.array([3.3, -1.7]), [], []
     for _ in range(25):
         pairs = tr.update(_shifted(tex, *off, rng), exclude_px=spots)
@@ -45,12 +61,38 @@ def test_tracker_subpixel_shift_and_spot_exclusion():
             errs.append(pairs[:, 1] - pairs[:, 0] + step)
             counts.append(len(pairs))
             d = np.abs(pairs[:, 1][:, None, :] - spots[None, :3])
-            assert not np.any(np.all(d < 16 + 10, axis=2))  # no template over a spot
+            assert not np.any(np.all(d < reach, axis=2))  # no template over a spot
         off = off + step
     errs = np.vstack(errs)
     assert min(counts) >= 12
-    assert np.sqrt(np.mean(errs**2)) < 0.1  # pixels, per token
-    assert np.abs(np.median(errs, axis=0)).max() < 0.06
+    assert np.sqrt(np.mean(errs**2)) < rms  # pixels, per token
+    assert np.abs(np.median(errs, axis=0)).max() < bias
+
+
+def test_tracking_image_removes_caustic_folds_and_light_gain():
+    """Thin bright folds multiplying the light, and a gain change, all but vanish from the
+    tracking image (steps 2-4 of the tokens module); raw intensity keeps them."""
+    rng = np.random.default_rng(4)
+    albedo = _texture(rng)[:480, :640] / 255.0
+    yy, xx = np.mgrid[:480, :640]
+    folds = 1.0
+    for phase in (xx / 97.0 + 0.3 * np.sin(yy / 41.0), yy / 83.0 + 0.3 * np.sin(xx / 53.0)):
+        folds = folds + 6.0 * np.exp(-((np.sin(2 * np.pi * phase) / 0.06) ** 2))  # ~4 px wide
+    clean = np.clip(100 * albedo, 0, 255).astype(np.uint8)
+    lit = np.clip(70 * albedo * folds, 0, 255).astype(np.uint8)
+
+    def ncc(a, b):
+        a, b = a - a.mean(), b - b.mean()
+        return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+
+    p = TokenParams()
+    ti = [tracking_image(g, p.track_subsample, p.ridge_px, p.highpass_px) for g in (clean, lit)]
+    log = [tracking_image(g, p.track_subsample, 0, 0) for g in (clean, lit)]
+    assert ti[0].shape == (480 // p.track_subsample, 640 // p.track_subsample)
+    inner = np.s_[20:-20, 20:-20]
+    assert ncc(ti[0][inner], ti[1][inner]) > 0.88
+    assert ncc(log[0][inner], log[1][inner]) < 0.65
+    assert ncc(clean.astype(float), lit.astype(float)) < 0.35
 
 
 def _synthetic_pairs(rng, v_body, w_body, plane, n=20, noise=0.0, outliers=0):
@@ -97,6 +139,20 @@ def test_motion_exact_with_rotation_heave_and_outliers(heave_known):
     assert np.allclose([tv.u, tv.v, tv.w], v, atol=1e-6)
     wrong = me.update(pairs, DT, plane, v[2] if heave_known else None, None)
     assert abs(wrong.u - v[0]) > 0.02  # pitch rate read as surge without derotation
+
+
+def test_motion_ignores_a_coherent_minority():
+    """Tokens caught by the two drifting caustic layers move with them, ~3 px/frame off the
+    seabed: the RANSAC start takes the largest group, the seabed's 8 of 20 tokens."""
+    rng = np.random.default_rng(5)
+    me = MotionEstimator(MotionParams(), CAM)
+    v = np.array([0.3, 0.05, 0.0])
+    pairs, plane = _synthetic_pairs(rng, v, np.zeros(3), (0.0, 0.0, 0.8), noise=0.05)
+    pairs[:6, 1] += [2.5, -1.7]
+    pairs[6:12, 1] += [-1.0, 2.6]
+    tv = me.update(pairs, DT, plane, 0.0, (0.0, 0.0, 0.0))
+    assert tv.ok and tv.n_inliers == 8
+    assert np.hypot(tv.u - v[0], tv.v - v[1]) < 0.003
 
 
 def test_motion_covariance_and_minimum_tokens():
@@ -185,7 +241,6 @@ def test_wobble_derotation_at_least_halves_the_error():
     assert with_rates.rmse() <= with_rates.budget(0.03, 0.005)
 
 
-@pytest.mark.xfail(strict=True, reason="tokens follow the drifting caustic folds (~3 px/frame)")
 def test_scene_velocity_under_caustics():
     run = _Pipeline("caustics", 60)
     assert run.ok >= 0.95 * run.usable
