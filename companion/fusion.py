@@ -1,25 +1,34 @@
 """Kalman fusion of token velocity, line-template velocity and laser altitude, and the gate.
 
-State ``x = [u, v, a_u, a_v, h, h_dot]``: body-frame surge and sway (m/s) and their
-rates (m/s^2), altitude above the seabed (m) and its rate (m/s, positive up). Process
-model: constant acceleration for (u, v) driven by white jerk, constant velocity for h
-driven by white vertical acceleration, predicted with the real interval between frames.
+Two filters (filterpy), since the model separates horizontal and vertical motion:
 
-The token and line-template velocities are displacements over the frame interval
-divided by it, i.e. the *mean* velocity over [t - dt, t]; with constant acceleration that
-is ``u - a_u dt / 2``, which is the measurement row used, so the fused velocity is the
-one at the frame's time, without the half-frame lag of the raw channels.
+- velocity: state ``[u, v, a_u, a_v]``, body-frame surge and sway (m/s) and their rates
+  (m/s^2), constant acceleration driven by white jerk. An ROV glides smoothly most of
+  the time and then a thruster step changes its acceleration at once, which no single
+  process noise fits: an interacting multiple model (filterpy's ``IMMEstimator``) runs a
+  quiet model (``jerk_noise_mps3``) and a manoeuvre model (``maneuver_jerk_noise_mps3``)
+  side by side and mixes them by how well each explains the measurements;
+- altitude: state ``[h, h_dot]``, metres above the seabed and its rate (up positive),
+  constant velocity driven by white vertical acceleration (filterpy ``KalmanFilter``).
 
-Each channel is an optional measurement on any frame and is gated on its innovation's
-Mahalanobis distance before the update — the paper's "maximum difference" filter (seed
-000 section V-C) done with the covariance instead of a fixed bound. A channel rejected
-``max_rejections`` times in a row is taken as the truth that moved, and its part of the
-state is re-initialised from it.
+Both are predicted with the real interval between frames. The token and line-template
+velocities are displacements over the frame interval divided by it, i.e. the *mean*
+velocity over [t - dt, t]; with constant acceleration that is ``u - a_u dt / 2``, the
+measurement row used, so the fused velocity is the one at the frame's time, without the
+raw channels' half-frame lag.
+
+Every measurement is gated on its innovation's Mahalanobis distance — the paper's
+"maximum difference" filter (seed 000 section V-C) done with the covariance: beyond the
+gate it counts as if it lay on the gate (bounded influence). A channel rejected
+``max_rejections`` times in a row is re-initialised: its own estimator when another
+channel kept the state supported meanwhile (:attr:`Fusion.channels_to_reset`), else the
+state, from it. A channel whose innovations stay larger than its covariance claims,
+relative to the other channel, has its covariance scaled up (covariance matching).
 
 The gate (DESIGN.md): speed is sent only while the image is usable, a velocity
 measurement arrived within ``max_gap_s`` and the velocity's standard deviation is below
-``max_speed_sigma_mps``; when it reopens after a gap the velocity is re-initialised from
-the first measurement and ``reset_counter`` increases by one. Altitude likewise.
+``max_speed_sigma_mps``; when it reopens after a gap the velocity restarts from the
+first measurement and ``reset_counter`` increases by one. Altitude likewise.
 """
 
 from __future__ import annotations
@@ -28,35 +37,33 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
+from filterpy.kalman import IMMEstimator, KalmanFilter
 
 from companion.params import param
 from companion.types import Estimate, Measurement
 
-H_ALT = np.array([[0.0, 0.0, 0.0, 0.0, 1.0, 0.0]])
-VEL, ACC, ALT = slice(0, 2), slice(2, 4), slice(4, 6)
-
-
-def h_mean_velocity(dt: float) -> np.ndarray:
-    """Measurement matrix of the mean velocity over the last interval dt."""
-    H = np.zeros((2, 6))
-    H[0, 0] = H[1, 1] = 1.0
-    H[0, 2] = H[1, 3] = -dt / 2.0
-    return H
+H_ALT = np.array([[1.0, 0.0]])
 
 
 @dataclass(frozen=True)
 class FusionParams:
     jerk_noise_mps3: float = param(
-        0.1, "horizontal jerk noise of the process model, m/s^3 per sqrt(s)",
-        lo=1e-4, hi=1000,
+        0.05, "horizontal jerk noise of the quiet model, m/s^3 per sqrt(s)", lo=1e-4, hi=1000,
+    )
+    maneuver_jerk_noise_mps3: float = param(
+        1.0, "horizontal jerk noise of the manoeuvre model, m/s^3 per sqrt(s)", lo=1e-4,
+        hi=1000,
+    )
+    maneuver_switch_probability: float = param(
+        0.02, "probability per frame of switching between the quiet and manoeuvre models",
+        lo=1e-6, hi=0.5,
     )
     vertical_accel_noise_mps2: float = param(
         0.2, "vertical acceleration noise of the altitude model, m/s^2 per sqrt(s)",
         lo=1e-4, hi=100,
     )
     token_sigma_floor_mps: float = param(
-        0.003, "smallest standard deviation accepted from the token velocity, m/s",
+        0.001, "smallest standard deviation accepted from the token velocity, m/s",
         lo=1e-5, hi=10,
     )
     use_line_rate: bool = param(True, "fuse the line-template velocity")
@@ -71,8 +78,12 @@ class FusionParams:
         0.999, "innovation gate: probability of accepting a correct measurement",
         lo=0.5, hi=0.999999,
     )
+    consistency_window: int = param(
+        20, "updates over which each velocity channel's normalised innovation is averaged "
+        "for covariance matching (0 = off)", lo=0, hi=10000,
+    )
     max_rejections: int = param(
-        8, "consecutive gate rejections of a channel before it re-initialises the state",
+        8, "consecutive gate rejections of a channel before it is re-initialised",
         lo=1, hi=1000,
     )
     max_gap_s: float = param(
@@ -102,87 +113,162 @@ def chi2_quantile(p: float, dof: int) -> float:
     raise ValueError("dof must be 1 or 2")
 
 
+def white_jerk_q(dt: float, q: float) -> np.ndarray:
+    """Discrete process noise of a (value, rate) pair driven by white noise of density q."""
+    return q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+
+
+def h_mean_velocity(dt: float) -> np.ndarray:
+    """Measurement matrix of the mean velocity over the last interval dt."""
+    return np.array([[1.0, 0.0, -dt / 2.0, 0.0], [0.0, 1.0, 0.0, -dt / 2.0]])
+
+
+class VelocityFilter:
+    """IMM of two constant-acceleration models of (u, v)."""
+
+    def __init__(self, params: FusionParams) -> None:
+        self.params = params
+        self.filters = [KalmanFilter(dim_x=4, dim_z=2) for _ in range(2)]
+        p = params.maneuver_switch_probability
+        self.imm = IMMEstimator(self.filters, mu=np.array([0.9, 0.1]),
+                                M=np.array([[1 - p, p], [p, 1 - p]]))
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.imm.x[:, 0]
+
+    @property
+    def P(self) -> np.ndarray:
+        return self.imm.P
+
+    def init(self, z: np.ndarray, R: np.ndarray) -> None:
+        for f in self.filters:
+            f.x = np.array([[z[0]], [z[1]], [0.0], [0.0]])
+            f.P = np.zeros((4, 4))
+            f.P[:2, :2] = R
+            f.P[2:, 2:] = np.eye(2) * 0.25  # (0.5 m/s^2)^2: unknown at start
+        self.imm.mu = np.array([0.9, 0.1])
+        self.imm.x, self.imm.P = self.filters[0].x.copy(), self.filters[0].P.copy()
+
+    def predict(self, dt: float) -> None:
+        F = np.eye(4)
+        F[0, 2] = F[1, 3] = dt
+        for f, q in zip(self.filters, (self.params.jerk_noise_mps3,
+                                       self.params.maneuver_jerk_noise_mps3), strict=True):
+            Q = np.zeros((4, 4))
+            for i in (0, 1):
+                Q[np.ix_([i, i + 2], [i, i + 2])] = white_jerk_q(dt, q**2)
+            f.F, f.Q = F, Q
+        self.imm.predict()
+
+    def update(self, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> None:
+        for f in self.filters:
+            f.H, f.R = H, R
+        self.imm.update(z.reshape(-1, 1))
+
+
+class AltitudeFilter:
+    """Constant-velocity model of the altitude and its rate."""
+
+    def __init__(self, params: FusionParams) -> None:
+        self.params = params
+        self.kf = KalmanFilter(dim_x=2, dim_z=1)
+        self.kf.H = H_ALT
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.kf.x[:, 0]
+
+    @property
+    def P(self) -> np.ndarray:
+        return self.kf.P
+
+    def init(self, h: float, var: float) -> None:
+        self.kf.x = np.array([[h], [0.0]])
+        self.kf.P = np.diag([var, 0.25])  # (0.5 m/s)^2: the altitude rate is unknown
+
+    def predict(self, dt: float) -> None:
+        self.kf.predict(F=np.array([[1.0, dt], [0.0, 1.0]]),
+                        Q=white_jerk_q(dt, self.params.vertical_accel_noise_mps2**2))
+
+    def update(self, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> None:
+        self.kf.update(z.reshape(-1, 1), R=R, H=H)
+
+
 class Fusion:
-    """The filter and the gate; one :meth:`update` per processed frame."""
+    """The filters and the gate; one :meth:`update` per processed frame."""
 
     def __init__(self, params: FusionParams) -> None:
         self.params = params
         self._gate = {1: chi2_quantile(params.gate_probability, 1),
                       2: chi2_quantile(params.gate_probability, 2)}
-        self.kf = KalmanFilter(dim_x=6, dim_z=2)
+        self.velocity = VelocityFilter(params)
+        self.alt = AltitudeFilter(params)
         self.reset_counter = 0
         self._t: float | None = None
         self._vel_t: float | None = None  # time of the last accepted velocity update
         self._alt_t: float | None = None
         self._vel_ever_open = False
         self._rejections = {"tokens": 0, "line_rate": 0, "altitude": 0}
+        self._streak_t: dict[str, float] = {}
         self._accepted_t: dict[str, float] = {}
+        self._nis_mean: dict[str, float] = {}
+        self._inflation: dict[str, float] = {}
         self.channels_to_reset: set[str] = set()  # estimators the caller should restart
         self.last_quality = 0
         self.nis: dict[str, float] = {}
 
-    # -- filter steps -------------------------------------------------------------
-    def _predict(self, dt: float) -> None:
-        block = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
-        F = np.eye(6)
-        F[0, 2] = F[1, 3] = F[4, 5] = dt
-        Q = np.zeros((6, 6))
-        qj = self.params.jerk_noise_mps3**2
-        for i in (0, 1):  # (u, a_u) and (v, a_v)
-            idx = np.ix_([i, i + 2], [i, i + 2])
-            Q[idx] = qj * block
-        Q[ALT, ALT] = self.params.vertical_accel_noise_mps2**2 * block
-        self.kf.predict(F=F, Q=Q)
-
-    def _init_velocity(self, z: np.ndarray, R: np.ndarray) -> None:
-        self.kf.x[0:4, 0] = (z[0], z[1], 0.0, 0.0)
-        self.kf.P[0:4, :] = 0.0
-        self.kf.P[:, 0:4] = 0.0
-        self.kf.P[VEL, VEL] = R
-        self.kf.P[ACC, ACC] = np.eye(2) * 0.25  # (0.5 m/s^2)^2: unknown at start
-
-    def _init_altitude(self, h: float, var: float) -> None:
-        self.kf.x[4:6, 0] = (h, 0.0)
-        self.kf.P[ALT, :] = 0.0
-        self.kf.P[:, ALT] = 0.0
-        self.kf.P[4, 4] = var
-        self.kf.P[5, 5] = 0.25  # (0.5 m/s)^2: the altitude rate is unknown at start
-
-    def _gated_update(self, channel: str, z: np.ndarray, R: np.ndarray, H: np.ndarray,
-                      t: float) -> bool:
-        """Kalman update if the innovation passes the chi-square gate.
-
-        A channel rejected ``max_rejections`` times in a row is re-initialised: when another
-        channel kept the state supported meanwhile, the channel's own estimator is at
-        fault and is named in :attr:`channels_to_reset`; when nothing else supported it,
-        the truth moved away from the model and the state restarts from this channel.
-        """
-        y = z - (H @ self.kf.x)[:, 0]
-        S = H @ self.kf.P @ H.T + R
-        d2 = float(y @ np.linalg.solve(S, y))
+    # -- measurement updates --------------------------------------------------------
+    def _gated_update(self, channel: str, model, z: np.ndarray, R: np.ndarray,
+                      H: np.ndarray, t: float) -> bool:
+        """Update ``model`` if the innovation passes the chi-square gate (else a bounded
+        update); True if the channel supported the state on this frame."""
+        y = z - H @ model.x
+        HPH = H @ model.P @ H.T
+        if channel != "altitude":
+            self._track_consistency(channel, float(y @ np.linalg.solve(HPH + R, y)) / len(z))
+            R = R * self._inflation.get(channel, 1.0)
+        d2 = float(y @ np.linalg.solve(HPH + R, y))
         self.nis[channel] = d2
-        if d2 <= self._gate[len(z)]:
-            self.kf.update(z.reshape(-1, 1), R=R, H=H)
+        gate = self._gate[len(z)]
+        if d2 <= gate:
+            model.update(z, R, H)
             self._rejections[channel] = 0
             self._accepted_t[channel] = t
             return True
+        if self._rejections[channel] == 0:
+            self._streak_t[channel] = t
         self._rejections[channel] += 1
         if self._rejections[channel] < self.params.max_rejections:
+            model.update(z, R * (d2 / gate), H)  # as if the innovation lay on the gate
             return False
         self._rejections[channel] = 0
-        others = [c for c, ct in self._accepted_t.items()
-                  if c != channel and c != "altitude" and channel != "altitude"
-                  and t - ct <= self.params.max_gap_s]
-        if others:
+        supported = any(ct >= self._streak_t[channel] for c, ct in self._accepted_t.items()
+                        if c not in (channel, "altitude"))
+        if supported and channel != "altitude":
             self.channels_to_reset.add(channel)
             return False
-        if channel == "altitude":
-            self._init_altitude(float(z[0]), float(R[0, 0]))
-        else:
-            self._init_velocity(z, R)
+        model.init(*((float(z[0]), float(R[0, 0])) if channel == "altitude" else (z, R)))
+        if channel != "altitude":
             self.reset_counter += 1
         self._accepted_t[channel] = t
         return True
+
+    def _track_consistency(self, channel: str, nis_per_dof: float) -> None:
+        """Covariance matching: the running mean of a channel's normalised innovation per
+        degree of freedom is 1 when its covariance is honest. What one channel shows
+        beyond the other (tokens dragged by caustics, a template on the wrong patch) is
+        that channel's own error and scales its R; what both show alike is the process
+        model's business (the IMM's manoeuvre model)."""
+        n = self.params.consistency_window
+        if n == 0:
+            return
+        beta = 1.0 - 1.0 / n
+        mean = beta * self._nis_mean.get(channel, 1.0) + (1 - beta) * min(nis_per_dof, 100.0)
+        self._nis_mean[channel] = mean
+        common = min(self._nis_mean.values())
+        for c, v in self._nis_mean.items():
+            self._inflation[c] = max(1.0, v / max(common, 1.0))
 
     def _velocity_channels(self, m: Measurement) -> list[tuple[str, np.ndarray, np.ndarray]]:
         p = self.params
@@ -204,7 +290,11 @@ class Fusion:
         p = self.params
         self.channels_to_reset = set()
         if self._t is not None and m.t > self._t:
-            self._predict(m.t - self._t)
+            dt = m.t - self._t
+            if self._vel_t is not None:
+                self.velocity.predict(dt)
+            if self._alt_t is not None:
+                self.alt.predict(dt)
         self._t = m.t
         usable = m.verdict.image_usable
         if not usable:
@@ -213,39 +303,30 @@ class Fusion:
             H = h_mean_velocity(m.dt)
             for channel, z, R in self._velocity_channels(m):
                 if self._vel_t is None or m.t - self._vel_t > p.max_gap_s:
-                    self._init_velocity(z, R)
+                    self.velocity.init(z, R)
                     if self._vel_ever_open:
                         self.reset_counter += 1
                     self._rejections[channel] = 0
                     self._accepted_t[channel] = self._vel_t = m.t
-                elif self._gated_update(channel, z, R, H, m.t):
+                elif self._gated_update(channel, self.velocity, z, R, H, m.t):
                     self._vel_t = m.t
-            alt = m.altimeter
-            if alt.ok and np.isfinite(alt.altitude_m) and alt.quality > 0:
-                var = (p.altitude_sigma_m * 100.0 / alt.quality) ** 2
-                z = np.array([alt.altitude_m])
-                if self._alt_t is None or m.t - self._alt_t > p.max_gap_s:
-                    self._init_altitude(alt.altitude_m, var)
-                    self._alt_t = m.t
-                elif self._gated_update("altitude", z, np.array([[var]]), H_ALT, m.t):
-                    self._alt_t = m.t
-                self.last_quality = alt.quality
+            self._update_altitude(m)
 
         speed_ok = usable and self._speed_open(m.t)
         self._vel_ever_open |= speed_ok
         altitude_ok = (
             usable and self._alt_t is not None and m.t - self._alt_t <= p.max_gap_s
-            and math.sqrt(self.kf.P[4, 4]) <= p.max_altitude_sigma_m
+            and math.sqrt(self.alt.P[0, 0]) <= p.max_altitude_sigma_m
         )
-        x = self.kf.x[:, 0]
-        cov_uv = self.kf.P[VEL, VEL].copy()
+        x = self.velocity.x
+        cov_uv = self.velocity.P[:2, :2].copy()
         sigma = math.sqrt(max(np.linalg.eigvalsh(cov_uv).max(), 0.0))
         confidence = round(100 * max(0.0, 1 - sigma / p.max_speed_sigma_mps)) if speed_ok else 0
         line_ok = bool(usable and m.verdict.pattern_present and m.line.ok)
         return Estimate(
             index=m.index, t=m.t, dt=m.dt,
-            u=float(x[0]), v=float(x[1]), altitude_m=float(x[4]),
-            cov_uv=cov_uv, var_altitude=float(self.kf.P[4, 4]),
+            u=float(x[0]), v=float(x[1]), altitude_m=float(self.alt.x[0]),
+            cov_uv=cov_uv, var_altitude=float(self.alt.P[0, 0]),
             speed_ok=bool(speed_ok), altitude_ok=bool(altitude_ok),
             altitude_quality=int(min(max(self.last_quality, 1), 100)),
             line_ok=line_ok,
@@ -255,10 +336,23 @@ class Fusion:
             reset_counter=self.reset_counter, confidence=int(confidence),
         )
 
+    def _update_altitude(self, m: Measurement) -> None:
+        a = m.altimeter
+        if not (a.ok and np.isfinite(a.altitude_m) and a.quality > 0):
+            return
+        var = (self.params.altitude_sigma_m * 100.0 / a.quality) ** 2
+        if self._alt_t is None or m.t - self._alt_t > self.params.max_gap_s:
+            self.alt.init(a.altitude_m, var)
+            self._alt_t = m.t
+        elif self._gated_update("altitude", self.alt, np.array([a.altitude_m]),
+                                np.array([[var]]), H_ALT, m.t):
+            self._alt_t = m.t
+        self.last_quality = a.quality
+
     def _speed_open(self, t: float) -> bool:
         if self._vel_t is None or t - self._vel_t > self.params.max_gap_s:
             return False
-        sigma2 = float(np.linalg.eigvalsh(self.kf.P[VEL, VEL]).max())
+        sigma2 = float(np.linalg.eigvalsh(self.velocity.P[:2, :2]).max())
         return sigma2 <= self.params.max_speed_sigma_mps**2
 
     @property
@@ -268,8 +362,8 @@ class Fusion:
     @property
     def altitude_rate(self) -> float | None:
         """Fused altitude rate (m/s, up positive), None before the first altitude."""
-        return None if self._alt_t is None else float(self.kf.x[5, 0])
+        return None if self._alt_t is None else float(self.alt.x[1])
 
     @property
     def altitude(self) -> float | None:
-        return None if self._alt_t is None else float(self.kf.x[4, 0])
+        return None if self._alt_t is None else float(self.alt.x[0])

@@ -137,7 +137,7 @@ class Pipeline:
         w = -rate
         plane = self._last_plane
         if plane is not None and self.fusion.speed_initialised:
-            u, v = self.fusion.kf.x[0, 0], self.fusion.kf.x[1, 0]
+            u, v = self.fusion.velocity.x[:2]
             vc = self.sensor.camera.R_body_cam.T @ np.array([u, v, 0.0])
             w += plane[0] * vc[0] + plane[1] * vc[1]
         return float(w)
