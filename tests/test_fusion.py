@@ -150,3 +150,24 @@ def test_a_channel_disagreeing_with_a_supported_state_is_the_one_reset():
     assert any(resets[100:110]) and not any(resets[:100])
     assert e.reset_counter == 0  # the fused state was never thrown away
     assert abs(e.u - truth(199 * DT)[0]) < 0.01
+
+
+def test_thruster_step_is_followed_without_a_reset():
+    """The acceleration jumps from 0 to 0.4 m/s^2 for 1 s (a thruster step): the IMM's
+    manoeuvre model follows it; a single quiet model would lag and reject."""
+    def u_of(t):
+        return 0.3 + 0.4 * min(max(t - 2.0, 0.0), 1.0)
+
+    def make(i, t, rng):
+        mean_u = (u_of(t) + u_of(t - DT)) / 2  # the channels measure the interval mean
+        tv = TokenVelocity(ok=True, u=mean_u + rng.normal(0, 0.002),
+                           v=rng.normal(0, 0.002), w=0.0, cov=np.eye(2) * 0.002**2,
+                           n_tokens=20, n_inliers=20)
+        alt = AltimeterFix(ok=True, altitude_m=0.8, quality=100, n_spots=4)
+        return Measurement(i, t, DT, SupervisorVerdict(True, False), LineFix(ok=False),
+                           LineRate(ok=False), alt, tv)
+
+    f, est = simulate(150, make)
+    errs = [e.u - u_of(i * DT) for i, e in enumerate(est) if 55 <= i <= 100]
+    assert np.sqrt(np.mean(np.square(errs))) < 0.01
+    assert all(e.speed_ok for e in est[1:]) and est[-1].reset_counter == 0
