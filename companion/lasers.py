@@ -87,7 +87,14 @@ class AltimeterParams:
 
 
 def spot_score(image_bgr: np.ndarray, green_weight: float, blue_weight: float) -> np.ndarray:
-    """The image in which laser spots are searched: ``R - wg G - wb B``, uint8 saturated."""
+    """The image in which laser spots are searched: ``R - wg G - wb B``, uint8 saturated.
+
+    Without blue (the default) ``cv2.addWeighted`` on two channels gives the same bytes as
+    ``cv2.transform`` on three at a fraction of the cost.
+    """
+    if blue_weight == 0.0:
+        return cv2.addWeighted(cv2.extractChannel(image_bgr, 2), 1.0,
+                               cv2.extractChannel(image_bgr, 1), -green_weight, 0.0)
     return cv2.transform(image_bgr, np.array([[-blue_weight, -green_weight, 1.0]]))
 
 
@@ -113,13 +120,10 @@ def spot_centroid(red: np.ndarray, peak_xy: tuple[int, int], radius: int
     win = red[y0:y1, x0:x1].astype(np.float32)
     bg = median(win)
     contrast = float(win.max()) - bg
-    wts = np.maximum(win - (bg + 0.25 * contrast), 0.0)
-    total = float(wts.sum())
-    if total <= 0.0:
+    m = cv2.moments(np.maximum(win - np.float32(bg + 0.25 * contrast), 0.0))
+    if m["m00"] <= 0.0:
         return float(x), float(y), contrast
-    cx = float(wts.sum(axis=0) @ np.arange(x0, x1)) / total
-    cy = float(wts.sum(axis=1) @ np.arange(y0, y1)) / total
-    return cx, cy, contrast
+    return x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"], contrast
 
 
 def find_peaks(score: np.ndarray, red: np.ndarray, count: int, radius: int,
@@ -247,24 +251,42 @@ class LaserAltimeter:
         self._near = self.slopes + self.origins / params.min_range_m
         self._far = self.slopes + self.origins / params.max_range_m
         self._last: list[tuple[float, float] | None] = [None] * self.n_lasers
-        self._mask = self._trajectory_mask()
+        self._mask, self._boxes = self._trajectory_mask()
+        self._R_cam_body = camera.R_body_cam.T
 
-    def _trajectory_mask(self) -> np.ndarray:
+    def _trajectory_mask(self) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
         """255 where a spot can be: within the gate (+ the centroid window) of a trajectory.
 
         Spots are searched only there, which keeps caustics, the line's white patches and
         glints elsewhere in the image out of the search (the trajectories are drawn in
-        pixels with the distortion model).
+        pixels with the distortion model). Also returns each trajectory band's bounding
+        box ``(x, y, w, h)``: the global search computes its score only inside them.
         """
         p, cam = self.params, self.camera.params
         mask = np.zeros((cam.height, cam.width), np.uint8)
         z = np.geomspace(p.min_range_m, p.max_range_m, 200)
         width = int(np.ceil(2 * (p.trajectory_gate_px + p.centroid_radius_px))) + 1
+        boxes = []
         for o, s in zip(self.origins, self.slopes, strict=True):
             px = self.camera.project(spot_points(z, np.tile(o, (len(z), 1)), s[None, :]))
             pts = np.round(px * 16).astype(np.int32).reshape(-1, 1, 2)
-            cv2.polylines(mask, [pts], False, 255, width, cv2.LINE_8, shift=4)
-        return mask
+            band = cv2.polylines(np.zeros_like(mask), [pts], False, 255, width, cv2.LINE_8,
+                                 shift=4)
+            box = cv2.boundingRect(band)
+            if box[2] > 0 and box[3] > 0:
+                boxes.append(box)
+            cv2.bitwise_or(mask, band, dst=mask)
+        return mask, boxes
+
+    def _masked_score(self, image_bgr: np.ndarray) -> np.ndarray:
+        """:func:`spot_score` where the trajectory mask is set, 0 elsewhere (whole image)."""
+        p = self.params
+        score = np.zeros(self._mask.shape, np.uint8)
+        for x, y, w, h in self._boxes:  # overlapping boxes write the same values
+            box = np.s_[y:y + h, x:x + w]
+            score[box] = cv2.bitwise_and(spot_score(image_bgr[box], p.green_weight,
+                                                    p.blue_weight), self._mask[box])
+        return score
 
     def reset(self) -> None:
         self._last = [None] * self.n_lasers
@@ -320,8 +342,7 @@ class LaserAltimeter:
                 if cost[k, j] < p.trajectory_gate_px:
                     spots[j] = cand
         if any(s is None for s in spots):
-            score = cv2.bitwise_and(spot_score(image_bgr, p.green_weight, p.blue_weight),
-                                    self._mask)
+            score = self._masked_score(image_bgr)
             for s in spots:
                 if s is not None:  # blacken spots already tracked
                     cv2.circle(score, (int(s[0]), int(s[1])), 2 * p.centroid_radius_px + 1, 0, -1)
@@ -356,9 +377,10 @@ class LaserAltimeter:
         spots_px = tuple((s[0], s[1]) if s is not None else (np.nan, np.nan) for s in spots)
         px = np.array(spots_px, dtype=float)
         depth = np.full(self.n_lasers, np.nan)
+        xy = np.full((self.n_lasers, 2), np.nan)
         if found.any():
-            xy = self.camera.normalize(px[found])
-            depth[found] = ray_depth(xy, self.origins[found], self.slopes[found])
+            xy[found] = self.camera.normalize(px[found])
+            depth[found] = ray_depth(xy[found], self.origins[found], self.slopes[found])
         found &= depth > 0
         idx = self._reject_outliers(np.flatnonzero(found), depth)
         if len(idx) == 0:
@@ -375,8 +397,7 @@ class LaserAltimeter:
                 idx = np.delete(idx, np.argmax(np.abs(depth[idx] - med)))
                 pts = spot_points(depth[idx], self.origins[idx], self.slopes[idx])
                 plane, rms = fit_plane(pts)
-            xy = self.camera.normalize(px[idx])
-            area_z = area_law_depth(xy, self.origins[idx], self.slopes[idx],
+            area_z = area_law_depth(xy[idx], self.origins[idx], self.slopes[idx],
                                     self.camera.params.fx, self.camera.params.fy)
             slope, slope_dir = plane_slope(plane, down)
         else:
@@ -399,8 +420,8 @@ class LaserAltimeter:
     def _down_cam(self, attitude: Attitude | None) -> np.ndarray:
         """Unit vector of the vertical (down) in the camera frame."""
         roll, pitch = (attitude.roll, attitude.pitch) if attitude is not None else (0.0, 0.0)
-        down_body = rotation_rpy(roll, pitch, 0.0).T @ np.array([0.0, 0.0, 1.0])
-        return self.camera.R_body_cam.T @ down_body
+        down_body = rotation_rpy(roll, pitch, 0.0)[2]  # R.T @ (0, 0, 1): R's last row
+        return self._R_cam_body @ down_body
 
     def _quality(self, n: int, rms: float, area_z: float, depth: float, contrast: float) -> int:
         """0-100 from the spot count, plane residual, area-law agreement and spot contrast."""

@@ -23,8 +23,18 @@ solutions of eq. 16 (one token suffices, as the paper notes), the hypothesis mos
 agree with within ``consensus_px`` — the rigid seabed when its tokens are the largest
 coherent group, even if another group (tokens caught by drifting caustics) moves
 coherently too; then iteratively reweighted least squares with Tukey's biweight, scale
-from the median absolute deviation. The covariance comes from the weighted residuals and
-the number of inliers.
+from the median absolute deviation.
+
+Covariance (added to the paper): the least-squares part, from the weighted residuals and
+the number of inliers, only holds for errors independent from token to token; errors all
+tokens share (a drifting caustic layer leaking into every match, derotation and depth
+errors) do not shrink with N. Their size is measured on the output itself, after von
+Neumann's successive differences: the second difference ``v_k - 2 v_{k-1} + v_{k-2}`` of
+three consecutive estimates cancels the vehicle's velocity and acceleration and has
+covariance ``6 C`` for white errors of covariance ``C``. Its running mean (over
+``noise_frames``), divided by 6, less the running mean of the least-squares part, is the
+common-mode floor added to every estimate's covariance (projected onto the positive
+semi-definite cone).
 """
 
 from __future__ import annotations
@@ -52,6 +62,10 @@ class MotionParams:
     min_scale_px: float = param(
         0.05, "floor of the robust residual scale, pixels (noise of a sub-pixel match)",
         lo=1e-4, hi=10.0,
+    )
+    noise_frames: int = param(
+        30, "frames averaged by the common-mode error floor of the covariance (successive "
+        "second differences of the estimate); 0 = least-squares covariance only", lo=0, hi=10000,
     )
 
 
@@ -155,6 +169,33 @@ class MotionEstimator:
         self._e = self.R[2]  # body z expressed in the camera frame
         self._N_heave = np.linalg.svd(self._e[None, :])[2][1:].T  # its orthogonal complement
         self._f = 0.5 * (camera.params.fx + camera.params.fy)
+        self._last: list[tuple[np.ndarray, float]] = []  # up to two (u, v), dt: consecutive
+        self._d2 = np.zeros((2, 2))  # running mean of the second differences' outer product
+        self._ls = np.zeros((2, 2))  # running mean of the least-squares covariance
+        self._n_d2 = 0
+
+    def common_floor(self) -> np.ndarray:
+        """Covariance (2 x 2, (m/s)^2) of the errors shared by all tokens (module docstring)."""
+        if self._n_d2 == 0:
+            return np.zeros((2, 2))
+        excess = self._d2 / 6.0 - self._ls
+        val, vec = np.linalg.eigh(0.5 * (excess + excess.T))
+        return (vec * np.maximum(val, 0.0)) @ vec.T
+
+    def _observe(self, uv: np.ndarray | None, cov_ls: np.ndarray, dt: float) -> None:
+        """Feed one frame's estimate (None: no estimate) to the common-mode floor."""
+        if uv is None or self.params.noise_frames == 0:
+            self._last = []
+            return
+        if self._last and abs(self._last[-1][1] - dt) > 0.25 * dt:
+            self._last = []  # a skipped or late frame: the differences would mix intervals
+        if len(self._last) == 2:
+            d2 = uv - 2.0 * self._last[1][0] + self._last[0][0]
+            self._n_d2 += 1
+            a = 1.0 / min(self._n_d2, self.params.noise_frames)
+            self._d2 += a * (np.outer(d2, d2) - self._d2)
+            self._ls += a * (cov_ls - self._ls)
+        self._last = (self._last + [(uv, dt)])[-2:]
 
     def update(self, pairs: np.ndarray, dt: float,
                plane: tuple[float, float, float] | float,
@@ -172,10 +213,12 @@ class MotionEstimator:
         pairs = np.asarray(pairs, dtype=float).reshape(-1, 2, 2)
         n = len(pairs)
         if n < p.min_tokens or not dt > 0:
+            self._last = []
             return TokenVelocity(ok=False, n_tokens=n)
         if np.isscalar(plane):
             plane = (0.0, 0.0, float(plane))
         if not np.all(np.isfinite(plane)) or plane[2] <= 0:
+            self._last = []
             return TokenVelocity(ok=False, n_tokens=n)
         xy = self.camera.normalize(pairs.reshape(-1, 2)).reshape(n, 2, 2)
         xy_prev, xy_cur = xy[:, 0], xy[:, 1]
@@ -192,8 +235,10 @@ class MotionEstimator:
                                            p.min_scale_px * px_to_b, p.consensus_px * px_to_b)
         inliers = int(np.count_nonzero(w_tok > 0))
         if inliers < p.min_tokens:
+            self._observe(None, cov, dt)
             return TokenVelocity(ok=False, n_tokens=n, n_inliers=inliers)
         vel = self.R @ d / dt
-        cov_body = self.R @ cov @ self.R.T / dt**2
+        cov_ls = (self.R @ cov @ self.R.T / dt**2)[:2, :2]
+        self._observe(vel[:2], cov_ls, dt)
         return TokenVelocity(ok=True, u=float(vel[0]), v=float(vel[1]), w=float(vel[2]),
-                             cov=cov_body[:2, :2].copy(), n_tokens=n, n_inliers=inliers)
+                             cov=cov_ls + self.common_floor(), n_tokens=n, n_inliers=inliers)

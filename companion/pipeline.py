@@ -47,6 +47,7 @@ class VisionSensor:
         self.stage_seconds: dict[str, float] = defaultdict(float)
         self._t: float | None = None
         self._pattern_was_present = False
+        self._rates_prev: tuple[float, float, float] | None = None
 
     def _timed(self, stage: str, fn, *args, **kwargs):
         t0 = time.perf_counter()
@@ -74,7 +75,7 @@ class VisionSensor:
         if verdict.pattern_present and not self._pattern_was_present:
             self.rate.reset()  # section VI: estimators restart once the pattern is found
         self._pattern_was_present = verdict.pattern_present
-        rates = None if attitude is None else (attitude.p, attitude.q, attitude.r)
+        rates = self._interval_rates(attitude)
         if verdict.pattern_present:
             rate = self._timed("rate", self.rate.update, image, line, altitude, dt, rates=rates)
         else:
@@ -90,12 +91,22 @@ class VisionSensor:
         )
         return Measurement(frame.index, frame.t, dt, verdict, line, rate, alt, tokens)
 
+    def _interval_rates(self, attitude: Attitude | None) -> tuple[float, float, float] | None:
+        """Body rates over the frame interval: the mean of the rates at its two ends (the
+        rotation to remove happened between the frames, not at the current one)."""
+        now = None if attitude is None else (attitude.p, attitude.q, attitude.r)
+        before, self._rates_prev = self._rates_prev, now
+        if now is None or before is None:
+            return now
+        return tuple(0.5 * (a + b) for a, b in zip(before, now, strict=True))
+
     def _unusable(self, frame: Frame, dt: float, reason: str,
                   verdict: SupervisorVerdict | None = None) -> Measurement:
         self.tokens.reset()
         self.rate.reset()
         self.line.reset()
         self._pattern_was_present = False
+        self._rates_prev = None
         verdict = verdict or SupervisorVerdict(False, False, reason)
         return Measurement(frame.index, frame.t, dt, verdict, LineFix(ok=False),
                            LineRate(ok=False), AltimeterFix(ok=False), TokenVelocity(ok=False))

@@ -14,8 +14,8 @@ Two verdicts:
   value), a frozen frame (identical to the previous one), a dark or bright one (mean grey
   outside limits or mostly saturated), or murk: the image has no detail left (the RMS of
   its high-pass is at the noise level; a turbid but usable seabed keeps its fine texture,
-  a haze frame only has slow blotches). The corner and centre ROIs' statistics are kept
-  in :attr:`Supervisor.stats` for the status line;
+  a haze frame only has slow blotches). The corner and centre ROIs' statistics are in
+  :attr:`Supervisor.stats` for the status line (computed when read);
 - ``pattern_present``: the image is usable, the line detector has a fix and the ROI
   around the estimated line passes the sigma/rho rule.
 
@@ -35,6 +35,7 @@ from companion.params import param
 from companion.types import LineFix, SupervisorVerdict
 
 SCALE = 0.25  # the statistics run on a quarter-resolution grey image
+CORNERS = ("centre", "top_left", "top_right", "bottom_left", "bottom_right")
 
 
 @dataclass(frozen=True)
@@ -88,37 +89,62 @@ class RoiStats:
 def roi_stats(grey: np.ndarray, halfwidth: int) -> RoiStats:
     """Histogram, its maximum, the density rho around it, the median and sigma."""
     hist = cv2.calcHist([grey], [0], None, [256], [0, 256]).ravel()
-    n = float(hist.sum())
-    mode = int(np.argmax(hist))
-    rho = float(hist[max(0, mode - halfwidth):mode + halfwidth + 1].sum()) / n
     cum = np.cumsum(hist)
+    n = float(cum[-1])
+    mode = int(np.argmax(hist))
+    below = float(cum[mode - halfwidth - 1]) if mode > halfwidth else 0.0
+    rho = (float(cum[min(255, mode + halfwidth)]) - below) / n
     median = float(np.searchsorted(cum, 0.5 * n))
-    levels = np.arange(256.0)
-    mean = float(levels @ hist) / n
-    sigma = float(np.sqrt(max(float((levels - mean) ** 2 @ hist) / n, 0.0)))
+    sigma = float(cv2.meanStdDev(grey)[1][0, 0])
     return RoiStats(mode, rho, median, sigma)
+
+
+def quarter_resolution(image_bgr: np.ndarray, half_bgr: np.ndarray | None = None
+                       ) -> np.ndarray:
+    """The image at :data:`SCALE`: two 2x area halvings (OpenCV's vectorized path).
+
+    One 4x area resize costs three times as much for grey levels within 1 of it.
+    """
+    h, w = image_bgr.shape[:2]
+    if half_bgr is None:
+        half_bgr = cv2.resize(image_bgr, (max(16, w // 2), max(16, h // 2)),
+                              interpolation=cv2.INTER_AREA)
+    return cv2.resize(half_bgr, (max(8, w // 4), max(8, h // 4)), interpolation=cv2.INTER_AREA)
+
+
+def detail_rms(grey: np.ndarray) -> float:
+    """RMS of the grey image minus its 5x5 box mean (the murk test's detail), grey levels."""
+    g = grey.astype(np.float32)
+    return float(cv2.norm(g, cv2.blur(g, (5, 5)), cv2.NORM_L2)) / np.sqrt(g.size)
 
 
 def square(grey: np.ndarray, centre: tuple[float, float], side: int) -> np.ndarray:
     """A square ROI of the given side around a centre, shifted to lie inside the image."""
     h, w = grey.shape
     side = max(2, min(side, h, w))
-    x0 = int(np.clip(round(centre[0] - side / 2), 0, w - side))
-    y0 = int(np.clip(round(centre[1] - side / 2), 0, h - side))
+    x0 = min(max(round(centre[0] - side / 2), 0), w - side)
+    y0 = min(max(round(centre[1] - side / 2), 0), h - side)
     return grey[y0:y0 + side, x0:x0 + side]
 
 
 def corrupt_reason(image: object) -> str | None:
-    """Why an image is corrupt (shape, dtype, NaN, all one value), or None."""
+    """Why an image is corrupt (shape, dtype: NaN needs a float), or None."""
     if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3 \
             or image.shape[0] < 8 or image.shape[1] < 8:
         return "corrupt"
     if image.dtype != np.uint8:
         return "corrupt"
-    lo, hi, _, _ = cv2.minMaxLoc(image.reshape(image.shape[0], -1))
-    if lo == hi:
-        return "corrupt"
     return None
+
+
+def all_one_value(image: np.ndarray, small: np.ndarray) -> bool:
+    """Whether every pixel of ``image`` has one value, tested on its thumbnail ``small``
+    first: only a constant thumbnail needs the full-resolution pass."""
+    lo, hi, _, _ = cv2.minMaxLoc(small.reshape(small.shape[0], -1))
+    if lo != hi:
+        return False
+    lo, hi, _, _ = cv2.minMaxLoc(image.reshape(image.shape[0], -1))
+    return lo == hi
 
 
 class Supervisor:
@@ -133,46 +159,69 @@ class Supervisor:
         self._small_previous: np.ndarray | None = None
         self._present = False
         self.reacquired = False
-        self.stats: dict[str, RoiStats] = {}
+        self._grey: np.ndarray | None = None
+        self._line_stats: RoiStats | None = None
         self.detail = float("nan")
 
-    def update(self, image_bgr: np.ndarray, line: LineFix | None) -> SupervisorVerdict:
-        verdict = self._verdict(image_bgr, line)
+    @property
+    def stats(self) -> dict[str, RoiStats]:
+        """Corner, centre and (when tested) line ROI statistics of the last usable image.
+
+        Computed on demand (for the status line), not on every frame: only the line ROI
+        enters the verdict.
+        """
+        if self._grey is None:
+            return {}
+        gh, gw = self._grey.shape
+        side = max(4, int(self.params.roi_px * SCALE))
+        centres = dict(zip(CORNERS, [(gw / 2, gh / 2), (0, 0), (gw, 0), (0, gh), (gw, gh)],
+                           strict=True))
+        out = {k: roi_stats(square(self._grey, c, side), self.params.mode_halfwidth)
+               for k, c in centres.items()}
+        if self._line_stats is not None:
+            out["line"] = self._line_stats
+        return out
+
+    def update(self, image_bgr: np.ndarray, line: LineFix | None,
+               half_bgr: np.ndarray | None = None) -> SupervisorVerdict:
+        """One frame's verdict; ``half_bgr`` is the image area-averaged to half resolution
+        when the caller has it already (the line detector's step A at scale 0.5)."""
+        verdict = self._verdict(image_bgr, line, half_bgr)
         self.reacquired = verdict.pattern_present and not self._present
         self._present = verdict.pattern_present
         return verdict
 
-    def _verdict(self, image: np.ndarray, line: LineFix | None) -> SupervisorVerdict:
+    def _verdict(self, image: np.ndarray, line: LineFix | None,
+                 half_bgr: np.ndarray | None) -> SupervisorVerdict:
         p = self.params
-        self.stats = {}
+        self._grey, self._line_stats = None, None
         reason = corrupt_reason(image)
         if reason is not None:
             self._previous = self._small_previous = None
             return SupervisorVerdict(False, False, reason)
-        h, w = image.shape[:2]
-        small = cv2.resize(image, (max(8, int(w * SCALE)), max(8, int(h * SCALE))),
-                           interpolation=cv2.INTER_AREA)
+        small = quarter_resolution(image, half_bgr)
+        if all_one_value(image, small):
+            self._previous = self._small_previous = None
+            return SupervisorVerdict(False, False, "corrupt")
+        # The thumbnails differ on almost every live frame, so the full test rarely runs.
+        # The previous frame is kept by reference, not copied: sources hand a new array
+        # each frame (cv2.VideoCapture.read does); were a buffer rewritten in place, its
+        # stale thumbnail would still tell a new content apart.
         frozen = (self._small_previous is not None
                   and np.array_equal(small, self._small_previous)
                   and np.array_equal(image, self._previous))
-        self._small_previous, self._previous = small, image.copy()
+        self._small_previous, self._previous = small, image
         if frozen:
             return SupervisorVerdict(False, False, "frozen")
         grey = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
-        mean = float(grey.mean())
+        mean = cv2.mean(grey)[0]
         if mean < p.dark_mean:
             return SupervisorVerdict(False, False, "dark")
         if mean > p.bright_mean or np.count_nonzero(grey == 255) > p.saturated_fraction * grey.size:
             return SupervisorVerdict(False, False, "bright")
 
-        side = max(4, int(p.roi_px * SCALE))
-        gh, gw = grey.shape
-        centres = {"centre": (gw / 2, gh / 2), "top_left": (0, 0), "top_right": (gw, 0),
-                   "bottom_left": (0, gh), "bottom_right": (gw, gh)}
-        self.stats = {k: roi_stats(square(grey, c, side), p.mode_halfwidth)
-                      for k, c in centres.items()}
-        g = grey.astype(np.float32)
-        self.detail = float(np.sqrt(cv2.mean(cv2.pow(g - cv2.blur(g, (5, 5)), 2.0))[0]))
+        self._grey = grey
+        self.detail = detail_rms(grey)
         if self.detail <= p.murk_detail:
             return SupervisorVerdict(False, False, "murk")
 
@@ -181,7 +230,7 @@ class Supervisor:
         mid = (line.midpoint_px[0] * SCALE, line.midpoint_px[1] * SCALE)
         stats = roi_stats(square(grey, mid, max(4, int(p.line_roi_px * SCALE))),
                           p.mode_halfwidth)
-        self.stats["line"] = stats
+        self._line_stats = stats
         if stats.sigma > p.sigma_min and stats.rho < p.rho_max:
             return SupervisorVerdict(True, True)
         return SupervisorVerdict(True, False, "no pattern")

@@ -33,10 +33,19 @@ The tracking image (added to the paper, which tracks raw intensity):
    and any slow illumination change, so the correlation sees the albedo only.
 
 Without 3 and 4 the templates of highest contrast under caustics are the folds, and the
-tokens follow the folds at the surface's speed. Detection (eqs. 9-10) runs on the same
-tracking image, so the tokens chosen are those of highest seabed contrast. Tokens that
-still follow a caustic layer move coherently but not with the seabed: the motion
-estimator's RANSAC start (companion.motion) leaves them out.
+tokens follow the folds at the surface's speed. The sizes (7 and 9 px) were chosen on the
+synthetic scenes (200 frames, velocity against the interval-mean truth): with 13 and 13 the
+square opening leaves plateaus at the folds' junctions and the high-pass keeps the glow
+around them; both drift with the caustic layer (~3 px/frame) and pulled the seabed tokens'
+peaks toward it — a bias of (-10, -6) mm/s, RMSE 18 mm/s under strong caustics, growing
+with the altitude as the seabed's texture weakens against the network. 7 and 9 give
+(-3, -2) and 8 mm/s, 2.1 mm/s in clear water (2.3 before) and 3.9 in turbid water (3.6).
+A tighter high-pass (7) removes the bias (6 mm/s) but costs clear and turbid water a
+third more error.
+
+Detection (eqs. 9-10) runs on the same tracking image, so the tokens chosen are those of
+highest seabed contrast. Tokens that still follow a caustic layer move coherently but not
+with the seabed: the motion estimator's RANSAC start (companion.motion) leaves them out.
 """
 
 from __future__ import annotations
@@ -67,11 +76,11 @@ class TokenParams:
         lo=1, hi=4,
     )
     ridge_px: int = param(
-        13, "grey opening of the log image: bright ridges (caustic folds) thinner than this "
+        7, "grey opening of the log image: bright ridges (caustic folds) thinner than this "
         "are removed, full-resolution pixels; 0 = off", lo=0, hi=99,
     )
     highpass_px: int = param(
-        13, "box size of the high-pass on the opened log image (removes the caustics' glow "
+        9, "box size of the high-pass on the opened log image (removes the caustics' glow "
         "and slow light changes), full-resolution pixels; 0 = off", lo=0, hi=99,
     )
     grid_cols: int = param(5, "sub-images across the image", lo=1, hi=32)

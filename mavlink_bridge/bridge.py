@@ -398,7 +398,9 @@ class MavlinkBridge:
             delivering, text = self._health
         if text == self._sent_text or not self._rates["statustext"].ready(now):
             return
-        severity = mavlink2.MAV_SEVERITY_INFO if delivering else mavlink2.MAV_SEVERITY_WARNING
+        # A warning only for a loss: "starting" on every boot is no news for the pilot.
+        lost = not delivering and self._ever_delivered
+        severity = mavlink2.MAV_SEVERITY_WARNING if lost else mavlink2.MAV_SEVERITY_INFO
         if self._send(messages.statustext(severity, text)):
             self._rates["statustext"].last = now
             self._sent_text = text

@@ -20,7 +20,12 @@ class MavlinkParams:
     source_component: int = param(
         197, "our component id (197 = MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)", lo=1, hi=255
     )
-    send_speed_estimate: bool = param(True, "send VISION_SPEED_ESTIMATE (NED velocity)")
+    send_speed_estimate: bool = param(
+        False, "send VISION_SPEED_ESTIMATE (NED velocity). Off by default: with the body-"
+        "odometry set-up (EK3_SRC1_VELXY=6) EKF3 fuses it as well as VISION_POSITION_DELTA, "
+        "the same measurement twice, and before relative aiding starts it fights the "
+        "constant-position mode (seen in ArduSub SITL: EKF unhealthy); turn it on for a "
+        "velocity-only set-up")
     send_position_delta: bool = param(True, "send VISION_POSITION_DELTA (body odometry)")
     send_distance_sensor: bool = param(True, "send DISTANCE_SENSOR (laser altitude)")
     send_line_errors: bool = param(True, "send the line errors as NAMED_VALUE_FLOAT")

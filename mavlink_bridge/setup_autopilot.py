@@ -31,8 +31,13 @@ from mavlink_bridge.link import Link
 from mavlink_bridge.params import ParamClient, as_float32, wait_for_autopilot
 
 NEEDS_REBOOT = {"RNGFND1_TYPE", "VISO_TYPE", "AHRS_EKF_TYPE", "EK3_ENABLE"}
-VISO_DELAY_MAX_MS = 250  # ArduPilot's range for VISO_DELAY_MS
-OUR_SYSTEM, OUR_COMPONENT = 255, 190  # a ground-station-like tool (MAV_COMP_ID_MISSIONPLANNER)
+# EKF3 uses body odometry only while (arrival - VISO_DELAY_MS) is under 200 ms old, and we
+# send it every ~55 ms: a larger delay would keep relative aiding from ever starting.
+VISO_DELAY_MAX_MS = 120
+# Not 255: ArduSub takes heartbeats from MAV_GCS_SYSID (255) as its GCS, and a tool that then
+# leaves trips the GCS failsafe (FS_GCS_ENABLE disarms). Start as system 1, the vehicle's
+# default, and take the autopilot's own id once heard, as the bridge does.
+OUR_SYSTEM, OUR_COMPONENT = 1, 197
 
 
 def _fmt(v: float) -> str:
@@ -65,6 +70,9 @@ def write_parm(path: str | Path, values: dict[str, float], note: str) -> None:
 def wanted(client: ParamClient, latency_ms: int, range_m: tuple[float, float]) -> dict:
     """The values this sensor needs, with the range parameters the autopilot actually has."""
     delay = min(VISO_DELAY_MAX_MS, max(0, int(latency_ms)))
+    if delay != latency_ms:
+        print(f"VISO_DELAY_MS: {latency_ms} ms is outside 0..{VISO_DELAY_MAX_MS} (EKF3 needs "
+              f"body odometry less than 200 ms old after the delay); using {delay}")
     values = {"RNGFND1_TYPE": 10, "RNGFND1_ORIENT": 25}
     if client.read("RNGFND1_MIN_CM") is not None:
         values |= {"RNGFND1_MIN_CM": round(range_m[0] * 100), "RNGFND1_MAX_CM":
@@ -109,6 +117,7 @@ def main(argv: list[str]) -> int:
         if target is None:
             print(f"no autopilot HEARTBEAT on {args.mavlink} within {args.wait:g} s")
             return 4
+        link.mav.srcSystem = target[0]
         client = ParamClient(link, target, args.timeout, args.retries)
         return _run(args, client)
     finally:

@@ -39,16 +39,26 @@ class NotifySocket:
         self.sock.close()
 
 
+def with_speed_estimate(config: str) -> str:
+    """The tests check VISION_SPEED_ESTIMATE too, which is off by default."""
+    if "send_speed_estimate" in config:
+        return config
+    if "[mavlink]" in config:
+        return config.replace("[mavlink]\n", "[mavlink]\nsend_speed_estimate = true\n", 1)
+    return config + "\n[mavlink]\nsend_speed_estimate = true\n"
+
+
 class ServiceProcess:
-    """`python -m companion run ...` with stderr captured to a file."""
+    """`python -m companion run ...` with stderr captured to a file (VISION_SPEED_ESTIMATE
+    turned on unless the config says otherwise)."""
 
     def __init__(self, tmp: Path, *args: str, env: dict[str, str] | None = None,
                  config: str | None = None, name: str = "service") -> None:
         self.stderr_path = tmp / f"{name}.stderr"
         cmd = [sys.executable, "-m", "companion", "run", *args]
-        if config is not None:
+        if "--config" not in args:
             cfg = tmp / f"{name}.toml"
-            cfg.write_text(config)
+            cfg.write_text(with_speed_estimate(config or ""))
             cmd += ["--config", str(cfg)]
         full_env = {**os.environ, **(env or {})}
         self._err = open(self.stderr_path, "w")  # noqa: SIM115

@@ -1,5 +1,6 @@
 """Laser altimeter (Caccia section 4) on drawn spots and on the synthetic scenes."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -11,6 +12,7 @@ from companion.lasers import (
     fit_plane,
     ray_depth,
     spot_points,
+    spot_score,
 )
 
 CAM = CameraModel(CameraParams())
@@ -142,3 +144,25 @@ def test_scene_slope():
     err = np.degrees([f.slope_rad - t.slope_rad for f, t in res if f.ok])
     assert len(err) >= 0.95 * len(res)
     assert np.sqrt(np.mean(err**2)) < 1.0
+
+
+@pytest.mark.parametrize("green, blue", [(0.5, 0.0), (0.37, 0.0), (1.3, 0.0), (0.5, 0.25)])
+def test_spot_score_is_the_saturated_weighted_difference(green, blue):
+    # Every (red, green) pair once, blue random: the two-channel fast path gives the bytes
+    # of the three-channel transform, rounded and saturated to 0..255.
+    img = np.empty((256, 256, 3), np.uint8)
+    img[..., 0] = np.random.default_rng(2).integers(0, 256, (256, 256))
+    img[..., 1] = np.arange(256)[:, None]
+    img[..., 2] = np.arange(256)[None, :]
+    ref = cv2.transform(img, np.array([[-blue, -green, 1.0]]))
+    assert np.array_equal(spot_score(img, green, blue), ref)
+    exact = img[..., 2] - green * img[..., 1].astype(float) - blue * img[..., 0]
+    assert np.abs(ref - np.clip(exact, 0, 255)).max() <= 0.5 + 1e-9
+
+
+def test_masked_score_is_the_score_inside_the_trajectories():
+    alt = LaserAltimeter(AltimeterParams(), CAM, LASERS)
+    img = np.random.default_rng(3).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    full = cv2.bitwise_and(spot_score(img, 0.5, 0.0), alt._mask)
+    assert np.array_equal(alt._masked_score(img), full)
+    assert np.count_nonzero(alt._mask) > 0.05 * alt._mask.size  # not a vacuous test

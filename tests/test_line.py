@@ -8,6 +8,7 @@ and the project's synthetic scene (companion.sim) for the acceptance numbers.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import cv2
 import numpy as np
@@ -206,6 +207,24 @@ def test_rate_along_the_line(world):
     assert out[-1].disp_px[1] > 0
 
 
+def test_rate_while_descending(world):
+    """Forward at 0.3 m/s while the altitude falls 0.9 -> 0.7 m: the image expands about
+    the centre, and without the heave term the template beneath the middle line sees the
+    seabed come 6 % faster (0.319 m/s); with it 0.295 m/s (the rate filter lags the
+    growing pixel displacement by about a frame)."""
+    rate = LineRateEstimator(RateParams(), CAM)
+    det = LineDetector(LineParams(), CAM)
+    dt = 1 / 30
+    out = []
+    for k in range(20):
+        z = 0.9 - 0.3 * dt * k
+        img = world.render(np.array([0.3 * dt * k, 0.0]), z, seed=k)
+        out.append(rate.update(img, det.update(img, z), z, dt))
+    got = np.array([r.u for r in out[5:] if r.ok])
+    assert len(got) == 15
+    assert abs(got.mean() - 0.3) < 0.008
+
+
 def test_rate_rejects_flat_template():
     flat = np.full((480, 640, 3), 90, np.uint8)
     rate = LineRateEstimator(RateParams(), CAM)
@@ -222,26 +241,35 @@ sim = pytest.importorskip("companion.sim")
 N_FRAMES = 150
 
 
-def run_scene(name: str, use_attitude: bool = True, **line_changes) -> list[tuple]:
+@functools.lru_cache(maxsize=1)
+def rendered(name: str) -> tuple[list, list, float, CameraParams]:
+    """The first frames of a scenario, their truth and the autopilot's attitude."""
+    scene = sim.SyntheticScene(name, seed=0)
+    frames = [scene.render(i) for i in range(N_FRAMES)]
+    atts = [scene.attitude(truth.t) for _, truth in frames]
+    return frames, atts, scene.fps, scene.camera
+
+
+def run_scene(name: str, use_attitude: bool = True, rate_changes: dict | None = None,
+              **line_changes) -> list[tuple]:
     """Line, supervisor and rate over the first frames of a scenario, truth altitude and
     (unless ``use_attitude`` is False) the autopilot's exact attitude and rates."""
     from companion.supervisor import Supervisor, SupervisorParams
 
-    scene = sim.SyntheticScene(name, seed=0)
-    cam = CameraModel(scene.camera)
+    frames, atts, fps, camera = rendered(name)
+    cam = CameraModel(camera)
     det = LineDetector(dataclasses.replace(LineParams(), **line_changes), cam)
-    rate = LineRateEstimator(RateParams(), cam)
+    rate = LineRateEstimator(dataclasses.replace(RateParams(), **(rate_changes or {})), cam)
     sup = Supervisor(SupervisorParams())
     rows = []
-    for i in range(N_FRAMES):
-        img, truth = scene.render(i)
-        att = scene.attitude(truth.t) if use_attitude else None
+    for (img, truth), att in zip(frames, atts, strict=True):
+        att = att if use_attitude else None
         fix = det.update(img, truth.altitude_m, attitude=att)
         verdict = sup.update(img, fix)
         if sup.reacquired:
             rate.reset()
         rates = (att.p, att.q, att.r) if att is not None else None
-        r = rate.update(img, fix, truth.altitude_m, 1 / scene.fps, rates=rates) \
+        r = rate.update(img, fix, truth.altitude_m, 1 / fps, rates=rates) \
             if verdict.pattern_present else None
         rows.append((truth, fix, verdict, r))
     return rows
@@ -279,6 +307,11 @@ def clear_rows():
     return run_scene("clear")
 
 
+def assert_rate(s: dict[str, float]) -> None:
+    """The issue's acceptance: the rate along the line within 5 % of the true speed."""
+    assert abs(s["rate_ratio"] - 1) <= 0.05 and s["rate_median_rel"] <= 0.05
+
+
 def test_scene_clear(clear_rows):
     s = line_scores(clear_rows)
     assert s["reported_visible"] >= 0.98
@@ -286,47 +319,8 @@ def test_scene_clear(clear_rows):
     assert s["angle_rmse_deg"] <= 1.0
     assert s["supervisor_agrees"] >= 0.97
     assert s["rate_frames"] >= 0.95 * N_FRAMES
-    assert abs(s["rate_ratio"] - 1) <= 0.05 and s["rate_median_rel"] <= 0.05
-
-
-@pytest.mark.parametrize("name", ["turbid", "light_change"])
-def test_scene_perturbed(name):
-    s = line_scores(run_scene(name))
-    assert s["reported_visible"] >= 0.90
-    assert s["offset_rmse_m"] <= 0.020
-    assert s["angle_rmse_deg"] <= 2.0
-    assert s["supervisor_agrees"] >= 0.97
-    assert abs(s["rate_ratio"] - 1) <= 0.05
-
-
-def test_scene_line_loss_and_murk():
-    s = line_scores(run_scene("line_loss"))
-    # The rope check refuses lines leaving the view (no false reports) and, in exchange,
-    # 3 of 80 visible frames where the line just enters it.
-    assert s["reported_hidden"] <= 0.01 and s["reported_visible"] >= 0.95
-    assert s["offset_rmse_m"] <= 0.010 and s["supervisor_agrees"] >= 0.97
-    s = line_scores(run_scene("murk"))
-    assert s["reported_hidden"] <= 0.01 and s["reported_visible"] >= 0.98
-    assert s["offset_rmse_m"] <= 0.010 and s["supervisor_agrees"] >= 0.97
-
-
-def test_scene_caustics():
-    """Rope axes, rope support and rope centres keep caustic blobs out of the fit."""
-    s = line_scores(run_scene("caustics"))
-    # The project's target is 0.90; 0.87 is reached (patches washed out by the network).
-    assert s["reported_visible"] >= 0.85 and s["reported_hidden"] <= 0.01
-    assert s["offset_rmse_m"] <= 0.020 and s["angle_rmse_deg"] <= 2.0
-
-
-def test_scene_wobble_attitude_and_derotation():
-    """Roll/pitch +-3 deg, yaw rate up to 16 deg/s: levelled rays, derotated rate."""
-    s = line_scores(run_scene("wobble"))
-    assert s["reported_visible"] >= 0.98
-    assert s["offset_rmse_m"] <= 0.010 and s["angle_rmse_deg"] <= 1.0
-    assert s["rate_median_rel"] <= 0.05 and abs(s["rate_ratio"] - 1) <= 0.05
-    level = line_scores(run_scene("wobble", use_attitude=False))
-    assert level["offset_rmse_m"] > 2 * s["offset_rmse_m"]
-    assert level["rate_median_rel"] > 2 * s["rate_median_rel"]
+    assert_rate(s)
+    assert abs(s["rate_ratio"] - 1) <= 0.02  # 1.010 measured
 
 
 def test_corrections_compared(clear_rows):
@@ -340,3 +334,53 @@ def test_corrections_compared(clear_rows):
         assert s["angle_rmse_deg"] <= 0.4
     assert forgetting["angle_rmse_deg"] < raw["angle_rmse_deg"]
     assert affine["angle_rmse_deg"] < raw["angle_rmse_deg"]
+
+
+@pytest.mark.parametrize("name", ["turbid", "light_change"])
+def test_scene_perturbed(name):
+    s = line_scores(run_scene(name))
+    assert s["reported_visible"] >= 0.90
+    assert s["offset_rmse_m"] <= 0.020
+    assert s["angle_rmse_deg"] <= 2.0
+    assert s["supervisor_agrees"] >= 0.97
+    assert_rate(s)
+
+
+def test_scene_line_loss_and_murk():
+    s = line_scores(run_scene("line_loss"))
+    # The rope check refuses lines leaving the view (no false reports) and, in exchange,
+    # 3 of 80 visible frames where the line just enters it.
+    assert s["reported_hidden"] <= 0.01 and s["reported_visible"] >= 0.95
+    assert s["offset_rmse_m"] <= 0.010 and s["supervisor_agrees"] >= 0.97
+    assert_rate(s)
+    s = line_scores(run_scene("murk"))
+    assert s["reported_hidden"] <= 0.01 and s["reported_visible"] >= 0.98
+    assert s["offset_rmse_m"] <= 0.010 and s["supervisor_agrees"] >= 0.97
+    # After the blackout the first match is predicted by phase correlation: without it
+    # the periodic line once locked the rate a patch period off.
+    assert_rate(s)
+
+
+def test_scene_caustics():
+    """The ridge opening keeps the patches and the rope under the caustic network; rope
+    axes, rope support and rope centres keep caustic blobs out of the fit; the rate is
+    matched on the illumination-invariant image."""
+    s = line_scores(run_scene("caustics"))
+    assert s["reported_visible"] >= 0.90 and s["reported_hidden"] <= 0.01  # 0.98 measured
+    assert s["offset_rmse_m"] <= 0.020 and s["angle_rmse_deg"] <= 2.0
+    assert s["rate_frames"] >= 0.8 * N_FRAMES
+    assert_rate(s)
+    assert abs(s["rate_ratio"] - 1) <= 0.02  # 1.002 measured
+    grey = line_scores(run_scene("caustics", rate_changes={"matching_image": "grey"}))
+    assert grey["rate_median_rel"] > 2 * s["rate_median_rel"]  # the caustics' drift
+
+
+def test_scene_wobble_attitude_and_derotation():
+    """Roll/pitch +-3 deg, yaw rate up to 16 deg/s: levelled rays, derotated rate."""
+    s = line_scores(run_scene("wobble"))
+    assert s["reported_visible"] >= 0.98
+    assert s["offset_rmse_m"] <= 0.010 and s["angle_rmse_deg"] <= 1.0
+    assert_rate(s)
+    level = line_scores(run_scene("wobble", use_attitude=False))
+    assert level["offset_rmse_m"] > 2 * s["offset_rmse_m"]
+    assert level["rate_median_rel"] > 2 * s["rate_median_rel"]

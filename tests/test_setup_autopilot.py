@@ -59,6 +59,9 @@ def test_set_verify_restore_round_trip(tmp_path, autopilot, capsys):
     # PARAM_SET reused the param_type the autopilot reported
     sets = {m["fields"]["param_id"]: m["fields"]["param_type"] for m in peer.messages("PARAM_SET")}
     assert sets["RNGFND1_TYPE"] == INT8 and sets["RNGFND1_MIN"] == REAL32
+    # never as system 255: ArduSub would take us for its GCS and failsafe when we leave
+    assert all(m["src"][0] != 255 for m in peer.messages())
+    assert {tuple(m["src"]) for m in peer.messages("PARAM_SET")} == {(1, 197)}
 
     rc = setup_autopilot.main(["--mavlink", conn, "--restore", str(saved), "--yes", *FAST])
     assert rc == 0

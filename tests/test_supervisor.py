@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.supervisor import Supervisor, SupervisorParams, roi_stats
+from companion.supervisor import Supervisor, SupervisorParams, quarter_resolution, roi_stats
 from companion.types import LineFix
 
 LINE = LineFix(ok=True, alpha_rad=np.pi / 2, midpoint_px=(320.0, 240.0), n_centroids=5)
@@ -92,3 +92,43 @@ def test_frozen_frame():
     v = sup.update(img.copy(), LINE)
     assert not v.image_usable and v.reason == "frozen"
     assert sup.update(with_rope(seabed(8)), LINE).pattern_present
+
+
+def test_quarter_resolution_matches_one_area_resize():
+    img = with_rope(seabed(9))
+    direct = cv2.resize(img, (160, 120), interpolation=cv2.INTER_AREA).astype(int)
+    half = cv2.resize(img, (320, 240), interpolation=cv2.INTER_AREA)
+    small = quarter_resolution(img)
+    assert small.shape == (120, 160, 3) and np.abs(small - direct).max() <= 1
+    assert np.array_equal(quarter_resolution(img, half), small)
+    a, b = Supervisor(SupervisorParams()), Supervisor(SupervisorParams())
+    assert a.update(img, LINE) == b.update(img, LINE, half_bgr=half)
+    assert a.detail == b.detail and a.stats == b.stats
+
+
+def test_stats_on_demand():
+    sup = Supervisor(SupervisorParams())
+    sup.update(with_rope(seabed(10)), LINE)
+    stats = sup.stats
+    assert set(stats) == {"centre", "top_left", "top_right", "bottom_left", "bottom_right",
+                          "line"}
+    # Bare seabed at the corners: one narrow peak; the rope's ROIs: spread (section VI.B).
+    corners = [stats[k] for k in ("top_left", "top_right", "bottom_left", "bottom_right")]
+    assert all(s.rho > 0.4 and s.sigma < 12.0 for s in corners)
+    assert all(s.rho < 0.3 and s.sigma > 40.0 for s in (stats["centre"], stats["line"]))
+    sup.update((seabed(11) * 0.08).astype(np.uint8), LINE)  # dark: no statistics
+    assert sup.stats == {}
+
+
+def test_constant_thumbnail_is_not_one_value():
+    # 100/102 checkerboard: every 4x4 block averages to 101, yet the frame is not one value.
+    img = np.full((480, 640, 3), 100, np.uint8)
+    img[(np.indices((480, 640)).sum(axis=0) % 2) == 1] = 102
+    assert Supervisor(SupervisorParams()).update(img, LINE).reason == "murk"
+
+
+def test_same_array_twice_is_frozen():
+    sup = Supervisor(SupervisorParams())
+    img = with_rope(seabed(12))
+    sup.update(img, LINE)
+    assert sup.update(img, LINE).reason == "frozen"

@@ -171,6 +171,25 @@ def test_motion_covariance_and_minimum_tokens():
     assert not me.update(few, DT, 1.0, 0.0, None).ok
 
 
+@pytest.mark.parametrize("noise_frames, lo, hi", [(30, 1.2, 3.2), (0, 8.0, np.inf)])
+def test_covariance_floor_covers_errors_shared_by_all_tokens(noise_frames, lo, hi):
+    """Each frame all tokens share one 0.3 px error (a caustic layer's pull, say) besides
+    their own 0.1 px noise: the least-squares covariance alone (noise_frames = 0) is far too
+    confident, the common-mode floor brings the normalized error near its 2 dof."""
+    rng = np.random.default_rng(6)
+    me = MotionEstimator(MotionParams(noise_frames=noise_frames), CAM)
+    nees = []
+    for k in range(150):
+        v = np.array([0.2 + 0.002 * k, 0.1 - 0.001 * k, 0.0])  # accelerating
+        pairs, _ = _synthetic_pairs(rng, v, np.zeros(3), (0.0, 0.0, 1.0), noise=0.1)
+        pairs[:, 1] += rng.normal(0.0, 0.3, 2)
+        tv = me.update(pairs, DT, 1.0, 0.0, (0.0, 0.0, 0.0))
+        e = np.array([tv.u - v[0], tv.v - v[1]])
+        if k >= 30:
+            nees.append(e @ np.linalg.solve(tv.cov, e))
+    assert lo < np.mean(nees) < hi
+
+
 class _Pipeline:
     """Lasers -> tokens -> motion on one synthetic scenario, scored against truth."""
 
@@ -183,6 +202,7 @@ class _Pipeline:
         motion = MotionEstimator(MotionParams(), cam)
         dt = 1.0 / scene.fps
         self.errors, self.speeds, self.usable, self.ok, self.line_out_ok = [], [], 0, 0, 0
+        self.signed = []
         self.line_out = 0
         prev, prev_alt, plane = None, None, None
         for i in range(n):
@@ -207,6 +227,7 @@ class _Pipeline:
                     self.line_out_ok += not truth.line_visible
                     ref = 0.5 * np.array([truth.u + prev.u, truth.v + prev.v])
                     self.errors.append(np.hypot(tv.u - ref[0], tv.v - ref[1]))
+                    self.signed.append((tv.u - ref[0], tv.v - ref[1]))
                     self.speeds.append(np.hypot(*ref))
             prev = truth
 
@@ -241,7 +262,11 @@ def test_wobble_derotation_at_least_halves_the_error():
     assert with_rates.rmse() <= with_rates.budget(0.03, 0.005)
 
 
-def test_scene_velocity_under_caustics():
-    run = _Pipeline("caustics", 60)
+def test_scene_velocity_under_caustics_without_bias():
+    """The caustic layer drifting ~3 px/frame no longer drags the seabed tokens: with the
+    13 px opening and high-pass the mean error from frame 70 on (altitude > 0.8 m) was
+    (-15, -9) mm/s."""
+    run = _Pipeline("caustics", 150)
     assert run.ok >= 0.95 * run.usable
-    assert run.rmse() <= run.budget(0.06, 0.01)
+    assert run.rmse() <= run.budget(0.03, 0.005)
+    assert np.abs(np.mean(run.signed, axis=0)).max() < 0.005

@@ -15,20 +15,32 @@ visible stretch.
 
 The search is centred on the prediction from the previous displacement and its radius is
 kept below half a patch period at the current altitude: the line is self-similar along
-its length. The first search after a reset has no prediction; it relies on a template
-wider than the rope, whose seabed margins are not periodic.
+its length. The first search after a reset has no previous displacement; its prediction
+is the phase correlation of the whole matching image with the template's (the seabed
+fills the view, so that shift is not periodic), searched within the same radius.
+
+The matching image (added to the paper, which matches intensity): the tokens'
+illumination-invariant image (``companion.tokens.tracking_image``: log intensity, a grey
+opening that strips the bright caustic folds, a box high-pass) at the working scale.
+Matched on the plain grey image, the template's seabed margins follow the caustic
+network, which drifts with the surface waves: the rate under caustics was 6-9 % low.
 
 Displacements are in full-resolution pixels per frame (x right, y down). u, v follow
 from the altitude, dt and the camera model: the seabed moves in the image opposite to
 the camera, ``V_cam = -d(x_n, y_n) Z / dt``, rotated to the body frame with
 ``CameraModel.R_body_cam``.
 
-Derotation (added to the paper, which assumes a level, non-turning camera): with the
-body rates ``(p, q, r)`` the camera turns by ``w dt`` over the interval (camera-frame
-rates ``w = R_body_cam^T (p, q, r)``); the image motion this causes at the template's
-position (the pinhole rotational flow, exact via ``companion.motion.derotate``) is
+Derotation and heave (added to the paper, which assumes a level, non-turning camera at a
+constant height): with the body rates ``(p, q, r)`` the camera turns by ``w dt`` over the
+interval (camera-frame rates ``w = R_body_cam^T (p, q, r)``), and from the previous
+altitude ``Z`` to the present ``Z'`` a seabed point's normalized image position scales by
+``Z / Z'`` (seed 001, eq. 11 without horizontal translation). The image motion these
+cause at the template's position (rotation exact via ``companion.motion.derotate``) is
 subtracted from each raw displacement before the filters, and added to the prediction
-of the search. ``LineRate.disp_px`` is then the translational displacement.
+of the search. ``LineRate.disp_px`` is then the displacement due to the horizontal
+translation. (Without derotation the yaw swing biased the rate ~3 % high; with the grey
+image that happened to offset part of the caustics' bias, which is why derotation once
+looked harmful under caustics.)
 """
 
 from __future__ import annotations
@@ -42,7 +54,10 @@ from companion.camera import CameraModel
 from companion.line.features import grey_image
 from companion.motion import derotate
 from companion.params import param
+from companion.tokens import tracking_image
 from companion.types import LineFix, LineRate
+
+MATCHING_IMAGES = ("invariant", "grey")
 
 
 @dataclass(frozen=True)
@@ -54,6 +69,18 @@ class RateParams:
         [0.5, 0.5, 0.0], "weights of the B, G, R channels in the grey image", lo=0.0, hi=1.0,
         shape=(3,),
     )
+    matching_image: str = param(
+        "invariant", "image the templates are matched on: the tokens' illumination-invariant "
+        "image (log, opening, high-pass; caustics-proof) or the plain grey image",
+        choices=MATCHING_IMAGES,
+    )
+    ridge_px: float = param(
+        13.0, "invariant image: bright ridges (caustic folds) thinner than this are opened "
+        "away, full-resolution pixels", lo=0.0, hi=99.0,
+    )
+    highpass_px: float = param(
+        13.0, "invariant image: box high-pass size, full-resolution pixels", lo=0.0, hi=99.0,
+    )
     template_px: int = param(
         96, "side of the square template (moving window), full-resolution pixels; wider "
         "than the rope, so that the seabed beside it breaks the line's periodicity",
@@ -64,8 +91,8 @@ class RateParams:
         lo=1.0, hi=512.0,
     )
     initial_search_px: float = param(
-        64.0, "search radius of the first match after a reset (no prediction yet), "
-        "full-resolution pixels", lo=1.0, hi=512.0,
+        64.0, "search radius of the first match after a reset, around the whole-image "
+        "phase-correlation guess, full-resolution pixels", lo=1.0, hi=512.0,
     )
     patch_period_m: float = param(
         0.08, "shortest spacing of the line's patches, metres: the search radius stays "
@@ -76,8 +103,8 @@ class RateParams:
         "the image height (time-scale correction)", lo=0.0, hi=0.45,
     )
     min_template_std: float = param(
-        6.0, "smallest grey-level standard deviation of a template (a flat one correlates "
-        "everywhere)", lo=0.0, hi=128.0,
+        1.0, "smallest standard deviation of a template, matching-image levels (a flat one "
+        "correlates everywhere)", lo=0.0, hi=128.0,
     )
     min_correlation: float = param(
         0.5, "smallest correlation maximum accepted as a match", lo=-1.0, hi=1.0
@@ -132,70 +159,106 @@ class LineRateEstimator:
     def __init__(self, params: RateParams, camera: CameraModel):
         self.params = params
         self.camera = camera
+        self._window: np.ndarray | None = None  # Hanning window of the phase correlation
         self.reset()
 
     def reset(self) -> None:
         self.template: np.ndarray | None = None
         self.centre: np.ndarray | None = None  # template centre, working-scale pixels
         self.disp: np.ndarray | None = None  # filtered displacement, full-res px/frame
+        self._image: np.ndarray | None = None  # the matching image the template came from
+        self._altitude = float("nan")  # ... and its altitude
 
     def update(self, image_bgr: np.ndarray, line: LineFix, altitude_m: float, dt: float,
                rates: tuple[float, float, float] | None = None) -> LineRate:
         """One cycle D-H; ``rates`` are the body rates (p, q, r), rad/s, for derotation."""
         p = self.params
         s = p.scale
-        grey = grey_image(image_bgr, p.grey_weights, s)
-        rot = np.zeros(2)
-        if rates is not None and dt > 0 and self.centre is not None:
-            rot = self._rotational_flow((self.centre + 0.5) / s - 0.5, rates, dt)
-        measured = self._measure(grey, altitude_m, rot)
+        img = self._matching_image(image_bgr)
+        flow = np.zeros(2)
+        if self.centre is not None:
+            flow = self._flow((self.centre + 0.5) / s - 0.5, rates, dt, altitude_m)
+        measured = self._measure(img, altitude_m, flow)
         result = LineRate(ok=False)
         found = None
         if measured is not None:
             raw, corr, found = measured
-            disp = self._filter(raw - rot, line.ok)
+            disp = self._filter(raw - flow, line.ok)
             result = LineRate(
                 ok=True, disp_px=(float(disp[0]), float(disp[1])), correlation=corr,
                 **self._velocity((found + 0.5) / s - 0.5, disp, altitude_m, dt),
             )
-        self._select_template(grey, line, found)
+        self._select_template(img, line, found)
+        self._image = img if self.template is not None else None
+        self._altitude = altitude_m
         return result
 
+    def _matching_image(self, image_bgr: np.ndarray) -> np.ndarray:
+        """The grey image (step A of section IV) at the working scale, by default made
+        illumination-invariant as the tokens' (``companion.tokens.tracking_image``)."""
+        p = self.params
+        grey = grey_image(image_bgr, p.grey_weights, p.scale)
+        if p.matching_image == "grey":
+            return grey
+        s = p.scale
+        return tracking_image(grey, 1, round(p.ridge_px * s), round(p.highpass_px * s))
+
     # -- steps D, E --------------------------------------------------------------------
-    def _rotational_flow(self, at_px: np.ndarray, rates: tuple[float, float, float],
-                         dt: float) -> np.ndarray:
-        """Image displacement (full-res px) over ``dt`` of the point seen at ``at_px``
-        in the previous frame, caused by the camera's rotation alone."""
-        omega = self.camera.R_body_cam.T @ np.asarray(rates, float)
+    def _flow(self, at_px: np.ndarray, rates: tuple[float, float, float] | None, dt: float,
+              altitude_m: float) -> np.ndarray:
+        """Image displacement (full-res px) of the seabed point seen at ``at_px`` in the
+        previous frame that is not due to the horizontal translation: the camera's
+        rotation over ``dt`` and the change of altitude since the previous frame."""
         xn = self.camera.normalize(at_px[None])
-        # derotate maps current rays to the previous orientation; the inverse rotation
-        # maps a previous ray to where it appears now.
-        now, _ = derotate(xn, np.ones(1), -omega, dt)
+        now = xn
+        if rates is not None and dt > 0:
+            omega = self.camera.R_body_cam.T @ np.asarray(rates, float)
+            # derotate maps current rays to the previous orientation; the inverse rotation
+            # maps a previous ray to where it appears now.
+            now, _ = derotate(xn, np.ones(1), -omega, dt)
+        z0, z1 = self._altitude, altitude_m
+        if np.isfinite(z0) and np.isfinite(z1) and z0 > 0 and z1 > 0:
+            now = now * (z0 / z1)  # eq. 11 of seed 001 with dx = dy = 0: x' = x Z / Z'
         cam = self.camera.params
         if self.camera.has_distortion:
             ends = self.camera.project(np.column_stack((np.vstack((xn, now)), np.ones(2))))
             return ends[1] - ends[0]
         return (now[0] - xn[0]) * np.array([cam.fx, cam.fy])
 
-    def _measure(self, grey: np.ndarray, altitude_m: float, rot: np.ndarray
+    def _measure(self, img: np.ndarray, altitude_m: float, flow: np.ndarray
                  ) -> tuple[np.ndarray, float, np.ndarray] | None:
+        """Steps D-E around the prediction: the previous displacement plus ``flow``, or
+        on the first match after a reset the whole-image phase correlation with the
+        template's image. The radius stays below half a patch period."""
         p = self.params
-        if self.template is None or self.centre is None:
+        if self.template is None or self.centre is None or self._image is None:
             return None
         s = p.scale
         cam = self.camera.params
         if self.disp is None:
-            radius, predicted = p.initial_search_px, rot
+            radius, predicted = p.initial_search_px, self._phase_shift(img)
         else:
-            radius, predicted = p.search_px, self.disp + rot
-            if np.isfinite(altitude_m) and altitude_m > 0:
-                period_px = p.patch_period_m * 0.5 * (cam.fx + cam.fy) / altitude_m
-                radius = min(radius, 0.45 * period_px)
-        hit = match(grey, self.template, self.centre + predicted * s, max(2, int(radius * s)))
+            radius, predicted = p.search_px, self.disp + flow
+        if np.isfinite(altitude_m) and altitude_m > 0:
+            period_px = p.patch_period_m * 0.5 * (cam.fx + cam.fy) / altitude_m
+            radius = min(radius, 0.45 * period_px)
+        hit = match(img, self.template, self.centre + predicted * s, max(2, int(radius * s)))
         if hit is None or hit[1] < p.min_correlation:
             return None
         found, corr = hit
         return (found - self.centre) / s, corr, found
+
+    def _phase_shift(self, img: np.ndarray) -> np.ndarray:
+        """Shift of the whole image since the template's frame, full-res px (phase
+        correlation at half the working scale): the seabed dominates the view, so the
+        guess does not suffer from the line's periodicity."""
+        h, w = img.shape
+        a, b = (cv2.resize(np.float32(x), (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+                for x in (self._image, img))
+        if self._window is None or self._window.shape != a.shape:
+            self._window = cv2.createHanningWindow(a.shape[::-1], cv2.CV_32F)
+        (dx, dy), _ = cv2.phaseCorrelate(a, b, self._window)
+        return np.array([dx, dy]) * 2.0 / self.params.scale
 
     # -- steps F, G --------------------------------------------------------------------
     def _filter(self, raw: np.ndarray, line_ok: bool) -> np.ndarray:
