@@ -85,3 +85,31 @@ def test_bad_specs_are_refused_with_their_name():
 def test_frame_problems_are_named(image, why):
     assert why in frame_problem(image, 640, 480)
     assert frame_problem(np.zeros((480, 640, 3), np.uint8), 640, 480) is None
+
+
+def test_network_stream_url(tmp_path):
+    """A stream URL goes through cv2.VideoCapture's network reader (HTTP on loopback)."""
+    import functools
+    import http.server
+    import threading
+
+    path = tmp_path / "v.avi"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (64, 48))
+    for i in range(8):
+        w.write(np.full((48, 64, 3), 30 * i, np.uint8))
+    w.release()
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(tmp_path))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}/v.avi"
+        src = open_source(url, CameraParams(), ServiceParams())
+        src.open()
+        means = []
+        while (image := src.read()) is not None:
+            means.append(float(image.mean()))
+        src.close()
+    finally:
+        server.shutdown()
+    assert len(means) == 8
+    assert np.allclose(means, [30 * i for i in range(8)], atol=3)
