@@ -8,6 +8,7 @@ body x = -camera y, body y = camera x, body z = camera z.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -76,20 +77,20 @@ class CameraModel:
 
     params: CameraParams
 
-    @property
+    @cached_property
     def K(self) -> np.ndarray:
         p = self.params
         return np.array([[p.fx, 0.0, p.cx], [0.0, p.fy, p.cy], [0.0, 0.0, 1.0]])
 
-    @property
+    @cached_property
     def dist(self) -> np.ndarray:
         return np.asarray(self.params.distortion, dtype=float)
 
-    @property
+    @cached_property
     def has_distortion(self) -> bool:
         return bool(np.any(self.dist != 0.0))
 
-    @property
+    @cached_property
     def R_body_cam(self) -> np.ndarray:
         """Camera-to-body rotation: the default mount followed by the configured extra."""
         r, p, y = np.radians(self.params.mount_rpy_deg)

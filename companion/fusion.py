@@ -123,12 +123,27 @@ def h_mean_velocity(dt: float) -> np.ndarray:
     return np.array([[1.0, 0.0, -dt / 2.0, 0.0], [0.0, 1.0, 0.0, -dt / 2.0]])
 
 
+class _KalmanFilter(KalmanFilter):
+    """filterpy's KalmanFilter with the measurement likelihood (which the IMM weighs the
+    models by) computed in closed form from the innovation ``y`` and its covariance
+    ``S``, instead of through scipy.stats on every update."""
+
+    @property
+    def log_likelihood(self) -> float:
+        if self._log_likelihood is None:
+            y, S = self.y[:, 0], self.S
+            _, logdet = np.linalg.slogdet(S)
+            self._log_likelihood = -0.5 * (float(y @ np.linalg.solve(S, y)) + logdet
+                                           + len(y) * math.log(2 * math.pi))
+        return self._log_likelihood
+
+
 class VelocityFilter:
     """IMM of two constant-acceleration models of (u, v)."""
 
     def __init__(self, params: FusionParams) -> None:
         self.params = params
-        self.filters = [KalmanFilter(dim_x=4, dim_z=2) for _ in range(2)]
+        self.filters = [_KalmanFilter(dim_x=4, dim_z=2) for _ in range(2)]
         p = params.maneuver_switch_probability
         self.imm = IMMEstimator(self.filters, mu=np.array([0.9, 0.1]),
                                 M=np.array([[1 - p, p], [p, 1 - p]]))

@@ -169,8 +169,27 @@ class Line:
 
 # --- steps A-F: plain functions on arrays -------------------------------------------------
 
+_last_grey: tuple[np.ndarray, tuple, np.ndarray] | None = None
+
+
 def grey_image(image_bgr: np.ndarray, weights: list[float], scale: float) -> np.ndarray:
-    """Step A: downscale (area average, which also averages the noise) and weigh channels."""
+    """Step A: downscale (area average, which also averages the noise) and weigh channels.
+
+    The geometry (section IV) and the rate (section V) both start from this image of the
+    same frame: the last result is kept (with the frame it came from, so that identity
+    means the same frame) and handed out again rather than computed twice. Treat it as
+    read-only.
+    """
+    global _last_grey
+    key = (tuple(weights), scale)
+    if _last_grey is not None and _last_grey[0] is image_bgr and _last_grey[1] == key:
+        return _last_grey[2]
+    out = _grey_image(image_bgr, weights, scale)
+    _last_grey = (image_bgr, key, out)
+    return out
+
+
+def _grey_image(image_bgr: np.ndarray, weights: list[float], scale: float) -> np.ndarray:
     img = image_bgr
     if scale != 1.0:
         h, w = img.shape[:2]
