@@ -14,7 +14,7 @@ Verdict (after a warm-up of a fifth of the run, at least 10 s):
   because on a shared machine frames/s measure the neighbours as much as the service
   (frames/s are in the table);
 - zero exceptions: no ``Traceback`` and no ERROR line on the service's stderr, the
-  service alive to the end and VISION_SPEED_ESTIMATE still arriving at the peer.
+  service alive to the end and VISION_POSITION_DELTA (body odometry) still arriving at the peer.
 Exit status 0 when the verdict is PASS, 1 otherwise.
 """
 
@@ -47,7 +47,7 @@ class Sample:
     fds: int
     fps: float  # mean of the status lines since the previous sample
     cpu_ms_per_frame: float
-    vse: int  # VISION_SPEED_ESTIMATE received by the peer since the previous sample
+    vpd: int  # VISION_POSITION_DELTA received by the peer since the previous sample
 
 
 class Peer(threading.Thread):
@@ -138,7 +138,7 @@ def verdict(samples: list[Sample], stderr: str, alive: bool, duration_s: float,
         (not errors, f"exceptions: {len(errors)} Traceback/ERROR lines"
                      + (f" (first: {errors[0][:120]})" if errors else "")),
         (alive, "service alive to the end" if alive else "service died"),
-        (after[-1].vse > 0, f"peer: {after[-1].vse} VISION_SPEED_ESTIMATE in the last sample"),
+        (after[-1].vpd > 0, f"peer: {after[-1].vpd} VISION_POSITION_DELTA in the last sample"),
     ]
     for ok, text in checks:
         notes.append(("ok:   " if ok else "FAIL: ") + text)
@@ -187,10 +187,10 @@ def _sample(proc: subprocess.Popen, peer: Peer, err_path: Path, duration: float,
             interval_s: float, out) -> list[Sample]:
     t0 = time.monotonic()
     samples: list[Sample] = []
-    print(f"{'t_s':>7} {'rss_kB':>8} {'fds':>4} {'fps':>6} {'cpu_ms/frame':>12} {'vse':>5}",
+    print(f"{'t_s':>7} {'rss_kB':>8} {'fds':>4} {'fps':>6} {'cpu_ms/frame':>12} {'vpd':>5}",
           file=out, flush=True)
     seen_lines = 0
-    cpu_prev, t_prev, vse_prev = _cpu_s(proc.pid), time.monotonic(), 0
+    cpu_prev, t_prev, vpd_prev = _cpu_s(proc.pid), time.monotonic(), 0
     while time.monotonic() - t0 < duration and proc.poll() is None:
         time.sleep(min(interval_s, max(0.0, duration - (time.monotonic() - t0))))
         if proc.poll() is not None:
@@ -202,16 +202,16 @@ def _sample(proc: subprocess.Popen, peer: Peer, err_path: Path, duration: float,
         seen_lines = len(fps_all)
         fps = statistics.fmean(fps_new) if fps_new else 0.0
         frames = fps * (now - t_prev)
-        vse = peer.received.get("VISION_SPEED_ESTIMATE", 0)
+        vpd = peer.received.get("VISION_POSITION_DELTA", 0)
         s = Sample(
             t=now - t0, rss_kb=_rss_kb(proc.pid), fds=len(os.listdir(f"/proc/{proc.pid}/fd")),
             fps=fps, cpu_ms_per_frame=1e3 * (cpu - cpu_prev) / frames if frames else 0.0,
-            vse=vse - vse_prev,
+            vpd=vpd - vpd_prev,
         )
-        cpu_prev, t_prev, vse_prev = cpu, now, vse
+        cpu_prev, t_prev, vpd_prev = cpu, now, vpd
         samples.append(s)
         print(f"{s.t:7.1f} {s.rss_kb:8d} {s.fds:4d} {s.fps:6.1f} {s.cpu_ms_per_frame:12.2f} "
-              f"{s.vse:5d}", file=out, flush=True)
+              f"{s.vpd:5d}", file=out, flush=True)
     return samples
 
 

@@ -23,7 +23,7 @@ def test_synthetic_frames_are_stamped_on_the_scene_clock():
         time.sleep(0.05)  # a slow consumer: the scene runs on and frames are skipped
     steps = np.diff(stamps) * src.fps
     assert np.allclose(steps, np.round(steps), atol=1e-6)  # whole frame periods
-    assert steps.min() >= 1 and steps.max() >= 2
+    assert np.round(steps).min() >= 1 and np.round(steps).max() >= 2
 
 
 def test_capture_keeps_only_the_newest_frame():
