@@ -11,7 +11,7 @@ import pytest
 from companion.bench import main
 from companion.bench.peers import velocity_from_pairs
 from companion.bench.report import metrics
-from companion.bench.run import PeerTrace, ScenarioRun
+from companion.bench.run import LineTrace, PeerTrace, ScenarioRun
 from companion.camera import CameraModel, CameraParams, rotation_rpy
 
 SCENARIOS = ("clear", "turbid")
@@ -58,6 +58,8 @@ def test_metrics_definitions():
                     line_angle_rad=[0.0, 0.0, nan, nan], supervisor_ok=[True, True, False, True])
     run.verdict_usable[:] = [True, True, True, True]
     run.tokens = PeerTrace([False] * 4, [nan] * 4, [nan] * 4, 0.1)
+    run.line_peers["hough"] = LineTrace([True, False, True, True], [0.1, nan, 0.0, 0.24],
+                                        [0.02, nan, 0.0, 0.1 - 2 * math.pi], 0.008)
     run.process_s[:] = run.encode_s[:] = [0.01] * 4
     run.stage_seconds = {"line": 0.04}
     m = metrics(run)
@@ -71,6 +73,11 @@ def test_metrics_definitions():
     assert m.recall == 0.5 and m.false_positives == 0.5
     assert m.supervisor_agreement == 0.75 and m.usable_agreement == 0.75
     assert m.stage_ms["line"] == pytest.approx(10.0) and m.latency_p50_ms == pytest.approx(20.0)
+    hough = m.line_peers["hough"]  # visible frames 0 and 3 both reported; frame 2 is false
+    assert hough.offset_rmse == pytest.approx(math.sqrt(0.04 ** 2 / 2))
+    assert hough.angle_rmse == pytest.approx(math.sqrt(0.02 ** 2 / 2))  # wrapped
+    assert hough.recall == 1.0 and hough.false_positives == 0.5
+    assert hough.ms == pytest.approx(2.0)
 
 
 def _row(table: str, name: str) -> list[str]:
@@ -95,8 +102,20 @@ def test_bench_smoke(tmp_path, capsys):
                     "vel RMSE phase mm/s", "vel RMSE lk mm/s", "alt RMSE mm", "avail ours %"):
             assert math.isfinite(float(row[key])), (name, key, row[key])
         assert float(row["vel RMSE dis mm/s"]) < 50.0  # the peers work on a good day
+        if name == "clear":
+            for key in ("offset RMSE hough mm", "angle RMSE hough deg", "line recall hough %",
+                        "line FP hough %", "offset RMSE mm", "angle RMSE deg"):
+                assert key in row, key
+            for key in ("offset RMSE hough mm", "angle RMSE hough deg", "line recall hough %"):
+                assert math.isfinite(float(row[key])), (key, row[key])
+            assert float(row["offset RMSE hough mm"]) < 30.0  # the line peer works when clear
+            assert float(row["line recall hough %"]) >= 50.0
+            assert row["line FP hough %"] == "n/a"  # the line is always in view when clear
         timing = [float(c) for c in _row(speed, name)[1:]]
         assert all(math.isfinite(c) and c >= 0 for c in timing), timing
+    speed_header = [c.strip() for c in _row(speed, "scenario")]
+    i = speed_header.index("ms/frame: line")
+    assert speed_header[i + 1] == "ms/frame: line peer hough"  # beside our line stage
     assert targets.count("MET") + targets.count("MISSED") == 3
     for name in (*SCENARIOS, "summary"):
         png = out / f"{name}.png"

@@ -1,4 +1,4 @@
-"""Peer velocity estimators the bench compares the token velocity against.
+"""Peer estimators the bench compares the token velocity and the line sensor against.
 
 Each peer sees the same BGR frames as the pipeline and is given, on its best day, the
 TRUE altitude and the TRUE body rates (p, q, r) for derotation. Every peer reduces a frame
@@ -19,6 +19,12 @@ The depth used is the true altitude for every point (the peers know nothing of t
 seabed slope); the heave term ``x w / Z`` averages out under the median. The peers have
 no supervisor of their own, so they are also told the true ``image_usable``: a pair with
 an unusable frame in it gives no estimate (instead of garbage after murk).
+
+The line peer (:class:`HoughLine`) is a classic detector on the same frames: grey,
+Gaussian blur, Canny, probabilistic Hough; its image line goes to ``line_offset_m`` /
+``line_angle_rad`` through the seabed at the TRUE altitude (camera z taken as vertical,
+i.e. roll, pitch and seabed slope ignored) and :func:`companion.camera.line_errors`. It
+is also told the true ``image_usable``.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from companion.camera import CameraModel
+from companion.camera import CameraModel, line_errors
 
 
 @dataclass(frozen=True)
@@ -167,3 +173,79 @@ class LucasKanade(Peer):
 
 PEERS: dict[str, type[Peer]] = {cls.name: cls for cls in (DisFlow, PhaseCorrelation,
                                                            LucasKanade)}
+
+
+@dataclass(frozen=True)
+class PeerLine:
+    ok: bool
+    offset_m: float = float("nan")
+    angle_rad: float = float("nan")
+
+
+NO_LINE = PeerLine(ok=False)
+
+
+class HoughLine:
+    """Grey -> Gaussian blur -> Canny -> cv2.HoughLinesP; the rope is the longest segment.
+
+    The longest segment fixes the direction; every segment within ``angle_tol_rad`` of
+    it whose midpoint lies within ``band_px`` of its line (the rope's other edge, the
+    band edges, the pieces broken by the bands) pulls the line across by its
+    length-weighted mean perpendicular offset, so the result is the rope's axis rather
+    than one of its edges. Those segments' extent along the line must reach
+    ``min_length_px`` (default 1/3 of the image height, the truth's visibility rule),
+    else no line is reported.
+    """
+
+    name = "hough"
+
+    def __init__(self, camera: CameraModel, blur_sigma_px: float = 2.0,
+                 canny: tuple[float, float] = (40.0, 120.0), min_length_px: float | None = None,
+                 max_gap_px: float = 30.0, band_px: float = 40.0,
+                 angle_tol_rad: float = np.radians(5.0)) -> None:
+        self.camera = camera
+        self.blur_sigma_px = blur_sigma_px
+        self.canny = canny
+        self.min_length_px = (camera.params.height / 3 if min_length_px is None
+                              else min_length_px)
+        self.max_gap_px = max_gap_px
+        self.band_px = band_px
+        self.angle_tol_rad = angle_tol_rad
+
+    def detect(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Two pixels (2,) on the detected image line, or None."""
+        blur = cv2.GaussianBlur(grey, (0, 0), self.blur_sigma_px)
+        edges = cv2.Canny(blur, *self.canny)
+        segs = cv2.HoughLinesP(edges, 1.0, np.pi / 180, 50,
+                               minLineLength=self.min_length_px / 8, maxLineGap=self.max_gap_px)
+        if segs is None or len(segs) == 0:
+            return None
+        segs = segs.reshape(-1, 4).astype(np.float64)
+        d = segs[:, 2:] - segs[:, :2]
+        length = np.hypot(d[:, 0], d[:, 1])
+        k = int(np.argmax(length))
+        direction = d[k] / length[k]
+        normal = np.array([-direction[1], direction[0]])
+        mid = 0.5 * (segs[:, :2] + segs[:, 2:])
+        across = (mid - mid[k]) @ normal
+        cos_tol = np.cos(self.angle_tol_rad)
+        near = (np.abs(d @ direction) >= cos_tol * length) & (np.abs(across) <= self.band_px)
+        along = np.concatenate((segs[near, :2], segs[near, 2:])) @ direction
+        if along.max() - along.min() < self.min_length_px:
+            return None
+        centre = mid[k] + normal * np.average(across[near], weights=length[near])
+        base = centre - (centre @ direction) * direction
+        return base + along.min() * direction, base + along.max() * direction
+
+    def update(self, image: np.ndarray, depth_m: float, usable: bool = True) -> PeerLine:
+        if not usable or not np.isfinite(depth_m):
+            return NO_LINE
+        ends = self.detect(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
+        if ends is None:
+            return NO_LINE
+        p0, p1 = self.camera.seabed_point_body(np.array(ends), depth_m)
+        offset, angle = line_errors(p0, p1)
+        return PeerLine(True, offset, angle)
+
+
+LINE_PEERS: dict[str, type[HoughLine]] = {HoughLine.name: HoughLine}

@@ -8,7 +8,8 @@ Definitions (each over one scenario's frames):
 - altitude RMSE over usable frames with altitude_ok;
 - line offset / angle RMSE over frames where the line is visible (truth) and line_ok;
   recall = line_ok among visible frames, false positives = line_ok among frames where the
-  line is not visible (n/a when there are none);
+  line is not visible (n/a when there are none); the same for each line peer (its own
+  ok flag in place of line_ok), its ms/frame beside our "line" stage's;
 - supervisor agreement = mean(supervisor_ok == truth.line_visible), usable agreement =
   mean(verdict.image_usable == truth.image_usable);
 - frames/s of the pipeline counts pipeline.process plus the MAVLink encoding; token
@@ -19,11 +20,11 @@ Definitions (each over one scenario's frames):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.bench.run import STAGES, PeerTrace, ScenarioRun
+from companion.bench.run import STAGES, LineTrace, PeerTrace, ScenarioRun
 
 PIPELINE_FPS_TARGET = 200.0
 TOKEN_VS_DIS_TARGET = 2.0
@@ -53,6 +54,15 @@ class Velocity:
 
 
 @dataclass(frozen=True)
+class LineAccuracy:
+    offset_rmse: float  # m, where the line is visible and reported
+    angle_rmse: float  # rad
+    recall: float  # reported among visible frames
+    false_positives: float  # reported among not-visible frames
+    ms: float  # per frame
+
+
+@dataclass(frozen=True)
 class Metrics:
     name: str
     n_frames: int
@@ -69,6 +79,17 @@ class Metrics:
     latency_p50_ms: float
     latency_p99_ms: float
     peak_rss_mb: float
+    line_peers: dict[str, LineAccuracy] = field(default_factory=dict)
+
+
+def line_metrics(truth: dict[str, np.ndarray], ok: np.ndarray, offset: np.ndarray,
+                 angle: np.ndarray) -> tuple[float, float, float, float]:
+    """Offset RMSE, angle RMSE (wrapped), recall and false positives of one line method."""
+    visible = truth["line_visible"].astype(bool)
+    sel = visible & ok
+    angle_err = np.angle(np.exp(1j * (angle - truth["line_angle_rad"])))
+    return (rmse((offset - truth["line_offset_m"])[sel]), rmse(angle_err[sel]),
+            fraction(ok, visible), fraction(ok, ~visible))
 
 
 def velocity_metrics(run: ScenarioRun, ok: np.ndarray, u: np.ndarray, v: np.ndarray,
@@ -101,17 +122,24 @@ def metrics(run: ScenarioRun) -> Metrics:
                                           np.asarray(trace.u, float),
                                           np.asarray(trace.v, float), trace.seconds)
     alt_sel = usable & ours["altitude_ok"].astype(bool)
-    line_sel = visible & line_ok
-    angle_err = np.angle(np.exp(1j * (ours["line_angle_rad"] - truth["line_angle_rad"])))
+    offset_rmse, angle_rmse, recall, false_positives = line_metrics(
+        truth, line_ok, ours["line_offset_m"], ours["line_angle_rad"])
+    line_peers = {
+        name: LineAccuracy(*line_metrics(truth, np.asarray(trace.ok, bool),
+                                         np.asarray(trace.offset_m, float),
+                                         np.asarray(trace.angle_rad, float)),
+                           ms=1e3 * trace.seconds / n)
+        for name, trace in run.line_peers.items()
+    }
     return Metrics(
         name=run.name,
         n_frames=n,
         velocity=velocity,
         altitude_rmse=rmse((ours["altitude_m"] - truth["altitude_m"])[alt_sel]),
-        offset_rmse=rmse((ours["line_offset_m"] - truth["line_offset_m"])[line_sel]),
-        angle_rmse=rmse(angle_err[line_sel]),
-        recall=fraction(line_ok, visible),
-        false_positives=fraction(line_ok, ~visible),
+        offset_rmse=offset_rmse,
+        angle_rmse=angle_rmse,
+        recall=recall,
+        false_positives=false_positives,
         supervisor_agreement=float(np.mean(ours["supervisor_ok"].astype(bool) == visible)),
         usable_agreement=float(np.mean(np.asarray(run.verdict_usable, bool) == usable)),
         stage_ms={s: 1e3 * run.stage_seconds.get(s, 0.0) / n for s in STAGES},
@@ -119,6 +147,7 @@ def metrics(run: ScenarioRun) -> Metrics:
         latency_p50_ms=1e3 * float(np.percentile(latency, 50)),
         latency_p99_ms=1e3 * float(np.percentile(latency, 99)),
         peak_rss_mb=run.peak_rss_mb,
+        line_peers=line_peers,
     )
 
 
@@ -129,9 +158,17 @@ def _extend(dst: PeerTrace, src: PeerTrace) -> None:
     dst.seconds += src.seconds
 
 
+def _extend_line(dst: LineTrace, src: LineTrace) -> None:
+    dst.ok.extend(src.ok)
+    dst.offset_m.extend(src.offset_m)
+    dst.angle_rad.extend(src.angle_rad)
+    dst.seconds += src.seconds
+
+
 def pooled(runs: list[ScenarioRun]) -> ScenarioRun:
     """All scenarios' frames as one run (for the "all" rows)."""
-    out = ScenarioRun("all", peers={name: PeerTrace() for name in runs[0].peers})
+    out = ScenarioRun("all", peers={name: PeerTrace() for name in runs[0].peers},
+                      line_peers={name: LineTrace() for name in runs[0].line_peers})
     for run in runs:
         for group in ("truth", "ours"):
             for key, values in getattr(run, group).items():
@@ -142,6 +179,8 @@ def pooled(runs: list[ScenarioRun]) -> ScenarioRun:
         out.encode_s.extend(run.encode_s)
         for name, trace in run.peers.items():
             _extend(out.peers[name], trace)
+        for name, line_trace in run.line_peers.items():
+            _extend_line(out.line_peers[name], line_trace)
         for stage, s in run.stage_seconds.items():
             out.stage_seconds[stage] = out.stage_seconds.get(stage, 0.0) + s
     out.peak_rss_mb = max(r.peak_rss_mb for r in runs)
@@ -165,10 +204,14 @@ def table(headers: list[str], rows: list[list[str]]) -> str:
 
 def accuracy_table(all_metrics: list[Metrics]) -> str:
     methods = list(all_metrics[0].velocity)
+    line_peers = list(all_metrics[0].line_peers)
     headers = (["scenario", "frames"] + [f"vel RMSE {m} mm/s" for m in methods]
                + [f"avail {m} %" for m in methods]
                + ["alt RMSE mm", "offset RMSE mm", "angle RMSE deg", "line recall %",
-                  "line FP %", "supervisor agree %", "usable agree %"])
+                  "line FP %"]
+               + [h for k in line_peers for h in (f"offset RMSE {k} mm", f"angle RMSE {k} deg",
+                                                  f"line recall {k} %", f"line FP {k} %")]
+               + ["supervisor agree %", "usable agree %"])
     rows = []
     for m in all_metrics:
         rows.append(
@@ -176,25 +219,49 @@ def accuracy_table(all_metrics: list[Metrics]) -> str:
             + [fmt(m.velocity[k].rmse, 1, 1e3) for k in methods]
             + [pct(m.velocity[k].availability) for k in methods]
             + [fmt(m.altitude_rmse, 1, 1e3), fmt(m.offset_rmse, 1, 1e3),
-               fmt(m.angle_rmse, 2, 180.0 / math.pi), pct(m.recall), pct(m.false_positives),
-               pct(m.supervisor_agreement), pct(m.usable_agreement)]
+               fmt(m.angle_rmse, 2, 180.0 / math.pi), pct(m.recall), pct(m.false_positives)]
+            + [c for k in line_peers for c in _line_cells(m.line_peers[k])]
+            + [pct(m.supervisor_agreement), pct(m.usable_agreement)]
         )
     return table(headers, rows)
 
 
+def _line_cells(line: LineAccuracy) -> list[str]:
+    return [fmt(line.offset_rmse, 1, 1e3), fmt(line.angle_rmse, 2, 180.0 / math.pi),
+            pct(line.recall), pct(line.false_positives)]
+
+
+def _stage_columns(line_peers: list[str]) -> list[str]:
+    """Our stages with each line peer right after our "line" stage."""
+    out = []
+    for s in STAGES:
+        out.append(s)
+        if s == "line":
+            out += [f"line peer {k}" for k in line_peers]
+    return out
+
+
 def timing_table(all_metrics: list[Metrics]) -> str:
     methods = list(all_metrics[0].velocity)
-    headers = (["scenario"] + [f"ms/frame: {s}" for s in STAGES] + ["encoding"]
+    line_peers = list(all_metrics[0].line_peers)
+    columns = _stage_columns(line_peers)
+    headers = (["scenario"] + [f"ms/frame: {s}" for s in columns] + ["encoding"]
                + [f"fps {m}" for m in methods]
                + ["latency p50 ms", "latency p99 ms", "peak RSS MB"])
     rows = []
     for m in all_metrics:
         rows.append(
-            [m.name] + [fmt(m.stage_ms[s], 2) for s in STAGES] + [fmt(m.encode_ms, 3)]
+            [m.name] + [fmt(_stage_ms(m, s), 2) for s in columns] + [fmt(m.encode_ms, 3)]
             + [fmt(m.velocity[k].fps, 0) for k in methods]
             + [fmt(m.latency_p50_ms, 2), fmt(m.latency_p99_ms, 2), fmt(m.peak_rss_mb, 0)]
         )
     return table(headers, rows)
+
+
+def _stage_ms(m: Metrics, column: str) -> float:
+    if column.startswith("line peer "):
+        return m.line_peers[column.removeprefix("line peer ")].ms
+    return m.stage_ms[column]
 
 
 def targets(per_scenario: list[Metrics], overall: Metrics) -> list[tuple[bool, str]]:
@@ -235,7 +302,9 @@ def render(runs: list[ScenarioRun]) -> str:
         "ours = fused estimate (speed_ok), tokens = the raw token velocity (Measurement."
         f"tokens.ok, unfused, a diagnostic); peers ({peers}) given the true altitude and true body "
         "rates (derotated); velocity RMSE is of the 2-D body error over usable frames "
-        "with an estimate; availability over usable frames.\n\n",
+        "with an estimate; availability over usable frames. Line columns without a name "
+        f"are ours (line_ok); line peers ({', '.join(per[0].line_peers) or 'none'}) are "
+        "given the true altitude and true image_usable, roll/pitch/slope ignored.\n\n",
         accuracy_table(rows),
         "\n## Speed (one OpenCV thread)\n\n",
         timing_table(rows),

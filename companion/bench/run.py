@@ -1,7 +1,8 @@
 """The bench runner: every scenario through the pipeline and the peers, same frames.
 
 Each frame is rendered once (not timed) and handed to the pipeline, then to the MAVLink
-encoding of its estimate, then to each peer; each is timed with ``time.perf_counter``.
+encoding of its estimate, then to each velocity peer and each line peer; each is timed
+with ``time.perf_counter``.
 OpenCV runs on one thread (``cv2.setNumThreads(1)``), restored afterwards.
 """
 
@@ -20,7 +21,7 @@ import cv2
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from companion.bench.peers import PEERS, Peer
+from companion.bench.peers import LINE_PEERS, PEERS, HoughLine, Peer
 from companion.config import Config, load_config
 from companion.pipeline import Pipeline
 from companion.sim import SCENARIOS, SyntheticScene
@@ -45,6 +46,14 @@ class PeerTrace:
 
 
 @dataclass
+class LineTrace:
+    ok: list[bool] = field(default_factory=list)
+    offset_m: list[float] = field(default_factory=list)
+    angle_rad: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+@dataclass
 class ScenarioRun:
     """Per-frame truth, our estimate and the peers' velocities, and the timings."""
 
@@ -54,6 +63,7 @@ class ScenarioRun:
     verdict_usable: list[bool] = field(default_factory=list)
     tokens: PeerTrace = field(default_factory=PeerTrace)  # the raw token velocity, unfused
     peers: dict[str, PeerTrace] = field(default_factory=dict)
+    line_peers: dict[str, LineTrace] = field(default_factory=dict)
     process_s: list[float] = field(default_factory=list)  # pipeline.process per frame
     encode_s: list[float] = field(default_factory=list)  # MAVLink messages per frame
     stage_seconds: dict[str, float] = field(default_factory=dict)
@@ -127,7 +137,9 @@ def run_scenario(name: str, n_frames: int, seed: int = 0) -> ScenarioRun:
     pipeline = Pipeline(config)
     encoder = MessageEncoder(config)
     peers: list[Peer] = [cls(scene.model) for cls in PEERS.values()]
+    line_peers: list[HoughLine] = [cls(scene.model) for cls in LINE_PEERS.values()]
     run = ScenarioRun(name, peers={p.name: PeerTrace() for p in peers},
+                      line_peers={p.name: LineTrace() for p in line_peers},
                       scene_rss_mb=(rss_before, rss_after))
     try:
         for i in range(n_frames):
@@ -158,6 +170,14 @@ def run_scenario(name: str, n_frames: int, seed: int = 0) -> ScenarioRun:
                 trace.ok.append(out.ok)
                 trace.u.append(out.u)
                 trace.v.append(out.v)
+            for line_peer in line_peers:
+                t0 = time.perf_counter()
+                fix = line_peer.update(image, truth.altitude_m, truth.image_usable)
+                line_trace = run.line_peers[line_peer.name]
+                line_trace.seconds += time.perf_counter() - t0
+                line_trace.ok.append(fix.ok)
+                line_trace.offset_m.append(fix.offset_m)
+                line_trace.angle_rad.append(fix.angle_rad)
     finally:
         encoder.close()
     run.stage_seconds = {s: pipeline.sensor.stage_seconds.get(s, 0.0) for s in STAGES}
