@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 from mavlink_bridge.link import Link
-from mavlink_bridge.params import ParamClient, as_float32, wait_for_autopilot
+from mavlink_bridge.param_protocol import ParamClient, as_float32, wait_for_autopilot
 
 NEEDS_REBOOT = {"RNGFND1_TYPE", "VISO_TYPE", "AHRS_EKF_TYPE", "EK3_ENABLE"}
 # EKF3 uses body odometry only while (arrival - VISO_DELAY_MS) is under 200 ms old, and we
