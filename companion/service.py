@@ -122,7 +122,7 @@ class Service:
                     self.bridge.set_health(False, state)
                     if self.capture.stats.finished:
                         break
-                if self._pipeline_alive(now, frame is not None, last_frame_t) and \
+                if self._pipeline_alive(now, frame is not None) and \
                         self.notifier.watchdog_interval_s is not None and \
                         now - last_watchdog >= self.notifier.watchdog_interval_s:
                     self.notifier.notify("WATCHDOG=1")
@@ -143,7 +143,7 @@ class Service:
             log.info("stopped after %d frames", self.processed)
         return 0
 
-    def _pipeline_alive(self, now: float, got_frame: bool, last_frame_t: float) -> bool:
+    def _pipeline_alive(self, now: float, got_frame: bool) -> bool:
         """Watchdog condition: frames flow, or the capture thread is visibly retrying."""
         return got_frame or (self.capture.stats.lost and self.capture.alive(now))
 
