@@ -50,6 +50,7 @@ ATTITUDE_REQUEST_PERIOD_S = 2.0
 STATUSTEXT_PERIOD_S = 1.0
 QUEUE_LEN = 256
 HOUSEKEEPING_S = 0.1
+STARTING = "starting"  # the health text before the first frame
 
 
 class _Rate:
@@ -86,7 +87,7 @@ class MavlinkBridge:
         self._lock = threading.Lock()
         self._queue: deque[tuple[float, Estimate]] = deque(maxlen=QUEUE_LEN)
         self._submitted = 0
-        self._health = (False, "starting")
+        self._health = (False, STARTING)
         self._attitude = AttitudeHistory()
         self._stop = threading.Event()
         self._wake_r, self._wake_w = socket.socketpair()
@@ -398,9 +399,9 @@ class MavlinkBridge:
             delivering, text = self._health
         if text == self._sent_text or not self._rates["statustext"].ready(now):
             return
-        # A warning only for a loss: "starting" on every boot is no news for the pilot.
-        lost = not delivering and self._ever_delivered
-        severity = mavlink2.MAV_SEVERITY_WARNING if lost else mavlink2.MAV_SEVERITY_INFO
+        # A warning for any fault, not for the "starting" of every boot.
+        fault = not delivering and text != STARTING
+        severity = mavlink2.MAV_SEVERITY_WARNING if fault else mavlink2.MAV_SEVERITY_INFO
         if self._send(messages.statustext(severity, text)):
             self._rates["statustext"].last = now
             self._sent_text = text
