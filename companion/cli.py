@@ -128,7 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "udpout:127.0.0.1:14550 or /dev/ttyACM0,115200")
     run.add_argument("--tlog", help="write every MAVLink message to this tlog")
     run.add_argument("--record", help="record the processed camera stream in this directory")
-    run.add_argument("--verbose", "-v", action="store_true", help="more in the status line")
+    run.add_argument("--verbose", "-v", action="store_true", default=argparse.SUPPRESS,
+                     help="more in the status line")
     run.add_argument("--fast", action="store_true",
                      help="process video files / the synthetic scene as fast as possible")
     run.set_defaults(func=cmd_run)
