@@ -86,13 +86,16 @@ class Link:
         self._next_attempt = now + self._backoff
         self._backoff = min(self.reconnect_max_s, self._backoff * 2.0)
 
-    def _fail(self, err: LinkError) -> None:
+    def _close_transport(self) -> None:
         if self.transport is not None:
             try:
                 self.transport.close()
             except OSError:
                 pass
             self.transport = None
+
+    def _fail(self, err: LinkError) -> None:
+        self._close_transport()
         self._schedule_retry(time.monotonic(), err)
 
     def _peer_alive(self) -> None:
@@ -208,9 +211,4 @@ class Link:
             return {"sent": dict(self.sent), "received": dict(self.received), **self.counts}
 
     def close(self) -> None:
-        if self.transport is not None:
-            try:
-                self.transport.close()
-            except OSError:
-                pass
-            self.transport = None
+        self._close_transport()

@@ -61,14 +61,6 @@ def mavlogdump(path: Path, types: str) -> Counter:
                    if ": " in line)
 
 
-@pytest.fixture
-def peers():
-    started: list[Peer] = []
-    yield started
-    for p in started:
-        p.stop()
-
-
 def test_messages_fields_units_rates_and_tlog(tmp_path, peers):
     port = free_udp_port()
     # ATTITUDE does not stream until requested: the bridge must ask for it.

@@ -7,17 +7,8 @@ import signal
 import time
 
 import numpy as np
-import pytest
 from mav_peer import Peer, free_udp_port, wait_for
 from service_harness import NotifySocket, ServiceProcess, mavlogdump, tlog_records
-
-
-@pytest.fixture
-def peers():
-    started: list[Peer] = []
-    yield started
-    for p in started:
-        p.stop()
 
 
 def rate(msgs: list[dict], t0: float, t1: float, name: str | None = None) -> float:

@@ -54,7 +54,7 @@ from companion.camera import CameraModel
 from companion.line.features import grey_image
 from companion.motion import derotate
 from companion.params import param
-from companion.tokens import tracking_image
+from companion.tokens import parabolic_peaks, tracking_image
 from companion.types import LineFix, LineRate
 
 MATCHING_IMAGES = ("invariant", "grey")
@@ -120,14 +120,11 @@ class RateParams:
 
 
 def parabolic_peak(res: np.ndarray, loc: tuple[int, int]) -> tuple[float, float]:
-    """Sub-pixel position of a correlation maximum: one parabola per axis on the 3x3."""
+    """Sub-pixel position of a correlation maximum (the tokens' parabola per axis on the
+    3x3), kept within half a pixel of the integer maximum."""
     x, y = loc
-    off = []
-    for a, b, c in ((res[y, x - 1], res[y, x], res[y, x + 1]),
-                    (res[y - 1, x], res[y, x], res[y + 1, x])):
-        den = a - 2.0 * b + c
-        off.append(0.5 * (a - c) / den if den < 0 else 0.0)
-    return x + float(np.clip(off[0], -0.5, 0.5)), y + float(np.clip(off[1], -0.5, 0.5))
+    dx, dy = np.clip(parabolic_peaks(res[None, y - 1:y + 2, x - 1:x + 2])[0], -0.5, 0.5)
+    return x + float(dx), y + float(dy)
 
 
 def match(grey: np.ndarray, template: np.ndarray, centre: np.ndarray, radius: int
