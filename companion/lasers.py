@@ -24,13 +24,15 @@ Choices the paper leaves open, written down here:
 
 from __future__ import annotations
 
+import functools
 import itertools
+import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from companion.camera import CameraModel, LaserParams, rotation_rpy
+from companion.camera import CameraModel, LaserParams
 from companion.params import param
 from companion.types import AltimeterFix, Attitude
 
@@ -127,26 +129,87 @@ def spot_centroid(red: np.ndarray, peak_xy: tuple[int, int], radius: int
 
 
 def find_peaks(score: np.ndarray, red: np.ndarray, count: int, radius: int,
-               min_contrast: float) -> list[tuple[float, float, float]]:
+               min_contrast: float, roi: tuple[int, int, int, int] | None = None
+               ) -> list[tuple[float, float, float]]:
     """Global search: strongest peak of the score, its centroid, blacken around, repeat.
 
     Returns ``(x, y, contrast)`` per spot, the contrast being the score's peak above its
-    neighbourhood's median.
+    neighbourhood's median. ``roi`` ``(x, y, w, h)``, when given, holds every nonzero
+    score pixel: the peaks are searched only there (row order, hence ties, is unchanged).
     """
-    work = score.copy()
+    ox, oy, w, h = roi if roi is not None else (0, 0, score.shape[1], score.shape[0])
+    work = score[oy:oy + h, ox:ox + w].copy()
     found = []
     for _ in range(count):
         _, peak, _, loc = cv2.minMaxLoc(work)
         if peak <= 0:
             break
-        x, y = loc
+        x, y = loc[0] + ox, loc[1] + oy
         win = score[max(0, y - radius):y + radius + 1, max(0, x - radius):x + radius + 1]
         contrast = float(peak) - median(win)
         cv2.circle(work, loc, 2 * radius + 1, 0, -1)
         if contrast >= min_contrast:
-            cx, cy, _ = spot_centroid(red, loc, radius)
+            cx, cy, _ = spot_centroid(red, (x, y), radius)
             found.append((cx, cy, contrast))
     return found
+
+
+def window_peaks(score: np.ndarray, red: np.ndarray, radius: int, min_contrast: float
+                 ) -> list[tuple[float, float, float] | None | bool]:
+    """:func:`find_peaks` of one spot in each of a stack of equal windows (n, h, w).
+
+    Per window ``(x, y, contrast)`` in its pixels, None for no spot, or False where the
+    peak lies within ``radius`` of the window's edge (such cut neighbourhoods are left to
+    :func:`find_peaks`). The medians and the :func:`spot_centroid` moments of all windows
+    are computed together, the centroid weights four times over in exact integers.
+    """
+    n, h, w = score.shape
+    out: list[tuple[float, float, float] | None | bool] = [None] * n
+    peaks, score_wins, red_wins = [], [], []
+    for k in range(n):
+        _, peak, _, (x, y) = cv2.minMaxLoc(score[k])
+        if peak <= 0:
+            continue
+        if not (radius <= x < w - radius and radius <= y < h - radius):
+            out[k] = False
+            continue
+        peaks.append((k, x, y, peak))
+        score_wins.append(score[k, y - radius:y + radius + 1, x - radius:x + radius + 1])
+        red_wins.append(red[k, y - radius:y + radius + 1, x - radius:x + radius + 1])
+    if not peaks:
+        return out
+    m = len(peaks)
+    size = (2 * radius + 1) ** 2
+    mid = size // 2
+    bg_score = np.partition(np.reshape(score_wins, (m, size)), mid, axis=1)[:, mid].tolist()
+    red_win = np.reshape(red_wins, (m, size)).astype(np.int64)
+    ordered = np.sort(red_win, axis=1)
+    thr = 3 * ordered[:, mid] + ordered[:, -1]  # 4 (bg + contrast / 4)
+    weight = np.maximum(4 * red_win - thr[:, None], 0)
+    moments = (weight @ _centroid_basis(radius)).tolist()
+    for (k, x, y, peak), bg, (m00, m10, m01) in zip(peaks, bg_score, moments, strict=True):
+        contrast = float(peak) - float(bg)
+        if contrast < min_contrast:
+            continue
+        if m00 <= 0:
+            out[k] = (float(x), float(y), contrast)
+        else:
+            out[k] = ((x - radius) + m10 / m00, (y - radius) + m01 / m00, contrast)
+    return out
+
+
+@functools.cache
+def _centroid_basis(radius: int) -> np.ndarray:
+    """Columns 1, x, y over a (2 radius + 1)^2 window, row order: its moments m00, m10, m01."""
+    y, x = np.indices((2 * radius + 1,) * 2).reshape(2, -1)
+    return np.column_stack((np.ones_like(x), x, y))
+
+
+def few_median(values: list[float]) -> float:
+    """``np.median`` of a few numbers (the mean of the middle two for even counts)."""
+    v = sorted(values)
+    k = len(v) // 2
+    return v[k] if len(v) % 2 else (v[k - 1] + v[k]) / 2
 
 
 def ray_depth(xy: np.ndarray, origins: np.ndarray, slopes: np.ndarray) -> np.ndarray:
@@ -166,18 +229,38 @@ def spot_points(depth: np.ndarray, origins: np.ndarray, slopes: np.ndarray) -> n
 def fit_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
     """Plane ``Z = aX + bY + c`` through >= 3 points by least squares (eq. 7).
 
+    Solved by the normal equations about the centroid (plain floats: a handful of points).
     Returns ``(a, b, c)`` and the rms depth residual.
     """
-    A = np.column_stack((points[:, 0], points[:, 1], np.ones(len(points))))
-    coef, *_ = np.linalg.lstsq(A, points[:, 2], rcond=None)
-    res = points[:, 2] - A @ coef
-    return coef, float(np.sqrt(np.mean(res * res)))
+    pts = points.tolist()
+    n = len(pts)
+    mx, my, mz = (sum(col) / n for col in zip(*pts, strict=True))
+    sxx = sxy = syy = sxz = syz = 0.0
+    for x, y, z in pts:
+        dx, dy, dz = x - mx, y - my, z - mz
+        sxx += dx * dx
+        sxy += dx * dy
+        syy += dy * dy
+        sxz += dx * dz
+        syz += dy * dz
+    det = sxx * syy - sxy * sxy
+    if det <= 0.0:  # collinear spots: the minimum-norm solution
+        coef, *_ = np.linalg.lstsq(np.column_stack((points[:, :2], np.ones(n))), points[:, 2],
+                                   rcond=None)
+        a, b, c = coef.tolist()
+    else:
+        a = (syy * sxz - sxy * syz) / det
+        b = (sxx * syz - sxy * sxz) / det
+        c = mz - a * mx - b * my
+    res = sum((z - a * x - b * y - c) ** 2 for x, y, z in pts)
+    return np.array((a, b, c)), math.sqrt(res / n)
 
 
 def plane_altitude(plane: np.ndarray, down_cam: np.ndarray) -> float:
     """Distance from the camera to the plane ``Z = aX + bY + c`` along ``down_cam``."""
-    a, b, c = plane
-    return float(c / (down_cam[2] - a * down_cam[0] - b * down_cam[1]))
+    a, b, c = plane.tolist()
+    d0, d1, d2 = down_cam.tolist()
+    return c / (d2 - a * d0 - b * d1)
 
 
 def plane_slope(plane: np.ndarray, down_cam: np.ndarray) -> tuple[float, float]:
@@ -186,17 +269,19 @@ def plane_slope(plane: np.ndarray, down_cam: np.ndarray) -> tuple[float, float]:
     The slope is the angle between the plane's normal ``(a, b, -1)`` and the vertical; its
     orientation is ``atan2(b, a)``, the camera-frame direction in which depth grows fastest.
     """
-    a, b, _ = plane
-    n = np.array([a, b, -1.0]) / np.sqrt(a * a + b * b + 1.0)
-    return float(np.arccos(min(1.0, abs(float(n @ down_cam))))), float(np.arctan2(b, a))
+    a, b, _ = plane.tolist()
+    d0, d1, d2 = down_cam.tolist()
+    cos_slope = abs(a * d0 + b * d1 - d2) / math.sqrt(a * a + b * b + 1.0)
+    return math.acos(min(1.0, cos_slope)), math.atan2(b, a)
 
 
 def polygon_area(xy: np.ndarray) -> float:
     """Shoelace area of a polygon whose vertices are sorted by angle about their mean."""
-    c = xy - xy.mean(axis=0)
-    ring = c[np.argsort(np.arctan2(c[:, 1], c[:, 0]))]
-    nxt = np.vstack((ring[1:], ring[:1]))
-    return 0.5 * abs(float((ring[:, 0] * nxt[:, 1] - ring[:, 1] * nxt[:, 0]).sum()))
+    pts = xy.tolist()
+    mx, my = (sum(col) / len(pts) for col in zip(*pts, strict=True))
+    ring = sorted(((x - mx, y - my) for x, y in pts), key=lambda c: math.atan2(c[1], c[0]))
+    nxt = ring[1:] + ring[:1]
+    return 0.5 * abs(sum(x0 * y1 - y0 * x1 for (x0, y0), (x1, y1) in zip(ring, nxt, strict=True)))
 
 
 def area_law_depth(xy: np.ndarray, origins: np.ndarray, slopes: np.ndarray,
@@ -210,14 +295,15 @@ def area_law_depth(xy: np.ndarray, origins: np.ndarray, slopes: np.ndarray,
     """
     s = polygon_area(xy - slopes) * fx * fy
     k = polygon_area(origins) * fx * fy
-    return float(np.sqrt(k / s)) if s > 0 else float("nan")
+    return math.sqrt(k / s) if s > 0 else float("nan")
 
 
 def segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Distance from points ``p`` (N, 2) to segments ``a[j]``-``b[j]`` (L, 2): (N, L)."""
     ab = b - a
     pa = p[:, None, :] - a[None, :, :]
-    t = np.clip((pa * ab).sum(axis=2) / np.maximum((ab * ab).sum(axis=1), 1e-18), 0.0, 1.0)
+    t = (pa * ab).sum(axis=2) / np.maximum((ab * ab).sum(axis=1), 1e-18)
+    t = np.minimum(np.maximum(t, 0.0), 1.0)  # np.clip's value, without its overhead
     d = pa - t[..., None] * ab[None, :, :]
     return np.sqrt((d * d).sum(axis=2))
 
@@ -226,14 +312,18 @@ def assign_spots(cost: np.ndarray, gate: float) -> list[int]:
     """Laser -> candidate index (-1 for none) minimizing the summed trajectory distance.
 
     ``cost`` is (candidates, lasers). A laser left without a spot costs ``gate``, so a
-    candidate is taken only where it lies within the gate. Brute force over injective maps.
+    candidate is taken only where it lies within the gate. Brute force over the injective
+    maps, each laser choosing among its candidates within the gate (or none).
     """
-    n_c, n_l = cost.shape
-    best, best_cost = [-1] * n_l, gate * n_l
-    options = list(range(n_c)) + [-1] * n_l
-    for combo in set(itertools.permutations(options, n_l)):
-        total = sum(cost[c, j] if c >= 0 else gate for j, c in enumerate(combo))
-        if total < best_cost and all(c < 0 or cost[c, j] < gate for j, c in enumerate(combo)):
+    per_laser = cost.T.tolist()
+    options = [[c for c, d in enumerate(row) if d < gate] + [-1] for row in per_laser]
+    best, best_cost = [-1] * len(per_laser), gate * len(per_laser)
+    for combo in itertools.product(*options):
+        taken = [c for c in combo if c >= 0]
+        if len(set(taken)) < len(taken):
+            continue
+        total = sum(per_laser[j][c] if c >= 0 else gate for j, c in enumerate(combo))
+        if total < best_cost:
             best, best_cost = list(combo), total
     return best
 
@@ -252,6 +342,7 @@ class LaserAltimeter:
         self._far = self.slopes + self.origins / params.max_range_m
         self._last: list[tuple[float, float] | None] = [None] * self.n_lasers
         self._mask, self._boxes = self._trajectory_mask()
+        self._roi = cv2.boundingRect(self._mask)  # where the global search looks for peaks
         self._R_cam_body = camera.R_body_cam.T
 
     def _trajectory_mask(self) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
@@ -310,117 +401,156 @@ class LaserAltimeter:
         idx = np.flatnonzero(inside)
         return float(z[idx[0]]), float(z[idx[-1]])
 
-    def _trajectory_cost(self, px: np.ndarray) -> np.ndarray:
-        """Distance (pixels) of each candidate to each laser's trajectory segment."""
+    def _trajectory_cost(self, xy: np.ndarray) -> np.ndarray:
+        """Distance (pixels) of each candidate (normalized) to each laser's trajectory segment."""
         f = 0.5 * (self.camera.params.fx + self.camera.params.fy)
-        return segment_distance(self.camera.normalize(px), self._near, self._far) * f
+        return segment_distance(xy, self._near, self._far) * f
 
-    def _detect(self, image_bgr: np.ndarray) -> list[tuple[float, float, float] | None]:
-        """Per laser ``(x, y, contrast)`` or None: tracked in sub-windows, else global."""
+    def _window_spot(self, image_bgr: np.ndarray, x0: int, y0: int, x1: int, y1: int,
+                     score: np.ndarray | None = None) -> tuple[float, float, float] | None:
+        """The spot in one sub-window (image pixels), by :func:`find_peaks`."""
+        p = self.params
+        win = image_bgr[y0:y1, x0:x1]
+        if score is None:
+            score = cv2.bitwise_and(spot_score(win, p.green_weight, p.blue_weight),
+                                    self._mask[y0:y1, x0:x1])
+        found = find_peaks(score, win[:, :, 2], 1, p.centroid_radius_px, p.min_contrast)
+        if not found:
+            return None
+        cx, cy, con = found[0]
+        return cx + x0, cy + y0, con
+
+    def _track(self, image_bgr: np.ndarray) -> dict[int, tuple[float, float, float]]:
+        """Laser -> ``(x, y, contrast)`` of the peak in the sub-window around its last spot.
+
+        The windows the image's edge does not cut are searched together (one score image,
+        :func:`window_peaks`), the others one by one.
+        """
         p = self.params
         h, w = image_bgr.shape[:2]
-        spots: list[tuple[float, float, float] | None] = [None] * self.n_lasers
         r = p.search_radius_px
+        size = 2 * r + 1
         tracked: dict[int, tuple[float, float, float]] = {}
+        whole = []
         for j, last in enumerate(self._last):
             if last is None:
                 continue
             x0, y0 = max(0, int(last[0]) - r), max(0, int(last[1]) - r)
             x1, y1 = min(w, int(last[0]) + r + 1), min(h, int(last[1]) + r + 1)
-            if x1 - x0 < 3 or y1 - y0 < 3:
-                continue
-            win = image_bgr[y0:y1, x0:x1]
-            score = cv2.bitwise_and(spot_score(win, p.green_weight, p.blue_weight),
-                                    self._mask[y0:y1, x0:x1])
-            found = find_peaks(score, win[:, :, 2], 1, p.centroid_radius_px, p.min_contrast)
-            if found:
-                cx, cy, con = found[0]
-                tracked[j] = (cx + x0, cy + y0, con)
-        if tracked:  # one trajectory test for all tracked spots
-            cost = self._trajectory_cost(np.array([c[:2] for c in tracked.values()]))
-            for k, (j, cand) in enumerate(tracked.items()):
-                if cost[k, j] < p.trajectory_gate_px:
-                    spots[j] = cand
-        if any(s is None for s in spots):
+            if x1 - x0 == size and y1 - y0 == size:
+                whole.append((j, x0, y0))
+            elif x1 - x0 >= 3 and y1 - y0 >= 3:
+                spot = self._window_spot(image_bgr, x0, y0, x1, y1)
+                if spot is not None:
+                    tracked[j] = spot
+        if whole:
+            wins = np.stack([image_bgr[y0:y0 + size, x0:x0 + size] for _, x0, y0 in whole])
+            masks = np.stack([self._mask[y0:y0 + size, x0:x0 + size] for _, x0, y0 in whole])
+            score = spot_score(wins.reshape(-1, size, 3), p.green_weight, p.blue_weight)
+            score = np.bitwise_and(score.reshape(masks.shape), masks)
+            found = window_peaks(score, wins[..., 2], p.centroid_radius_px, p.min_contrast)
+            for k, ((j, x0, y0), spot) in enumerate(zip(whole, found, strict=True)):
+                if spot is False:
+                    spot = self._window_spot(image_bgr, x0, y0, x0 + size, y0 + size, score[k])
+                if spot:
+                    tracked[j] = (spot[0] + x0, spot[1] + y0, spot[2])
+        return tracked
+
+    def _detect(self, image_bgr: np.ndarray
+                ) -> tuple[list[tuple[float, float, float] | None], np.ndarray]:
+        """Per laser ``(x, y, contrast)`` or None: tracked in sub-windows, else global.
+
+        Also returns the spots' normalized coordinates (N, 2), NaN where none.
+        """
+        p = self.params
+        spots: list[tuple[float, float, float] | None] = [None] * self.n_lasers
+        xy = np.full((self.n_lasers, 2), np.nan)
+        tracked = self._track(image_bgr)
+        if tracked:  # one trajectory test for all tracked spots, each on its own trajectory
+            js = list(tracked)
+            txy = self.camera.normalize(np.array([tracked[j][:2] for j in js]))
+            f = 0.5 * (self.camera.params.fx + self.camera.params.fy)
+            cost = segment_distance(txy, self._near[js], self._far[js]).diagonal() * f
+            for k in np.flatnonzero(cost < p.trajectory_gate_px).tolist():
+                spots[js[k]], xy[js[k]] = tracked[js[k]], txy[k]
+        missing = [j for j, s in enumerate(spots) if s is None]
+        if missing and self._roi[2] > 0:
             score = self._masked_score(image_bgr)
             for s in spots:
                 if s is not None:  # blacken spots already tracked
                     cv2.circle(score, (int(s[0]), int(s[1])), 2 * p.centroid_radius_px + 1, 0, -1)
-            n_missing = sum(s is None for s in spots)
-            cands = find_peaks(score, image_bgr[:, :, 2], n_missing + p.extra_candidates,
-                               p.centroid_radius_px, p.min_contrast)
+            cands = find_peaks(score, image_bgr[:, :, 2], len(missing) + p.extra_candidates,
+                               p.centroid_radius_px, p.min_contrast, self._roi)
             if cands:
-                cost = self._trajectory_cost(np.array([c[:2] for c in cands]))
-                missing = [j for j, s in enumerate(spots) if s is None]
+                cxy = self.camera.normalize(np.array([c[:2] for c in cands]))
+                cost = self._trajectory_cost(cxy)
                 near = np.flatnonzero(cost[:, missing].min(axis=1) < p.trajectory_gate_px)
                 if len(near):
                     pick = assign_spots(cost[np.ix_(near, missing)], p.trajectory_gate_px)
                     for k, c in zip(missing, pick, strict=True):
                         if c >= 0:
-                            spots[k] = cands[near[c]]
-        return spots
+                            spots[k], xy[k] = cands[near[c]], cxy[near[c]]
+        return spots, xy
 
-    def _reject_outliers(self, idx: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    def _reject_outliers(self, idx: list[int], depth: list[float]) -> list[int]:
         """Drop spots whose depth disagrees with the median (a glint, a fish, an edge)."""
         p = self.params
         if len(idx) < 3:
             return idx
-        med = float(np.median(depth[idx]))
-        keep = np.abs(depth[idx] - med) <= p.depth_outlier_rel * med + p.depth_outlier_abs_m
-        return idx[keep]
+        med = few_median([depth[j] for j in idx])
+        bound = p.depth_outlier_rel * med + p.depth_outlier_abs_m
+        return [j for j in idx if abs(depth[j] - med) <= bound]
 
     def update(self, image_bgr: np.ndarray, attitude: Attitude | None = None) -> AltimeterFix:
         """Process one frame; ``attitude`` (roll, pitch) sets the vertical, else camera-level."""
         p = self.params
-        spots = self._detect(image_bgr)
-        found = np.array([s is not None for s in spots])
+        spots, xy = self._detect(image_bgr)
         spots_px = tuple((s[0], s[1]) if s is not None else (np.nan, np.nan) for s in spots)
-        px = np.array(spots_px, dtype=float)
-        depth = np.full(self.n_lasers, np.nan)
-        xy = np.full((self.n_lasers, 2), np.nan)
-        if found.any():
-            xy[found] = self.camera.normalize(px[found])
-            depth[found] = ray_depth(xy[found], self.origins[found], self.slopes[found])
-        found &= depth > 0
-        idx = self._reject_outliers(np.flatnonzero(found), depth)
-        if len(idx) == 0:
+        depth = ray_depth(xy, self.origins, self.slopes).tolist()  # NaN where no spot
+        idx = self._reject_outliers([j for j, z in enumerate(depth) if z > 0], depth)
+        if not idx:
             self._last = [None] * self.n_lasers
             return AltimeterFix(ok=False, spots_px=spots_px)
 
         down = self._down_cam(attitude)
-        pts = spot_points(depth[idx], self.origins[idx], self.slopes[idx])
         rms, area_z = 0.0, float("nan")
         if len(idx) >= 3:
-            plane, rms = fit_plane(pts)
+            plane, rms = fit_plane(self._spot_points(idx, depth))
             if len(idx) == 4 and rms > p.plane_residual_m:
-                med = np.median(depth[idx])
-                idx = np.delete(idx, np.argmax(np.abs(depth[idx] - med)))
-                pts = spot_points(depth[idx], self.origins[idx], self.slopes[idx])
-                plane, rms = fit_plane(pts)
+                med = few_median([depth[j] for j in idx])
+                idx.remove(max(idx, key=lambda j: abs(depth[j] - med)))
+                plane, rms = fit_plane(self._spot_points(idx, depth))
             area_z = area_law_depth(xy[idx], self.origins[idx], self.slopes[idx],
                                     self.camera.params.fx, self.camera.params.fy)
             slope, slope_dir = plane_slope(plane, down)
         else:
-            plane = np.array([0.0, 0.0, float(np.mean(depth[idx]))])
+            plane = np.array([0.0, 0.0, sum(depth[j] for j in idx) / len(idx)])
             slope, slope_dir = float("nan"), float("nan")
             if len(idx) == 2:
-                rms = float(abs(depth[idx[0]] - depth[idx[1]])) / 2
+                rms = abs(depth[idx[0]] - depth[idx[1]]) / 2
         altitude = plane_altitude(plane, down)
         # Track only the spots kept; a rejected or missing one is searched globally next time.
         self._last = [spots_px[j] if j in idx else None for j in range(self.n_lasers)]
         contrast = min(spots[j][2] for j in idx)
-        quality = self._quality(len(idx), rms, area_z, plane[2], contrast)
+        a, b, c = plane.tolist()
+        quality = self._quality(len(idx), rms, area_z, c, contrast)
         return AltimeterFix(
-            ok=True, altitude_m=altitude, quality=quality, n_spots=len(idx),
-            plane=(float(plane[0]), float(plane[1]), float(plane[2])),
+            ok=True, altitude_m=altitude, quality=quality, n_spots=len(idx), plane=(a, b, c),
             slope_rad=slope, slope_dir_rad=slope_dir, area_altitude_m=area_z,
             spots_px=spots_px,
         )
 
+    def _spot_points(self, idx: list[int], depth: list[float]) -> np.ndarray:
+        """:func:`spot_points` of the spots ``idx``."""
+        return spot_points(np.array([depth[j] for j in idx]), self.origins[idx],
+                           self.slopes[idx])
+
     def _down_cam(self, attitude: Attitude | None) -> np.ndarray:
         """Unit vector of the vertical (down) in the camera frame."""
         roll, pitch = (attitude.roll, attitude.pitch) if attitude is not None else (0.0, 0.0)
-        down_body = rotation_rpy(roll, pitch, 0.0)[2]  # R.T @ (0, 0, 1): R's last row
+        # rotation_rpy(roll, pitch, 0).T @ (0, 0, 1): that matrix's last row.
+        cp = math.cos(pitch)
+        down_body = np.array((-math.sin(pitch), cp * math.sin(roll), cp * math.cos(roll)))
         return self._R_cam_body @ down_body
 
     def _quality(self, n: int, rms: float, area_z: float, depth: float, contrast: float) -> int:
@@ -428,7 +558,7 @@ class LaserAltimeter:
         p = self.params
         q = float(_BASE_QUALITY.get(n, 100))
         q -= 30.0 * min(1.0, (rms / p.plane_residual_m) ** 2)
-        if np.isfinite(area_z):
+        if math.isfinite(area_z):
             q -= 30.0 * min(1.0, (abs(area_z - depth) / depth / p.area_tolerance_rel) ** 2)
         q -= 20.0 * max(0.0, 1.0 - contrast / (3.0 * p.min_contrast))
-        return int(np.clip(round(q), 1, 100))
+        return min(100, max(1, round(q)))

@@ -17,31 +17,21 @@ image or when it meets a laser spot (the spots stay still while the seabed moves
 template is cut again from every frame at the token's new place, so each pair is the
 displacement between two consecutive frames only.
 
-The tracking image (added to the paper, which tracks raw intensity):
-
-1. the green channel (underwater the red is dark and carries the laser spots), optionally
-   averaged and sub-sampled by ``track_subsample`` (eq. 9): the default 1 keeps full
-   resolution, a per-token precision of ~0.09 px; 2 is ~1.3x faster at ~0.14 px, which
-   made the velocity 2.5x less accurate in clear water — precision was chosen;
-2. log intensity: the light (lamps' fall-off, gain steps, caustics) multiplies the
-   seabed's albedo, the log makes it an additive layer;
-3. grey opening (erosion then dilation) of the log image by a ``ridge_px`` square: it
-   removes bright structures thinner than that — the caustic network's folds, which
-   drift with the surface waves, not with the seabed — and keeps the seabed's texture
-   of dark marks and broad shading;
-4. a box high-pass (``highpass_px``) that removes the broad glow left around the folds
-   and any slow illumination change, so the correlation sees the albedo only.
-
-Without 3 and 4 the templates of highest contrast under caustics are the folds, and the
-tokens follow the folds at the surface's speed. The sizes (7 and 9 px) were chosen on the
-synthetic scenes (200 frames, velocity against the interval-mean truth): with 13 and 13 the
-square opening leaves plateaus at the folds' junctions and the high-pass keeps the glow
-around them; both drift with the caustic layer (~3 px/frame) and pulled the seabed tokens'
-peaks toward it — a bias of (-10, -6) mm/s, RMSE 18 mm/s under strong caustics, growing
-with the altitude as the seabed's texture weakens against the network. 7 and 9 give
-(-3, -2) and 8 mm/s, 2.1 mm/s in clear water (2.3 before) and 3.9 in turbid water (3.6).
-A tighter high-pass (7) removes the bias (6 mm/s) but costs clear and turbid water a
-third more error.
+Tracking and detection run on the tracking image of :mod:`companion.tracking_image` (the
+green channel, log intensity, a grey opening that strips the caustics' folds, a box
+high-pass; added to the paper, which tracks raw intensity), at full resolution: sub-
+sampling it by 2 made the velocity 2.5x less accurate in clear water. Without the
+opening and the high-pass the templates of highest contrast under caustics are the
+folds, and the tokens follow the folds at the surface's speed. The sizes (7 and 9 px)
+were chosen on the synthetic scenes (200 frames, velocity against the interval-mean
+truth): with 13 and 13 the square opening leaves plateaus at the folds' junctions and
+the high-pass keeps the glow around them; both drift with the caustic layer (~3
+px/frame) and pulled the seabed tokens' peaks toward it — a bias of (-10, -6) mm/s, RMSE
+18 mm/s under strong caustics. 7 and 9 give (-3, -2) and 8 mm/s, 2.1 mm/s in clear water
+(2.3 before) and 3.9 in turbid water (3.6). A tighter high-pass (7) removes the bias (6
+mm/s) but costs clear and turbid water a third more error. On most frames the tracking
+image is computed inside the search windows only (a third of the frame); the whole of it
+only on the frames that seek new tokens.
 
 Detection (eqs. 9-10) runs on the same tracking image, so the tokens chosen are those of
 highest seabed contrast. Tokens that still follow a caustic layer move coherently but not
@@ -57,6 +47,7 @@ import numpy as np
 
 from companion.camera import CameraModel
 from companion.params import param
+from companion.tracking_image import tracking_image, tracking_windows
 
 # 8-neighbour Laplacian (eq. 10): the sum over the 3x3 neighbourhood minus 9 times the centre.
 _LAPLACIAN_8 = np.ones((3, 3), np.float32)
@@ -64,34 +55,24 @@ _LAPLACIAN_8[1, 1] = -8.0
 
 _TRIES = 32  # best-variance pixels tried per sub-image
 
-# Grey level to 255 log(1 + I) / log(256): light gain becomes an offset, in 8 bits.
-_LOG_LUT = np.round(255.0 * np.log1p(np.arange(256)) / np.log(256.0)).astype(np.uint8)
-
 
 @dataclass(frozen=True)
 class TokenParams:
     channel: str = param("green", "image channel tracked", choices=("green", "grey"))
-    track_subsample: int = param(
-        1, "averaging and sub-sampling of the tracking image (eq. 9), 1 = full resolution",
-        lo=1, hi=4,
-    )
     ridge_px: int = param(
         7, "grey opening of the log image: bright ridges (caustic folds) thinner than this "
-        "are removed, full-resolution pixels; 0 = off", lo=0, hi=99,
+        "are removed, pixels; 0 = off", lo=0, hi=99,
     )
     highpass_px: int = param(
         9, "box size of the high-pass on the opened log image (removes the caustics' glow "
-        "and slow light changes), full-resolution pixels; 0 = off", lo=0, hi=99,
+        "and slow light changes), pixels; 0 = off", lo=0, hi=99,
     )
     grid_cols: int = param(5, "sub-images across the image", lo=1, hi=32)
     grid_rows: int = param(4, "sub-images down the image", lo=1, hi=32)
-    template_px: int = param(
-        32, "token (template) side, full-resolution pixels; a multiple of subsample", lo=8,
-        hi=128,
-    )
+    template_px: int = param(32, "token (template) side, pixels", lo=8, hi=128)
     subsample: int = param(
         4, "averaging and sub-sampling interval S of the detection band-pass (eq. 9), "
-        "full-resolution pixels", lo=1, hi=16,
+        "pixels", lo=1, hi=16,
     )
     min_variance: float = param(
         4.5, "local variance of the band-pass image a new token must exceed", lo=0.0, hi=1e6
@@ -104,12 +85,11 @@ class TokenParams:
         0.75, "tracking fails below this normalized correlation", lo=0.0, hi=1.0
     )
     search_radius_px: int = param(
-        8, "half-size of the search around the predicted position, full-resolution pixels",
-        lo=1, hi=200,
+        4, "half-size of the search around the predicted position, pixels", lo=1, hi=200,
     )
     initial_search_radius_px: int = param(
         16, "search half-size around the phase-correlation guess while no token motion is "
-        "known yet, full-resolution pixels", lo=1, hi=300,
+        "known yet, pixels", lo=1, hi=300,
     )
     max_tokens: int = param(20, "most tokens tracked at once", lo=1, hi=1000)
     spawn_interval: int = param(
@@ -118,8 +98,7 @@ class TokenParams:
     )
     min_tokens: int = param(8, "below this many tokens new ones are sought at once", lo=0, hi=1000)
     inhibit_px: float = param(
-        32.0, "a new token is refused this close to another token, full-resolution pixels",
-        lo=0.0, hi=1000.0,
+        32.0, "a new token is refused this close to another token, pixels", lo=0.0, hi=1000.0,
     )
     exclude_radius_px: float = param(
         10.0, "radius of a laser spot's neighbourhood no template may overlap, pixels",
@@ -127,13 +106,30 @@ class TokenParams:
     )
 
 
-def band_pass(grey: np.ndarray, subsample: int) -> np.ndarray:
+def subsample(image: np.ndarray, s: int) -> np.ndarray:
+    """Averaging with sub-sampling by ``s`` (eq. 9, the band-pass's low-pass), uint8.
+
+    Even factors are taken as successive halvings, OpenCV's fast path for 2x2 means.
+    """
+    h, w = image.shape[:2]
+    out = image[: h - h % s, : w - w % s]
+    while s > 1:
+        f = 2 if s % 2 == 0 else s
+        out = cv2.resize(out, (out.shape[1] // f, out.shape[0] // f),
+                         interpolation=cv2.INTER_AREA)
+        s //= f
+    return out
+
+
+def laplacian_8(img: np.ndarray) -> np.ndarray:
+    """The 8-neighbour Laplacian (eq. 10, the band-pass's high-pass), float32."""
+    return cv2.filter2D(img.astype(np.float32), cv2.CV_32F, _LAPLACIAN_8,
+                        borderType=cv2.BORDER_REPLICATE)
+
+
+def band_pass(grey: np.ndarray, s: int) -> np.ndarray:
     """Averaging with sub-sampling (eq. 9) then the 8-neighbour Laplacian (eq. 10), float32."""
-    h, w = grey.shape
-    s = subsample
-    avg = cv2.resize(grey[: h - h % s, : w - w % s], ((w // s), (h // s)),
-                     interpolation=cv2.INTER_AREA).astype(np.float32)
-    return cv2.filter2D(avg, cv2.CV_32F, _LAPLACIAN_8, borderType=cv2.BORDER_REPLICATE)
+    return laplacian_8(subsample(grey, s))
 
 
 def local_variance(img: np.ndarray, window: int) -> np.ndarray:
@@ -141,31 +137,6 @@ def local_variance(img: np.ndarray, window: int) -> np.ndarray:
     mean = cv2.boxFilter(img, cv2.CV_32F, (window, window), borderType=cv2.BORDER_REFLECT)
     sq = cv2.boxFilter(img * img, cv2.CV_32F, (window, window), borderType=cv2.BORDER_REFLECT)
     return np.maximum(sq - mean * mean, 0.0)
-
-
-def _odd(n: float) -> int:
-    return max(1, int(round(n)) | 1)
-
-
-def tracking_image(channel: np.ndarray, subsample: int, ridge_px: int, highpass_px: int
-                   ) -> np.ndarray:
-    """Sub-sampled (eq. 9), log, opened and high-passed channel, float32 (module docstring).
-
-    ``ridge_px`` and ``highpass_px`` are full-resolution sizes; 0 turns a step off.
-    """
-    h, w = channel.shape
-    s = subsample
-    img = channel
-    if s > 1:
-        img = cv2.resize(channel, (w // s, h // s), interpolation=cv2.INTER_AREA)
-    img = cv2.LUT(img, _LOG_LUT)
-    if ridge_px > 1:
-        k = _odd(ridge_px / s)
-        img = cv2.morphologyEx(img, cv2.MORPH_OPEN, np.ones((k, k), np.uint8))
-    if highpass_px > 1:
-        k = _odd(highpass_px / s)
-        return cv2.subtract(img, cv2.blur(img, (k, k)), dtype=cv2.CV_32F)
-    return img.astype(np.float32)
 
 
 def parabolic_peaks(patches: np.ndarray) -> np.ndarray:
@@ -182,118 +153,134 @@ def parabolic_peaks(patches: np.ndarray) -> np.ndarray:
 class TokenTracker:
     """Keeps up to one token per sub-image and tracks them from frame to frame.
 
-    Internally every position is in tracking-image pixels (full resolution / S, with
-    tracking pixel i centred on full-resolution ``S i + (S - 1) / 2``); the interface is
-    in full-resolution pixels.
+    Positions are template centres in pixels: a template of side T whose top-left pixel
+    is ``(x0, y0)`` is centred on ``(x0 + (T - 1) / 2, y0 + (T - 1) / 2)``.
     """
 
     def __init__(self, params: TokenParams, camera: CameraModel):
         self.params = params
         self.width, self.height = camera.params.width, camera.params.height
-        s = params.track_subsample
-        self._s = s
-        self._t = max(4, int(round(params.template_px / s)))  # template side
-        self._r = max(1, int(round(params.search_radius_px / s)))
-        self._r0 = max(1, int(round(params.initial_search_radius_px / s)))
-        self._sub = max(1, int(round(params.subsample / s)))  # detection S in this image
+        self._t = params.template_px
         self.reset()
 
     def reset(self) -> None:
-        self._pos = np.zeros((0, 2))  # template centres (tracking pixels) in the last frame
+        self._pos = np.zeros((0, 2))  # template centres in the last frame
         self._vel = np.zeros((0, 2))  # last displacement, pixels/frame (NaN: not known)
         self._templates: list[np.ndarray] = []
         self._motion: np.ndarray | None = None  # median displacement of the last frame
         self._frame = 0
-        self._prev_img: np.ndarray | None = None  # last tracking image (phase guess)
-
-    def _to_full(self, p: np.ndarray) -> np.ndarray:
-        return p * self._s + (self._s - 1) / 2
-
-    def _from_full(self, p: np.ndarray) -> np.ndarray:
-        return (p - (self._s - 1) / 2) / self._s
+        self._small: tuple[int, np.ndarray] | None = None  # (frame, detection image)
 
     @property
     def positions(self) -> np.ndarray:
-        """Current token centres (full-resolution pixels), (N, 2)."""
-        return self._to_full(self._pos)
+        """Current token centres (pixels), (N, 2)."""
+        return self._pos.copy()
 
-    def _channel(self, image_bgr: np.ndarray) -> np.ndarray:
+    def _windows_of(self, image_bgr: np.ndarray, corners: np.ndarray, side: int) -> np.ndarray:
+        """The tracking image on square windows of ``side`` at ``corners`` (N, 2)."""
         p = self.params
         if p.channel == "grey":
-            img = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
-        else:
-            img = cv2.extractChannel(image_bgr, 1)
-        return tracking_image(img, self._s, p.ridge_px, p.highpass_px)
+            return tracking_windows(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY), corners,
+                                    (side, side), p.ridge_px, p.highpass_px)
+        return tracking_windows(image_bgr, corners, (side, side), p.ridge_px, p.highpass_px,
+                                channel=1)
 
-    def _cut(self, img: np.ndarray, center: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """Template of side T around an integer centre, or None if outside or flat."""
-        t = self._t
-        x0 = int(np.floor(center[0] - (t - 1) / 2 + 0.5))
-        y0 = int(np.floor(center[1] - (t - 1) / 2 + 0.5))
-        if x0 < 0 or y0 < 0 or x0 + t > img.shape[1] or y0 + t > img.shape[0]:
-            return None
-        tpl = img[y0:y0 + t, x0:x0 + t]
-        if float(cv2.meanStdDev(tpl)[1][0, 0]) < self.params.min_template_std:
-            return None
-        return tpl, np.array([x0 + (t - 1) / 2, y0 + (t - 1) / 2])  # a view: img is not reused
+    def _detection_image(self, image_bgr: np.ndarray) -> np.ndarray:
+        """The frame averaged and sub-sampled (eq. 9), then made a tracking image at that
+        scale; computed once per frame and kept for the next frame's phase guess."""
+        if self._small is not None and self._small[0] == self._frame:
+            return self._small[1]
+        p = self.params
+        s = p.subsample
+        small = subsample(image_bgr, s)
+        small = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY) if p.channel == "grey" \
+            else cv2.extractChannel(small, 1)
+        img = tracking_image(small, round(p.ridge_px / s), round(p.highpass_px / s))
+        self._small = (self._frame, img)
+        return img
 
     def _near_spot(self, pos: np.ndarray, spots: np.ndarray) -> np.ndarray:
         """Which positions (N, 2) have a template overlapping a spot's neighbourhood."""
         if len(spots) == 0 or len(pos) == 0:
             return np.zeros(len(pos), dtype=bool)
-        reach = self._t / 2 + self.params.exclude_radius_px / self._s
+        reach = self._t / 2 + self.params.exclude_radius_px
         d = np.abs(pos[:, None, :] - spots[None, :, :])
         return np.any((d[..., 0] < reach) & (d[..., 1] < reach), axis=1)
 
-    def _track(self, img: np.ndarray, guess: np.ndarray | None
-               ) -> tuple[list[int], np.ndarray]:
-        """Match every token near its prediction; indices kept and their new centres.
+    def _windows(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Search windows (N, S, S) of the tracking image and their top-left pixels (N, 2).
 
-        The prediction is linear motion (the token's last displacement), else the median
-        displacement of the last frame's tokens, else ``guess`` with the wider search.
+        Each is centred on the token's prediction: linear motion (its last displacement),
+        else the median displacement of the last frame's tokens with the same search;
+        while no displacement is known at all (new tokens only), the phase correlation of
+        the last two detection images with the wider search.
+        """
+        p, t = self.params, self._t
+        if self._motion is not None:
+            r = p.search_radius_px
+            known = np.isfinite(self._vel[:, 0])
+            step = np.where(known[:, None], self._vel, self._motion)
+            corners = np.rint(self._pos + step - (t - 1) / 2).astype(int) - r
+            return self._windows_of(image_bgr, corners, t + 2 * r), corners
+        r = p.initial_search_radius_px
+        prev = self._small
+        img = self._detection_image(image_bgr)
+        guess = np.zeros(2)
+        if prev is not None and prev[0] == self._frame - 1:
+            guess = np.array(cv2.phaseCorrelate(prev[1], img)[0]) * p.subsample
+        corners = np.rint(self._pos + guess - (t - 1) / 2).astype(int) - r
+        return self._windows_of(image_bgr, corners, t + 2 * r), corners
+
+    def _track(self, image_bgr: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+        """Match every token in its search window (normalized correlation, sub-pixel peak).
+
+        Returns the indices kept, their new centres (sub-pixel), and the matched placements
+        (integer centres) with their templates: the tokens' templates for the next frame.
         """
         t = self._t
-        h, w = img.shape
-        known = np.isfinite(self._vel[:, 0])
-        fallback = self._motion if self._motion is not None else guess
-        radius = np.where(known, self._r, self._r if self._motion is not None else self._r0)
-        step = np.where(known[:, None], self._vel, fallback if fallback is not None else 0.0)
-        corner = np.rint(self._pos + step - (t - 1) / 2).astype(int) - radius[:, None]
-        kept, corners, patches = [], [], []
+        windows, corners = self._windows(image_bgr)
+        h, w = self.height, self.width
+        side = windows.shape[1]
         thr = self.params.min_correlation
-        for i, ((x0, y0), r) in enumerate(zip(corner.tolist(), radius.tolist(), strict=True)):
+        kept, at, patches, templates = [], [], [], []
+        for i, (x0, y0) in enumerate(corners.tolist()):
             xa, ya = max(0, x0), max(0, y0)
-            xb, yb = min(w, x0 + t + 2 * r), min(h, y0 + t + 2 * r)
+            xb, yb = min(w, x0 + side), min(h, y0 + side)
             if xb - xa < t + 2 or yb - ya < t + 2:
                 continue  # left the image
-            corr = cv2.matchTemplate(img[ya:yb, xa:xb], self._templates[i], cv2.TM_CCOEFF_NORMED)
+            win = windows[i, ya - y0:yb - y0, xa - x0:xb - x0]
+            corr = cv2.matchTemplate(win, self._templates[i], cv2.TM_CCOEFF_NORMED)
             _, peak, _, (mx, my) = cv2.minMaxLoc(corr)
             if peak < thr:
                 continue
             if mx == 0 or my == 0 or mx == corr.shape[1] - 1 or my == corr.shape[0] - 1:
                 continue  # peak on the search border: the true one may lie outside
             kept.append(i)
-            corners.append((xa + mx, ya + my))
+            at.append((xa + mx, ya + my))
             patches.append(corr[my - 1:my + 2, mx - 1:mx + 2])
+            templates.append(win[my:my + t, mx:mx + t])
         if not kept:
-            return [], np.zeros((0, 2))
-        return kept, np.array(corners) + parabolic_peaks(np.array(patches)) + (t - 1) / 2
+            return np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2)), []
+        placed = np.array(at, dtype=float) + (t - 1) / 2
+        return np.array(kept), placed + parabolic_peaks(np.array(patches)), placed, templates
 
-    def _spawn(self, img: np.ndarray, spots: np.ndarray) -> None:
-        """Seek a new token in every sub-image holding no token and no laser spot.
+    def _spawn(self, image_bgr: np.ndarray, spots: np.ndarray, busy: set[tuple[int, int]]
+               ) -> None:
+        """Seek a new token in every sub-image holding no token and no laser spot (``busy``
+        holds the others).
 
         The band-pass (eqs. 9-10) and its local variance are computed on the spawning
-        frames only; in each free sub-image the sub-sampled pixel of highest variance above
-        the threshold wins, skipping places too near another token (inhibition) or a spot.
+        frames only, on the detection image; in each free sub-image the sub-sampled pixel
+        of highest variance above the threshold wins, skipping places too near another
+        token (inhibition) or a spot. The templates are then cut from the tracking image;
+        a flat one is refused and its sub-image waits for the next search.
         """
         p = self.params
-        h, w = img.shape
+        h, w = self.height, self.width
         cw, ch = w / p.grid_cols, h / p.grid_rows
-        busy = {(int(x // cw), int(y // ch)) for x, y in np.vstack((self._pos, spots))}
-        if len(busy) >= p.grid_cols * p.grid_rows or len(self._pos) >= p.max_tokens:
-            return
-        s, t = self._sub, self._t
-        var = local_variance(band_pass(img, s), max(1, t // s))
+        s, t = p.subsample, self._t
+        var = local_variance(laplacian_8(self._detection_image(image_bgr)), max(1, t // s))
         half = (t - 1) / 2 + 1
         # Only centres whose template lies inside the image compete (the filters' borders
         # are artificial).
@@ -302,12 +289,13 @@ class TokenTracker:
         inside = ((cy >= half) & (cy <= h - 1 - half))[:, None] \
             & ((cx >= half) & (cx <= w - 1 - half))[None, :]
         var = np.where(inside, var, -1.0)
-        inhibit2 = (p.inhibit_px / self._s) ** 2
+        inhibit2 = p.inhibit_px ** 2
+        taken = self._pos
         for row in range(p.grid_rows):
             for col in range(p.grid_cols):
-                if (col, row) in busy or len(self._pos) >= p.max_tokens:
+                if (col, row) in busy or len(taken) >= p.max_tokens:
                     continue
-                # Sub-sampled pixels whose window centre (tracking image) is in the cell.
+                # Sub-sampled pixels whose window centre is in the cell.
                 c0, c1 = int(np.ceil(col * cw / s - 0.5)), int(np.ceil((col + 1) * cw / s - 0.5))
                 r0, r1 = int(np.ceil(row * ch / s - 0.5)), int(np.ceil((row + 1) * ch / s - 0.5))
                 block = var[r0:r1, c0:c1]
@@ -319,65 +307,56 @@ class TokenTracker:
                 i, j = np.divmod(best, block.shape[1])
                 cand = np.column_stack(((c0 + j) * s + s / 2 - 0.5, (r0 + i) * s + s / 2 - 0.5))
                 cand = cand[~self._near_spot(cand, spots)]
-                if len(self._pos) and len(cand):
-                    d2 = ((cand[:, None, :] - self._pos[None, :, :]) ** 2).sum(axis=2)
+                if len(taken) and len(cand):
+                    d2 = ((cand[:, None, :] - taken[None, :, :]) ** 2).sum(axis=2)
                     cand = cand[d2.min(axis=1) >= inhibit2]
-                for c in cand:
-                    got = self._cut(img, c)
-                    if got is not None:
-                        self._add(*got)
-                        break
+                if len(cand):
+                    taken = np.vstack((taken, cand[:1]))
+        new = taken[len(self._pos):]
+        if not len(new):
+            return
+        corners = np.floor(new - (t - 1) / 2 + 0.5).astype(int)
+        templates = self._windows_of(image_bgr, corners, t)
+        flat = templates.reshape(len(new), -1).std(axis=1) < p.min_template_std
+        self._templates += [tpl for tpl, f in zip(templates, flat, strict=True) if not f]
+        self._pos = np.vstack((self._pos, corners[~flat] + (t - 1) / 2))
+        self._vel = np.vstack((self._vel, np.full((int((~flat).sum()), 2), np.nan)))
 
-    def _add(self, tpl: np.ndarray, center: np.ndarray) -> None:
-        self._templates.append(tpl)
-        self._pos = np.vstack((self._pos, center))
-        self._vel = np.vstack((self._vel, [np.nan, np.nan]))
-
-    def _phase_guess(self, img: np.ndarray) -> np.ndarray | None:
-        """Whole-image phase correlation (at 1/4 size) bootstraps the prediction."""
-        if self._motion is not None or not len(self._pos) or self._prev_img is None:
-            return None
-        if not np.all(np.isfinite(self._vel[:, 0])):
-            h, w = img.shape
-            a = cv2.resize(self._prev_img, (w // 4, h // 4), interpolation=cv2.INTER_AREA)
-            b = cv2.resize(img, (w // 4, h // 4), interpolation=cv2.INTER_AREA)
-            (gx, gy), _ = cv2.phaseCorrelate(a, b)
-            return np.array([gx, gy]) * 4
-        return None
+    def _busy_cells(self, spots: np.ndarray) -> set[tuple[int, int]]:
+        """Sub-images (column, row) holding a token or a laser spot."""
+        p = self.params
+        cw, ch = self.width / p.grid_cols, self.height / p.grid_rows
+        return {(int(x // cw), int(y // ch)) for x, y in np.vstack((self._pos, spots))}
 
     def update(self, image_bgr: np.ndarray, exclude_px: np.ndarray | None = None) -> np.ndarray:
         """Track the tokens into this frame and replenish empty sub-images.
 
         ``exclude_px`` are the laser spots' pixels (rows with NaN ignored). Returns the
-        matched pairs, shape (N, 2, 2), full-resolution pixels: ``pairs[:, 0]`` the
-        previous place, ``pairs[:, 1]`` the current one (sub-pixel).
+        matched pairs, shape (N, 2, 2), pixels: ``pairs[:, 0]`` the previous place,
+        ``pairs[:, 1]`` the current one (sub-pixel).
         """
-        img = self._channel(image_bgr)
+        p = self.params
+        self._frame += 1
         spots = np.zeros((0, 2))
         if exclude_px is not None:
             spots = np.asarray(exclude_px, dtype=float).reshape(-1, 2)
-            spots = self._from_full(spots[np.all(np.isfinite(spots), axis=1)])
-        guess = self._phase_guess(img)
-        self._prev_img = img
-        kept, new_pos = self._track(img, guess) if len(self._pos) else ([], [])
-        idx, cur = np.array(kept, dtype=int), np.array(new_pos).reshape(-1, 2)
+            spots = spots[np.all(np.isfinite(spots), axis=1)]
+        idx, cur, placed, templates = self._track(image_bgr) if len(self._pos) else \
+            (np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2)), [])
+        before = self._pos[idx]
         keep = ~self._near_spot(cur, spots)
-        idx, cur = idx[keep], cur[keep]
-        pairs = np.stack((self._pos[idx].reshape(-1, 2), cur), axis=1)
+        pairs = np.stack((before[keep], cur[keep]), axis=1)
         # Median displacement (the upper one for an even count): the fallback prediction.
         d = np.sort(pairs[:, 1] - pairs[:, 0], axis=0)
         self._motion = d[len(d) // 2] if len(d) else None
-        templates, pos, vel = [], [], []
-        for prev_c, cur_c in pairs:
-            got = self._cut(img, cur_c)  # the template is cut again at the new place
-            if got is not None:
-                templates.append(got[0])
-                pos.append(got[1])
-                vel.append(cur_c - prev_c)
-        self._templates = templates
-        self._pos = np.array(pos).reshape(-1, 2)
-        self._vel = np.array(vel).reshape(-1, 2)
-        self._frame += 1
-        if len(self._pos) < self.params.min_tokens or self._frame % self.params.spawn_interval == 0:
-            self._spawn(img, spots)
-        return self._to_full(pairs)
+        if len(templates):  # a token whose new template is flat ends here
+            keep &= np.stack(templates).reshape(len(templates), -1).std(axis=1) \
+                >= p.min_template_std
+        self._templates = [tpl for tpl, k in zip(templates, keep, strict=True) if k]
+        self._pos = placed[keep]
+        self._vel = (cur - before)[keep]
+        spawn = len(self._pos) < p.min_tokens or self._frame % p.spawn_interval == 0
+        busy = self._busy_cells(spots) if spawn and len(self._pos) < p.max_tokens else None
+        if busy is not None and len(busy) < p.grid_cols * p.grid_rows:
+            self._spawn(image_bgr, spots, busy)
+        return pairs

@@ -9,10 +9,12 @@ from companion.lasers import (
     AltimeterParams,
     LaserAltimeter,
     area_law_depth,
+    find_peaks,
     fit_plane,
     ray_depth,
     spot_points,
     spot_score,
+    window_peaks,
 )
 
 CAM = CameraModel(CameraParams())
@@ -166,3 +168,36 @@ def test_masked_score_is_the_score_inside_the_trajectories():
     full = cv2.bitwise_and(spot_score(img, 0.5, 0.0), alt._mask)
     assert np.array_equal(alt._masked_score(img), full)
     assert np.count_nonzero(alt._mask) > 0.05 * alt._mask.size  # not a vacuous test
+
+
+def test_window_peaks_equal_find_peaks():
+    # The batched tracking search gives find_peaks' spots bit for bit: coarse levels make
+    # ties (first maximum in row order), spots sit anywhere, near the edge too.
+    rng = np.random.default_rng(4)
+    n, size, rc = 80, 41, 5
+    yy, xx = np.mgrid[0:size, 0:size]
+    score = (rng.integers(0, 6, (n, size, size)) * 8).astype(np.uint8)
+    red = rng.integers(20, 60, (n, size, size)).astype(np.uint8)
+    for k in range(n):
+        x, y = rng.uniform(-2, size + 2, 2) if k % 3 == 0 else rng.uniform(6, size - 6, 2)
+        g = np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 2.0**2))
+        score[k] = np.clip(score[k] + rng.choice([0, 20, 60, 200]) * g, 0, 255)
+        red[k] = np.clip(red[k] + 180 * g, 0, 255)
+    score[0] = 0  # no peak at all
+    faint = 25 * np.exp(-((xx - 20) ** 2 + (yy - 21) ** 2) / 8.0)
+    score[1:6] = faint.astype(np.uint8)  # a peak below min_contrast
+    out = window_peaks(score, red, rc, 30.0)
+    kinds = {"spot": 0, "none": 0, "cut": 0}
+    for k, got in enumerate(out):
+        ref = find_peaks(score[k], red[k], 1, rc, 30.0)
+        if got is False:
+            kinds["cut"] += 1
+            _, _, _, (x, y) = cv2.minMaxLoc(score[k])
+            assert min(x, y) < rc or max(x, y) >= size - rc
+        elif got is None:
+            kinds["none"] += 1
+            assert ref == []
+        else:
+            kinds["spot"] += 1
+            assert ref == [got]
+    assert min(kinds.values()) >= 3, kinds

@@ -12,8 +12,8 @@ from companion.tokens import (
     TokenTracker,
     band_pass,
     local_variance,
-    tracking_image,
 )
+from companion.tracking_image import tracking_image
 
 CAM = CameraModel(CameraParams())
 DT = 1 / 30
@@ -41,7 +41,7 @@ def test_band_pass_and_variance():
 
 # The paper's tracker (raw log intensity at full resolution) and the default one (half
 # resolution, caustics removed): per-token precision, pixels (rms, |median|).
-PAPER_TRACKING = TokenParams(track_subsample=1, ridge_px=0, highpass_px=0, template_px=32)
+PAPER_TRACKING = TokenParams(ridge_px=0, highpass_px=0, template_px=32)
 
 
 @pytest.mark.parametrize("params, rms, bias", [
@@ -86,9 +86,9 @@ def test_tracking_image_removes_caustic_folds_and_light_gain():
         return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
 
     p = TokenParams()
-    ti = [tracking_image(g, p.track_subsample, p.ridge_px, p.highpass_px) for g in (clean, lit)]
-    log = [tracking_image(g, p.track_subsample, 0, 0) for g in (clean, lit)]
-    assert ti[0].shape == (480 // p.track_subsample, 640 // p.track_subsample)
+    ti = [tracking_image(g, p.ridge_px, p.highpass_px) for g in (clean, lit)]
+    log = [tracking_image(g, 0, 0) for g in (clean, lit)]
+    assert ti[0].shape == (480, 640)
     inner = np.s_[20:-20, 20:-20]
     assert ncc(ti[0][inner], ti[1][inner]) > 0.88
     assert ncc(log[0][inner], log[1][inner]) < 0.65

@@ -20,7 +20,7 @@ is the phase correlation of the whole matching image with the template's (the se
 fills the view, so that shift is not periodic), searched within the same radius.
 
 The matching image (added to the paper, which matches intensity): the tokens'
-illumination-invariant image (``companion.tokens.tracking_image``: log intensity, a grey
+illumination-invariant image (``companion.tracking_image``: log intensity, a grey
 opening that strips the bright caustic folds, a box high-pass) at the working scale.
 Matched on the plain grey image, the template's seabed margins follow the caustic
 network, which drifts with the surface waves: the rate under caustics was 6-9 % low.
@@ -54,7 +54,8 @@ from companion.camera import CameraModel
 from companion.line.features import grey_image
 from companion.motion import derotate
 from companion.params import param
-from companion.tokens import parabolic_peaks, tracking_image
+from companion.tokens import parabolic_peaks
+from companion.tracking_image import tracking_image
 from companion.types import LineFix, LineRate
 
 MATCHING_IMAGES = ("invariant", "grey")
@@ -192,13 +193,13 @@ class LineRateEstimator:
 
     def _matching_image(self, image_bgr: np.ndarray) -> np.ndarray:
         """The grey image (step A of section IV) at the working scale, by default made
-        illumination-invariant as the tokens' (``companion.tokens.tracking_image``)."""
+        illumination-invariant as the tokens' (``companion.tracking_image``)."""
         p = self.params
         grey = grey_image(image_bgr, p.grey_weights, p.scale)
         if p.matching_image == "grey":
             return grey
         s = p.scale
-        return tracking_image(grey, 1, round(p.ridge_px * s), round(p.highpass_px * s))
+        return tracking_image(grey, round(p.ridge_px * s), round(p.highpass_px * s))
 
     # -- steps D, E --------------------------------------------------------------------
     def _flow(self, at_px: np.ndarray, rates: tuple[float, float, float] | None, dt: float,

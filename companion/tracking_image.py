@@ -1,0 +1,99 @@
+"""The tracking image: illumination-invariant seabed texture (added to seed 001, section 5).
+
+The paper tracks raw intensity. Underwater the light (the lamps' fall-off, gain steps,
+caustics) multiplies the seabed's albedo, and the caustic network's folds drift with the
+surface waves, not with the seabed. The tokens (:mod:`companion.tokens`) and the line's
+rate (:mod:`companion.line.rate`) therefore match on:
+
+1. a grey channel (the tokens use the green: underwater the red is dark and carries the
+   laser spots);
+2. log intensity, ``255 log(1 + I) / log(256)``: the light becomes an additive layer;
+3. a grey opening (erosion then dilation) by a ``ridge_px`` square: it removes bright
+   structures thinner than that — the caustics' folds — and keeps the seabed's texture
+   of dark marks and broad shading;
+4. a box high-pass (``highpass_px``) that removes the broad glow left around the folds
+   and any slow illumination change, so the correlation sees the albedo only.
+
+The image is defined on the frame extended by edge replication, so that it can be
+evaluated on any set of windows (:func:`tracking_windows`, what the tokens compute on
+most frames: their search windows cover a third of the frame) with exactly the values of
+the whole image (:func:`tracking_image`): each window is gathered with a margin of
+:func:`filter_margin` pixels — all the steps read around a pixel — into one mosaic, so
+the filters run once for all the windows. The mosaic is one row of windows: OpenCV's
+filters cost per row, and a wide mosaic has fewer rows than a tall one.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+# Grey level to 255 log(1 + I) / log(256): light gain becomes an offset, in 8 bits.
+_LOG_LUT = np.round(255.0 * np.log1p(np.arange(256)) / np.log(256.0)).astype(np.uint8)
+
+
+def _odd(n: float) -> int:
+    return max(1, int(round(n)) | 1)
+
+
+def filter_margin(ridge_px: int, highpass_px: int) -> int:
+    """How far from a pixel the opening (twice its half-size) and the high-pass read."""
+    opening = 2 * (_odd(ridge_px) // 2) if ridge_px > 1 else 0
+    return opening + (_odd(highpass_px) // 2 if highpass_px > 1 else 0)
+
+
+def _filter(channel: np.ndarray, ridge_px: int, highpass_px: int) -> np.ndarray:
+    """Steps 2-4 on a uint8 image whose borders are margin (their values are not used)."""
+    img = cv2.LUT(channel, _LOG_LUT)
+    if ridge_px > 1:
+        k = _odd(ridge_px)
+        img = cv2.morphologyEx(img, cv2.MORPH_OPEN, np.ones((k, k), np.uint8))
+    if highpass_px > 1:
+        k = _odd(highpass_px)
+        return cv2.subtract(img, cv2.blur(img, (k, k)), dtype=cv2.CV_32F)
+    return img.astype(np.float32)
+
+
+def tracking_image(channel: np.ndarray, ridge_px: int, highpass_px: int) -> np.ndarray:
+    """Log, opened and high-passed ``channel`` (uint8), float32 of the same shape.
+
+    ``ridge_px`` and ``highpass_px`` are box sides in pixels; 0 turns a step off.
+    """
+    m = filter_margin(ridge_px, highpass_px)
+    if m == 0:
+        return _filter(channel, ridge_px, highpass_px)
+    padded = cv2.copyMakeBorder(channel, m, m, m, m, cv2.BORDER_REPLICATE)
+    return _filter(padded, ridge_px, highpass_px)[m:-m, m:-m]
+
+
+def tracking_windows(image: np.ndarray, corners: np.ndarray, size: tuple[int, int],
+                     ridge_px: int, highpass_px: int, channel: int = 0) -> np.ndarray:
+    """:func:`tracking_image` of one channel of ``image`` on N windows: (N, h, w) float32.
+
+    ``image`` is (H, W) or (H, W, C), then ``channel`` is the one used; ``corners`` (N, 2)
+    are the windows' integer top-left pixels ``(x, y)`` and ``size`` is ``(w, h)``. A
+    window may reach beyond the image, where the image is edge-replicated.
+    """
+    w, h = size
+    m = filter_margin(ridge_px, highpass_px)
+    bw, bh = w + 2 * m, h + 2 * m
+    H, W = image.shape[:2]
+    n = len(corners)
+    # Whole pixels are copied (rows of contiguous bytes), the channel taken once after.
+    mosaic = np.empty((bh, n * bw) + image.shape[2:], np.uint8)
+    for i, (x, y) in enumerate(np.asarray(corners, dtype=int).tolist()):
+        x0, y0 = x - m, y - m
+        xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + bw, W), min(y0 + bh, H)
+        block = mosaic[:, i * bw:(i + 1) * bw]
+        if xa == x0 and ya == y0 and xb == x0 + bw and yb == y0 + bh:
+            block[:] = image[ya:yb, xa:xb]
+        elif xa < xb and ya < yb:
+            block[:] = cv2.copyMakeBorder(image[ya:yb, xa:xb], ya - y0, y0 + bh - yb,
+                                          xa - x0, x0 + bw - xb, cv2.BORDER_REPLICATE
+                                          ).reshape(block.shape)
+        else:
+            block[:] = 0  # wholly outside the image: never matched (the caller clips)
+    if mosaic.ndim == 3:
+        mosaic = cv2.extractChannel(mosaic, channel)
+    out = _filter(mosaic, ridge_px, highpass_px).reshape(bh, n, bw).transpose(1, 0, 2)
+    return out[:, m:m + h, m:m + w]

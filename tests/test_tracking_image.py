@@ -1,0 +1,38 @@
+"""The tracking image evaluated on windows equals the whole image's, edges included."""
+
+import numpy as np
+import pytest
+
+from companion.tracking_image import filter_margin, tracking_image, tracking_windows
+
+
+@pytest.mark.parametrize("ridge_px, highpass_px", [(7, 9), (0, 9), (7, 0), (0, 0), (13, 13)])
+def test_windows_equal_the_whole_image_also_across_the_edges(ridge_px, highpass_px):
+    rng = np.random.default_rng(3)
+    image = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    whole = tracking_image(np.ascontiguousarray(image[:, :, 1]), ridge_px, highpass_px)
+    side = 30
+    corners = np.array([[5, 7], [0, 0], [-12, 40], [140, 100], [150, -20], [60, 90]])
+    windows = tracking_windows(image, corners, (side, side), ridge_px, highpass_px, channel=1)
+    assert windows.shape == (len(corners), side, side)
+    for (x, y), win in zip(corners, windows, strict=True):
+        xa, ya = max(x, 0), max(y, 0)
+        xb, yb = min(x + side, 160), min(y + side, 120)
+        assert np.array_equal(win[ya - y:yb - y, xa - x:xb - x], whole[ya:yb, xa:xb])
+    # A grey source gives the same values as that channel of a colour one.
+    grey = tracking_windows(np.ascontiguousarray(image[:, :, 1]), corners, (side, side),
+                            ridge_px, highpass_px)
+    assert np.array_equal(grey, windows)
+
+
+def test_a_window_reads_only_its_margin():
+    assert filter_margin(7, 9) == 3 + 3 + 4
+    assert filter_margin(0, 0) == 0
+    rng = np.random.default_rng(5)
+    image = rng.integers(0, 256, (100, 100), dtype=np.uint8)
+    m = filter_margin(7, 9)
+    corner = np.array([[40, 30]])
+    before = tracking_windows(image, corner, (10, 12), 7, 9)
+    other = rng.integers(0, 256, image.shape, dtype=np.uint8)
+    other[30 - m:42 + m, 40 - m:50 + m] = image[30 - m:42 + m, 40 - m:50 + m]
+    assert np.array_equal(tracking_windows(other, corner, (10, 12), 7, 9), before)
