@@ -39,6 +39,7 @@ semi-definite cone).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -81,82 +82,187 @@ def derotate(xy: np.ndarray, depth: np.ndarray, omega_cam: np.ndarray | None, dt
     if omega_cam is None:
         return xy, depth
     R, _ = cv2.Rodrigues(np.asarray(omega_cam, dtype=float) * dt)
-    rays = np.column_stack((xy, np.ones(len(xy)))) @ R.T
-    return rays[:, :2] / rays[:, 2:3], depth * rays[:, 2]
+    rays = xy @ R[:, :2].T
+    rays += R[:, 2]  # R (x, y, 1)
+    z = rays[:, 2]
+    return rays[:, :2] / z[:, None], depth * z
 
 
-def translation_system(xy_prev: np.ndarray, xy_cur: np.ndarray, depth: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of ``A d = b`` for the displacement ``d`` (eq. 17, finite form), 2 per token.
+def translation_system(xy_prev: np.ndarray, xy_cur: np.ndarray, depth: np.ndarray,
+                       d0: np.ndarray | None, N: np.ndarray) -> np.ndarray:
+    """Per-token blocks of ``A (d0 + N s) = b`` for the unknown ``s`` (eq. 17, finite form).
 
-    Rows are interleaved: token i's x-equation at 2i, its y-equation at 2i + 1.
+    Token i's rows of ``A`` are ``(-1, 0, x_i)`` and ``(0, -1, y_i)``, its ``b_i`` is
+    ``Z' (x' - x, y' - y)``; returned is ``[A_i N | b_i - A_i d0]`` (n, 2, k + 1) (``d0``
+    None: zero), without forming ``A``.
     """
-    n = len(xy_prev)
-    A = np.zeros((2 * n, 3))
-    A[0::2, 0] = -1.0
-    A[1::2, 1] = -1.0
-    A[0::2, 2] = xy_prev[:, 0]
-    A[1::2, 2] = xy_prev[:, 1]
-    b = ((xy_cur - xy_prev) * depth[:, None]).reshape(-1)
-    return A, b
+    k = N.shape[1]
+    Ab = np.empty((len(xy_prev), 2, k + 1))
+    np.subtract(xy_prev[:, :, None] * N[2], N[:2], out=Ab[:, :, :k])
+    bn = Ab[:, :, k]
+    np.subtract(xy_cur, xy_prev, out=bn)
+    bn *= depth[:, None]
+    if d0 is not None:
+        bn += d0[:2] - xy_prev * d0[2]
+    return Ab
 
 
-def tukey_weights(r: np.ndarray, scale: float) -> np.ndarray:
-    u = r / (_TUKEY_C * scale)
-    return np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+def tukey_weights(r2: np.ndarray, scale: float) -> np.ndarray:
+    """Tukey's biweight ``(1 - u^2)^2`` for ``|u| < 1``, else 0, at ``u = r / (c scale)``,
+    from the squared residuals ``r2``."""
+    t = r2 * (-1.0 / (_TUKEY_C * scale) ** 2)
+    t += 1.0
+    np.fmax(t, 0.0, out=t)  # fmax: a NaN residual gets weight 0, as |u| < 1 fails
+    t *= t
+    return t
 
 
-def robust_translation(A: np.ndarray, b: np.ndarray, d0: np.ndarray, N: np.ndarray,
-                       iterations: int, min_scale: float, consensus: float
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Tukey-IRLS solution of ``A (d0 + N s) = b`` over s, per-token weights.
+def single_token_translations(Ab: np.ndarray, block_inv: np.ndarray | None = None
+                              ) -> np.ndarray:
+    """Every token's own rigid-seabed solution of its 2 x 2 block ``A_i N[:, :2]`` (eq. 16
+    with one token, eq. 17 with dz = 0), rows x and y: (2, n). ``block_inv`` is the
+    blocks' inverse when they are all the same (``N``'s third row zero there: the camera
+    axis is the body z or the heave is unknown), else Cramer's rule token by token."""
+    bn = Ab[:, :, -1]
+    if block_inv is not None:
+        return block_inv @ bn.T
+    a11, a12, a21, a22 = Ab[:, 0, 0], Ab[:, 0, 1], Ab[:, 1, 0], Ab[:, 1, 1]
+    b1, b2 = bn[:, 0], bn[:, 1]
+    out = np.empty((2, len(Ab)))
+    det = a11 * a22 - a12 * a21
+    np.divide(a22 * b1 - a12 * b2, det, out=out[0])
+    np.divide(a11 * b2 - a21 * b1, det, out=out[1])
+    return out
 
-    ``d0`` fixes the known part of ``d`` (the heave, eq. 16) and the columns of ``N``
-    span the unknown part (eq. 16: dx, dy; eq. 17: dx, dy, dz). Returns ``d``, its
-    covariance and the per-token weights. ``consensus`` is the RANSAC inlier distance in
-    the units of ``b``.
+
+def rigid_start(per_token: np.ndarray, consensus: float) -> np.ndarray:
+    """Exhaustive RANSAC over the single-token solutions (2, n): the supporters (mask) of
+    the one most tokens agree with within ``consensus``; ties go to the tighter group."""
+    x, y = per_token
+    d2 = x[:, None] - x
+    d2 *= d2
+    dy = y[:, None] - y
+    dy *= dy
+    d2 += dy
+    support = d2 < consensus**2
+    score = np.sqrt(d2)
+    score *= -1e-9 / consensus
+    score += support
+    return support[int(score.sum(axis=1).argmax())]
+
+
+def _solve_sym(m: list[float], k: int) -> list[float] | None:
+    """``M s = q`` from ``m = [M | q]`` (row-major, ``M`` symmetric k x k, k = 2 or 3);
+    None if ``M`` is singular."""
+    if k == 2:
+        m00, m01, q0, _, m11, q1 = m[:6]
+        det = m00 * m11 - m01 * m01
+        if det == 0.0:
+            return None
+        return [(m11 * q0 - m01 * q1) / det, (m00 * q1 - m01 * q0) / det]
+    inv = _inv_sym3(m[0], m[1], m[2], m[5], m[6], m[10])
+    if inv is None:
+        return None
+    q0, q1, q2 = m[3], m[7], m[11]
+    return [inv[0] * q0 + inv[1] * q1 + inv[2] * q2, inv[1] * q0 + inv[3] * q1 + inv[4] * q2,
+            inv[2] * q0 + inv[4] * q1 + inv[5] * q2]
+
+
+def _inv_sym3(a: float, b: float, c: float, d: float, e: float, f: float
+              ) -> list[float] | None:
+    """Upper triangle (00, 01, 02, 11, 12, 22) of the inverse of the symmetric
+    ``[[a, b, c], [b, d, e], [c, e, f]]`` by its adjugate; None if singular."""
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    det = a * c00 + b * c01 + c * c02
+    if det == 0.0:
+        return None
+    return [c00 / det, c01 / det, c02 / det, (a * f - c * c) / det, (b * c - a * e) / det,
+            (a * d - b * b) / det]
+
+
+def _inv_sym(m: list[float], k: int) -> np.ndarray | None:
+    """Inverse of the symmetric ``M`` of ``m = [M | q]`` (see ``_solve_sym``)."""
+    if k == 2:
+        m00, m01, _, _, m11, _ = m[:6]
+        det = m00 * m11 - m01 * m01
+        return None if det == 0.0 else np.array([[m11, -m01], [-m01, m00]]) / det
+    i = _inv_sym3(m[0], m[1], m[2], m[5], m[6], m[10])
+    return None if i is None else np.array([[i[0], i[1], i[2]], [i[1], i[3], i[4]],
+                                            [i[2], i[4], i[5]]])
+
+
+def robust_translation(Ab: np.ndarray, iterations: int, min_scale: float, consensus: float,
+                       block_inv: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """Tukey-IRLS solution ``s`` of ``A_i N s = b_i - A_i d0`` over the tokens i.
+
+    ``Ab`` (n, 2, k + 1) from :func:`translation_system`; the columns of ``N`` span the
+    unknown part of ``d`` (eq. 16: dx, dy; eq. 17: dx, dy, dz). Returns ``s``, its
+    covariance (None if the weighted normal matrix is singular) and the per-token weights.
+    ``consensus`` is the RANSAC inlier distance in the units of ``b``; ``block_inv`` as in
+    :func:`single_token_translations`. The weighted normal equations
+    ``sum_i w_i (A_i N)^T [A_i N | bn_i]`` are one product of the weights with per-token
+    terms formed once, the residuals ``[A_i N | bn_i] (-s, 1)`` one product, without the
+    2n x k matrix.
     """
-    An, bn = A @ N, b - A @ d0
-    n_tok = len(b) // 2
+    n_tok, _, k1 = Ab.shape
+    k = k1 - 1
+    Ab2 = Ab.reshape(-1, k1)
+    # Per-token terms: [An_i^T An_i | An_i^T bn_i] row-major, then 1 (the weights' sum).
+    terms = np.empty((n_tok, k * k1 + 1))
+    terms[:, :-1] = (Ab[:, :, :k].transpose(0, 2, 1) @ Ab).reshape(n_tok, -1)
+    terms[:, -1] = 1.0
     # Start: every token alone gives the rigid-seabed translation (eq. 16 with one token,
     # eq. 17 with dz = 0); the hypothesis most tokens agree with within ``consensus``
     # wins (exhaustive RANSAC), and the mean of its supporters starts the reweighting.
     # Other coherent groups (tokens following the caustic layers) then get zero weight,
     # even when together they outnumber the seabed's tokens.
-    k = An.shape[1]
-    blocks = An.reshape(n_tok, 2, k)[:, :, :2]
-    per_token = np.linalg.solve(blocks, bn.reshape(n_tok, 2, 1))[:, :, 0]
-    d2 = ((per_token[:, None, :] - per_token[None, :, :]) ** 2).sum(axis=2)
-    support = d2 < consensus**2
-    count = support.sum(axis=1) - np.sqrt(d2).sum(axis=1) * 1e-9 / consensus  # ties: tighter
-    s = np.zeros(k)
-    active = support[int(np.argmax(count))]
-    s[:2] = per_token[active].mean(axis=0)
+    per_token = single_token_translations(Ab, block_inv)
+    active = rigid_start(per_token, consensus)
+    start = per_token[:, active]
+    s = start.sum(axis=1) / start.shape[1]
+    s = [float(s[0]), float(s[1])] + [0.0] * (k - 2)
     w_prev = None
+    r2 = None
     for _ in range(iterations + 1):
-        r = (bn - An @ s).reshape(-1, 2)
-        r_tok = np.hypot(r[:, 0], r[:, 1])
+        if r2 is None:
+            r = Ab2 @ np.array([-x for x in s] + [1.0])
+            r *= r
+            r2 = r[0::2] + r[1::2]  # squared residual of each token
         # Scale from the tokens in the fit (a majority of outliers must not inflate it).
-        r_in = r_tok[active]
-        scale = max(1.4826 * float(np.partition(r_in, len(r_in) // 2)[len(r_in) // 2]),
-                    min_scale)
-        w_tok = tukey_weights(r_tok, scale)
+        r_in = r2[active]
+        half = len(r_in) // 2
+        r_in.partition(half)
+        scale = max(1.4826 * math.sqrt(r_in[half]), min_scale)
+        w_tok = tukey_weights(r2, scale)
         active = w_tok > 0
-        if w_tok.sum() < 1e-9:
+        sums = (w_tok @ terms).tolist()
+        if sums[-1] < 1e-9:
             break
         if w_prev is not None and np.abs(w_tok - w_prev).max() < 1e-3:
             break  # converged: s already solves with these weights
         w_prev = w_tok
-        w = np.repeat(w_tok, 2)
-        AtW = An.T * w
-        s = np.linalg.solve(AtW @ An, AtW @ bn)
-    r = bn - An @ s
-    w = np.repeat(w_tok, 2)
-    dof = max(float(w.sum()) - An.shape[1], 1.0)
-    sigma2 = float((w * r * r).sum()) / dof
-    AtW = An.T * w
-    cov_s = sigma2 * np.linalg.inv(AtW @ An + 1e-18 * np.eye(An.shape[1]))
-    return d0 + N @ s, N @ cov_s @ N.T, w_tok
+        # One token gives 2 equations: enough for (dx, dy), too few with dz.
+        sol = _solve_sym(sums, k) if k == 2 or np.count_nonzero(active) > 1 else None
+        if sol is None:
+            break  # too few tokens left for the unknowns: keep the last solution
+        s = sol
+        r2 = None
+    if r2 is None:
+        r = Ab2 @ np.array([-x for x in s] + [1.0])
+        r *= r
+        r2 = r[0::2] + r[1::2]
+    sigma2 = float(w_tok @ r2) / max(2.0 * sums[-1] - k, 1.0)
+    for i in range(0, k * k1, k + 2):
+        sums[i] += 1e-18
+    inv = _inv_sym(sums, k)
+    return np.array(s), None if inv is None else sigma2 * inv, w_tok
+
+
+def _constant_block_inverse(N: np.ndarray) -> np.ndarray | None:
+    """Inverse of the single-token blocks ``A_i N[:, :2]`` when they do not depend on the
+    token (``N[2, :2] = 0``), else None."""
+    return None if N[2, :2].any() else np.linalg.inv(-N[:2, :2])
 
 
 class MotionEstimator:
@@ -168,34 +274,54 @@ class MotionEstimator:
         self.R = camera.R_body_cam
         self._e = self.R[2]  # body z expressed in the camera frame
         self._N_heave = np.linalg.svd(self._e[None, :])[2][1:].T  # its orthogonal complement
+        # Per case (eq. 17, eq. 16): N, the single-token block inverse, R N and R e.
+        self._cases = ((np.eye(3), _constant_block_inverse(np.eye(3)), self.R, None),
+                       (self._N_heave, _constant_block_inverse(self._N_heave),
+                        self.R @ self._N_heave, self.R @ self._e))
         self._f = 0.5 * (camera.params.fx + camera.params.fy)
-        self._last: list[tuple[np.ndarray, float]] = []  # up to two (u, v), dt: consecutive
-        self._d2 = np.zeros((2, 2))  # running mean of the second differences' outer product
-        self._ls = np.zeros((2, 2))  # running mean of the least-squares covariance
+        self._last: list[tuple[float, float, float]] = []  # up to two (u, v, dt): consecutive
+        self._d2 = [0.0, 0.0, 0.0]  # running mean of the second differences' outer product
+        self._ls = [0.0, 0.0, 0.0]  # running mean of the least-squares covariance (xx, xy, yy)
         self._n_d2 = 0
 
     def common_floor(self) -> np.ndarray:
-        """Covariance (2 x 2, (m/s)^2) of the errors shared by all tokens (module docstring)."""
+        """Covariance (2 x 2, (m/s)^2) of the errors shared by all tokens (module docstring).
+
+        The projection onto the positive semi-definite cone in closed form: with the
+        eigenvalues ``l1 >= l2`` of the symmetric excess ``E``, ``E`` itself when
+        ``l2 >= 0``, zero when ``l1 <= 0``, else ``l1 v1 v1^T = l1 (E - l2 I) / (l1 - l2)``.
+        """
         if self._n_d2 == 0:
             return np.zeros((2, 2))
-        excess = self._d2 / 6.0 - self._ls
-        val, vec = np.linalg.eigh(0.5 * (excess + excess.T))
-        return (vec * np.maximum(val, 0.0)) @ vec.T
+        a, b, c = (d / 6.0 - ls for d, ls in zip(self._d2, self._ls, strict=True))
+        mean, half = 0.5 * (a + c), math.hypot(0.5 * (a - c), b)
+        l1, l2 = mean + half, mean - half
+        if l2 >= 0.0:
+            return np.array([[a, b], [b, c]])
+        if l1 <= 0.0:
+            return np.zeros((2, 2))
+        g = l1 / (2.0 * half)
+        return np.array([[g * (a - l2), g * b], [g * b, g * (c - l2)]])
 
-    def _observe(self, uv: np.ndarray | None, cov_ls: np.ndarray, dt: float) -> None:
+    def _observe(self, uv: tuple[float, float] | None, cov_ls: np.ndarray | None,
+                 dt: float) -> None:
         """Feed one frame's estimate (None: no estimate) to the common-mode floor."""
         if uv is None or self.params.noise_frames == 0:
             self._last = []
             return
-        if self._last and abs(self._last[-1][1] - dt) > 0.25 * dt:
+        if self._last and abs(self._last[-1][2] - dt) > 0.25 * dt:
             self._last = []  # a skipped or late frame: the differences would mix intervals
         if len(self._last) == 2:
-            d2 = uv - 2.0 * self._last[1][0] + self._last[0][0]
+            (u0, v0, _), (u1, v1, _) = self._last
+            du, dv = uv[0] - 2.0 * u1 + u0, uv[1] - 2.0 * v1 + v0
             self._n_d2 += 1
             a = 1.0 / min(self._n_d2, self.params.noise_frames)
-            self._d2 += a * (np.outer(d2, d2) - self._d2)
-            self._ls += a * (cov_ls - self._ls)
-        self._last = (self._last + [(uv, dt)])[-2:]
+            (cxx, cxy), (cyx, cyy) = cov_ls.tolist()
+            for acc, new in ((self._d2, (du * du, du * dv, dv * dv)),
+                             (self._ls, (cxx, 0.5 * (cxy + cyx), cyy))):
+                for i in range(3):
+                    acc[i] += a * (new[i] - acc[i])
+        self._last = (self._last + [(uv[0], uv[1], dt)])[-2:]
 
     def update(self, pairs: np.ndarray, dt: float,
                plane: tuple[float, float, float] | float,
@@ -217,7 +343,7 @@ class MotionEstimator:
             return TokenVelocity(ok=False, n_tokens=n)
         if np.isscalar(plane):
             plane = (0.0, 0.0, float(plane))
-        if not np.all(np.isfinite(plane)) or plane[2] <= 0:
+        if not all(math.isfinite(x) for x in plane) or plane[2] <= 0:
             self._last = []
             return TokenVelocity(ok=False, n_tokens=n)
         xy = self.camera.normalize(pairs.reshape(-1, 2)).reshape(n, 2, 2)
@@ -225,20 +351,27 @@ class MotionEstimator:
         depth = token_depths(xy_cur, plane)
         omega = None if rates is None else self.R.T @ np.asarray(rates, dtype=float)
         xy_cur, depth = derotate(xy_cur, depth, omega, dt)
-        A, b = translation_system(xy_prev, xy_cur, depth)
         if heave_w is None:  # eq. 17: all three components unknown
-            d0, N = np.zeros(3), np.eye(3)
+            N, block_inv, RN, Re = self._cases[0]
+            d0 = None
         else:  # eq. 16: the body heave fixes one direction of the camera displacement
-            d0, N = self._e * float(heave_w) * dt, self._N_heave
+            N, block_inv, RN, Re = self._cases[1]
+            d0 = self._e * (float(heave_w) * dt)
+        Ab = translation_system(xy_prev, xy_cur, depth, d0, N)
         px_to_b = float(np.partition(depth, n // 2)[n // 2]) / self._f  # a pixel, in b's units
-        d, cov, w_tok = robust_translation(A, b, d0, N, p.irls_iterations,
-                                           p.min_scale_px * px_to_b, p.consensus_px * px_to_b)
-        inliers = int(np.count_nonzero(w_tok > 0))
+        s, cov_s, w_tok = robust_translation(Ab, p.irls_iterations, p.min_scale_px * px_to_b,
+                                             p.consensus_px * px_to_b, block_inv)
+        inliers = int(np.count_nonzero(w_tok))
         if inliers < p.min_tokens:
-            self._observe(None, cov, dt)
+            self._observe(None, None, dt)
             return TokenVelocity(ok=False, n_tokens=n, n_inliers=inliers)
-        vel = self.R @ d / dt
-        cov_ls = (self.R @ cov @ self.R.T / dt**2)[:2, :2]
-        self._observe(vel[:2], cov_ls, dt)
-        return TokenVelocity(ok=True, u=float(vel[0]), v=float(vel[1]), w=float(vel[2]),
-                             cov=cov_ls + self.common_floor(), n_tokens=n, n_inliers=inliers)
+        d_body = RN @ s if d0 is None else RN @ s + Re * (float(heave_w) * dt)
+        u, v, w = (d_body / dt).tolist()
+        if cov_s is None:
+            cov_ls = np.full((2, 2), np.inf)
+        else:
+            T = RN[:2]
+            cov_ls = T @ cov_s @ T.T * (1.0 / dt**2)
+        self._observe((u, v), cov_ls, dt)
+        return TokenVelocity(ok=True, u=u, v=v, w=w, cov=cov_ls + self.common_floor(),
+                             n_tokens=n, n_inliers=inliers)

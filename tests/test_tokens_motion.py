@@ -270,3 +270,25 @@ def test_scene_velocity_under_caustics_without_bias():
     assert run.ok >= 0.95 * run.usable
     assert run.rmse() <= run.budget(0.03, 0.005)
     assert np.abs(np.mean(run.signed, axis=0)).max() < 0.005
+
+
+def test_motion_without_consensus_nor_heave_gives_no_estimate():
+    """Six tokens of which no two agree within consensus_px, heave and rates unknown: the
+    RANSAC start keeps one token, too few for (dx, dy, dz) -- no estimate (the weighted
+    normal matrix is singular; it used to raise LinAlgError)."""
+    rng = np.random.default_rng(7)
+    prev = rng.uniform([100, 100], [540, 380], (6, 2))
+    cur = prev + np.column_stack((3.0 * np.arange(6), -2.0 * np.arange(6)))
+    tv = MotionEstimator(MotionParams(), CAM).update(np.stack((prev, cur), axis=1), DT, 1.0)
+    assert not tv.ok and tv.n_inliers == 1
+
+
+@pytest.mark.parametrize("excess", [[[2.0, 0.5], [0.5, 1.0]], [[1.0, 2.0], [2.0, 0.5]],
+                                    [[-1.0, 0.2], [0.2, -2.0]], [[0.0, 0.0], [0.0, 0.0]]])
+def test_motion_common_floor_is_the_psd_projection_of_the_excess(excess):
+    me = MotionEstimator(MotionParams(), CAM)
+    me._n_d2 = 1
+    me._d2 = [6.0 * excess[0][0], 6.0 * excess[0][1], 6.0 * excess[1][1]]
+    me._ls = [0.0, 0.0, 0.0]
+    val, vec = np.linalg.eigh(np.array(excess))
+    assert np.allclose(me.common_floor(), (vec * np.maximum(val, 0.0)) @ vec.T, atol=1e-15)
