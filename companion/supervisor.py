@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from companion.params import param
+from companion.pyramid import downscale
 from companion.types import LineFix, SupervisorVerdict
 
 SCALE = 0.25  # the statistics run on a quarter-resolution grey image
@@ -97,19 +98,6 @@ def roi_stats(grey: np.ndarray, halfwidth: int) -> RoiStats:
     median = float(np.searchsorted(cum, 0.5 * n))
     sigma = float(cv2.meanStdDev(grey)[1][0, 0])
     return RoiStats(mode, rho, median, sigma)
-
-
-def quarter_resolution(image_bgr: np.ndarray, half_bgr: np.ndarray | None = None
-                       ) -> np.ndarray:
-    """The image at :data:`SCALE`: two 2x area halvings (OpenCV's vectorized path).
-
-    One 4x area resize costs three times as much for grey levels within 1 of it.
-    """
-    h, w = image_bgr.shape[:2]
-    if half_bgr is None:
-        half_bgr = cv2.resize(image_bgr, (max(16, w // 2), max(16, h // 2)),
-                              interpolation=cv2.INTER_AREA)
-    return cv2.resize(half_bgr, (max(8, w // 4), max(8, h // 4)), interpolation=cv2.INTER_AREA)
 
 
 def detail_rms(grey: np.ndarray) -> float:
@@ -182,24 +170,21 @@ class Supervisor:
             out["line"] = self._line_stats
         return out
 
-    def update(self, image_bgr: np.ndarray, line: LineFix | None,
-               half_bgr: np.ndarray | None = None) -> SupervisorVerdict:
-        """One frame's verdict; ``half_bgr`` is the image area-averaged to half resolution
-        when the caller has it already (the line detector's step A at scale 0.5)."""
-        verdict = self._verdict(image_bgr, line, half_bgr)
+    def update(self, image_bgr: np.ndarray, line: LineFix | None) -> SupervisorVerdict:
+        """One frame's verdict."""
+        verdict = self._verdict(image_bgr, line)
         self.reacquired = verdict.pattern_present and not self._present
         self._present = verdict.pattern_present
         return verdict
 
-    def _verdict(self, image: np.ndarray, line: LineFix | None,
-                 half_bgr: np.ndarray | None) -> SupervisorVerdict:
+    def _verdict(self, image: np.ndarray, line: LineFix | None) -> SupervisorVerdict:
         p = self.params
         self._grey, self._line_stats = None, None
         reason = corrupt_reason(image)
         if reason is not None:
             self._previous = self._small_previous = None
             return SupervisorVerdict(False, False, reason)
-        small = quarter_resolution(image, half_bgr)
+        small = downscale(image, round(1 / SCALE))
         if all_one_value(image, small):
             self._previous = self._small_previous = None
             return SupervisorVerdict(False, False, "corrupt")

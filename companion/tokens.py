@@ -47,6 +47,7 @@ import numpy as np
 
 from companion.camera import CameraModel
 from companion.params import param
+from companion.pyramid import downscale
 from companion.tracking_image import tracking_image, tracking_windows
 
 # 8-neighbour Laplacian (eq. 10): the sum over the 3x3 neighbourhood minus 9 times the centre.
@@ -106,21 +107,6 @@ class TokenParams:
     )
 
 
-def subsample(image: np.ndarray, s: int) -> np.ndarray:
-    """Averaging with sub-sampling by ``s`` (eq. 9, the band-pass's low-pass), uint8.
-
-    Even factors are taken as successive halvings, OpenCV's fast path for 2x2 means.
-    """
-    h, w = image.shape[:2]
-    out = image[: h - h % s, : w - w % s]
-    while s > 1:
-        f = 2 if s % 2 == 0 else s
-        out = cv2.resize(out, (out.shape[1] // f, out.shape[0] // f),
-                         interpolation=cv2.INTER_AREA)
-        s //= f
-    return out
-
-
 def laplacian_8(img: np.ndarray) -> np.ndarray:
     """The 8-neighbour Laplacian (eq. 10, the band-pass's high-pass), float32."""
     return cv2.filter2D(img.astype(np.float32), cv2.CV_32F, _LAPLACIAN_8,
@@ -129,7 +115,7 @@ def laplacian_8(img: np.ndarray) -> np.ndarray:
 
 def band_pass(grey: np.ndarray, s: int) -> np.ndarray:
     """Averaging with sub-sampling (eq. 9) then the 8-neighbour Laplacian (eq. 10), float32."""
-    return laplacian_8(subsample(grey, s))
+    return laplacian_8(downscale(grey, s))
 
 
 def local_variance(img: np.ndarray, window: int) -> np.ndarray:
@@ -192,7 +178,7 @@ class TokenTracker:
             return self._small[1]
         p = self.params
         s = p.subsample
-        small = subsample(image_bgr, s)
+        small = downscale(image_bgr, s)
         small = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY) if p.channel == "grey" \
             else cv2.extractChannel(small, 1)
         img = tracking_image(small, round(p.ridge_px / s), round(p.highpass_px / s))

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.supervisor import Supervisor, SupervisorParams, quarter_resolution, roi_stats
+from companion.supervisor import Supervisor, SupervisorParams, roi_stats
 from companion.types import LineFix
 
 LINE = LineFix(ok=True, alpha_rad=np.pi / 2, midpoint_px=(320.0, 240.0), n_centroids=5)
@@ -92,18 +92,6 @@ def test_frozen_frame():
     v = sup.update(img.copy(), LINE)
     assert not v.image_usable and v.reason == "frozen"
     assert sup.update(with_rope(seabed(8)), LINE).pattern_present
-
-
-def test_quarter_resolution_matches_one_area_resize():
-    img = with_rope(seabed(9))
-    direct = cv2.resize(img, (160, 120), interpolation=cv2.INTER_AREA).astype(int)
-    half = cv2.resize(img, (320, 240), interpolation=cv2.INTER_AREA)
-    small = quarter_resolution(img)
-    assert small.shape == (120, 160, 3) and np.abs(small - direct).max() <= 1
-    assert np.array_equal(quarter_resolution(img, half), small)
-    a, b = Supervisor(SupervisorParams()), Supervisor(SupervisorParams())
-    assert a.update(img, LINE) == b.update(img, LINE, half_bgr=half)
-    assert a.detail == b.detail and a.stats == b.stats
 
 
 def test_stats_on_demand():

@@ -25,6 +25,7 @@ import numpy as np
 
 from companion.camera import CameraModel, line_errors, rotation_rpy
 from companion.params import param
+from companion.pyramid import downscale
 from companion.types import Attitude, LineFix
 
 CORRECTIONS = ("forgetting", "affine")
@@ -190,10 +191,7 @@ def grey_image(image_bgr: np.ndarray, weights: list[float], scale: float) -> np.
 
 
 def _grey_image(image_bgr: np.ndarray, weights: list[float], scale: float) -> np.ndarray:
-    img = image_bgr
-    if scale != 1.0:
-        h, w = img.shape[:2]
-        img = cv2.resize(img, (int(w * scale), int(h * scale)), interpolation=cv2.INTER_AREA)
+    img = downscale(image_bgr, round(1 / scale))  # scale is 1, 0.5 or 0.25
     if img.ndim == 2:
         return img
     total = sum(weights) or 1.0
