@@ -121,7 +121,7 @@ def band_pass(grey: np.ndarray, s: int) -> np.ndarray:
 def local_variance(img: np.ndarray, window: int) -> np.ndarray:
     """Variance of ``img`` in a sliding ``window`` x ``window`` box (E[I^2] - E[I]^2)."""
     mean = cv2.boxFilter(img, cv2.CV_32F, (window, window), borderType=cv2.BORDER_REFLECT)
-    sq = cv2.boxFilter(img * img, cv2.CV_32F, (window, window), borderType=cv2.BORDER_REFLECT)
+    sq = cv2.sqrBoxFilter(img, cv2.CV_32F, (window, window), borderType=cv2.BORDER_REFLECT)
     return np.maximum(sq - mean * mean, 0.0)
 
 
@@ -226,30 +226,36 @@ class TokenTracker:
         """
         t = self._t
         windows, corners = self._windows(image_bgr)
-        h, w = self.height, self.width
         side = windows.shape[1]
+        # The part of each window inside the image; a token whose part leaves fewer than
+        # three placements per axis has left the image.
+        lo = np.maximum(corners, 0)
+        hi = np.minimum(corners + side, (self.width, self.height))
+        inside = np.flatnonzero(np.all(hi - lo >= t + 2, axis=1))
+        lo_w, hi_w = (lo - corners)[inside].tolist(), (hi - corners)[inside].tolist()
         thr = self.params.min_correlation
+        flat = self.params.min_template_std
+        match, peak_of, ccoeff = cv2.matchTemplate, cv2.minMaxLoc, cv2.TM_CCOEFF_NORMED
         kept, at, patches, templates = [], [], [], []
-        for i, (x0, y0) in enumerate(corners.tolist()):
-            xa, ya = max(0, x0), max(0, y0)
-            xb, yb = min(w, x0 + side), min(h, y0 + side)
-            if xb - xa < t + 2 or yb - ya < t + 2:
-                continue  # left the image
-            win = windows[i, ya - y0:yb - y0, xa - x0:xb - x0]
-            corr = cv2.matchTemplate(win, self._templates[i], cv2.TM_CCOEFF_NORMED)
-            _, peak, _, (mx, my) = cv2.minMaxLoc(corr)
-            if peak < thr:
-                continue
-            if mx == 0 or my == 0 or mx == corr.shape[1] - 1 or my == corr.shape[0] - 1:
-                continue  # peak on the search border: the true one may lie outside
-            kept.append(i)
-            at.append((xa + mx, ya + my))
-            patches.append(corr[my - 1:my + 2, mx - 1:mx + 2])
-            templates.append(win[my:my + t, mx:mx + t])
+        for i, (xa, ya), (xb, yb) in zip(inside.tolist(), lo_w, hi_w, strict=True):
+            win = windows[i, ya:yb, xa:xb]
+            corr = match(win, self._templates[i], ccoeff)
+            _, peak, _, (mx, my) = peak_of(corr)
+            # Kept above the threshold and off the search border (where the true peak may
+            # lie outside); a token whose new template is flat ends here.
+            if peak >= thr and 0 < mx < xb - xa - t and 0 < my < yb - ya - t:
+                tpl = win[my:my + t, mx:mx + t]
+                if cv2.meanStdDev(tpl)[1][0, 0] < flat:
+                    continue
+                kept.append(i)
+                at.append((xa + mx, ya + my))
+                patches.append(corr[my - 1:my + 2, mx - 1:mx + 2])
+                templates.append(tpl)
         if not kept:
             return np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2)), []
-        placed = np.array(at, dtype=float) + (t - 1) / 2
-        return np.array(kept), placed + parabolic_peaks(np.array(patches)), placed, templates
+        idx = np.array(kept)
+        placed = corners[idx] + np.array(at) + (t - 1) / 2
+        return idx, placed + parabolic_peaks(np.array(patches)), placed, templates
 
     def _spawn(self, image_bgr: np.ndarray, spots: np.ndarray, busy: set[tuple[int, int]]
                ) -> None:
@@ -335,9 +341,6 @@ class TokenTracker:
         # Median displacement (the upper one for an even count): the fallback prediction.
         d = np.sort(pairs[:, 1] - pairs[:, 0], axis=0)
         self._motion = d[len(d) // 2] if len(d) else None
-        if len(templates):  # a token whose new template is flat ends here
-            keep &= np.stack(templates).reshape(len(templates), -1).std(axis=1) \
-                >= p.min_template_std
         self._templates = [tpl for tpl, k in zip(templates, keep, strict=True) if k]
         self._pos = placed[keep]
         self._vel = (cur - before)[keep]
