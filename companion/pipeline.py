@@ -64,13 +64,16 @@ class VisionSensor:
         if problem is not None:
             return self._unusable(frame, dt, f"corrupt: {problem}")
         image = frame.image
+        # An unusable image (murk, frozen, ...) is told apart first: the lasers and the
+        # line would be wasted on it (its measurements are discarded).
+        if self._timed("supervisor", self.supervisor.image_verdict, image) is not None:
+            verdict = self.supervisor.update(image, None)
+            return self._unusable(frame, dt, verdict.reason, verdict)
 
         alt = self._timed("lasers", self.altimeter.update, image, attitude)
         altitude = alt.altitude_m if alt.ok else (altitude_prior or DEFAULT_ALTITUDE_M)
         line = self._timed("line", self.line.update, image, altitude, attitude=attitude)
         verdict = self._timed("supervisor", self.supervisor.update, image, line)
-        if not verdict.image_usable:
-            return self._unusable(frame, dt, verdict.reason, verdict)
 
         if verdict.pattern_present and not self._pattern_was_present:
             self.rate.reset()  # section VI: estimators restart once the pattern is found

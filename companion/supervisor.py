@@ -149,6 +149,7 @@ class Supervisor:
         self.reacquired = False
         self._grey: np.ndarray | None = None
         self._line_stats: RoiStats | None = None
+        self._checked: tuple[np.ndarray, SupervisorVerdict | None] | None = None
         self.detail = float("nan")
 
     @property
@@ -170,14 +171,27 @@ class Supervisor:
             out["line"] = self._line_stats
         return out
 
+    def image_verdict(self, image_bgr: np.ndarray) -> SupervisorVerdict | None:
+        """The verdict's image-usability half (corrupt, frozen, dark, bright, murk), which
+        needs no line: the unusable verdict, or None for a usable image.
+
+        Called before :meth:`update` on the same frame, it lets the caller skip the work
+        an unusable frame would waste (the lasers, the line); :meth:`update` then takes
+        this result instead of testing the frame again.
+        """
+        if self._checked is None or self._checked[0] is not image_bgr:
+            self._checked = (image_bgr, self._image_verdict(image_bgr))
+        return self._checked[1]
+
     def update(self, image_bgr: np.ndarray, line: LineFix | None) -> SupervisorVerdict:
         """One frame's verdict."""
-        verdict = self._verdict(image_bgr, line)
+        verdict = self.image_verdict(image_bgr) or self._line_verdict(line)
+        self._checked = None  # the next frame is tested afresh, even the same array
         self.reacquired = verdict.pattern_present and not self._present
         self._present = verdict.pattern_present
         return verdict
 
-    def _verdict(self, image: np.ndarray, line: LineFix | None) -> SupervisorVerdict:
+    def _image_verdict(self, image: np.ndarray) -> SupervisorVerdict | None:
         p = self.params
         self._grey, self._line_stats = None, None
         reason = corrupt_reason(image)
@@ -209,11 +223,16 @@ class Supervisor:
         self.detail = detail_rms(grey)
         if self.detail <= p.murk_detail:
             return SupervisorVerdict(False, False, "murk")
+        return None
 
+    def _line_verdict(self, line: LineFix | None) -> SupervisorVerdict:
+        """Section VI on a usable image: the pattern is present when the ROI around the
+        line's midpoint is contrasted enough (sigma) and not one grey level (rho)."""
+        p = self.params
         if line is None or not line.ok:
             return SupervisorVerdict(True, False, "no line")
         mid = (line.midpoint_px[0] * SCALE, line.midpoint_px[1] * SCALE)
-        stats = roi_stats(square(grey, mid, max(4, int(p.line_roi_px * SCALE))),
+        stats = roi_stats(square(self._grey, mid, max(4, int(p.line_roi_px * SCALE))),
                           p.mode_halfwidth)
         self._line_stats = stats
         if stats.sigma > p.sigma_min and stats.rho < p.rho_max:

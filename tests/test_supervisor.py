@@ -120,3 +120,20 @@ def test_same_array_twice_is_frozen():
     img = with_rope(seabed(12))
     sup.update(img, LINE)
     assert sup.update(img, LINE).reason == "frozen"
+
+
+def test_image_verdict_first_tests_the_frame_once():
+    """The pipeline asks for the image half before the lasers and the line: the frame is
+    tested once (not reported frozen by its own second look), the next frame afresh."""
+    sup = Supervisor(SupervisorParams())
+    img = with_rope(seabed(13))
+    assert sup.image_verdict(img) is None
+    v = sup.update(img, LINE)
+    assert v.image_usable and v.pattern_present and sup.reacquired
+    assert sup.image_verdict(img).reason == "frozen"  # the same array handed again
+    assert sup.update(img, LINE).reason == "frozen" and not sup.reacquired
+    murk = Supervisor(SupervisorParams())
+    haze = np.full((480, 640, 3), 100, np.uint8)
+    haze[(np.indices((480, 640)).sum(axis=0) % 2) == 1] = 102
+    first = murk.image_verdict(haze)
+    assert first.reason == "murk" and murk.update(haze, LINE) == first
