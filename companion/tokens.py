@@ -10,12 +10,14 @@ and no laser spot — which also covers the sub-images that just entered the vie
 band-pass and variance are computed only on the frames that seek new tokens.
 
 Tracking: normalized correlation (``TM_CCOEFF_NORMED``, insensitive to gain and offset)
-of the token's template around the position predicted by linear motion in the image plane
-("searched in the proximity of its predicted position"), with a parabolic sub-pixel peak.
-A token is dropped when the correlation falls below the threshold, when it leaves the
-image or when it meets a laser spot (the spots stay still while the seabed moves). The
-template is cut again from every frame at the token's new place, so each pair is the
-displacement between two consecutive frames only.
+of the token's template near the position predicted by linear motion in the image plane
+("searched in the proximity of its predicted position"), climbed from the prediction to
+the nearest peak within the search radius (:mod:`companion.correlation`), with a
+parabolic sub-pixel peak. A token is dropped when the correlation falls below the
+threshold, when the peak lies on the search border, when it leaves the image or when it
+meets a laser spot (the spots stay still while the seabed moves). The template is cut
+again from every frame at the token's new place, so each pair is the displacement
+between two consecutive frames only.
 
 Tracking and detection run on the tracking image of :mod:`companion.tracking_image` (the
 green channel, log intensity, a grey opening that strips the caustics' folds, a box
@@ -45,6 +47,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from companion import correlation
 from companion.camera import CameraModel
 from companion.params import param
 from companion.pyramid import downscale
@@ -147,12 +150,13 @@ class TokenTracker:
         self.params = params
         self.width, self.height = camera.params.width, camera.params.height
         self._t = params.template_px
+        correlation.compile_now()
         self.reset()
 
     def reset(self) -> None:
         self._pos = np.zeros((0, 2))  # template centres in the last frame
         self._vel = np.zeros((0, 2))  # last displacement, pixels/frame (NaN: not known)
-        self._templates: list[np.ndarray] = []
+        self._templates = np.zeros((0, self._t, self._t), np.float32)
         self._motion: np.ndarray | None = None  # median displacement of the last frame
         self._frame = 0
         self._small: tuple[int, np.ndarray] | None = None  # (frame, detection image)
@@ -218,44 +222,27 @@ class TokenTracker:
         return self._windows_of(image_bgr, corners, t + 2 * r), corners
 
     def _track(self, image_bgr: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
-        """Match every token in its search window (normalized correlation, sub-pixel peak).
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Find every token near its prediction (normalized correlation climbed from it,
+        :mod:`companion.correlation`; sub-pixel peak).
 
         Returns the indices kept, their new centres (sub-pixel), and the matched placements
-        (integer centres) with their templates: the tokens' templates for the next frame.
+        (integer centres) with their templates (K, T, T): the tokens' next templates.
         """
         t = self._t
         windows, corners = self._windows(image_bgr)
-        side = windows.shape[1]
-        # The part of each window inside the image; a token whose part leaves fewer than
-        # three placements per axis has left the image.
-        lo = np.maximum(corners, 0)
-        hi = np.minimum(corners + side, (self.width, self.height))
-        inside = np.flatnonzero(np.all(hi - lo >= t + 2, axis=1))
-        lo_w, hi_w = (lo - corners)[inside].tolist(), (hi - corners)[inside].tolist()
-        thr = self.params.min_correlation
-        flat = self.params.min_template_std
-        match, peak_of, ccoeff = cv2.matchTemplate, cv2.minMaxLoc, cv2.TM_CCOEFF_NORMED
-        kept, at, patches, templates = [], [], [], []
-        for i, (xa, ya), (xb, yb) in zip(inside.tolist(), lo_w, hi_w, strict=True):
-            win = windows[i, ya:yb, xa:xb]
-            corr = match(win, self._templates[i], ccoeff)
-            _, peak, _, (mx, my) = peak_of(corr)
-            # Kept above the threshold and off the search border (where the true peak may
-            # lie outside); a token whose new template is flat ends here.
-            if peak >= thr and 0 < mx < xb - xa - t and 0 < my < yb - ya - t:
-                tpl = win[my:my + t, mx:mx + t]
-                if cv2.meanStdDev(tpl)[1][0, 0] < flat:
-                    continue
-                kept.append(i)
-                at.append((xa + mx, ya + my))
-                patches.append(corr[my - 1:my + 2, mx - 1:mx + 2])
-                templates.append(tpl)
-        if not kept:
-            return np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2)), []
-        idx = np.array(kept)
-        placed = corners[idx] + np.array(at) + (t - 1) / 2
-        return idx, placed + parabolic_peaks(np.array(patches)), placed, templates
+        n_place = windows.shape[1] - t + 1
+        # Placements whose template lies inside the image, per axis: [lo, hi]; a token
+        # left with fewer than three per axis has left the image.
+        lo = np.clip(-corners, 0, n_place - 1)
+        hi = np.clip((self.width - t, self.height - t) - corners, -1, n_place - 1)
+        idx = np.flatnonzero(np.all(hi - lo >= 2, axis=1))
+        outcome, peak, hood, cut = correlation.track(
+            windows[idx], self._templates[idx], lo[idx], hi[idx],
+            self.params.min_correlation, self.params.min_template_std)
+        found = outcome == correlation.FOUND
+        placed = corners[idx[found]] + peak[found] + (t - 1) / 2
+        return idx[found], placed + parabolic_peaks(hood[found]), placed, cut[found]
 
     def _spawn(self, image_bgr: np.ndarray, spots: np.ndarray, busy: set[tuple[int, int]]
                ) -> None:
@@ -310,7 +297,7 @@ class TokenTracker:
         corners = np.floor(new - (t - 1) / 2 + 0.5).astype(int)
         templates = self._windows_of(image_bgr, corners, t)
         flat = templates.reshape(len(new), -1).std(axis=1) < p.min_template_std
-        self._templates += [tpl for tpl, f in zip(templates, flat, strict=True) if not f]
+        self._templates = np.concatenate((self._templates, templates[~flat]))
         self._pos = np.vstack((self._pos, corners[~flat] + (t - 1) / 2))
         self._vel = np.vstack((self._vel, np.full((int((~flat).sum()), 2), np.nan)))
 
@@ -334,14 +321,14 @@ class TokenTracker:
             spots = np.asarray(exclude_px, dtype=float).reshape(-1, 2)
             spots = spots[np.all(np.isfinite(spots), axis=1)]
         idx, cur, placed, templates = self._track(image_bgr) if len(self._pos) else \
-            (np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2)), [])
+            (np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2)), self._templates)
         before = self._pos[idx]
         keep = ~self._near_spot(cur, spots)
         pairs = np.stack((before[keep], cur[keep]), axis=1)
         # Median displacement (the upper one for an even count): the fallback prediction.
         d = np.sort(pairs[:, 1] - pairs[:, 0], axis=0)
         self._motion = d[len(d) // 2] if len(d) else None
-        self._templates = [tpl for tpl, k in zip(templates, keep, strict=True) if k]
+        self._templates = templates[keep]
         self._pos = placed[keep]
         self._vel = (cur - before)[keep]
         spawn = len(self._pos) < p.min_tokens or self._frame % p.spawn_interval == 0
