@@ -31,9 +31,14 @@ the high-pass keeps the glow around them; both drift with the caustic layer (~3
 px/frame) and pulled the seabed tokens' peaks toward it — a bias of (-10, -6) mm/s, RMSE
 18 mm/s under strong caustics. 7 and 9 give (-3, -2) and 8 mm/s, 2.1 mm/s in clear water
 (2.3 before) and 3.9 in turbid water (3.6). A tighter high-pass (7) removes the bias (6
-mm/s) but costs clear and turbid water a third more error. On most frames the tracking
-image is computed inside the search windows only (a third of the frame); the whole of it
-only on the frames that seek new tokens.
+mm/s) but costs clear and turbid water a third more error. Without caustics the two
+steps only cost fine texture, so they are on only while the frame shows caustics: a
+caustic network adds bright ridges only, a seabed as much fine dark detail as bright
+(:func:`companion.tracking_image.bright_ridge_ratio`, above ``caustics_ratio``). Raw token
+velocity over 150 frames with the steps always on / switched: clear 2.1 / 1.5 mm/s,
+turbid 3.7 / 2.1, wobble 2.5 / 1.9, caustics 7.5 / 7.5 (on throughout). A switch restarts
+the tokens, as their templates belong to the other image. The tracking image is computed
+inside the search windows only (a third of the frame).
 
 Detection (eqs. 9-10) runs on the same tracking image, so the tokens chosen are those of
 highest seabed contrast. Tokens that still follow a caustic layer move coherently but not
@@ -51,7 +56,7 @@ from companion import correlation
 from companion.camera import CameraModel
 from companion.params import param
 from companion.pyramid import downscale
-from companion.tracking_image import tracking_image, tracking_windows
+from companion.tracking_image import bright_ridge_ratio, tracking_image, tracking_windows
 
 # 8-neighbour Laplacian (eq. 10): the sum over the 3x3 neighbourhood minus 9 times the centre.
 _LAPLACIAN_8 = np.ones((3, 3), np.float32)
@@ -70,6 +75,11 @@ class TokenParams:
     highpass_px: int = param(
         9, "box size of the high-pass on the opened log image (removes the caustics' glow "
         "and slow light changes), pixels; 0 = off", lo=0, hi=99,
+    )
+    caustics_ratio: float = param(
+        1.25, "the opening and high-pass are used while the frame's bright/dark fine-detail "
+        "ratio exceeds this (caustics add bright ridges only; switching on above +0.05, "
+        "off below -0.05); 0 = always", lo=0.0, hi=100.0,
     )
     grid_cols: int = param(5, "sub-images across the image", lo=1, hi=32)
     grid_rows: int = param(4, "sub-images down the image", lo=1, hi=32)
@@ -150,6 +160,7 @@ class TokenTracker:
         self.params = params
         self.width, self.height = camera.params.width, camera.params.height
         self._t = params.template_px
+        self.caustics: bool | None = None  # whether the caustic filters are on
         correlation.compile_now()
         self.reset()
 
@@ -166,28 +177,49 @@ class TokenTracker:
         """Current token centres (pixels), (N, 2)."""
         return self._pos.copy()
 
+    def _filters(self) -> tuple[int, int]:
+        """Opening and high-pass sizes now in use: off in water without caustics."""
+        p = self.params
+        return (p.ridge_px, p.highpass_px) if self.caustics else (0, 0)
+
     def _windows_of(self, image_bgr: np.ndarray, corners: np.ndarray, side: int) -> np.ndarray:
         """The tracking image on square windows of ``side`` at ``corners`` (N, 2)."""
-        p = self.params
-        if p.channel == "grey":
+        if self.params.channel == "grey":
             return tracking_windows(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY), corners,
-                                    (side, side), p.ridge_px, p.highpass_px)
-        return tracking_windows(image_bgr, corners, (side, side), p.ridge_px, p.highpass_px,
-                                channel=1)
+                                    (side, side), *self._filters())
+        return tracking_windows(image_bgr, corners, (side, side), *self._filters(), channel=1)
+
+    def _small_channel(self, image_bgr: np.ndarray) -> np.ndarray:
+        """The tracked channel averaged and sub-sampled by S (eq. 9)."""
+        small = downscale(image_bgr, self.params.subsample)
+        return cv2.cvtColor(small, cv2.COLOR_BGR2GRAY) if self.params.channel == "grey" \
+            else cv2.extractChannel(small, 1)
 
     def _detection_image(self, image_bgr: np.ndarray) -> np.ndarray:
         """The frame averaged and sub-sampled (eq. 9), then made a tracking image at that
         scale; computed once per frame and kept for the next frame's phase guess."""
         if self._small is not None and self._small[0] == self._frame:
             return self._small[1]
-        p = self.params
-        s = p.subsample
-        small = downscale(image_bgr, s)
-        small = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY) if p.channel == "grey" \
-            else cv2.extractChannel(small, 1)
-        img = tracking_image(small, round(p.ridge_px / s), round(p.highpass_px / s))
+        s = self.params.subsample
+        ridge, highpass = self._filters()
+        img = tracking_image(self._small_channel(image_bgr), round(ridge / s),
+                             round(highpass / s))
         self._small = (self._frame, img)
         return img
+
+    def _choose_filters(self, image_bgr: np.ndarray) -> None:
+        """Caustic filters on or off from this frame's bright/dark detail ratio; a switch
+        restarts the tokens (their templates belong to the other image)."""
+        p = self.params
+        if p.caustics_ratio == 0.0:
+            self.caustics = True
+            return
+        ratio = bright_ridge_ratio(self._small_channel(image_bgr))
+        margin = 0.0 if self.caustics is None else (-0.05 if self.caustics else 0.05)
+        caustics = ratio > p.caustics_ratio + margin
+        if self.caustics is not None and caustics != self.caustics:
+            self.reset()
+        self.caustics = caustics
 
     def _near_spot(self, pos: np.ndarray, spots: np.ndarray) -> np.ndarray:
         """Which positions (N, 2) have a template overlapping a spot's neighbourhood."""
@@ -315,6 +347,7 @@ class TokenTracker:
         ``pairs[:, 1]`` the current one (sub-pixel).
         """
         p = self.params
+        self._choose_filters(image_bgr)
         self._frame += 1
         spots = np.zeros((0, 2))
         if exclude_px is not None:

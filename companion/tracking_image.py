@@ -54,6 +54,21 @@ def _filter(channel: np.ndarray, ridge_px: int, highpass_px: int) -> np.ndarray:
     return img.astype(np.float32)
 
 
+def bright_ridge_ratio(channel: np.ndarray) -> float:
+    """Bright over dark fine detail of the log image: the mean white top-hat (the log minus
+    its 3 x 3 opening) over the mean black top-hat (its 3 x 3 closing minus the log).
+
+    A seabed's texture has as much fine dark detail as bright (the synthetic scenes:
+    0.86-1.04 on quarter-resolution frames); a caustic network adds bright ridges only
+    (1.46-1.99), so the ratio tells when steps 3 and 4 are needed.
+    """
+    img = cv2.LUT(channel, _LOG_LUT)
+    k = np.ones((3, 3), np.uint8)
+    white = cv2.mean(cv2.subtract(img, cv2.morphologyEx(img, cv2.MORPH_OPEN, k)))[0]
+    black = cv2.mean(cv2.subtract(cv2.morphologyEx(img, cv2.MORPH_CLOSE, k), img))[0]
+    return white / max(black, 1e-6)
+
+
 def tracking_image(channel: np.ndarray, ridge_px: int, highpass_px: int) -> np.ndarray:
     """Log, opened and high-passed ``channel`` (uint8), float32 of the same shape.
 

@@ -39,14 +39,16 @@ def test_band_pass_and_variance():
     assert local_variance(band_pass(noisy, 4), 8).min() > 4.5
 
 
-# The paper's tracker (raw log intensity at full resolution) and the default one (half
-# resolution, caustics removed): per-token precision, pixels (rms, |median|).
+# The paper's tracker (log intensity), the default one (caustic filters switched on by
+# the scene: off on this texture) and the caustic filters forced on: per-token precision,
+# pixels (rms, |median|).
 PAPER_TRACKING = TokenParams(ridge_px=0, highpass_px=0, template_px=32)
 
 
 @pytest.mark.parametrize("params, rms, bias", [
     (PAPER_TRACKING, 0.1, 0.06),
-    (TokenParams(), 0.15, 0.1),
+    (TokenParams(), 0.1, 0.06),
+    (TokenParams(caustics_ratio=0.0), 0.15, 0.1),
 ])
 def test_tracker_subpixel_shift_and_spot_exclusion(params, rms, bias):
     rng = np.random.default_rng(1)
@@ -292,3 +294,17 @@ def test_motion_common_floor_is_the_psd_projection_of_the_excess(excess):
     me._ls = [0.0, 0.0, 0.0]
     val, vec = np.linalg.eigh(np.array(excess))
     assert np.allclose(me.common_floor(), (vec * np.maximum(val, 0.0)) @ vec.T, atol=1e-15)
+
+
+def test_caustic_filters_follow_the_scene_and_a_switch_restarts_the_tokens():
+    sim = pytest.importorskip("companion.sim")
+    clear, caustics = sim.SyntheticScene("clear", seed=0), sim.SyntheticScene("caustics", seed=0)
+    tr = TokenTracker(TokenParams(), CameraModel(clear.camera))
+    tr.update(clear.render(0)[0])
+    assert len(tr.update(clear.render(1)[0])) >= 12 and tr.caustics is False
+    assert len(tr.update(caustics.render(40)[0])) == 0 and tr.caustics  # restarted ...
+    assert len(tr.positions) >= 12  # ... with new tokens at once
+    assert len(tr.update(caustics.render(41)[0])) >= 8 and tr.caustics
+    always = TokenTracker(TokenParams(caustics_ratio=0.0), CameraModel(clear.camera))
+    always.update(clear.render(0)[0])
+    assert always.caustics

@@ -1,9 +1,15 @@
 """The tracking image evaluated on windows equals the whole image's, edges included."""
 
+import cv2
 import numpy as np
 import pytest
 
-from companion.tracking_image import filter_margin, tracking_image, tracking_windows
+from companion.tracking_image import (
+    bright_ridge_ratio,
+    filter_margin,
+    tracking_image,
+    tracking_windows,
+)
 
 
 @pytest.mark.parametrize("ridge_px, highpass_px", [(7, 9), (0, 9), (7, 0), (0, 0), (13, 13)])
@@ -36,3 +42,15 @@ def test_a_window_reads_only_its_margin():
     other = rng.integers(0, 256, image.shape, dtype=np.uint8)
     other[30 - m:42 + m, 40 - m:50 + m] = image[30 - m:42 + m, 40 - m:50 + m]
     assert np.array_equal(tracking_windows(other, corner, (10, 12), 7, 9), before)
+
+
+def test_bright_ridge_ratio_tells_caustics_from_texture():
+    """Texture has as much fine dark as bright detail; thin bright ridges (caustics) tip it."""
+    rng = np.random.default_rng(8)
+    tex = cv2.GaussianBlur(rng.normal(110, 25, (120, 160)), (0, 0), 1.0)
+    assert 0.85 < bright_ridge_ratio(np.clip(tex, 0, 255).astype(np.uint8)) < 1.15
+    yy, xx = np.mgrid[:120, :160]
+    folds = 1.0 + 1.5 * np.exp(-((np.sin(2 * np.pi * (xx / 23.0 + 0.2 * np.sin(yy / 9.0)))
+                                  / 0.08) ** 2))
+    lit = np.clip(tex * folds, 0, 255).astype(np.uint8)
+    assert bright_ridge_ratio(lit) > 1.3
