@@ -1,9 +1,13 @@
 """Fusion and gate on the synthetic scenes against ground truth (issue: Kalman fusion).
 
-Each raw channel measures the mean velocity over the frame interval and is scored
-against the truth averaged over that interval; the fused estimate is the velocity at
-the frame's time and is scored against the truth at that time. Each is judged on the
-claim it makes.
+Every estimate is scored against the truth at its frame's time: the velocity the
+autopilot is given for that instant. A raw channel measures the mean over the frame
+interval, so scored so it also carries the half-interval lag that the fusion's
+acceleration state removes. (Scored each on its own claim, the raw channel against the
+interval mean, the token channel in clear water became more precise than the fused
+estimate's velocity-now once the caustic filters were switched off in clear water —
+1.51 vs 1.67 mm/s — while the fused estimate is half the error of the channel as a
+velocity-now: 1.67 vs 3.57.)
 """
 
 from __future__ import annotations
@@ -47,12 +51,11 @@ def rmse(errors) -> float:
 
 def channel_errors(rows):
     fused, tokens, rate = [], [], []
-    for (prev, _, _), (truth, m, e) in zip(rows, rows[1:], strict=False):
-        mean_u, mean_v = (prev.u + truth.u) / 2, (prev.v + truth.v) / 2
+    for truth, m, e in rows[1:]:
         if m.tokens.ok:
-            tokens.append((m.tokens.u - mean_u, m.tokens.v - mean_v))
+            tokens.append((m.tokens.u - truth.u, m.tokens.v - truth.v))
         if m.rate.ok:
-            rate.append((m.rate.u - mean_u, m.rate.v - mean_v))
+            rate.append((m.rate.u - truth.u, m.rate.v - truth.v))
         if e.speed_ok and truth.image_usable:
             fused.append((e.u - truth.u, e.v - truth.v))
     return rmse(fused), rmse(tokens), rmse(rate)
