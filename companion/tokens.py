@@ -161,8 +161,36 @@ class TokenTracker:
         self.width, self.height = camera.params.width, camera.params.height
         self._t = params.template_px
         self.caustics: bool | None = None  # whether the caustic filters are on
+        self._cells, self._cell_members, self._centres = self._cell_layout()
         correlation.compile_now()
         self.reset()
+
+    def _cell_layout(self) -> tuple[list[tuple[int, int]], np.ndarray, np.ndarray]:
+        """The sub-images (column, row), row by row; for each, the flat indices of the
+        sub-sampled pixels whose window centre lies in it and whose template lies inside
+        the image (padded with the index one past the last pixel); every pixel's centre."""
+        p, t, s = self.params, self._t, self.params.subsample
+        gh, gw = self.height // s, self.width // s
+        cy = np.arange(gh) * s + s / 2 - 0.5
+        cx = np.arange(gw) * s + s / 2 - 0.5
+        half = (t - 1) / 2 + 1
+        inside = (((cy >= half) & (cy <= self.height - 1 - half))[:, None]
+                  & ((cx >= half) & (cx <= self.width - 1 - half))[None, :]).ravel()
+        cw, ch = self.width / p.grid_cols, self.height / p.grid_rows
+        cells, lists = [], []
+        for row in range(p.grid_rows):
+            for col in range(p.grid_cols):
+                c0, c1 = int(np.ceil(col * cw / s - 0.5)), int(np.ceil((col + 1) * cw / s - 0.5))
+                r0, r1 = int(np.ceil(row * ch / s - 0.5)), int(np.ceil((row + 1) * ch / s - 0.5))
+                idx = (np.arange(r0, r1)[:, None] * gw + np.arange(c0, c1)[None, :]).ravel()
+                cells.append((col, row))
+                lists.append(idx[inside[idx]])
+        members = np.full((len(lists), max(1, max(map(len, lists)))), gh * gw)
+        for k, idx in enumerate(lists):
+            members[k, :len(idx)] = idx
+        yy, xx = np.divmod(np.arange(gh * gw + 1), gw)
+        centres = np.column_stack((cx[np.minimum(xx, gw - 1)], cy[np.minimum(yy, gh - 1)]))
+        return cells, members, centres
 
     def reset(self) -> None:
         self._pos = np.zeros((0, 2))  # template centres in the last frame
@@ -288,42 +316,35 @@ class TokenTracker:
         a flat one is refused and its sub-image waits for the next search.
         """
         p = self.params
-        h, w = self.height, self.width
-        cw, ch = w / p.grid_cols, h / p.grid_rows
         s, t = p.subsample, self._t
         var = local_variance(laplacian_8(self._detection_image(image_bgr)), max(1, t // s))
-        half = (t - 1) / 2 + 1
-        # Only centres whose template lies inside the image compete (the filters' borders
-        # are artificial).
-        cy = np.arange(var.shape[0]) * s + s / 2 - 0.5
-        cx = np.arange(var.shape[1]) * s + s / 2 - 0.5
-        inside = ((cy >= half) & (cy <= h - 1 - half))[:, None] \
-            & ((cx >= half) & (cx <= w - 1 - half))[None, :]
-        var = np.where(inside, var, -1.0)
+        values = np.append(var.ravel(), -np.inf)  # the last: padding of the cells' lists
+        free = [k for k, cell in enumerate(self._cells) if cell not in busy]
+        members = self._cell_members[free]
+        # Each free cell's best-variance pixels, best first.
+        vals = values[members]
+        if vals.shape[1] > _TRIES:
+            top = np.argpartition(vals, -_TRIES, axis=1)[:, -_TRIES:]
+            members = np.take_along_axis(members, top, axis=1)
+            vals = np.take_along_axis(vals, top, axis=1)
+        order = np.argsort(-vals, axis=1, kind="stable")
+        members = np.take_along_axis(members, order, axis=1)
+        cand = self._centres[members]  # (cells, tries, 2)
+        ok = np.take_along_axis(vals, order, axis=1) > p.min_variance
+        ok &= ~self._near_spot(cand.reshape(-1, 2), spots).reshape(ok.shape)
         inhibit2 = p.inhibit_px ** 2
-        taken = self._pos
-        for row in range(p.grid_rows):
-            for col in range(p.grid_cols):
-                if (col, row) in busy or len(taken) >= p.max_tokens:
-                    continue
-                # Sub-sampled pixels whose window centre is in the cell.
-                c0, c1 = int(np.ceil(col * cw / s - 0.5)), int(np.ceil((col + 1) * cw / s - 0.5))
-                r0, r1 = int(np.ceil(row * ch / s - 0.5)), int(np.ceil((row + 1) * ch / s - 0.5))
-                block = var[r0:r1, c0:c1]
-                sub = block.ravel()
-                best = np.argpartition(sub, -_TRIES)[-_TRIES:] if sub.size > _TRIES \
-                    else np.arange(sub.size)
-                best = best[np.argsort(sub[best])[::-1]]
-                best = best[sub[best] > p.min_variance]
-                i, j = np.divmod(best, block.shape[1])
-                cand = np.column_stack(((c0 + j) * s + s / 2 - 0.5, (r0 + i) * s + s / 2 - 0.5))
-                cand = cand[~self._near_spot(cand, spots)]
-                if len(taken) and len(cand):
-                    d2 = ((cand[:, None, :] - taken[None, :, :]) ** 2).sum(axis=2)
-                    cand = cand[d2.min(axis=1) >= inhibit2]
-                if len(cand):
-                    taken = np.vstack((taken, cand[:1]))
-        new = taken[len(self._pos):]
+        if len(self._pos):
+            d2 = ((cand[:, :, None, :] - self._pos[None, None]) ** 2).sum(axis=3)
+            ok &= d2.min(axis=2) >= inhibit2
+        new = np.zeros((0, 2))  # inhibition among the new tokens, cell by cell
+        for cell_cand, cell_ok in zip(cand, ok, strict=True):
+            if len(self._pos) + len(new) >= p.max_tokens:
+                break
+            c = cell_cand[cell_ok]
+            if len(new) and len(c):
+                c = c[((c[:, None, :] - new[None]) ** 2).sum(axis=2).min(axis=1) >= inhibit2]
+            if len(c):
+                new = np.vstack((new, c[:1]))
         if not len(new):
             return
         corners = np.floor(new - (t - 1) / 2 + 0.5).astype(int)
