@@ -56,7 +56,12 @@ from companion import correlation
 from companion.camera import CameraModel
 from companion.params import param
 from companion.pyramid import downscale
-from companion.tracking_image import bright_ridge_ratio, tracking_image, tracking_windows
+from companion.tracking_image import (
+    bright_ridge_ratio,
+    tracked_channel,
+    tracking_image,
+    tracking_windows,
+)
 
 # 8-neighbour Laplacian (eq. 10): the sum over the 3x3 neighbourhood minus 9 times the centre.
 _LAPLACIAN_8 = np.ones((3, 3), np.float32)
@@ -124,11 +129,6 @@ def laplacian_8(img: np.ndarray) -> np.ndarray:
     """The 8-neighbour Laplacian (eq. 10, the band-pass's high-pass), float32."""
     return cv2.filter2D(img.astype(np.float32), cv2.CV_32F, _LAPLACIAN_8,
                         borderType=cv2.BORDER_REPLICATE)
-
-
-def band_pass(grey: np.ndarray, s: int) -> np.ndarray:
-    """Averaging with sub-sampling (eq. 9) then the 8-neighbour Laplacian (eq. 10), float32."""
-    return laplacian_8(downscale(grey, s))
 
 
 def local_variance(img: np.ndarray, window: int) -> np.ndarray:
@@ -212,16 +212,12 @@ class TokenTracker:
 
     def _windows_of(self, image_bgr: np.ndarray, corners: np.ndarray, side: int) -> np.ndarray:
         """The tracking image on square windows of ``side`` at ``corners`` (N, 2)."""
-        if self.params.channel == "grey":
-            return tracking_windows(cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY), corners,
-                                    (side, side), *self._filters())
-        return tracking_windows(image_bgr, corners, (side, side), *self._filters(), channel=1)
+        return tracking_windows(image_bgr, corners, (side, side), *self._filters(),
+                                channel=self.params.channel)
 
     def _small_channel(self, image_bgr: np.ndarray) -> np.ndarray:
         """The tracked channel averaged and sub-sampled by S (eq. 9)."""
-        small = downscale(image_bgr, self.params.subsample)
-        return cv2.cvtColor(small, cv2.COLOR_BGR2GRAY) if self.params.channel == "grey" \
-            else cv2.extractChannel(small, 1)
+        return tracked_channel(downscale(image_bgr, self.params.subsample), self.params.channel)
 
     def _detection_image(self, image_bgr: np.ndarray) -> np.ndarray:
         """The frame averaged and sub-sampled (eq. 9), then made a tracking image at that

@@ -54,6 +54,13 @@ def _filter(channel: np.ndarray, ridge_px: int, highpass_px: int) -> np.ndarray:
     return img.astype(np.float32)
 
 
+def tracked_channel(image_bgr: np.ndarray, channel: str) -> np.ndarray:
+    """Step 1: the ``"green"`` channel of a BGR image, or its ``"grey"`` level."""
+    if channel == "grey":
+        return cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
+    return cv2.extractChannel(image_bgr, 1)
+
+
 def bright_ridge_ratio(channel: np.ndarray) -> float:
     """Bright over dark fine detail of the log image: the mean white top-hat (the log minus
     its 3 x 3 opening) over the mean black top-hat (its 3 x 3 closing minus the log).
@@ -82,10 +89,11 @@ def tracking_image(channel: np.ndarray, ridge_px: int, highpass_px: int) -> np.n
 
 
 def tracking_windows(image: np.ndarray, corners: np.ndarray, size: tuple[int, int],
-                     ridge_px: int, highpass_px: int, channel: int = 0) -> np.ndarray:
-    """:func:`tracking_image` of one channel of ``image`` on N windows: (N, h, w) float32.
+                     ridge_px: int, highpass_px: int, channel: str = "green") -> np.ndarray:
+    """:func:`tracking_image` of ``image`` on N windows: (N, h, w) float32.
 
-    ``image`` is (H, W) or (H, W, C), then ``channel`` is the one used; ``corners`` (N, 2)
+    ``image`` is grey (H, W) or BGR (H, W, 3), then reduced to ``channel`` (see
+    :func:`tracked_channel`) on the windows only; ``corners`` (N, 2)
     are the windows' integer top-left pixels ``(x, y)`` and ``size`` is ``(w, h)``. A
     window may reach beyond the image, where the image is edge-replicated.
     """
@@ -109,6 +117,6 @@ def tracking_windows(image: np.ndarray, corners: np.ndarray, size: tuple[int, in
         else:
             block[:] = 0  # wholly outside the image: never matched (the caller clips)
     if mosaic.ndim == 3:
-        mosaic = cv2.extractChannel(mosaic, channel)
+        mosaic = tracked_channel(mosaic, channel)
     out = _filter(mosaic, ridge_px, highpass_px).reshape(bh, n, bw).transpose(1, 0, 2)
     return out[:, m:m + h, m:m + w]

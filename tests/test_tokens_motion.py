@@ -7,10 +7,11 @@ import pytest
 from companion.camera import CameraModel, CameraParams
 from companion.lasers import AltimeterParams, LaserAltimeter
 from companion.motion import MotionEstimator, MotionParams, derotate, token_depths
+from companion.pyramid import downscale
 from companion.tokens import (
     TokenParams,
     TokenTracker,
-    band_pass,
+    laplacian_8,
     local_variance,
 )
 from companion.tracking_image import tracking_image
@@ -32,11 +33,11 @@ def _shifted(tex, ox, oy, rng):
 
 def test_band_pass_and_variance():
     flat = np.full((480, 640), 100, np.uint8)
-    assert np.allclose(band_pass(flat, 4), 0.0)
-    assert band_pass(flat, 4).shape == (120, 160)
+    assert np.allclose(laplacian_8(downscale(flat, 4)), 0.0)
+    assert laplacian_8(downscale(flat, 4)).shape == (120, 160)
     rng = np.random.default_rng(0)
     noisy = rng.integers(0, 255, (480, 640)).astype(np.uint8)
-    assert local_variance(band_pass(noisy, 4), 8).min() > 4.5
+    assert local_variance(laplacian_8(downscale(noisy, 4)), 8).min() > 4.5
 
 
 # The paper's tracker (log intensity), the default one (caustic filters switched on by

@@ -19,16 +19,21 @@ def test_windows_equal_the_whole_image_also_across_the_edges(ridge_px, highpass_
     whole = tracking_image(np.ascontiguousarray(image[:, :, 1]), ridge_px, highpass_px)
     side = 30
     corners = np.array([[5, 7], [0, 0], [-12, 40], [140, 100], [150, -20], [60, 90]])
-    windows = tracking_windows(image, corners, (side, side), ridge_px, highpass_px, channel=1)
+    windows = tracking_windows(image, corners, (side, side), ridge_px, highpass_px)
     assert windows.shape == (len(corners), side, side)
     for (x, y), win in zip(corners, windows, strict=True):
         xa, ya = max(x, 0), max(y, 0)
         xb, yb = min(x + side, 160), min(y + side, 120)
         assert np.array_equal(win[ya - y:yb - y, xa - x:xb - x], whole[ya:yb, xa:xb])
-    # A grey source gives the same values as that channel of a colour one.
+    # A grey source gives the same values as that channel of a colour one, and the grey
+    # level taken on the windows equals the frame's.
     grey = tracking_windows(np.ascontiguousarray(image[:, :, 1]), corners, (side, side),
                             ridge_px, highpass_px)
     assert np.array_equal(grey, windows)
+    assert np.array_equal(
+        tracking_windows(image, corners, (side, side), ridge_px, highpass_px, channel="grey"),
+        tracking_windows(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), corners, (side, side),
+                         ridge_px, highpass_px))
 
 
 def test_a_window_reads_only_its_margin():
