@@ -48,8 +48,8 @@ def _config(args: argparse.Namespace) -> Config:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from companion.service import run_service
-    from companion.sources import SourceError
+    from companion.runtime.service import run_service
+    from companion.runtime.sources import SourceError
 
     config = _config(args)
     try:
@@ -60,7 +60,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from companion.replay import ReplayError, replay
+    from companion.runtime.replay import ReplayError, replay
 
     config = _config(args)
     try:

@@ -18,17 +18,17 @@ from typing import Any
 
 # section name -> "module:Class"; imported lazily so that each stage owns its parameters.
 SECTIONS: dict[str, str] = {
-    "camera": "companion.camera:CameraParams",
-    "lasers": "companion.camera:LaserParams",
-    "supervisor": "companion.supervisor:SupervisorParams",
-    "line": "companion.line.features:LineParams",
-    "rate": "companion.line.rate:RateParams",
-    "altimeter": "companion.lasers:AltimeterParams",
-    "tokens": "companion.tokens:TokenParams",
-    "motion": "companion.motion:MotionParams",
+    "camera": "companion.vision.camera:CameraParams",
+    "lasers": "companion.vision.camera:LaserParams",
+    "supervisor": "companion.vision.supervisor:SupervisorParams",
+    "line": "companion.vision.line_geometry:LineParams",
+    "rate": "companion.vision.line_rate:RateParams",
+    "altimeter": "companion.vision.laser_triangulation:AltimeterParams",
+    "tokens": "companion.vision.interest_areas:TokenParams",
+    "motion": "companion.vision.token_motion:MotionParams",
     "fusion": "companion.fusion:FusionParams",
     "mavlink": "mavlink_bridge.config:MavlinkParams",
-    "service": "companion.service_params:ServiceParams",
+    "service": "companion.runtime.service_params:ServiceParams",
 }
 
 

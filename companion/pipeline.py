@@ -7,16 +7,8 @@ from collections import defaultdict
 
 import numpy as np
 
-from companion.camera import CameraModel
 from companion.config import Config
 from companion.fusion import Fusion
-from companion.lasers import LaserAltimeter
-from companion.line.features import LineDetector
-from companion.line.rate import LineRateEstimator
-from companion.motion import MotionEstimator
-from companion.sources import frame_problem
-from companion.supervisor import Supervisor
-from companion.tokens import TokenTracker
 from companion.types import (
     AltimeterFix,
     Attitude,
@@ -28,6 +20,13 @@ from companion.types import (
     SupervisorVerdict,
     TokenVelocity,
 )
+from companion.vision.camera import CameraModel
+from companion.vision.interest_areas import TokenTracker
+from companion.vision.laser_triangulation import LaserAltimeter
+from companion.vision.line_geometry import LineDetector
+from companion.vision.line_rate import LineRateEstimator
+from companion.vision.supervisor import Supervisor
+from companion.vision.token_motion import MotionEstimator
 
 DEFAULT_ALTITUDE_M = 1.0  # used for the line geometry only until the lasers give one
 
@@ -155,3 +154,16 @@ class Pipeline:
             vc = self.sensor.camera.R_body_cam.T @ np.array([u, v, 0.0])
             w += plane[0] * vc[0] + plane[1] * vc[1]
         return float(w)
+
+
+def frame_problem(image: object, width: int, height: int) -> str | None:
+    """Why a delivered image cannot be processed, or None if it can."""
+    if not isinstance(image, np.ndarray) or image.size == 0:
+        return "empty"
+    if image.dtype != np.uint8:
+        return f"dtype {image.dtype}"
+    if image.ndim != 3 or image.shape[2] != 3:
+        return f"shape {image.shape}"
+    if image.shape[:2] != (height, width):
+        return f"size {image.shape[1]}x{image.shape[0]}"
+    return None

@@ -12,8 +12,8 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from companion.camera import rotation_rpy
 from companion.types import Attitude, Estimate
+from companion.vision.camera import rotation_rpy
 
 # EKF3 drops external-nav samples (VISION_SPEED_ESTIMATE) closer than 20 ms
 # (extNavIntervalMin_ms), by their timestamps.

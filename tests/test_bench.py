@@ -11,8 +11,8 @@ import pytest
 from companion.bench import main
 from companion.bench.peers import velocity_from_pairs
 from companion.bench.report import metrics
-from companion.bench.run import LineTrace, PeerTrace, ScenarioRun
-from companion.camera import CameraModel, CameraParams, rotation_rpy
+from companion.bench.traces import LineTrace, PeerTrace, ScenarioRun
+from companion.vision.camera import CameraModel, CameraParams, rotation_rpy
 
 SCENARIOS = ("clear", "turbid")
 nan = math.nan

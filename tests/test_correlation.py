@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 
-from companion import correlation
+from companion.vision import correlation
 
 
 def _textures(rng, n, side):

@@ -2,7 +2,7 @@
 
 Each test runs `companion run` in another process with a synthetic source, a pymavlink
 peer (tests/mav_peer.py) in a third process over loopback, and injects one family of
-faults: camera (companion.faults plan), link, autopilot reboot, bytes, configuration,
+faults: camera (companion.runtime.faults plan), link, autopilot reboot, bytes, configuration,
 storage, process signals. Every wait has a deadline; every process is killed in teardown.
 """
 

@@ -4,8 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.camera import CameraModel, CameraParams, LaserParams
-from companion.lasers import (
+from companion.vision.camera import CameraModel, CameraParams, LaserParams
+from companion.vision.laser_triangulation import (
     AltimeterParams,
     LaserAltimeter,
     area_law_depth,

@@ -14,9 +14,10 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.camera import CameraModel, CameraParams
-from companion.line import LineDetector, LineParams, LineRateEstimator, RateParams
-from companion.line.features import (
+from companion.vision.camera import CameraModel, CameraParams
+from companion.vision.line_geometry import (
+    LineDetector,
+    LineParams,
     acquire_lines,
     affine_average,
     fit_line,
@@ -26,6 +27,7 @@ from companion.line.features import (
     speckle_contours,
     threshold_speckles,
 )
+from companion.vision.line_rate import LineRateEstimator, RateParams
 
 CAM = CameraModel(CameraParams())
 RES = 0.001  # world canvas: metres per pixel
@@ -254,7 +256,7 @@ def run_scene(name: str, use_attitude: bool = True, rate_changes: dict | None = 
               **line_changes) -> list[tuple]:
     """Line, supervisor and rate over the first frames of a scenario, truth altitude and
     (unless ``use_attitude`` is False) the autopilot's exact attitude and rates."""
-    from companion.supervisor import Supervisor, SupervisorParams
+    from companion.vision.supervisor import Supervisor, SupervisorParams
 
     frames, atts, fps, camera = rendered(name)
     cam = CameraModel(camera)

@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 
-from companion.pyramid import downscale
+from companion.vision.pyramid import downscale
 
 
 def test_levels_match_one_area_resize_and_are_kept_for_the_frame():

@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.camera import CameraModel, rotation_rpy
 from companion.sim import SCENARIOS, Scenario, SyntheticScene, Truth, write_dataset
 from companion.sim.trajectory import Trajectory
 from companion.sim.world import LinePath
+from companion.vision.camera import CameraModel, rotation_rpy
 
 
 def _straight(offset_m: float, yaw_rad: float, altitude_m: float = 0.8) -> Scenario:

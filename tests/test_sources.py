@@ -8,9 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.camera import CameraParams
-from companion.service_params import ServiceParams
-from companion.sources import Capture, SourceError, frame_problem, open_source
+from companion.pipeline import frame_problem
+from companion.runtime.capture import Capture
+from companion.runtime.faults import open_planned_source
+from companion.runtime.service_params import ServiceParams
+from companion.runtime.sources import SourceError, open_source
+from companion.vision.camera import CameraParams
 
 
 def test_synthetic_frames_are_stamped_on_the_scene_clock():
@@ -69,7 +72,7 @@ def test_bad_specs_are_refused_with_their_name():
     with pytest.raises(SourceError, match="nosuch"):
         open_source("synthetic:nosuch", CameraParams(), ServiceParams())
     with pytest.raises(SourceError, match="faults"):
-        open_source("synthetic:clear?faults=melt@1", CameraParams(), ServiceParams())
+        open_planned_source("synthetic:clear?faults=melt@1", CameraParams(), ServiceParams())
 
 
 @pytest.mark.parametrize(

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.supervisor import Supervisor, SupervisorParams, roi_stats
 from companion.types import LineFix
+from companion.vision.supervisor import Supervisor, SupervisorParams, roi_stats
 
 LINE = LineFix(ok=True, alpha_rad=np.pi / 2, midpoint_px=(320.0, 240.0), n_centroids=5)
 

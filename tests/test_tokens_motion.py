@@ -4,17 +4,17 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.camera import CameraModel, CameraParams
-from companion.lasers import AltimeterParams, LaserAltimeter
-from companion.motion import MotionEstimator, MotionParams, derotate, token_depths
-from companion.pyramid import downscale
-from companion.tokens import (
+from companion.vision.camera import CameraModel, CameraParams
+from companion.vision.interest_areas import (
     TokenParams,
     TokenTracker,
     laplacian_8,
     local_variance,
 )
-from companion.tracking_image import tracking_image
+from companion.vision.laser_triangulation import AltimeterParams, LaserAltimeter
+from companion.vision.pyramid import downscale
+from companion.vision.token_motion import MotionEstimator, MotionParams, derotate, token_depths
+from companion.vision.tracking_image import tracking_image
 
 CAM = CameraModel(CameraParams())
 DT = 1 / 30

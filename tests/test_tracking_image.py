@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.tracking_image import (
+from companion.vision.tracking_image import (
     bright_ridge_ratio,
     filter_margin,
     tracking_image,

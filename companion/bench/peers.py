@@ -23,7 +23,7 @@ an unusable frame in it gives no estimate (instead of garbage after murk).
 The line peer (:class:`HoughLine`) is a classic detector on the same frames: grey,
 Gaussian blur, Canny, probabilistic Hough; its image line goes to ``line_offset_m`` /
 ``line_angle_rad`` through the seabed at the TRUE altitude (camera z taken as vertical,
-i.e. roll, pitch and seabed slope ignored) and :func:`companion.camera.line_errors`. It
+i.e. roll, pitch and seabed slope ignored) and :func:`companion.vision.camera.line_errors`. It
 is also told the true ``image_usable``.
 """
 
@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from companion.camera import CameraModel, line_errors
+from companion.vision.camera import CameraModel, line_errors
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.bench.report import metrics
-from companion.bench.run import ScenarioRun
+from companion.bench.traces import ScenarioRun
 
 GATE_SHADE = dict(color="0.85", lw=0, zorder=0)
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.bench.run import STAGES, LineTrace, PeerTrace, ScenarioRun
+from companion.bench.traces import STAGES, LineTrace, PeerTrace, ScenarioRun
 
 PIPELINE_FPS_TARGET = 200.0
 TOKEN_VS_DIS_TARGET = 2.0

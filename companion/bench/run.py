@@ -14,14 +14,21 @@ import os
 import resource
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
-import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from companion.bench import plots, report
 from companion.bench.peers import LINE_PEERS, PEERS, HoughLine, Peer
+from companion.bench.traces import (
+    OURS_FIELDS,
+    STAGES,
+    TRUTH_FIELDS,
+    LineTrace,
+    PeerTrace,
+    ScenarioRun,
+)
 from companion.config import Config, load_config
 from companion.pipeline import Pipeline
 from companion.sim import SCENARIOS, SyntheticScene
@@ -30,54 +37,6 @@ from mavlink_bridge import messages
 
 DEFAULT_SCENARIOS = ("clear", "turbid", "caustics", "light_change", "line_loss", "slope",
                      "fast", "altitude_sweep", "wobble", "murk")
-STAGES = ("lasers", "line", "supervisor", "rate", "tokens", "motion", "fusion")
-TRUTH_FIELDS = ("t", "image_usable", "line_visible", "line_offset_m", "line_angle_rad", "u",
-                "v", "altitude_m")
-OURS_FIELDS = ("u", "v", "altitude_m", "speed_ok", "altitude_ok", "line_ok", "line_offset_m",
-               "line_angle_rad", "supervisor_ok")
-
-
-@dataclass
-class PeerTrace:
-    ok: list[bool] = field(default_factory=list)
-    u: list[float] = field(default_factory=list)
-    v: list[float] = field(default_factory=list)
-    seconds: float = 0.0
-
-
-@dataclass
-class LineTrace:
-    ok: list[bool] = field(default_factory=list)
-    offset_m: list[float] = field(default_factory=list)
-    angle_rad: list[float] = field(default_factory=list)
-    seconds: float = 0.0
-
-
-@dataclass
-class ScenarioRun:
-    """Per-frame truth, our estimate and the peers' velocities, and the timings."""
-
-    name: str
-    truth: dict[str, list] = field(default_factory=lambda: {k: [] for k in TRUTH_FIELDS})
-    ours: dict[str, list] = field(default_factory=lambda: {k: [] for k in OURS_FIELDS})
-    verdict_usable: list[bool] = field(default_factory=list)
-    tokens: PeerTrace = field(default_factory=PeerTrace)  # the raw token velocity, unfused
-    peers: dict[str, PeerTrace] = field(default_factory=dict)
-    line_peers: dict[str, LineTrace] = field(default_factory=dict)
-    process_s: list[float] = field(default_factory=list)  # pipeline.process per frame
-    encode_s: list[float] = field(default_factory=list)  # MAVLink messages per frame
-    stage_seconds: dict[str, float] = field(default_factory=dict)
-    peak_rss_mb: float = float("nan")
-    scene_rss_mb: tuple[float, float] = (float("nan"), float("nan"))  # peak before/after scene
-
-    @property
-    def n_frames(self) -> int:
-        return len(self.process_s)
-
-    def array(self, group: str, key: str) -> np.ndarray:
-        return np.asarray(getattr(self, group)[key], dtype=float)
-
-
 def scenario_config(scene: SyntheticScene) -> Config:
     config = load_config(None)
     config = config.replace("camera", **dataclasses.asdict(scene.camera))
@@ -202,8 +161,6 @@ def scenario_names(spec: str) -> list[str]:
 
 
 def main(args: argparse.Namespace) -> int:
-    from companion.bench import report
-
     try:
         names = scenario_names(getattr(args, "scenarios", ""))
     except ValueError as e:
@@ -225,8 +182,6 @@ def main(args: argparse.Namespace) -> int:
     sys.stdout.write(report.render(runs))
     sys.stdout.flush()
     if not getattr(args, "no_plots", False):
-        from companion.bench import plots
-
         out = Path(getattr(args, "out", "bench_out"))
         written = plots.write_all(runs, out)
         print(f"bench: {len(written)} plots in {out}", file=sys.stderr)

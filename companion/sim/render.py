@@ -26,7 +26,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from companion.camera import CameraModel, line_errors
 from companion.sim import perturb
 from companion.sim.scenarios import SCENARIOS, Scenario
 from companion.sim.texture import (
@@ -40,6 +39,7 @@ from companion.sim.texture import (
 )
 from companion.sim.trajectory import Pose, VehicleMotion
 from companion.types import Attitude
+from companion.vision.camera import CameraModel, line_errors
 
 ROPE_BGR = np.array([32.0, 36.0, 40.0], np.float32)  # albedo of the dark rope
 BAND_BGR = np.array([235.0, 240.0, 240.0], np.float32)  # white tape bands

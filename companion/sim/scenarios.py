@@ -6,9 +6,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.camera import CameraParams, LaserParams
 from companion.sim.trajectory import Trajectory
 from companion.sim.world import LinePath, Seabed
+from companion.vision.camera import CameraParams, LaserParams
 
 
 @dataclass(frozen=True)

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.camera import rotation_rpy
 from companion.sim.world import LinePath, Seabed
+from companion.vision.camera import rotation_rpy
 
 _DT = 1e-4
 

@@ -32,9 +32,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from companion.camera import CameraModel, LaserParams
 from companion.params import param
 from companion.types import AltimeterFix, Attitude
+from companion.vision.camera import CameraModel, LaserParams
 
 # Quality for a fix from 4, 3, 2, 1 spots before penalties (ArduSub trusts >= 90).
 _BASE_QUALITY = {4: 100, 3: 95, 2: 70, 1: 50}

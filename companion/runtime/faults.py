@@ -22,9 +22,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.sources import FrameSource, SourceError
+from companion.runtime.service_params import ServiceParams
+from companion.runtime.sources import FrameSource, SourceError, open_source
+from companion.vision.camera import CameraParams
 
-log = logging.getLogger("companion.faults")
+log = logging.getLogger("companion.runtime.faults")
 
 KINDS = ("vanish", "freeze", "empty", "truncated", "wrongsize", "grey", "float", "black",
          "white", "repeat")
@@ -56,6 +58,14 @@ def parse_plan(plan: str) -> list[Fault]:
             raise SourceError(f"faults: {item!r}: END must be after START")
         faults.append(fault)
     return faults
+
+
+def open_planned_source(spec: str, camera: CameraParams,
+                        service: ServiceParams) -> FrameSource:
+    """``SOURCE[?faults=PLAN]``: the source, wrapped in :class:`FaultySource` with a plan."""
+    spec, _, plan = spec.partition("?faults=")
+    source = open_source(spec, camera, service)
+    return FaultySource(source, plan) if plan else source
 
 
 class FaultySource:

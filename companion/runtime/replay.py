@@ -20,7 +20,7 @@ import cv2
 
 from companion.config import Config
 from companion.pipeline import Pipeline
-from companion.recording import read_sidecar
+from companion.runtime.recording import read_sidecar
 from companion.types import Estimate, Frame, Measurement
 
 CSV_COLUMNS = [

@@ -18,7 +18,7 @@ import cv2
 from companion.config import Config, dump_toml
 from companion.types import Attitude, Frame
 
-log = logging.getLogger("companion.recording")
+log = logging.getLogger("companion.runtime.recording")
 
 SIDECAR_FIELDS = ["index", "t", "roll", "pitch", "yaw", "p", "q", "r"]
 

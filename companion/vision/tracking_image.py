@@ -2,8 +2,8 @@
 
 The paper tracks raw intensity. Underwater the light (the lamps' fall-off, gain steps,
 caustics) multiplies the seabed's albedo, and the caustic network's folds drift with the
-surface waves, not with the seabed. The tokens (:mod:`companion.tokens`) and the line's
-rate (:mod:`companion.line.rate`) therefore match on:
+surface waves, not with the seabed. The tokens (:mod:`.interest_areas`) and the line's
+rate (:mod:`companion.vision.line_rate`) therefore match on:
 
 1. a grey channel (the tokens use the green: underwater the red is dark and carries the
    laser spots);

@@ -12,14 +12,14 @@ band-pass and variance are computed only on the frames that seek new tokens.
 Tracking: normalized correlation (``TM_CCOEFF_NORMED``, insensitive to gain and offset)
 of the token's template near the position predicted by linear motion in the image plane
 ("searched in the proximity of its predicted position"), climbed from the prediction to
-the nearest peak within the search radius (:mod:`companion.correlation`), with a
+the nearest peak within the search radius (:mod:`companion.vision.correlation`), with a
 parabolic sub-pixel peak. A token is dropped when the correlation falls below the
 threshold, when the peak lies on the search border, when it leaves the image or when it
 meets a laser spot (the spots stay still while the seabed moves). The template is cut
 again from every frame at the token's new place, so each pair is the displacement
 between two consecutive frames only.
 
-Tracking and detection run on the tracking image of :mod:`companion.tracking_image` (the
+Tracking and detection run on the tracking image of :mod:`companion.vision.tracking_image` (the
 green channel, log intensity, a grey opening that strips the caustics' folds, a box
 high-pass; added to the paper, which tracks raw intensity), at full resolution: sub-
 sampling it by 2 made the velocity 2.5x less accurate in clear water. Without the
@@ -34,7 +34,7 @@ px/frame) and pulled the seabed tokens' peaks toward it — a bias of (-10, -6) 
 mm/s) but costs clear and turbid water a third more error. Without caustics the two
 steps only cost fine texture, so they are on only while the frame shows caustics: a
 caustic network adds bright ridges only, a seabed as much fine dark detail as bright
-(:func:`companion.tracking_image.bright_ridge_ratio`, above ``caustics_ratio``). Raw token
+(:func:`companion.vision.tracking_image.bright_ridge_ratio`, above ``caustics_ratio``). Raw token
 velocity over 150 frames with the steps always on / switched: clear 2.1 / 1.5 mm/s,
 turbid 3.7 / 2.1, wobble 2.5 / 1.9, caustics 7.5 / 7.5 (on throughout). A switch restarts
 the tokens, as their templates belong to the other image. The tracking image is computed
@@ -42,7 +42,7 @@ inside the search windows only (a third of the frame).
 
 Detection (eqs. 9-10) runs on the same tracking image, so the tokens chosen are those of
 highest seabed contrast. Tokens that still follow a caustic layer move coherently but not
-with the seabed: the motion estimator's RANSAC start (companion.motion) leaves them out.
+with the seabed: the motion estimator's RANSAC start (vision.token_motion) leaves them out.
 """
 
 from __future__ import annotations
@@ -52,11 +52,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from companion import correlation
-from companion.camera import CameraModel
 from companion.params import param
-from companion.pyramid import downscale
-from companion.tracking_image import (
+from companion.vision import correlation
+from companion.vision.camera import CameraModel
+from companion.vision.pyramid import downscale
+from companion.vision.tracking_image import (
     bright_ridge_ratio,
     tracked_channel,
     tracking_image,
@@ -280,7 +280,7 @@ class TokenTracker:
     def _track(self, image_bgr: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Find every token near its prediction (normalized correlation climbed from it,
-        :mod:`companion.correlation`; sub-pixel peak).
+        :mod:`companion.vision.correlation`; sub-pixel peak).
 
         Returns the indices kept, their new centres (sub-pixel), and the matched placements
         (integer centres) with their templates (K, T, T): the tokens' next templates.

@@ -20,9 +20,10 @@ import numpy as np
 
 from companion.config import Config
 from companion.pipeline import Pipeline
-from companion.recording import Recorder
-from companion.sdnotify import Notifier
-from companion.sources import Capture, open_source
+from companion.runtime.capture import Capture
+from companion.runtime.faults import open_planned_source
+from companion.runtime.recording import Recorder
+from companion.runtime.sdnotify import Notifier
 from companion.types import Estimate
 from mavlink_bridge import MavlinkBridge, MavlinkConfigError
 
@@ -66,7 +67,7 @@ class Service:
         svc = config.service
         if svc.opencv_threads:
             cv2.setNumThreads(svc.opencv_threads)
-        self.source = open_source(svc.source, config.camera, svc)
+        self.source = open_planned_source(svc.source, config.camera, svc)
         self.pipeline = Pipeline(config)
         self.capture = Capture(self.source, svc)
         self.bridge = MavlinkBridge(

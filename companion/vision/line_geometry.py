@@ -23,10 +23,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from companion.camera import CameraModel, line_errors, rotation_rpy
 from companion.params import param
-from companion.pyramid import downscale
 from companion.types import Attitude, LineFix
+from companion.vision.camera import CameraModel, line_errors, rotation_rpy
+from companion.vision.pyramid import downscale
 
 CORRECTIONS = ("forgetting", "affine")
 
@@ -342,7 +342,7 @@ def rope_points(grey: np.ndarray, centre_ws: np.ndarray, normal_ws: np.ndarray,
 
 def strip_ridges(grey: np.ndarray, ridge_px: float) -> np.ndarray:
     """Grey opening by a ``ridge_px`` square (working-scale pixels), as in the tokens'
-    tracking image (``companion.tracking_image``), added after step A: the caustic
+    tracking image (``companion.vision.tracking_image``), added after step A: the caustic
     network's folds thinner than it vanish, so they neither raise the local deviation of
     the threshold (step B) above the patches nor light the dark rope; patches wider than
     the square keep their size. An opening commutes with the log, so the grey levels stay

@@ -20,7 +20,7 @@ is the phase correlation of the whole matching image with the template's (the se
 fills the view, so that shift is not periodic), searched within the same radius.
 
 The matching image (added to the paper, which matches intensity): the tokens'
-illumination-invariant image (``companion.tracking_image``: log intensity, a grey
+illumination-invariant image (``companion.vision.tracking_image``: log intensity, a grey
 opening that strips the bright caustic folds, a box high-pass) at the working scale.
 Matched on the plain grey image, the template's seabed margins follow the caustic
 network, which drifts with the surface waves: the rate under caustics was 6-9 % low.
@@ -35,7 +35,7 @@ constant height): with the body rates ``(p, q, r)`` the camera turns by ``w dt``
 interval (camera-frame rates ``w = R_body_cam^T (p, q, r)``), and from the previous
 altitude ``Z`` to the present ``Z'`` a seabed point's normalized image position scales by
 ``Z / Z'`` (seed 001, eq. 11 without horizontal translation). The image motion these
-cause at the template's position (rotation exact via ``companion.motion.derotate``) is
+cause at the template's position (rotation exact via ``companion.vision.token_motion.derotate``) is
 subtracted from each raw displacement before the filters, and added to the prediction
 of the search. ``LineRate.disp_px`` is then the displacement due to the horizontal
 translation. (Without derotation the yaw swing biased the rate ~3 % high; with the grey
@@ -50,13 +50,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from companion.camera import CameraModel
-from companion.line.features import grey_image
-from companion.motion import derotate
 from companion.params import param
-from companion.tokens import parabolic_peaks
-from companion.tracking_image import tracking_image
 from companion.types import LineFix, LineRate
+from companion.vision.camera import CameraModel
+from companion.vision.interest_areas import parabolic_peaks
+from companion.vision.line_geometry import grey_image
+from companion.vision.token_motion import derotate
+from companion.vision.tracking_image import tracking_image
 
 MATCHING_IMAGES = ("invariant", "grey")
 
@@ -193,7 +193,7 @@ class LineRateEstimator:
 
     def _matching_image(self, image_bgr: np.ndarray) -> np.ndarray:
         """The grey image (step A of section IV) at the working scale, by default made
-        illumination-invariant as the tokens' (``companion.tracking_image``)."""
+        illumination-invariant as the tokens' (``companion.vision.tracking_image``)."""
         p = self.params
         grey = grey_image(image_bgr, p.grey_weights, p.scale)
         if p.matching_image == "grey":

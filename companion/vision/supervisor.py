@@ -32,8 +32,8 @@ import cv2
 import numpy as np
 
 from companion.params import param
-from companion.pyramid import downscale
 from companion.types import LineFix, SupervisorVerdict
+from companion.vision.pyramid import downscale
 
 SCALE = 0.25  # the statistics run on a quarter-resolution grey image
 CORNERS = ("centre", "top_left", "top_right", "bottom_left", "bottom_right")

@@ -45,9 +45,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from companion.camera import CameraModel
 from companion.params import param
 from companion.types import TokenVelocity
+from companion.vision.camera import CameraModel
 
 _TUKEY_C = 4.685  # biweight constant for 95 % efficiency under Gaussian noise
 

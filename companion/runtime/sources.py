@@ -1,0 +1,181 @@
+"""Frame sources: camera, stream, video file and the synthetic scene.
+
+A source opens, reads one BGR image at a time (None when none came) and closes; it
+stamps each image with its capture time (``last_t``). A video file plays at its own
+frame rate, as a camera would deliver it, unless the service runs ``--fast``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from companion.runtime.service_params import ServiceParams
+from companion.vision.camera import CameraParams
+
+log = logging.getLogger("companion.runtime.sources")
+
+
+class SourceError(RuntimeError):
+    """A source that cannot be opened as given (a clear message for the user)."""
+
+
+class FrameSource(Protocol):
+    """``read`` returns the next image or None; ``last_t`` is that image's capture time
+    on the monotonic clock (what the velocity's dt and the MAVLink ``usec`` are made of)."""
+
+    name: str
+    fps: float
+    last_t: float
+
+    def open(self) -> None: ...
+    def read(self) -> np.ndarray | None: ...
+    def close(self) -> None: ...
+
+
+class FrameClock:
+    """Capture times of a source that plays at its own frame rate (a file, the scene).
+
+    Frame i is stamped ``t0 + i / fps`` — the time the camera would have taken it — and,
+    when ``realtime``, delivered no earlier than that. A consumer that falls more than a
+    second behind restarts the clock rather than being fed a backlog.
+    """
+
+    def __init__(self, fps: float, realtime: bool) -> None:
+        self.fps = fps
+        self.realtime = realtime
+        self.start()
+
+    def start(self) -> None:
+        self.t0 = time.monotonic()
+        self.i = 0
+
+    def due(self) -> int:
+        """Index of the frame a live camera would be delivering now."""
+        return max(self.i, int((time.monotonic() - self.t0) * self.fps))
+
+    def stamp(self, index: int) -> float:
+        """Wait for frame ``index`` (when realtime) and return its capture time."""
+        t = self.t0 + index / self.fps
+        if self.realtime:
+            delay = t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -1.0:
+                self.t0, index = time.monotonic(), 0
+                t = self.t0
+        self.i = index + 1
+        return t
+
+
+class VideoCaptureSource:
+    """A camera by index or device path, a stream URL, or a video file (cv2.VideoCapture).
+
+    Files are played at their own frame rate when ``realtime`` (as a camera would deliver
+    them), else as fast as they are read; at the end of a file ``read`` returns None
+    and ``finished`` is set.
+    """
+
+    def __init__(self, target: int | str, camera: CameraParams, service: ServiceParams,
+                 is_file: bool = False) -> None:
+        self.target = target
+        self.name = f"camera:{target}" if isinstance(target, int) else str(target)
+        self.camera = camera
+        self.service = service
+        self.is_file = is_file
+        self.fps = camera.fps
+        self.finished = False
+        self.last_t = 0.0
+        self._cap: cv2.VideoCapture | None = None
+        self._clock: FrameClock | None = None
+
+    def open(self) -> None:
+        cap = cv2.VideoCapture(self.target)
+        if not cap.isOpened():
+            cap.release()
+            raise SourceError(f"{self.name}: cannot be opened")
+        if not self.is_file:
+            cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.camera.width)
+            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.camera.height)
+            cap.set(cv2.CAP_PROP_FPS, self.camera.fps)
+            if self.service.exposure >= 0:
+                cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)
+                cap.set(cv2.CAP_PROP_EXPOSURE, self.service.exposure)
+        fps = cap.get(cv2.CAP_PROP_FPS)
+        self.fps = fps if fps and 0 < fps < 1000 else self.camera.fps
+        self._cap = cap
+        self._clock = FrameClock(self.fps, self.service.realtime) if self.is_file else None
+
+    def read(self) -> np.ndarray | None:
+        if self._cap is None:
+            return None
+        ok, image = self._cap.read()
+        if not ok:
+            if self.is_file:
+                self.finished = True
+            return None
+        clock = self._clock
+        self.last_t = time.monotonic() if clock is None else clock.stamp(clock.i)
+        return image
+
+    def close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+
+class SyntheticSource:
+    """The built-in synthetic scene as a live camera (companion.sim)."""
+
+    def __init__(self, scenario: str, service: ServiceParams, seed: int = 0) -> None:
+        from companion.sim import SCENARIOS, SyntheticScene
+
+        if scenario not in SCENARIOS:
+            raise SourceError(
+                f"synthetic:{scenario}: unknown scenario; known: {', '.join(SCENARIOS)}"
+            )
+        self.scene = SyntheticScene(scenario, seed=seed)
+        self.name = f"synthetic:{scenario}"
+        self.fps = self.scene.fps
+        self.finished = False
+        self.last_t = 0.0
+        self._clock = FrameClock(self.fps, service.realtime)
+
+    def open(self) -> None:
+        self._clock.start()
+
+    def read(self) -> np.ndarray | None:
+        # Like a camera, the scene runs on while we are busy: render the frame that is
+        # due now (skipping the ones missed), stamped with the time it was "taken".
+        clock = self._clock
+        index = clock.due() if clock.realtime else clock.i
+        self.last_t = clock.stamp(index)
+        image, _ = self.scene.render(index)
+        return image
+
+    def close(self) -> None:
+        pass
+
+
+def open_source(spec: str, camera: CameraParams, service: ServiceParams) -> FrameSource:
+    """A source from its command-line spelling (DESIGN.md ``--source``)."""
+    if spec == "synthetic" or spec.startswith("synthetic:"):
+        return SyntheticSource(spec.partition(":")[2] or "clear", service)
+    if spec.startswith("camera:"):
+        index = spec.partition(":")[2]
+        if not index.isdigit():
+            raise SourceError(f"{spec}: camera index must be a number, e.g. camera:0")
+        return VideoCaptureSource(int(index), camera, service)
+    if spec.startswith("/dev/"):
+        return VideoCaptureSource(spec, camera, service)
+    if "://" in spec:
+        return VideoCaptureSource(spec, camera, service)
+    if not Path(spec).is_file():
+        raise SourceError(f"{spec}: no such video file (or use camera:N, /dev/videoN, a "
+                          "stream URL or synthetic[:SCENARIO])")
+    return VideoCaptureSource(spec, camera, service, is_file=True)
