@@ -32,7 +32,19 @@ def _host_port(rest: str, conn: str) -> tuple[str, int]:
     return host or "0.0.0.0", int(port)
 
 
-class UdpOut:
+class _Socket:
+    """The socket transports' shared half: select() on the socket, close it."""
+
+    sock: socket.socket
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class UdpOut(_Socket):
     datagram = True
 
     def __init__(self, host: str, port: int) -> None:
@@ -44,9 +56,6 @@ class UdpOut:
         except OSError as e:
             self.sock.close()
             raise LinkError(f"udpout {host}:{port}: {e}") from e
-
-    def fileno(self) -> int:
-        return self.sock.fileno()
 
     def read(self) -> list[bytes]:
         out = []
@@ -75,11 +84,8 @@ class UdpOut:
                 raise LinkError(f"udpout send: {e}") from e
         return False
 
-    def close(self) -> None:
-        self.sock.close()
 
-
-class UdpIn:
+class UdpIn(_Socket):
     datagram = True
 
     def __init__(self, host: str, port: int) -> None:
@@ -92,9 +98,6 @@ class UdpIn:
             self.sock.close()
             raise LinkError(f"udpin {host}:{port}: {e}") from e
         self.peer: tuple[str, int] | None = None
-
-    def fileno(self) -> int:
-        return self.sock.fileno()
 
     def read(self) -> list[bytes]:
         out = []
@@ -120,11 +123,8 @@ class UdpIn:
         except OSError as e:
             raise LinkError(f"udpin send: {e}") from e
 
-    def close(self) -> None:
-        self.sock.close()
 
-
-class TcpClient:
+class TcpClient(_Socket):
     datagram = False
 
     def __init__(self, host: str, port: int, write_timeout: float) -> None:
@@ -134,9 +134,6 @@ class TcpClient:
             raise LinkError(f"tcp {host}:{port}: {e}") from e
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.sock.settimeout(write_timeout)  # bounds sendall; reads follow select()
-
-    def fileno(self) -> int:
-        return self.sock.fileno()
 
     def read(self) -> list[bytes]:
         try:
@@ -157,9 +154,6 @@ class TcpClient:
             return False
         except OSError as e:
             raise LinkError(f"tcp send: {e}") from e
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 class SerialPort:
