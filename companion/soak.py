@@ -1,21 +1,14 @@
 """Soak test: run the service for a long time and watch for leaks, drift and exceptions.
 
-``python -m companion.soak --minutes M [--out FILE]`` starts ``companion run --fast`` on a
-synthetic scene in a subprocess, with a small autopilot peer (HEARTBEAT 1 Hz, ATTITUDE
-50 Hz over loopback UDP) in a thread of this process, and samples the service every few
-seconds: resident memory (``/proc/PID/status`` VmRSS), open file descriptors
-(``/proc/PID/fd``), frames/s from its status line, and CPU time per frame.
-
-Verdict (after a warm-up of a fifth of the run, at least 10 s):
-- memory and descriptors: no growth beyond ``--max-growth`` (5 %) over the first sample
-  after the warm-up (descriptors: none at all beyond +2);
-- frame time: the CPU time per frame of the second half after warm-up within
-  ``--max-drift`` (15 %) of the first half's — CPU per frame, not wall time per frame,
-  because on a shared machine frames/s measure the neighbours as much as the service
-  (frames/s are in the table);
-- zero exceptions: no ``Traceback`` and no ERROR line on the service's stderr, the
-  service alive to the end and VISION_POSITION_DELTA (body odometry) still arriving at the peer.
-Exit status 0 when the verdict is PASS, 1 otherwise.
+``python -m companion.soak --minutes M [--out FILE]`` runs ``companion run --fast`` on a
+synthetic scene in a subprocess, against a small autopilot peer (HEARTBEAT, ATTITUDE over
+loopback UDP) in this process, and samples its resident memory, open descriptors, frames/s
+and CPU time per frame. After a warm-up (a fifth of the run, at least 10 s) it passes when
+memory and descriptors do not grow (``--max-growth``; descriptors at most +2), the CPU time
+per frame of the second half stays within ``--max-drift`` of the first half's (CPU, not
+wall time: on a shared machine frames/s measure the neighbours too), and the service stays
+alive, logs no Traceback or ERROR and VISION_POSITION_DELTA keeps arriving at the peer.
+Exit status 0 on PASS, 1 otherwise.
 """
 
 from __future__ import annotations

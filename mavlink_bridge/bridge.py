@@ -1,22 +1,15 @@
 """The MAVLink bridge: what the service loop hands estimates to and asks attitude from.
 
-``submit()`` only appends to a bounded queue and pokes the I/O thread through a socket
-pair, so a stalled or vanished link can never delay the vision loop. One I/O thread owns
-the :class:`Link`: it reads (HEARTBEAT, ATTITUDE, SYSTEM_TIME, STATUSTEXT, COMMAND_ACK),
-drains the queue (the VISION_POSITION_DELTA accumulator sees every frame; for the other
-messages the newest estimate wins), and sends each message type when its minimum interval
-has elapsed, so an estimate goes out as soon as its rate allows.
-
-Autopilot: the first HEARTBEAT from a component that is not a GCS, onboard controller,
-gimbal or ADS-B unit and whose autopilot is not MAV_AUTOPILOT_INVALID; with
-``source_system = 0`` its system id becomes ours. A HEARTBEAT gap longer than
-``heartbeat_timeout_s`` or ATTITUDE/SYSTEM_TIME time_boot_ms going backwards (a reboot)
-clears the attitude history and re-requests ATTITUDE (MAV_CMD_SET_MESSAGE_INTERVAL, sent
-whenever ATTITUDE arrives at less than half the wanted rate, at most every 2 s).
-
-HEARTBEAT system_status: ACTIVE while set_health(True), STANDBY before the sensor ever
-delivered, CRITICAL once it stopped delivering. A new health text goes out as STATUSTEXT
-(at most one per second).
+``submit()`` only appends to a bounded queue and pokes the I/O thread, so a stalled link
+never delays the vision loop. The I/O thread owns the :class:`Link`: it reads, drains the
+queue (VISION_POSITION_DELTA accumulates every frame, otherwise the newest estimate wins)
+and sends each message type once its minimum interval has elapsed. The autopilot is the
+first HEARTBEAT not from a GCS, onboard controller, gimbal or ADS-B unit nor with
+MAV_AUTOPILOT_INVALID (with ``source_system = 0`` its system id becomes ours). A heartbeat
+gap or time_boot_ms going backwards (a reboot) clears the attitude history; ATTITUDE is
+re-requested (SET_MESSAGE_INTERVAL) whenever it arrives at under half the wanted rate, at
+most every 2 s. system_status is STANDBY before the first delivery, ACTIVE while healthy,
+CRITICAL after; a new health text goes out as STATUSTEXT, at most one per second.
 """
 
 from __future__ import annotations

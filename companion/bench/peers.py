@@ -1,30 +1,14 @@
 """Peer estimators the bench compares the token velocity and the line sensor against.
 
-Each peer sees the same BGR frames as the pipeline and is given, on its best day, the
-TRUE altitude and the TRUE body rates (p, q, r) for derotation. Every peer reduces a frame
-pair to matched pixel pairs (p0 in the previous frame, p1 in the current one); the common
-conversion :func:`velocity_from_pairs` then
-
-1. undistorts both ends with the camera model (normalized coordinates),
-2. removes the rotational image motion of each point (Longuet-Higgins & Prazdny, for a
-   camera turning at w = R_cam_body (p, q, r)):
-   ``x' = x y wx - (1 + x^2) wy + y wz``, ``y' = (1 + y^2) wx - x y wy - x wz``,
-3. turns the remaining displacement into camera velocity: the scene moves opposite to
-   the camera, ``(vx, vy) = -(dx, dy) Z / dt`` (normalized units, so f is already out),
-4. takes the component-wise median over the points (robust to the laser spots, which
-   move with the camera, and to the rope's aperture problem),
-5. rotates to the body frame: ``(u, v, w) = R_body_cam (vx, vy, 0)``.
-
-The depth used is the true altitude for every point (the peers know nothing of the
-seabed slope); the heave term ``x w / Z`` averages out under the median. The peers have
-no supervisor of their own, so they are also told the true ``image_usable``: a pair with
-an unusable frame in it gives no estimate (instead of garbage after murk).
-
-The line peer (:class:`HoughLine`) is a classic detector on the same frames: grey,
-Gaussian blur, Canny, probabilistic Hough; its image line goes to ``line_offset_m`` /
-``line_angle_rad`` through the seabed at the TRUE altitude (camera z taken as vertical,
-i.e. roll, pitch and seabed slope ignored) and :func:`companion.vision.camera.line_errors`. It
-is also told the true ``image_usable``.
+Each velocity peer reduces a frame pair to matched pixel pairs; :func:`velocity_from_pairs`
+undistorts them, removes the rotational image motion of the camera turning at the body
+rates (Longuet-Higgins & Prazdny), scales the rest by ``-Z / dt`` (the scene moves opposite
+to the camera) and rotates the component-wise median to the body frame. The median is
+robust to the laser spots, which move with the camera, and to the rope's aperture problem.
+The peers get their best day: the TRUE altitude, body rates and ``image_usable`` (they
+have no supervisor). The line peer (:class:`HoughLine`: grey, blur, Canny, probabilistic
+Hough) meets the seabed at the true altitude, roll, pitch and slope ignored, and goes
+through :func:`companion.vision.camera.line_errors`.
 """
 
 from __future__ import annotations

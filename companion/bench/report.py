@@ -1,20 +1,15 @@
 """Bench metrics and the markdown report: accuracy table, timing table, targets.
 
-Definitions (each over one scenario's frames):
-
-- velocity RMSE: sqrt(mean((u - u_true)^2 + (v - v_true)^2)), the 2-D body-frame error,
-  over frames with a usable image (truth) where the method gave an estimate (ours: the
-  fused estimate where speed_ok); availability is that count over the usable frames;
-- altitude RMSE over usable frames with altitude_ok;
-- line offset / angle RMSE over frames where the line is visible (truth) and line_ok;
-  recall = line_ok among visible frames, false positives = line_ok among frames where the
-  line is not visible (n/a when there are none); the same for each line peer (its own
-  ok flag in place of line_ok), its ms/frame beside our "line" stage's;
-- supervisor agreement = mean(supervisor_ok == truth.line_visible), usable agreement =
-  mean(verdict.image_usable == truth.image_usable);
-- frames/s of the pipeline counts pipeline.process plus the MAVLink encoding; token
-  velocity ("tokens") frames/s counts the lasers + tokens + motion stages; latency is capture to
-  packed messages (process + encoding) per frame.
+Per scenario: velocity RMSE = sqrt(mean((u - u_true)^2 + (v - v_true)^2)), the 2-D body
+error over usable frames where the method gave an estimate (ours: the fused estimate where
+speed_ok), availability that count over the usable frames; altitude RMSE over usable frames
+with altitude_ok; line offset and angle RMSE over frames with the line visible and line_ok,
+recall = line_ok among visible frames, false positives = line_ok among the others (n/a when
+none), the same for each line peer with its own ok flag; supervisor agreement =
+mean(supervisor_ok == truth.line_visible), usable agreement = mean(verdict.image_usable ==
+truth.image_usable). Pipeline frames/s count pipeline.process plus the MAVLink encoding,
+token-velocity frames/s the lasers + tokens + motion stages; latency is capture to packed
+messages.
 """
 
 from __future__ import annotations

@@ -1,22 +1,14 @@
 """The synthetic scene: renders frames of the seabed, line and lasers with exact truth.
 
-Rendering per frame (all geometry exact):
-
-1. seabed albedo: the periodic world texture mapped through the plane-induced homography
-   ``H = K R_cam_ned (A - C e3^T)`` (``A`` maps texels to points of the seabed plane,
-   ``C`` is the camera position) with ``cv2.warpPerspective`` and ``BORDER_WRAP`` (its
-   2 x 2 average from high up, blended, so the grain does not alias);
-2. the rope and its white bands: outlines on the seabed projected through the same camera
-   and filled anti-aliased with 1/16-pixel vertices;
-3. light: the vehicle's lamps (fall-off centred where they point), caustics (a periodic
-   network on the seabed drifting with time, mapped like the texture), gain steps;
-4. water: per-channel attenuation over the 2 h light path (red absorbed), backscatter veil
-   and forward-scatter blur;
-5. lens distortion (when the scenario has any): the ideal pinhole canvas is remapped to
-   the distorted image;
-6. laser spots: Gaussian spots at ``CameraModel.project`` of the ray/plane intersections;
-7. motion blur (the truth is the pose at mid-exposure), sensor noise, quantisation,
-   gamma; murk frames replace the whole image.
+Per frame, all geometry exact: (1) the seabed albedo, the periodic world texture warped by
+the plane-induced homography ``H = K R_cam_ned (A - C e3^T)`` with ``BORDER_WRAP`` (its
+2 x 2 average from high up, blended, so the grain does not alias); (2) the rope and its
+white bands, projected outlines filled anti-aliased; (3) light: the lamps' fall-off,
+caustics drifting on the seabed, gain steps; (4) water: per-channel attenuation over the
+2 h light path, backscatter veil, forward-scatter blur; (5) lens distortion, by remapping
+the ideal pinhole canvas; (6) Gaussian laser spots at the ray/plane intersections; (7)
+motion blur (the truth is the pose at mid-exposure), sensor noise, quantisation, gamma.
+Murk frames replace the whole image.
 """
 
 from __future__ import annotations

@@ -1,20 +1,16 @@
 """Tracking by normalized correlation near the predicted place (Caccia, seed 001, section 5:
 a token "is searched in the proximity of its predicted position").
 
-The measure is OpenCV's ``TM_CCOEFF_NORMED``, the correlation coefficient of a template T
-and the image patch W under it,
+The measure is OpenCV's ``TM_CCOEFF_NORMED``, insensitive to gain and offset:
 
-    r = sum T' W / sqrt(sum T'^2 * (sum W^2 - (sum W)^2 / n)),   T' = T - mean(T),
+    r = sum T' W / sqrt(sum T'^2 * (sum W^2 - (sum W)^2 / n)),   T' = T - mean(T).
 
-insensitive to gain and offset. From the prediction the placements are climbed by steepest
-ascent over 3 x 3 neighbourhoods until a placement beats its eight neighbours: a local
-maximum, the one nearest the prediction. Nearly every prediction (linear motion) lies
-within a pixel of its peak (65 % on it, 33 % one pixel off in clear water), so about a
-dozen placements are computed per token instead of the search window's 81, in one
-compiled loop (numba) over all tokens: ~6 us per token against ~25 us for one
-``cv2.matchTemplate`` call, most of which is setting up its small Fourier transforms.
-The loop is compiled once per process, when the first tracker is made (~1 s; no cache
-on disk, so nothing depends on a writable directory).
+From the prediction the placements are climbed by steepest ascent over 3 x 3
+neighbourhoods to the nearest local maximum. Linear-motion predictions mostly land within
+a pixel of their peak, so a climb computes a few placements instead of the whole window's,
+in one numba-compiled loop over all tokens rather than a ``cv2.matchTemplate`` call (and
+its Fourier set-up) per token. The loop is compiled once per process, when the first
+tracker is made, with no cache on disk (nothing depends on a writable directory).
 """
 
 from __future__ import annotations
@@ -130,6 +126,6 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
 
 
 def compile_now() -> None:
-    """Compile :func:`climb` (about a second) before the first frame needs it."""
+    """Compile :func:`climb` before the first frame needs it."""
     track(np.zeros((1, 7, 7), np.float32), np.zeros((1, 5, 5), np.float32),
           np.zeros((1, 2), np.int64), np.full((1, 2), 2, np.int64), 0.5, 0.0)

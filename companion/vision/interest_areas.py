@@ -1,48 +1,16 @@
 """Natural interest areas: detection and tracking of tokens (Caccia, seed 001, section 5).
 
-Detection, after Misu et al. as summarized by the paper: a 2-D band-pass filter made of
-averaging with sub-sampling (eq. 9, low-pass) and the 8-neighbour Laplacian (eq. 10,
-high-pass), the local variance of the filtered image over template-size windows as the
-contrast measure, and templates taken in order of variance above a threshold with
-inhibition near tokens already chosen. As in the paper's experiments the image is split
-into a grid of sub-images and a new token is sought only in a sub-image holding no token
-and no laser spot — which also covers the sub-images that just entered the view. The
-band-pass and variance are computed only on the frames that seek new tokens.
-
-Tracking: normalized correlation (``TM_CCOEFF_NORMED``, insensitive to gain and offset)
-of the token's template near the position predicted by linear motion in the image plane
-("searched in the proximity of its predicted position"), climbed from the prediction to
-the nearest peak within the search radius (:mod:`companion.vision.correlation`), with a
-parabolic sub-pixel peak. A token is dropped when the correlation falls below the
-threshold, when the peak lies on the search border, when it leaves the image or when it
-meets a laser spot (the spots stay still while the seabed moves). The template is cut
-again from every frame at the token's new place, so each pair is the displacement
-between two consecutive frames only.
-
-Tracking and detection run on the tracking image of :mod:`companion.vision.tracking_image` (the
-green channel, log intensity, a grey opening that strips the caustics' folds, a box
-high-pass; added to the paper, which tracks raw intensity), at full resolution: sub-
-sampling it by 2 made the velocity 2.5x less accurate in clear water. Without the
-opening and the high-pass the templates of highest contrast under caustics are the
-folds, and the tokens follow the folds at the surface's speed. The sizes (7 and 9 px)
-were chosen on the synthetic scenes (200 frames, velocity against the interval-mean
-truth): with 13 and 13 the square opening leaves plateaus at the folds' junctions and
-the high-pass keeps the glow around them; both drift with the caustic layer (~3
-px/frame) and pulled the seabed tokens' peaks toward it — a bias of (-10, -6) mm/s, RMSE
-18 mm/s under strong caustics. 7 and 9 give (-3, -2) and 8 mm/s, 2.1 mm/s in clear water
-(2.3 before) and 3.9 in turbid water (3.6). A tighter high-pass (7) removes the bias (6
-mm/s) but costs clear and turbid water a third more error. Without caustics the two
-steps only cost fine texture, so they are on only while the frame shows caustics: a
-caustic network adds bright ridges only, a seabed as much fine dark detail as bright
-(:func:`companion.vision.tracking_image.bright_ridge_ratio`, above ``caustics_ratio``). Raw token
-velocity over 150 frames with the steps always on / switched: clear 2.1 / 1.5 mm/s,
-turbid 3.7 / 2.1, wobble 2.5 / 1.9, caustics 7.5 / 7.5 (on throughout). A switch restarts
-the tokens, as their templates belong to the other image. The tracking image is computed
-inside the search windows only (a third of the frame).
-
-Detection (eqs. 9-10) runs on the same tracking image, so the tokens chosen are those of
-highest seabed contrast. Tokens that still follow a caustic layer move coherently but not
-with the seabed: the motion estimator's RANSAC start (vision.token_motion) leaves them out.
+Detection (Misu et al., as the paper summarizes it): a band-pass of averaging with
+sub-sampling (eq. 9) and the 8-neighbour Laplacian (eq. 10), its local variance as contrast,
+templates in order of variance above a threshold with inhibition near chosen ones, sought
+(as in the paper's experiments) only in grid sub-images holding no token and no laser spot.
+Tracking: normalized correlation climbed from the linear-motion prediction
+(:mod:`companion.vision.correlation`), parabolic sub-pixel peak; a token is dropped on a
+weak peak or one on the search border, on leaving the image or meeting a laser spot (the
+spots stay still while the seabed moves); the template is cut again each frame, so a pair
+spans one interval. Both run at full resolution on :mod:`companion.vision.tracking_image`
+(added to the paper), whose caustic filters are on only while the frame shows caustics, as
+elsewhere they only cost fine texture.
 """
 
 from __future__ import annotations

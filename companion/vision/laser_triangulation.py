@@ -1,25 +1,15 @@
 """Laser altimeter: the 3-D optical triangulation sensor of Caccia (seed 001, section 4).
 
-Three steps, as in the paper: (i) detect and track the laser spots in the image, (ii)
-triangulate each spot along its calibrated ray (eqs. 1-3), (iii) fit the seabed plane
-(eqs. 5, 7), read altitude and slope from it (eq. 4) and cross-check the range with the
-area law (eq. 8).
-
-Choices the paper leaves open, written down here:
-
-- Spots are detected on ``red - (green + blue) / 2`` (saturated at 0..255), not on plain
-  red: the red lasers stand out in it as in plain red, while white things (the line's
-  patches, caustics, backscatter in turbid water) are bright in all channels and cancel.
-- Spots are matched to lasers by geometry, not by order of discovery. By eqs. 1-2 a ray's
-  spot at depth Z has normalized image coordinates ``(aX + X0 / Z, aY + Y0 / Z)``: a line
-  through the ray's vanishing point ``(aX, aY)`` along ``(X0, Y0)`` (for rays parallel to
-  the optical axis, the half-line from the principal point toward the laser's origin).
-  Only the segment for the configured depth range is used, which separates two lasers
-  lying on one diagonal. The assignment minimizing the summed distance is chosen by brute
-  force over the (at most 4! x a few) injective maps.
-- Altitude is the distance from the camera to the fitted plane along the vertical: the
-  camera z axis for a level vehicle in the default mount, or the vertical computed from
-  the roll and pitch when an :class:`~companion.types.Attitude` is passed.
+As in the paper: detect and track the spots, triangulate each along its calibrated ray
+(eqs. 1-3), fit the seabed plane (eqs. 5, 7), read altitude and slope from it (eq. 4) and
+cross-check the range with the area law (eq. 8). Choices the paper leaves open: spots are
+detected on ``red - (green + blue) / 2``, where white things (the line's patches, caustics,
+backscatter) cancel and the red lasers stand out; spots are matched to lasers by geometry,
+not by order — a ray's spot at depth Z lies at ``(aX + X0 / Z, aY + Y0 / Z)``, a segment
+over the configured depth range (which separates two lasers on one diagonal) — by brute
+force over the few injective maps; altitude is the distance to the plane along the
+vertical, from the roll and pitch of an :class:`~companion.types.Attitude` when one is
+given, else along the camera z axis.
 """
 
 from __future__ import annotations

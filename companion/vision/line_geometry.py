@@ -346,8 +346,7 @@ def strip_ridges(grey: np.ndarray, ridge_px: float) -> np.ndarray:
     network's folds thinner than it vanish, so they neither raise the local deviation of
     the threshold (step B) above the patches nor light the dark rope; patches wider than
     the square keep their size. An opening commutes with the log, so the grey levels stay
-    linear for the ratio tests. Under the caustics scenario the line is reported on 98 %
-    of the frames with the opening, 87 % without."""
+    linear for the ratio tests."""
     k = max(1, int(round(ridge_px)) | 1)
     if k < 3:
         return grey

@@ -1,46 +1,16 @@
 """Rate of the image along the line by template matching (seed 000, section V).
 
-Each cycle (section V.D): the previous cycle's template is searched for in a search zone
-of the new frame (step D, ``cv2.matchTemplate`` with TM_CCOEFF_NORMED); the displacement
-is the position of the correlation maximum, refined to sub-pixel by a parabola through
-the 3x3 neighbourhood (step E); a maximum-difference filter bounds the jump from the
-previous value (step F); when the line position is bad the value is averaged with the
-previous one, then the forgetting-factor filter ``v = lam v_prev + (1 - lam) v`` smooths
-it (step G); a new template is cut where the confidence zone attracts it (step H).
-
-Time-scale correction (section V.B): when the line crosses the frame from top to bottom
-the template sits at a constant height just beneath the horizontal middle line, on the
-line; when it cuts a side border the template glides vertically with the centre of the
-visible stretch.
-
-The search is centred on the prediction from the previous displacement and its radius is
-kept below half a patch period at the current altitude: the line is self-similar along
-its length. The first search after a reset has no previous displacement; its prediction
-is the phase correlation of the whole matching image with the template's (the seabed
-fills the view, so that shift is not periodic), searched within the same radius.
-
-The matching image (added to the paper, which matches intensity): the tokens'
-illumination-invariant image (``companion.vision.tracking_image``: log intensity, a grey
-opening that strips the bright caustic folds, a box high-pass) at the working scale.
-Matched on the plain grey image, the template's seabed margins follow the caustic
-network, which drifts with the surface waves: the rate under caustics was 6-9 % low.
-
-Displacements are in full-resolution pixels per frame (x right, y down). u, v follow
-from the altitude, dt and the camera model: the seabed moves in the image opposite to
-the camera, ``V_cam = -d(x_n, y_n) Z / dt``, rotated to the body frame with
-``CameraModel.R_body_cam``.
-
-Derotation and heave (added to the paper, which assumes a level, non-turning camera at a
-constant height): with the body rates ``(p, q, r)`` the camera turns by ``w dt`` over the
-interval (camera-frame rates ``w = R_body_cam^T (p, q, r)``), and from the previous
-altitude ``Z`` to the present ``Z'`` a seabed point's normalized image position scales by
-``Z / Z'`` (seed 001, eq. 11 without horizontal translation). The image motion these
-cause at the template's position (rotation exact via ``companion.vision.token_motion.derotate``) is
-subtracted from each raw displacement before the filters, and added to the prediction
-of the search. ``LineRate.disp_px`` is then the displacement due to the horizontal
-translation. (Without derotation the yaw swing biased the rate ~3 % high; with the grey
-image that happened to offset part of the caustics' bias, which is why derotation once
-looked harmful under caustics.)
+Each cycle (§V.D): the previous template is searched in the new frame (step D,
+TM_CCOEFF_NORMED), refined to sub-pixel by a parabola (E), bounded by the maximum-difference
+filter (F), averaged when the line position is bad and smoothed by the forgetting factor
+``v = lam v_prev + (1 - lam) v`` (G); a new template is cut where the confidence zone
+attracts it, per the time-scale correction of §V.B (H). The search is centred on the
+previous displacement, its radius below half a patch period since the line is self-similar
+along its length; after a reset the guess is the whole image's phase correlation, which the
+seabed keeps from being periodic. Added to the paper: matching on the illumination-invariant
+:mod:`companion.vision.tracking_image`, since on plain grey the template's seabed margins
+follow the drifting caustics; and derotation and heave (seed 001 eq. 11), subtracted from
+each raw displacement, so ``LineRate.disp_px`` (full-res px/frame) is the translation's.
 """
 
 from __future__ import annotations

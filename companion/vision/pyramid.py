@@ -5,8 +5,8 @@ detail (at a quarter) and the tokens' detection band-pass (seed 001, eq. 9 with 
 all average the frame over 2x2 or 4x4 blocks. The levels of the last frame are kept
 (with the frame they came from, so that identity means the same frame) and handed out
 again; frames are read-only from capture on, so a level is never stale. Each level is a
-2x area halving of the one above, OpenCV's vectorized path: one 4x area resize costs
-three times as much for grey levels within 1 of it.
+2x area halving of the one above: OpenCV's vectorized path, cheaper than one 4x area
+resize for grey levels within 1 of it.
 """
 
 from __future__ import annotations

@@ -1,27 +1,14 @@
 """Histogram supervisor of image quality and pattern presence (seed 000, section VI).
 
-Section VI.B on each region of interest (ROI): the grey-level histogram, its maximum
-(the mode), the density rho around the maximum, the median and the standard deviation
-sigma; the pattern is visible in the ROI when ``sigma > sigma_min`` and ``rho < rho_max``.
-Units chosen here (the paper's "95 % and 30 units" are not defined): sigma in grey levels
-(0-255) and rho the fraction of the ROI's pixels within ``mode_halfwidth`` grey levels of
-the mode. A seabed alone has a narrow, one-peaked histogram (high rho, low sigma); the
-black rope with white patches spreads it (low rho, high sigma).
-
-Two verdicts:
-
-- ``image_usable``: False for a corrupt frame (not an H x W x 3 uint8 array, NaN, all one
-  value), a frozen frame (identical to the previous one), a dark or bright one (mean grey
-  outside limits or mostly saturated), or murk: the image has no detail left (the RMS of
-  its high-pass is at the noise level; a turbid but usable seabed keeps its fine texture,
-  a haze frame only has slow blotches). The corner and centre ROIs' statistics are in
-  :attr:`Supervisor.stats` for the status line (computed when read);
-- ``pattern_present``: the image is usable, the line detector has a fix and the ROI
-  around the estimated line passes the sigma/rho rule.
-
-After a loss, the first verdict with the pattern present sets :attr:`Supervisor.reacquired`;
-the caller then resets the line and rate estimators (section VI: "once the pattern is
-located again after a sensor failure, estimation modules are reset").
+Section VI.B per region of interest: the grey-level histogram's mode, the density rho
+around it, the median and sigma; the pattern is visible when ``sigma > sigma_min`` and
+``rho < rho_max`` (a bare seabed has a narrow one-peaked histogram, the black rope with
+white patches spreads it). The paper's "95 % and 30 units" are not defined, so sigma is in
+grey levels and rho the fraction of pixels within ``mode_halfwidth`` of the mode. Verdicts:
+``image_usable`` (not corrupt, frozen, dark, bright or murk — no fine detail above the
+noise, which a turbid but usable seabed keeps) and ``pattern_present`` (usable, a line fix,
+and the ROI around it passes the rule). The first verdict with the pattern after a loss sets
+:attr:`Supervisor.reacquired` and the caller resets the line and rate estimators (§VI).
 """
 
 from __future__ import annotations

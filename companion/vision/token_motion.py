@@ -1,40 +1,16 @@
 """Motion from token displacements (Caccia, seed 001, section 6).
 
-The camera translates by ``d = (dx, dy, dz)`` (camera frame) over the frame interval.
-A seabed point at normalized image coordinates ``x`` in the previous frame and depth
-``Z'`` in the current one moves in the image by (eq. 11, finite form, pure translation):
-
-    Z' (x' - x) = -dx + x dz,     Z' (y' - y) = -dy + y dz,
-
-which is exact for a finite translation when ``Z'`` is the point's depth in the current
-frame. Each token's depth comes from the laser plane ``Z = aX + bY + c`` measured on the
-current frame (eq. 6: ``Z = c / (1 - a x - b y)`` in normalized coordinates). With the
-heave known, the least-squares translation is the mean of the tokens' estimates (eq. 16);
-without it the 2N equations are solved for (u, v, w) (eq. 17).
-
-Derotation: with the body rates over the interval the camera's rotation ``R = exp([w dt]x)``
-(camera-frame rates ``w = R_body_cam^T (p, q, r)``) is removed exactly from the current
-observation: the ray ``r' = (x', y', 1)`` becomes ``R r'`` and its depth ``Z' (R r')_z``.
-To first order this subtracts the pinhole rotational flow ``dx_rot = x y wx - (1 + x^2) wy +
-y wz``, ``dy_rot = (1 + y^2) wx - x y wy - x wz`` (times dt).
-
-Robustness (added to the paper): the start is an exhaustive RANSAC over the single-token
-solutions of eq. 16 (one token suffices, as the paper notes), the hypothesis most tokens
-agree with within ``consensus_px`` — the rigid seabed when its tokens are the largest
-coherent group, even if another group (tokens caught by drifting caustics) moves
-coherently too; then iteratively reweighted least squares with Tukey's biweight, scale
-from the median absolute deviation.
-
-Covariance (added to the paper): the least-squares part, from the weighted residuals and
-the number of inliers, only holds for errors independent from token to token; errors all
-tokens share (a drifting caustic layer leaking into every match, derotation and depth
-errors) do not shrink with N. Their size is measured on the output itself, after von
-Neumann's successive differences: the second difference ``v_k - 2 v_{k-1} + v_{k-2}`` of
-three consecutive estimates cancels the vehicle's velocity and acceleration and has
-covariance ``6 C`` for white errors of covariance ``C``. Its running mean (over
-``noise_frames``), divided by 6, less the running mean of the least-squares part, is the
-common-mode floor added to every estimate's covariance (projected onto the positive
-semi-definite cone).
+A seabed point at normalized ``x`` before and depth ``Z'`` after a camera translation ``d``
+moves by (eq. 11, finite form) ``Z' (x' - x) = -dx + x dz``, ``Z' (y' - y) = -dy + y dz``,
+each token's depth from the current laser plane (eq. 6). With the heave known the
+translation is the least-squares mean (eq. 16), else eq. 17 solves for (u, v, w). The
+camera's rotation over the interval, ``exp([w dt]x)`` from the body rates, is removed
+exactly from the current rays first. Added to the paper: an exhaustive RANSAC over the
+single-token solutions picks the largest coherent group (the rigid seabed, even when tokens
+caught by drifting caustics move coherently too), then Tukey-biweight IRLS; and a floor for
+the errors all tokens share (caustic leakage, derotation, depth), which do not shrink with
+N: von Neumann's second difference of three estimates has covariance ``6 C`` for white
+errors ``C``, and its running mean over 6, less the least-squares part, is added.
 """
 
 from __future__ import annotations

@@ -1,26 +1,15 @@
 """The tracking image: illumination-invariant seabed texture (added to seed 001, section 5).
 
-The paper tracks raw intensity. Underwater the light (the lamps' fall-off, gain steps,
-caustics) multiplies the seabed's albedo, and the caustic network's folds drift with the
-surface waves, not with the seabed. The tokens (:mod:`.interest_areas`) and the line's
-rate (:mod:`companion.vision.line_rate`) therefore match on:
-
-1. a grey channel (the tokens use the green: underwater the red is dark and carries the
-   laser spots);
-2. log intensity, ``255 log(1 + I) / log(256)``: the light becomes an additive layer;
-3. a grey opening (erosion then dilation) by a ``ridge_px`` square: it removes bright
-   structures thinner than that — the caustics' folds — and keeps the seabed's texture
-   of dark marks and broad shading;
-4. a box high-pass (``highpass_px``) that removes the broad glow left around the folds
-   and any slow illumination change, so the correlation sees the albedo only.
-
-The image is defined on the frame extended by edge replication, so that it can be
-evaluated on any set of windows (:func:`tracking_windows`, what the tokens compute on
-most frames: their search windows cover a third of the frame) with exactly the values of
-the whole image (:func:`tracking_image`): each window is gathered with a margin of
-:func:`filter_margin` pixels — all the steps read around a pixel — into one mosaic, so
-the filters run once for all the windows. The mosaic is one row of windows: OpenCV's
-filters cost per row, and a wide mosaic has fewer rows than a tall one.
+The paper tracks raw intensity; underwater the light multiplies the albedo and the caustic
+folds drift with the surface waves, not with the seabed. The tokens and the line rate
+therefore match on (1) one channel (the tokens take the green: the red is dark and carries
+the laser spots), (2) log intensity, which turns the light into an additive layer, (3) a
+grey opening by a ``ridge_px`` square, which strips bright structures thinner than it —
+the folds — and keeps the dark marks, and (4) a box high-pass (``highpass_px``) against
+the remaining glow and slow light changes. :func:`tracking_windows` gives exactly the whole
+image's values on a set of windows (what the tokens need), gathered with a
+:func:`filter_margin` into one mosaic row so that the filters run once (OpenCV's filters
+cost per row).
 """
 
 from __future__ import annotations
@@ -65,9 +54,8 @@ def bright_ridge_ratio(channel: np.ndarray) -> float:
     """Bright over dark fine detail of the log image: the mean white top-hat (the log minus
     its 3 x 3 opening) over the mean black top-hat (its 3 x 3 closing minus the log).
 
-    A seabed's texture has as much fine dark detail as bright (the synthetic scenes:
-    0.86-1.04 on quarter-resolution frames); a caustic network adds bright ridges only
-    (1.46-1.99), so the ratio tells when steps 3 and 4 are needed.
+    A seabed's texture has about as much fine dark detail as bright, a caustic network
+    adds bright ridges only, so the ratio tells when steps 3 and 4 are needed.
     """
     img = cv2.LUT(channel, _LOG_LUT)
     k = np.ones((3, 3), np.uint8)
