@@ -5,11 +5,12 @@ never delays the vision loop. The I/O thread owns the :class:`Link`: it reads, d
 queue (VISION_POSITION_DELTA accumulates every frame, otherwise the newest estimate wins)
 and sends each message type once its minimum interval has elapsed. The autopilot is the
 first HEARTBEAT not from a GCS, onboard controller, gimbal or ADS-B unit nor with
-MAV_AUTOPILOT_INVALID (with ``source_system = 0`` its system id becomes ours). A heartbeat
-gap or time_boot_ms going backwards (a reboot) clears the attitude history; ATTITUDE is
-re-requested (SET_MESSAGE_INTERVAL) whenever it arrives at under half the wanted rate, at
-most every 2 s. system_status is STANDBY before the first delivery, ACTIVE while healthy,
-CRITICAL after; a new health text goes out as STATUSTEXT, at most one per second.
+MAV_AUTOPILOT_INVALID (with ``source_system = 0`` its system id becomes ours). A HEARTBEAT
+gap beyond ``heartbeat_timeout_s`` or time_boot_ms going backwards (a reboot) clears the
+attitude history; ATTITUDE is re-requested (SET_MESSAGE_INTERVAL) whenever it arrives at
+under half the wanted rate, at most every 2 s. system_status is STANDBY before the first
+delivery, ACTIVE while healthy, CRITICAL after; a new health text goes out as STATUSTEXT,
+at most one per second.
 """
 
 from __future__ import annotations
