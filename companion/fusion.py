@@ -1,15 +1,15 @@
 """Kalman fusion of token velocity, line-template velocity and laser altitude, and the gate.
 
-Two filters (filterpy), since the model separates horizontal and vertical motion:
+Two filters (:mod:`companion.kalman`), since the model separates horizontal and vertical motion:
 
 - velocity: state ``[u, v, a_u, a_v]``, body-frame surge and sway (m/s) and their rates
   (m/s^2), constant acceleration driven by white jerk. An ROV glides smoothly most of
   the time and then a thruster step changes its acceleration at once, which no single
-  process noise fits: an interacting multiple model (filterpy's ``IMMEstimator``) runs a
+  process noise fits: an interacting multiple model (``IMMEstimator``) runs a
   quiet model (``jerk_noise_mps3``) and a manoeuvre model (``maneuver_jerk_noise_mps3``)
   side by side and mixes them by how well each explains the measurements;
 - altitude: state ``[h, h_dot]``, metres above the seabed and its rate (up positive),
-  constant velocity driven by white vertical acceleration (filterpy ``KalmanFilter``).
+  constant velocity driven by white vertical acceleration (``KalmanFilter``).
 
 Both are predicted with the real interval between frames. The token and line-template
 velocities are displacements over the frame interval divided by it, i.e. the *mean*
@@ -37,8 +37,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import IMMEstimator, KalmanFilter
 
+from companion.kalman import IMMEstimator, KalmanFilter
 from companion.params import param
 from companion.types import Estimate, Measurement
 
@@ -123,27 +123,12 @@ def h_mean_velocity(dt: float) -> np.ndarray:
     return np.array([[1.0, 0.0, -dt / 2.0, 0.0], [0.0, 1.0, 0.0, -dt / 2.0]])
 
 
-class _KalmanFilter(KalmanFilter):
-    """filterpy's KalmanFilter with the measurement likelihood (which the IMM weighs the
-    models by) computed in closed form from the innovation ``y`` and its covariance
-    ``S``, instead of through scipy.stats on every update."""
-
-    @property
-    def log_likelihood(self) -> float:
-        if self._log_likelihood is None:
-            y, S = self.y[:, 0], self.S
-            _, logdet = np.linalg.slogdet(S)
-            self._log_likelihood = -0.5 * (float(y @ np.linalg.solve(S, y)) + logdet
-                                           + len(y) * math.log(2 * math.pi))
-        return self._log_likelihood
-
-
 class VelocityFilter:
     """IMM of two constant-acceleration models of (u, v)."""
 
     def __init__(self, params: FusionParams) -> None:
         self.params = params
-        self.filters = [_KalmanFilter(dim_x=4, dim_z=2) for _ in range(2)]
+        self.filters = [KalmanFilter(dim_x=4, dim_z=2) for _ in range(2)]
         p = params.maneuver_switch_probability
         self.imm = IMMEstimator(self.filters, mu=np.array([0.9, 0.1]),
                                 M=np.array([[1 - p, p], [p, 1 - p]]))

@@ -9,127 +9,140 @@ and the image patch W under it,
 insensitive to gain and offset. From the prediction the placements are climbed by steepest
 ascent over 3 x 3 neighbourhoods until a placement beats its eight neighbours: a local
 maximum, the one nearest the prediction. Nearly every prediction (linear motion) lies
-within a pixel of its peak (65 % on it, 33 % one pixel off in clear water), so about a
-dozen placements are computed per token instead of the search window's 81, in one
-compiled loop (numba) over all tokens: ~6 us per token against ~25 us for one
-``cv2.matchTemplate`` call, most of which is setting up its small Fourier transforms.
-The loop is compiled once per process, when the first tracker is made (~1 s; no cache
-on disk, so nothing depends on a writable directory).
+within a pixel of its peak, so about a dozen placements are computed per token instead of
+the search window's 81 — all tokens in one numpy step per ascent step (no compiler: see
+docs/decisions.md, 2026-12-15).
 """
 
 from __future__ import annotations
 
-import numba
+import cv2
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 FOUND, WEAK, BORDER, FLAT = 0, 1, 2, 3  # outcome of a token's search
 
-
-@numba.njit(nogil=True, fastmath=True)
-def _coefficient(win, y0, x0, tz, t_norm2):
-    """r at the placement (x0, y0) of the zero-mean template ``tz`` in ``win``."""
-    t = tz.shape[0]
-    num = np.float32(0.0)
-    s1 = np.float32(0.0)
-    s2 = np.float32(0.0)
-    for i in range(t):
-        for j in range(t):
-            w = win[y0 + i, x0 + j]
-            num += tz[i, j] * w
-            s1 += w
-            s2 += w * w
-    var = np.float64(s2) - np.float64(s1) * np.float64(s1) / (t * t)
-    den = np.sqrt(max(var, 0.0) * t_norm2)
-    return num / den if den > 1e-6 else 0.0
+# The 3 x 3 neighbourhood, row by row: the first of equal maxima wins, the centre (index 4)
+# only when no neighbour before it ties.
+_DY = np.repeat(np.arange(-1, 2), 3)
+_DX = np.tile(np.arange(-1, 2), 3)
 
 
-@numba.njit(nogil=True, fastmath=True)
-def climb(windows, templates, lo, hi, min_correlation, min_std, peak, hood, cut, outcome):
-    """Steepest ascent of r from the centre of each window (see the module docstring).
+class _Placements:
+    """r of N templates at chosen placements in their windows.
 
-    ``windows`` (N, S, S) and ``templates`` (N, t, t) float32, C-contiguous; placements
-    are template top-left pixels in the window, allowed in ``[lo[k], hi[k]]`` per axis
-    (x, y) — where the template lies inside the image. Writes per token: ``outcome``
-    (FOUND; WEAK: the peak is below ``min_correlation``; BORDER: the ascent reached the
-    border of the allowed placements, where the true peak may lie outside; FLAT: the
-    template cut at the peak has a standard deviation below ``min_std``), ``peak`` (x, y),
-    the 3 x 3 coefficients around it in ``hood`` (for the sub-pixel fit) and the patch at
-    the peak in ``cut`` (the token's next template).
+    The numerator ``sum T' W`` is one batched product per placement; the window sums
+    ``sum W`` and ``sum W^2`` come from integral images (float64: the term
+    ``sum W^2 - (sum W)^2 / n`` cancels badly in float32 on bright, low-contrast patches).
     """
-    n, side, _ = windows.shape
-    t = templates.shape[1]
-    o = side - t + 1
-    tz = np.empty((t, t), np.float32)
-    r = np.empty((o, o), np.float32)
-    seen = np.empty((o, o), np.bool_)
-    for k in range(n):
-        mean = np.float32(0.0)
-        for i in range(t):
-            for j in range(t):
-                mean += templates[k, i, j]
-        mean /= t * t
-        t_norm2 = 0.0
-        for i in range(t):
-            for j in range(t):
-                v = templates[k, i, j] - mean
-                tz[i, j] = v
-                t_norm2 += v * v
-        seen[:] = False
-        cx = min(max(o // 2, lo[k, 0]), hi[k, 0])
-        cy = min(max(o // 2, lo[k, 1]), hi[k, 1])
-        outcome[k] = BORDER
-        for _ in range(o * o):
-            if cx <= lo[k, 0] or cx >= hi[k, 0] or cy <= lo[k, 1] or cy >= hi[k, 1]:
-                break  # BORDER
-            bx, by, best = cx, cy, -2.0
-            for dy in range(-1, 2):
-                for dx in range(-1, 2):
-                    y, x = cy + dy, cx + dx
-                    if not seen[y, x]:
-                        r[y, x] = _coefficient(windows[k], y, x, tz, t_norm2)
-                        seen[y, x] = True
-                    if r[y, x] > best:
-                        bx, by, best = x, y, r[y, x]
-            if bx == cx and by == cy:
-                outcome[k] = FOUND if best >= min_correlation else WEAK
-                break
-            cx, cy = bx, by
-        peak[k, 0], peak[k, 1] = cx, cy
-        if outcome[k] != FOUND:
-            continue
-        for dy in range(3):
-            for dx in range(3):
-                hood[k, dy, dx] = r[cy + dy - 1, cx + dx - 1]
-        s1 = 0.0
-        s2 = 0.0
-        for i in range(t):
-            for j in range(t):
-                w = windows[k, cy + i, cx + j]
-                cut[k, i, j] = w
-                s1 += w
-                s2 += w * w
-        if s2 / (t * t) - (s1 / (t * t)) ** 2 < min_std * min_std:
-            outcome[k] = FLAT
+
+    def __init__(self, windows: np.ndarray, templates: np.ndarray) -> None:
+        n, side, _ = windows.shape
+        t = templates.shape[1]
+        tz = templates.astype(np.float64)
+        tz -= tz.mean(axis=(1, 2), keepdims=True)
+        self.t_norm2 = np.einsum("kij,kij->k", tz, tz)
+        self.tz = tz.astype(np.float32).reshape(n, t * t, 1)
+        # One integral image of the windows stacked vertically: a box never spans two.
+        s1, s2 = cv2.integral2(windows.reshape(n * side, side), sdepth=cv2.CV_64F,
+                               sqdepth=cv2.CV_64F)
+        self.s1 = _per_window(s1, n, side)
+        self.s2 = _per_window(s2, n, side)
+        self.views = sliding_window_view(windows, (t, t), axis=(1, 2))
+        self.t = t
+
+    def r(self, k: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        t = self.t
+        w = self.views[k, y, x].reshape(len(k), 1, t * t)
+        num = np.matmul(w, self.tz[k]).ravel()
+        s1 = _box(self.s1, k, y, x, t)
+        var = np.maximum(_box(self.s2, k, y, x, t) - s1 * s1 / (t * t), 0.0)
+        den = np.sqrt(var * self.t_norm2[k])
+        return np.where(den > 1e-6, num / np.maximum(den, 1e-300), 0.0)
+
+
+def _per_window(integral: np.ndarray, n: int, side: int) -> np.ndarray:
+    """(n, side + 1, side + 1) views of a stacked integral image, one per window."""
+    rows = np.arange(n)[:, None] * side + np.arange(side + 1)[None, :]
+    return integral[rows]
+
+
+def _box(c: np.ndarray, k: np.ndarray, y: np.ndarray, x: np.ndarray, t: int) -> np.ndarray:
+    return c[k, y + t, x + t] - c[k, y, x + t] - c[k, y + t, x] + c[k, y, x]
 
 
 def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.ndarray,
           min_correlation: float, min_std: float
           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`climb` on N windows: outcome (N,), peak placements (N, 2) ``(x, y)``, 3 x 3
-    neighbourhoods (N, 3, 3) and next templates (N, t, t) (valid where FOUND)."""
-    n, t = len(windows), templates.shape[1]
-    peak = np.zeros((n, 2), np.int64)
+    """Steepest ascent of r from the centre of each window (see the module docstring).
+
+    Parameters
+    ----------
+    windows, templates : ndarray (N, S, S) and (N, t, t)
+        Search windows and templates, any real dtype.
+    lo, hi : ndarray (N, 2)
+        Allowed template top-left placements in the window, ``[lo, hi]`` per axis (x, y):
+        where the template lies inside the image.
+    min_correlation, min_std : float
+        Peaks below ``min_correlation`` are WEAK; a patch at the peak whose standard
+        deviation is below ``min_std`` is FLAT.
+
+    Returns
+    -------
+    outcome : ndarray (N,)
+        FOUND; WEAK; BORDER (the ascent reached the border of the allowed placements,
+        where the true peak may lie outside); FLAT.
+    peak : ndarray (N, 2)
+        Placement ``(x, y)`` where the ascent stopped.
+    hood : ndarray (N, 3, 3) float32
+        The coefficients around the peak (for the sub-pixel fit), valid where FOUND.
+    cut : ndarray (N, t, t) float32
+        The patch at the peak (the token's next template), valid where FOUND.
+    """
+    windows = np.asarray(windows, np.float32)
+    n, side, _ = windows.shape
+    t = templates.shape[1]
+    o = side - t + 1
+    place = _Placements(windows, np.asarray(templates))
+    r = np.zeros((n, o, o))
+    seen = np.zeros((n, o, o), bool)
+    lo = np.asarray(lo, np.int64)
+    hi = np.asarray(hi, np.int64)
+    cx = np.clip(np.full(n, o // 2), lo[:, 0], hi[:, 0])
+    cy = np.clip(np.full(n, o // 2), lo[:, 1], hi[:, 1])
+    outcome = np.full(n, BORDER, np.int64)
+    active = np.arange(n)
+    for _ in range(o * o):  # each step climbs strictly: never more steps than placements
+        inside = ((cx[active] > lo[active, 0]) & (cx[active] < hi[active, 0])
+                  & (cy[active] > lo[active, 1]) & (cy[active] < hi[active, 1]))
+        active = active[inside]  # the others stay BORDER
+        if not active.size:
+            break
+        k = np.repeat(active, 9)
+        y = (cy[active, None] + _DY).ravel()
+        x = (cx[active, None] + _DX).ravel()
+        new = ~seen[k, y, x]
+        r[k[new], y[new], x[new]] = place.r(k[new], y[new], x[new])
+        seen[k[new], y[new], x[new]] = True
+        vals = r[k, y, x].reshape(-1, 9)
+        best = vals.argmax(axis=1)
+        stay = best == 4
+        done = active[stay]
+        outcome[done] = np.where(vals[stay, 4] >= min_correlation, FOUND, WEAK)
+        moving, step = active[~stay], best[~stay]
+        cx[moving] += _DX[step]
+        cy[moving] += _DY[step]
+        active = moving
+    peak = np.stack([cx, cy], axis=1)
     hood = np.zeros((n, 3, 3), np.float32)
     cut = np.zeros((n, t, t), np.float32)
-    outcome = np.zeros(n, np.int64)
-    climb(np.ascontiguousarray(windows, dtype=np.float32),
-          np.ascontiguousarray(templates, dtype=np.float32),
-          np.ascontiguousarray(lo, dtype=np.int64), np.ascontiguousarray(hi, dtype=np.int64),
-          float(min_correlation), float(min_std), peak, hood, cut, outcome)
+    found = np.flatnonzero(outcome == FOUND)
+    if found.size:
+        ky, kx = cy[found], cx[found]
+        hood[found] = r[found[:, None, None], ky[:, None, None] + _DY.reshape(3, 3),
+                        kx[:, None, None] + _DX.reshape(3, 3)]
+        cut[found] = sliding_window_view(windows, (t, t), axis=(1, 2))[found, ky, kx]
+        c = cut[found].astype(np.float64)
+        flat = c.var(axis=(1, 2)) < min_std * min_std
+        outcome[found[flat]] = FLAT
     return outcome, peak, hood, cut
-
-
-def compile_now() -> None:
-    """Compile :func:`climb` (about a second) before the first frame needs it."""
-    track(np.zeros((1, 7, 7), np.float32), np.zeros((1, 5, 5), np.float32),
-          np.zeros((1, 2), np.int64), np.full((1, 2), 2, np.int64), 0.5, 0.0)

@@ -162,7 +162,6 @@ class TokenTracker:
         self._t = params.template_px
         self.caustics: bool | None = None  # whether the caustic filters are on
         self._cells, self._cell_members, self._centres = self._cell_layout()
-        correlation.compile_now()
         self.reset()
 
     def _cell_layout(self) -> tuple[list[tuple[int, int]], np.ndarray, np.ndarray]:
