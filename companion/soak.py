@@ -1,10 +1,11 @@
 """Soak test: run the service for a long time and watch for leaks, drift and exceptions.
 
-``python -m companion.soak --minutes M [--out FILE]`` starts ``companion run --fast`` on a
-synthetic scene in a subprocess, with a small autopilot peer (HEARTBEAT 1 Hz, ATTITUDE
-50 Hz over loopback UDP) in a thread of this process, and samples the service every few
-seconds: resident memory (``/proc/PID/status`` VmRSS), open file descriptors
-(``/proc/PID/fd``), frames/s from its status line, and CPU time per frame.
+``python -m companion.soak --minutes M [--source S] [--out FILE]`` starts ``companion run
+--fast`` on a synthetic scene or a video file (looped) in a subprocess, with a small
+autopilot peer (HEARTBEAT 1 Hz, ATTITUDE 50 Hz over loopback UDP) in a thread of this
+process, and samples the service every few seconds: resident memory
+(``/proc/PID/status`` VmRSS), open file descriptors (``/proc/PID/fd``), frames/s from its
+status line, and CPU time per frame.
 
 Verdict (after a warm-up of a fifth of the run, at least 10 s):
 - memory and descriptors: no growth beyond ``--max-growth`` (5 %) over the first sample
@@ -152,7 +153,8 @@ def soak(minutes: float, source: str, interval_s: float, max_growth: float,
     peer.start()
     with tempfile.TemporaryDirectory(prefix="soak-") as tmp:
         cfg = Path(tmp) / "soak.toml"
-        cfg.write_text(f"[service]\nstatus_interval_s = {STATUS_INTERVAL_S}\n")
+        cfg.write_text(f"[service]\nstatus_interval_s = {STATUS_INTERVAL_S}\n"
+                       "loop_video = true\n")
         err_path = Path(tmp) / "service.stderr"
         with open(err_path, "w") as err:
             proc = subprocess.Popen(

@@ -38,6 +38,9 @@ class ServiceParams:
         True, "play video files and the synthetic scene at their frame rate (false: as "
         "fast as frames can be processed)"
     )
+    loop_video: bool = param(
+        False, "play a video file again from its start when it ends (soaks, demos)"
+    )
     exposure: float = param(
         -1.0, "camera exposure (cv2.CAP_PROP_EXPOSURE); -1 leaves the camera's automatic "
         "exposure", lo=-1.0, hi=100000

@@ -78,7 +78,8 @@ class VideoCaptureSource:
 
     Files are played at their own frame rate when ``realtime`` (as a camera would deliver
     them), else as fast as they are read; at the end of a file ``read`` returns None
-    and ``finished`` is set.
+    and ``finished`` is set (or, with ``loop_video``, the file starts again, its frames'
+    times going on).
     """
 
     def __init__(self, target: int | str, camera: CameraParams, service: ServiceParams,
@@ -115,6 +116,9 @@ class VideoCaptureSource:
         if self._cap is None:
             return None
         ok, image = self._cap.read()
+        if not ok and self.is_file and self.service.loop_video:
+            self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+            ok, image = self._cap.read()
         if not ok:
             if self.is_file:
                 self.finished = True

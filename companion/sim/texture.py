@@ -7,7 +7,12 @@ wavelengths per tile and pebbles near an edge are drawn again on the opposite si
 
 from __future__ import annotations
 
+import hashlib
+import os
+import tempfile
+from collections.abc import Callable
 from functools import lru_cache
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -94,6 +99,37 @@ def _draw_pebbles(img: np.ndarray, rng: np.random.Generator, density: np.ndarray
                     cv2.ellipse(img, c, axes, ang, 0, 360, colour, -1, cv2.LINE_AA)
 
 
+def cache_dir() -> Path:
+    """Where built textures are kept: ``$COMPANION_CACHE_DIR``, systemd's
+    ``$CACHE_DIRECTORY`` (the unit's CacheDirectory=), else ``$XDG_CACHE_HOME/companion``."""
+    for var in ("COMPANION_CACHE_DIR", "CACHE_DIRECTORY"):
+        if os.environ.get(var):
+            return Path(os.environ[var].split(":")[0])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "companion"
+
+
+def _cached(name: str, build: Callable[[], np.ndarray]) -> np.ndarray:
+    """``build()``, kept on disk after the first time and memory-mapped afterwards: only
+    the pages a render touches are read. The file name carries a hash of this module, so
+    a change of the texture code builds anew; an unwritable cache only costs the build."""
+    tag = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:12]
+    path = cache_dir() / f"{name}-{tag}.npy"
+    try:
+        return np.load(path, mmap_mode="r")
+    except (OSError, ValueError):
+        pass
+    img = build()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as f:
+            np.save(f, img)
+        os.replace(f.name, path)
+    except OSError:
+        pass
+    return img
+
+
 @lru_cache(maxsize=2)
 def seabed_texture(seed: int, size: int = SEABED_SIZE) -> np.ndarray:
     """Natural-looking seabed albedo under white light, BGR uint8, periodic.
@@ -103,6 +139,10 @@ def seabed_texture(seed: int, size: int = SEABED_SIZE) -> np.ndarray:
     (1-8 texels, 1.5-12 mm) is added at full resolution with a 9 % std, so that every
     scale carries texture for correlation templates at 0.4-1.5 m altitude.
     """
+    return _frozen(_cached(f"seabed-{seed}-{size}", lambda: _build_seabed(seed, size)))
+
+
+def _build_seabed(seed: int, size: int) -> np.ndarray:
     rng = np.random.default_rng([seed, 1])
     n = size // 4
     coarse = fractal_noise(rng, n, [4, 8, 16, 32, 64, 128], 0.4)
@@ -122,7 +162,7 @@ def seabed_texture(seed: int, size: int = SEABED_SIZE) -> np.ndarray:
     img *= (1.0 + 0.09 * grain)[..., None]
     density = upsample_periodic(0.9 * gravel * (1.0 - 0.7 * patches), 4)
     _draw_pebbles(img, rng, density)
-    return _frozen(np.clip(img, 0, 255).astype(np.uint8))
+    return np.clip(img, 0, 255).astype(np.uint8)
 
 
 @lru_cache(maxsize=2)
@@ -132,8 +172,8 @@ def seabed_texture_half(seed: int, size: int = SEABED_SIZE) -> np.ndarray:
     Its texel ``a`` covers level-0 texels ``2a, 2a + 1``: centred half a level-0 texel
     beyond ``2a``.
     """
-    return _frozen(cv2.resize(seabed_texture(seed, size), (size // 2, size // 2),
-                              interpolation=cv2.INTER_AREA))
+    return _frozen(_cached(f"seabed-half-{seed}-{size}", lambda: cv2.resize(
+        seabed_texture(seed, size), (size // 2, size // 2), interpolation=cv2.INTER_AREA)))
 
 
 @lru_cache(maxsize=4)
