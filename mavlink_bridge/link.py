@@ -28,6 +28,11 @@ log = logging.getLogger("mavlink_bridge")
 _SIGNING_EPOCH = 1420070400  # 2015-01-01, the MAVLink signing timestamp's origin
 
 
+def signing_timestamp() -> int:
+    """MAVLink signing time now: 10 µs units since 2015-01-01."""
+    return int(max(0.0, time.time() - _SIGNING_EPOCH) * 1e5)
+
+
 class Link:
     def __init__(self, connection: str, *, source_system: int, source_component: int,
                  write_timeout_s: float = 0.05, reconnect_min_s: float = 0.1,
@@ -41,11 +46,7 @@ class Link:
         self.mav = mavlink2.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         self.mav.robust_parsing = True
         if signing_key is not None:
-            s = self.mav.signing
-            s.secret_key = signing_key
-            s.sign_outgoing = True
-            s.allow_unsigned_callback = reject_unsigned
-            s.timestamp = int(max(0.0, time.time() - _SIGNING_EPOCH) * 1e5)  # 10 µs units
+            self.enable_signing(signing_key)
         self.transport: Transport | None = None
         self._next_attempt = 0.0
         self._backoff = reconnect_min_s
@@ -55,6 +56,15 @@ class Link:
         self.sent: Counter[str] = Counter()
         self.received: Counter[str] = Counter()
         self.counts: Counter[str] = Counter()  # bad_bytes, parse_errors, ...
+
+    def enable_signing(self, key: bytes) -> None:
+        """Sign everything sent from now on and refuse unsigned messages (counted as
+        ``signature_rejected``)."""
+        s = self.mav.signing
+        s.secret_key = key
+        s.sign_outgoing = True
+        s.allow_unsigned_callback = reject_unsigned
+        s.timestamp = signing_timestamp()
 
     @property
     def is_open(self) -> bool:

@@ -52,6 +52,12 @@ def set_message_interval(target: tuple[int, int], msg_id: int, rate_hz: float):
     )
 
 
+def setup_signing(target: tuple[int, int], key: bytes, timestamp: int):
+    """SETUP_SIGNING (256): ArduPilot stores the key with the timestamp (10 µs units since
+    2015) and signs with it at once on every link (GCS_Signing.cpp)."""
+    return mavlink2.MAVLink_setup_signing_message(target[0], target[1], list(key), timestamp)
+
+
 def velocity_ned(est: Estimate, att: Attitude, heave_var: float):
     """NED velocity and its covariance from the body (u, v, 0) and the attitude.
 

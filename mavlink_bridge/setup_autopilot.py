@@ -3,6 +3,7 @@
   companion setup-autopilot --mavlink CONN [--yes] [--save FILE] [--latency-ms N]
                             [--range-m MIN MAX]
   companion setup-autopilot --mavlink CONN --restore FILE [--yes]
+  companion setup-autopilot --mavlink CONN --signing KEYFILE [--config FILE]
 
 Wanted (DESIGN.md "What goes to the autopilot"): rangefinder 1 on MAVLink looking down
 (RNGFND1_TYPE=10, RNGFND1_ORIENT=25, its range in RNGFND1_MIN_CM/RNGFND1_MAX_CM (cm, 4.5)
@@ -16,8 +17,9 @@ other than y/yes, or no stdin, writes nothing), saves the old values first (``--
 default ``autopilot-params-YYYYmmdd-HHMMSS.parm``; "NAME VALUE" lines, the .parm format
 that ``--restore`` reads), verifies every write by the PARAM_VALUE that answers it, and
 names the changes that need a reboot. A parameter the autopilot does not have is reported,
-never guessed. Exit status: 0 done, 1 not confirmed, 2 a parameter missing, 3 a write not
-verified, 4 no autopilot.
+never guessed. ``--signing`` (see :func:`install_signing`) replaces the parameter work.
+Exit status: 0 done, 1 not confirmed, 2 a parameter missing, 3 a write (or the autopilot's
+signing) not verified, 4 no autopilot.
 """
 
 from __future__ import annotations
@@ -27,8 +29,11 @@ import sys
 import time
 from pathlib import Path
 
-from mavlink_bridge.link import Link
+from mavlink_bridge import messages
+from mavlink_bridge.config import MavlinkConfigError
+from mavlink_bridge.link import Link, signing_timestamp
 from mavlink_bridge.param_protocol import ParamClient, as_float32, wait_for_autopilot
+from mavlink_bridge.signing import new_key_file, set_key_in_config
 
 NEEDS_REBOOT = {"RNGFND1_TYPE", "VISO_TYPE", "AHRS_EKF_TYPE", "EK3_ENABLE"}
 # EKF3 uses body odometry only while (arrival - VISO_DELAY_MS) is under 200 ms old, and we
@@ -106,11 +111,23 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--timeout", type=float, default=1.0, help="seconds per parameter try")
     ap.add_argument("--retries", type=int, default=3)
     ap.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the autopilot")
+    ap.add_argument("--signing", metavar="KEYFILE",
+                    help="install MAVLink 2 signing: the key in KEYFILE (made if missing) on "
+                    "the autopilot (SETUP_SIGNING) and, with --config, in the companion's")
+    ap.add_argument("--config", help="companion configuration file that gets "
+                    "[mavlink] signing_key_file = KEYFILE (with --signing)")
     return ap.parse_args(argv)
 
 
 def main(argv: list[str]) -> int:
     args = parse_args(argv)
+    key = None
+    if args.signing:
+        try:
+            key = new_key_file(args.signing)
+        except MavlinkConfigError as e:
+            print(f"companion: {e}", file=sys.stderr)
+            return 2
     link = Link(args.mavlink, source_system=OUR_SYSTEM, source_component=OUR_COMPONENT)
     try:
         target = wait_for_autopilot(link, args.wait)
@@ -118,10 +135,36 @@ def main(argv: list[str]) -> int:
             print(f"no autopilot HEARTBEAT on {args.mavlink} within {args.wait:g} s")
             return 4
         link.mav.srcSystem = target[0]
+        if key is not None:
+            return install_signing(link, target, key, args)
         client = ParamClient(link, target, args.timeout, args.retries)
         return _run(args, client)
     finally:
         link.close()
+
+
+def install_signing(link: Link, target: tuple[int, int], key: bytes,
+                    args: argparse.Namespace) -> int:
+    """Send SETUP_SIGNING with ``key``, then sign our own traffic and wait for a HEARTBEAT
+    from the autopilot that carries a valid signature (unsigned ones are now refused);
+    only then write the key file's path into ``--config``.
+
+    ArduPilot keeps the key in its storage and signs at once on every link; it always
+    accepts unsigned traffic on its first (USB) link. Set the key over USB or a trusted
+    link: SETUP_SIGNING itself travels in clear.
+    """
+    link.send(messages.setup_signing(target, key, signing_timestamp()))
+    link.enable_signing(key)
+    if wait_for_autopilot(link, args.wait) != target:
+        print(f"the autopilot sent no signed HEARTBEAT within {args.wait:g} s after "
+              "SETUP_SIGNING; the companion's configuration is unchanged")
+        return 3
+    print(f"signing on: the autopilot signs with the key in {args.signing}; "
+          f"{link.counts.get('signature_rejected', 0)} unsigned messages refused meanwhile")
+    if args.config:
+        set_key_in_config(args.config, args.signing)
+        print(f"{args.config}: [mavlink] signing_key_file = {args.signing}")
+    return 0
 
 
 def _run(args: argparse.Namespace, client: ParamClient) -> int:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+import secrets
 import stat
 from pathlib import Path
 
@@ -53,3 +54,42 @@ def load_signing_key(path: str | Path) -> bytes:
 def reject_unsigned(_mav: object, _msg_id: int) -> bool:
     """pymavlink's allow_unsigned_callback: with signing on, accept no unsigned message."""
     return False
+
+
+def new_key_file(path: str | Path) -> bytes:
+    """The key in ``path`` if the file exists (:func:`load_signing_key`), else a new random
+    32-byte key written there as 64 hex digits, mode 0600 from its creation."""
+    path = Path(path)
+    if path.exists():
+        return load_signing_key(path)
+    key = secrets.token_bytes(32)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(key.hex() + "\n")
+    except OSError as e:
+        raise MavlinkConfigError(f"signing key file {path}: {e.strerror or e}") from e
+    return key
+
+
+def set_key_in_config(config: str | Path, key_path: str | Path) -> None:
+    """Point ``[mavlink] signing_key_file`` of the TOML file ``config`` at ``key_path``,
+    editing the text in place (comments kept); the section is added if missing."""
+    config = Path(config)
+    text = config.read_text() if config.exists() else ""
+    line = f'signing_key_file = "{Path(key_path).resolve()}"'
+    out, section, done = [], None, False
+    for row in text.splitlines():
+        stripped = row.strip()
+        if stripped.startswith("[") and stripped.endswith("]"):
+            if section == "mavlink" and not done:
+                out.append(line)
+                done = True
+            section = stripped[1:-1].strip()
+        elif section == "mavlink" and re.match(r"signing_key_file\s*=", stripped):
+            row, done = line, True
+        out.append(row)
+    if not done:
+        out += [line] if section == "mavlink" else ["", "[mavlink]", line]
+    config.write_text("\n".join(out) + "\n")

@@ -66,6 +66,8 @@ def parse_args(argv):
     ap.add_argument("--param-state", help="file the table is written to after every change")
     ap.add_argument("--record", required=True, help="JSON-lines file of what is received")
     ap.add_argument("--signing-key-hex", help="sign outgoing messages with this key")
+    ap.add_argument("--accept-setup-signing", action="store_true",
+                    help="take the key of a SETUP_SIGNING and require signed traffic after")
     ap.add_argument("--duration", type=float, default=60.0)
     return ap.parse_args(argv)
 
@@ -131,6 +133,9 @@ def main(argv):
                 break
             kind = m.get_type()
             if kind == "BAD_DATA":
+                if "signature" in str(m.reason):  # refused once signing is required
+                    record.write(json.dumps({"mono": time.monotonic(),
+                                             "type": "REFUSED_UNSIGNED"}) + "\n")
                 continue
             buf = m.get_msgbuf()
             record.write(json.dumps({
@@ -140,6 +145,12 @@ def main(argv):
                 "verified": bool(m.get_signed()), "payload_len": buf[1],
                 "fields": m.to_dict(),
             }) + "\n")
+            if kind == "SETUP_SIGNING" and a.accept_setup_signing:
+                # As ArduPilot: store the key and sign at once; from then on refuse
+                # unsigned messages (this peer plays a non-USB link).
+                conn.setup_signing(bytes(m.secret_key), sign_outgoing=True,
+                                   allow_unsigned_callback=lambda *_: False,
+                                   initial_timestamp=m.initial_timestamp)
             if kind == "COMMAND_LONG" and m.command == 511 and int(m.param1) == 30:
                 if m.param2 > 0:
                     att_hz = 1e6 / m.param2

@@ -85,3 +85,76 @@ def test_no_autopilot_is_reported(capsys):
     rc = setup_autopilot.main(["--mavlink", f"udpout:127.0.0.1:{free_udp_port()}",
                                "--wait", "0.5"])
     assert rc == 4 and "no autopilot HEARTBEAT" in capsys.readouterr().out
+
+
+def _signing_peer(tmp_path, *extra):
+    port = free_udp_port()
+    peer = Peer(tmp_path, "--udpin", f"127.0.0.1:{port}", "--hb-hz", "5", *extra)
+    return f"udpout:127.0.0.1:{port}", peer
+
+
+def test_signing_installs_the_key_on_the_autopilot_and_in_the_config(tmp_path, capsys):
+    import os
+    import stat
+    import time
+
+    from mav_peer import wait_for
+    from pymavlink import mavutil
+
+    from companion.config import load_config
+    from mavlink_bridge.link import Link
+
+    conn, peer = _signing_peer(tmp_path, "--accept-setup-signing")
+    keyfile, cfg = tmp_path / "keys" / "signing.key", tmp_path / "companion.toml"
+    cfg.write_text("# the vehicle's settings\n[service]\nstatus_interval_s = 2.0\n")
+    try:
+        rc = setup_autopilot.main(["--mavlink", conn, "--signing", str(keyfile),
+                                   "--config", str(cfg), "--wait", "5"])
+        out = capsys.readouterr().out
+        assert rc == 0, out
+        key = bytes.fromhex(keyfile.read_text().strip())
+        assert len(key) == 32 and stat.S_IMODE(os.stat(keyfile).st_mode) == 0o600
+        setup = peer.messages("SETUP_SIGNING")
+        assert len(setup) == 1 and bytes(setup[0]["fields"]["secret_key"]) == key
+        assert (setup[0]["fields"]["target_system"], setup[0]["fields"]["target_component"]) \
+            == (1, 1)
+        assert setup[0]["fields"]["initial_timestamp"] > 11 * 365 * 86400 * 1e5  # after 2026
+        config = load_config(cfg)
+        assert config.mavlink.signing_key_file == str(keyfile.resolve())
+        assert config.service.status_interval_s == 2.0  # the rest of the file kept
+        # The vehicle now refuses an unsigned sender and counts it ...
+        plain = mavutil.mavlink_connection(conn, source_system=1, source_component=191)
+        for _ in range(5):
+            plain.mav.heartbeat_send(18, 8, 0, 0, 0)
+            time.sleep(0.02)
+        assert wait_for(lambda: len(peer.messages("REFUSED_UNSIGNED")) >= 5, 3.0)
+        plain.close()
+        # ... and talks with the companion's signed link, both ways verified.
+        link = Link(conn, source_system=1, source_component=197, signing_key=key)
+        got = []
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and not got:
+            link.ensure_open(time.monotonic())
+            link.send(setup_autopilot.messages.heartbeat(4))
+            got = [m for m in link.wait(0.2) if m.get_type() == "HEARTBEAT"]
+        link.close()
+        assert got and all(m.get_signed() for m in got)
+        ours = [m for m in peer.messages("HEARTBEAT") if m["src"] == [1, 197]]
+        assert ours and ours[-1]["verified"]
+    finally:
+        peer.stop()
+
+
+def test_signing_not_confirmed_leaves_the_config_alone(tmp_path, capsys):
+    conn, peer = _signing_peer(tmp_path)  # an autopilot that ignores SETUP_SIGNING
+    keyfile, cfg = tmp_path / "signing.key", tmp_path / "companion.toml"
+    cfg.write_text("[mavlink]\nsigning_key_file = \"\"\n")
+    try:
+        rc = setup_autopilot.main(["--mavlink", conn, "--signing", str(keyfile),
+                                   "--config", str(cfg), "--wait", "2"])
+    finally:
+        peer.stop()
+    assert rc == 3
+    assert "no signed HEARTBEAT" in capsys.readouterr().out
+    assert cfg.read_text() == "[mavlink]\nsigning_key_file = \"\"\n"
+    assert len(bytes.fromhex(keyfile.read_text().strip())) == 32  # kept for the next try
