@@ -1,34 +1,16 @@
 """Kalman fusion of token velocity, line-template velocity and laser altitude, and the gate.
 
-Two filters (:mod:`companion.kalman`), since the model separates horizontal and vertical motion:
-
-- velocity: state ``[u, v, a_u, a_v]``, body-frame surge and sway (m/s) and their rates
-  (m/s^2), constant acceleration driven by white jerk. An ROV glides smoothly most of
-  the time and then a thruster step changes its acceleration at once, which no single
-  process noise fits: an interacting multiple model (``IMMEstimator``) runs a
-  quiet model (``jerk_noise_mps3``) and a manoeuvre model (``maneuver_jerk_noise_mps3``)
-  side by side and mixes them by how well each explains the measurements;
-- altitude: state ``[h, h_dot]``, metres above the seabed and its rate (up positive),
-  constant velocity driven by white vertical acceleration (``KalmanFilter``).
-
-Both are predicted with the real interval between frames. The token and line-template
-velocities are displacements over the frame interval divided by it, i.e. the *mean*
-velocity over [t - dt, t]; with constant acceleration that is ``u - a_u dt / 2``, the
-measurement row used, so the fused velocity is the one at the frame's time, without the
-raw channels' half-frame lag.
-
-Every measurement is gated on its innovation's Mahalanobis distance — the paper's
-"maximum difference" filter (seed 000 section V-C) done with the covariance: beyond the
-gate it counts as if it lay on the gate (bounded influence). A channel rejected
-``max_rejections`` times in a row is re-initialised: its own estimator when another
-channel kept the state supported meanwhile (:attr:`Fusion.channels_to_reset`), else the
-state, from it. A channel whose innovations stay larger than its covariance claims,
-relative to the other channel, has its covariance scaled up (covariance matching).
-
-The gate (DESIGN.md): speed is sent only while the image is usable, a velocity
-measurement arrived within ``max_gap_s`` and the velocity's standard deviation is below
-``max_speed_sigma_mps``; when it reopens after a gap the velocity restarts from the
-first measurement and ``reset_counter`` increases by one. Altitude likewise.
+Velocity ``[u, v, a_u, a_v]`` (body frame) is an IMM (``IMMEstimator``, companion.kalman) of a quiet
+and a manoeuvre constant-acceleration model: an ROV glides, then a thruster step changes
+its acceleration at once, which no single process noise fits. Altitude ``[h, h_dot]`` is a
+constant-velocity ``KalmanFilter``. A frame pair measures the mean velocity over
+[t - dt, t], hence the measurement row ``u - a_u dt / 2``: the fused velocity is the one at
+the frame's time. Measurements are gated on their innovation's Mahalanobis distance (seed
+000 §V-C's "maximum difference" filter, with the covariance) and count as lying on the gate
+beyond it; a channel rejected ``max_rejections`` times running is re-initialised, one whose
+innovations outgrow its covariance has it scaled up. The gate (DESIGN.md): speed goes out
+only while the image is usable, data is fresher than ``max_gap_s`` and the sigma is below
+``max_speed_sigma_mps``; reopening restarts the velocity and bumps ``reset_counter``.
 """
 
 from __future__ import annotations

@@ -1,22 +1,16 @@
 """Soak test: run the service for a long time and watch for leaks, drift and exceptions.
 
-``python -m companion.soak --minutes M [--source S] [--out FILE]`` starts ``companion run
---fast`` on a synthetic scene or a video file (looped) in a subprocess, with a small
-autopilot peer (HEARTBEAT 1 Hz, ATTITUDE 50 Hz over loopback UDP) in a thread of this
-process, and samples the service every few seconds: resident memory
-(``/proc/PID/status`` VmRSS), open file descriptors (``/proc/PID/fd``), frames/s from its
-status line, and CPU time per frame.
-
-Verdict (after a warm-up of a fifth of the run, at least 10 s):
-- memory and descriptors: no growth beyond ``--max-growth`` (5 %) over the first sample
-  after the warm-up (descriptors: none at all beyond +2);
-- frame time: the CPU time per frame of the second half after warm-up within
-  ``--max-drift`` (15 %) of the first half's — CPU per frame, not wall time per frame,
-  because on a shared machine frames/s measure the neighbours as much as the service
-  (frames/s are in the table);
-- zero exceptions: no ``Traceback`` and no ERROR line on the service's stderr, the
-  service alive to the end and VISION_POSITION_DELTA (body odometry) still arriving at the peer.
-Exit status 0 when the verdict is PASS, 1 otherwise.
+``python -m companion.soak --minutes M [--source S] [--out FILE]`` runs ``companion run
+--fast`` on a synthetic scene or a video file (looped) in a subprocess, against a small
+autopilot peer (HEARTBEAT, ATTITUDE over loopback UDP) in this process, and samples its
+resident memory (VmRSS, and RssAnon: the heap), open descriptors, frames/s and CPU time per
+frame. After a warm-up (a fifth of the run, at least 10 s) it passes when the heap and the
+descriptors do not grow (``--max-growth``; descriptors at most +2; mapped files such as the
+scene's cached textures page in and are no leak), VmRSS stays within ``--max-rss-mb``, the
+CPU time per frame of the second half stays within ``--max-drift`` of the first half's (CPU,
+not wall time: on a shared machine frames/s measure the neighbours too), and the service
+stays alive, logs no Traceback or ERROR and VISION_POSITION_DELTA keeps arriving at the
+peer. Exit status 0 on PASS, 1 otherwise.
 """
 
 from __future__ import annotations
@@ -49,6 +43,7 @@ class Sample:
     fps: float  # mean of the status lines since the previous sample
     cpu_ms_per_frame: float
     vpd: int  # VISION_POSITION_DELTA received by the peer since the previous sample
+    anon_kb: int = 0  # RssAnon: the heap; VmRSS also holds mapped files (textures, libraries)
 
 
 class Peer(threading.Thread):
@@ -95,9 +90,9 @@ class Peer(threading.Thread):
                     pass
 
 
-def _rss_kb(pid: int) -> int:
+def _rss_kb(pid: int, field: str = "VmRSS") -> int:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(field + ":"):
             return int(line.split()[1])
     return 0
 
@@ -112,7 +107,8 @@ def _fps_values(text: str) -> list[float]:
 
 
 def verdict(samples: list[Sample], stderr: str, alive: bool, duration_s: float,
-            max_growth: float, max_drift: float) -> tuple[bool, list[str]]:
+            max_growth: float, max_drift: float, max_rss_mb: float = 0.0
+            ) -> tuple[bool, list[str]]:
     """PASS/FAIL and one line per criterion."""
     warm = max(10.0, 0.2 * duration_s)
     after = [s for s in samples if s.t >= warm and s.fps > 0]
@@ -120,7 +116,9 @@ def verdict(samples: list[Sample], stderr: str, alive: bool, duration_s: float,
     if len(after) < 4:
         return False, [f"FAIL: only {len(after)} samples after the {warm:.0f} s warm-up"]
     base = after[0]
-    rss_growth = (max(s.rss_kb for s in after) - base.rss_kb) / base.rss_kb
+    # Growth of the heap (RssAnon): memory-mapped files, such as the synthetic scene's
+    # cached textures, page in as the view moves over them and are no leak.
+    rss_growth = (max(s.anon_kb for s in after) - base.anon_kb) / max(base.anon_kb, 1)
     fd_growth = max(s.fds for s in after) - base.fds
     half = len(after) // 2
     first = statistics.median(s.cpu_ms_per_frame for s in after[:half])
@@ -130,7 +128,7 @@ def verdict(samples: list[Sample], stderr: str, alive: bool, duration_s: float,
     fps2 = statistics.median(s.fps for s in after[half:])
     errors = [line for line in stderr.splitlines() if "Traceback" in line or " ERROR " in line]
     checks = [
-        (rss_growth <= max_growth, f"memory: VmRSS {base.rss_kb} kB after warm-up, growth "
+        (rss_growth <= max_growth, f"memory: RssAnon {base.anon_kb} kB after warm-up, growth "
                                    f"{100 * rss_growth:+.1f} % (limit {100 * max_growth:.0f} %)"),
         (fd_growth <= 2, f"descriptors: {base.fds} after warm-up, growth {fd_growth:+d}"),
         (abs(drift) <= max_drift, f"frame time: {first:.2f} -> {second:.2f} CPU ms/frame, "
@@ -138,6 +136,9 @@ def verdict(samples: list[Sample], stderr: str, alive: bool, duration_s: float,
                                   f"{fps1:.1f} -> {fps2:.1f} frames/s"),
         (not errors, f"exceptions: {len(errors)} Traceback/ERROR lines"
                      + (f" (first: {errors[0][:120]})" if errors else "")),
+        (not max_rss_mb or max(s.rss_kb for s in after) <= 1024 * max_rss_mb,
+         f"resident memory: at most {max(s.rss_kb for s in after) / 1024:.0f} MB after warm-up"
+         + (f" (limit {max_rss_mb:.0f} MB)" if max_rss_mb else "")),
         (alive, "service alive to the end" if alive else "service died"),
         (after[-1].vpd > 0, f"peer: {after[-1].vpd} VISION_POSITION_DELTA in the last sample"),
     ]
@@ -147,7 +148,7 @@ def verdict(samples: list[Sample], stderr: str, alive: bool, duration_s: float,
 
 
 def soak(minutes: float, source: str, interval_s: float, max_growth: float,
-         max_drift: float, out=sys.stdout) -> bool:
+         max_drift: float, out=sys.stdout, max_rss_mb: float = 0.0) -> bool:
     duration = minutes * 60.0
     peer = Peer()
     peer.start()
@@ -178,7 +179,7 @@ def soak(minutes: float, source: str, interval_s: float, max_growth: float,
             peer.stop.set()
             peer.join(2)
         stderr = err_path.read_text()
-    ok, notes = verdict(samples, stderr, alive, duration, max_growth, max_drift)
+    ok, notes = verdict(samples, stderr, alive, duration, max_growth, max_drift, max_rss_mb)
     for line in notes:
         print(line, file=out)
     print(f"verdict: {'PASS' if ok else 'FAIL'}", file=out)
@@ -189,7 +190,8 @@ def _sample(proc: subprocess.Popen, peer: Peer, err_path: Path, duration: float,
             interval_s: float, out) -> list[Sample]:
     t0 = time.monotonic()
     samples: list[Sample] = []
-    print(f"{'t_s':>7} {'rss_kB':>8} {'fds':>4} {'fps':>6} {'cpu_ms/frame':>12} {'vpd':>5}",
+    print(f"{'t_s':>7} {'rss_kB':>8} {'fds':>4} {'fps':>6} {'cpu_ms/frame':>12} {'vpd':>5} "
+          f"{'anon_kB':>8}",
           file=out, flush=True)
     seen_lines = 0
     cpu_prev, t_prev, vpd_prev = _cpu_s(proc.pid), time.monotonic(), 0
@@ -208,12 +210,12 @@ def _sample(proc: subprocess.Popen, peer: Peer, err_path: Path, duration: float,
         s = Sample(
             t=now - t0, rss_kb=_rss_kb(proc.pid), fds=len(os.listdir(f"/proc/{proc.pid}/fd")),
             fps=fps, cpu_ms_per_frame=1e3 * (cpu - cpu_prev) / frames if frames else 0.0,
-            vpd=vpd - vpd_prev,
+            vpd=vpd - vpd_prev, anon_kb=_rss_kb(proc.pid, "RssAnon"),
         )
         cpu_prev, t_prev, vpd_prev = cpu, now, vpd
         samples.append(s)
         print(f"{s.t:7.1f} {s.rss_kb:8d} {s.fds:4d} {s.fps:6.1f} {s.cpu_ms_per_frame:12.2f} "
-              f"{s.vpd:5d}", file=out, flush=True)
+              f"{s.vpd:5d} {s.anon_kb:8d}", file=out, flush=True)
     return samples
 
 
@@ -227,6 +229,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="seconds between samples (default: 2 s up to 2 minutes, else 10 s)")
     ap.add_argument("--max-growth", type=float, default=0.05)
     ap.add_argument("--max-drift", type=float, default=0.15)
+    ap.add_argument("--max-rss-mb", type=float, default=None,
+                    help="largest resident memory after warm-up (default: 200 MB for a camera "
+                    "or file source, no limit for the synthetic scene, whose textures add "
+                    "~120 MB)")
     a = ap.parse_args(argv)
     interval = a.interval or (2.0 if a.minutes <= 2 else 10.0)
 
@@ -243,8 +249,10 @@ def main(argv: list[str] | None = None) -> int:
                 s.flush()
 
     with open(a.out, "w") if a.out else open(os.devnull, "w") as f:
+        limit = a.max_rss_mb if a.max_rss_mb is not None else (
+            0.0 if a.source.startswith("synthetic") else 200.0)
         ok = soak(a.minutes, a.source, interval, a.max_growth, a.max_drift,
-                  out=Tee(sys.stdout, f))
+                  out=Tee(sys.stdout, f), max_rss_mb=limit)
     return 0 if ok else 1
 
 

@@ -1,25 +1,15 @@
 """``companion setup-autopilot``: read, show and set the ArduSub parameters this sensor needs.
 
-  companion setup-autopilot --mavlink CONN [--yes] [--save FILE] [--latency-ms N]
-                            [--range-m MIN MAX]
-  companion setup-autopilot --mavlink CONN --restore FILE [--yes]
-  companion setup-autopilot --mavlink CONN --signing KEYFILE [--config FILE]
-
-Wanted (DESIGN.md "What goes to the autopilot"): rangefinder 1 on MAVLink looking down
-(RNGFND1_TYPE=10, RNGFND1_ORIENT=25, its range in RNGFND1_MIN_CM/RNGFND1_MAX_CM (cm, 4.5)
-or RNGFND1_MIN/RNGFND1_MAX (m, later), whichever the autopilot has), visual odometry on
-MAVLink (VISO_TYPE=1, VISO_DELAY_MS = pipeline latency), EKF3 source set 1 for body
-odometry without GPS (EK3_SRC1_POSXY=0 none, VELXY=6 ExternalNav, POSZ=1 baro/depth,
-VELZ=0 none, YAW=1 compass).
-
-It prints ``NAME old → new`` per parameter, asks before writing unless --yes (an answer
-other than y/yes, or no stdin, writes nothing), saves the old values first (``--save``,
-default ``autopilot-params-YYYYmmdd-HHMMSS.parm``; "NAME VALUE" lines, the .parm format
-that ``--restore`` reads), verifies every write by the PARAM_VALUE that answers it, and
-names the changes that need a reboot. A parameter the autopilot does not have is reported,
-never guessed. ``--signing`` (see :func:`install_signing`) replaces the parameter work.
-Exit status: 0 done, 1 not confirmed, 2 a parameter missing, 3 a write (or the autopilot's
-signing) not verified, 4 no autopilot.
+Wanted (DESIGN.md): rangefinder 1 on MAVLink looking down (RNGFND1_TYPE=10, ORIENT=25, its
+range in RNGFND1_MIN_CM/MAX_CM or RNGFND1_MIN/MAX, whichever the autopilot has), visual
+odometry on MAVLink (VISO_TYPE=1, VISO_DELAY_MS = pipeline latency) and EKF3 source set 1
+for body odometry without GPS (EK3_SRC1_POSXY=0, VELXY=6 ExternalNav, POSZ=1, VELZ=0,
+YAW=1). It prints ``NAME old → new``, asks unless --yes (anything but y/yes writes nothing),
+first saves the old values (``--save``, the .parm file ``--restore`` reads), verifies each
+write by its PARAM_VALUE and names the changes that need a reboot; a parameter the
+autopilot lacks is reported, never guessed. ``--signing KEYFILE [--config FILE]`` instead
+installs MAVLink signing (:func:`install_signing`). Exit status: 0 done, 1 not confirmed,
+2 a parameter missing, 3 a write (or the autopilot's signing) not verified, 4 no autopilot.
 """
 
 from __future__ import annotations

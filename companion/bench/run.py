@@ -181,6 +181,13 @@ def main(args: argparse.Namespace) -> int:
         cv2.setNumThreads(threads)
     sys.stdout.write(report.render(runs))
     sys.stdout.flush()
+    starts = int(getattr(args, "startup", 0))
+    if starts > 0:
+        from companion.bench import startup
+
+        print(f"bench: start-up ({starts} starts per source)", file=sys.stderr, flush=True)
+        sys.stdout.write(startup.measure(starts))
+        sys.stdout.flush()
     if not getattr(args, "no_plots", False):
         out = Path(getattr(args, "out", "bench_out"))
         written = plots.write_all(runs, out)

@@ -1,17 +1,15 @@
 """Tracking by normalized correlation near the predicted place (Caccia, seed 001, section 5:
 a token "is searched in the proximity of its predicted position").
 
-The measure is OpenCV's ``TM_CCOEFF_NORMED``, the correlation coefficient of a template T
-and the image patch W under it,
+The measure is OpenCV's ``TM_CCOEFF_NORMED``, insensitive to gain and offset:
 
-    r = sum T' W / sqrt(sum T'^2 * (sum W^2 - (sum W)^2 / n)),   T' = T - mean(T),
+    r = sum T' W / sqrt(sum T'^2 * (sum W^2 - (sum W)^2 / n)),   T' = T - mean(T).
 
-insensitive to gain and offset. From the prediction the placements are climbed by steepest
-ascent over 3 x 3 neighbourhoods until a placement beats its eight neighbours: a local
-maximum, the one nearest the prediction. Nearly every prediction (linear motion) lies
-within a pixel of its peak, so about a dozen placements are computed per token instead of
-the search window's 81 — all tokens in one numpy step per ascent step (no compiler: see
-docs/decisions.md, 2026-12-15).
+From the prediction the placements are climbed by steepest ascent over 3 x 3
+neighbourhoods to the nearest local maximum. Linear-motion predictions mostly land within
+a pixel of their peak, so a climb computes a few placements instead of the whole window's,
+all tokens in one numpy step per ascent step rather than a ``cv2.matchTemplate`` call (and
+its Fourier set-up) per token. No compiler: see docs/decisions.md (2026-12-15).
 """
 
 from __future__ import annotations
