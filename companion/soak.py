@@ -5,8 +5,8 @@
 autopilot peer (HEARTBEAT, ATTITUDE over loopback UDP) in this process, and samples its
 resident memory (VmRSS, and RssAnon: the heap), open descriptors, frames/s and CPU time per
 frame. After a warm-up (a fifth of the run, at least 10 s) it passes when the heap and the
-descriptors do not grow (``--max-growth``; descriptors at most +2; mapped files such as the
-scene's cached textures page in and are no leak), VmRSS stays within ``--max-rss-mb``, the
+descriptors do not grow (``--max-growth``; descriptors at most +2; file pages mapped in
+late are no leak), VmRSS stays within ``--max-rss-mb``, the
 CPU time per frame of the second half stays within ``--max-drift`` of the first half's (CPU,
 not wall time: on a shared machine frames/s measure the neighbours too), and the service
 stays alive, logs no Traceback or ERROR and VISION_POSITION_DELTA keeps arriving at the
@@ -116,8 +116,8 @@ def verdict(samples: list[Sample], stderr: str, alive: bool, duration_s: float,
     if len(after) < 4:
         return False, [f"FAIL: only {len(after)} samples after the {warm:.0f} s warm-up"]
     base = after[0]
-    # Growth of the heap (RssAnon): memory-mapped files, such as the synthetic scene's
-    # cached textures, page in as the view moves over them and are no leak.
+    # Growth of the heap (RssAnon): a leak grows it; mapped files (libraries, page-ins of
+    # data read through a mapping) are no leak.
     rss_growth = (max(s.anon_kb for s in after) - base.anon_kb) / max(base.anon_kb, 1)
     fd_growth = max(s.fds for s in after) - base.fds
     half = len(after) // 2

@@ -110,13 +110,14 @@ def cache_dir() -> Path:
 
 
 def _cached(name: str, build: Callable[[], np.ndarray]) -> np.ndarray:
-    """``build()``, kept on disk after the first time and memory-mapped afterwards: only
-    the pages a render touches are read. The file name carries a hash of this module, so
-    a change of the texture code builds anew; an unwritable cache only costs the build."""
+    """``build()``, kept on disk after the first time and read back afterwards (a read of
+    60 MB instead of seconds of synthesis). The file name carries a hash of this module,
+    so a change of the texture code builds anew; an unwritable cache only costs the build.
+    Read whole, not memory-mapped: renders from a mapping ran ~30 % slower."""
     tag = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:12]
     path = cache_dir() / f"{name}-{tag}.npy"
     try:
-        return np.load(path, mmap_mode="r")
+        return np.load(path)
     except (OSError, ValueError):
         pass
     img = build()
@@ -125,6 +126,9 @@ def _cached(name: str, build: Callable[[], np.ndarray]) -> np.ndarray:
         with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as f:
             np.save(f, img)
         os.replace(f.name, path)
+        for old in path.parent.glob(f"{name}-*.npy"):  # built by an older texture code
+            if old != path:
+                old.unlink()
     except OSError:
         pass
     return img
