@@ -1,6 +1,6 @@
 """Kalman fusion of token velocity, line-template velocity and laser altitude, and the gate.
 
-Velocity ``[u, v, a_u, a_v]`` (body frame) is an IMM (filterpy ``IMMEstimator``) of a quiet
+Velocity ``[u, v, a_u, a_v]`` (body frame) is an IMM (companion.kalman) of a quiet
 and a manoeuvre constant-acceleration model: an ROV glides, then a thruster step changes
 its acceleration at once, which no single process noise fits. Altitude ``[h, h_dot]`` is a
 constant-velocity ``KalmanFilter``. A frame pair measures the mean velocity over
@@ -19,8 +19,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import IMMEstimator, KalmanFilter
 
+from companion.kalman import IMMEstimator, KalmanFilter
 from companion.params import param
 from companion.types import Estimate, Measurement
 
@@ -105,27 +105,12 @@ def h_mean_velocity(dt: float) -> np.ndarray:
     return np.array([[1.0, 0.0, -dt / 2.0, 0.0], [0.0, 1.0, 0.0, -dt / 2.0]])
 
 
-class _KalmanFilter(KalmanFilter):
-    """filterpy's KalmanFilter with the measurement likelihood (which the IMM weighs the
-    models by) computed in closed form from the innovation ``y`` and its covariance
-    ``S``, instead of through scipy.stats on every update."""
-
-    @property
-    def log_likelihood(self) -> float:
-        if self._log_likelihood is None:
-            y, S = self.y[:, 0], self.S
-            _, logdet = np.linalg.slogdet(S)
-            self._log_likelihood = -0.5 * (float(y @ np.linalg.solve(S, y)) + logdet
-                                           + len(y) * math.log(2 * math.pi))
-        return self._log_likelihood
-
-
 class VelocityFilter:
     """IMM of two constant-acceleration models of (u, v)."""
 
     def __init__(self, params: FusionParams) -> None:
         self.params = params
-        self.filters = [_KalmanFilter(dim_x=4, dim_z=2) for _ in range(2)]
+        self.filters = [KalmanFilter(dim_x=4, dim_z=2) for _ in range(2)]
         p = params.maneuver_switch_probability
         self.imm = IMMEstimator(self.filters, mu=np.array([0.9, 0.1]),
                                 M=np.array([[1 - p, p], [p, 1 - p]]))
