@@ -115,6 +115,51 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return bench_main(args)
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from companion.calibrate import commands
+    from companion.calibrate.frames import CalibrationError
+
+    try:
+        return commands.camera(args) if args.what == "camera" else commands.lasers(args)
+    except (CalibrationError, OSError) as e:
+        print(f"companion: {e}", file=sys.stderr)
+        return EXIT_CONFIG
+
+
+def _add_calibrate(sub) -> None:
+    cal = sub.add_parser("calibrate", help="camera intrinsics or laser rays -> [camera] / [lasers]")
+    what = cal.add_subparsers(dest="what", required=True)
+    cam = what.add_parser("camera", help="from a folder of board images or a video")
+    cam.add_argument("source", help="folder of images or a video")
+    cam.add_argument("--board", required=True, help="COLSxROWS squares of the board, e.g. 10x7")
+    cam.add_argument("--square", required=True, type=float, help="square side, metres")
+    cam.add_argument("--type", choices=("chessboard", "charuco"), default="chessboard")
+    cam.add_argument("--marker", type=float, help="ChArUco marker side, m (0.75 square)")
+    cam.add_argument("--dictionary", default="DICT_4X4_50", help="ChArUco ArUco dictionary")
+    cam.add_argument("--medium", choices=("water", "air"), default="water",
+                     help="where the board was filmed (air: warns that water changes fx)")
+    cam.add_argument("--config", help="the current config: fps, mount, fx to compare with")
+    cam.add_argument("--out", help="write the [camera] section here")
+    cam.add_argument("--plot", help="PNG of coverage and residuals (default: beside --out)")
+    cam.set_defaults(func=cmd_calibrate)
+    las = what.add_parser("lasers", help="from a flat target at known distances or the "
+                          "autopilot's rangefinder")
+    las.add_argument("source", help="folder (one sub-folder per distance, or frames in "
+                     "order) or a video; with --reference a `run --record` recording")
+    las.add_argument("--config", required=True, help="config with the calibrated [camera]")
+    ref = las.add_mutually_exclusive_group(required=True)
+    ref.add_argument("--distances", help="target distances D1,D2,... in metres, one per "
+                     "sub-folder or per equal group of frames, in order")
+    ref.add_argument("--reference", help="tlog with the rangefinder's DISTANCE_SENSOR "
+                     "or RANGEFINDER and ATTITUDE")
+    las.add_argument("--time-offset", type=float, help="recording clock minus autopilot "
+                     "boot clock, s (default: found by matching the attitude)")
+    las.add_argument("--sonar-offset", type=float, default=0.0,
+                     help="added to the rangefinder's distance to give the camera's, m")
+    las.add_argument("--out", help="write the [lasers] section here")
+    las.set_defaults(func=cmd_calibrate)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="companion", description=__doc__)
     parser.add_argument("--verbose", "-v", action="store_true", help="more log output")
@@ -164,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--out", default="bench_out", help="directory for the plots")
     bench.add_argument("--no-plots", action="store_true")
     bench.set_defaults(func=cmd_bench)
+    _add_calibrate(sub)
     return parser
 
 
