@@ -149,7 +149,7 @@ def _add_calibrate(sub) -> None:
     las.add_argument("--config", required=True, help="config with the calibrated [camera]")
     ref = las.add_mutually_exclusive_group(required=True)
     ref.add_argument("--distances", help="target distances D1,D2,... in metres, one per "
-                     "sub-folder or per equal group of frames, in order")
+                     "sub-folder, or per stretch of frames the target stood still, in order")
     ref.add_argument("--reference", help="tlog with the rangefinder's DISTANCE_SENSOR "
                      "or RANGEFINDER and ATTITUDE")
     las.add_argument("--time-offset", type=float, help="recording clock minus autopilot "

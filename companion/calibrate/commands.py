@@ -101,7 +101,11 @@ def lasers(args: argparse.Namespace) -> int:
         if (depth <= 0).any():
             raise CalibrationError(f"--distances {args.distances}: distances must be > 0")
         laser_rays.check_depths(depth, "--distances")
-        xy = _group_spots(frame_groups(source, len(depth)), depth, model, config)
+        groups = frame_groups(source, len(depth))
+        if groups is not None:
+            xy = _group_spots(groups, depth, model, config)
+        else:
+            xy = _sequence_spots(source, depth, model, config)
         fit = laser_rays.fit_rays(depth, xy, config.camera.fx, config.camera.fy)
         how = "distances"
     else:
@@ -139,6 +143,32 @@ def _group_spots(groups, depth: np.ndarray, model: CameraModel, config) -> np.nd
                 "altimeter.min_contrast)")
         out.append(np.median(np.stack(good), axis=0))
     return np.stack(out)
+
+
+def _sequence_spots(source: Path, depth: np.ndarray, model: CameraModel, config
+                    ) -> np.ndarray:
+    """Median normalized spot coordinates (K, L, 2) of the stretches, in time order, in
+    which the target stood still (one per distance)."""
+    names, spots, found = [], [], 0
+    for name, img in frames(source, "finding the spots"):
+        px, n = laser_rays.detect_spots(img, model, config.lasers, config.altimeter)
+        names.append(name)
+        spots.append(px)
+        found = max(found, n)
+    n_lasers = len(config.lasers.origins_m)
+    if found < n_lasers:
+        raise CalibrationError(
+            f"{source}: no frame shows all {n_lasers} laser spots (at most {found}); a laser "
+            "blocked, out of view, or too faint (check the target and altimeter.min_contrast)")
+    runs = laser_rays.steady_runs(spots)
+    if len(runs) != len(depth):
+        incomplete = sum(1 for px in spots if not np.isfinite(px).all())
+        raise CalibrationError(
+            f"{source}: the target stood still {len(runs)} times for {len(depth)} distances "
+            f"({incomplete} frames lacked a spot: a laser blocked?); hold it still at each "
+            "distance, or give one sub-folder of images per distance")
+    return np.stack([np.median(np.stack([model.normalize(spots[k]) for k in run]), axis=0)
+                     for run in runs])
 
 
 def _route_spots(source: Path, args, model: CameraModel, config

@@ -109,12 +109,9 @@ def sharpness(gray: np.ndarray) -> float:
     return float(cv2.Laplacian(gray, cv2.CV_32F).var())
 
 
-def frame_groups(path: Path, n_groups: int) -> list[list[tuple[str, np.ndarray]]]:
-    """The frames of each target distance.
-
-    A folder of sub-folders gives one group per sub-folder (in name order); a folder of
-    images or a video is cut, in order, into ``n_groups`` groups of equal size.
-    """
+def frame_groups(path: Path, n_groups: int) -> list[list[tuple[str, np.ndarray]]] | None:
+    """The frames of each target distance when ``path`` holds one sub-folder of images per
+    distance (in name order); None when it is a plain folder of images or a video."""
     if path.is_dir():
         subs = sorted(p for p in path.iterdir() if p.is_dir() and list_images(p))
         if subs:
@@ -123,13 +120,7 @@ def frame_groups(path: Path, n_groups: int) -> list[list[tuple[str, np.ndarray]]
                     f"{path}: {len(subs)} sub-folders of images for {n_groups} distances")
             return [[(f"{s.name}/{f.name}", read_image(f)) for f in list_images(s)]
                     for s in subs]
-    items = list(frames(path, "reading"))
-    if len(items) < n_groups or len(items) % n_groups:
-        raise CalibrationError(
-            f"{path}: {len(items)} frames cannot be split into {n_groups} equal groups, "
-            "one per distance (or give one sub-folder per distance)")
-    size = len(items) // n_groups
-    return [items[k * size:(k + 1) * size] for k in range(n_groups)]
+    return None
 
 
 def grid_coverage(points: np.ndarray, size: tuple[int, int], cells: tuple[int, int] = (8, 6)

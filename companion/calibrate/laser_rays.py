@@ -23,6 +23,8 @@ from companion.vision.laser_triangulation import (
 )
 
 MIN_DEPTHS = 3
+STEADY_PX = 1.5
+MIN_STEADY_FRAMES = 2
 MIN_DEPTH_RATIO = 1.15  # farthest / nearest: below it origin and slope cannot be told apart
 
 
@@ -78,6 +80,29 @@ def _angles(xy: np.ndarray) -> np.ndarray:
 
 def _angle_order(xy: np.ndarray) -> np.ndarray:
     return np.argsort(_angles(xy))
+
+
+def steady_runs(spots_px: list[np.ndarray], tol_px: float = STEADY_PX,
+                min_frames: int = MIN_STEADY_FRAMES) -> list[list[int]]:
+    """Frame indices of each stretch in which the target stood still.
+
+    Consecutive frames belong together while every spot moves less than ``tol_px``; a
+    frame without all its spots ends a stretch; stretches shorter than ``min_frames`` (the
+    target being moved) are left out.
+    """
+    runs: list[list[int]] = []
+    current: list[int] = []
+    for k, px in enumerate(spots_px):
+        ok = bool(np.isfinite(px).all())
+        if ok and current and np.abs(px - spots_px[current[-1]]).max() < tol_px:
+            current.append(k)
+            continue
+        if len(current) >= min_frames:
+            runs.append(current)
+        current = [k] if ok else []
+    if len(current) >= min_frames:
+        runs.append(current)
+    return runs
 
 
 def check_depths(depth: np.ndarray, what: str) -> None:
