@@ -127,8 +127,8 @@ def fit_rays(depth: np.ndarray, xy: np.ndarray, fx: float, fy: float,
     in ``1 / Z``. With exact depths (a tape measure) it is fitted by least squares on the
     image coordinates. With noisy depths (an echo sounder, ``noisy_depth``) the noise
     lies in ``1 / Z``, and regressing the image on it would shrink the origins (errors
-    in the regressor); ``1 / Z`` is then regressed on the spot's position along its track
-    (the first principal axis of its image positions), and the ray read from that line.
+    in the regressor); the depth is then regressed on the spot's position along its track
+    (the first principal axis of its image positions), and the ray read from that fit.
 
     Notes
     -----
@@ -145,8 +145,7 @@ def fit_rays(depth: np.ndarray, xy: np.ndarray, fx: float, fy: float,
             c = p - p.mean(axis=0)
             e = np.linalg.svd(c, full_matrices=False)[2][0]
             u = c @ e
-            alpha, beta = np.polyfit(u, s, 1)[::-1]
-            s_fit = alpha + beta * u
+            s_fit = _depth_on_track(u, depth)
         else:
             s_fit = s
         A = np.column_stack((np.ones(k_n), s_fit))
@@ -165,6 +164,21 @@ def fit_rays(depth: np.ndarray, xy: np.ndarray, fx: float, fy: float,
     area_rel = float(np.sqrt((((area_z - depth) / depth) ** 2).mean()))
     return RayFit(origins, slopes, residual_px, depth_res, k,
                   polygon_area(origins) * fx * fy, area_rel, k_n)
+
+
+def _depth_on_track(u: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """``1 / Z`` as the line ``alpha + beta u`` of the track position ``u``, fitted so
+    that ``Z = 1 / (alpha + beta u)`` matches the noisy depths in least squares
+    (Gauss-Newton from the straight fit of ``1 / Z``: the noise is additive in Z, and
+    ``1 / Z`` of a noisy depth is biased by its variance)."""
+    alpha, beta = np.polyfit(u, 1.0 / depth, 1)[::-1]
+    for _ in range(5):
+        s = alpha + beta * u
+        r = depth - 1.0 / s
+        J = np.column_stack((-1.0 / s**2, -u / s**2))
+        step, *_ = np.linalg.lstsq(J, r, rcond=None)
+        alpha, beta = alpha + step[0], beta + step[1]
+    return alpha + beta * u
 
 
 def laser_params(fit: RayFit) -> LaserParams:
