@@ -78,6 +78,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from companion.sim import SCENARIOS, SyntheticScene, write_dataset
 
+    if args.scenario == "calibration":
+        from companion.sim.calibration import write_calibration_set
+
+        print(f"wrote {write_calibration_set(Path(args.out), seed=args.seed)}", file=sys.stderr)
+        return 0
     if args.scenario not in SCENARIOS:
         print(f"companion: unknown scenario {args.scenario!r}; known: "
               f"{', '.join(SCENARIOS)}", file=sys.stderr)

@@ -103,22 +103,27 @@ class BoardRenderer:
 
 def board_poses(camera: CameraParams, board: Board, n: int, seed: int = 0
                 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``n`` poses spread over the image, 0.35-0.7 m away, tilted up to 40 degrees.
+    """``n`` poses spread over the image, 0.3-0.55 m away, tilted up to 30 degrees each way.
 
-    A pose is kept only when every corner of the board projects 15 px inside the image.
+    The board's centre aims at the cells of a 4 x 3 grid in turn (jittered); a pose is
+    kept only when every corner of the board projects 15 px inside the image.
     """
     rng = np.random.default_rng(seed)
     model = CameraModel(camera)
+    cells = [(i, j) for j in range(3) for i in range(4)]  # board centres spread on a 4 x 3 grid
     centre = np.array([board.cols * board.square_m / 2, board.rows * board.square_m / 2, 0])
     outline = np.array([[0, 0, 0], [board.cols, 0, 0], [board.cols, board.rows, 0],
                         [0, board.rows, 0]], float) * board.square_m
-    poses = []
+    poses: list[tuple[np.ndarray, np.ndarray]] = []
+    tries = 0
     while len(poses) < n:
-        R = rotation_rpy(*np.radians(rng.uniform([-40, -40, -30], [40, 40, 30])))
-        target = rng.uniform([0.2 * camera.width, 0.2 * camera.height],
-                             [0.8 * camera.width, 0.8 * camera.height])
+        tries += 1
+        R = rotation_rpy(*np.radians(rng.uniform([-30, -30, -30], [30, 30, 30])))
+        i, j = cells[(len(poses) + tries // 50) % len(cells)]  # a cell too hard: the next
+        target = np.array([(i + rng.uniform(0.2, 0.8)) / 4 * camera.width,
+                           (j + rng.uniform(0.2, 0.8)) / 3 * camera.height])
         ray = np.append(model.normalize(target[None])[0], 1.0)
-        t = rng.uniform(0.35, 0.7) * ray - R @ centre
+        t = rng.uniform(0.3, 0.55) * ray - R @ centre
         px = model.project(outline @ R.T + t)
         m = 15
         if (px[:, 0].min() < m or px[:, 1].min() < m or px[:, 0].max() > camera.width - m
@@ -281,3 +286,24 @@ def _route_frame(camera: CameraParams, lasers: LaserParams, altitude_m: float,
     # The bed is level: seen from the tilted camera, its normal is turned by -tilt.
     return flat_target_image(camera, lasers, altitude_m / math.cos(tilt[0]) / math.cos(tilt[1]),
                              rng, tilt_rpy=(-tilt[0], -tilt[1], 0.0))
+
+
+def write_calibration_set(out_dir: Path, seed: int = 0) -> Path:
+    """Everything to try `companion calibrate` on: ``config.toml`` (the true camera, the
+    nominal lasers), ``truth.toml`` (the true camera and lasers), ``chessboard/`` (20
+    views), ``charuco/board.avi``, ``target/`` (8 distances 0.60-0.95 m) and ``route/``
+    (video, sidecar, tlog)."""
+    from companion.calibrate.report import section_toml
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "config.toml").write_text(section_toml("camera", TRUE_CAMERA)
+                                         + section_toml("lasers", LaserParams()))
+    (out_dir / "truth.toml").write_text(section_toml("camera", TRUE_CAMERA)
+                                        + section_toml("lasers", PERTURBED_LASERS))
+    write_board_views(out_dir / "chessboard", TRUE_CAMERA, Board(), 20, seed)
+    write_board_views(out_dir / "charuco", TRUE_CAMERA, Board(kind="charuco"), 14, seed,
+                      video=True)
+    distances = [round(float(z), 3) for z in np.linspace(0.60, 0.95, 8)]
+    write_target_sequence(out_dir / "target", TRUE_CAMERA, PERTURBED_LASERS, distances, 3, seed)
+    write_route(out_dir / "route", TRUE_CAMERA, PERTURBED_LASERS, seed=seed)
+    return out_dir
