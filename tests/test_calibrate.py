@@ -53,16 +53,21 @@ def message(r: subprocess.CompletedProcess) -> list[str]:
     return [s for s in lines if s.strip() and "] " not in s]
 
 
-def altitude_errors(lasers: LaserParams, seed: int = 5) -> np.ndarray:
-    """Altimeter (configured with ``lasers``) minus truth on the perturbed rig, 0.60-1.05 m."""
+def altitude_fixes(lasers: LaserParams, seed: int = 5) -> list[tuple[float, object]]:
+    """(true depth, altimeter fix) with ``lasers`` configured, perturbed rig, 0.60-1.05 m."""
     rng = np.random.default_rng(seed)
-    errs = []
+    out = []
     for z in np.linspace(0.60, 1.05, 10):
         alt = LaserAltimeter(AltimeterParams(), CameraModel(TRUE_CAMERA), lasers)
-        fix = alt.update(flat_target_image(TRUE_CAMERA, PERTURBED_LASERS, z, rng))
-        assert fix.ok and fix.n_spots == 4
-        errs.append(fix.altitude_m - z)
-    return np.array(errs)
+        out.append((z, alt.update(flat_target_image(TRUE_CAMERA, PERTURBED_LASERS, z, rng))))
+    return out
+
+
+def altitude_errors(lasers: LaserParams) -> np.ndarray:
+    """Altimeter minus truth, every fix from all four spots."""
+    fixes = altitude_fixes(lasers)
+    assert all(fix.ok and fix.n_spots == 4 for _, fix in fixes)
+    return np.array([fix.altitude_m - z for z, fix in fixes])
 
 
 def in_air_camera() -> CameraParams:
@@ -133,8 +138,9 @@ def test_lasers_from_distances_recover_perturbed_rays(data: Path):
     errs = altitude_errors(lasers)
     assert np.sqrt(np.mean(errs**2)) <= 0.001
     assert r.stdout.count("#   laser ") == 4 and "k = " in r.stdout
-    # With the nominal (parallel) rays the same altimeter is centimetres off.
-    assert np.sqrt(np.mean(altitude_errors(LaserParams()) ** 2)) > 0.01
+    # With the nominal (parallel) rays the same altimeter loses spots or is far off.
+    nominal = altitude_fixes(LaserParams())
+    assert not any(f.n_spots == 4 and abs(f.altitude_m - z) < 0.01 for z, f in nominal)
 
 
 def test_lasers_from_a_run_recording(data: Path):

@@ -139,6 +139,7 @@ def fit_rays(depth: np.ndarray, xy: np.ndarray, fx: float, fy: float,
     s = 1.0 / depth
     k_n, n_lasers = xy.shape[:2]
     origins, slopes = np.empty((n_lasers, 2)), np.empty((n_lasers, 2))
+    res_px = np.empty_like(xy)
     for j in range(n_lasers):
         p = xy[:, j, :]
         if noisy_depth:
@@ -151,8 +152,8 @@ def fit_rays(depth: np.ndarray, xy: np.ndarray, fx: float, fy: float,
         A = np.column_stack((np.ones(k_n), s_fit))
         coef, *_ = np.linalg.lstsq(A, p, rcond=None)  # rows: (aX, aY), (X0, Y0)
         slopes[j], origins[j] = coef[0], coef[1]
-    pred = slopes[None] + origins[None] * s[:, None, None]
-    res_px = (xy - pred) * np.array([fx, fy])
+        # Off the fitted track: with noisy depths, not the spread the depth noise causes.
+        res_px[:, j] = (p - A @ coef) * np.array([fx, fy])
     residual_px = np.sqrt((res_px**2).sum(axis=2).mean(axis=0))
     z_hat = np.stack([ray_depth(xy[:, j], origins[j][None], slopes[j][None])
                       for j in range(n_lasers)], axis=1)
