@@ -1,4 +1,4 @@
-"""The autopilot's rangefinder (an echo sounder) and attitude, from a tlog or a live link.
+"""The autopilot's rangefinder (an echo sounder) and its attitude, read from a tlog.
 
 For the laser calibration against the vehicle's own altimeter (Caccia section 7: "the
 scene depth was measured by the ROV acoustic altimeter"). ArduPilot reports a downward
@@ -9,7 +9,6 @@ the smallest arrival - ``time_boot`` of the ATTITUDE messages (the fastest-trave
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +16,6 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from mavlink_bridge.link import Link
 from mavlink_bridge.tlog import TlogWriter
 
 DOWN = mavlink2.MAV_SENSOR_ROTATION_PITCH_270
@@ -90,22 +88,6 @@ def read_tlog(path: Path, own_component: int = 197) -> RangeLog:
     except (OSError, ValueError) as e:
         raise RangeLogError(f"{path}: cannot be read as a tlog ({e})") from None
     return col.result(str(path))
-
-
-def read_link(connection: str, duration_s: float, own_component: int = 197) -> RangeLog:
-    """Rangefinder and attitude received over ``duration_s`` on a live link, the arrival
-    times on this computer's monotonic clock (as the companion's frame times)."""
-    link = Link(connection, source_system=255, source_component=own_component)
-    col = _Collector(own_component)
-    end = time.monotonic() + duration_s
-    try:
-        while (now := time.monotonic()) < end:
-            link.ensure_open(now)
-            for msg in link.wait(min(0.1, end - now)):
-                col.add(msg, time.monotonic())
-    finally:
-        link.close()
-    return col.result(connection)
 
 
 def write_route_tlog(path: Path, attitude: list[tuple[float, ...]],
