@@ -121,6 +121,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
+    import cv2
+
     from companion.calibrate import commands
     from companion.calibrate.frames import CalibrationError
 
@@ -128,6 +130,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         return commands.camera(args) if args.what == "camera" else commands.lasers(args)
     except (CalibrationError, OSError) as e:
         print(f"companion: {e}", file=sys.stderr)
+        return EXIT_CONFIG
+    except cv2.error as e:
+        print(f"companion: OpenCV refused the input: {e.msg.strip()}", file=sys.stderr)
         return EXIT_CONFIG
 
 

@@ -262,3 +262,19 @@ def test_clock_offset_from_the_attitude():
     assert abs(clock_offset(t + 2000.0, side, log) - 1900.0) < 1e-3
     with pytest.raises(CalibrationError, match="hardly changed"):
         clock_offset(t, np.zeros((len(t), 3)), log)
+
+
+def test_tlog_reader_skips_the_companions_own_distance_sensor(tmp_path: Path):
+    """The companion's laser DISTANCE_SENSOR (component 197) is in the same tlog."""
+    from mavlink_bridge.rangefinder import RangeLogError, read_tlog, write_route_tlog
+
+    att = [(b, 0.0, 0.0, 0.1 * b, 0.0, 0.0, 0.1) for b in np.arange(0.0, 5.0, 0.05)]
+    sonar = [(b, 0.8 + 0.01 * b) for b in np.arange(0.0, 5.0, 0.1)]
+    write_route_tlog(tmp_path / "own.tlog", att, sonar, 1.8e9, component=197)
+    with pytest.raises(RangeLogError, match="no downward DISTANCE_SENSOR"):
+        read_tlog(tmp_path / "own.tlog", own_component=197)
+    write_route_tlog(tmp_path / "ap.tlog", att, sonar, 1.8e9, component=1)
+    log = read_tlog(tmp_path / "ap.tlog", own_component=197)
+    assert log.kind == "DISTANCE_SENSOR" and len(log.range_m) == len(sonar)
+    assert np.allclose(log.range_m, np.round(np.array(sonar)[:, 1] * 100) / 100)
+    assert np.allclose(log.range_boot_s, np.array(sonar)[:, 0], atol=1e-3)

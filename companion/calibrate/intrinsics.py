@@ -62,6 +62,9 @@ class BoardDetector:
     def __init__(self, spec: BoardSpec) -> None:
         self.spec = spec
         if spec.kind == "charuco":
+            if not 0 < spec.marker_m < spec.square_m:
+                raise CalibrationError(f"--marker {spec.marker_m}: must be smaller than the "
+                                       f"square ({spec.square_m} m)")
             if not hasattr(cv2.aruco, spec.dictionary):
                 raise CalibrationError(f"--dictionary {spec.dictionary}: not an OpenCV ArUco "
                                        "dictionary (e.g. DICT_4X4_50, DICT_5X5_100)")
