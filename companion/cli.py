@@ -44,7 +44,10 @@ def _config(args: argparse.Namespace) -> Config:
             overrides[key] = value
     if getattr(args, "fast", False):
         overrides["realtime"] = False
-    return config.replace("service", **overrides) if overrides else config
+    config = config.replace("service", **overrides) if overrides else config
+    if getattr(args, "web", None) is not None:
+        config = config.replace("web", listen=args.web)
+    return config
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -53,7 +56,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     config = _config(args)
     try:
-        return run_service(config, verbose=args.verbose)
+        return run_service(config, verbose=args.verbose,
+                           config_path=Path(args.config) if args.config else None)
     except SourceError as e:
         print(f"companion: {e}", file=sys.stderr)
         return EXIT_CONFIG
@@ -63,7 +67,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from companion.runtime.replay import ReplayError, replay
 
     config = _config(args)
+    if args.web is None and args.csv is None:
+        print("companion: replay needs --csv OUT.csv or --web HOST:PORT", file=sys.stderr)
+        return EXIT_CONFIG
     try:
+        if args.web is not None:
+            from companion.web.replay import serve_replay
+
+            return serve_replay(Path(args.video), config, Path(args.config),
+                                csv_path=Path(args.csv) if args.csv else None)
         result = replay(Path(args.video), config, Path(args.csv),
                         tlog_path=Path(args.tlog) if args.tlog else None)
     except ReplayError as e:
@@ -132,13 +144,18 @@ def build_parser() -> argparse.ArgumentParser:
                      help="more in the status line")
     run.add_argument("--fast", action="store_true",
                      help="process video files / the synthetic scene as fast as possible")
+    run.add_argument("--web", metavar="HOST:PORT",
+                     help="serve the commissioning page here ([web] listen; empty for none)")
     run.set_defaults(func=cmd_run)
 
     rp = sub.add_parser("replay", help="run the pipeline over a video, one CSV row a frame")
     rp.add_argument("video")
     rp.add_argument("--config", required=True)
-    rp.add_argument("--csv", required=True)
+    rp.add_argument("--csv", help="one row per frame to this file")
     rp.add_argument("--tlog", help="also write the messages that would be sent to a tlog")
+    rp.add_argument("--web", metavar="HOST:PORT",
+                    help="serve the commissioning page over the recording, at its frame "
+                    "rate, pausable, until Ctrl-C")
     rp.set_defaults(func=cmd_replay)
 
     sim = sub.add_parser("simulate", help="write a synthetic scenario with its ground truth")

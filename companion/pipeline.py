@@ -47,6 +47,7 @@ class VisionSensor:
         self._t: float | None = None
         self._pattern_was_present = False
         self._rates_prev: tuple[float, float, float] | None = None
+        self.token_pairs = np.zeros((0, 2, 2))  # last frame's matched tokens (previous, now)
 
     def _timed(self, stage: str, fn, *args, **kwargs):
         t0 = time.perf_counter()
@@ -86,6 +87,7 @@ class VisionSensor:
 
         exclude = [p for p in alt.spots_px if np.all(np.isfinite(p))]
         pairs = self._timed("tokens", self.tokens.update, image, exclude_px=exclude)
+        self.token_pairs = pairs
         plane = alt.plane if alt.ok and alt.n_spots >= 3 else altitude
         tokens = self._timed(
             "motion", self.motion.update, pairs, dt, plane=plane, heave_w=heave_w,
@@ -109,6 +111,7 @@ class VisionSensor:
         self.line.reset()
         self._pattern_was_present = False
         self._rates_prev = None
+        self.token_pairs = np.zeros((0, 2, 2))
         verdict = verdict or SupervisorVerdict(False, False, reason)
         return Measurement(frame.index, frame.t, dt, verdict, LineFix(ok=False),
                            LineRate(ok=False), AltimeterFix(ok=False), TokenVelocity(ok=False))

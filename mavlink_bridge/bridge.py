@@ -49,6 +49,10 @@ _NOT_AUTOPILOT_TYPES = {
 ATTITUDE_REQUEST_PERIOD_S = 2.0
 STATUSTEXT_PERIOD_S = 1.0
 QUEUE_LEN = 256
+AUTOPILOT_TEXTS = 50  # the autopilot's last STATUSTEXTs kept for stats() (the web page)
+# EKF3's texts once it fuses VISION_POSITION_DELTA (AP_NavEKF3: "EKF3 IMU0 fusing
+# odometry", then "EKF3 IMU0 started relative aiding"), matched case-insensitively.
+ODOMETRY_TEXTS = ("fusing odometry", "started relative aiding")
 HOUSEKEEPING_S = 0.1
 STARTING = "starting"  # the health text before the first frame
 
@@ -100,6 +104,9 @@ class MavlinkBridge:
         self._target: tuple[int, int] | None = None
         self._autopilot_lost = False
         self._link_up = False
+        self._texts_rx: deque[tuple[float, int, str]] = deque(maxlen=AUTOPILOT_TEXTS)
+        self._odometry_text: str | None = None  # the last EKF text on odometry fusion
+        self._autopilot_hb: dict = {}
 
     # --- the vision loop's side -------------------------------------------------------
 
@@ -144,6 +151,9 @@ class MavlinkBridge:
             **own,
             **link,
             "tlog": self._tlog.state() if self._tlog is not None else {"enabled": False},
+            "autopilot_heartbeat": dict(self._autopilot_hb),
+            "autopilot_texts": list(self._texts_rx),
+            "ekf_odometry": self._odometry_text,
         }
 
     def close(self, timeout: float = 1.0) -> None:
@@ -266,6 +276,9 @@ class MavlinkBridge:
             level = logging.WARNING if msg.severity <= mavlink2.MAV_SEVERITY_WARNING else (
                 logging.INFO)
             log.log(level, "autopilot: %s", msg.text)
+            self._texts_rx.append((time.time(), int(msg.severity), str(msg.text)))
+            if any(k in msg.text.lower() for k in ODOMETRY_TEXTS):
+                self._odometry_text = str(msg.text)
         elif kind == "COMMAND_ACK" and msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
             self._bump("attitude_request_acks")
 
@@ -288,6 +301,12 @@ class MavlinkBridge:
             self._autopilot_lost = False
         self._last_hb_rx = now
         self._link_up = True
+        self._autopilot_hb = {
+            "type": int(msg.type), "autopilot": int(msg.autopilot),
+            "system_status": int(msg.system_status),
+            "armed": bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED),
+            "custom_mode": int(msg.custom_mode),
+        }
 
     def _on_reboot(self, why: str) -> None:
         log.warning("autopilot restarted or link gap (%s): attitude history cleared", why)

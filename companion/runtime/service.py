@@ -60,8 +60,10 @@ def _closed_estimate(t: float, index: int, reset_counter: int) -> Estimate:
 
 
 class Service:
-    def __init__(self, config: Config, *, verbose: bool = False) -> None:
+    def __init__(self, config: Config, *, verbose: bool = False,
+                 config_path: Path | None = None) -> None:
         self.config = config
+        self.config_path = config_path
         self.verbose = verbose
         self.stop_event = threading.Event()
         svc = config.service
@@ -80,6 +82,25 @@ class Service:
         self.latency = LatencyWindow()
         self.processed = 0
         self.skipped = 0
+        self.web = None
+        self.web_server = None
+
+    def _start_page(self) -> None:
+        from companion.web import start_page
+
+        self.web, self.web_server = start_page(
+            self.config, source=self.source.name, mode="run", config_path=self.config_path)
+        if self.web is None:
+            return
+        cs = self.capture.stats
+        self.web.link_stats = self.bridge.stats
+        self.web.status = lambda: {"dropped": cs.dropped, "skipped": self.skipped,
+                                   "camera": "lost" if cs.lost else "ok",
+                                   "reopens": cs.reopens}
+        self.web.downloads = {
+            "tlog": lambda: latest_file(self.config.service.tlog, "*.tlog*"),
+            "recording": lambda: latest_file(self.config.service.record_dir, "*.avi", True),
+        }
 
     def request_stop(self, *_: object) -> None:
         self.stop_event.set()
@@ -87,6 +108,8 @@ class Service:
     def run(self) -> int:
         svc = self.config.service
         self.bridge.start()
+        if self.config.web.listen:
+            self._start_page()
         self.capture.start()
         ready = False
         last_status = last_watchdog = time.monotonic()
@@ -106,11 +129,15 @@ class Service:
                         self.skipped += 1
                     self.bridge.submit(est)
                     reset_counter = est.reset_counter
-                    self.latency.add(time.monotonic() - frame.t)
+                    now_latency = time.monotonic() - frame.t
+                    self.latency.add(now_latency)
                     if self.recorder is not None:
                         self.recorder.write(frame, attitude)
                     self.processed += 1
                     state = self._state(est, m.verdict.reason)
+                    if self.web is not None:
+                        self.web.state = state
+                        self.web.publish(self.pipeline, frame, m, est, now_latency)
                     self.bridge.set_health(est.speed_ok or est.altitude_ok, state)
                     if not ready:
                         ready = True
@@ -123,6 +150,8 @@ class Service:
                     self.bridge.set_health(False, state)
                     if self.capture.stats.finished:
                         break
+                if self.web is not None:
+                    self.web.apply_changes(self.pipeline)
                 if self._pipeline_alive(now, frame is not None) and \
                         self.notifier.watchdog_interval_s is not None and \
                         now - last_watchdog >= self.notifier.watchdog_interval_s:
@@ -136,6 +165,8 @@ class Service:
                     self.notifier.notify(f"STATUS={line}")
         finally:
             self.notifier.notify("STOPPING=1")
+            if self.web_server is not None:
+                self.web_server.stop()
             self.capture.stop(timeout=0.5)
             self.bridge.close(timeout=1.0)
             if self.recorder is not None:
@@ -176,9 +207,20 @@ class Service:
         return line
 
 
-def run_service(config: Config, *, verbose: bool = False) -> int:
+def latest_file(where: str, pattern: str, is_dir: bool = False) -> Path | None:
+    """The newest file matching ``pattern`` next to ``where`` (or in it, for a directory):
+    the current tlog and its rotated parts, or the last recording."""
+    if not where:
+        return None
+    folder = Path(where) if is_dir else Path(where).parent
+    files = [p for p in folder.glob(pattern) if p.is_file()] if folder.is_dir() else []
+    return max(files, key=lambda p: p.stat().st_mtime, default=None)
+
+
+def run_service(config: Config, *, verbose: bool = False,
+                config_path: Path | None = None) -> int:
     try:
-        service = Service(config, verbose=verbose)
+        service = Service(config, verbose=verbose, config_path=config_path)
     except MavlinkConfigError as e:  # a bad connection string or signing key file
         print(f"companion: {e}", file=sys.stderr)
         return EXIT_CONFIG

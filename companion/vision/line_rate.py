@@ -166,6 +166,7 @@ class LineRateEstimator:
         self.disp: np.ndarray | None = None  # filtered displacement, full-res px/frame
         self._image: np.ndarray | None = None  # the matching image the template came from
         self._altitude = float("nan")  # ... and its altitude
+        self.search: tuple[np.ndarray, float] | None = None  # last zone: centre, radius (px)
 
     def update(self, image_bgr: np.ndarray, line: LineFix, altitude_m: float, dt: float,
                rates: tuple[float, float, float] | None = None) -> LineRate:
@@ -229,6 +230,7 @@ class LineRateEstimator:
         on the first match after a reset the whole-image phase correlation with the
         template's image. The radius stays below half a patch period."""
         p = self.params
+        self.search = None
         if self.template is None or self.centre is None or self._image is None:
             return None
         s = p.scale
@@ -240,7 +242,9 @@ class LineRateEstimator:
         if np.isfinite(altitude_m) and altitude_m > 0:
             period_px = p.patch_period_m * 0.5 * (cam.fx + cam.fy) / altitude_m
             radius = min(radius, 0.45 * period_px)
-        hit = match(img, self.template, self.centre + predicted * s, max(2, int(radius * s)))
+        at = self.centre + predicted * s
+        self.search = ((at + 0.5) / s - 0.5, radius)  # full-res, for the commissioning view
+        hit = match(img, self.template, at, max(2, int(radius * s)))
         if hit is None or hit[1] < p.min_correlation:
             return None
         found, corr = hit

@@ -153,6 +153,11 @@ class Supervisor:
         self.detail = float("nan")
 
     @property
+    def last_grey(self) -> np.ndarray | None:
+        """The last usable image's quarter-resolution grey thumbnail (not a copy)."""
+        return self._grey
+
+    @property
     def stats(self) -> dict[str, RoiStats]:
         """Corner, centre and (when tested) line ROI statistics of the last usable image.
 
