@@ -68,9 +68,7 @@ class WebServer:
             loop.run_until_complete(self._runner.setup())
             site = web.TCPSite(self._runner, self.host, self.port)
             loop.run_until_complete(site.start())
-            sockets = site._server.sockets if site._server else []  # the bound port (0 = any)
-            if sockets:
-                self.port = sockets[0].getsockname()[1]
+            self.port = self._runner.addresses[0][1]  # the bound port (listen port 0 = any)
         except BaseException as e:  # noqa: BLE001 - handed to start()
             failure.append(e)
             ready.set()
