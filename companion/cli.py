@@ -180,6 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--scenarios", default="", help="comma-separated subset")
     bench.add_argument("--out", default="bench_out", help="directory for the plots")
     bench.add_argument("--no-plots", action="store_true")
+    bench.add_argument("--web-frames", type=int, default=50,
+                       help="frames for the commissioning page's cost (0: not measured)")
     bench.set_defaults(func=cmd_bench)
     return parser
 

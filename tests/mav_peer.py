@@ -67,6 +67,8 @@ def parse_args(argv):
     ap.add_argument("--record", required=True, help="JSON-lines file of what is received")
     ap.add_argument("--signing-key-hex", help="sign outgoing messages with this key")
     ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--statustext", action="append", default=[],
+                    help="a STATUSTEXT to send every 5 s, as an autopilot repeats none")
     return ap.parse_args(argv)
 
 
@@ -96,6 +98,7 @@ def main(argv):
     t0 = time.monotonic()
     att_hz = a.attitude_hz
     next_hb = next_att = t0
+    next_text = t0 + 1.0
     rpy = [math.radians(a.roll_deg), math.radians(a.pitch_deg), math.radians(a.yaw_deg)]
 
     def boot_ms():
@@ -120,6 +123,10 @@ def main(argv):
             mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_SUBMARINE,
                                mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
                                mavutil.mavlink.MAV_STATE_ACTIVE)
+        if a.statustext and now >= next_text:
+            next_text += 5.0
+            for text in a.statustext:
+                mav.statustext_send(mavutil.mavlink.MAV_SEVERITY_INFO, text.encode())
         if att_hz > 0 and now >= next_att:
             next_att = max(next_att + 1.0 / att_hz, now)
             mav.attitude_send(boot_ms(), rpy[0], rpy[1], rpy[2], 0.0, 0.0, 0.0)

@@ -180,6 +180,12 @@ def main(args: argparse.Namespace) -> int:
     finally:
         cv2.setNumThreads(threads)
     sys.stdout.write(report.render(runs))
+    web_frames = int(getattr(args, "web_frames", min(n_frames, 50)))
+    if web_frames >= 2:
+        from companion.web.bench import measure, render
+
+        print(f"bench: commissioning page ({web_frames} frames)", file=sys.stderr, flush=True)
+        sys.stdout.write("\n" + render(measure(web_frames)))
     sys.stdout.flush()
     if not getattr(args, "no_plots", False):
         out = Path(getattr(args, "out", "bench_out"))
