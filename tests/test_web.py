@@ -144,6 +144,14 @@ def test_no_file_outside_the_state_directory(served, path):
     assert b"SECRET-CONTENT" not in body and b"root:" not in body
 
 
+def test_another_host_name_is_refused_on_loopback(served):
+    server = served[0]
+    status, j = _request(server.port, "GET", "/files/", headers={"Host": "evil.example"})
+    assert status == 403 and "not this machine" in j["message"]
+    status, _ = _request(server.port, "GET", "/files/", headers={"Host": "localhost:8080"})
+    assert status == 200
+
+
 def test_files_inside_are_served(served):
     server = served[0]
     status, j = _request(server.port, "GET", "/files/")

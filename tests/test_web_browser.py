@@ -183,6 +183,7 @@ def test_bad_value_shows_its_message(page, service):
 def test_change_is_applied_and_saved(page, service):
     cfg = service[1]
     old = cfg.read_text()
+    original = page.find_element(By.ID, "key-supervisor-sigma_min").get_attribute("value")
     msg = _set_key(page, "supervisor", "sigma_min", "128")
     assert "applied live" in msg
     # a line ROI is never that contrasted: the next frames' verdict says so
@@ -192,6 +193,6 @@ def test_change_is_applied_and_saved(page, service):
     assert load_config(cfg).supervisor.sigma_min == 128.0
     assert load_config(cfg).web.token == TOKEN
     assert (cfg.parent / (cfg.name + ".bak")).read_text() == old
-    assert "applied live" in _set_key(page, "supervisor", "sigma_min", "6")
+    assert "applied live" in _set_key(page, "supervisor", "sigma_min", original)
     assert _until(page, lambda p: "pattern present" in
                   _text(p, "verdict-text"))

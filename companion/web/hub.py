@@ -111,7 +111,7 @@ class WebHub:
 
     def series(self, since_t: float | None = None) -> dict[str, list[float]]:
         """History columns of the last 60 s (after ``since_t`` when given)."""
-        rows = list(self.history)
+        rows = self.history.copy()  # one C call: the loop may append meanwhile
         if not rows:
             return {k: [] for k in COLUMNS}
         t_end = rows[-1][0]

@@ -26,7 +26,7 @@ from companion.vision.camera import CameraModel
 from companion.web import overlay, tuning
 from companion.web.files import FileRefused, confined
 from companion.web.hub import Change, WebHub
-from companion.web.params import parse_listen
+from companion.web.params import is_loopback, parse_listen
 
 log = logging.getLogger("companion.web")
 STATIC = Path(__file__).parent / "static"
@@ -90,8 +90,17 @@ class WebServer:
         host = f"[{self.host}]" if ":" in self.host else self.host
         return f"http://{host}:{self.port}/"
 
+    @web.middleware
+    async def _loopback_host(self, request: web.Request, handler):
+        """On loopback, a Host header naming another machine is refused: a web page whose
+        name an attacker re-points to 127.0.0.1 (DNS rebinding) cannot read through it."""
+        name = urlsplit(f"//{request.host}").hostname or ""
+        if is_loopback(self.host) and not is_loopback(name):
+            return _error(403, f"refused: host {request.host!r} is not this machine")
+        return await handler(request)
+
     def _app(self) -> web.Application:
-        app = web.Application(client_max_size=64 * 1024)
+        app = web.Application(client_max_size=64 * 1024, middlewares=[self._loopback_host])
         app.router.add_get("/", self._index)
         app.router.add_static("/static/", STATIC)
         app.router.add_get("/ws", self._ws)

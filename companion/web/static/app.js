@@ -146,6 +146,7 @@ function connect() {
       window.pageStats.images++;
       ws.send("shown");
     };
+    $("camera").onerror = () => { URL.revokeObjectURL(url); ws.send("shown"); };
     $("camera").src = url;
   };
   ws.onclose = () => { $("state").textContent = "disconnected"; setTimeout(connect, 1000); };
