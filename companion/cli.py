@@ -56,11 +56,18 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     config = _config(args)
     try:
-        return run_service(config, verbose=args.verbose,
+        code = run_service(config, verbose=args.verbose,
                            config_path=Path(args.config) if args.config else None)
     except SourceError as e:
         print(f"companion: {e}", file=sys.stderr)
         return EXIT_CONFIG
+    # Everything is closed by now (tlog, recording, link, page). The interpreter's own
+    # teardown of numba and aiohttp took another 0.5-1 s on a loaded machine, which
+    # would break the 2-s stop that SIGTERM promises: skip it.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

@@ -185,7 +185,8 @@ def main(args: argparse.Namespace) -> int:
         from companion.web.bench import measure, render
 
         print(f"bench: commissioning page ({web_frames} frames)", file=sys.stderr, flush=True)
-        sys.stdout.write("\n" + render(measure(web_frames)))
+        scene = SyntheticScene("clear", seed=0)
+        sys.stdout.write("\n" + render(measure(web_frames, scene, scenario_config(scene))))
     sys.stdout.flush()
     if not getattr(args, "no_plots", False):
         out = Path(getattr(args, "out", "bench_out"))

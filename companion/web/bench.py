@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.bench.run import scenario_config
+from companion.config import Config
 from companion.pipeline import Pipeline
 from companion.sim import SyntheticScene
 from companion.types import Frame
@@ -68,12 +68,12 @@ class _Client:
         self.thread.join(5)
 
 
-def measure(n_frames: int, scenario: str = "clear") -> WebCost:
-    scene = SyntheticScene(scenario, seed=0)
-    config = scenario_config(scene).replace("web", listen="127.0.0.1:0")
+def measure(n_frames: int, scene: SyntheticScene, config: Config) -> WebCost:
+    """``config`` is the scene's (its camera and lasers); the page listens on any port."""
+    config = config.replace("web", listen="127.0.0.1:0")
     frames = [(scene.render(i)[0], scene.attitude(i / config.camera.fps))
               for i in range(n_frames)]
-    hub = WebHub(config, source=scenario, mode="run")
+    hub = WebHub(config, source=scene.scenario.name, mode="run")
     server = WebServer(hub, config.web.listen, config_path=None)
     server.start()
     times: dict[str, list[tuple[float, float]]] = {m: [] for m in MODES}
