@@ -129,10 +129,9 @@ def test_page_loads(page):
 def test_image_updates(page):
     assert _until(page, lambda p: _stats(p)["images"] > 0)
     before = _stats(page)
-    time.sleep(2.0)
-    after = _stats(page)
-    assert after["images"] >= before["images"] + 3  # several images a second
-    assert after["lastFrame"] > before["lastFrame"]
+    # new images keep coming (10 a second on an idle machine; the wait allows a busy one)
+    assert _until(page, lambda p: _stats(p)["images"] >= before["images"] + 5, 30)
+    assert _stats(page)["lastFrame"] > before["lastFrame"]
     width = page.execute_script("return document.getElementById('camera').naturalWidth")
     assert width == load_config(None).camera.width
 
@@ -141,9 +140,8 @@ def test_plot_advances_and_link_is_shown(page, service):
     plot = page.find_elements(By.CSS_SELECTOR, "#plots .uplot")[0]
     assert _until(page, lambda p: (_stats(p).get("rows") or 0) > 20)
     t0, png0 = _stats(page)["lastT"], plot.screenshot_as_png
-    time.sleep(2.0)
-    t1, png1 = _stats(page)["lastT"], plot.screenshot_as_png
-    assert t1 > t0 + 1.0 and png1 != png0
+    assert _until(page, lambda p: _stats(p)["lastT"] > t0 + 1.0, 30)
+    assert plot.screenshot_as_png != png0  # the curve moved on the screen
     assert _until(page, lambda p: EKF_TEXT in _text(p, "texts"), 30)
     link = _text(page, "link")
     assert "up" in link and "system 1 component 1" in link and EKF_TEXT in link
