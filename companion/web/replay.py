@@ -1,9 +1,9 @@
 """`companion replay VIDEO --web HOST:PORT`: the commissioning page over a recording.
 
-Frames are processed at the recording's own pace (its sidecar times, else its frame
-rate), so the page shows the dive as it was; the page can pause it. Tuning applies to
-the following frames exactly as in `companion run`. At the end the last frame stays on
-the page until Ctrl-C.
+Frames are shown at the recording's frame rate (the pipeline gets the sidecar's capture
+times and attitudes when there, as `companion replay` does); the page can pause it and
+tunes it exactly as `companion run`. The recording's folder is the page's state
+directory. At the end the last frame stays on the page until Ctrl-C.
 """
 
 from __future__ import annotations
@@ -36,6 +36,8 @@ def serve_replay(video: Path, config: Config, config_path: Path | None, *,
     fps = cap.get(cv2.CAP_PROP_FPS)
     fps = fps if fps and 0 < fps < 1000 else config.camera.fps
     sidecar = read_sidecar(video)
+    # the recording's folder is the state directory: its files, and no other, downloadable
+    config = config.replace("web", state_dir=str(video.resolve().parent))
     hub, server = start_page(config, source=str(video), mode="replay",
                              config_path=config_path)
     if hub is None:

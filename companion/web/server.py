@@ -273,7 +273,7 @@ class WebServer:
         path = find() if find is not None else None
         if path is None:
             return _error(404, f"no {request.match_info['name']} to download")
-        return self._send_file(str(path))
+        return self._send_file(str(Path(path).resolve()))
 
     async def _list_files(self, request: web.Request) -> web.Response:
         root = self.state_dir

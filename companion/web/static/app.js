@@ -179,7 +179,14 @@ async function loadKeys() {
   const r = await fetch("/api/config");
   const j = await r.json();
   $("keys").innerHTML = "";
+  let section = null;
   for (const k of j.keys) {
+    if (k.section !== section) {
+      section = k.section;
+      const h = document.createElement("h3");
+      h.textContent = `[${section}]` + (k.live ? "" : " (at the next start)");
+      $("keys").appendChild(h);
+    }
     const div = document.createElement("div");
     div.className = "key";
     const id = `key-${k.section}-${k.key}`;
@@ -197,7 +204,7 @@ async function loadKeys() {
     });
     const label = document.createElement("label");
     label.htmlFor = id;
-    label.textContent = `${k.section}.${k.key} ${k.live ? "" : "(at restart)"}`;
+    label.textContent = k.key;
     const help = document.createElement("div");
     help.className = "help";
     help.textContent = k.help + range;
