@@ -44,7 +44,10 @@ def _config(args: argparse.Namespace) -> Config:
             overrides[key] = value
     if getattr(args, "fast", False):
         overrides["realtime"] = False
-    return config.replace("service", **overrides) if overrides else config
+    config = config.replace("service", **overrides) if overrides else config
+    if getattr(args, "web", None) is not None:
+        config = config.replace("web", listen=args.web)
+    return config
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -53,17 +56,33 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     config = _config(args)
     try:
-        return run_service(config, verbose=args.verbose)
+        code = run_service(config, verbose=args.verbose,
+                           config_path=Path(args.config) if args.config else None)
     except SourceError as e:
         print(f"companion: {e}", file=sys.stderr)
         return EXIT_CONFIG
+    # Everything is closed by now (tlog, recording, link, page). The interpreter's own
+    # teardown of aiohttp's modules took another 0.5-1 s on a loaded machine, which
+    # would break the 2-s stop that SIGTERM promises: skip it.
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from companion.runtime.replay import ReplayError, replay
 
     config = _config(args)
+    if args.web is None and args.csv is None:
+        print("companion: replay needs --csv OUT.csv or --web HOST:PORT", file=sys.stderr)
+        return EXIT_CONFIG
     try:
+        if args.web is not None:
+            from companion.web.replay import serve_replay
+
+            return serve_replay(Path(args.video), config, Path(args.config),
+                                csv_path=Path(args.csv) if args.csv else None)
         result = replay(Path(args.video), config, Path(args.csv),
                         tlog_path=Path(args.tlog) if args.tlog else None)
     except ReplayError as e:
@@ -187,13 +206,18 @@ def build_parser() -> argparse.ArgumentParser:
                      help="more in the status line")
     run.add_argument("--fast", action="store_true",
                      help="process video files / the synthetic scene as fast as possible")
+    run.add_argument("--web", metavar="HOST:PORT",
+                     help="serve the commissioning page here ([web] listen; empty for none)")
     run.set_defaults(func=cmd_run)
 
     rp = sub.add_parser("replay", help="run the pipeline over a video, one CSV row a frame")
     rp.add_argument("video")
     rp.add_argument("--config", required=True)
-    rp.add_argument("--csv", required=True)
+    rp.add_argument("--csv", help="one row per frame to this file")
     rp.add_argument("--tlog", help="also write the messages that would be sent to a tlog")
+    rp.add_argument("--web", metavar="HOST:PORT",
+                    help="serve the commissioning page over the recording, at its frame "
+                    "rate, pausable, until Ctrl-C")
     rp.set_defaults(func=cmd_replay)
 
     sim = sub.add_parser("simulate", help="write a synthetic scenario with its ground truth")
@@ -220,6 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--no-plots", action="store_true")
     bench.add_argument("--startup", type=int, default=5, metavar="N",
                        help="starts of the service timed for the start-up table (0: none)")
+    bench.add_argument("--web-frames", type=int, default=50,
+                       help="frames for the commissioning page's cost (0: not measured)")
     bench.set_defaults(func=cmd_bench)
     _add_calibrate(sub)
     return parser

@@ -180,6 +180,13 @@ def main(args: argparse.Namespace) -> int:
     finally:
         cv2.setNumThreads(threads)
     sys.stdout.write(report.render(runs))
+    web_frames = int(getattr(args, "web_frames", min(n_frames, 50)))
+    if web_frames >= 2:
+        from companion.web.bench import measure, render
+
+        print(f"bench: commissioning page ({web_frames} frames)", file=sys.stderr, flush=True)
+        scene = SyntheticScene("clear", seed=0)
+        sys.stdout.write("\n" + render(measure(web_frames, scene, scenario_config(scene))))
     sys.stdout.flush()
     starts = int(getattr(args, "startup", 0))
     if starts > 0:
