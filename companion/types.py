@@ -127,3 +127,36 @@ class Estimate:
     supervisor_ok: bool  # pattern present in a usable image
     reset_counter: int  # increases when the speed estimate restarts after a gap
     confidence: int  # 0..100
+
+
+@dataclass(frozen=True)
+class SimState:
+    """The simulator's own vehicle state (MAVLink SIM_STATE, sent only by a simulator)."""
+
+    t: float  # arrival, seconds on the monotonic clock
+    lat_deg: float
+    lon_deg: float
+    alt_m: float  # above mean sea level (the water surface when SIM_OPOS_ALT is 0)
+    roll: float  # rad
+    pitch: float
+    yaw: float
+    vn: float  # NED velocity, m/s
+    ve: float
+    vd: float
+    p: float  # body rates, rad/s
+    q: float
+    r: float
+
+
+@dataclass(frozen=True)
+class LocalPosition:
+    """The autopilot's own position estimate (MAVLink LOCAL_POSITION_NED), SI units."""
+
+    t: float  # arrival, seconds on the monotonic clock
+    time_boot_ms: int
+    x: float  # north, m, from the EKF origin
+    y: float
+    z: float  # down
+    vx: float
+    vy: float
+    vz: float

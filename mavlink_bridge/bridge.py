@@ -14,6 +14,12 @@ gimbal or ADS-B unit and whose autopilot is not MAV_AUTOPILOT_INVALID; with
 clears the attitude history and re-requests ATTITUDE (MAV_CMD_SET_MESSAGE_INTERVAL, sent
 whenever ATTITUDE arrives at less than half the wanted rate, at most every 2 s).
 
+Simulator: with ``sim_state_hz`` the bridge also requests SIM_STATE (which only a
+simulator sends) and LOCAL_POSITION_NED, and keeps the newest of each (``sim_state()``,
+``local_position()``). With ``require_simulator`` (a simulated camera) no VISION_* or
+DISTANCE_SENSOR goes out before a SIM_STATE arrived, and an autopilot that sends none
+within ``simulator_wait_s`` is refused, with a log line and a STATUSTEXT saying why.
+
 HEARTBEAT system_status: ACTIVE while set_health(True), STANDBY before the sensor ever
 delivered, CRITICAL once it stopped delivering. A new health text goes out as STATUSTEXT
 (at most one per second).
@@ -31,7 +37,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from companion.types import Attitude, Estimate
+from companion.types import Attitude, Estimate, LocalPosition, SimState
 from mavlink_bridge import messages
 from mavlink_bridge.attitude import AttitudeHistory
 from mavlink_bridge.config import MavlinkConfigError, MavlinkParams
@@ -51,6 +57,8 @@ STATUSTEXT_PERIOD_S = 1.0
 QUEUE_LEN = 256
 HOUSEKEEPING_S = 0.1
 STARTING = "starting"  # the health text before the first frame
+REFUSAL_PERIOD_S = 10.0  # how often the refusal STATUSTEXT is repeated
+REFUSAL_TEXT = "companion: no SIM_STATE: sim camera not sent"
 
 
 class _Rate:
@@ -70,7 +78,9 @@ class _Rate:
 class MavlinkBridge:
     def __init__(self, params: MavlinkParams, connection: str = "udpout:127.0.0.1:14550",
                  tlog_path: Path | str | None = None,
-                 distance_limits_m: tuple[float, float] = (0.2, 3.0)) -> None:
+                 distance_limits_m: tuple[float, float] = (0.2, 3.0), *,
+                 sim_state_hz: float = 0.0, require_simulator: bool = False,
+                 simulator_wait_s: float = 5.0) -> None:
         try:
             check_connection(connection)
         except ValueError as e:
@@ -100,6 +110,14 @@ class MavlinkBridge:
         self._target: tuple[int, int] | None = None
         self._autopilot_lost = False
         self._link_up = False
+        # A simulated camera asks for SIM_STATE at least slowly, to tell a simulator.
+        self._sim_state_hz = float(sim_state_hz) if sim_state_hz > 0 else (
+            1.0 if require_simulator else 0.0)
+        self._require_simulator = bool(require_simulator)
+        self._simulator_wait_s = float(simulator_wait_s)
+        self._sim_state: SimState | None = None
+        self._local_position: LocalPosition | None = None
+        self._refused = False
 
     # --- the vision loop's side -------------------------------------------------------
 
@@ -127,6 +145,21 @@ class MavlinkBridge:
     def attitude_at(self, t: float) -> Attitude | None:
         """The autopilot's attitude at monotonic time ``t``; None if none or stale."""
         return self._attitude.at(t, self.params.attitude_timeout_s)
+
+    def sim_state(self) -> SimState | None:
+        """The newest SIM_STATE from the simulator (None before one came)."""
+        with self._lock:
+            return self._sim_state
+
+    def local_position(self) -> LocalPosition | None:
+        """The newest LOCAL_POSITION_NED from the autopilot (None before one came)."""
+        with self._lock:
+            return self._local_position
+
+    def refused(self) -> bool:
+        """True once navigation messages are withheld from an autopilot that is not a
+        simulator (require_simulator)."""
+        return self._refused
 
     def stats(self) -> dict:
         link = self._link.snapshot() if self._link is not None else {"sent": {}, "received": {}}
@@ -201,6 +234,12 @@ class MavlinkBridge:
         self._first_hb_rx = -math.inf
         self._attitude_rx: deque[float] = deque(maxlen=512)
         self._last_att_request = -math.inf
+        self._stream_rx: dict[int, deque[float]] = {
+            mavlink2.MAVLINK_MSG_ID_SIM_STATE: deque(maxlen=512),
+            mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: deque(maxlen=512),
+        }
+        self._last_stream_request = -math.inf
+        self._last_refusal_text = -math.inf
         try:
             while not self._stop.is_set():
                 self._step()
@@ -259,6 +298,18 @@ class MavlinkBridge:
                                   (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
                 self._on_reboot("ATTITUDE time_boot_ms went backwards")
             self._attitude_rx.append(now)
+        elif kind == "SIM_STATE":
+            state = messages.sim_state(msg, now)
+            with self._lock:
+                self._sim_state = state
+            self._stream_rx[mavlink2.MAVLINK_MSG_ID_SIM_STATE].append(now)
+            if self._refused:
+                log.info("SIM_STATE arrived: a simulator after all, sending")
+                self._refused = False
+        elif kind == "LOCAL_POSITION_NED":
+            with self._lock:
+                self._local_position = messages.local_position(msg, now)
+            self._stream_rx[mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED].append(now)
         elif kind == "SYSTEM_TIME":
             if self._attitude.check_boot_time(msg.time_boot_ms):
                 self._on_reboot("SYSTEM_TIME time_boot_ms went backwards")
@@ -308,8 +359,11 @@ class MavlinkBridge:
             self._attitude.clear()
             self._attitude_rx.clear()
             return
+        if now - self._first_hb_rx < 1.0:
+            return
+        self._check_simulator(now)
         hz = self.params.attitude_interval_hz
-        if hz <= 0 or now - self._first_hb_rx < 1.0:
+        if hz <= 0:
             return
         recent = sum(1 for t in self._attitude_rx if t > now - ATTITUDE_REQUEST_PERIOD_S)
         if (recent < 0.5 * hz * ATTITUDE_REQUEST_PERIOD_S
@@ -318,6 +372,29 @@ class MavlinkBridge:
             if self._link.send(messages.set_message_interval(
                     self._target, mavlink2.MAVLINK_MSG_ID_ATTITUDE, hz)):
                 self._bump("attitude_requests")
+
+    def _check_simulator(self, now: float) -> None:
+        """Request SIM_STATE and LOCAL_POSITION_NED (every 2 s while under half their
+        rate); refuse a real autopilot when a simulated camera requires a simulator."""
+        if self._sim_state_hz > 0 and now - self._last_stream_request >= ATTITUDE_REQUEST_PERIOD_S:
+            wanted = self._sim_state_hz * ATTITUDE_REQUEST_PERIOD_S * 0.5
+            for msg_id, rx in self._stream_rx.items():
+                if sum(1 for t in rx if t > now - ATTITUDE_REQUEST_PERIOD_S) < wanted:
+                    self._last_stream_request = now
+                    self._send(messages.set_message_interval(self._target, msg_id,
+                                                             self._sim_state_hz))
+        if (self._require_simulator and not self._refused and self._sim_state is None
+                and now - self._first_hb_rx >= self._simulator_wait_s):
+            self._refused = True
+            self._bump("refusals")
+            log.warning("the autopilot sent no SIM_STATE within %.0f s: it is not a "
+                        "simulator, and a simulated camera must not feed it; navigation "
+                        "messages withheld (set [service] allow_simulated_on_real = true "
+                        "to override)", self._simulator_wait_s)
+
+    def _nav_allowed(self) -> bool:
+        return not self._require_simulator or (self._sim_state is not None
+                                                   and not self._refused)
 
     # --- outgoing ---------------------------------------------------------------------
 
@@ -346,10 +423,18 @@ class MavlinkBridge:
             r["heartbeat"].last = now
             self._send(messages.heartbeat(self._system_status()))
         self._send_statustext(now)
+        if self._refused and now - self._last_refusal_text >= REFUSAL_PERIOD_S:
+            self._last_refusal_text = now
+            self._send(messages.statustext(mavlink2.MAV_SEVERITY_WARNING, REFUSAL_TEXT))
         latest = self._latest
         fresh = latest is not None and now - latest[0] <= p.estimate_timeout_s
         est = latest[1] if latest is not None else None
         boot_ms = self._time_boot_ms(now)
+        if not self._nav_allowed():
+            self._fresh["speed"] = self._fresh["distance"] = False
+            if self._delta.ready():
+                self._delta.take()
+            return
         if self._fresh["speed"] and r["speed"].ready(now):
             self._fresh["speed"] = False
             if p.send_speed_estimate and fresh and self._speed_sendable(est):

@@ -12,7 +12,7 @@ from collections.abc import Callable
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from companion.types import Attitude, Estimate
+from companion.types import Attitude, Estimate, LocalPosition, SimState
 from companion.vision.camera import rotation_rpy
 
 # EKF3 drops external-nav samples (VISION_SPEED_ESTIMATE) closer than 20 ms
@@ -184,3 +184,27 @@ class PositionDelta:
         self.dt_sum = 0.0
         self.R_start = self.R_last
         return msg
+
+
+def sim_state(msg, arrival: float) -> SimState:
+    """SIM_STATE (108) in SI units.
+
+    ArduPilot's SITL fills ``lat_int``/``lon_int`` (degE7); its float ``lat``/``lon``
+    carry degE7 too in 4.7 (and degrees in the spec) and lose ~0.4 m to float32, so the
+    integers are used when present.
+    """
+    lat_i, lon_i = getattr(msg, "lat_int", 0), getattr(msg, "lon_int", 0)
+    if lat_i or lon_i:
+        lat, lon = lat_i * 1e-7, lon_i * 1e-7
+    else:
+        scale = 1e-7 if abs(msg.lat) > 180.0 or abs(msg.lon) > 360.0 else 1.0
+        lat, lon = msg.lat * scale, msg.lon * scale
+    return SimState(arrival, lat, lon, float(msg.alt), float(msg.roll), float(msg.pitch),
+                    float(msg.yaw), float(msg.vn), float(msg.ve), float(msg.vd),
+                    float(msg.xgyro), float(msg.ygyro), float(msg.zgyro))
+
+
+def local_position(msg, arrival: float) -> LocalPosition:
+    """LOCAL_POSITION_NED (32): already SI (m, m/s)."""
+    return LocalPosition(arrival, int(msg.time_boot_ms), float(msg.x), float(msg.y),
+                         float(msg.z), float(msg.vx), float(msg.vy), float(msg.vz))

@@ -66,6 +66,8 @@ def parse_args(argv):
     ap.add_argument("--param-state", help="file the table is written to after every change")
     ap.add_argument("--record", required=True, help="JSON-lines file of what is received")
     ap.add_argument("--signing-key-hex", help="sign outgoing messages with this key")
+    ap.add_argument("--sim-state-hz", type=float, default=0.0,
+                    help="also send SIM_STATE (as a simulator does); 0: never")
     ap.add_argument("--duration", type=float, default=60.0)
     return ap.parse_args(argv)
 
@@ -95,7 +97,7 @@ def main(argv):
 
     t0 = time.monotonic()
     att_hz = a.attitude_hz
-    next_hb = next_att = t0
+    next_hb = next_att = next_sim = t0
     rpy = [math.radians(a.roll_deg), math.radians(a.pitch_deg), math.radians(a.yaw_deg)]
 
     def boot_ms():
@@ -123,6 +125,11 @@ def main(argv):
         if att_hz > 0 and now >= next_att:
             next_att = max(next_att + 1.0 / att_hz, now)
             mav.attitude_send(boot_ms(), rpy[0], rpy[1], rpy[2], 0.0, 0.0, 0.0)
+        if a.sim_state_hz > 0 and now >= next_sim:
+            next_sim = max(next_sim + 1.0 / a.sim_state_hz, now)
+            lat, lon = -35.3632621, 149.1652374
+            mav.sim_state_send(1, 0, 0, 0, *rpy, 0, 0, -9.81, 0, 0, 0, lat * 1e7, lon * 1e7,
+                               -2.0, 0, 0, 0, 0, 0, int(lat * 1e7), int(lon * 1e7))
         wait = min(next_hb, next_att if att_hz > 0 else next_hb) - time.monotonic()
         select.select([conn.fd], [], [], max(0.0, min(wait, 0.01)))
         while True:

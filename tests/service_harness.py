@@ -48,6 +48,16 @@ def with_speed_estimate(config: str) -> str:
     return config + "\n[mavlink]\nsend_speed_estimate = true\n"
 
 
+def with_simulated_allowed(config: str) -> str:
+    """The test peers are no simulators (no SIM_STATE): let the synthetic scene feed
+    them unless the test is about that refusal."""
+    if "allow_simulated_on_real" in config:
+        return config
+    if "[service]" in config:
+        return config.replace("[service]\n", "[service]\nallow_simulated_on_real = true\n", 1)
+    return config + "\n[service]\nallow_simulated_on_real = true\n"
+
+
 class ServiceProcess:
     """`python -m companion run ...` with stderr captured to a file (VISION_SPEED_ESTIMATE
     turned on unless the config says otherwise)."""
@@ -58,7 +68,7 @@ class ServiceProcess:
         cmd = [sys.executable, "-m", "companion", "run", *args]
         if "--config" not in args:
             cfg = tmp / f"{name}.toml"
-            cfg.write_text(with_speed_estimate(config or ""))
+            cfg.write_text(with_simulated_allowed(with_speed_estimate(config or "")))
             cmd += ["--config", str(cfg)]
         full_env = {**os.environ, **(env or {})}
         self._err = open(self.stderr_path, "w")  # noqa: SIM115

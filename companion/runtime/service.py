@@ -24,6 +24,8 @@ from companion.runtime.capture import Capture
 from companion.runtime.faults import open_planned_source
 from companion.runtime.recording import Recorder
 from companion.runtime.sdnotify import Notifier
+from companion.runtime.sitl_source import SitlSource, csv_path_for
+from companion.runtime.sources import is_simulated
 from companion.types import Estimate
 from mavlink_bridge import MavlinkBridge, MavlinkConfigError
 
@@ -67,14 +69,22 @@ class Service:
         svc = config.service
         if svc.opencv_threads:
             cv2.setNumThreads(svc.opencv_threads)
-        self.source = open_planned_source(svc.source, config.camera, svc)
         self.pipeline = Pipeline(config)
-        self.capture = Capture(self.source, svc)
+        sitl = svc.source.startswith("sitl")
         self.bridge = MavlinkBridge(
             config.mavlink, connection=svc.mavlink,
             tlog_path=Path(svc.tlog) if svc.tlog else None,
             distance_limits_m=self.pipeline.sensor.altimeter.distance_limits(),
+            sim_state_hz=max(config.camera.fps, 10.0) if sitl else 0.0,
+            require_simulator=is_simulated(svc.source) and not svc.allow_simulated_on_real,
+            simulator_wait_s=svc.simulator_wait_s,
         )
+        if sitl:
+            self.source = SitlSource(svc.source, config.camera, config.lasers, svc,
+                                     self.bridge.sim_state, csv_path_for(svc.tlog))
+        else:
+            self.source = open_planned_source(svc.source, config.camera, svc)
+        self.capture = Capture(self.source, svc)
         self.recorder = Recorder(Path(svc.record_dir), config) if svc.record_dir else None
         self.notifier = Notifier()
         self.latency = LatencyWindow()
@@ -105,6 +115,8 @@ class Service:
                     if not m.verdict.image_usable and m.verdict.reason.startswith("corrupt"):
                         self.skipped += 1
                     self.bridge.submit(est)
+                    if isinstance(self.source, SitlSource):
+                        self.source.log_estimate(frame.t, est, self.bridge.local_position())
                     reset_counter = est.reset_counter
                     self.latency.add(time.monotonic() - frame.t)
                     if self.recorder is not None:
@@ -138,6 +150,8 @@ class Service:
             self.notifier.notify("STOPPING=1")
             self.capture.stop(timeout=0.5)
             self.bridge.close(timeout=1.0)
+            if isinstance(self.source, SitlSource):
+                self.source.close_log()
             if self.recorder is not None:
                 self.recorder.close()
             self.notifier.close()

@@ -11,7 +11,7 @@ from companion.params import param
 class ServiceParams:
     source: str = param(
         "synthetic", "frame source: camera:N, /dev/videoN, a stream URL, a video file, "
-        "or synthetic[:SCENARIO]"
+        "synthetic[:SCENARIO] or sitl[:WORLD] (rendered from a simulator's SIM_STATE)"
     )
     mavlink: str = param(
         "udpout:127.0.0.1:14550", "pymavlink connection string to the autopilot "
@@ -45,6 +45,15 @@ class ServiceParams:
     opencv_threads: int = param(
         1, "OpenCV worker threads for the vision pipeline (0 = OpenCV's default)", lo=0,
         hi=64,
+    )
+    allow_simulated_on_real: bool = param(
+        False, "let a simulated camera (synthetic, sitl, a video file) feed an autopilot "
+        "that is not a simulator (sends no SIM_STATE); off, navigation messages are "
+        "withheld from it"
+    )
+    simulator_wait_s: float = param(
+        5.0, "seconds after the autopilot's first heartbeat to wait for its SIM_STATE "
+        "before a simulated camera refuses it", lo=1.0, hi=60.0
     )
 
     def __post_init__(self) -> None:

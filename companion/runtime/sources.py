@@ -162,6 +162,14 @@ class SyntheticSource:
         pass
 
 
+def is_simulated(spec: str) -> bool:
+    """A source that is not a live camera: the synthetic scene, SITL, a video file."""
+    spec = spec.partition("?")[0]
+    if spec.startswith(("synthetic", "sitl")):
+        return True
+    return not (spec.startswith(("camera:", "/dev/")) or "://" in spec)
+
+
 def open_source(spec: str, camera: CameraParams, service: ServiceParams) -> FrameSource:
     """A source from its command-line spelling (DESIGN.md ``--source``)."""
     if spec == "synthetic" or spec.startswith("synthetic:"):

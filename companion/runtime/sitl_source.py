@@ -1,0 +1,122 @@
+"""``--source sitl[:WORLD]``: the camera of a simulated vehicle (DESIGN.md "Closed loop").
+
+Each frame is rendered, at ``[camera] fps`` in real time, from the newest SIM_STATE the
+bridge received, moved on by its velocity to the frame's time. The world is anchored at
+the first SIM_STATE. With a tlog, ``TLOG.sitl.csv`` gets one row per processed frame: the
+truth, the companion's estimate and the autopilot's LOCAL_POSITION_NED.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from companion.runtime.service_params import ServiceParams
+from companion.runtime.sources import FrameClock, SourceError
+from companion.sim.render import Truth
+from companion.sim.sitl_scene import SitlScene
+from companion.sim.sitl_world import WORLDS, Anchor, SimPose, sim_pose
+from companion.types import Estimate, LocalPosition, SimState
+from companion.vision.camera import CameraParams, LaserParams
+
+log = logging.getLogger("companion.runtime.sitl_source")
+
+STALE_S = 0.5  # a SIM_STATE older than this is not a pose to render from
+CSV_COLUMNS = (
+    "time_s,north_m,east_m,depth_m,yaw_rad,u_mps,v_mps,vn_mps,ve_mps,altitude_m,in_cloud,"
+    "line_visible,speed_ok,est_u_mps,est_v_mps,altitude_ok,est_altitude_m,reset_counter,"
+    "ekf_north_m,ekf_east_m,ekf_down_m,ekf_vn_mps,ekf_ve_mps,ekf_vd_mps"
+).split(",")
+
+
+def csv_path_for(tlog: str) -> Path | None:
+    return Path(tlog).with_suffix(".sitl.csv") if tlog else None
+
+
+class SitlSource:
+    """Frames of the world seen from the simulator's pose; ``sim_state`` is the bridge's
+    getter of the newest SIM_STATE."""
+
+    def __init__(self, spec: str, camera: CameraParams, lasers: LaserParams,
+                 service: ServiceParams, sim_state: Callable[[], SimState | None],
+                 csv_path: Path | None = None) -> None:
+        world = spec.partition(":")[2] or "default"
+        if world not in WORLDS:
+            raise SourceError(f"sitl:{world}: unknown world; known: {', '.join(WORLDS)}")
+        self.name = f"sitl:{world}"
+        self.fps = camera.fps
+        self.finished = False
+        self.last_t = 0.0
+        self.world = WORLDS[world]
+        self._sim_state = sim_state
+        self._scene = SitlScene(self.world, Anchor(0.0, 0.0, 0.0), camera, lasers)
+        self.anchor: Anchor | None = None
+        self._clock = FrameClock(self.fps, True)
+        self._truths: OrderedDict[float, tuple[SimPose, Truth]] = OrderedDict()
+        self._csv_path = csv_path
+        self._csv = None
+        self._writer = None
+
+    def open(self) -> None:
+        self._clock.start()
+
+    def _anchor(self, state: SimState) -> None:
+        self.anchor = Anchor.at(state)
+        scene = self._scene
+        scene.anchor = self.anchor
+        scene.scenario = replace(scene.scenario, path=self.world.line(self.anchor),
+                                 seabed=self.world.seabed(self.anchor))
+        log.info("world %s anchored at lat %.7f lon %.7f heading %.1f deg", self.world.name,
+                 self.anchor.lat_deg, self.anchor.lon_deg, math.degrees(self.anchor.heading_rad))
+
+    def read(self) -> np.ndarray | None:
+        clock = self._clock
+        t = clock.stamp(clock.due())
+        state = self._sim_state()
+        if state is None or time.monotonic() - state.t > STALE_S:
+            return None
+        if self.anchor is None:
+            self._anchor(state)
+        pose = sim_pose(state, self.anchor, self._scene.scenario.seabed, t)
+        image, truth = self._scene.render_pose(clock.i - 1, pose)
+        self.last_t = t
+        self._truths[t] = (pose, truth)
+        while len(self._truths) > 64:
+            self._truths.popitem(last=False)
+        return image
+
+    def close(self) -> None:
+        pass
+
+    def log_estimate(self, t: float, est: Estimate, ekf: LocalPosition | None) -> None:
+        """One CSV row for the frame taken at ``t`` (no-op without a CSV or its truth)."""
+        got = self._truths.pop(t, None)
+        if self._csv_path is None or got is None:
+            return
+        if self._writer is None:
+            self._csv = open(self._csv_path, "w", newline="")  # noqa: SIM115
+            self._writer = csv.writer(self._csv)
+            self._writer.writerow(CSV_COLUMNS)
+        pose, truth = got
+        p = pose.pose
+        vn, ve, _ = p.R_ned_body @ pose.uvw
+        nan = float("nan")
+        e = (ekf.x, ekf.y, ekf.z, ekf.vx, ekf.vy, ekf.vz) if ekf is not None else (nan,) * 6
+        row = [t, *p.position, p.yaw, pose.uvw[0], pose.uvw[1], vn, ve, p.altitude_m,
+               int(not truth.image_usable), int(truth.line_visible), int(est.speed_ok),
+               est.u, est.v, int(est.altitude_ok), est.altitude_m, est.reset_counter, *e]
+        self._writer.writerow([f"{x:.5f}" if isinstance(x, float) else x for x in row])
+
+    def close_log(self) -> None:
+        if self._csv is not None:
+            self._csv.close()
+            self._csv = None
+            self._writer = None

@@ -1,0 +1,203 @@
+"""The closed-loop world: a seabed and line anchored where the simulated vehicle starts.
+
+DESIGN.md "Closed loop with ArduSub SITL": the world is fixed in NED relative to the
+anchor (the vehicle's north, east and heading when the source starts); depth is −alt of
+SIM_STATE (the simulator at sea level). Positions from latitude and longitude use
+ArduPilot's flat-earth scaling (Location::get_distance_NE), as the EKF does.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.sim.trajectory import Pose
+from companion.sim.world import Seabed
+from companion.types import SimState
+from companion.vision.camera import rotation_rpy
+
+# ArduPilot's LOCATION_SCALING_FACTOR: metres per 1e-7 degree of latitude.
+LOCATION_SCALING_FACTOR = 0.011131884502145034
+SURFACE_DEPTH_M = 3.0  # the default world's seabed below the surface
+
+
+@dataclass(frozen=True)
+class Anchor:
+    """Where the world is pinned: the vehicle's position and heading at the source's start."""
+
+    lat_deg: float
+    lon_deg: float
+    heading_rad: float
+
+    @classmethod
+    def at(cls, state: SimState) -> Anchor:
+        return cls(state.lat_deg, state.lon_deg, state.yaw)
+
+    def north_east(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+        """Metres north and east of the anchor (ArduPilot's Location::get_distance_NE).
+
+        Notes
+        -----
+        ``dN = dlat·1e7·s``, ``dE = dlon·1e7·s·cos(lat_mid)`` with ``s`` =
+        LOCATION_SCALING_FACTOR; the longitude scale at the mean latitude.
+        """
+        scale = math.cos(math.radians(0.5 * (lat_deg + self.lat_deg)))
+        dlon = (lon_deg - self.lon_deg + 180.0) % 360.0 - 180.0
+        return ((lat_deg - self.lat_deg) * 1e7 * LOCATION_SCALING_FACTOR,
+                dlon * 1e7 * LOCATION_SCALING_FACTOR * scale)
+
+
+@dataclass(frozen=True)
+class PolylinePath:
+    """A straight-segment line on the seabed, with the rope and bands of LinePath.
+
+    The abscissa ``xi`` is the arc length from the first vertex; the line ends at both
+    ends (``points`` clamps ``xi`` to [0, length]).
+    """
+
+    vertices: tuple[tuple[float, float], ...]  # NED (north, east), metres
+    rope_width_m: float = 0.04
+    band_period_m: float = 0.09
+    band_length_m: float = 0.03
+
+    @property
+    def _geometry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        v = np.asarray(self.vertices, float)
+        d = np.diff(v, axis=0)
+        lengths = np.hypot(d[:, 0], d[:, 1])
+        return v, d / lengths[:, None], lengths, np.concatenate(([0.0], np.cumsum(lengths)))
+
+    @property
+    def length_m(self) -> float:
+        return float(self._geometry[3][-1])
+
+    def _segment(self, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        v, t, _, s = self._geometry
+        xi = np.clip(np.asarray(xi, float), 0.0, s[-1])
+        k = np.clip(np.searchsorted(s, xi, side="right") - 1, 0, len(t) - 1)
+        return v[k] + (xi - s[k])[..., None] * t[k], t[k]
+
+    def points(self, xi: np.ndarray, lateral_m: float = 0.0) -> np.ndarray:
+        """NED (north, east) at ``xi``, ``lateral_m`` to starboard of the direction."""
+        p, t = self._segment(xi)
+        right = np.stack((-t[..., 1], t[..., 0]), axis=-1)
+        return p + lateral_m * right
+
+    def _project(self, xy: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
+        """(xi, signed distance to starboard, nearest point, tangent) over all segments."""
+        v, t, lengths, s = self._geometry
+        rel = np.asarray(xy, float) - v[:-1]
+        along = np.clip((rel * t).sum(1), 0.0, lengths)
+        q = v[:-1] + along[:, None] * t
+        k = int(np.argmin(np.hypot(*(np.asarray(xy, float) - q).T)))
+        d = np.asarray(xy, float) - q[k]
+        eta = float(-t[k, 1] * d[0] + t[k, 0] * d[1])
+        # Beyond an end the abscissa runs on along the end segment (the view window).
+        xi = float(s[k] + (rel[k] @ t[k] if k in (0, len(t) - 1) else along[k]))
+        return xi, eta, q[k], t[k]
+
+    def to_path(self, xy_ned: np.ndarray) -> np.ndarray:
+        xi, eta, _, _ = self._project(xy_ned)
+        return np.array([xi, eta])
+
+    def nearest(self, xy_ned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        _, _, q, t = self._project(xy_ned)
+        return q, t
+
+
+@dataclass(frozen=True)
+class Cloud:
+    """A sediment cloud across the track: frames taken while the vehicle is between
+    ``start_m`` and ``end_m`` along the anchor heading show only murk."""
+
+    start_m: float
+    end_m: float
+
+
+@dataclass(frozen=True)
+class World:
+    name: str
+    description: str
+    seabed_depth_m: float = SURFACE_DEPTH_M
+    slope_deg: float = 0.0  # deepening along the anchor heading
+    clouds: tuple[Cloud, ...] = ()
+
+    def seabed(self, anchor: Anchor) -> Seabed:
+        return Seabed(self.seabed_depth_m, math.radians(self.slope_deg), anchor.heading_rad)
+
+    def line(self, anchor: Anchor) -> PolylinePath:
+        """DESIGN.md's line: from 1 m behind the anchor along its heading for 11 m, then
+        30° to starboard for 10 m more."""
+        h = anchor.heading_rad
+        a = np.array([-math.cos(h), -math.sin(h)])
+        b = a + 11.0 * np.array([math.cos(h), math.sin(h)])
+        h2 = h + math.radians(30.0)
+        c = b + 10.0 * np.array([math.cos(h2), math.sin(h2)])
+        return PolylinePath(tuple(tuple(map(float, p)) for p in (a, b, c)))
+
+    def in_cloud(self, anchor: Anchor, north: float, east: float) -> bool:
+        along = north * math.cos(anchor.heading_rad) + east * math.sin(anchor.heading_rad)
+        return any(c.start_m <= along < c.end_m for c in self.clouds)
+
+
+WORLDS: dict[str, World] = {
+    w.name: w
+    for w in [
+        World("default", "flat seabed 3.0 m below the surface, the line with its 30° bend"),
+        World("slope", "the default line on a bed deepening 10° along the anchor heading",
+              slope_deg=10.0),
+        World("murk", "the default world with a 1.5 m sediment cloud 9.25-10.75 m ahead "
+              "of the anchor (5 s at 0.3 m/s)", clouds=(Cloud(9.25, 10.75),)),
+    ]
+}
+
+
+@dataclass(frozen=True)
+class SimPose:
+    """The vehicle in the world: pose (NED from the anchor, depth below the surface),
+    body velocity, body rates and the altitude above the bed."""
+
+    pose: Pose
+    uvw: np.ndarray  # body FRD velocity, m/s
+    pqr: np.ndarray  # body rates, rad/s
+
+    @property
+    def north(self) -> float:
+        return float(self.pose.position[0])
+
+    @property
+    def east(self) -> float:
+        return float(self.pose.position[1])
+
+    @property
+    def depth(self) -> float:
+        return float(self.pose.position[2])
+
+
+def sim_pose(state: SimState, anchor: Anchor, seabed: Seabed, t: float | None = None
+             ) -> SimPose:
+    """SIM_STATE → the camera's pose in the world, extrapolated to time ``t``.
+
+    Parameters
+    ----------
+    state : the simulator's state (lat/lon/alt, attitude, NED velocity, body rates).
+    anchor, seabed : the world's anchor and its seabed plane (depth below the surface).
+    t : monotonic time of the frame; the position is moved by the NED velocity over
+        ``t - state.t`` (a few ms of link latency). None: no extrapolation.
+
+    Returns
+    -------
+    SimPose with depth = −alt, altitude = seabed depth below the camera − depth, and
+    body velocity ``Rᵀ (vn, ve, vd)`` with R the ZYX body-to-NED rotation.
+    """
+    north, east = anchor.north_east(state.lat_deg, state.lon_deg)
+    vel = np.array([state.vn, state.ve, state.vd])
+    pos = np.array([north, east, -state.alt_m])
+    if t is not None:
+        pos = pos + vel * (t - state.t)
+    altitude = float(seabed.z(pos[0], pos[1])) - pos[2]
+    pose = Pose(state.t if t is None else t, pos, altitude, state.roll, state.pitch, state.yaw)
+    R = rotation_rpy(state.roll, state.pitch, state.yaw)
+    return SimPose(pose, R.T @ vel, np.array([state.p, state.q, state.r]))
