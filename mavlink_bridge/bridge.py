@@ -219,11 +219,13 @@ class MavlinkBridge:
         self._rates = {
             "heartbeat": _Rate(p.heartbeat_rate_hz), "speed": _Rate(p.vision_rate_hz),
             "delta": _Rate(min(p.vision_rate_hz, 1.0 / messages.BODY_ODOM_MIN_INTERVAL_S)),
-            "distance": _Rate(p.distance_rate_hz),
+            "distance": _Rate(p.distance_rate_hz), "position": _Rate(p.vision_rate_hz),
             "named": _Rate(p.named_rate_hz), "line_lost": _Rate(p.line_lost_rate_hz),
             "statustext": _Rate(1.0 / STATUSTEXT_PERIOD_S),
         }
         self._delta = messages.PositionDelta()
+        self._position = messages.PositionIntegrator()
+        self._position_sent_t = -math.inf
         self._latest: tuple[float, Estimate] | None = None
         self._fresh = {"speed": False, "distance": False, "named": False}
         self._last_speed_t = -math.inf
@@ -405,6 +407,8 @@ class MavlinkBridge:
         for arrival, est in items:
             if self.params.send_position_delta:
                 self._delta.add(est, self.attitude_at)
+            if self.params.send_position_estimate:
+                self._position.add(est, self.attitude_at)
             if self._line_seen and not est.line_ok:
                 self._rates["line_lost"].last = -math.inf  # tell the loss at once
             self._line_seen = est.line_ok
@@ -444,6 +448,12 @@ class MavlinkBridge:
                 elif self._send(messages.speed_estimate(est, att, p.heave_sigma_mps ** 2)):
                     r["speed"].last = now
                     self._last_speed_t = est.t
+        pos = self._position
+        if (p.send_position_estimate and pos.t is not None and r["position"].ready(now)
+                and pos.t - self._position_sent_t >= messages.MIN_SAMPLE_INTERVAL_S):
+            r["position"].last = now
+            self._position_sent_t = pos.t
+            self._send(pos.message())
         if p.send_position_delta and self._delta.ready() and r["delta"].ready(now):
             r["delta"].last = now
             self._send(self._delta.take())

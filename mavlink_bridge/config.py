@@ -27,6 +27,9 @@ class MavlinkParams:
         "constant-position mode (seen in ArduSub SITL: EKF unhealthy); turn it on for a "
         "velocity-only set-up")
     send_position_delta: bool = param(True, "send VISION_POSITION_DELTA (body odometry)")
+    send_position_estimate: bool = param(
+        False, "send VISION_POSITION_ESTIMATE of the position integrated from the fused "
+        "velocity (with EK3_SRC1_POSXY=6; setup-autopilot --messages position)")
     send_distance_sensor: bool = param(True, "send DISTANCE_SENSOR (laser altitude)")
     send_line_errors: bool = param(True, "send the line errors as NAMED_VALUE_FLOAT")
     vision_rate_hz: float = param(

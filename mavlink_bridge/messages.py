@@ -122,10 +122,25 @@ def rotation_vector(R: np.ndarray) -> np.ndarray:
     return skew * (angle / (2.0 * math.sin(angle)))
 
 
+def body_heave(est: Estimate, altitude_prev: float | None, R: np.ndarray | None) -> float:
+    """Body heave speed w from the laser altitude's rate, for a level seabed.
+
+    The vertical NED speed is ``vd = −d(altitude)/dt``; with R the body-to-NED rotation,
+    ``vd = R₂₀ u + R₂₁ v + R₂₂ w`` gives w. Zero when the altitude or attitude is missing.
+    """
+    if (R is None or altitude_prev is None or not est.altitude_ok or est.dt <= 0.0
+            or not math.isfinite(est.altitude_m) or abs(R[2, 2]) < 0.5):
+        return 0.0
+    vd = -(est.altitude_m - altitude_prev) / est.dt
+    return float((vd - R[2, 0] * est.u - R[2, 1] * est.v) / R[2, 2])
+
+
 class PositionDelta:
     """Accumulates body-frame displacement between two VISION_POSITION_DELTA (11011).
 
-    Every gated frame adds (u·dt, v·dt, 0); what was accumulated before is first rotated
+    Every gated frame adds (u·dt, v·dt, w·dt), w from the laser altitude's rate
+    (:func:`body_heave`: a zero heave while the vehicle dives breaks ArduSub's depth hold,
+    since EKF3 fuses all three axes of body odometry); what was accumulated before is first rotated
     into the current body frame (R_nowᵀ R_prev) when both attitudes are known, as the
     message's position_delta is "rotated to the current MAV_FRAME_BODY_FRD". So a rate
     limit on sending loses no displacement. time_delta_usec is the summed dt of the frames
@@ -144,6 +159,7 @@ class PositionDelta:
         self.R_start: np.ndarray | None = None
         self.reset_counter: int | None = None
         self.confidence = 0
+        self.altitude_prev: float | None = None
 
     def add(self, est: Estimate, attitude_at: Callable[[float], Attitude | None]) -> None:
         if not (est.speed_ok and math.isfinite(est.u) and math.isfinite(est.v)
@@ -161,7 +177,9 @@ class PositionDelta:
                                                                    start.yaw)
         elif self.R_last is not None and R_now is not None:
             self.disp = R_now.T @ self.R_last @ self.disp
-        self.disp += (est.u * est.dt, est.v * est.dt, 0.0)
+        w = body_heave(est, self.altitude_prev, R_now)
+        self.altitude_prev = est.altitude_m if est.altitude_ok else None
+        self.disp += (est.u * est.dt, est.v * est.dt, w * est.dt)
         self.dt_sum += est.dt
         self.t_last = est.t
         self.R_last = R_now
@@ -208,3 +226,40 @@ def local_position(msg, arrival: float) -> LocalPosition:
     """LOCAL_POSITION_NED (32): already SI (m, m/s)."""
     return LocalPosition(arrival, int(msg.time_boot_ms), float(msg.x), float(msg.y),
                          float(msg.z), float(msg.vx), float(msg.vy), float(msg.vz))
+
+
+class PositionIntegrator:
+    """The NED position integrated from the gated body velocity (u, v, w) and the attitude,
+    for VISION_POSITION_ESTIMATE (102).
+
+    The position holds through a closed gate (the EKF is told by reset_counter, which
+    follows the estimate's); its origin is where the companion started.
+    """
+
+    def __init__(self) -> None:
+        self.position = np.zeros(3)
+        self.t: float | None = None
+        self.attitude: Attitude | None = None
+        self.reset_counter = 0
+        self.altitude_prev: float | None = None
+
+    def add(self, est: Estimate, attitude_at: Callable[[float], Attitude | None]) -> None:
+        att = attitude_at(est.t)
+        if not (est.speed_ok and math.isfinite(est.u) and math.isfinite(est.v)) or att is None:
+            self.altitude_prev = None
+            return
+        R = rotation_rpy(att.roll, att.pitch, att.yaw)
+        w = body_heave(est, self.altitude_prev, R)
+        self.altitude_prev = est.altitude_m if est.altitude_ok else None
+        self.position += R @ np.array([est.u, est.v, w]) * est.dt
+        self.t = est.t
+        self.attitude = att
+        self.reset_counter = est.reset_counter
+
+    def message(self):
+        """VISION_POSITION_ESTIMATE: covariance unknown (NaN first), so that ArduPilot uses
+        VISO_POS_M_NSE / VISO_YAW_M_NSE."""
+        a = self.attitude
+        return mavlink2.MAVLink_vision_position_estimate_message(
+            usec(self.t), *(float(x) for x in self.position), a.roll, a.pitch, a.yaw,
+            [math.nan] + [0.0] * 20, self.reset_counter % 256)

@@ -1,7 +1,7 @@
 """``companion setup-autopilot``: read, show and set the ArduSub parameters this sensor needs.
 
   companion setup-autopilot --mavlink CONN [--yes] [--save FILE] [--latency-ms N]
-                            [--range-m MIN MAX]
+                            [--range-m MIN MAX] [--reboot]
   companion setup-autopilot --mavlink CONN --restore FILE [--yes]
 
 Wanted (DESIGN.md "What goes to the autopilot"): rangefinder 1 on MAVLink looking down
@@ -16,8 +16,10 @@ other than y/yes, or no stdin, writes nothing), saves the old values first (``--
 default ``autopilot-params-YYYYmmdd-HHMMSS.parm``; "NAME VALUE" lines, the .parm format
 that ``--restore`` reads), verifies every write by the PARAM_VALUE that answers it, and
 names the changes that need a reboot. A parameter the autopilot does not have is reported,
-never guessed. Exit status: 0 done, 1 not confirmed, 2 a parameter missing, 3 a write not
-verified, 4 no autopilot.
+never guessed. With ``--reboot`` it then reboots the autopilot
+(MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, param1 = 1) when a change needs it and waits for its
+HEARTBEAT to come back. Exit status: 0 done, 1 not confirmed, 2 a parameter missing, 3 a write not
+verified, 4 no autopilot (or it did not come back after the reboot).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ import argparse
 import sys
 import time
 from pathlib import Path
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mavlink_bridge.link import Link
 from mavlink_bridge.param_protocol import ParamClient, as_float32, wait_for_autopilot
@@ -67,7 +71,17 @@ def write_parm(path: str | Path, values: dict[str, float], note: str) -> None:
     Path(path).write_text("\n".join(lines) + "\n")
 
 
-def wanted(client: ParamClient, latency_ms: int, range_m: tuple[float, float]) -> dict:
+# EKF3 sources per message set: "odometry" = VISION_POSITION_DELTA (body odometry, no
+# position source); "position" = VISION_POSITION_ESTIMATE of the integrated position with
+# VISION_SPEED_ESTIMATE (position and velocity from external nav).
+SOURCES = {
+    "odometry": {"EK3_SRC1_POSXY": 0, "EK3_SRC1_VELXY": 6},
+    "position": {"EK3_SRC1_POSXY": 6, "EK3_SRC1_VELXY": 6},
+}
+
+
+def wanted(client: ParamClient, latency_ms: int, range_m: tuple[float, float],
+           message_set: str = "odometry") -> dict:
     """The values this sensor needs, with the range parameters the autopilot actually has."""
     delay = min(VISO_DELAY_MAX_MS, max(0, int(latency_ms)))
     if delay != latency_ms:
@@ -81,8 +95,7 @@ def wanted(client: ParamClient, latency_ms: int, range_m: tuple[float, float]) -
         values |= {"RNGFND1_MIN": range_m[0], "RNGFND1_MAX": range_m[1]}
     values |= {
         "VISO_TYPE": 1, "VISO_DELAY_MS": delay,
-        "EK3_SRC1_POSXY": 0, "EK3_SRC1_VELXY": 6, "EK3_SRC1_POSZ": 1, "EK3_SRC1_VELZ": 0,
-        "EK3_SRC1_YAW": 1,
+        **SOURCES[message_set], "EK3_SRC1_POSZ": 1, "EK3_SRC1_VELZ": 0, "EK3_SRC1_YAW": 1,
     }
     return values
 
@@ -105,6 +118,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                     help="rangefinder limits from the laser geometry, m")
     ap.add_argument("--timeout", type=float, default=1.0, help="seconds per parameter try")
     ap.add_argument("--retries", type=int, default=3)
+    ap.add_argument("--messages", choices=sorted(SOURCES), default="odometry",
+                    help="the message set the companion sends ([mavlink]): EKF3 sources")
+    ap.add_argument("--reboot", action="store_true",
+                    help="reboot the autopilot after writing parameters that need it, "
+                    "and wait for it to come back")
+    ap.add_argument("--reboot-wait", type=float, default=60.0,
+                    help="seconds to wait for the autopilot after the reboot")
     ap.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the autopilot")
     return ap.parse_args(argv)
 
@@ -119,14 +139,44 @@ def main(argv: list[str]) -> int:
             return 4
         link.mav.srcSystem = target[0]
         client = ParamClient(link, target, args.timeout, args.retries)
-        return _run(args, client)
+        code, reboot = _run(args, client)
+        if reboot and args.reboot and code in (0, 2):
+            if not reboot_autopilot(link, target, args.reboot_wait):
+                return 4
+        return code
     finally:
         link.close()
 
 
-def _run(args: argparse.Namespace, client: ParamClient) -> int:
-    want = read_parm(args.restore) if args.restore else wanted(client, args.latency_ms,
-                                                                 tuple(args.range_m))
+def reboot_autopilot(link: Link, target: tuple[int, int], wait_s: float) -> bool:
+    """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (param1 = 1: reboot the autopilot), then wait for
+    a HEARTBEAT after a gap (ArduPilot stops its heartbeats while it restarts; a TCP link
+    to SITL drops and is reopened by the Link)."""
+    print("Rebooting the autopilot ...", flush=True)
+    link.send(mavlink2.MAVLink_command_long_message(
+        target[0], target[1], mavlink2.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0, 1, 0, 0, 0, 0, 0,
+        0))
+    deadline = time.monotonic() + wait_s
+    last_hb = time.monotonic()
+    gone = False
+    while (now := time.monotonic()) < deadline:
+        link.ensure_open(now)
+        for m in link.wait(0.1):
+            if m.get_type() == "HEARTBEAT" and (m.get_srcSystem(), m.get_srcComponent()) == target:
+                if gone:
+                    print(f"Autopilot back after {wait_s - (deadline - now):.1f} s")
+                    return True
+                last_hb = now
+        if not link.is_open or now - last_hb > 2.0:
+            gone = True
+    print(f"the autopilot did not come back within {wait_s:g} s of the reboot")
+    return False
+
+
+def _run(args: argparse.Namespace, client: ParamClient) -> tuple[int, bool]:
+    """Exit status and whether a written parameter needs a reboot."""
+    want = read_parm(args.restore) if args.restore else wanted(
+        client, args.latency_ms, tuple(args.range_m), args.messages)
     current: dict[str, tuple[float, int]] = {}
     missing = []
     changes = []
@@ -144,10 +194,10 @@ def _run(args: argparse.Namespace, client: ParamClient) -> int:
             print(f"{name} {_fmt(got[0])} → {_fmt(new)}")
     if not changes:
         print("Nothing to change.")
-        return 2 if missing else 0
+        return (2 if missing else 0), False
     if not args.yes and not _confirm(len(changes)):
         print("Nothing written.")
-        return 1
+        return 1, False
     if not args.restore:
         save = args.save or time.strftime("autopilot-params-%Y%m%d-%H%M%S.parm")
         write_parm(save, {k: v for k, (v, _) in current.items()},
@@ -166,8 +216,8 @@ def _run(args: argparse.Namespace, client: ParamClient) -> int:
         else:
             print(f"{name} {_fmt(old)} → {_fmt(got)} written")
     reboot = [n for n in changes if n in NEEDS_REBOOT and n not in failed]
-    if reboot:
+    if reboot and not args.reboot:
         print("Reboot the autopilot for these to take effect: " + ", ".join(reboot))
     if failed:
-        return 3
-    return 2 if missing else 0
+        return 3, False
+    return (2 if missing else 0), bool(reboot)
