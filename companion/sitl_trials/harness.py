@@ -104,6 +104,7 @@ class GroundStation:
         self.ekf: tuple[float, ...] | None = None
         self.ekf_t = -math.inf
         self.rangefinder: float = math.nan
+        self.companion_status = -1  # the companion's HEARTBEAT system_status (routed by SITL)
         self.stick = (0, 0, 500, 0)
         self._stop = threading.Event()
         hb = None
@@ -152,6 +153,8 @@ class GroundStation:
                     msg.get_srcComponent() == self.target[1]:
                 self.mode = msg.custom_mode
                 self.armed = bool(msg.base_mode & 128)
+            elif kind == "HEARTBEAT" and msg.type == mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER:
+                self.companion_status = msg.system_status
             elif kind == "STATUSTEXT":
                 self.texts.append((now, msg.text))
             elif kind == "LOCAL_POSITION_NED":
@@ -383,12 +386,14 @@ def write_samples(path: Path, samples: list[Sample], psi: float = 0.0) -> Path:
 
 
 def prepare(session: Session, depth: float = 2.0, poshold_wait_s: float = 60.0,
-            settle_s: float = 8.0) -> float:
+            settle_s: float = 3.0) -> float:
     """Arm in MANUAL once the companion delivers, ask for POSHOLD every 0.5 s, dive to
     ``depth`` (in POSHOLD, or ALT_HOLD if it was refused). Returns the seconds from arming
     to POSHOLD accepted (NaN if never within ``poshold_wait_s``)."""
     g = session.start()
-    time.sleep(settle_s)  # EKF3 aligned, companion delivering
+    if not g.wait(lambda: g.companion_status == mavutil.mavlink.MAV_STATE_ACTIVE, 90.0):
+        raise RuntimeError("the companion did not start delivering within 90 s")
+    time.sleep(settle_s)
     g.set_mode("MANUAL")
     if not g.arm():
         raise RuntimeError("SITL refused to arm")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from companion.sitl_trials.harness import Figure, Session, TrialResult, prepare, write_samples
@@ -15,8 +16,8 @@ def run(ardusub: Path, out: Path, message_set: str = "odometry", instance: int =
     with Session(ardusub, out, f"readiness-{message_set}", message_set=message_set,
                  instance=instance) as s:
         readiness = prepare(s, poshold_wait_s=60.0)
-        result.figures.append(Figure("arming → POSHOLD accepted", readiness if readiness ==
-                                     readiness else 999.0, TARGET_S, "s"))
+        shown = readiness if math.isfinite(readiness) else 999.0  # never accepted
+        result.figures.append(Figure("arming → POSHOLD accepted", shown, TARGET_S, "s"))
         result.files.append(write_samples(out / f"readiness-{message_set}.csv", s.gcs.samples))
         result.notes += [t for _, t in s.gcs.texts if "EKF" in t or "PosHold" in t][:8]
     return result

@@ -10,7 +10,12 @@ from pathlib import Path
 import numpy as np
 
 from companion.sitl_trials.harness import (
-    Figure, Session, TrialResult, prepare, window, write_samples,
+    Figure,
+    Session,
+    TrialResult,
+    prepare,
+    window,
+    write_samples,
 )
 
 HOLD_S = 60.0

@@ -11,8 +11,15 @@ from pathlib import Path
 import numpy as np
 
 from companion.sitl_trials.harness import (
-    Figure, Session, TrialResult, ekf_in_true_north, fly_transect, prepare, window,
-    write_samples, yaw_offset,
+    Figure,
+    Session,
+    TrialResult,
+    ekf_in_true_north,
+    fly_transect,
+    prepare,
+    window,
+    write_samples,
+    yaw_offset,
 )
 
 DISTANCE_M = 20.0
