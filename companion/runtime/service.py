@@ -32,6 +32,7 @@ from mavlink_bridge import MavlinkBridge, MavlinkConfigError
 log = logging.getLogger("companion")
 
 EXIT_CONFIG = 2  # as companion.cli: a configuration the service cannot use
+SIM_STATE_HZ = 50.0  # the sitl source renders from the newest: keep it a few ms old
 
 
 class LatencyWindow:
@@ -75,7 +76,7 @@ class Service:
             config.mavlink, connection=svc.mavlink,
             tlog_path=Path(svc.tlog) if svc.tlog else None,
             distance_limits_m=self.pipeline.sensor.altimeter.distance_limits(),
-            sim_state_hz=max(config.camera.fps, 10.0) if sitl else 0.0,
+            sim_state_hz=SIM_STATE_HZ if sitl else 0.0,
             require_simulator=is_simulated(svc.source) and not svc.allow_simulated_on_real,
             simulator_wait_s=svc.simulator_wait_s,
         )

@@ -64,6 +64,8 @@ class SitlSource:
         self._csv_path = csv_path
         self._csv = None
         self._writer = None
+        self.rendered = 0
+        self.render_s = 0.0
 
     def open(self) -> None:
         self._clock.start()
@@ -86,7 +88,10 @@ class SitlSource:
         if self.anchor is None:
             self._anchor(state)
         pose = sim_pose(state, self.anchor, self._scene.scenario.seabed, t)
+        t_render = time.perf_counter()
         image, truth = self._scene.render_pose(clock.i - 1, pose)
+        self.render_s += time.perf_counter() - t_render
+        self.rendered += 1
         self.last_t = t
         self._truths[t] = (pose, truth)
         while len(self._truths) > 64:
@@ -94,7 +99,10 @@ class SitlSource:
         return image
 
     def close(self) -> None:
-        pass
+        if self.rendered:
+            log.info("rendered %d frames, %.1f ms each (%.0f frames/s for the renderer alone)",
+                     self.rendered, 1e3 * self.render_s / self.rendered,
+                     self.rendered / self.render_s)
 
     def log_estimate(self, t: float, est: Estimate, ekf: LocalPosition | None) -> None:
         """One CSV row for the frame taken at ``t`` (no-op without a CSV or its truth)."""
