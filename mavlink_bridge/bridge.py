@@ -33,6 +33,7 @@ import socket
 import threading
 import time
 from collections import deque
+from dataclasses import replace
 from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -57,6 +58,9 @@ STATUSTEXT_PERIOD_S = 1.0
 QUEUE_LEN = 256
 HOUSEKEEPING_S = 0.1
 STARTING = "starting"  # the health text before the first frame
+# ArduPilot sends the streams due in one pass of its GCS loop back to back: a SIM_STATE
+# arriving this close to an ATTITUDE was sent in the same millisecond.
+SAME_PASS_S = 0.003
 REFUSAL_PERIOD_S = 10.0  # how often the refusal STATUSTEXT is repeated
 REFUSAL_TEXT = "companion: no SIM_STATE: sim camera not sent"
 
@@ -241,6 +245,8 @@ class MavlinkBridge:
             mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: deque(maxlen=512),
         }
         self._last_stream_request = -math.inf
+        self._last_att_rx = (0, -math.inf)
+        self._sim_pending: SimState | None = None
         self._last_refusal_text = -math.inf
         try:
             while not self._stop.is_set():
@@ -300,10 +306,14 @@ class MavlinkBridge:
                                   (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
                 self._on_reboot("ATTITUDE time_boot_ms went backwards")
             self._attitude_rx.append(now)
+            self._last_att_rx = (msg.time_boot_ms, now)
+            pending = self._sim_pending
+            if pending is not None and now - pending.t < SAME_PASS_S:
+                self._publish_sim(pending, msg.time_boot_ms)
         elif kind == "SIM_STATE":
             state = messages.sim_state(msg, now)
-            with self._lock:
-                self._sim_state = state
+            boot_ms, at = self._last_att_rx
+            self._publish_sim(state, boot_ms if now - at < SAME_PASS_S else None)
             self._stream_rx[mavlink2.MAVLINK_MSG_ID_SIM_STATE].append(now)
             if self._refused:
                 log.info("SIM_STATE arrived: a simulator after all, sending")
@@ -321,6 +331,20 @@ class MavlinkBridge:
             log.log(level, "autopilot: %s", msg.text)
         elif kind == "COMMAND_ACK" and msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
             self._bump("attitude_request_acks")
+
+    def _publish_sim(self, state: SimState, boot_ms: int | None) -> None:
+        """Keep the newest SIM_STATE, timed by the autopilot's clock when it came with an
+        ATTITUDE (SIM_STATE has no time field; its arrival time carries the link's and this
+        thread's jitter, which the renderer would turn into velocity noise)."""
+        offset = self._attitude.offset()
+        if boot_ms is not None and offset is not None:
+            state = replace(state, t=boot_ms * 1e-3 + offset)
+            self._sim_pending = None
+            self._bump("sim_state_timed")
+        else:
+            self._sim_pending = state
+        with self._lock:
+            self._sim_state = state
 
     def _on_heartbeat(self, msg, src: tuple[int, int], now: float) -> None:
         if msg.type in _NOT_AUTOPILOT_TYPES or msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:

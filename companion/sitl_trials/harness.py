@@ -431,3 +431,31 @@ def fly_transect(g: GroundStation, distance_m: float, speed_mps: float = 0.3,
     t1 = time.monotonic()
     g.set_mode("POSHOLD")
     return t0, t1
+
+
+def plot_track(path: Path, samples: list[Sample], psi: float, title: str) -> Path | None:
+    """Truth and EKF (rotated into true north) tracks, east vs north (needs matplotlib)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    w = [s for s in samples if s.ekf is not None]
+    if not w:
+        return None
+    ekf = np.array([ekf_in_true_north(s, psi)[:2] for s in w])
+    truth = np.array([(s.north, s.east) for s in w])
+    ekf += truth[0] - ekf[0]
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.plot(truth[:, 1], truth[:, 0], label="truth (SIM_STATE)")
+    ax.plot(ekf[:, 1], ekf[:, 0], "--", label=f"EKF, rotated {math.degrees(psi):.1f}°")
+    ax.set_xlabel("east, m")
+    ax.set_ylabel("north, m")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(title)
+    ax.legend()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

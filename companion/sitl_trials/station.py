@@ -13,6 +13,7 @@ from companion.sitl_trials.harness import (
     Figure,
     Session,
     TrialResult,
+    plot_track,
     prepare,
     window,
     write_samples,
@@ -50,4 +51,6 @@ def run(ardusub: Path, out: Path, message_set: str = "odometry", instance: int =
                                 f" (what POSHOLD sees), current 0.2 m/s, {len(w)} samples")
         result.notes.append(f"readiness {readiness:.1f} s; final depth {g.depth():.2f} m")
         result.files.append(write_samples(out / f"station-{message_set}.csv", w))
+        png = plot_track(out / f"station-{message_set}.png", w, 0.0, f"station, {message_set}")
+        result.files += [png] if png else []
     return result

@@ -16,6 +16,7 @@ from companion.sitl_trials.harness import (
     TrialResult,
     ekf_in_true_north,
     fly_transect,
+    plot_track,
     prepare,
     window,
     write_samples,
@@ -58,6 +59,9 @@ def run(ardusub: Path, out: Path, message_set: str = "odometry", instance: int =
         t0, t1 = fly_transect(g, DISTANCE_M)
         time.sleep(8.0)
         psi = figures(g.samples, t0 - 1.0, t1 + 8.0, DISTANCE_M, result)
-        result.files.append(write_samples(out / f"transect-{message_set}.csv",
-                                          window(g.samples, t0 - 1.0, t1 + 8.0), psi))
+        w = window(g.samples, t0 - 1.0, t1 + 8.0)
+        result.files.append(write_samples(out / f"transect-{message_set}.csv", w, psi))
+        png = plot_track(out / f"transect-{message_set}.png", w, psi,
+                         f"transect, {message_set}")
+        result.files += [png] if png else []
     return result
