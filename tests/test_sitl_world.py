@@ -124,3 +124,19 @@ def test_sim_state_message_to_si():
     assert (s.lat_deg, s.lon_deg) == (pytest.approx(lat, abs=1e-9), pytest.approx(lon, abs=1e-9))
     assert (s.alt_m, s.vn, s.ve, s.vd) == pytest.approx((-2.5, 0.3, -0.1, 0.05))
     assert (s.roll, s.pitch, s.yaw, s.r, s.t) == pytest.approx((0.1, -0.2, 1.5, 0.03, 7.0))
+
+
+def test_quantised_lat_lon_do_not_shake_the_camera():
+    from companion.sim.sitl_world import PositionSmoother
+
+    sm = PositionSmoother(tau_s=2.0)
+    t = np.arange(0.0, 20.0, 1 / 15)
+    true = 0.3 * t
+    step = 100 * LOCATION_SCALING_FACTOR * 1e-2  # 1e-7° of latitude = 1.1 cm
+    got = np.array([sm.update(tk, (np.round(x / step) * step, 0.0, 2.0), (0.3, 0.0, 0.0))[0]
+                    for tk, x in zip(t, true, strict=True)])
+    raw_speed = np.diff(np.round(true / step) * step) * 15
+    speed = np.diff(got) * 15
+    assert raw_speed.std() > 0.05  # what rendering the raw positions would show
+    assert speed.std() < 0.005 and abs(speed.mean() - 0.3) < 0.002
+    assert np.abs(got - true).max() < 0.012  # and stays on the reported track

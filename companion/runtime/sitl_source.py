@@ -23,7 +23,7 @@ from companion.runtime.service_params import ServiceParams
 from companion.runtime.sources import FrameClock, SourceError
 from companion.sim.render import Truth
 from companion.sim.sitl_scene import SitlScene
-from companion.sim.sitl_world import WORLDS, Anchor, SimPose, sim_pose
+from companion.sim.sitl_world import WORLDS, Anchor, PositionSmoother, SimPose, moved, sim_pose
 from companion.types import Estimate, LocalPosition, SimState
 from companion.vision.camera import CameraParams, LaserParams
 
@@ -64,6 +64,7 @@ class SitlSource:
         self._csv_path = csv_path
         self._csv = None
         self._writer = None
+        self._smoother = PositionSmoother()
         self.rendered = 0
         self.render_s = 0.0
 
@@ -87,7 +88,10 @@ class SitlSource:
             return None
         if self.anchor is None:
             self._anchor(state)
-        pose = sim_pose(state, self.anchor, self._scene.scenario.seabed, t)
+        seabed = self._scene.scenario.seabed
+        pose = sim_pose(state, self.anchor, seabed, t)
+        position = self._smoother.update(t, pose.pose.position, (state.vn, state.ve, state.vd))
+        pose = moved(pose, position, seabed)
         t_render = time.perf_counter()
         image, truth = self._scene.render_pose(clock.i - 1, pose)
         self.render_s += time.perf_counter() - t_render

@@ -201,3 +201,36 @@ def sim_pose(state: SimState, anchor: Anchor, seabed: Seabed, t: float | None = 
     pose = Pose(state.t if t is None else t, pos, altitude, state.roll, state.pitch, state.yaw)
     R = rotation_rpy(state.roll, state.pitch, state.yaw)
     return SimPose(pose, R.T @ vel, np.array([state.p, state.q, state.r]))
+
+
+def moved(p: SimPose, position: np.ndarray, seabed: Seabed) -> SimPose:
+    """The same pose at another position (the altitude above the bed recomputed)."""
+    altitude = float(seabed.z(position[0], position[1])) - position[2]
+    pose = Pose(p.pose.t, np.asarray(position, float), altitude, p.pose.roll, p.pose.pitch,
+                p.pose.yaw)
+    return SimPose(pose, p.uvw, p.pqr)
+
+
+class PositionSmoother:
+    """SIM_STATE's latitude and longitude come in 1e-7° steps (1.1 cm), which at 15 frames/s
+    would be ±16 cm/s of image motion that never happened. The horizontal position is
+    therefore integrated from the (unquantised) NED velocity and pulled toward the
+    reported one with time constant ``tau_s``."""
+
+    def __init__(self, tau_s: float = 2.0) -> None:
+        self.tau_s = tau_s
+        self.t: float | None = None
+        self.position = np.zeros(3)
+
+    def update(self, t: float, measured: np.ndarray, vel_ned: np.ndarray) -> np.ndarray:
+        measured = np.asarray(measured, float)
+        if self.t is None or t < self.t or t - self.t > 1.0:
+            self.position = measured.copy()
+        else:
+            dt = t - self.t
+            pred = self.position + np.asarray(vel_ned, float) * dt
+            k = min(1.0, dt / self.tau_s)
+            self.position = pred + k * (measured - pred)
+            self.position[2] = measured[2]  # depth (a float, not quantised)
+        self.t = t
+        return self.position.copy()
