@@ -244,7 +244,9 @@ class PositionIntegrator:
         self.altitude_prev: float | None = None
 
     def add(self, est: Estimate, attitude_at: Callable[[float], Attitude | None]) -> None:
-        att = attitude_at(est.t)
+        # Without a fresh ATTITUDE (a busy link) the last one is used: skipping the frame
+        # would lose its displacement for good.
+        att = attitude_at(est.t) or self.attitude
         if not (est.speed_ok and math.isfinite(est.u) and math.isfinite(est.v)) or att is None:
             self.altitude_prev = None
             return
