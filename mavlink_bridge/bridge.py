@@ -61,6 +61,7 @@ STARTING = "starting"  # the health text before the first frame
 # ArduPilot sends the streams due in one pass of its GCS loop back to back: a SIM_STATE
 # arriving this close to an ATTITUDE was sent in the same millisecond.
 SAME_PASS_S = 0.003
+SIM_OFFSET_WINDOW_S = 1.0
 REFUSAL_PERIOD_S = 10.0  # how often the refusal STATUSTEXT is repeated
 REFUSAL_TEXT = "companion: no SIM_STATE: sim camera not sent"
 
@@ -247,6 +248,7 @@ class MavlinkBridge:
         self._last_stream_request = -math.inf
         self._last_att_rx = (0, -math.inf)
         self._sim_pending: SimState | None = None
+        self._sim_offsets: deque[tuple[float, float]] = deque()
         self._last_refusal_text = -math.inf
         try:
             while not self._stop.is_set():
@@ -336,8 +338,14 @@ class MavlinkBridge:
         """Keep the newest SIM_STATE, timed by the autopilot's clock when it came with an
         ATTITUDE (SIM_STATE has no time field; its arrival time carries the link's and this
         thread's jitter, which the renderer would turn into velocity noise)."""
-        offset = self._attitude.offset()
-        if boot_ms is not None and offset is not None:
+        if boot_ms is not None:
+            # The offset over the last second only: SITL under load runs a few % slower
+            # than the wall clock, and a longer window would date every state too early.
+            offsets = self._sim_offsets
+            offsets.append((state.t, state.t - boot_ms * 1e-3))
+            while offsets[0][0] < state.t - SIM_OFFSET_WINDOW_S:
+                offsets.popleft()
+            offset = min(o for _, o in offsets)
             state = replace(state, t=boot_ms * 1e-3 + offset)
             self._sim_pending = None
             self._bump("sim_state_timed")
