@@ -21,15 +21,15 @@ class MavlinkParams:
         197, "our component id (197 = MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)", lo=1, hi=255
     )
     send_speed_estimate: bool = param(
-        False, "send VISION_SPEED_ESTIMATE (NED velocity). Off by default: with the body-"
-        "odometry set-up (EK3_SRC1_VELXY=6) EKF3 fuses it as well as VISION_POSITION_DELTA, "
-        "the same measurement twice, and before relative aiding starts it fights the "
-        "constant-position mode (seen in ArduSub SITL: EKF unhealthy); turn it on for a "
-        "velocity-only set-up")
-    send_position_delta: bool = param(True, "send VISION_POSITION_DELTA (body odometry)")
+        True, "send VISION_SPEED_ESTIMATE (NED velocity); with VISION_POSITION_ESTIMATE the "
+        "default set (EK3_SRC1_POSXY=6, VELXY=6: setup-autopilot --messages position), "
+        "chosen by the SITL trials (docs/decisions.md)")
+    send_position_delta: bool = param(
+        False, "send VISION_POSITION_DELTA (body odometry; setup-autopilot --messages "
+        "odometry). Not with VISION_SPEED_ESTIMATE: EKF3 would fuse the velocity twice")
     send_position_estimate: bool = param(
-        False, "send VISION_POSITION_ESTIMATE of the position integrated from the fused "
-        "velocity (with EK3_SRC1_POSXY=6; setup-autopilot --messages position)")
+        True, "send VISION_POSITION_ESTIMATE of the position integrated from the fused "
+        "velocity (EK3_SRC1_POSXY=6): POSHOLD at arming, where body odometry waits ~25 s")
     send_distance_sensor: bool = param(True, "send DISTANCE_SENSOR (laser altitude)")
     send_line_errors: bool = param(True, "send the line errors as NAMED_VALUE_FLOAT")
     vision_rate_hz: float = param(

@@ -7,9 +7,10 @@
 Wanted (DESIGN.md "What goes to the autopilot"): rangefinder 1 on MAVLink looking down
 (RNGFND1_TYPE=10, RNGFND1_ORIENT=25, its range in RNGFND1_MIN_CM/RNGFND1_MAX_CM (cm, 4.5)
 or RNGFND1_MIN/RNGFND1_MAX (m, later), whichever the autopilot has), visual odometry on
-MAVLink (VISO_TYPE=1, VISO_DELAY_MS = pipeline latency), EKF3 source set 1 for body
-odometry without GPS (EK3_SRC1_POSXY=0 none, VELXY=6 ExternalNav, POSZ=1 baro/depth,
-VELZ=0 none, YAW=1 compass).
+MAVLink (VISO_TYPE=1, VISO_DELAY_MS = pipeline latency), EKF3 source set 1 without GPS
+for the companion's message set (``--messages``): ``position`` (default; the integrated
+position and the velocity: EK3_SRC1_POSXY=6, VELXY=6) or ``odometry`` (body odometry:
+POSXY=0, VELXY=6); POSZ=1 baro/depth, VELZ=0 none, YAW=1 compass.
 
 It prints ``NAME old → new`` per parameter, asks before writing unless --yes (an answer
 other than y/yes, or no stdin, writes nothing), saves the old values first (``--save``,
@@ -118,7 +119,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                     help="rangefinder limits from the laser geometry, m")
     ap.add_argument("--timeout", type=float, default=1.0, help="seconds per parameter try")
     ap.add_argument("--retries", type=int, default=3)
-    ap.add_argument("--messages", choices=sorted(SOURCES), default="odometry",
+    ap.add_argument("--messages", choices=sorted(SOURCES), default="position",
                     help="the message set the companion sends ([mavlink]): EKF3 sources")
     ap.add_argument("--reboot", action="store_true",
                     help="reboot the autopilot after writing parameters that need it, "

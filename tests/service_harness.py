@@ -40,12 +40,13 @@ class NotifySocket:
 
 
 def with_speed_estimate(config: str) -> str:
-    """The tests check VISION_SPEED_ESTIMATE too, which is off by default."""
-    if "send_speed_estimate" in config:
+    """The tests check VISION_SPEED_ESTIMATE and VISION_POSITION_DELTA (off by default)."""
+    if "send_speed_estimate" in config or "send_position_delta" in config:
         return config
+    keys = "send_speed_estimate = true\nsend_position_delta = true\n"
     if "[mavlink]" in config:
-        return config.replace("[mavlink]\n", "[mavlink]\nsend_speed_estimate = true\n", 1)
-    return config + "\n[mavlink]\nsend_speed_estimate = true\n"
+        return config.replace("[mavlink]\n", "[mavlink]\n" + keys, 1)
+    return config + "\n[mavlink]\n" + keys
 
 
 def with_simulated_allowed(config: str) -> str:

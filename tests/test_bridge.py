@@ -27,6 +27,9 @@ from mavlink_bridge.tlog import TlogWriter
 REPO = Path(__file__).resolve().parents[1]
 MAVLOGDUMP = Path(sys.executable).parent / "mavlogdump.py"
 COV_UV = np.diag([0.01, 0.04])
+# These tests check the speed and body-odometry messages (the default sends the speed and
+# the integrated position instead).
+BOTH = {"send_speed_estimate": True, "send_position_delta": True}
 
 
 def estimate(t: float, dt: float, **kw) -> Estimate:
@@ -68,7 +71,7 @@ def test_messages_fields_units_rates_and_tlog(tmp_path, peers):
                 "--hb-hz", "5")
     peers.append(peer)
     tlog = tmp_path / "run.tlog"
-    bridge = MavlinkBridge(MavlinkParams(send_speed_estimate=True), f"udpout:127.0.0.1:{port}",
+    bridge = MavlinkBridge(MavlinkParams(**BOTH), f"udpout:127.0.0.1:{port}",
                            tlog_path=tlog,
                            distance_limits_m=(0.2, 3.0))
     bridge.start()
@@ -151,7 +154,7 @@ def test_serial_over_pty_and_unwritable_tlog(tmp_path, peers, caplog):
     peers.append(peer)
     blocker = tmp_path / "not_a_dir"
     blocker.write_text("")
-    bridge = MavlinkBridge(MavlinkParams(send_speed_estimate=True), f"{peer.address},115200",
+    bridge = MavlinkBridge(MavlinkParams(**BOTH), f"{peer.address},115200",
                            tlog_path=blocker / "x.tlog")
     with caplog.at_level(logging.ERROR, logger="mavlink_bridge"):
         bridge.start()
@@ -176,7 +179,7 @@ def test_peer_restart_resumes_and_submit_never_waits(tmp_path, peers, caplog):
     args = ("--udpin", f"127.0.0.1:{port}", "--attitude-hz", "25", "--hb-hz", "5")
     peer = Peer(tmp_path, *args, name="first")
     peers.append(peer)
-    params = MavlinkParams(send_speed_estimate=True, heartbeat_timeout_s=1.0)
+    params = MavlinkParams(**BOTH, heartbeat_timeout_s=1.0)
     bridge = MavlinkBridge(params, f"udpout:127.0.0.1:{port}")
     bridge.start()
     try:
@@ -208,7 +211,7 @@ def test_peer_restart_resumes_and_submit_never_waits(tmp_path, peers, caplog):
 
 def test_garbage_and_truncated_packets_are_counted(tmp_path):
     port = free_udp_port()
-    bridge = MavlinkBridge(MavlinkParams(send_speed_estimate=True), f"udpin:127.0.0.1:{port}")
+    bridge = MavlinkBridge(MavlinkParams(**BOTH), f"udpin:127.0.0.1:{port}")
     bridge.start()
     assert wait_for(lambda: bridge.stats()["link_open"], 3.0)  # bound before we send
     ap = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -240,7 +243,7 @@ def test_tcp_client_reconnects_after_reset():
     server = socket.create_server(("127.0.0.1", 0))
     server.settimeout(5.0)
     port = server.getsockname()[1]
-    bridge = MavlinkBridge(MavlinkParams(send_speed_estimate=True, heartbeat_rate_hz=10.0),
+    bridge = MavlinkBridge(MavlinkParams(**BOTH, heartbeat_rate_hz=10.0),
                            f"tcp:127.0.0.1:{port}")
     bridge.start()
     try:
@@ -266,7 +269,8 @@ import sys, time
 import numpy as np
 from companion.types import Estimate
 from mavlink_bridge import MavlinkBridge, MavlinkParams
-b = MavlinkBridge(MavlinkParams(send_speed_estimate=True), sys.argv[1], tlog_path=sys.argv[2])
+p = MavlinkParams(send_speed_estimate=True, send_position_delta=True)
+b = MavlinkBridge(p, sys.argv[1], tlog_path=sys.argv[2])
 b.start()
 tp = time.monotonic()
 while True:
@@ -314,7 +318,7 @@ def test_signing_refuses_open_key_file_and_ignores_unsigned(tmp_path, peers):
     unsigned = Peer(tmp_path, "--udpin", f"127.0.0.1:{port}", "--attitude-hz", "25",
                     "--hb-hz", "5", name="unsigned")
     peers.append(unsigned)
-    bridge = MavlinkBridge(MavlinkParams(send_speed_estimate=True, signing_key_file=str(keyfile)),
+    bridge = MavlinkBridge(MavlinkParams(**BOTH, signing_key_file=str(keyfile)),
                            f"udpout:127.0.0.1:{port}")
     bridge.start()
     try:

@@ -37,7 +37,9 @@ def test_simulate_then_replay_matches_truth(tmp_path):
     r = companion("simulate", "--scenario", "clear", "--out", str(out), "--frames", "90")
     assert r.returncode == 0, r.stderr
     assert {p.name for p in out.iterdir()} >= {"video.avi", "config.toml", "truth.csv"}
-    r = companion("replay", str(out / "video.avi"), "--config", str(out / "config.toml"),
+    cfg = out / "config.toml"  # body odometry: the default set needs the attitude
+    cfg.write_text(cfg.read_text() + "\n[mavlink]\nsend_position_delta = true\n")
+    r = companion("replay", str(out / "video.avi"), "--config", str(cfg),
                   "--csv", str(tmp_path / "out.csv"), "--tlog", str(tmp_path / "out.tlog"))
     assert r.returncode == 0, r.stderr
     assert "\r[" not in r.stderr  # no progress bar when stderr is not a terminal

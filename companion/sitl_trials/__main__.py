@@ -16,7 +16,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ardusub", required=True, help="path of the ardusub SITL binary")
     ap.add_argument("--trial", action="append", choices=TRIALS,
                     help="trial to run (repeatable; default: all)")
-    ap.add_argument("--messages", choices=MESSAGE_SETS, default="odometry",
+    ap.add_argument("--messages", choices=MESSAGE_SETS, default="position",
                     help="message set the companion sends (setup-autopilot --messages)")
     ap.add_argument("--out", default="sitl-trials", help="directory for CSV, tlog, plots")
     ap.add_argument("--instance", type=int, default=5, help="SITL instance (ports 5760+10 N)")

@@ -19,7 +19,7 @@ def altitude_rows(path: Path, t0: float, t1: float) -> list[dict]:
         return [r for r in csv.DictReader(f) if t0 <= float(r["time_s"]) <= t1]
 
 
-def run(ardusub: Path, out: Path, message_set: str = "odometry", instance: int = 5,
+def run(ardusub: Path, out: Path, message_set: str = "position", instance: int = 5,
         **_: object) -> TrialResult:
     result = TrialResult(f"altitude[{message_set}]")
     with Session(ardusub, out, f"altitude-{message_set}", world="slope",

@@ -227,7 +227,7 @@ class Session:
     """One SITL + companion run for one trial; ``start()`` brings it to armed-ready."""
 
     def __init__(self, ardusub: Path, out_dir: Path, name: str, world: str = "default",
-                 message_set: str = "odometry", instance: int = 5,
+                 message_set: str = "position", instance: int = 5,
                  sim_params: dict[str, float] | None = None,
                  companion_toml: str = "") -> None:
         self.ardusub = Path(ardusub)
@@ -284,8 +284,10 @@ class Session:
 
     def start_companion(self) -> None:
         cfg = self.tmp / "companion.toml"
-        mav = "send_speed_estimate = true\nsend_position_delta = false\n" \
-            "send_position_estimate = true\n" if self.message_set == "position" else ""
+        mav = {"position": "send_speed_estimate = true\nsend_position_delta = false\n"
+               "send_position_estimate = true\n",
+               "odometry": "send_speed_estimate = false\nsend_position_delta = true\n"
+               "send_position_estimate = false\n"}[self.message_set]
         cfg.write_text(f"[camera]\nfps = 15.0\n\n[mavlink]\n{mav}\n{self.companion_toml}")
         self.companion_started = time.monotonic()
         self.companion = self._spawn(

@@ -25,7 +25,7 @@ from companion.sitl_trials.harness import (
 DISTANCE_M = 20.0
 
 
-def run(ardusub: Path, out: Path, message_set: str = "odometry", instance: int = 5,
+def run(ardusub: Path, out: Path, message_set: str = "position", instance: int = 5,
         **_: object) -> TrialResult:
     result = TrialResult(f"murk[{message_set}]")
     with Session(ardusub, out, f"murk-{message_set}", world="murk", message_set=message_set,

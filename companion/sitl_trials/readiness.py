@@ -10,7 +10,7 @@ from companion.sitl_trials.harness import Figure, Session, TrialResult, prepare,
 TARGET_S = 5.0
 
 
-def run(ardusub: Path, out: Path, message_set: str = "odometry", instance: int = 5,
+def run(ardusub: Path, out: Path, message_set: str = "position", instance: int = 5,
         **_: object) -> TrialResult:
     result = TrialResult(f"readiness[{message_set}]")
     with Session(ardusub, out, f"readiness-{message_set}", message_set=message_set,

@@ -23,7 +23,7 @@ HOLD_S = 60.0
 CURRENT = {"SIM_WIND_SPD": 0.2, "SIM_WIND_DIR": 90.0}  # from the east (ArduPilot: from)
 
 
-def run(ardusub: Path, out: Path, message_set: str = "odometry", instance: int = 5,
+def run(ardusub: Path, out: Path, message_set: str = "position", instance: int = 5,
         **_: object) -> TrialResult:
     result = TrialResult(f"station[{message_set}]")
     with Session(ardusub, out, f"station-{message_set}", message_set=message_set,

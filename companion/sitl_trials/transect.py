@@ -48,7 +48,7 @@ def figures(samples, t0: float, t1: float, distance: float, result: TrialResult)
     return psi
 
 
-def run(ardusub: Path, out: Path, message_set: str = "odometry", instance: int = 5,
+def run(ardusub: Path, out: Path, message_set: str = "position", instance: int = 5,
         **_: object) -> TrialResult:
     result = TrialResult(f"transect[{message_set}]")
     with Session(ardusub, out, f"transect-{message_set}", message_set=message_set,
