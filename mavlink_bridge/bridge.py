@@ -62,6 +62,7 @@ STARTING = "starting"  # the health text before the first frame
 # arriving this close to an ATTITUDE was sent in the same millisecond.
 SAME_PASS_S = 0.003
 SIM_OFFSET_WINDOW_S = 1.0
+LOCAL_POSITION_HZ = 10.0  # the autopilot's position, to resume the integrated one from
 REFUSAL_PERIOD_S = 10.0  # how often the refusal STATUSTEXT is repeated
 REFUSAL_TEXT = "companion: no SIM_STATE: sim camera not sent"
 
@@ -334,6 +335,13 @@ class MavlinkBridge:
         elif kind == "COMMAND_ACK" and msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
             self._bump("attitude_request_acks")
 
+    def _ekf_position(self) -> tuple[float, float, float] | None:
+        """The autopilot's LOCAL_POSITION_NED if under 0.5 s old (None otherwise)."""
+        lp = self._local_position
+        if lp is None or time.monotonic() - lp.t > 0.5:
+            return None
+        return (lp.x, lp.y, lp.z)
+
     def _publish_sim(self, state: SimState, boot_ms: int | None) -> None:
         """Keep the newest SIM_STATE, timed by the autopilot's clock when it came with an
         ATTITUDE (SIM_STATE has no time field; its arrival time carries the link's and this
@@ -410,13 +418,17 @@ class MavlinkBridge:
     def _check_simulator(self, now: float) -> None:
         """Request SIM_STATE and LOCAL_POSITION_NED (every 2 s while under half their
         rate); refuse a real autopilot when a simulated camera requires a simulator."""
-        if self._sim_state_hz > 0 and now - self._last_stream_request >= ATTITUDE_REQUEST_PERIOD_S:
-            wanted = self._sim_state_hz * ATTITUDE_REQUEST_PERIOD_S * 0.5
+        rates = {mavlink2.MAVLINK_MSG_ID_SIM_STATE: self._sim_state_hz,
+                 mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: max(
+                     self._sim_state_hz, LOCAL_POSITION_HZ if self.params.send_position_estimate
+                     else 0.0)}
+        if now - self._last_stream_request >= ATTITUDE_REQUEST_PERIOD_S:
             for msg_id, rx in self._stream_rx.items():
-                if sum(1 for t in rx if t > now - ATTITUDE_REQUEST_PERIOD_S) < wanted:
+                hz = rates[msg_id]
+                recent = sum(1 for t in rx if t > now - ATTITUDE_REQUEST_PERIOD_S)
+                if hz > 0 and recent < hz * ATTITUDE_REQUEST_PERIOD_S * 0.5:
                     self._last_stream_request = now
-                    self._send(messages.set_message_interval(self._target, msg_id,
-                                                             self._sim_state_hz))
+                    self._send(messages.set_message_interval(self._target, msg_id, hz))
         if (self._require_simulator and not self._refused and self._sim_state is None
                 and now - self._first_hb_rx >= self._simulator_wait_s):
             self._refused = True
@@ -440,7 +452,7 @@ class MavlinkBridge:
             if self.params.send_position_delta:
                 self._delta.add(est, self.attitude_at)
             if self.params.send_position_estimate:
-                self._position.add(est, self.attitude_at)
+                self._position.add(est, self.attitude_at, self._ekf_position)
             if self._line_seen and not est.line_ok:
                 self._rates["line_lost"].last = -math.inf  # tell the loss at once
             self._line_seen = est.line_ok

@@ -232,8 +232,10 @@ class PositionIntegrator:
     """The NED position integrated from the gated body velocity (u, v, w) and the attitude,
     for VISION_POSITION_ESTIMATE (102).
 
-    The position holds through a closed gate (the EKF is told by reset_counter, which
-    follows the estimate's); its origin is where the companion started.
+    When the estimate (re)starts (the companion's start, a closed gate re-opening) the
+    position resumes from the autopilot's own (LOCAL_POSITION_NED, ``resume_from``), so
+    EKF3, told by reset_counter (which follows the estimate's), does not jump back to where
+    the view was lost or to where an earlier run of the companion started.
     """
 
     def __init__(self) -> None:
@@ -242,14 +244,23 @@ class PositionIntegrator:
         self.attitude: Attitude | None = None
         self.reset_counter = 0
         self.altitude_prev: float | None = None
+        self.gated = False
 
-    def add(self, est: Estimate, attitude_at: Callable[[float], Attitude | None]) -> None:
+    def add(self, est: Estimate, attitude_at: Callable[[float], Attitude | None],
+            resume_from: Callable[[], tuple[float, float, float] | None] | None = None
+            ) -> None:
         # Without a fresh ATTITUDE (a busy link) the last one is used: skipping the frame
         # would lose its displacement for good.
         att = attitude_at(est.t) or self.attitude
         if not (est.speed_ok and math.isfinite(est.u) and math.isfinite(est.v)) or att is None:
             self.altitude_prev = None
+            self.gated = False
             return
+        if not self.gated:
+            self.gated = True
+            ekf = resume_from() if resume_from is not None else None
+            if ekf is not None:
+                self.position = np.array(ekf, float)
         R = rotation_rpy(att.roll, att.pitch, att.yaw)
         w = body_heave(est, self.altitude_prev, R)
         self.altitude_prev = est.altitude_m if est.altitude_ok else None

@@ -44,7 +44,7 @@ def test_set_verify_restore_round_trip(tmp_path, autopilot, capsys):
     assert rc == 2  # done, but VISO_DELAY_MS is missing
     assert "VISO_DELAY_MS: not on this autopilot" in out
     for line in ("RNGFND1_TYPE 0 → 10", "RNGFND1_MIN 0.2 → 0.25", "RNGFND1_MAX 7 → 2.5",
-                 "VISO_TYPE 0 → 1", "EK3_SRC1_POSXY 3 → 0", "EK3_SRC1_VELXY 3 → 6",
+                 "VISO_TYPE 0 → 1", "EK3_SRC1_POSXY 3 → 6", "EK3_SRC1_VELXY 3 → 6",
                  "EK3_SRC1_VELZ 3 → 0", "RNGFND1_ORIENT 25 (unchanged)"):
         assert line in out
     assert "Reboot the autopilot for these to take effect: RNGFND1_TYPE, VISO_TYPE" in out

@@ -55,3 +55,17 @@ def test_integrated_position_in_ned():
                                      pytest.approx(0.0))
     assert msg.yaw == pytest.approx(math.radians(90))
     assert math.isnan(msg.covariance[0]) and msg.usec == 1_900_000
+
+
+def test_integrated_position_resumes_from_the_autopilots():
+    at = lambda t: Attitude(t, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # noqa: E731
+    p = messages.PositionIntegrator()
+    ekf = (5.0, -2.0, 2.0)
+    p.add(est(1.0, 0.3, 0.0, 1.0), at, lambda: ekf)  # start: from the EKF's position
+    assert p.message().x == pytest.approx(5.03)
+    p.add(est(1.1, 0.3, 0.0, 1.0), at, lambda: (9.0, 9.0, 9.0))  # running: own integration
+    assert p.message().x == pytest.approx(5.06)
+    p.add(est(1.2, 0.0, 0.0, 1.0, ok=False), at, lambda: ekf)  # murk ...
+    p.add(est(6.2, 0.3, 0.0, 1.0, reset=1), at, lambda: (6.5, -2.0, 2.0))  # ... then view
+    msg = p.message()
+    assert (msg.x, msg.reset_counter) == (pytest.approx(6.53), 1)
