@@ -98,6 +98,7 @@ def main(argv):
     t0 = time.monotonic()
     att_hz = a.attitude_hz
     next_hb = next_att = next_sim = t0
+    rebooting_until = 0.0  # MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: silent for 2.5 s
     rpy = [math.radians(a.roll_deg), math.radians(a.pitch_deg), math.radians(a.yaw_deg)]
 
     def boot_ms():
@@ -119,6 +120,8 @@ def main(argv):
         now = time.monotonic()
         if now >= next_hb:
             next_hb += 1.0 / a.hb_hz
+            if now < rebooting_until:
+                continue
             mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_SUBMARINE,
                                mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
                                mavutil.mavlink.MAV_STATE_ACTIVE)
@@ -152,6 +155,9 @@ def main(argv):
                     att_hz = 1e6 / m.param2
                     next_att = time.monotonic()
                 mav.command_ack_send(511, 0)
+            elif kind == "COMMAND_LONG" and m.command == 246 and int(m.param1) == 1:
+                mav.command_ack_send(246, 0)
+                rebooting_until = time.monotonic() + 2.5
             elif kind == "PARAM_REQUEST_READ":
                 name = m.param_id if m.param_index < 0 else (
                     names[m.param_index] if m.param_index < len(names) else None)

@@ -51,7 +51,7 @@ def test_set_verify_restore_round_trip(tmp_path, autopilot, capsys):
     now = params()
     assert {k: now[k][0] for k in ("RNGFND1_TYPE", "VISO_TYPE", "EK3_SRC1_POSXY",
                                    "EK3_SRC1_VELXY", "EK3_SRC1_VELZ")} == {
-        "RNGFND1_TYPE": 10, "VISO_TYPE": 1, "EK3_SRC1_POSXY": 0, "EK3_SRC1_VELXY": 6,
+        "RNGFND1_TYPE": 10, "VISO_TYPE": 1, "EK3_SRC1_POSXY": 6, "EK3_SRC1_VELXY": 6,
         "EK3_SRC1_VELZ": 0}
     assert now["RNGFND1_MIN"][0] == pytest.approx(0.25) and now["RNGFND1_MAX"][0] == 2.5
     old = read_parm(saved)
@@ -85,3 +85,18 @@ def test_no_autopilot_is_reported(capsys):
     rc = setup_autopilot.main(["--mavlink", f"udpout:127.0.0.1:{free_udp_port()}",
                                "--wait", "0.5"])
     assert rc == 4 and "no autopilot HEARTBEAT" in capsys.readouterr().out
+
+
+def test_reboot_after_writing_and_wait_for_the_autopilot(tmp_path, autopilot, capsys):
+    conn, peer, params = autopilot
+    rc = setup_autopilot.main(["--mavlink", conn, "--yes", "--save", str(tmp_path / "b.parm"),
+                               "--messages", "odometry", "--reboot", "--reboot-wait", "15",
+                               *FAST])
+    out = capsys.readouterr().out
+    assert rc == 2, out  # VISO_DELAY_MS missing, the rest written
+    assert params()["EK3_SRC1_POSXY"][0] == 0  # the body-odometry set
+    reboots = [m for m in peer.messages("COMMAND_LONG") if m["fields"]["command"] == 246]
+    assert len(reboots) == 1 and reboots[0]["fields"]["param1"] == 1
+    back = float(out.split("Autopilot back after ")[1].split(" s")[0])
+    assert 2.0 <= back <= 6.0, out  # the peer stays silent 2.5 s
+    assert "Reboot the autopilot for these" not in out
