@@ -403,17 +403,15 @@ class MavlinkBridge:
             return
         if now - self._first_hb_rx < 1.0:
             return
-        self._check_simulator(now)
         hz = self.params.attitude_interval_hz
-        if hz <= 0:
-            return
         recent = sum(1 for t in self._attitude_rx if t > now - ATTITUDE_REQUEST_PERIOD_S)
-        if (recent < 0.5 * hz * ATTITUDE_REQUEST_PERIOD_S
+        if (hz > 0 and recent < 0.5 * hz * ATTITUDE_REQUEST_PERIOD_S
                 and now - self._last_att_request >= ATTITUDE_REQUEST_PERIOD_S):
             self._last_att_request = now
             if self._link.send(messages.set_message_interval(
                     self._target, mavlink2.MAVLINK_MSG_ID_ATTITUDE, hz)):
                 self._bump("attitude_requests")
+        self._check_simulator(now)  # after ATTITUDE, which everything else needs first
 
     def _check_simulator(self, now: float) -> None:
         """Request SIM_STATE and LOCAL_POSITION_NED (every 2 s while under half their
