@@ -5,12 +5,13 @@ never delays the vision loop. The I/O thread owns the :class:`Link`: it reads, d
 queue (VISION_POSITION_DELTA accumulates every frame, otherwise the newest estimate wins)
 and sends each message type once its minimum interval has elapsed. The autopilot is the
 first HEARTBEAT not from a GCS, onboard controller, gimbal or ADS-B unit nor with
-MAV_AUTOPILOT_INVALID (with ``source_system = 0`` its system id becomes ours). A HEARTBEAT
-gap beyond ``heartbeat_timeout_s`` or time_boot_ms going backwards (a reboot) clears the
-attitude history; ATTITUDE is re-requested (SET_MESSAGE_INTERVAL) whenever it arrives at
-under half the wanted rate, at most every 2 s. system_status is STANDBY before the first
-delivery, ACTIVE while healthy, CRITICAL after; a new health text goes out as STATUSTEXT,
-at most one per second.
+MAV_AUTOPILOT_INVALID. A HEARTBEAT gap or time_boot_ms going backwards (a reboot) clears
+the attitude history; ATTITUDE is re-requested while it arrives at under half the rate.
+With ``sim_state_hz`` it also requests SIM_STATE (only a simulator sends it) and
+LOCAL_POSITION_NED; with ``require_simulator`` (a simulated camera) no VISION_* or
+DISTANCE_SENSOR goes out before a SIM_STATE, and an autopilot that sends none within
+``simulator_wait_s`` is refused, saying why. system_status: STANDBY before the first
+delivery, ACTIVE while healthy, CRITICAL after; a new health text goes out as STATUSTEXT.
 """
 
 from __future__ import annotations
@@ -21,11 +22,12 @@ import socket
 import threading
 import time
 from collections import deque
+from dataclasses import replace
 from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from companion.types import Attitude, Estimate
+from companion.types import Attitude, Estimate, LocalPosition, SimState
 from mavlink_bridge import messages
 from mavlink_bridge.attitude import AttitudeHistory
 from mavlink_bridge.config import MavlinkConfigError, MavlinkParams
@@ -49,6 +51,13 @@ AUTOPILOT_TEXTS = 50  # the autopilot's last STATUSTEXTs kept for stats() (the w
 ODOMETRY_TEXTS = ("fusing odometry", "started relative aiding")
 HOUSEKEEPING_S = 0.1
 STARTING = "starting"  # the health text before the first frame
+# ArduPilot sends the streams due in one pass of its GCS loop back to back: a SIM_STATE
+# arriving this close to an ATTITUDE was sent in the same millisecond.
+SAME_PASS_S = 0.003
+SIM_OFFSET_WINDOW_S = 1.0
+LOCAL_POSITION_HZ = 10.0  # the autopilot's position, to resume the integrated one from
+REFUSAL_PERIOD_S = 10.0  # how often the refusal STATUSTEXT is repeated
+REFUSAL_TEXT = "companion: no SIM_STATE: sim camera not sent"
 
 
 class _Rate:
@@ -68,7 +77,9 @@ class _Rate:
 class MavlinkBridge:
     def __init__(self, params: MavlinkParams, connection: str = "udpout:127.0.0.1:14550",
                  tlog_path: Path | str | None = None,
-                 distance_limits_m: tuple[float, float] = (0.2, 3.0)) -> None:
+                 distance_limits_m: tuple[float, float] = (0.2, 3.0), *,
+                 sim_state_hz: float = 0.0, require_simulator: bool = False,
+                 simulator_wait_s: float = 5.0) -> None:
         try:
             check_connection(connection)
         except ValueError as e:
@@ -101,6 +112,14 @@ class MavlinkBridge:
         self._texts_rx: deque[tuple[float, int, str]] = deque(maxlen=AUTOPILOT_TEXTS)
         self._odometry_text: str | None = None  # the last EKF text on odometry fusion
         self._autopilot_hb: dict = {}
+        # A simulated camera asks for SIM_STATE at least slowly, to tell a simulator.
+        self._sim_state_hz = float(sim_state_hz) if sim_state_hz > 0 else (
+            1.0 if require_simulator else 0.0)
+        self._require_simulator = bool(require_simulator)
+        self._simulator_wait_s = float(simulator_wait_s)
+        self._sim_state: SimState | None = None
+        self._local_position: LocalPosition | None = None
+        self._refused = False
 
     # --- the vision loop's side -------------------------------------------------------
 
@@ -128,6 +147,21 @@ class MavlinkBridge:
     def attitude_at(self, t: float) -> Attitude | None:
         """The autopilot's attitude at monotonic time ``t``; None if none or stale."""
         return self._attitude.at(t, self.params.attitude_timeout_s)
+
+    def sim_state(self) -> SimState | None:
+        """The newest SIM_STATE from the simulator (None before one came)."""
+        with self._lock:
+            return self._sim_state
+
+    def local_position(self) -> LocalPosition | None:
+        """The newest LOCAL_POSITION_NED from the autopilot (None before one came)."""
+        with self._lock:
+            return self._local_position
+
+    def refused(self) -> bool:
+        """True once navigation messages are withheld from an autopilot that is not a
+        simulator (require_simulator)."""
+        return self._refused
 
     def stats(self) -> dict:
         link = self._link.snapshot() if self._link is not None else {"sent": {}, "received": {}}
@@ -190,11 +224,13 @@ class MavlinkBridge:
         self._rates = {
             "heartbeat": _Rate(p.heartbeat_rate_hz), "speed": _Rate(p.vision_rate_hz),
             "delta": _Rate(min(p.vision_rate_hz, 1.0 / messages.BODY_ODOM_MIN_INTERVAL_S)),
-            "distance": _Rate(p.distance_rate_hz),
+            "distance": _Rate(p.distance_rate_hz), "position": _Rate(p.vision_rate_hz),
             "named": _Rate(p.named_rate_hz), "line_lost": _Rate(p.line_lost_rate_hz),
             "statustext": _Rate(1.0 / STATUSTEXT_PERIOD_S),
         }
         self._delta = messages.PositionDelta()
+        self._position = messages.PositionIntegrator()
+        self._position_sent_t = -math.inf
         self._latest: tuple[float, Estimate] | None = None
         self._fresh = {"speed": False, "distance": False, "named": False}
         self._last_speed_t = -math.inf
@@ -205,6 +241,15 @@ class MavlinkBridge:
         self._first_hb_rx = -math.inf
         self._attitude_rx: deque[float] = deque(maxlen=512)
         self._last_att_request = -math.inf
+        self._stream_rx: dict[int, deque[float]] = {
+            mavlink2.MAVLINK_MSG_ID_SIM_STATE: deque(maxlen=512),
+            mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: deque(maxlen=512),
+        }
+        self._last_stream_request = -math.inf
+        self._last_att_rx = (0, -math.inf)
+        self._sim_pending: SimState | None = None
+        self._sim_offsets: deque[tuple[float, float]] = deque()
+        self._last_refusal_text = -math.inf
         try:
             while not self._stop.is_set():
                 self._step()
@@ -263,6 +308,22 @@ class MavlinkBridge:
                                   (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
                 self._on_reboot("ATTITUDE time_boot_ms went backwards")
             self._attitude_rx.append(now)
+            self._last_att_rx = (msg.time_boot_ms, now)
+            pending = self._sim_pending
+            if pending is not None and now - pending.t < SAME_PASS_S:
+                self._publish_sim(pending, msg.time_boot_ms)
+        elif kind == "SIM_STATE":
+            state = messages.sim_state(msg, now)
+            boot_ms, at = self._last_att_rx
+            self._publish_sim(state, boot_ms if now - at < SAME_PASS_S else None)
+            self._stream_rx[mavlink2.MAVLINK_MSG_ID_SIM_STATE].append(now)
+            if self._refused:
+                log.info("SIM_STATE arrived: a simulator after all, sending")
+                self._refused = False
+        elif kind == "LOCAL_POSITION_NED":
+            with self._lock:
+                self._local_position = messages.local_position(msg, now)
+            self._stream_rx[mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED].append(now)
         elif kind == "SYSTEM_TIME":
             if self._attitude.check_boot_time(msg.time_boot_ms):
                 self._on_reboot("SYSTEM_TIME time_boot_ms went backwards")
@@ -275,6 +336,33 @@ class MavlinkBridge:
                 self._odometry_text = str(msg.text)
         elif kind == "COMMAND_ACK" and msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
             self._bump("attitude_request_acks")
+
+    def _ekf_position(self) -> tuple[float, float, float] | None:
+        """The autopilot's LOCAL_POSITION_NED if under 0.5 s old (None otherwise)."""
+        lp = self._local_position
+        if lp is None or time.monotonic() - lp.t > 0.5:
+            return None
+        return (lp.x, lp.y, lp.z)
+
+    def _publish_sim(self, state: SimState, boot_ms: int | None) -> None:
+        """Keep the newest SIM_STATE, timed by the autopilot's clock when it came with an
+        ATTITUDE (SIM_STATE has no time field; its arrival time carries the link's and this
+        thread's jitter, which the renderer would turn into velocity noise)."""
+        if boot_ms is not None:
+            # The offset over the last second only: SITL under load runs a few % slower
+            # than the wall clock, and a longer window would date every state too early.
+            offsets = self._sim_offsets
+            offsets.append((state.t, state.t - boot_ms * 1e-3))
+            while offsets[0][0] < state.t - SIM_OFFSET_WINDOW_S:
+                offsets.popleft()
+            offset = min(o for _, o in offsets)
+            state = replace(state, t=boot_ms * 1e-3 + offset)
+            self._sim_pending = None
+            self._bump("sim_state_timed")
+        else:
+            self._sim_pending = state
+        with self._lock:
+            self._sim_state = state
 
     def _on_heartbeat(self, msg, src: tuple[int, int], now: float) -> None:
         if msg.type in _NOT_AUTOPILOT_TYPES or msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
@@ -321,16 +409,44 @@ class MavlinkBridge:
             self._attitude.clear()
             self._attitude_rx.clear()
             return
-        hz = self.params.attitude_interval_hz
-        if hz <= 0 or now - self._first_hb_rx < 1.0:
+        if now - self._first_hb_rx < 1.0:
             return
+        hz = self.params.attitude_interval_hz
         recent = sum(1 for t in self._attitude_rx if t > now - ATTITUDE_REQUEST_PERIOD_S)
-        if (recent < 0.5 * hz * ATTITUDE_REQUEST_PERIOD_S
+        if (hz > 0 and recent < 0.5 * hz * ATTITUDE_REQUEST_PERIOD_S
                 and now - self._last_att_request >= ATTITUDE_REQUEST_PERIOD_S):
             self._last_att_request = now
             if self._link.send(messages.set_message_interval(
                     self._target, mavlink2.MAVLINK_MSG_ID_ATTITUDE, hz)):
                 self._bump("attitude_requests")
+        self._check_simulator(now)  # after ATTITUDE, which everything else needs first
+
+    def _check_simulator(self, now: float) -> None:
+        """Request SIM_STATE and LOCAL_POSITION_NED (every 2 s while under half their
+        rate); refuse a real autopilot when a simulated camera requires a simulator."""
+        rates = {mavlink2.MAVLINK_MSG_ID_SIM_STATE: self._sim_state_hz,
+                 mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: max(
+                     self._sim_state_hz, LOCAL_POSITION_HZ if self.params.send_position_estimate
+                     else 0.0)}
+        if now - self._last_stream_request >= ATTITUDE_REQUEST_PERIOD_S:
+            for msg_id, rx in self._stream_rx.items():
+                hz = rates[msg_id]
+                recent = sum(1 for t in rx if t > now - ATTITUDE_REQUEST_PERIOD_S)
+                if hz > 0 and recent < hz * ATTITUDE_REQUEST_PERIOD_S * 0.5:
+                    self._last_stream_request = now
+                    self._send(messages.set_message_interval(self._target, msg_id, hz))
+        if (self._require_simulator and not self._refused and self._sim_state is None
+                and now - self._first_hb_rx >= self._simulator_wait_s):
+            self._refused = True
+            self._bump("refusals")
+            log.warning("the autopilot sent no SIM_STATE within %.0f s: it is not a "
+                        "simulator, and a simulated camera must not feed it; navigation "
+                        "messages withheld (set [service] allow_simulated_on_real = true "
+                        "to override)", self._simulator_wait_s)
+
+    def _nav_allowed(self) -> bool:
+        return not self._require_simulator or (self._sim_state is not None
+                                                   and not self._refused)
 
     # --- outgoing ---------------------------------------------------------------------
 
@@ -341,6 +457,8 @@ class MavlinkBridge:
         for arrival, est in items:
             if self.params.send_position_delta:
                 self._delta.add(est, self.attitude_at)
+            if self.params.send_position_estimate:
+                self._position.add(est, self.attitude_at, self._ekf_position)
             if self._line_seen and not est.line_ok:
                 self._rates["line_lost"].last = -math.inf  # tell the loss at once
             self._line_seen = est.line_ok
@@ -359,10 +477,18 @@ class MavlinkBridge:
             r["heartbeat"].last = now
             self._send(messages.heartbeat(self._system_status()))
         self._send_statustext(now)
+        if self._refused and now - self._last_refusal_text >= REFUSAL_PERIOD_S:
+            self._last_refusal_text = now
+            self._send(messages.statustext(mavlink2.MAV_SEVERITY_WARNING, REFUSAL_TEXT))
         latest = self._latest
         fresh = latest is not None and now - latest[0] <= p.estimate_timeout_s
         est = latest[1] if latest is not None else None
         boot_ms = self._time_boot_ms(now)
+        if not self._nav_allowed():
+            self._fresh["speed"] = self._fresh["distance"] = False
+            if self._delta.ready():
+                self._delta.take()
+            return
         if self._fresh["speed"] and r["speed"].ready(now):
             self._fresh["speed"] = False
             if p.send_speed_estimate and fresh and self._speed_sendable(est):
@@ -372,6 +498,12 @@ class MavlinkBridge:
                 elif self._send(messages.speed_estimate(est, att, p.heave_sigma_mps ** 2)):
                     r["speed"].last = now
                     self._last_speed_t = est.t
+        pos = self._position
+        if (p.send_position_estimate and pos.t is not None and r["position"].ready(now)
+                and pos.t - self._position_sent_t >= messages.MIN_SAMPLE_INTERVAL_S):
+            r["position"].last = now
+            self._position_sent_t = pos.t
+            self._send(pos.message())
         if p.send_position_delta and self._delta.ready() and r["delta"].ready(now):
             r["delta"].last = now
             self._send(self._delta.take())

@@ -3,13 +3,15 @@
 Wanted (DESIGN.md): rangefinder 1 on MAVLink looking down (RNGFND1_TYPE=10, ORIENT=25, its
 range in RNGFND1_MIN_CM/MAX_CM or RNGFND1_MIN/MAX, whichever the autopilot has), visual
 odometry on MAVLink (VISO_TYPE=1, VISO_DELAY_MS = pipeline latency) and EKF3 source set 1
-for body odometry without GPS (EK3_SRC1_POSXY=0, VELXY=6 ExternalNav, POSZ=1, VELZ=0,
-YAW=1). It prints ``NAME old → new``, asks unless --yes (anything but y/yes writes nothing),
-first saves the old values (``--save``, the .parm file ``--restore`` reads), verifies each
-write by its PARAM_VALUE and names the changes that need a reboot; a parameter the
-autopilot lacks is reported, never guessed. ``--signing KEYFILE [--config FILE]`` instead
-installs MAVLink signing (:func:`install_signing`). Exit status: 0 done, 1 not confirmed,
-2 a parameter missing, 3 a write (or the autopilot's signing) not verified, 4 no autopilot.
+without GPS for the companion's message set (``--messages``): ``position`` (default; the
+integrated position and the velocity: EK3_SRC1_POSXY=6, VELXY=6) or ``odometry`` (body
+odometry: POSXY=0, VELXY=6); POSZ=1, VELZ=0, YAW=1. It prints ``NAME old → new``, asks
+unless --yes, first saves the old values (``--save``, the .parm file ``--restore`` reads),
+verifies each write by its PARAM_VALUE; ``--reboot`` then reboots the autopilot when a
+change needs it and waits for it. ``--signing KEYFILE [--config FILE]`` instead installs
+MAVLink signing (:func:`install_signing`). Exit status: 0 done, 1 not confirmed, 2 a
+parameter missing, 3 a write (or the signing) not verified, 4 no autopilot (or it did not
+come back after the reboot).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ import argparse
 import sys
 import time
 from pathlib import Path
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mavlink_bridge import messages
 from mavlink_bridge.config import MavlinkConfigError
@@ -62,7 +66,17 @@ def write_parm(path: str | Path, values: dict[str, float], note: str) -> None:
     Path(path).write_text("\n".join(lines) + "\n")
 
 
-def wanted(client: ParamClient, latency_ms: int, range_m: tuple[float, float]) -> dict:
+# EKF3 sources per message set: "odometry" = VISION_POSITION_DELTA (body odometry, no
+# position source); "position" = VISION_POSITION_ESTIMATE of the integrated position with
+# VISION_SPEED_ESTIMATE (position and velocity from external nav).
+SOURCES = {
+    "odometry": {"EK3_SRC1_POSXY": 0, "EK3_SRC1_VELXY": 6},
+    "position": {"EK3_SRC1_POSXY": 6, "EK3_SRC1_VELXY": 6},
+}
+
+
+def wanted(client: ParamClient, latency_ms: int, range_m: tuple[float, float],
+           message_set: str = "odometry") -> dict:
     """The values this sensor needs, with the range parameters the autopilot actually has."""
     delay = min(VISO_DELAY_MAX_MS, max(0, int(latency_ms)))
     if delay != latency_ms:
@@ -76,8 +90,7 @@ def wanted(client: ParamClient, latency_ms: int, range_m: tuple[float, float]) -
         values |= {"RNGFND1_MIN": range_m[0], "RNGFND1_MAX": range_m[1]}
     values |= {
         "VISO_TYPE": 1, "VISO_DELAY_MS": delay,
-        "EK3_SRC1_POSXY": 0, "EK3_SRC1_VELXY": 6, "EK3_SRC1_POSZ": 1, "EK3_SRC1_VELZ": 0,
-        "EK3_SRC1_YAW": 1,
+        **SOURCES[message_set], "EK3_SRC1_POSZ": 1, "EK3_SRC1_VELZ": 0, "EK3_SRC1_YAW": 1,
     }
     return values
 
@@ -100,6 +113,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                     help="rangefinder limits from the laser geometry, m")
     ap.add_argument("--timeout", type=float, default=1.0, help="seconds per parameter try")
     ap.add_argument("--retries", type=int, default=3)
+    ap.add_argument("--messages", choices=sorted(SOURCES), default="position",
+                    help="the message set the companion sends ([mavlink]): EKF3 sources")
+    ap.add_argument("--reboot", action="store_true",
+                    help="reboot the autopilot after writing parameters that need it, "
+                    "and wait for it to come back")
+    ap.add_argument("--reboot-wait", type=float, default=60.0,
+                    help="seconds to wait for the autopilot after the reboot")
     ap.add_argument("--wait", type=float, default=5.0, help="seconds to wait for the autopilot")
     ap.add_argument("--signing", metavar="KEYFILE",
                     help="install MAVLink 2 signing: the key in KEYFILE (made if missing) on "
@@ -128,7 +148,11 @@ def main(argv: list[str]) -> int:
         if key is not None:
             return install_signing(link, target, key, args)
         client = ParamClient(link, target, args.timeout, args.retries)
-        return _run(args, client)
+        code, reboot = _run(args, client)
+        if reboot and args.reboot and code in (0, 2):
+            if not reboot_autopilot(link, target, args.reboot_wait):
+                return 4
+        return code
     finally:
         link.close()
 
@@ -157,9 +181,35 @@ def install_signing(link: Link, target: tuple[int, int], key: bytes,
     return 0
 
 
-def _run(args: argparse.Namespace, client: ParamClient) -> int:
-    want = read_parm(args.restore) if args.restore else wanted(client, args.latency_ms,
-                                                                 tuple(args.range_m))
+def reboot_autopilot(link: Link, target: tuple[int, int], wait_s: float) -> bool:
+    """MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN (param1 = 1: reboot the autopilot), then wait for
+    a HEARTBEAT after a gap (ArduPilot stops its heartbeats while it restarts; a TCP link
+    to SITL drops and is reopened by the Link)."""
+    print("Rebooting the autopilot ...", flush=True)
+    link.send(mavlink2.MAVLink_command_long_message(
+        target[0], target[1], mavlink2.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0, 1, 0, 0, 0, 0, 0,
+        0))
+    deadline = time.monotonic() + wait_s
+    last_hb = time.monotonic()
+    gone = False
+    while (now := time.monotonic()) < deadline:
+        link.ensure_open(now)
+        for m in link.wait(0.1):
+            if m.get_type() == "HEARTBEAT" and (m.get_srcSystem(), m.get_srcComponent()) == target:
+                if gone:
+                    print(f"Autopilot back after {wait_s - (deadline - now):.1f} s")
+                    return True
+                last_hb = now
+        if not link.is_open or now - last_hb > 2.0:
+            gone = True
+    print(f"the autopilot did not come back within {wait_s:g} s of the reboot")
+    return False
+
+
+def _run(args: argparse.Namespace, client: ParamClient) -> tuple[int, bool]:
+    """Exit status and whether a written parameter needs a reboot."""
+    want = read_parm(args.restore) if args.restore else wanted(
+        client, args.latency_ms, tuple(args.range_m), args.messages)
     current: dict[str, tuple[float, int]] = {}
     missing = []
     changes = []
@@ -177,10 +227,10 @@ def _run(args: argparse.Namespace, client: ParamClient) -> int:
             print(f"{name} {_fmt(got[0])} → {_fmt(new)}")
     if not changes:
         print("Nothing to change.")
-        return 2 if missing else 0
+        return (2 if missing else 0), False
     if not args.yes and not _confirm(len(changes)):
         print("Nothing written.")
-        return 1
+        return 1, False
     if not args.restore:
         save = args.save or time.strftime("autopilot-params-%Y%m%d-%H%M%S.parm")
         write_parm(save, {k: v for k, (v, _) in current.items()},
@@ -199,8 +249,8 @@ def _run(args: argparse.Namespace, client: ParamClient) -> int:
         else:
             print(f"{name} {_fmt(old)} → {_fmt(got)} written")
     reboot = [n for n in changes if n in NEEDS_REBOOT and n not in failed]
-    if reboot:
+    if reboot and not args.reboot:
         print("Reboot the autopilot for these to take effect: " + ", ".join(reboot))
     if failed:
-        return 3
-    return 2 if missing else 0
+        return 3, False
+    return (2 if missing else 0), bool(reboot)

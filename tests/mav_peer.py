@@ -68,6 +68,8 @@ def parse_args(argv):
     ap.add_argument("--signing-key-hex", help="sign outgoing messages with this key")
     ap.add_argument("--accept-setup-signing", action="store_true",
                     help="take the key of a SETUP_SIGNING and require signed traffic after")
+    ap.add_argument("--sim-state-hz", type=float, default=0.0,
+                    help="also send SIM_STATE (as a simulator does); 0: never")
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--statustext", action="append", default=[],
                     help="a STATUSTEXT to send every 5 s, as an autopilot repeats none")
@@ -99,8 +101,9 @@ def main(argv):
 
     t0 = time.monotonic()
     att_hz = a.attitude_hz
-    next_hb = next_att = t0
+    next_hb = next_att = next_sim = t0
     next_text = t0 + 1.0
+    rebooting_until = 0.0  # MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: silent for 2.5 s
     rpy = [math.radians(a.roll_deg), math.radians(a.pitch_deg), math.radians(a.yaw_deg)]
 
     def boot_ms():
@@ -122,6 +125,8 @@ def main(argv):
         now = time.monotonic()
         if now >= next_hb:
             next_hb += 1.0 / a.hb_hz
+            if now < rebooting_until:
+                continue
             mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_SUBMARINE,
                                mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
                                mavutil.mavlink.MAV_STATE_ACTIVE)
@@ -132,6 +137,11 @@ def main(argv):
         if att_hz > 0 and now >= next_att:
             next_att = max(next_att + 1.0 / att_hz, now)
             mav.attitude_send(boot_ms(), rpy[0], rpy[1], rpy[2], 0.0, 0.0, 0.0)
+        if a.sim_state_hz > 0 and now >= next_sim:
+            next_sim = max(next_sim + 1.0 / a.sim_state_hz, now)
+            lat, lon = -35.3632621, 149.1652374
+            mav.sim_state_send(1, 0, 0, 0, *rpy, 0, 0, -9.81, 0, 0, 0, lat * 1e7, lon * 1e7,
+                               -2.0, 0, 0, 0, 0, 0, int(lat * 1e7), int(lon * 1e7))
         wait = min(next_hb, next_att if att_hz > 0 else next_hb) - time.monotonic()
         select.select([conn.fd], [], [], max(0.0, min(wait, 0.01)))
         while True:
@@ -163,6 +173,9 @@ def main(argv):
                     att_hz = 1e6 / m.param2
                     next_att = time.monotonic()
                 mav.command_ack_send(511, 0)
+            elif kind == "COMMAND_LONG" and m.command == 246 and int(m.param1) == 1:
+                mav.command_ack_send(246, 0)
+                rebooting_until = time.monotonic() + 2.5
             elif kind == "PARAM_REQUEST_READ":
                 name = m.param_id if m.param_index < 0 else (
                     names[m.param_index] if m.param_index < len(names) else None)

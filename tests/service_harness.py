@@ -40,12 +40,23 @@ class NotifySocket:
 
 
 def with_speed_estimate(config: str) -> str:
-    """The tests check VISION_SPEED_ESTIMATE too, which is off by default."""
-    if "send_speed_estimate" in config:
+    """The tests check VISION_SPEED_ESTIMATE and VISION_POSITION_DELTA (off by default)."""
+    if "send_speed_estimate" in config or "send_position_delta" in config:
         return config
+    keys = "send_speed_estimate = true\nsend_position_delta = true\n"
     if "[mavlink]" in config:
-        return config.replace("[mavlink]\n", "[mavlink]\nsend_speed_estimate = true\n", 1)
-    return config + "\n[mavlink]\nsend_speed_estimate = true\n"
+        return config.replace("[mavlink]\n", "[mavlink]\n" + keys, 1)
+    return config + "\n[mavlink]\n" + keys
+
+
+def with_simulated_allowed(config: str) -> str:
+    """The test peers are no simulators (no SIM_STATE): let the synthetic scene feed
+    them unless the test is about that refusal."""
+    if "allow_simulated_on_real" in config:
+        return config
+    if "[service]" in config:
+        return config.replace("[service]\n", "[service]\nallow_simulated_on_real = true\n", 1)
+    return config + "\n[service]\nallow_simulated_on_real = true\n"
 
 
 class ServiceProcess:
@@ -58,7 +69,7 @@ class ServiceProcess:
         cmd = [sys.executable, "-m", "companion", "run", *args]
         if "--config" not in args:
             cfg = tmp / f"{name}.toml"
-            cfg.write_text(with_speed_estimate(config or ""))
+            cfg.write_text(with_simulated_allowed(with_speed_estimate(config or "")))
             cmd += ["--config", str(cfg)]
         full_env = {**os.environ, **(env or {})}
         self._err = open(self.stderr_path, "w")  # noqa: SIM115

@@ -44,14 +44,14 @@ def test_set_verify_restore_round_trip(tmp_path, autopilot, capsys):
     assert rc == 2  # done, but VISO_DELAY_MS is missing
     assert "VISO_DELAY_MS: not on this autopilot" in out
     for line in ("RNGFND1_TYPE 0 → 10", "RNGFND1_MIN 0.2 → 0.25", "RNGFND1_MAX 7 → 2.5",
-                 "VISO_TYPE 0 → 1", "EK3_SRC1_POSXY 3 → 0", "EK3_SRC1_VELXY 3 → 6",
+                 "VISO_TYPE 0 → 1", "EK3_SRC1_POSXY 3 → 6", "EK3_SRC1_VELXY 3 → 6",
                  "EK3_SRC1_VELZ 3 → 0", "RNGFND1_ORIENT 25 (unchanged)"):
         assert line in out
     assert "Reboot the autopilot for these to take effect: RNGFND1_TYPE, VISO_TYPE" in out
     now = params()
     assert {k: now[k][0] for k in ("RNGFND1_TYPE", "VISO_TYPE", "EK3_SRC1_POSXY",
                                    "EK3_SRC1_VELXY", "EK3_SRC1_VELZ")} == {
-        "RNGFND1_TYPE": 10, "VISO_TYPE": 1, "EK3_SRC1_POSXY": 0, "EK3_SRC1_VELXY": 6,
+        "RNGFND1_TYPE": 10, "VISO_TYPE": 1, "EK3_SRC1_POSXY": 6, "EK3_SRC1_VELXY": 6,
         "EK3_SRC1_VELZ": 0}
     assert now["RNGFND1_MIN"][0] == pytest.approx(0.25) and now["RNGFND1_MAX"][0] == 2.5
     old = read_parm(saved)
@@ -158,3 +158,18 @@ def test_signing_not_confirmed_leaves_the_config_alone(tmp_path, capsys):
     assert "no signed HEARTBEAT" in capsys.readouterr().out
     assert cfg.read_text() == "[mavlink]\nsigning_key_file = \"\"\n"
     assert len(bytes.fromhex(keyfile.read_text().strip())) == 32  # kept for the next try
+
+
+def test_reboot_after_writing_and_wait_for_the_autopilot(tmp_path, autopilot, capsys):
+    conn, peer, params = autopilot
+    rc = setup_autopilot.main(["--mavlink", conn, "--yes", "--save", str(tmp_path / "b.parm"),
+                               "--messages", "odometry", "--reboot", "--reboot-wait", "15",
+                               *FAST])
+    out = capsys.readouterr().out
+    assert rc == 2, out  # VISO_DELAY_MS missing, the rest written
+    assert params()["EK3_SRC1_POSXY"][0] == 0  # the body-odometry set
+    reboots = [m for m in peer.messages("COMMAND_LONG") if m["fields"]["command"] == 246]
+    assert len(reboots) == 1 and reboots[0]["fields"]["param1"] == 1
+    back = float(out.split("Autopilot back after ")[1].split(" s")[0])
+    assert 2.0 <= back <= 6.0, out  # the peer stays silent 2.5 s
+    assert "Reboot the autopilot for these" not in out
