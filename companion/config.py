@@ -29,6 +29,7 @@ SECTIONS: dict[str, str] = {
     "fusion": "companion.fusion:FusionParams",
     "mavlink": "mavlink_bridge.config:MavlinkParams",
     "service": "companion.runtime.service_params:ServiceParams",
+    "follow": "companion.follow.params:FollowParams",
 }
 
 
@@ -54,6 +55,7 @@ class Config:
     fusion: Any
     mavlink: Any
     service: Any
+    follow: Any
 
     def replace(self, section: str, **changes: Any) -> Config:
         """A copy with some keys of one section changed (validated like the file)."""

@@ -127,3 +127,35 @@ class Estimate:
     supervisor_ok: bool  # pattern present in a usable image
     reset_counter: int  # increases when the speed estimate restarts after a gap
     confidence: int  # 0..100
+
+
+@dataclass(frozen=True)
+class FollowInput:
+    """What the line-following controller reads on one frame (companion.follow)."""
+
+    t: float  # frame time, s
+    line_ok: bool
+    line_offset_m: float  # DESIGN.md signs: positive when the line lies to starboard
+    line_angle_rad: float  # positive when the line turns toward starboard
+    speed_ok: bool
+    u: float  # fused body velocity, m/s (FRD)
+    v: float
+    altitude_ok: bool
+    altitude_m: float
+    image_usable: bool  # the supervisor's verdict on the image itself
+    heading_rad: float = float("nan")  # autopilot yaw (ATTITUDE), NaN if unknown
+    yaw_rate_rps: float = float("nan")  # autopilot body yaw rate r, NaN if unknown
+
+
+@dataclass(frozen=True)
+class FollowCommand:
+    """Body-frame targets for ArduSub's GUIDED mode, SI (the bridge converts)."""
+
+    t: float  # time of the frame it was computed from, s
+    state: str  # "following", "hold" (stopped, holding) or "idle" (nothing to send)
+    reason: str  # why the state is what it is, for the pilot's STATUSTEXT
+    u: float = 0.0  # surge target, m/s
+    v: float = 0.0  # sway target, m/s
+    w: float = 0.0  # heave target, m/s, positive down
+    yaw_rate_rps: float = 0.0  # positive clockwise from above
+    heading_rad: float = float("nan")  # heading to hold (in "hold"), NaN if unknown

@@ -16,7 +16,7 @@ whenever ATTITUDE arrives at less than half the wanted rate, at most every 2 s).
 
 HEARTBEAT system_status: ACTIVE while set_health(True), STANDBY before the sensor ever
 delivered, CRITICAL once it stopped delivering. A new health text goes out as STATUSTEXT
-(at most one per second).
+(at most one per second). Line following: ``submit_follow()``, see mavlink_bridge.follow.
 """
 
 from __future__ import annotations
@@ -31,10 +31,11 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from companion.types import Attitude, Estimate
+from companion.types import Attitude, Estimate, FollowCommand
 from mavlink_bridge import messages
 from mavlink_bridge.attitude import AttitudeHistory
 from mavlink_bridge.config import MavlinkConfigError, MavlinkParams
+from mavlink_bridge.follow import FollowGate, position_target
 from mavlink_bridge.link import Link
 from mavlink_bridge.signing import load_signing_key
 from mavlink_bridge.tlog import TlogWriter
@@ -70,7 +71,9 @@ class _Rate:
 class MavlinkBridge:
     def __init__(self, params: MavlinkParams, connection: str = "udpout:127.0.0.1:14550",
                  tlog_path: Path | str | None = None,
-                 distance_limits_m: tuple[float, float] = (0.2, 3.0)) -> None:
+                 distance_limits_m: tuple[float, float] = (0.2, 3.0),
+                 follow_rate_hz: float | None = None,
+                 follow_command_timeout_s: float = 0.3) -> None:
         try:
             check_connection(connection)
         except ValueError as e:
@@ -100,6 +103,9 @@ class MavlinkBridge:
         self._target: tuple[int, int] | None = None
         self._autopilot_lost = False
         self._link_up = False
+        self._follow = None if follow_rate_hz is None else FollowGate(
+            follow_rate_hz, follow_command_timeout_s, params.heartbeat_timeout_s)
+        self._follow_latest: tuple[float, FollowCommand] | None = None
 
     # --- the vision loop's side -------------------------------------------------------
 
@@ -118,6 +124,16 @@ class MavlinkBridge:
             self._queue.append((time.monotonic(), estimate))
             self._submitted += 1
         self._wake()
+
+    def submit_follow(self, command: FollowCommand) -> None:
+        """Hand over the line-following targets of one frame; never blocks."""
+        with self._lock:
+            self._follow_latest = (time.monotonic(), command)
+        self._wake()
+
+    def follow_engaged(self) -> bool:
+        """The autopilot's last HEARTBEAT said armed in GUIDED (and is fresh)."""
+        return self._follow is not None and self._follow.engaged(time.monotonic())
 
     def set_health(self, delivering: bool, text: str) -> None:
         with self._lock:
@@ -204,10 +220,25 @@ class MavlinkBridge:
         try:
             while not self._stop.is_set():
                 self._step()
+            self._follow_stop()
         except Exception:  # the thread must not die silently
             log.exception("MAVLink bridge I/O thread failed")
         finally:
             self._shutdown()
+
+    def _follow_stop(self) -> None:
+        """On a clean stop while following: zero velocity now, not after ArduSub's 3 s."""
+        gate = self._follow
+        if gate is None or not gate.sending_state or self._target is None:
+            return
+        now = time.monotonic()
+        hold = FollowCommand(now, "hold", "companion stopping")
+        att = self._attitude.at(now, self.params.attitude_timeout_s)
+        for _ in range(3):  # datagrams may be lost; ArduSub takes the last one
+            self._send(position_target(self._target, hold, self._time_boot_ms(now),
+                                       math.nan if att is None else att.yaw))
+        gate.stop("companion stopping")
+        self._send_follow_texts()
 
     def _shutdown(self) -> None:
         self._link_up = False
@@ -242,6 +273,8 @@ class MavlinkBridge:
                    self._fresh["distance"] and "distance", self._fresh["named"] and "named"]
         for name in filter(None, pending):
             deadline = min(deadline, r[name].next())
+        if self._follow is not None and self._follow.engaged(now):
+            deadline = min(deadline, self._follow.last_sent + self._follow.period)
         return deadline
 
     # --- incoming ---------------------------------------------------------------------
@@ -288,6 +321,8 @@ class MavlinkBridge:
             self._autopilot_lost = False
         self._last_hb_rx = now
         self._link_up = True
+        if self._follow is not None:
+            self._follow.on_heartbeat(msg.custom_mode, msg.base_mode, now)
 
     def _on_reboot(self, why: str) -> None:
         log.warning("autopilot restarted or link gap (%s): attitude history cleared", why)
@@ -346,6 +381,7 @@ class MavlinkBridge:
             r["heartbeat"].last = now
             self._send(messages.heartbeat(self._system_status()))
         self._send_statustext(now)
+        self._send_follow(now)
         latest = self._latest
         fresh = latest is not None and now - latest[0] <= p.estimate_timeout_s
         est = latest[1] if latest is not None else None
@@ -381,6 +417,25 @@ class MavlinkBridge:
             r["line_lost"].last = now
             self._fresh["named"] = False
             self._send(messages.named_value(boot_ms, p.name_line_ok, 0.0))
+
+    def _send_follow(self, now: float) -> None:
+        gate = self._follow
+        if gate is None or self._target is None:
+            return
+        with self._lock:
+            latest = self._follow_latest
+        cmd = gate.due(now, latest)
+        if cmd is not None:
+            att = self._attitude.at(now, self.params.attitude_timeout_s)
+            self._send(position_target(self._target, cmd, self._time_boot_ms(now),
+                                       math.nan if att is None else att.yaw))
+        self._send_follow_texts()
+
+    def _send_follow_texts(self) -> None:
+        for text in self._follow.texts:
+            log.info("%s", text)
+            self._send(messages.statustext(mavlink2.MAV_SEVERITY_NOTICE, text))
+        self._follow.texts.clear()
 
     def _speed_sendable(self, est: Estimate) -> bool:
         return (est.speed_ok and math.isfinite(est.u) and math.isfinite(est.v)

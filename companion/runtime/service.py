@@ -19,12 +19,13 @@ import cv2
 import numpy as np
 
 from companion.config import Config
+from companion.follow import FollowController
 from companion.pipeline import Pipeline
 from companion.runtime.capture import Capture
 from companion.runtime.faults import open_planned_source
 from companion.runtime.recording import Recorder
 from companion.runtime.sdnotify import Notifier
-from companion.types import Estimate
+from companion.types import Attitude, Estimate, FollowInput, Measurement
 from mavlink_bridge import MavlinkBridge, MavlinkConfigError
 
 log = logging.getLogger("companion")
@@ -74,7 +75,10 @@ class Service:
             config.mavlink, connection=svc.mavlink,
             tlog_path=Path(svc.tlog) if svc.tlog else None,
             distance_limits_m=self.pipeline.sensor.altimeter.distance_limits(),
+            follow_rate_hz=config.follow.command_rate_hz if config.follow.enabled else None,
+            follow_command_timeout_s=config.follow.command_timeout_s,
         )
+        self.follow = FollowController(config.follow) if config.follow.enabled else None
         self.recorder = Recorder(Path(svc.record_dir), config) if svc.record_dir else None
         self.notifier = Notifier()
         self.latency = LatencyWindow()
@@ -105,6 +109,9 @@ class Service:
                     if not m.verdict.image_usable and m.verdict.reason.startswith("corrupt"):
                         self.skipped += 1
                     self.bridge.submit(est)
+                    if self.follow is not None:
+                        self.bridge.submit_follow(self.follow.update(
+                            follow_input(est, m, attitude), self.bridge.follow_engaged()))
                     reset_counter = est.reset_counter
                     self.latency.add(time.monotonic() - frame.t)
                     if self.recorder is not None:
@@ -174,6 +181,18 @@ class Service:
             line += " stage_ms=" + ",".join(f"{k}:{v:.2f}" for k, v in per.items())
             line += f" reopens={cs.reopens} bridge={st}"
         return line
+
+
+def follow_input(est: Estimate, m: Measurement, att: Attitude | None) -> FollowInput:
+    """What the line-following controller reads from one frame's results."""
+    nan = float("nan")
+    return FollowInput(
+        t=est.t, line_ok=est.line_ok, line_offset_m=est.line_offset_m,
+        line_angle_rad=est.line_angle_rad, speed_ok=est.speed_ok, u=est.u, v=est.v,
+        altitude_ok=est.altitude_ok, altitude_m=est.altitude_m,
+        image_usable=m.verdict.image_usable, heading_rad=nan if att is None else att.yaw,
+        yaw_rate_rps=nan if att is None else att.r,
+    )
 
 
 def run_service(config: Config, *, verbose: bool = False) -> int:

@@ -1,0 +1,61 @@
+"""The ``[follow]`` configuration section: speeds, accelerations, gains, timeouts.
+
+Why each default is what it is: docs/follow.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from companion.params import param
+
+
+@dataclass(frozen=True)
+class FollowParams:
+    enabled: bool = param(
+        False, "steer along the line when the autopilot is armed in GUIDED (ArduSub mode 4)")
+    speed_mps: float = param(0.3, "surge speed on a straight, well-seen line, m/s",
+                             lo=0.0, hi=1.0)
+    max_sway_mps: float = param(0.2, "sway speed limit, m/s", lo=0.0, hi=1.0)
+    max_heave_mps: float = param(0.2, "vertical speed limit, m/s", lo=0.0, hi=1.0)
+    max_yaw_rate_rps: float = param(0.35, "yaw rate limit, rad/s (0.35 = 20 deg/s)",
+                                    lo=0.0, hi=1.0)
+    surge_accel_mps2: float = param(0.15, "surge acceleration limit, m/s^2", lo=0.01, hi=2.0)
+    surge_brake_mps2: float = param(
+        0.3, "surge deceleration limit (bends, line lost), m/s^2", lo=0.01, hi=2.0)
+    sway_accel_mps2: float = param(0.2, "sway acceleration limit, m/s^2", lo=0.01, hi=2.0)
+    heave_accel_mps2: float = param(0.2, "vertical acceleration limit, m/s^2", lo=0.01, hi=2.0)
+    yaw_accel_rps2: float = param(0.6, "yaw acceleration limit, rad/s^2", lo=0.01, hi=5.0)
+    k_offset: float = param(
+        0.8, "sway per metre of offset, 1/s (cross-track time constant 1/k)", lo=0.0, hi=5.0)
+    k_angle: float = param(
+        1.0, "yaw rate per radian of line angle, 1/s (heading time constant 1/k)",
+        lo=0.0, hi=5.0)
+    k_altitude: float = param(0.5, "vertical speed per metre of altitude error, 1/s",
+                              lo=0.0, hi=5.0)
+    line_rate_tau_s: float = param(
+        0.3, "time constant of the filter on the line's own turn rate (feed-forward), s",
+        lo=0.0, hi=5.0)
+    latency_s: float = param(
+        0.1, "frame-to-thruster delay the errors are predicted over, s", lo=0.0, hi=1.0)
+    bend_angle_rad: float = param(
+        0.35, "line angle at which surge is down to bend_speed_fraction, rad", lo=0.01, hi=1.5)
+    bend_speed_fraction: float = param(
+        0.4, "surge fraction kept in a bend or far off the line", lo=0.0, hi=1.0)
+    offset_slow_m: float = param(
+        0.3, "offset at which surge is down to bend_speed_fraction, m", lo=0.01, hi=5.0)
+    confidence_tau_s: float = param(
+        0.5, "time constant of the line confidence (recent fraction of frames with the "
+        "line), s", lo=0.01, hi=10.0)
+    confidence_min: float = param(
+        0.5, "line confidence at and below which surge is zero", lo=0.0, hi=0.99)
+    lost_line_timeout_s: float = param(
+        0.5, "line not seen for this long: zero velocity and hold, s", lo=0.05, hi=5.0)
+    altitude_m: float = param(
+        0.0, "altitude to hold, m; 0 = the laser altitude when following starts",
+        lo=0.0, hi=50.0)
+    command_rate_hz: float = param(
+        10.0, "SET_POSITION_TARGET_LOCAL_NED rate while in GUIDED, Hz", lo=10.0, hi=50.0)
+    command_timeout_s: float = param(
+        0.3, "a command older than this (vision loop stalled) is replaced by hold, s",
+        lo=0.05, hi=2.0)

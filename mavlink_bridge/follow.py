@@ -1,0 +1,137 @@
+"""Line-following targets to ArduSub's GUIDED mode: when to send, and how to encode.
+
+ArduSub (GCS_MAVLink_Sub.cpp, mode_guided.cpp) drops SET_POSITION_TARGET_LOCAL_NED
+outside GUIDED; in MAV_FRAME_BODY_NED it rotates vx, vy by its own yaw, takes vz down,
+and an absolute ``yaw``. A velocity target lapses after a fixed 3 s
+(GUIDED_POSVEL_TIMEOUT_MS, no parameter) but a yaw-rate-only target never does, so the
+yaw rate goes as a heading 8 deg ahead in the turn's direction, slewed at |rate|: beyond
+MAX_YAW_ERROR (5 deg) ArduSub turns at the slew rate, and if the companion dies the
+vehicle turns at most 8 deg more, then holds that heading. Sent only while the
+autopilot's HEARTBEAT says armed and custom_mode 4; a stale command becomes a hold.
+"""
+
+from __future__ import annotations
+
+import math
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from companion.types import FollowCommand
+
+GUIDED = 4
+SUB_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 7: "CIRCLE",
+             9: "SURFACE", 16: "POSHOLD", 19: "MANUAL", 20: "MOTOR_DETECT", 21: "SURFTRAK"}
+YAW_LEAD_RAD = math.radians(8.0)  # > ArduSub's MAX_YAW_ERROR of 5 deg, with margin for lag
+MIN_SLEW_RPS = 1e-3  # a slew of exactly 0 means "default 60 deg/s" to ArduSub
+IGNORE_POS = 0b111
+IGNORE_ACC = 0b111 << 6
+IGNORE_YAW = 1 << 10
+IGNORE_YAW_RATE = 1 << 11
+
+
+def mode_name(custom_mode: int | None) -> str:
+    if custom_mode is None:
+        return "unknown"
+    return SUB_MODES.get(custom_mode, f"mode {custom_mode}")
+
+
+def position_target(target: tuple[int, int], cmd: FollowCommand, time_boot_ms: int,
+                    heading_now: float) -> mavlink2.MAVLink_message:
+    """SET_POSITION_TARGET_LOCAL_NED (84), MAV_FRAME_BODY_NED, velocity (+ yaw) only.
+
+    Parameters
+    ----------
+    target : (system, component) of the autopilot.
+    cmd : the controller's targets; in "hold" the velocity is zero and the heading kept.
+    time_boot_ms : our milliseconds since start.
+    heading_now : the autopilot's current yaw (rad, from ATTITUDE), NaN if unknown.
+
+    Notes
+    -----
+    Following: yaw = heading_now + sign(r) 8 deg, yaw_rate = max(|r|, 1e-3) as the slew.
+    Without a heading, yaw is ignored and the yaw rate sent alone. Hold: yaw = the held
+    heading, yaw rate ignored; with no heading, a zero yaw rate.
+    """
+    mask = IGNORE_POS | IGNORE_ACC
+    hold = cmd.state != "following"
+    vx, vy, vz = (0.0, 0.0, 0.0) if hold else (cmd.u, cmd.v, cmd.w)
+    yaw = yaw_rate = 0.0
+    if hold:
+        heading = cmd.heading_rad if math.isfinite(cmd.heading_rad) else heading_now
+        if math.isfinite(heading):
+            yaw, mask = heading, mask | IGNORE_YAW_RATE
+        else:
+            mask |= IGNORE_YAW
+    elif math.isfinite(heading_now):
+        yaw = heading_now + math.copysign(YAW_LEAD_RAD, cmd.yaw_rate_rps)
+        yaw_rate = max(abs(cmd.yaw_rate_rps), MIN_SLEW_RPS)
+    else:
+        yaw_rate, mask = cmd.yaw_rate_rps, mask | IGNORE_YAW
+    yaw = (yaw + math.pi) % (2.0 * math.pi) - math.pi
+    return mavlink2.MAVLink_set_position_target_local_ned_message(
+        time_boot_ms & 0xFFFFFFFF, target[0], target[1], mavlink2.MAV_FRAME_BODY_NED, mask,
+        0.0, 0.0, 0.0, float(vx), float(vy), float(vz), 0.0, 0.0, 0.0, float(yaw),
+        float(yaw_rate),
+    )
+
+
+class FollowGate:
+    """Decides, in the bridge's I/O thread, whether a follow command goes out.
+
+    ``engaged``: the last autopilot HEARTBEAT (fresher than ``heartbeat_timeout_s``) was
+    armed in GUIDED. ``texts`` collects the pilot's STATUSTEXTs (start, stop, why).
+    """
+
+    def __init__(self, rate_hz: float, command_timeout_s: float,
+                 heartbeat_timeout_s: float) -> None:
+        self.period = 1.0 / rate_hz
+        self.command_timeout_s = command_timeout_s
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.custom_mode: int | None = None
+        self.armed = False
+        self.last_heartbeat = -math.inf
+        self.last_sent = -math.inf
+        self.sending_state = ""  # "" (not sending), "following" or "hold"
+        self.texts: list[str] = []
+
+    def on_heartbeat(self, custom_mode: int, base_mode: int, now: float) -> None:
+        self.custom_mode = custom_mode
+        self.armed = bool(base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED)
+        self.last_heartbeat = now
+        if self.sending_state and not self.engaged(now):
+            self.stop(f"mode {mode_name(custom_mode)}" if custom_mode != GUIDED else "disarmed")
+
+    def engaged(self, now: float) -> bool:
+        return (self.custom_mode == GUIDED and self.armed
+                and now - self.last_heartbeat <= self.heartbeat_timeout_s)
+
+    def stop(self, why: str) -> None:
+        if self.sending_state:
+            self.texts.append(f"follow: stopped ({why})")
+        self.sending_state = ""
+
+    def due(self, now: float, latest: tuple[float, FollowCommand] | None
+            ) -> FollowCommand | None:
+        """The command to send now, or None (not engaged, idle, or not yet time)."""
+        if not self.engaged(now):
+            if self.sending_state:
+                self.stop("heartbeat lost" if self.custom_mode == GUIDED and self.armed
+                          else f"mode {mode_name(self.custom_mode)}")
+            return None
+        if now - self.last_sent < self.period:
+            return None
+        self.last_sent = now  # the tick, sent or not: the I/O thread's next deadline
+        if latest is None or latest[1].state == "idle":
+            if not self.sending_state:
+                return None
+            cmd = FollowCommand(now, "hold", "no command")
+        elif now - latest[0] > self.command_timeout_s:
+            cmd = FollowCommand(now, "hold", "vision stalled")
+        else:
+            cmd = latest[1]
+        if cmd.state != self.sending_state:
+            verb = {"following": "started" if not self.sending_state else "resumed",
+                    "hold": "hold"}[cmd.state]
+            self.texts.append(f"follow: {verb} ({cmd.reason})")
+        self.sending_state = cmd.state
+        return cmd
