@@ -16,7 +16,7 @@ whenever ATTITUDE arrives at less than half the wanted rate, at most every 2 s).
 
 HEARTBEAT system_status: ACTIVE while set_health(True), STANDBY before the sensor ever
 delivered, CRITICAL once it stopped delivering. A new health text goes out as STATUSTEXT
-(at most one per second). Line following: ``submit_follow()``, see mavlink_bridge.follow.
+(at most one per second).
 """
 
 from __future__ import annotations

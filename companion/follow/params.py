@@ -39,7 +39,7 @@ class FollowParams:
     latency_s: float = param(
         0.1, "frame-to-thruster delay the errors are predicted over, s", lo=0.0, hi=1.0)
     bend_angle_rad: float = param(
-        0.35, "line angle at which surge is down to bend_speed_fraction, rad", lo=0.01, hi=1.5)
+        0.2, "line angle at which surge is down to bend_speed_fraction, rad", lo=0.01, hi=1.5)
     bend_speed_fraction: float = param(
         0.4, "surge fraction kept in a bend or far off the line", lo=0.0, hi=1.0)
     offset_slow_m: float = param(
