@@ -120,7 +120,9 @@ class FollowGate:
             return None
         if now - self.last_sent < self.period:
             return None
-        self.last_sent = now  # the tick, sent or not: the I/O thread's next deadline
+        # the tick, sent or not, on a fixed grid (the mean rate is command_rate_hz) that
+        # catches up at most half a period, so a late tick sends no burst
+        self.last_sent = max(self.last_sent + self.period, now - 0.5 * self.period)
         if latest is None or latest[1].state == "idle":
             if not self.sending_state:
                 return None

@@ -67,6 +67,8 @@ def parse_args(argv):
     ap.add_argument("--record", required=True, help="JSON-lines file of what is received")
     ap.add_argument("--signing-key-hex", help="sign outgoing messages with this key")
     ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--mode-file", help="'CUSTOM_MODE BASE_MODE' for each HEARTBEAT, read "
+                    "when sent (the test edits it to switch modes); sent HEARTBEATs recorded")
     return ap.parse_args(argv)
 
 
@@ -117,9 +119,14 @@ def main(argv):
         now = time.monotonic()
         if now >= next_hb:
             next_hb += 1.0 / a.hb_hz
+            custom, base = read_mode(a.mode_file)
             mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_SUBMARINE,
-                               mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0,
+                               mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, base, custom,
                                mavutil.mavlink.MAV_STATE_ACTIVE)
+            if a.mode_file:
+                record.write(json.dumps({"mono": time.monotonic(), "type": "SENT_HEARTBEAT",
+                                         "fields": {"custom_mode": custom,
+                                                    "base_mode": base}}) + "\n")
         if att_hz > 0 and now >= next_att:
             next_att = max(next_att + 1.0 / att_hz, now)
             mav.attitude_send(boot_ms(), rpy[0], rpy[1], rpy[2], 0.0, 0.0, 0.0)
@@ -158,6 +165,17 @@ def main(argv):
                 save_state()
                 param_value(m.param_id)
     return 0
+
+
+def read_mode(path: str | None) -> tuple[int, int]:
+    """(custom_mode, base_mode) from the mode file; (0, 0) without one."""
+    if not path:
+        return 0, 0
+    try:
+        custom, base = open(path).read().split()[:2]
+        return int(custom), int(base)
+    except (OSError, ValueError):
+        return 0, 0
 
 
 class Peer:

@@ -55,7 +55,8 @@ class FollowParams:
         0.0, "altitude to hold, m; 0 = the laser altitude when following starts",
         lo=0.0, hi=50.0)
     command_rate_hz: float = param(
-        10.0, "SET_POSITION_TARGET_LOCAL_NED rate while in GUIDED, Hz", lo=10.0, hi=50.0)
+        15.0, "SET_POSITION_TARGET_LOCAL_NED rate while in GUIDED, Hz (15: stays above "
+        "10 Hz with the scheduling jitter of a loaded computer)", lo=10.0, hi=50.0)
     command_timeout_s: float = param(
         0.3, "a command older than this (vision loop stalled) is replaced by hold, s",
         lo=0.05, hi=2.0)
