@@ -159,3 +159,36 @@ class FollowCommand:
     w: float = 0.0  # heave target, m/s, positive down
     yaw_rate_rps: float = 0.0  # positive clockwise from above
     heading_rad: float = float("nan")  # heading to hold (in "hold"), NaN if unknown
+
+
+@dataclass(frozen=True)
+class SimState:
+    """The simulator's own vehicle state (MAVLink SIM_STATE, sent only by a simulator)."""
+
+    t: float  # arrival, seconds on the monotonic clock
+    lat_deg: float
+    lon_deg: float
+    alt_m: float  # above mean sea level (the water surface when SIM_OPOS_ALT is 0)
+    roll: float  # rad
+    pitch: float
+    yaw: float
+    vn: float  # NED velocity, m/s
+    ve: float
+    vd: float
+    p: float  # body rates, rad/s
+    q: float
+    r: float
+
+
+@dataclass(frozen=True)
+class LocalPosition:
+    """The autopilot's own position estimate (MAVLink LOCAL_POSITION_NED), SI units."""
+
+    t: float  # arrival, seconds on the monotonic clock
+    time_boot_ms: int
+    x: float  # north, m, from the EKF origin
+    y: float
+    z: float  # down
+    vx: float
+    vy: float
+    vz: float

@@ -14,6 +14,12 @@ gimbal or ADS-B unit and whose autopilot is not MAV_AUTOPILOT_INVALID; with
 clears the attitude history and re-requests ATTITUDE (MAV_CMD_SET_MESSAGE_INTERVAL, sent
 whenever ATTITUDE arrives at less than half the wanted rate, at most every 2 s).
 
+Simulator: with ``sim_state_hz`` the bridge also requests SIM_STATE (which only a
+simulator sends) and LOCAL_POSITION_NED, and keeps the newest of each (``sim_state()``,
+``local_position()``). With ``require_simulator`` (a simulated camera) no VISION_* or
+DISTANCE_SENSOR goes out before a SIM_STATE arrived, and an autopilot that sends none
+within ``simulator_wait_s`` is refused, with a log line and a STATUSTEXT saying why.
+
 HEARTBEAT system_status: ACTIVE while set_health(True), STANDBY before the sensor ever
 delivered, CRITICAL once it stopped delivering. A new health text goes out as STATUSTEXT
 (at most one per second).
@@ -27,11 +33,12 @@ import socket
 import threading
 import time
 from collections import deque
+from dataclasses import replace
 from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from companion.types import Attitude, Estimate, FollowCommand
+from companion.types import Attitude, Estimate, FollowCommand, LocalPosition, SimState
 from mavlink_bridge import messages
 from mavlink_bridge.attitude import AttitudeHistory
 from mavlink_bridge.config import MavlinkConfigError, MavlinkParams
@@ -52,6 +59,11 @@ STATUSTEXT_PERIOD_S = 1.0
 QUEUE_LEN = 256
 HOUSEKEEPING_S = 0.1
 STARTING = "starting"  # the health text before the first frame
+# ArduPilot sends the streams due in one pass of its GCS loop back to back: a SIM_STATE
+# arriving this close to an ATTITUDE was sent in the same millisecond.
+SAME_PASS_S = 0.003
+REFUSAL_PERIOD_S = 10.0  # how often the refusal STATUSTEXT is repeated
+REFUSAL_TEXT = "companion: no SIM_STATE: sim camera not sent"
 
 
 class _Rate:
@@ -71,8 +83,9 @@ class _Rate:
 class MavlinkBridge:
     def __init__(self, params: MavlinkParams, connection: str = "udpout:127.0.0.1:14550",
                  tlog_path: Path | str | None = None,
-                 distance_limits_m: tuple[float, float] = (0.2, 3.0),
-                 follow_rate_hz: float | None = None,
+                 distance_limits_m: tuple[float, float] = (0.2, 3.0), *,
+                 sim_state_hz: float = 0.0, require_simulator: bool = False,
+                 simulator_wait_s: float = 5.0, follow_rate_hz: float | None = None,
                  follow_command_timeout_s: float = 0.3) -> None:
         try:
             check_connection(connection)
@@ -106,6 +119,14 @@ class MavlinkBridge:
         self._follow = None if follow_rate_hz is None else FollowGate(
             follow_rate_hz, follow_command_timeout_s, params.heartbeat_timeout_s)
         self._follow_latest: tuple[float, FollowCommand] | None = None
+        # A simulated camera asks for SIM_STATE at least slowly, to tell a simulator.
+        self._sim_state_hz = float(sim_state_hz) if sim_state_hz > 0 else (
+            1.0 if require_simulator else 0.0)
+        self._require_simulator = bool(require_simulator)
+        self._simulator_wait_s = float(simulator_wait_s)
+        self._sim_state: SimState | None = None
+        self._local_position: LocalPosition | None = None
+        self._refused = False
 
     # --- the vision loop's side -------------------------------------------------------
 
@@ -143,6 +164,21 @@ class MavlinkBridge:
     def attitude_at(self, t: float) -> Attitude | None:
         """The autopilot's attitude at monotonic time ``t``; None if none or stale."""
         return self._attitude.at(t, self.params.attitude_timeout_s)
+
+    def sim_state(self) -> SimState | None:
+        """The newest SIM_STATE from the simulator (None before one came)."""
+        with self._lock:
+            return self._sim_state
+
+    def local_position(self) -> LocalPosition | None:
+        """The newest LOCAL_POSITION_NED from the autopilot (None before one came)."""
+        with self._lock:
+            return self._local_position
+
+    def refused(self) -> bool:
+        """True once navigation messages are withheld from an autopilot that is not a
+        simulator (require_simulator)."""
+        return self._refused
 
     def stats(self) -> dict:
         link = self._link.snapshot() if self._link is not None else {"sent": {}, "received": {}}
@@ -202,11 +238,13 @@ class MavlinkBridge:
         self._rates = {
             "heartbeat": _Rate(p.heartbeat_rate_hz), "speed": _Rate(p.vision_rate_hz),
             "delta": _Rate(min(p.vision_rate_hz, 1.0 / messages.BODY_ODOM_MIN_INTERVAL_S)),
-            "distance": _Rate(p.distance_rate_hz),
+            "distance": _Rate(p.distance_rate_hz), "position": _Rate(p.vision_rate_hz),
             "named": _Rate(p.named_rate_hz), "line_lost": _Rate(p.line_lost_rate_hz),
             "statustext": _Rate(1.0 / STATUSTEXT_PERIOD_S),
         }
         self._delta = messages.PositionDelta()
+        self._position = messages.PositionIntegrator()
+        self._position_sent_t = -math.inf
         self._latest: tuple[float, Estimate] | None = None
         self._fresh = {"speed": False, "distance": False, "named": False}
         self._last_speed_t = -math.inf
@@ -217,6 +255,14 @@ class MavlinkBridge:
         self._first_hb_rx = -math.inf
         self._attitude_rx: deque[float] = deque(maxlen=512)
         self._last_att_request = -math.inf
+        self._stream_rx: dict[int, deque[float]] = {
+            mavlink2.MAVLINK_MSG_ID_SIM_STATE: deque(maxlen=512),
+            mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: deque(maxlen=512),
+        }
+        self._last_stream_request = -math.inf
+        self._last_att_rx = (0, -math.inf)
+        self._sim_pending: SimState | None = None
+        self._last_refusal_text = -math.inf
         try:
             while not self._stop.is_set():
                 self._step()
@@ -292,6 +338,22 @@ class MavlinkBridge:
                                   (msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
                 self._on_reboot("ATTITUDE time_boot_ms went backwards")
             self._attitude_rx.append(now)
+            self._last_att_rx = (msg.time_boot_ms, now)
+            pending = self._sim_pending
+            if pending is not None and now - pending.t < SAME_PASS_S:
+                self._publish_sim(pending, msg.time_boot_ms)
+        elif kind == "SIM_STATE":
+            state = messages.sim_state(msg, now)
+            boot_ms, at = self._last_att_rx
+            self._publish_sim(state, boot_ms if now - at < SAME_PASS_S else None)
+            self._stream_rx[mavlink2.MAVLINK_MSG_ID_SIM_STATE].append(now)
+            if self._refused:
+                log.info("SIM_STATE arrived: a simulator after all, sending")
+                self._refused = False
+        elif kind == "LOCAL_POSITION_NED":
+            with self._lock:
+                self._local_position = messages.local_position(msg, now)
+            self._stream_rx[mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED].append(now)
         elif kind == "SYSTEM_TIME":
             if self._attitude.check_boot_time(msg.time_boot_ms):
                 self._on_reboot("SYSTEM_TIME time_boot_ms went backwards")
@@ -301,6 +363,20 @@ class MavlinkBridge:
             log.log(level, "autopilot: %s", msg.text)
         elif kind == "COMMAND_ACK" and msg.command == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
             self._bump("attitude_request_acks")
+
+    def _publish_sim(self, state: SimState, boot_ms: int | None) -> None:
+        """Keep the newest SIM_STATE, timed by the autopilot's clock when it came with an
+        ATTITUDE (SIM_STATE has no time field; its arrival time carries the link's and this
+        thread's jitter, which the renderer would turn into velocity noise)."""
+        offset = self._attitude.offset()
+        if boot_ms is not None and offset is not None:
+            state = replace(state, t=boot_ms * 1e-3 + offset)
+            self._sim_pending = None
+            self._bump("sim_state_timed")
+        else:
+            self._sim_pending = state
+        with self._lock:
+            self._sim_state = state
 
     def _on_heartbeat(self, msg, src: tuple[int, int], now: float) -> None:
         if msg.type in _NOT_AUTOPILOT_TYPES or msg.autopilot == mavlink2.MAV_AUTOPILOT_INVALID:
@@ -343,8 +419,11 @@ class MavlinkBridge:
             self._attitude.clear()
             self._attitude_rx.clear()
             return
+        if now - self._first_hb_rx < 1.0:
+            return
+        self._check_simulator(now)
         hz = self.params.attitude_interval_hz
-        if hz <= 0 or now - self._first_hb_rx < 1.0:
+        if hz <= 0:
             return
         recent = sum(1 for t in self._attitude_rx if t > now - ATTITUDE_REQUEST_PERIOD_S)
         if (recent < 0.5 * hz * ATTITUDE_REQUEST_PERIOD_S
@@ -353,6 +432,29 @@ class MavlinkBridge:
             if self._link.send(messages.set_message_interval(
                     self._target, mavlink2.MAVLINK_MSG_ID_ATTITUDE, hz)):
                 self._bump("attitude_requests")
+
+    def _check_simulator(self, now: float) -> None:
+        """Request SIM_STATE and LOCAL_POSITION_NED (every 2 s while under half their
+        rate); refuse a real autopilot when a simulated camera requires a simulator."""
+        if self._sim_state_hz > 0 and now - self._last_stream_request >= ATTITUDE_REQUEST_PERIOD_S:
+            wanted = self._sim_state_hz * ATTITUDE_REQUEST_PERIOD_S * 0.5
+            for msg_id, rx in self._stream_rx.items():
+                if sum(1 for t in rx if t > now - ATTITUDE_REQUEST_PERIOD_S) < wanted:
+                    self._last_stream_request = now
+                    self._send(messages.set_message_interval(self._target, msg_id,
+                                                             self._sim_state_hz))
+        if (self._require_simulator and not self._refused and self._sim_state is None
+                and now - self._first_hb_rx >= self._simulator_wait_s):
+            self._refused = True
+            self._bump("refusals")
+            log.warning("the autopilot sent no SIM_STATE within %.0f s: it is not a "
+                        "simulator, and a simulated camera must not feed it; navigation "
+                        "messages withheld (set [service] allow_simulated_on_real = true "
+                        "to override)", self._simulator_wait_s)
+
+    def _nav_allowed(self) -> bool:
+        return not self._require_simulator or (self._sim_state is not None
+                                                   and not self._refused)
 
     # --- outgoing ---------------------------------------------------------------------
 
@@ -363,6 +465,8 @@ class MavlinkBridge:
         for arrival, est in items:
             if self.params.send_position_delta:
                 self._delta.add(est, self.attitude_at)
+            if self.params.send_position_estimate:
+                self._position.add(est, self.attitude_at)
             if self._line_seen and not est.line_ok:
                 self._rates["line_lost"].last = -math.inf  # tell the loss at once
             self._line_seen = est.line_ok
@@ -381,11 +485,19 @@ class MavlinkBridge:
             r["heartbeat"].last = now
             self._send(messages.heartbeat(self._system_status()))
         self._send_statustext(now)
+        if self._refused and now - self._last_refusal_text >= REFUSAL_PERIOD_S:
+            self._last_refusal_text = now
+            self._send(messages.statustext(mavlink2.MAV_SEVERITY_WARNING, REFUSAL_TEXT))
         self._send_follow(now)
         latest = self._latest
         fresh = latest is not None and now - latest[0] <= p.estimate_timeout_s
         est = latest[1] if latest is not None else None
         boot_ms = self._time_boot_ms(now)
+        if not self._nav_allowed():
+            self._fresh["speed"] = self._fresh["distance"] = False
+            if self._delta.ready():
+                self._delta.take()
+            return
         if self._fresh["speed"] and r["speed"].ready(now):
             self._fresh["speed"] = False
             if p.send_speed_estimate and fresh and self._speed_sendable(est):
@@ -395,6 +507,12 @@ class MavlinkBridge:
                 elif self._send(messages.speed_estimate(est, att, p.heave_sigma_mps ** 2)):
                     r["speed"].last = now
                     self._last_speed_t = est.t
+        pos = self._position
+        if (p.send_position_estimate and pos.t is not None and r["position"].ready(now)
+                and pos.t - self._position_sent_t >= messages.MIN_SAMPLE_INTERVAL_S):
+            r["position"].last = now
+            self._position_sent_t = pos.t
+            self._send(pos.message())
         if p.send_position_delta and self._delta.ready() and r["delta"].ready(now):
             r["delta"].last = now
             self._send(self._delta.take())
@@ -420,8 +538,8 @@ class MavlinkBridge:
 
     def _send_follow(self, now: float) -> None:
         gate = self._follow
-        if gate is None or self._target is None:
-            return
+        if gate is None or self._target is None or not self._nav_allowed():
+            return  # a simulated camera never steers a real vehicle
         with self._lock:
             latest = self._follow_latest
         cmd = gate.due(now, latest)

@@ -25,12 +25,15 @@ from companion.runtime.capture import Capture
 from companion.runtime.faults import open_planned_source
 from companion.runtime.recording import Recorder
 from companion.runtime.sdnotify import Notifier
+from companion.runtime.sitl_source import SitlSource, csv_path_for
+from companion.runtime.sources import is_simulated
 from companion.types import Attitude, Estimate, FollowInput, Measurement
 from mavlink_bridge import MavlinkBridge, MavlinkConfigError
 
 log = logging.getLogger("companion")
 
 EXIT_CONFIG = 2  # as companion.cli: a configuration the service cannot use
+SIM_STATE_HZ = 50.0  # the sitl source renders from the newest: keep it a few ms old
 
 
 class LatencyWindow:
@@ -68,17 +71,25 @@ class Service:
         svc = config.service
         if svc.opencv_threads:
             cv2.setNumThreads(svc.opencv_threads)
-        self.source = open_planned_source(svc.source, config.camera, svc)
         self.pipeline = Pipeline(config)
-        self.capture = Capture(self.source, svc)
+        sitl = svc.source.startswith("sitl")
         self.bridge = MavlinkBridge(
             config.mavlink, connection=svc.mavlink,
             tlog_path=Path(svc.tlog) if svc.tlog else None,
             distance_limits_m=self.pipeline.sensor.altimeter.distance_limits(),
+            sim_state_hz=SIM_STATE_HZ if sitl else 0.0,
+            require_simulator=is_simulated(svc.source) and not svc.allow_simulated_on_real,
+            simulator_wait_s=svc.simulator_wait_s,
             follow_rate_hz=config.follow.command_rate_hz if config.follow.enabled else None,
             follow_command_timeout_s=config.follow.command_timeout_s,
         )
         self.follow = FollowController(config.follow) if config.follow.enabled else None
+        if sitl:
+            self.source = SitlSource(svc.source, config.camera, config.lasers, svc,
+                                     self.bridge.sim_state, csv_path_for(svc.tlog))
+        else:
+            self.source = open_planned_source(svc.source, config.camera, svc)
+        self.capture = Capture(self.source, svc)
         self.recorder = Recorder(Path(svc.record_dir), config) if svc.record_dir else None
         self.notifier = Notifier()
         self.latency = LatencyWindow()
@@ -112,6 +123,8 @@ class Service:
                     if self.follow is not None:
                         self.bridge.submit_follow(self.follow.update(
                             follow_input(est, m, attitude), self.bridge.follow_engaged()))
+                    if isinstance(self.source, SitlSource):
+                        self.source.log_estimate(frame.t, est, self.bridge.local_position())
                     reset_counter = est.reset_counter
                     self.latency.add(time.monotonic() - frame.t)
                     if self.recorder is not None:
@@ -145,6 +158,8 @@ class Service:
             self.notifier.notify("STOPPING=1")
             self.capture.stop(timeout=0.5)
             self.bridge.close(timeout=1.0)
+            if isinstance(self.source, SitlSource):
+                self.source.close_log()
             if self.recorder is not None:
                 self.recorder.close()
             self.notifier.close()
