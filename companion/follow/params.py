@@ -58,5 +58,5 @@ class FollowParams:
         15.0, "SET_POSITION_TARGET_LOCAL_NED rate while in GUIDED, Hz (15: stays above "
         "10 Hz with the scheduling jitter of a loaded computer)", lo=10.0, hi=50.0)
     command_timeout_s: float = param(
-        0.3, "a command older than this (vision loop stalled) is replaced by hold, s",
+        0.5, "a command older than this (vision loop stalled) is replaced by hold, s",
         lo=0.05, hi=2.0)
