@@ -67,8 +67,10 @@ def simulate(vertices: np.ndarray, start: np.ndarray, heading: float, seconds: f
              tau_uv: float = 0.4, tau_r: float = 0.25, half_fov: tuple[float, float] = (
                  0.4, 0.533), noise: tuple[float, float] = (0.002, math.radians(0.3)),
              min_visible_m: float = 0.25, blind: tuple[float, float] | None = None,
-             seed: int = 1) -> Run:
-    """Close the loop for ``seconds``; ``blind`` = (t0, t1) when the image is unusable."""
+             sway_bias: float = 0.0, seed: int = 1) -> Run:
+    """Close the loop for ``seconds``; ``blind`` = (t0, t1) when the image is unusable;
+    ``sway_bias`` (m/s) is added to the sway the vehicle makes (an autopilot whose
+    velocity estimate is off)."""
     rng = np.random.default_rng(seed)
     ctrl = FollowController(params or FollowParams(enabled=True))
     pts = sample(vertices)
@@ -104,7 +106,8 @@ def simulate(vertices: np.ndarray, start: np.ndarray, heading: float, seconds: f
         target = np.zeros(3) if cmd is None else np.array([cmd.u, cmd.v, cmd.yaw_rate_rps])
         tau = np.array([tau_uv, tau_uv, tau_r])
         vel += (target - vel) * (1.0 - np.exp(-dt / tau))
-        pos += dt * np.array([c * vel[0] - s * vel[1], s * vel[0] + c * vel[1]])
+        v_true = vel[1] + sway_bias
+        pos += dt * np.array([c * vel[0] - s * v_true, s * vel[0] + c * v_true])
         psi += dt * vel[2]
         log_t.append(t)
         log_p.append(pos.copy())

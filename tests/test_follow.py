@@ -179,3 +179,15 @@ def test_arc_of_5_m_radius_followed_by_the_line_rate_feed_forward():
     # the feed-forward turns with the line, so the heading error stays small and the
     # speed is kept (P alone: 11 mm and 0.25 m/s, docs/decisions.md)
     assert run.surge[steady].mean() > 0.28
+
+
+def test_a_steady_sway_error_of_the_autopilot_is_integrated_away():
+    # the vehicle drifts 3 cm/s to port of what it is told (its velocity estimate is off)
+    run = simulate(LINE, np.array([1.0, 0.0]), 0.0, 30.0, sway_bias=-0.03)
+    xt, _, _ = truth(run)
+    settled = run.t >= 20.0  # and before the bend (reached after ~33 s)
+    assert xt[settled].max() < 0.005
+    p_only = simulate(LINE, np.array([1.0, 0.0]), 0.0, 30.0, FollowParams(
+        enabled=True, k_offset_i=0.0), sway_bias=-0.03)
+    xt_p, _, _ = truth(p_only)
+    assert xt_p[settled].mean() == pytest.approx(0.03 / 0.8, rel=0.2)  # e = d / k

@@ -43,6 +43,7 @@ class FollowController:
         self.confidence = 0.0
         self.altitude_target = math.nan
         self.hold_heading = math.nan
+        self.integral = 0.0  # sway share of the integrated offset, m/s
         self._t: float | None = None
         self._last_seen = -math.inf
         self.line_rate.reset()
@@ -87,7 +88,10 @@ class FollowController:
             u_ref = surge_target(p.speed_mps, th, e, self.confidence,
                                  bend_angle=p.bend_angle_rad, offset_slow=p.offset_slow_m,
                                  fraction=p.bend_speed_fraction, confidence_min=p.confidence_min)
-            v_ref = sway_target(e, th, u_meas, p.k_offset)
+            if abs(e) < p.offset_i_zone_m:
+                self.integral = clip(self.integral + p.k_offset_i * e * dt,
+                                     p.offset_i_limit_mps)
+            v_ref = sway_target(e, th, u_meas, p.k_offset, self.integral)
             r_ref = yaw_rate_target(th, r_line, p.k_angle)
         else:  # briefly lost: slow down, no steering on errors we do not have
             u_ref = v_ref = r_ref = 0.0
@@ -110,6 +114,7 @@ class FollowController:
         if self.state != HOLD:
             self.hold_heading = inp.heading_rad
         self.state, self.reason = HOLD, reason
+        self.integral = 0.0
         self.line_rate.reset()
         for lim in self.limits.values():
             lim.reset()

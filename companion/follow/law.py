@@ -33,14 +33,18 @@ def predict_errors(offset: float, angle: float, u: float, v: float, r: float,
     return e, angle + (line_rate - r) * horizon_s
 
 
-def sway_target(offset: float, angle: float, u: float, k_offset: float) -> float:
-    """``v = k e + u sin(theta)``: with it, de/dt = -k e cos(theta) + O(theta^2 u).
+def sway_target(offset: float, angle: float, u: float, k_offset: float,
+                integral: float = 0.0) -> float:
+    """``v = k e + I + u sin(theta)``: with it, de/dt = -k e cos(theta) + O(theta^2 u).
+
+    ``I`` is the integral term (``k_i`` times the integrated offset, limited), which
+    takes up a steady sway error of the autopilot's velocity loop.
 
     The ``u sin(theta)`` term is the drift across the line that a heading error makes at
     the vehicle's measured surge; feeding it forward keeps the cross-track decoupled from
     the heading loop, so a bend does not push the vehicle off the line.
     """
-    return k_offset * offset + u * math.sin(angle)
+    return k_offset * offset + integral + u * math.sin(angle)
 
 
 def yaw_rate_target(angle: float, line_rate: float, k_angle: float) -> float:

@@ -28,6 +28,14 @@ class FollowParams:
     yaw_accel_rps2: float = param(0.6, "yaw acceleration limit, rad/s^2", lo=0.01, hi=5.0)
     k_offset: float = param(
         0.8, "sway per metre of offset, 1/s (cross-track time constant 1/k)", lo=0.0, hi=5.0)
+    k_offset_i: float = param(
+        0.15, "sway per metre-second of integrated offset, 1/s^2 (removes a steady "
+        "cross-track left by the autopilot's own velocity error)", lo=0.0, hi=2.0)
+    offset_i_limit_mps: float = param(
+        0.05, "limit on the integral's share of the sway, m/s", lo=0.0, hi=0.5)
+    offset_i_zone_m: float = param(
+        0.05, "the offset is integrated only while smaller than this (no wind-up while "
+        "a large offset is being recovered), m", lo=0.0, hi=1.0)
     k_angle: float = param(
         1.0, "yaw rate per radian of line angle, 1/s (heading time constant 1/k)",
         lo=0.0, hi=5.0)
