@@ -69,6 +69,8 @@ def track_figures(rows: list[dict], world: str, anchor_yaw: float, result: Trial
         Figure("truth cross-track max", 100 * float(np.abs(eta[on]).max()), 10.0, "cm"),
         Figure("heading error RMS outside the bend",
                float(np.sqrt(np.mean(head_err[straight] ** 2))), 3.0, "deg"),
+        Figure("distance along the line short of its end",
+               max(0.0, float(line.length_m - xi.max())), 0.0, "m"),
         Figure("stop past the line's end", float(xi.max() - line.length_m), 0.5, "m"),
     ]
     result.notes.append(
