@@ -140,3 +140,13 @@ def test_quantised_lat_lon_do_not_shake_the_camera():
     assert raw_speed.std() > 0.05  # what rendering the raw positions would show
     assert speed.std() < 0.005 and abs(speed.mean() - 0.3) < 0.002
     assert np.abs(got - true).max() < 0.012  # and stays on the reported track
+
+
+def test_a_passing_cloud_clears_five_seconds_after_entry():
+    from companion.sim.sitl_world import Anchor as _Anchor
+    w, a, entered = WORLDS["murk_passing"], _Anchor(0.0, 0.0, 0.0), {}
+    assert not w.murky(a, 9.0, 0.0, 0.0, entered)
+    assert w.murky(a, 9.5, 0.0, 1.0, entered)  # entered at t = 1 s
+    assert w.murky(a, 9.6, 0.0, 5.9, entered)
+    assert not w.murky(a, 9.6, 0.0, 6.0, entered)  # cleared, though still inside
+    assert WORLDS["murk"].murky(a, 9.6, 0.0, 100.0, {})  # the stationary patch stays

@@ -44,10 +44,13 @@ class SitlScene(SyntheticScene):
         self.world = world
         self.anchor = anchor
         self.motion = _HeldMotion()
+        self._cloud_entries: dict[int, float] = {}
 
     def _murk_kind(self, index: int) -> str | None:
-        p = self.motion.current.pose.position
-        return "haze" if self.world.in_cloud(self.anchor, p[0], p[1]) else None
+        pose = self.motion.current.pose
+        p = pose.position
+        murky = self.world.murky(self.anchor, p[0], p[1], pose.t, self._cloud_entries)
+        return "haze" if murky else None
 
     def render_pose(self, index: int, pose: SimPose) -> tuple[np.ndarray, Truth]:
         """BGR image and truth of frame ``index`` taken at ``pose``."""

@@ -114,6 +114,7 @@ class Cloud:
 
     start_m: float
     end_m: float
+    lasts_s: float = 0.0  # > 0: a passing cloud, murk this long from the vehicle's entry
 
 
 @dataclass(frozen=True)
@@ -141,6 +142,17 @@ class World:
         along = north * math.cos(anchor.heading_rad) + east * math.sin(anchor.heading_rad)
         return any(c.start_m <= along < c.end_m for c in self.clouds)
 
+    def murky(self, anchor: Anchor, north: float, east: float, t: float,
+              entered: dict[int, float]) -> bool:
+        """In a cloud at time ``t``: a passing cloud (``lasts_s``) clears ``lasts_s`` after
+        the vehicle first entered it (entry times kept in ``entered``, by cloud index)."""
+        along = north * math.cos(anchor.heading_rad) + east * math.sin(anchor.heading_rad)
+        for i, c in enumerate(self.clouds):
+            if c.start_m <= along < c.end_m:
+                if c.lasts_s <= 0.0 or t - entered.setdefault(i, t) < c.lasts_s:
+                    return True
+        return False
+
 
 WORLDS: dict[str, World] = {
     w.name: w
@@ -150,6 +162,9 @@ WORLDS: dict[str, World] = {
               slope_deg=10.0),
         World("murk", "the default world with a 1.5 m sediment cloud 9.25-10.75 m ahead "
               "of the anchor (5 s at 0.3 m/s)", clouds=(Cloud(9.25, 10.75),)),
+        World("murk_passing", "the default world with a sediment cloud 9.25-10.75 m ahead "
+              "of the anchor that clears 5 s after the vehicle meets it (a vehicle that "
+              "stops in it sees again)", clouds=(Cloud(9.25, 10.75, lasts_s=5.0),)),
     ]
 }
 

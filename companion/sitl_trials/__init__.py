@@ -7,4 +7,4 @@ module per trial (``run(ardusub, out_dir, **options) -> TrialResult``); add a tr
 adding its module name to ``TRIALS``.
 """
 
-TRIALS = ("readiness", "station", "transect", "altitude", "murk", "follow")
+TRIALS = ("readiness", "station", "transect", "altitude", "murk", "follow", "follow_murk")

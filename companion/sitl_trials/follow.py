@@ -80,6 +80,28 @@ def track_figures(rows: list[dict], world: str, anchor_yaw: float, result: Trial
     return {"line": line, "xi": xi, "eta": eta}
 
 
+def murk_figures(rows: list[dict], texts: list[tuple[float, str]], result: TrialResult
+                 ) -> None:
+    """In a passing cloud: the vehicle holds (truth speed 2 s after the murk began) and
+    the companion resumes by itself once the image is back."""
+    murk = [r for r in rows if r["in_cloud"] == 1.0]
+    if not murk:
+        result.figures.append(Figure("frames in the cloud", 0.0, 1.0, "", False))
+        return
+    c0, c1 = murk[0]["time_s"], murk[-1]["time_s"]
+    late = [math.hypot(r["vn_mps"], r["ve_mps"]) for r in murk if r["time_s"] >= c0 + 2.0]
+    held = [t for t, x in texts if x == "follow: hold (image unusable)" and t >= c0 - 0.5]
+    resumed = [t for t, x in texts if x.startswith("follow: resumed") and t > c1]
+    result.figures += [
+        Figure("speed 2 s into the cloud", max(late, default=math.nan), 0.05, "m/s"),
+        Figure("resumed after the cloud", float(bool(held and resumed)), 1.0, "", False),
+    ]
+    result.notes.append(
+        f"cloud {c1 - c0:.1f} s; hold {held[0] - c0:.2f} s after it began; resumed "
+        f"{resumed[0] - c1:.2f} s after it cleared" if held and resumed else
+        f"cloud {c1 - c0:.1f} s; hold texts {held}, resumed texts {resumed}")
+
+
 def speed_of(rows: list[dict]) -> float:
     t = np.array([r["time_s"] for r in rows])
     p = np.array([(r["north_m"], r["east_m"]) for r in rows])
@@ -138,6 +160,8 @@ def run(ardusub: Path, out: Path, message_set: str = "odometry", instance: int =
         result.figures.append(Figure("frames while following", 0.0, 1.0, "", False))
         return result
     track = track_figures(rows, world, rows_of(csv_path)[0]["yaw_rad"], result)
+    if WORLDS[world].clouds:
+        murk_figures(rows, texts, result)
     result.notes.append("STATUSTEXT: " + "; ".join(f"{t - t0:.1f} s {x}" for t, x in texts))
     png = plot(out / f"{name}.png", rows, track["line"], psi, f"follow, {world} world")
     result.files += [csv_path] + ([png] if png else [])
