@@ -67,10 +67,12 @@ def simulate(vertices: np.ndarray, start: np.ndarray, heading: float, seconds: f
              tau_uv: float = 0.4, tau_r: float = 0.25, half_fov: tuple[float, float] = (
                  0.4, 0.533), noise: tuple[float, float] = (0.002, math.radians(0.3)),
              min_visible_m: float = 0.25, blind: tuple[float, float] | None = None,
-             sway_bias: float = 0.0, seed: int = 1) -> Run:
+             sway_bias: float = 0.0, velocity_gain: tuple[float, float] = (1.0, 1.0),
+             seed: int = 1) -> Run:
     """Close the loop for ``seconds``; ``blind`` = (t0, t1) when the image is unusable;
     ``sway_bias`` (m/s) is added to the sway the vehicle makes (an autopilot whose
-    velocity estimate is off)."""
+    velocity estimate is off); ``velocity_gain`` scales the surge and sway it makes (an
+    autopilot that reaches only part of its target, as ArduSub SITL's sway in GUIDED)."""
     rng = np.random.default_rng(seed)
     ctrl = FollowController(params or FollowParams(enabled=True))
     pts = sample(vertices)
@@ -104,6 +106,7 @@ def simulate(vertices: np.ndarray, start: np.ndarray, heading: float, seconds: f
             cmd = ctrl.update(pending.popleft(), engaged=True)
             cmds.append(cmd)
         target = np.zeros(3) if cmd is None else np.array([cmd.u, cmd.v, cmd.yaw_rate_rps])
+        target[:2] *= velocity_gain
         tau = np.array([tau_uv, tau_uv, tau_r])
         vel += (target - vel) * (1.0 - np.exp(-dt / tau))
         v_true = vel[1] + sway_bias

@@ -91,8 +91,9 @@ class FollowController:
             if abs(e) < p.offset_i_zone_m:
                 self.integral = clip(self.integral + p.k_offset_i * e * dt,
                                      p.offset_i_limit_mps)
-            v_ref = sway_target(e, th, u_meas, p.k_offset, self.integral)
-            r_ref = yaw_rate_target(th, r_line, p.k_angle)
+            aim = math.atan2(e, p.lookahead_m) if p.lookahead_m > 0 else 0.0
+            v_ref = sway_target(e, th + aim, u_meas, p.k_offset, self.integral)
+            r_ref = yaw_rate_target(th + aim, r_line, p.k_angle)
         else:  # briefly lost: slow down, no steering on errors we do not have
             u_ref = v_ref = r_ref = 0.0
         w_ref = 0.0

@@ -18,14 +18,14 @@ class FollowParams:
                              lo=0.0, hi=1.0)
     max_sway_mps: float = param(0.2, "sway speed limit, m/s", lo=0.0, hi=1.0)
     max_heave_mps: float = param(0.2, "vertical speed limit, m/s", lo=0.0, hi=1.0)
-    max_yaw_rate_rps: float = param(0.35, "yaw rate limit, rad/s (0.35 = 20 deg/s)",
+    max_yaw_rate_rps: float = param(0.5, "yaw rate limit, rad/s (0.5 = 29 deg/s)",
                                     lo=0.0, hi=1.0)
     surge_accel_mps2: float = param(0.15, "surge acceleration limit, m/s^2", lo=0.01, hi=2.0)
     surge_brake_mps2: float = param(
         0.3, "surge deceleration limit (bends, line lost), m/s^2", lo=0.01, hi=2.0)
     sway_accel_mps2: float = param(0.2, "sway acceleration limit, m/s^2", lo=0.01, hi=2.0)
     heave_accel_mps2: float = param(0.2, "vertical acceleration limit, m/s^2", lo=0.01, hi=2.0)
-    yaw_accel_rps2: float = param(0.6, "yaw acceleration limit, rad/s^2", lo=0.01, hi=5.0)
+    yaw_accel_rps2: float = param(1.0, "yaw acceleration limit, rad/s^2", lo=0.01, hi=5.0)
     k_offset: float = param(
         0.8, "sway per metre of offset, 1/s (cross-track time constant 1/k)", lo=0.0, hi=5.0)
     k_offset_i: float = param(
@@ -36,6 +36,10 @@ class FollowParams:
     offset_i_zone_m: float = param(
         0.05, "the offset is integrated only while smaller than this (no wind-up while "
         "a large offset is being recovered), m", lo=0.0, hi=1.0)
+    lookahead_m: float = param(
+        1.0, "line-of-sight look-ahead: the heading aims at the line this far ahead, "
+        "atan(offset / lookahead), so the surge closes the offset too; 0 = off, m",
+        lo=0.0, hi=10.0)
     k_angle: float = param(
         1.0, "yaw rate per radian of line angle, 1/s (heading time constant 1/k)",
         lo=0.0, hi=5.0)
