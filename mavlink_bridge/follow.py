@@ -42,7 +42,8 @@ def position_target(target: tuple[int, int], cmd: FollowCommand, time_boot_ms: i
     Parameters
     ----------
     target : (system, component) of the autopilot.
-    cmd : the controller's targets; in "hold" the velocity is zero and the heading kept.
+    cmd : the controller's targets; in "hold" zero (or braking) velocity, no heave, and
+        the heading kept.
     time_boot_ms : our milliseconds since start.
     heading_now : the autopilot's current yaw (rad, from ATTITUDE), NaN if unknown.
 
@@ -54,7 +55,7 @@ def position_target(target: tuple[int, int], cmd: FollowCommand, time_boot_ms: i
     """
     mask = IGNORE_POS | IGNORE_ACC
     hold = cmd.state != "following"
-    vx, vy, vz = (0.0, 0.0, 0.0) if hold else (cmd.u, cmd.v, cmd.w)
+    vx, vy, vz = (cmd.u, cmd.v, 0.0) if hold else (cmd.u, cmd.v, cmd.w)
     yaw = yaw_rate = 0.0
     if hold:
         heading = cmd.heading_rad if math.isfinite(cmd.heading_rad) else heading_now

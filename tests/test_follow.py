@@ -69,7 +69,9 @@ def test_end_of_line_stops_within_half_a_metre_and_holds():
     stop_cmd = [c for c in run.commands if c.state == "hold"]
     assert stop_cmd and stop_cmd[0].reason == "line lost"
     assert stop_cmd[0].t - run.t[lost] == pytest.approx(0.5, abs=1.5 / FPS)
-    assert all(c.u == c.v == c.w == c.yaw_rate_rps == 0.0 for c in stop_cmd)
+    # braking against the measured motion (at most 0.1 m/s), nothing else, then zero
+    assert all(-0.1 <= c.u <= 0.0 and c.w == c.yaw_rate_rps == 0.0 for c in stop_cmd)
+    assert stop_cmd[0].u < -0.05 and abs(stop_cmd[-1].u) < 1e-3
     assert past_end.max() < 0.5
     assert abs(run.surge[-1]) < 1e-3
 
@@ -191,3 +193,15 @@ def test_a_steady_sway_error_of_the_autopilot_is_integrated_away():
         enabled=True, k_offset_i=0.0), sway_bias=-0.03)
     xt_p, _, _ = truth(p_only)
     assert xt_p[settled].mean() == pytest.approx(0.03 / 0.8, rel=0.2)  # e = d / k
+
+
+def test_a_weak_sway_is_made_up_by_the_line_of_sight():
+    # the autopilot makes only a fifth of the sway it is told (ArduSub SITL in GUIDED)
+    weak = (0.9, 0.2)
+    run = simulate(LINE, np.array([1.0, -0.2]), 0.0, 20.0, velocity_gain=weak)
+    xt, _, _ = truth(run)
+    assert np.sqrt(np.mean(xt[run.t >= 8.0] ** 2)) < 0.006
+    no_los = simulate(LINE, np.array([1.0, -0.2]), 0.0, 20.0, FollowParams(
+        enabled=True, lookahead_m=0.0), velocity_gain=weak)
+    xt_n, _, _ = truth(no_los)
+    assert np.sqrt(np.mean(xt_n[no_los.t >= 8.0] ** 2)) > 0.015  # sway alone: slow

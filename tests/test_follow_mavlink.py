@@ -162,7 +162,8 @@ def test_line_lost_holds_after_half_a_second_murk_at_once_and_both_resume(
     assert wait_for(lambda: bridge.attitude_at(time.monotonic()), 5.0)
     drive(bridge, ctrl, 2.0)
     t_lost = time.monotonic()
-    drive(bridge, ctrl, 1.5, line_ok=False, line_offset_m=math.nan, line_angle_rad=math.nan)
+    drive(bridge, ctrl, 1.5, line_ok=False, line_offset_m=math.nan, line_angle_rad=math.nan,
+          u=0.0)  # the vehicle has stopped: the hold sends exactly zero
     t_back = time.monotonic()
     drive(bridge, ctrl, 1.5)
     t_murk = time.monotonic()

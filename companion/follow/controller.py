@@ -111,7 +111,11 @@ class FollowController:
         )
 
     def _hold(self, inp: FollowInput, reason: str) -> FollowCommand:
-        """Zero velocity at once and the heading of the moment the hold began."""
+        """Zero velocity at once and the heading of the moment the hold began.
+
+        While the image still gives the velocity, the target is ``-brake_gain`` times it
+        (limited): the vehicle is braked to a stop rather than told "zero" alone.
+        """
         if self.state != HOLD:
             self.hold_heading = inp.heading_rad
         self.state, self.reason = HOLD, reason
@@ -119,4 +123,9 @@ class FollowController:
         self.line_rate.reset()
         for lim in self.limits.values():
             lim.reset()
-        return FollowCommand(inp.t, HOLD, reason, heading_rad=self.hold_heading)
+        u = v = 0.0
+        p = self.p
+        if inp.image_usable and inp.speed_ok and math.isfinite(inp.u) and math.isfinite(inp.v):
+            u = clip(-p.brake_gain * inp.u, p.brake_max_mps)
+            v = clip(-p.brake_gain * inp.v, p.brake_max_mps)
+        return FollowCommand(inp.t, HOLD, reason, u=u, v=v, heading_rad=self.hold_heading)

@@ -61,6 +61,12 @@ class FollowParams:
         "line), s", lo=0.01, hi=10.0)
     confidence_min: float = param(
         0.5, "line confidence at and below which surge is zero", lo=0.0, hi=0.99)
+    brake_gain: float = param(
+        1.0, "in hold, surge and sway against the measured motion (-gain x fused velocity) "
+        "until it stops: an autopilot's velocity integrator left wound up by the cruise "
+        "otherwise creeps on (0.09 m/s for seconds in SITL); 0 = plain zero, 1/1",
+        lo=0.0, hi=3.0)
+    brake_max_mps: float = param(0.1, "limit of that braking command, m/s", lo=0.0, hi=0.5)
     lost_line_timeout_s: float = param(
         0.5, "line not seen for this long: zero velocity and hold, s", lo=0.05, hi=5.0)
     altitude_m: float = param(
