@@ -94,8 +94,9 @@ class FollowController:
             aim = math.atan2(e, p.lookahead_m) if p.lookahead_m > 0 else 0.0
             v_ref = sway_target(e, th + aim, u_meas, p.k_offset, self.integral)
             r_ref = yaw_rate_target(th + aim, r_line, p.k_angle)
-        else:  # briefly lost: slow down, no steering on errors we do not have
-            u_ref = v_ref = r_ref = 0.0
+        else:  # briefly lost: brake, no steering on errors we do not have
+            u_ref, v_ref = self._braking(inp)
+            r_ref = 0.0
         w_ref = 0.0
         if inp.altitude_ok and math.isfinite(inp.altitude_m) and math.isfinite(
                 self.altitude_target):
@@ -123,9 +124,13 @@ class FollowController:
         self.line_rate.reset()
         for lim in self.limits.values():
             lim.reset()
-        u = v = 0.0
+        u, v = self._braking(inp)
+        return FollowCommand(inp.t, HOLD, reason, u=u, v=v, heading_rad=self.hold_heading)
+
+    def _braking(self, inp: FollowInput) -> tuple[float, float]:
+        """Surge and sway against the measured motion; zero without a measurement."""
         p = self.p
         if inp.image_usable and inp.speed_ok and math.isfinite(inp.u) and math.isfinite(inp.v):
-            u = clip(-p.brake_gain * inp.u, p.brake_max_mps)
-            v = clip(-p.brake_gain * inp.v, p.brake_max_mps)
-        return FollowCommand(inp.t, HOLD, reason, u=u, v=v, heading_rad=self.hold_heading)
+            return (clip(-p.brake_gain * inp.u, p.brake_max_mps),
+                    clip(-p.brake_gain * inp.v, p.brake_max_mps))
+        return 0.0, 0.0

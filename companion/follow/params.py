@@ -22,7 +22,7 @@ class FollowParams:
                                     lo=0.0, hi=1.0)
     surge_accel_mps2: float = param(0.15, "surge acceleration limit, m/s^2", lo=0.01, hi=2.0)
     surge_brake_mps2: float = param(
-        0.3, "surge deceleration limit (bends, line lost), m/s^2", lo=0.01, hi=2.0)
+        0.5, "surge deceleration limit (bends, line lost), m/s^2", lo=0.01, hi=2.0)
     sway_accel_mps2: float = param(0.2, "sway acceleration limit, m/s^2", lo=0.01, hi=2.0)
     heave_accel_mps2: float = param(0.2, "vertical acceleration limit, m/s^2", lo=0.01, hi=2.0)
     yaw_accel_rps2: float = param(1.0, "yaw acceleration limit, rad/s^2", lo=0.01, hi=5.0)
