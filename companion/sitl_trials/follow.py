@@ -110,8 +110,9 @@ def speed_of(rows: list[dict]) -> float:
     return float(d[moving[1:]].sum() / max(np.diff(t)[moving[1:]].sum(), 1e-9))
 
 
-def plot(path: Path, rows: list[dict], line, psi: float, title: str) -> Path | None:
-    """The line, the truth track and the EKF track (rotated by the EKF's north offset)."""
+def plot(path: Path, rows: list[dict], track: dict, psi: float, title: str) -> Path | None:
+    """The line, the truth track and the EKF track (rotated by the EKF's north offset);
+    beside it the truth cross-track along the line."""
     try:
         import matplotlib
 
@@ -126,8 +127,9 @@ def plot(path: Path, rows: list[dict], line, psi: float, title: str) -> Path | N
     ekf = ekf @ np.array([[c, s], [-s, c]])
     k = int(np.argmax(ok))
     ekf += truth[k] - ekf[k]
+    line = track["line"]
     v = np.asarray(line.vertices)
-    fig, ax = plt.subplots(figsize=(6, 7))
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 6), width_ratios=(1, 1.4))
     ax.plot(v[:, 1], v[:, 0], color="0.6", lw=4, label="line")
     ax.plot(truth[:, 1], truth[:, 0], label="truth (SIM_STATE)")
     ax.plot(ekf[ok, 1], ekf[ok, 0], "--", label=f"EKF, rotated {math.degrees(psi):.1f}°")
@@ -136,6 +138,15 @@ def plot(path: Path, rows: list[dict], line, psi: float, title: str) -> Path | N
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_title(title)
     ax.legend()
+    on = track["xi"] <= line.length_m + 1.0
+    bx.plot(track["xi"][on], 100 * track["eta"][on])
+    corner = float(np.hypot(*np.subtract(line.vertices[1], line.vertices[0])))
+    for x in (corner, line.length_m):
+        bx.axvline(x, color="0.6", ls=":")
+    bx.set_xlabel("along the line, m (dotted: the 30° bend, the end)")
+    bx.set_ylabel("truth cross-track, cm (+ starboard of the line)")
+    bx.grid(True, alpha=0.3)
+    fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
@@ -163,6 +174,6 @@ def run(ardusub: Path, out: Path, message_set: str = "odometry", instance: int =
     if WORLDS[world].clouds:
         murk_figures(rows, texts, result)
     result.notes.append("STATUSTEXT: " + "; ".join(f"{t - t0:.1f} s {x}" for t, x in texts))
-    png = plot(out / f"{name}.png", rows, track["line"], psi, f"follow, {world} world")
+    png = plot(out / f"{name}.png", rows, track, psi, f"follow, {world} world")
     result.files += [csv_path] + ([png] if png else [])
     return result
