@@ -26,8 +26,8 @@ def rows_of(path: Path) -> list[dict]:
 
 def follow_until_stopped(g, timeout_s: float = 150.0, hold_s: float = 8.0
                          ) -> tuple[float, float]:
-    """GUIDED, then wait until the companion has been holding for ``hold_s`` (its last
-    STATUSTEXT a ``follow: hold``) after having moved, or ``timeout_s``."""
+    """GUIDED, then wait until the companion has been holding for ``hold_s`` on a lost
+    line (the line's end) after having moved, or ``timeout_s``."""
     if not g.set_mode("GUIDED", timeout=5.0):
         raise RuntimeError("GUIDED refused")
     t0 = time.monotonic()
@@ -36,7 +36,7 @@ def follow_until_stopped(g, timeout_s: float = 150.0, hold_s: float = 8.0
         s = g.samples[-1]
         moved = moved or math.hypot(s.vn, s.ve) > 0.1
         texts = [(t, x) for t, x in g.texts if t >= t0 and x.startswith("follow:")]
-        if moved and texts and texts[-1][1].startswith("follow: hold") and (
+        if moved and texts and texts[-1][1] == "follow: hold (line lost)" and (
                 time.monotonic() - texts[-1][0] > hold_s):
             break
         time.sleep(0.1)
