@@ -30,6 +30,7 @@ SECTIONS: dict[str, str] = {
     "mavlink": "mavlink_bridge.config:MavlinkParams",
     "service": "companion.runtime.service_params:ServiceParams",
     "web": "companion.web.params:WebParams",
+    "follow": "companion.follow.params:FollowParams",
 }
 
 
@@ -56,6 +57,7 @@ class Config:
     mavlink: Any
     service: Any
     web: Any
+    follow: Any
 
     def replace(self, section: str, **changes: Any) -> Config:
         """A copy with some keys of one section changed (validated like the file)."""

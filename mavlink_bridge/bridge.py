@@ -27,10 +27,11 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from companion.types import Attitude, Estimate, LocalPosition, SimState
+from companion.types import Attitude, Estimate, FollowCommand, LocalPosition, SimState
 from mavlink_bridge import messages
 from mavlink_bridge.attitude import AttitudeHistory
 from mavlink_bridge.config import MavlinkConfigError, MavlinkParams
+from mavlink_bridge.follow import FollowGate, position_target
 from mavlink_bridge.link import Link
 from mavlink_bridge.signing import load_signing_key
 from mavlink_bridge.tlog import TlogWriter
@@ -79,7 +80,8 @@ class MavlinkBridge:
                  tlog_path: Path | str | None = None,
                  distance_limits_m: tuple[float, float] = (0.2, 3.0), *,
                  sim_state_hz: float = 0.0, require_simulator: bool = False,
-                 simulator_wait_s: float = 5.0) -> None:
+                 simulator_wait_s: float = 5.0, follow_rate_hz: float | None = None,
+                 follow_command_timeout_s: float = 0.3) -> None:
         try:
             check_connection(connection)
         except ValueError as e:
@@ -112,6 +114,9 @@ class MavlinkBridge:
         self._texts_rx: deque[tuple[float, int, str]] = deque(maxlen=AUTOPILOT_TEXTS)
         self._odometry_text: str | None = None  # the last EKF text on odometry fusion
         self._autopilot_hb: dict = {}
+        self._follow = None if follow_rate_hz is None else FollowGate(
+            follow_rate_hz, follow_command_timeout_s, params.heartbeat_timeout_s)
+        self._follow_latest: tuple[float, FollowCommand] | None = None
         # A simulated camera asks for SIM_STATE at least slowly, to tell a simulator.
         self._sim_state_hz = float(sim_state_hz) if sim_state_hz > 0 else (
             1.0 if require_simulator else 0.0)
@@ -138,6 +143,16 @@ class MavlinkBridge:
             self._queue.append((time.monotonic(), estimate))
             self._submitted += 1
         self._wake()
+
+    def submit_follow(self, command: FollowCommand) -> None:
+        """Hand over the line-following targets of one frame; never blocks."""
+        with self._lock:
+            self._follow_latest = (time.monotonic(), command)
+        self._wake()
+
+    def follow_engaged(self) -> bool:
+        """The autopilot's last HEARTBEAT said armed in GUIDED (and is fresh)."""
+        return self._follow is not None and self._follow.engaged(time.monotonic())
 
     def set_health(self, delivering: bool, text: str) -> None:
         with self._lock:
@@ -253,10 +268,25 @@ class MavlinkBridge:
         try:
             while not self._stop.is_set():
                 self._step()
+            self._follow_stop()
         except Exception:  # the thread must not die silently
             log.exception("MAVLink bridge I/O thread failed")
         finally:
             self._shutdown()
+
+    def _follow_stop(self) -> None:
+        """On a clean stop while following: zero velocity now, not after ArduSub's 3 s."""
+        gate = self._follow
+        if gate is None or not gate.sending_state or self._target is None:
+            return
+        now = time.monotonic()
+        hold = FollowCommand(now, "hold", "companion stopping")
+        att = self._attitude.at(now, self.params.attitude_timeout_s)
+        for _ in range(3):  # datagrams may be lost; ArduSub takes the last one
+            self._send(position_target(self._target, hold, self._time_boot_ms(now),
+                                       math.nan if att is None else att.yaw))
+        gate.stop("companion stopping")
+        self._send_follow_texts()
 
     def _shutdown(self) -> None:
         self._link_up = False
@@ -291,6 +321,8 @@ class MavlinkBridge:
                    self._fresh["distance"] and "distance", self._fresh["named"] and "named"]
         for name in filter(None, pending):
             deadline = min(deadline, r[name].next())
+        if self._follow is not None and self._follow.engaged(now):
+            deadline = min(deadline, self._follow.last_sent + self._follow.period)
         return deadline
 
     # --- incoming ---------------------------------------------------------------------
@@ -389,6 +421,8 @@ class MavlinkBridge:
             "armed": bool(msg.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED),
             "custom_mode": int(msg.custom_mode),
         }
+        if self._follow is not None:
+            self._follow.on_heartbeat(msg.custom_mode, msg.base_mode, now)
 
     def _on_reboot(self, why: str) -> None:
         log.warning("autopilot restarted or link gap (%s): attitude history cleared", why)
@@ -480,6 +514,7 @@ class MavlinkBridge:
         if self._refused and now - self._last_refusal_text >= REFUSAL_PERIOD_S:
             self._last_refusal_text = now
             self._send(messages.statustext(mavlink2.MAV_SEVERITY_WARNING, REFUSAL_TEXT))
+        self._send_follow(now)
         latest = self._latest
         fresh = latest is not None and now - latest[0] <= p.estimate_timeout_s
         est = latest[1] if latest is not None else None
@@ -526,6 +561,25 @@ class MavlinkBridge:
             r["line_lost"].last = now
             self._fresh["named"] = False
             self._send(messages.named_value(boot_ms, p.name_line_ok, 0.0))
+
+    def _send_follow(self, now: float) -> None:
+        gate = self._follow
+        if gate is None or self._target is None or not self._nav_allowed():
+            return  # a simulated camera never steers a real vehicle
+        with self._lock:
+            latest = self._follow_latest
+        cmd = gate.due(now, latest)
+        if cmd is not None:
+            att = self._attitude.at(now, self.params.attitude_timeout_s)
+            self._send(position_target(self._target, cmd, self._time_boot_ms(now),
+                                       math.nan if att is None else att.yaw))
+        self._send_follow_texts()
+
+    def _send_follow_texts(self) -> None:
+        for text in self._follow.texts:
+            log.info("%s", text)
+            self._send(messages.statustext(mavlink2.MAV_SEVERITY_NOTICE, text))
+        self._follow.texts.clear()
 
     def _speed_sendable(self, est: Estimate) -> bool:
         return (est.speed_ok and math.isfinite(est.u) and math.isfinite(est.v)

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from companion.config import Config
+from companion.follow import FollowController
 from companion.pipeline import Pipeline
 from companion.runtime.capture import Capture
 from companion.runtime.faults import open_planned_source
@@ -26,7 +27,7 @@ from companion.runtime.recording import Recorder
 from companion.runtime.sdnotify import Notifier
 from companion.runtime.sitl_source import SitlSource, csv_path_for
 from companion.runtime.sources import is_simulated
-from companion.types import Estimate
+from companion.types import Attitude, Estimate, FollowInput, Measurement
 from mavlink_bridge import MavlinkBridge, MavlinkConfigError
 
 log = logging.getLogger("companion")
@@ -81,7 +82,10 @@ class Service:
             sim_state_hz=SIM_STATE_HZ if sitl else 0.0,
             require_simulator=is_simulated(svc.source) and not svc.allow_simulated_on_real,
             simulator_wait_s=svc.simulator_wait_s,
+            follow_rate_hz=config.follow.command_rate_hz if config.follow.enabled else None,
+            follow_command_timeout_s=config.follow.command_timeout_s,
         )
+        self.follow = FollowController(config.follow) if config.follow.enabled else None
         if sitl:
             self.source = SitlSource(svc.source, config.camera, config.lasers, svc,
                                      self.bridge.sim_state, csv_path_for(svc.tlog))
@@ -139,6 +143,9 @@ class Service:
                     if not m.verdict.image_usable and m.verdict.reason.startswith("corrupt"):
                         self.skipped += 1
                     self.bridge.submit(est)
+                    if self.follow is not None:
+                        self.bridge.submit_follow(self.follow.update(
+                            follow_input(est, m, attitude), self.bridge.follow_engaged()))
                     if isinstance(self.source, SitlSource):
                         self.source.log_estimate(frame.t, est, self.bridge.local_position())
                     reset_counter = est.reset_counter
@@ -230,6 +237,18 @@ def latest_file(where: str, pattern: str, is_dir: bool = False) -> Path | None:
     folder = Path(where) if is_dir else Path(where).parent
     files = [p for p in folder.glob(pattern) if p.is_file()] if folder.is_dir() else []
     return max(files, key=lambda p: p.stat().st_mtime, default=None)
+
+
+def follow_input(est: Estimate, m: Measurement, att: Attitude | None) -> FollowInput:
+    """What the line-following controller reads from one frame's results."""
+    nan = float("nan")
+    return FollowInput(
+        t=est.t, line_ok=est.line_ok, line_offset_m=est.line_offset_m,
+        line_angle_rad=est.line_angle_rad, speed_ok=est.speed_ok, u=est.u, v=est.v,
+        altitude_ok=est.altitude_ok, altitude_m=est.altitude_m,
+        image_usable=m.verdict.image_usable, heading_rad=nan if att is None else att.yaw,
+        yaw_rate_rps=nan if att is None else att.r,
+    )
 
 
 def run_service(config: Config, *, verbose: bool = False,
