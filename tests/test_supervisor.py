@@ -137,3 +137,48 @@ def test_image_verdict_first_tests_the_frame_once():
     haze[(np.indices((480, 640)).sum(axis=0) % 2) == 1] = 102
     first = murk.image_verdict(haze)
     assert first.reason == "murk" and murk.update(haze, LINE) == first
+
+
+def test_dim_image_with_texture_is_usable_noise_alone_is_not():
+    """Brightness alone refuses nothing above ``dark_mean``: a seabed at mean grey ~20 keeps
+    its texture above the noise and is usable; the same level with noise only is murk."""
+    sup = Supervisor(SupervisorParams())
+    dim = (seabed(14).astype(np.float32) * 0.22).astype(np.uint8)
+    assert 15 <= cv2.cvtColor(dim, cv2.COLOR_BGR2GRAY).mean() <= 25
+    assert sup.update(with_rope(seabed(15)) // 5, LINE).pattern_present
+    assert sup.update(dim, LINE).image_usable
+    rng = np.random.default_rng(16)
+    flat = np.clip(22 + rng.normal(0, 1.5, (480, 640, 3)), 0, 255).astype(np.uint8)
+    v = Supervisor(SupervisorParams()).update(flat, LINE)
+    assert not v.image_usable and v.reason == "murk"
+
+
+def test_lamp_dimmed_scene_keeps_speed_altitude_and_line():
+    """The ``lamp_dimmed`` scene (the lamp at 0.27 then 0.16 of its light, mean grey ~25
+    and ~16): speed, altitude and line stay on with their accuracy; the blackout is refused."""
+    from companion.bench.run import scenario_config
+    from companion.pipeline import Pipeline
+    from companion.sim import SyntheticScene
+    from companion.types import Frame
+
+    scene = SyntheticScene("lamp_dimmed", seed=0)
+    pipeline = Pipeline(scenario_config(scene))
+    rows = []
+    for i in range(0, 272):
+        image, truth = scene.render(i)
+        m, est = pipeline.process(Frame(i, i / scene.fps, image), scene.attitude(i / scene.fps))
+        grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).mean()
+        rows.append((i, grey, truth, m.verdict, est))
+    dimmed = [r for r in rows if 65 <= r[0] < 210]  # after the first dimming settles
+    assert max(r[1] for r in dimmed) < 30 and min(r[1] for r in dimmed) > 12
+    for key in ("speed_ok", "altitude_ok", "line_ok"):
+        assert np.mean([getattr(r[4], key) for r in dimmed]) >= 0.98, key
+    err = [np.hypot(e.u - t.u, e.v - t.v) for _, _, t, _, e in dimmed if e.speed_ok]
+    assert np.sqrt(np.mean(np.square(err))) < 0.004  # m/s; 1.4 mm/s measured
+    alt = [e.altitude_m - t.altitude_m for _, _, t, _, e in dimmed if e.altitude_ok]
+    assert np.sqrt(np.mean(np.square(alt))) < 0.002
+    off = [e.line_offset_m - t.line_offset_m for _, _, t, _, e in dimmed if e.line_ok]
+    assert np.sqrt(np.mean(np.square(off))) < 0.006
+    black = [r for r in rows if 255 <= r[0] < 270]
+    assert all(not r[3].image_usable and r[3].reason == "dark" for r in black)
+    assert not any(r[4].speed_ok or r[4].altitude_ok or r[4].line_ok for r in black)

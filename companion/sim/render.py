@@ -315,9 +315,11 @@ class SyntheticScene:
             light *= (1.0 + np.float32(0.4 * pt.caustics) * (0.5 * net[:h, :w] - 1.0))[..., None]
         return light
 
-    def _gain(self, t: float) -> float:
+    def _gain(self, t: float, steps: tuple[tuple[float, float], ...] | None = None) -> float:
+        """The factor of the last step ``(t_start, factor)`` begun by ``t`` (gain steps
+        by default), 1 before the first."""
         gain = 1.0
-        for start, g in self.scenario.perturbations.gain_steps:
+        for start, g in self.scenario.perturbations.gain_steps if steps is None else steps:
             if t >= start:
                 gain = g
         return gain
@@ -334,13 +336,14 @@ class SyntheticScene:
         t = truth.t
         pose = self.motion.pose(t)
         gain = self._gain(t)
+        lamp = gain * self._gain(t, pt.lamp_steps)
         veil = 1.0 - np.exp(-2.0 * pt.turbidity_per_m * pose.altitude_m)
         albedo = self._seabed_albedo(pose)
-        factor = self._lighting(pose, t, perturb.water_tint(pose.altitude_m) * gain * (1 - veil))
+        factor = self._lighting(pose, t, perturb.water_tint(pose.altitude_m) * lamp * (1 - veil))
         img = cv2.multiply(albedo, factor, dtype=cv2.CV_32F)
         self._draw_line(img, factor, pose)
         if veil > 0:
-            img = cv2.add(img, (*(np.asarray(pt.haze_bgr) * veil * gain), 0.0))
+            img = cv2.add(img, (*(np.asarray(pt.haze_bgr) * veil * lamp), 0.0))
         if pt.blur_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), pt.blur_px * pose.altitude_m)
         img = self._canvas.to_image(img)

@@ -16,6 +16,9 @@ class Perturbations:
     noise_sigma: float = 1.5  # sensor noise, DN (std at mid-grey)
     # Light: gain steps (t_start, gain) held until the next step; gamma 1 + amp sin(2 pi t/T).
     gain_steps: tuple[tuple[float, float], ...] = ()
+    # The lamp alone dimmed (t_start, factor): the seabed and the haze it lights, not
+    # the lasers.
+    lamp_steps: tuple[tuple[float, float], ...] = ()
     gamma_amp: float = 0.0
     gamma_period_s: float = 4.0
     # Vehicle lights: fall-off strength 0..1 around where the lights point; the centre sits
@@ -114,6 +117,15 @@ SCENARIOS: dict[str, Scenario] = {
             perturbations=Perturbations(
                 murk=((45, 75, "haze"), (120, 135, "black"), (190, 205, "white"),
                       (250, 270, "haze")),
+            ),
+        ),
+        Scenario(
+            "lamp_dimmed",
+            "the lamp dimmed to a quarter (mean grey ~25) and a sixth (~16) of its light, "
+            "line and texture still visible, then a blackout (noise only)",
+            perturbations=Perturbations(
+                lamp_steps=((2.0, 0.27), (5.0, 0.16), (7.0, 1.0)),
+                murk=((255, 270, "black"),),
             ),
         ),
     ]

@@ -36,6 +36,7 @@ from companion.types import LineFix, SupervisorVerdict
 from companion.vision.pyramid import downscale
 
 SCALE = 0.25  # the statistics run on a quarter-resolution grey image
+MEAN_REFERENCE = 50.0  # mean grey level below which sigma_min is scaled
 CORNERS = ("centre", "top_left", "top_right", "bottom_left", "bottom_right")
 
 
@@ -51,22 +52,28 @@ class SupervisorParams:
     )
     mode_halfwidth: int = param(
         8, "half-width of the band around the histogram maximum over which rho is "
-        "counted, grey levels", lo=1, hi=64,
+        "counted, grey levels (scaled like sigma_min in a darker image)", lo=1, hi=64,
     )
     sigma_min: float = param(
-        12.0, "pattern rule: smallest grey-level standard deviation in the line ROI",
-        lo=0.0, hi=128.0,
+        12.0, "pattern rule: smallest grey-level standard deviation in the line ROI of an "
+        "image of mean grey level 50 or more; a darker image's limit is scaled by its "
+        "mean / 50 (a dimmed lamp scales every contrast), never below the detail's "
+        "noise limit", lo=0.0, hi=128.0,
     )
     rho_max: float = param(
         0.8, "pattern rule: largest fraction of line-ROI pixels near the histogram maximum",
         lo=0.0, hi=1.0,
     )
-    murk_detail: float = param(
-        1.5, "an image is murk when the RMS of its detail (quarter-resolution grey minus "
-        "its 5x5 box mean) is at most this many grey levels", lo=0.0, hi=128.0,
+    detail_snr: float = param(
+        3.0, "an image is murk (or dark) when the RMS of its detail (quarter-resolution "
+        "grey minus its 5x5 box mean) is at most this many times the noise expected in "
+        "it (the frame's own sensor noise averaged 4x4, and quantisation)",
+        lo=0.0, hi=100.0,
     )
     dark_mean: float = param(
-        20.0, "an image whose mean grey level is below this is dark", lo=0.0, hi=255.0
+        12.0, "an image whose mean grey level is below this is dark whatever it holds (the "
+        "scene spans a few quantisation steps); above it only the detail decides",
+        lo=0.0, hi=255.0,
     )
     bright_mean: float = param(
         235.0, "an image whose mean grey level is above this is bright", lo=0.0, hi=255.0
@@ -104,6 +111,42 @@ def detail_rms(grey: np.ndarray) -> float:
     """RMS of the grey image minus its 5x5 box mean (the murk test's detail), grey levels."""
     g = grey.astype(np.float32)
     return float(cv2.norm(g, cv2.blur(g, (5, 5)), cv2.NORM_L2)) / np.sqrt(g.size)
+
+
+_NOISE_KERNEL = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+NOISE_CROP = (120, 160)  # full-resolution rows x columns at the centre for the noise
+
+
+def noise_sigma(grey: np.ndarray) -> float:
+    """Standard deviation of the sensor noise of a full-resolution grey image.
+
+    Notes
+    -----
+    Immerkaer's estimate: the mean absolute response to the difference of two Laplacians
+    (which cancels smooth image structure) times sqrt(pi/2) / 6. Texture at the pixel
+    scale adds to it, which errs toward calling the noise higher.
+
+    References
+    ----------
+    J. Immerkaer, "Fast noise variance estimation", Computer Vision and Image
+    Understanding 64(2), 1996.
+    """
+    r = cv2.filter2D(grey.astype(np.float32), -1, _NOISE_KERNEL)[1:-1, 1:-1]
+    return float(np.sqrt(np.pi / 2) / 6 * cv2.mean(np.abs(r))[0])
+
+
+def detail_floor(image: np.ndarray) -> float:
+    """The detail RMS (as :func:`detail_rms` measures it) that noise alone gives, grey levels.
+
+    The frame's noise (:func:`noise_sigma` on its centre crop) averaged over the 4x4
+    blocks of the quarter-resolution image (divided by 4), with the quantisation of that
+    uint8 image (1/sqrt(12)) added in quadrature.
+    """
+    h, w = image.shape[:2]
+    ch, cw = min(NOISE_CROP[0], h), min(NOISE_CROP[1], w)
+    y0, x0 = (h - ch) // 2, (w - cw) // 2
+    crop = cv2.cvtColor(image[y0:y0 + ch, x0:x0 + cw], cv2.COLOR_BGR2GRAY)
+    return float(np.hypot(noise_sigma(crop) / 4.0, np.sqrt(1.0 / 12.0)))
 
 
 def square(grey: np.ndarray, centre: tuple[float, float], side: int) -> np.ndarray:
@@ -151,6 +194,8 @@ class Supervisor:
         self._line_stats: RoiStats | None = None
         self._checked: tuple[np.ndarray, SupervisorVerdict | None] | None = None
         self.detail = float("nan")
+        self.noise = float("nan")
+        self._mean = float("nan")
 
     @property
     def stats(self) -> dict[str, RoiStats]:
@@ -214,6 +259,7 @@ class Supervisor:
             return SupervisorVerdict(False, False, "frozen")
         grey = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
         mean = cv2.mean(grey)[0]
+        self._mean = mean
         if mean < p.dark_mean:
             return SupervisorVerdict(False, False, "dark")
         if mean > p.bright_mean or np.count_nonzero(grey == 255) > p.saturated_fraction * grey.size:
@@ -221,20 +267,32 @@ class Supervisor:
 
         self._grey = grey
         self.detail = detail_rms(grey)
-        if self.detail <= p.murk_detail:
+        self.noise = detail_floor(image)
+        if self.detail <= p.detail_snr * self.noise:
             return SupervisorVerdict(False, False, "murk")
         return None
 
     def _line_verdict(self, line: LineFix | None) -> SupervisorVerdict:
         """Section VI on a usable image: the pattern is present when the ROI around the
-        line's midpoint is contrasted enough (sigma) and not one grey level (rho)."""
+        line's midpoint is contrasted enough (sigma) and not one grey level (rho).
+
+        Notes
+        -----
+        Section VI's sigma_min is a contrast in grey levels; under a dimmed lamp every
+        grey level, and so every contrast, shrinks by the same factor, so the limit is
+        scaled by the frame's mean grey / 50 below 50 (unchanged above), and kept above
+        ``detail_snr`` times the noise the detail test expects; rho's band around the
+        mode (``mode_halfwidth``) is scaled alike.
+        """
         p = self.params
         if line is None or not line.ok:
             return SupervisorVerdict(True, False, "no line")
         mid = (line.midpoint_px[0] * SCALE, line.midpoint_px[1] * SCALE)
+        dim = min(1.0, self._mean / MEAN_REFERENCE)
         stats = roi_stats(square(self._grey, mid, max(4, int(p.line_roi_px * SCALE))),
-                          p.mode_halfwidth)
+                          max(1, round(p.mode_halfwidth * dim)))
         self._line_stats = stats
-        if stats.sigma > p.sigma_min and stats.rho < p.rho_max:
+        sigma_min = max(p.sigma_min * dim, p.detail_snr * self.noise)
+        if stats.sigma > sigma_min and stats.rho < p.rho_max:
             return SupervisorVerdict(True, True)
         return SupervisorVerdict(True, False, "no pattern")
