@@ -386,3 +386,39 @@ def test_scene_wobble_attitude_and_derotation():
     level = line_scores(run_scene("wobble", use_attitude=False))
     assert level["offset_rmse_m"] > 2 * s["offset_rmse_m"]
     assert level["rate_median_rel"] > 2 * s["rate_median_rel"]
+
+
+def test_period_match_counts_whole_periods():
+    from companion.vision.line_geometry import Line, period_match
+
+    line = Line(np.array([0.0, 0.0]), np.array([0.0, 1.0]))
+    on = np.column_stack((np.zeros(5), [0.0, 30.0, 60.0, 120.0, 151.0]))  # one patch missed
+    assert period_match(on, line, 30.0, 0.3) == 1.0
+    chance = np.column_stack((np.zeros(5), [0.0, 45.0, 63.0, 123.0, 173.0]))
+    assert period_match(chance, line, 30.0, 0.3) == 0.25  # only 63 -> 123 (2 periods)
+
+
+def test_gravel_drift_no_false_lines():
+    """Drifting off the line over a gravel bed (dark and pale stones): a line is reported
+    in at most 0.5 % of the frames without one in view, and found in >= 97 % where it is
+    (97.6 % measured; the misses are frames with the rope at the image's edge)."""
+    from companion.bench.run import scenario_config
+    from companion.pipeline import Pipeline
+    from companion.sim import SyntheticScene
+    from companion.types import Frame
+
+    scene = SyntheticScene("gravel_drift", seed=0)
+    pipeline = Pipeline(scenario_config(scene))
+    visible, reported, offset_err = [], [], []
+    for i in range(scene.n_frames):
+        image, truth = scene.render(i)
+        _, est = pipeline.process(Frame(i, i / scene.fps, image), scene.attitude(i / scene.fps))
+        visible.append(truth.line_visible)
+        reported.append(est.line_ok)
+        if truth.line_visible and est.line_ok:
+            offset_err.append(est.line_offset_m - truth.line_offset_m)
+    visible, reported = np.array(visible), np.array(reported)
+    assert (~visible).sum() > 100 and visible.sum() > 200
+    assert reported[~visible].mean() <= 0.005
+    assert reported[visible].mean() >= 0.97
+    assert np.sqrt(np.mean(np.square(offset_err))) < 0.012  # m; 6.9 mm measured

@@ -36,7 +36,8 @@ from companion.types import Attitude, Estimate, Frame
 from mavlink_bridge import messages
 
 DEFAULT_SCENARIOS = ("clear", "turbid", "caustics", "light_change", "line_loss", "slope",
-                     "fast", "altitude_sweep", "wobble", "murk", "lamp_dimmed")
+                     "fast", "altitude_sweep", "wobble", "murk", "lamp_dimmed",
+                     "gravel_drift")
 def scenario_config(scene: SyntheticScene) -> Config:
     config = load_config(None)
     config = config.replace("camera", **dataclasses.asdict(scene.camera))

@@ -120,8 +120,8 @@ class SyntheticScene:
         self.n_frames = int(sc.n_frames)
         self.model = CameraModel(sc.camera)
         self.motion = VehicleMotion(sc.trajectory, sc.path, sc.seabed)
-        self._texture = seabed_texture(self.seed)
-        self._texture_half = seabed_texture_half(self.seed)
+        self._texture = seabed_texture(self.seed, kind=sc.texture)
+        self._texture_half = seabed_texture_half(self.seed, kind=sc.texture)
         self._caustics = caustic_texture(self.seed) if sc.perturbations.caustics > 0 else None
         self._canvas = _Canvas(self.model)
 

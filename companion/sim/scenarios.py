@@ -49,6 +49,7 @@ class Scenario:
     path: LinePath = field(default_factory=LinePath)
     seabed: Seabed = field(default_factory=Seabed)
     perturbations: Perturbations = field(default_factory=Perturbations)
+    texture: str = "sand"  # the seabed's albedo: "sand" or "gravel" (dense dark and pale stones)
 
 
 _deg = np.radians
@@ -127,6 +128,14 @@ SCENARIOS: dict[str, Scenario] = {
                 lamp_steps=((2.0, 0.27), (5.0, 0.16), (7.0, 1.0)),
                 murk=((255, 270, "black"),),
             ),
+        ),
+        Scenario(
+            "gravel_drift",
+            "the vehicle drifts off the line over a gravel bed of dark and pale stones "
+            "(the line out of view for stretches)",
+            n_frames=450,
+            trajectory=Trajectory(excursions=((1.5, 6.0, 0.9), (8.5, 13.0, -0.9))),
+            texture="gravel",
         ),
     ]
 }

@@ -65,19 +65,26 @@ def _smoothstep(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return t * t * (3.0 - 2.0 * t)
 
 
-def _draw_pebbles(img: np.ndarray, rng: np.random.Generator, density: np.ndarray) -> None:
-    """Scatter small stones (ellipses with a soft shadow), wrapped across the tile edges."""
+def _draw_pebbles(img: np.ndarray, rng: np.random.Generator, density: np.ndarray,
+                  tones: tuple[float, float] = (0.55, 1.5), scale: float = 1.0,
+                  per_texel: float = 1 / 400, aspects: tuple[float, float] = (0.5, 1.0)) -> None:
+    """Scatter small stones (ellipses with a soft shadow), wrapped across the tile edges.
+
+    Tones are uniform in ``tones`` (times the base albedo), radii a Pareto spread times
+    ``scale`` (1-20 mm at 1), aspect ratios uniform in ``aspects``, ``per_texel`` tries
+    per texel kept with ``density``.
+    """
     size = img.shape[0]
-    n_try = int(size * size / 400)
+    n_try = int(size * size * per_texel)
     pos = rng.random((n_try, 2)) * size
     keep = rng.random(n_try) < density[pos[:, 1].astype(int), pos[:, 0].astype(int)]
     pos = pos[keep]
     m = len(pos)
     # Radii 1-20 mm, many small and few large.
-    radius = np.minimum(1.0 + rng.pareto(2.2, m) * 2.0, 13.0)
-    aspect = rng.uniform(0.5, 1.0, m)
+    radius = scale * np.minimum(1.0 + rng.pareto(2.2, m) * 2.0, 13.0)
+    aspect = rng.uniform(*aspects, m)
     angle = rng.uniform(0, 180, m)
-    tone = rng.uniform(0.55, 1.5, m)
+    tone = rng.uniform(*tones, m)
     hue = rng.normal(0.0, 0.08, (m, 3))
     base = np.array([105.0, 125.0, 135.0])
     for (x, y), r, a, ang, t, h in zip(pos, radius, aspect, angle, tone, hue, strict=True):
@@ -87,7 +94,8 @@ def _draw_pebbles(img: np.ndarray, rng: np.random.Generator, density: np.ndarray
         for dx in (-size, 0, size):
             for dy in (-size, 0, size):
                 cx, cy = x + dx, y + dy
-                if -20 < cx < size + 20 and -20 < cy < size + 20:
+                margin = 20 * scale
+                if -margin < cx < size + margin and -margin < cy < size + margin:
                     c = (int(cx), int(cy))
                     cv2.ellipse(img, (c[0] + 1, c[1] + 1), axes, ang, 0, 360, shadow, -1,
                                 cv2.LINE_AA)
@@ -95,7 +103,7 @@ def _draw_pebbles(img: np.ndarray, rng: np.random.Generator, density: np.ndarray
 
 
 @lru_cache(maxsize=2)
-def seabed_texture(seed: int, size: int = SEABED_SIZE) -> np.ndarray:
+def seabed_texture(seed: int, size: int = SEABED_SIZE, kind: str = "sand") -> np.ndarray:
     """Natural-looking seabed albedo under white light, BGR uint8, periodic.
 
     Sand with multi-scale grain and ripples (~10 cm), darker silt/weed patches, gravel
@@ -122,17 +130,24 @@ def seabed_texture(seed: int, size: int = SEABED_SIZE) -> np.ndarray:
     img *= (1.0 + 0.09 * grain)[..., None]
     density = upsample_periodic(0.9 * gravel * (1.0 - 0.7 * patches), 4)
     _draw_pebbles(img, rng, density)
+    if kind == "gravel":
+        # A gravel bed: dense stones twice as large, many elongated, from near-black (the
+        # rope's albedo) to pale (the white bands'), everywhere.
+        _draw_pebbles(img, rng, np.full((size, size), 0.8, np.float32), tones=(0.15, 1.9),
+                      scale=2.0, per_texel=1 / 500, aspects=(0.25, 1.0))
+    elif kind != "sand":
+        raise ValueError(f"unknown seabed texture {kind!r}")
     return _frozen(np.clip(img, 0, 255).astype(np.uint8))
 
 
 @lru_cache(maxsize=2)
-def seabed_texture_half(seed: int, size: int = SEABED_SIZE) -> np.ndarray:
+def seabed_texture_half(seed: int, size: int = SEABED_SIZE, kind: str = "sand") -> np.ndarray:
     """The seabed texture averaged over 2 x 2 texels (3 mm), for renders from high up.
 
     Its texel ``a`` covers level-0 texels ``2a, 2a + 1``: centred half a level-0 texel
     beyond ``2a``.
     """
-    return _frozen(cv2.resize(seabed_texture(seed, size), (size // 2, size // 2),
+    return _frozen(cv2.resize(seabed_texture(seed, size, kind), (size // 2, size // 2),
                               interpolation=cv2.INTER_AREA))
 
 

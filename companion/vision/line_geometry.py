@@ -135,6 +135,15 @@ class LineParams:
         0.35, "smallest fraction of a line's visible stretch that must run along a dark "
         "band of the rope's width (the rope covers ~2/3 of it)", lo=0.0, hi=1.0,
     )
+    period_tol: float = param(
+        0.3, "a gap between neighbouring centroids along a candidate line matches the "
+        "pattern when within this fraction of a period of a whole number of periods",
+        lo=0.0, hi=0.5,
+    )
+    period_match_min: float = param(
+        0.5, "smallest fraction of a candidate line's centroid gaps that match the "
+        "pattern's period (0 = no check)", lo=0.0, hi=1.0,
+    )
     acquire_candidates: int = param(
         5, "candidate lines of step G checked for rope support, best first", lo=1, hi=50,
     )
@@ -479,6 +488,24 @@ def span(points: np.ndarray, line: Line) -> float:
     return float(t.max() - t.min())
 
 
+def period_match(points: np.ndarray, line: Line, period_px: float, tol: float) -> float:
+    """Fraction of the gaps between neighbouring points along ``line`` that lie within
+    ``tol`` periods of a whole number (at least one) of ``period_px``; 1 with no gap.
+
+    Notes
+    -----
+    The white patches repeat every ``patch_period_m`` along the rope (seed 000 section IV:
+    the pattern's geometry is known); a missed patch doubles a gap, so whole multiples
+    count. Blobs of the seabed that line up by chance have gaps of any length.
+    """
+    t = np.sort((points - line.c) @ line.d)
+    gaps = np.diff(t) / period_px
+    if gaps.size == 0:
+        return 1.0
+    k = np.maximum(np.round(gaps), 1.0)
+    return float(np.mean(np.abs(gaps - k) <= tol))
+
+
 def clip_to_frame(line: Line, width: float, height: float) -> tuple[np.ndarray, np.ndarray] | None:
     """End points of the visible stretch: the line clipped by the frame rectangle."""
     ts = []
@@ -565,6 +592,7 @@ class LineDetector:
         self.centroids = pts
 
         side_px = p.patch_width_m * px_per_m
+        period_px = p.patch_period_m * px_per_m / s  # full-resolution pixels
         for flags in self._confidence_zone(pts, axes):  # G
             raw = fit_line(pts[flags])  # H
             if raw is None:
@@ -573,6 +601,8 @@ class LineDetector:
             idx = np.flatnonzero(flags)
             flags[idx[~keep]] = False
             if flags.sum() < 2:
+                continue
+            if period_match(pts[flags], raw, period_px, p.period_tol) < p.period_match_min:
                 continue
             rope, support = self._rope_points(grey, stats, raw, side_px)
             used = np.vstack((pts[flags], rope))
