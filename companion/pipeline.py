@@ -77,7 +77,9 @@ class VisionSensor:
         if verdict.pattern_present and not self._pattern_was_present:
             self.rate.reset()  # section VI: estimators restart once the pattern is found
         self._pattern_was_present = verdict.pattern_present
-        rates = self._interval_rates(attitude)
+        fresh = attitude is not None and \
+            abs(frame.t - attitude.t) <= self.config.motion.attitude_max_age_s
+        rates = self._interval_rates(attitude if fresh else None)
         if verdict.pattern_present:
             rate = self._timed("rate", self.rate.update, image, line, altitude, dt, rates=rates)
         else:

@@ -309,3 +309,62 @@ def test_caustic_filters_follow_the_scene_and_a_switch_restarts_the_tokens():
     always = TokenTracker(TokenParams(caustics_ratio=0.0), CameraModel(clear.camera))
     always.update(clear.render(0)[0])
     assert always.caustics
+
+
+def test_camera_only_solves_the_turn_with_the_translation():
+    """No rates: a 20 deg/s turn about the optical axis with 5 outliers of 20 tokens is
+    solved with the translation (eqs. 16-17 plus the turn); left out, it reads as sway."""
+    rng = np.random.default_rng(21)
+    v, w = np.array([0.3, -0.1, 0.0]), np.array([0.0, 0.0, np.radians(20.0)])
+    pairs, plane = _synthetic_pairs(rng, v, w, (0.0, 0.0, 0.8), n=20, noise=0.05, outliers=5)
+    tv = MotionEstimator(MotionParams(), CAM).update(pairs, DT, plane, 0.0, None)
+    assert tv.ok and tv.turn_from_image and tv.n_inliers == 15
+    assert np.hypot(tv.u - v[0], tv.v - v[1]) < 0.002
+    assert tv.yaw_rate == pytest.approx(w[2], abs=0.01)
+    fixed = MotionEstimator(MotionParams(turn_iterations=0), CAM).update(pairs, DT, plane, 0.0,
+                                                                          None)
+    assert np.hypot(fixed.u - v[0], fixed.v - v[1]) > 0.005
+
+
+def test_autopilot_rates_are_checked_against_the_image():
+    """Right rates: used as they are. A yaw rate of zero while the vehicle turns at
+    20 deg/s (a stale or wrong ATTITUDE): the image overrules it about the optical axis."""
+    rng = np.random.default_rng(22)
+    v, w = np.array([0.25, 0.05, 0.0]), np.array([0.02, -0.03, np.radians(20.0)])
+    pairs, plane = _synthetic_pairs(rng, v, w, (0.0, 0.0, 0.8), n=20, noise=0.05)
+    right = MotionEstimator(MotionParams(), CAM).update(pairs, DT, plane, 0.0, tuple(w))
+    assert right.ok and not right.turn_from_image and right.yaw_rate == pytest.approx(w[2])
+    assert np.hypot(right.u - v[0], right.v - v[1]) < 0.002
+    wrong = MotionEstimator(MotionParams(), CAM).update(pairs, DT, plane, 0.0,
+                                                        (w[0], w[1], 0.0))
+    assert wrong.ok and wrong.turn_from_image
+    assert wrong.yaw_rate == pytest.approx(w[2], abs=0.01)
+    assert np.hypot(wrong.u - v[0], wrong.v - v[1]) < 0.002
+
+
+def test_camera_only_yaw_turns_against_dis():
+    """The yaw_turns scene (20 deg/s peak), no attitude for anyone, DIS given the true
+    altitude: the fused velocity is within 10 % of DIS median flow's error and shows no
+    over-estimate of the speed beyond 5 % for more than 2 frames running (before the turn
+    was solved: 24 mm/s against DIS 3.0, over-estimates of up to 16 % for 57 frames)."""
+    from companion.bench.peers import DisFlow
+    from companion.bench.run import scenario_config
+    from companion.pipeline import Pipeline
+    from companion.sim import SyntheticScene
+    from companion.types import Frame
+
+    scene = SyntheticScene("yaw_turns", seed=0)
+    pipeline, dis = Pipeline(scenario_config(scene)), DisFlow(scene.model)
+    ours, peer, over = [], [], []
+    for i in range(150):
+        image, truth = scene.render(i)
+        _, est = pipeline.process(Frame(i, i / scene.fps, image), None)
+        out = dis.update(image, i / scene.fps, truth.altitude_m, None)
+        if est.speed_ok and out.ok and i >= 10:  # after the filter's start
+            ours.append(np.hypot(est.u - truth.u, est.v - truth.v))
+            peer.append(np.hypot(out.u - truth.u, out.v - truth.v))
+            over.append(np.hypot(est.u, est.v) > 1.05 * np.hypot(truth.u, truth.v))
+    assert len(ours) >= 138
+    assert np.sqrt(np.mean(np.square(ours))) <= 1.1 * np.sqrt(np.mean(np.square(peer)))
+    runs = np.diff(np.flatnonzero(np.diff(np.concatenate(([0], over, [0])))))[::2]
+    assert runs.max(initial=0) <= 2

@@ -89,7 +89,11 @@ class MessageEncoder:
         self._null.close()
 
 
-def run_scenario(name: str, n_frames: int, seed: int = 0) -> ScenarioRun:
+def run_scenario(name: str, n_frames: int, seed: int = 0, camera_only: bool = False
+                 ) -> ScenarioRun:
+    """One scenario through the pipeline and the peers. ``camera_only``: neither the
+    pipeline nor the peers get the attitude and rates (a plain video, an autopilot that
+    does not stream ATTITUDE); the peers still get the true altitude."""
     rss_before = peak_rss_mb()
     scene = SyntheticScene(name, seed=seed)
     rss_after = peak_rss_mb()
@@ -107,7 +111,7 @@ def run_scenario(name: str, n_frames: int, seed: int = 0) -> ScenarioRun:
             frame = Frame(i, i / scene.fps, image)
             attitude = scene.attitude(frame.t)
             t0 = time.perf_counter()
-            m, est = pipeline.process(frame, attitude)
+            m, est = pipeline.process(frame, None if camera_only else attitude)
             t1 = time.perf_counter()
             encoder.encode(est, attitude)
             t2 = time.perf_counter()
@@ -121,7 +125,7 @@ def run_scenario(name: str, n_frames: int, seed: int = 0) -> ScenarioRun:
             run.tokens.ok.append(m.tokens.ok)
             run.tokens.u.append(m.tokens.u)
             run.tokens.v.append(m.tokens.v)
-            rates = (truth.p, truth.q, truth.r)
+            rates = None if camera_only else (truth.p, truth.q, truth.r)
             for peer in peers:
                 t0 = time.perf_counter()
                 out = peer.update(image, frame.t, truth.altitude_m, rates, truth.image_usable)

@@ -137,5 +137,10 @@ SCENARIOS: dict[str, Scenario] = {
             trajectory=Trajectory(excursions=((1.5, 6.0, 0.9), (8.5, 13.0, -0.9))),
             texture="gravel",
         ),
+        Scenario(
+            "yaw_turns",
+            "yaw turns +-25 deg at 7.85 s (peak rate 20 deg/s), no roll or pitch",
+            trajectory=Trajectory(yaw_amp_rad=float(_deg(25.0)), yaw_period_s=7.85),
+        ),
     ]
 }

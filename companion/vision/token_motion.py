@@ -49,6 +49,7 @@ from companion.params import param
 from companion.types import TokenVelocity
 from companion.vision.camera import CameraModel
 
+TURN_TOL_RAD = 1e-4  # a turn step below this moves an image corner by < 0.05 px
 _TUKEY_C = 4.685  # biweight constant for 95 % efficiency under Gaussian noise
 
 
@@ -63,6 +64,21 @@ class MotionParams:
     min_scale_px: float = param(
         0.05, "floor of the robust residual scale, pixels (noise of a sub-pixel match)",
         lo=1e-4, hi=10.0,
+    )
+    turn_iterations: int = param(
+        5, "without the autopilot's rates: most passes that solve the turn about the "
+        "optical axis with the translation (each re-derotates and refits; they stop once "
+        "the turn changes by under 0.1 mrad); 0 = none", lo=0, hi=20,
+    )
+    turn_check_rps: float = param(
+        0.05, "with the autopilot's rates: a turn rate about the optical axis left in the "
+        "derotated token motion above this (rad/s) overrules the autopilot's", lo=0.0,
+        hi=10.0,
+    )
+    attitude_max_age_s: float = param(
+        0.2, "the autopilot's rates are used for derotation only while the ATTITUDE they "
+        "come from lies within this of the frame's time, seconds; else camera-only",
+        lo=0.0, hi=10.0,
     )
     noise_frames: int = param(
         30, "frames averaged by the common-mode error floor of the covariance (successive "
@@ -105,6 +121,41 @@ def translation_system(xy_prev: np.ndarray, xy_cur: np.ndarray, depth: np.ndarra
     if d0 is not None:
         bn += d0[:2] - xy_prev * d0[2]
     return Ab
+
+
+def turn_column(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """The image motion, times depth, of a small turn ``theta`` about the optical axis per
+    unit ``theta``, (n, 2): ``Z' (y, -x)``.
+
+    Notes
+    -----
+    The rotational flow ``(y wz, -x wz)`` (module docstring) does not depend on the
+    depth; multiplied by ``Z'`` it joins the translation's rows of eq. 17 as one more
+    unknown, ``theta = wz dt``.
+    """
+    out = np.empty((len(xy), 2))
+    np.multiply(xy[:, 1], depth, out=out[:, 0])
+    np.multiply(xy[:, 0], -depth, out=out[:, 1])
+    return out
+
+
+def turn_step(Ab: np.ndarray, column: np.ndarray, weights: np.ndarray) -> float | None:
+    """The turn ``theta`` left in ``A_i N s + c_i theta = b_i`` (weighted least squares
+    over the translation ``s`` and ``theta`` together, per-token ``weights``), or None when
+    the tokens cannot tell a turn from a translation (singular normal matrix).
+
+    ``Ab`` as :func:`translation_system` returns it, ``column`` from :func:`turn_column`.
+    """
+    k = Ab.shape[2] - 1
+    M = np.concatenate((Ab[:, :, :k], column[:, :, None]), axis=2)  # (n, 2, k + 1)
+    Mw = M * weights[:, None, None]
+    normal = np.einsum("nij,nik->jk", Mw, M)
+    rhs = np.einsum("nij,ni->j", Mw, Ab[:, :, k])
+    try:
+        sol = np.linalg.solve(normal, rhs)
+    except np.linalg.LinAlgError:
+        return None
+    return float(sol[k]) if np.isfinite(sol[k]) else None
 
 
 def tukey_weights(r2: np.ndarray, scale: float) -> np.ndarray:
@@ -283,6 +334,7 @@ class MotionEstimator:
         self._d2 = [0.0, 0.0, 0.0]  # running mean of the second differences' outer product
         self._ls = [0.0, 0.0, 0.0]  # running mean of the least-squares covariance (xx, xy, yy)
         self._n_d2 = 0
+        self._turn_rate = 0.0  # last turn rate about the optical axis from the image, rad/s
 
     def common_floor(self) -> np.ndarray:
         """Covariance (2 x 2, (m/s)^2) of the errors shared by all tokens (module docstring).
@@ -333,7 +385,17 @@ class MotionEstimator:
         ``plane`` the current frame's laser plane ``(a, b, c)`` in the camera frame, or the
         scene depth (a level seabed); ``heave_w`` the body heave (m/s, down positive, e.g.
         minus the altitude's rate), or None to solve for it (eq. 17); ``rates`` the body
-        angular rates (p, q, r) over the interval, or None for no derotation.
+        angular rates (p, q, r) over the interval, or None (camera-only).
+
+        Notes
+        -----
+        Camera-only, the turn about the optical axis (the yaw of a downward camera) is an
+        unknown of the fit beside the translation (:func:`turn_step`, eqs. 16-17 with one
+        more column), solved in ``turn_iterations`` passes that each derotate exactly
+        and refit robustly; roll and pitch rates are taken as zero. With the autopilot's
+        rates the image checks them: a turn left after derotation above
+        ``turn_check_rps`` is solved for likewise (the image overrules the rates about
+        the optical axis). The result's ``yaw_rate`` is the body r so used.
         """
         p = self.params
         pairs = np.asarray(pairs, dtype=float).reshape(-1, 2, 2)
@@ -349,22 +411,46 @@ class MotionEstimator:
         xy = self.camera.normalize(pairs.reshape(-1, 2)).reshape(n, 2, 2)
         xy_prev, xy_cur = xy[:, 0], xy[:, 1]
         depth = token_depths(xy_cur, plane)
-        omega = None if rates is None else self.R.T @ np.asarray(rates, dtype=float)
-        xy_cur, depth = derotate(xy_cur, depth, omega, dt)
+        omega = np.zeros(3) if rates is None else self.R.T @ np.asarray(rates, dtype=float)
         if heave_w is None:  # eq. 17: all three components unknown
             N, block_inv, RN, Re = self._cases[0]
             d0 = None
         else:  # eq. 16: the body heave fixes one direction of the camera displacement
             N, block_inv, RN, Re = self._cases[1]
             d0 = self._e * (float(heave_w) * dt)
-        Ab = translation_system(xy_prev, xy_cur, depth, d0, N)
         px_to_b = float(np.partition(depth, n // 2)[n // 2]) / self._f  # a pixel, in b's units
-        s, cov_s, w_tok = robust_translation(Ab, p.irls_iterations, p.min_scale_px * px_to_b,
-                                             p.consensus_px * px_to_b, block_inv)
+
+        def fit(turn: float):
+            w_cam = omega if turn == 0.0 else omega + np.array([0.0, 0.0, turn / dt])
+            cur, z = derotate(xy_cur, depth, w_cam if w_cam.any() else None, dt)
+            Ab = translation_system(xy_prev, cur, z, d0, N)
+            return (Ab, z, *robust_translation(Ab, p.irls_iterations, p.min_scale_px * px_to_b,
+                                               p.consensus_px * px_to_b, block_inv))
+
+        # The turn about the optical axis (theta = wz dt): from the image when the rates
+        # are missing (started from the last frame's), or when the image disagrees with the
+        # autopilot's by more than turn_check_rps.
+        turn = self._turn_rate * dt if rates is None else 0.0
+        Ab, z, s, cov_s, w_tok = fit(turn)
+        solve_turn = rates is None and p.turn_iterations > 0
+        if rates is not None and p.turn_check_rps > 0:
+            step = turn_step(Ab, turn_column(xy_prev, z), w_tok)
+            solve_turn = step is not None and abs(step) > p.turn_check_rps * dt
+        if solve_turn:
+            for _ in range(p.turn_iterations):
+                step = turn_step(Ab, turn_column(xy_prev, z), w_tok)
+                if step is None or abs(step) < TURN_TOL_RAD:
+                    break
+                turn += step
+                Ab, z, s, cov_s, w_tok = fit(turn)
         inliers = int(np.count_nonzero(w_tok))
         if inliers < p.min_tokens:
+            self._turn_rate = 0.0
             self._observe(None, None, dt)
             return TokenVelocity(ok=False, n_tokens=n, n_inliers=inliers)
+        if rates is None:
+            self._turn_rate = turn / dt
+        yaw_rate = float((self.R @ (omega + np.array([0.0, 0.0, turn / dt])))[2])
         d_body = RN @ s if d0 is None else RN @ s + Re * (float(heave_w) * dt)
         u, v, w = (d_body / dt).tolist()
         if cov_s is None:
@@ -374,4 +460,5 @@ class MotionEstimator:
             cov_ls = T @ cov_s @ T.T * (1.0 / dt**2)
         self._observe((u, v), cov_ls, dt)
         return TokenVelocity(ok=True, u=u, v=v, w=w, cov=cov_ls + self.common_floor(),
-                             n_tokens=n, n_inliers=inliers)
+                             n_tokens=n, n_inliers=inliers, yaw_rate=yaw_rate,
+                             turn_from_image=solve_turn)
