@@ -163,6 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--scenarios", default="", help="comma-separated subset")
     bench.add_argument("--out", default="bench_out", help="directory for the plots")
     bench.add_argument("--no-plots", action="store_true")
+    bench.add_argument("--camera-only", action="store_true",
+                       help="neither the pipeline nor the peers get the attitude and rates")
     bench.set_defaults(func=cmd_bench)
     return parser
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from collections import defaultdict
 
@@ -47,6 +48,7 @@ class VisionSensor:
         self._t: float | None = None
         self._pattern_was_present = False
         self._rates_prev: tuple[float, float, float] | None = None
+        self._image_yaw_rate = float("nan")  # the tokens' last turn rate from the image, rad/s
 
     def _timed(self, stage: str, fn, *args, **kwargs):
         t0 = time.perf_counter()
@@ -80,8 +82,13 @@ class VisionSensor:
         fresh = attitude is not None and \
             abs(frame.t - attitude.t) <= self.config.motion.attitude_max_age_s
         rates = self._interval_rates(attitude if fresh else None)
+        # Camera-only, the line template is derotated by the turn the tokens measured on
+        # the last frame (the tokens come after it; a turn changes little in a frame).
+        line_rates = rates if rates is not None or not math.isfinite(self._image_yaw_rate) \
+            else (0.0, 0.0, self._image_yaw_rate)
         if verdict.pattern_present:
-            rate = self._timed("rate", self.rate.update, image, line, altitude, dt, rates=rates)
+            rate = self._timed("rate", self.rate.update, image, line, altitude, dt,
+                               rates=line_rates)
         else:
             rate = LineRate(ok=False)
             line = LineFix(ok=False)
@@ -93,6 +100,8 @@ class VisionSensor:
             "motion", self.motion.update, pairs, dt, plane=plane, heave_w=heave_w,
             rates=rates,
         )
+        self._image_yaw_rate = tokens.yaw_rate if tokens.ok and tokens.turn_from_image \
+            else float("nan")
         return Measurement(frame.index, frame.t, dt, verdict, line, rate, alt, tokens)
 
     def _interval_rates(self, attitude: Attitude | None) -> tuple[float, float, float] | None:
@@ -111,6 +120,7 @@ class VisionSensor:
         self.line.reset()
         self._pattern_was_present = False
         self._rates_prev = None
+        self._image_yaw_rate = float("nan")
         verdict = verdict or SupervisorVerdict(False, False, reason)
         return Measurement(frame.index, frame.t, dt, verdict, LineFix(ok=False),
                            LineRate(ok=False), AltimeterFix(ok=False), TokenVelocity(ok=False))

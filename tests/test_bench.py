@@ -127,3 +127,14 @@ def test_bench_refuses_unknown_scenario(capsys):
     args = argparse.Namespace(frames=12, scenarios="nowhere", out="x", no_plots=True)
     assert main(args) == 2
     assert "nowhere" in capsys.readouterr().err
+
+
+def test_bench_camera_only_beats_dis_given_the_true_altitude():
+    """``--camera-only``: no attitude for the pipeline nor the peers (DIS keeps the true
+    altitude). With the turn solved from the image the fused velocity is below DIS median
+    flow's error in clear water (300 frames: 1.6 against 2.8 mm/s; 10.0 before)."""
+    from companion.bench.run import run_scenario
+
+    m = metrics(run_scenario("clear", 90, camera_only=True))
+    assert m.velocity["ours"].availability > 0.95
+    assert m.velocity["ours"].rmse < m.velocity["dis"].rmse

@@ -111,3 +111,46 @@ def test_measurement_timing_uses_real_intervals(scenes):
             errs.append((e.u - truth.u, e.v - truth.v))
     fused_all, tokens, _ = channel_errors(rows)
     assert rmse(errs) < 1.5 * max(fused_all, 1e-3)
+
+
+def _camera_only(name: str, n: int):
+    scene = SyntheticScene(name, seed=0)
+    config = (load_config(None).replace("camera", **dataclasses.asdict(scene.camera))
+              .replace("lasers", **dataclasses.asdict(scene.lasers)))
+    pipeline = Pipeline(config)
+    return [(truth, *pipeline.process(Frame(i, truth.t, image), None))
+            for i, (image, truth) in ((i, scene.render(i)) for i in range(n))]
+
+
+def _channel_errors(rows):
+    tok = [(m.tokens.u - t.u, m.tokens.v - t.v) for t, m, _ in rows if m.tokens.ok]
+    line = [(m.rate.u - t.u, m.rate.v - t.v) for t, m, _ in rows
+            if m.rate.ok and m.verdict.pattern_present]
+    fused = [(e.u - t.u, e.v - t.v) for t, _, e in rows if e.speed_ok]
+    return rmse(tok), rmse(line), rmse(fused)
+
+
+@pytest.mark.parametrize("camera_only", [False, True])
+def test_sway_steps_followed_within_a_frame(camera_only):
+    """0.6 m/s^2 steps of the sway acceleration (sway_steps): in the half second after
+    each, the fused sway error stays under what one frame interval of the step makes
+    (0.6 x 1/30 = 20 mm/s; 11 mm/s measured), and the fused velocity is better than
+    either raw channel (2.5 mm/s against tokens 5.9, line template 18)."""
+    rows = (_camera_only("sway_steps", 300) if camera_only else run("sway_steps", 300))[10:]
+    t = np.array([r[0].t for r in rows])
+    err = np.array([abs(e.v - tr.v) if e.speed_ok else np.inf for tr, _, e in rows])
+    for t0 in (1.5, 3.5, 4.5, 6.5, 7.5, 9.5):
+        window = (t >= t0) & (t < t0 + 0.5)
+        assert err[window].max() <= 0.6 / 30, t0
+    tok, line, fused = _channel_errors(rows)
+    assert fused <= min(tok, line)
+
+
+def test_camera_only_line_rate_derotated_by_the_image_turn():
+    """Camera-only, the line template is derotated by the tokens' turn: in yaw_turns its
+    error is that of its configured sigma (10 mm/s; 28.8 mm/s and a 1.1 % scale error
+    before), and the fused velocity beats both raw channels."""
+    rows = _camera_only("yaw_turns", 150)[10:]
+    tok, line, fused = _channel_errors(rows)
+    assert line <= 0.013
+    assert fused <= min(tok, line)

@@ -37,7 +37,7 @@ from mavlink_bridge import messages
 
 DEFAULT_SCENARIOS = ("clear", "turbid", "caustics", "light_change", "line_loss", "slope",
                      "fast", "altitude_sweep", "wobble", "murk", "lamp_dimmed",
-                     "gravel_drift")
+                     "gravel_drift", "yaw_turns", "sway_steps")
 def scenario_config(scene: SyntheticScene) -> Config:
     config = load_config(None)
     config = config.replace("camera", **dataclasses.asdict(scene.camera))
@@ -181,7 +181,8 @@ def main(args: argparse.Namespace) -> int:
         runs = []
         for name in names:
             print(f"bench: {name} ({n_frames} frames)", file=sys.stderr, flush=True)
-            runs.append(run_scenario(name, n_frames))
+            runs.append(run_scenario(name, n_frames,
+                                     camera_only=bool(getattr(args, "camera_only", False))))
     finally:
         cv2.setNumThreads(threads)
     sys.stdout.write(report.render(runs))

@@ -142,5 +142,14 @@ SCENARIOS: dict[str, Scenario] = {
             "yaw turns +-25 deg at 7.85 s (peak rate 20 deg/s), no roll or pitch",
             trajectory=Trajectory(yaw_amp_rad=float(_deg(25.0)), yaw_period_s=7.85),
         ),
+        Scenario(
+            "sway_steps",
+            "sideways manoeuvres: the sway acceleration steps from 0 to +-0.6 m/s^2 at "
+            "once (12 cm excursions, raised-cosine ramps of 1 s out and back) at 1.5, "
+            "4.5 and 7.5 s, and back to 0 at once 2 s later",
+            trajectory=Trajectory(excursions=((1.5, 3.5, 0.12), (4.5, 6.5, -0.12),
+                                              (7.5, 9.5, 0.12)),
+                                  excursion_ramp_s=1.0, sway_amp_m=0.0),
+        ),
     ]
 }
