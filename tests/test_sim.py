@@ -228,3 +228,24 @@ def test_write_dataset_reads_back(tmp_path):
     assert list(rows[0]) == [f.name for f in dataclasses.fields(Truth)]
     assert float(rows[2]["altitude_m"]) == pytest.approx(scene.truth(2).altitude_m)
     assert rows[1]["image_usable"] == "1"
+
+
+def test_marine_snow_and_mjpeg():
+    """snow_mjpeg: bright particles that drift across the view unlike the seabed, and the
+    frame through a JPEG encoder (blocking artefacts: PSNR 30-45 dB against the same frame
+    uncompressed)."""
+    snowy = SCENARIOS["snow_mjpeg"]
+    plain = dataclasses.replace(snowy, perturbations=dataclasses.replace(
+        snowy.perturbations, marine_snow=0, jpeg_quality=0))
+    raw = dataclasses.replace(snowy, perturbations=dataclasses.replace(
+        snowy.perturbations, jpeg_quality=0))
+    a, _ = SyntheticScene(plain, seed=0).render(5)
+    b, _ = SyntheticScene(raw, seed=0).render(5)
+    c, _ = SyntheticScene(snowy, seed=0).render(5)
+    brighter = (b.astype(int) - a).max(axis=2) > 30
+    assert 0.01 < brighter.mean() < 0.2  # the particles cover a few % of the view
+    mse = np.mean((c.astype(float) - b) ** 2)
+    assert 30 < 10 * np.log10(255**2 / mse) < 45
+    b2, _ = SyntheticScene(raw, seed=0).render(15)
+    moved = (b2.astype(int) - SyntheticScene(plain, seed=0).render(15)[0]).max(axis=2) > 30
+    assert (moved & brighter).mean() < 0.5 * brighter.mean()  # drifted away in 10 frames

@@ -37,7 +37,7 @@ from mavlink_bridge import messages
 
 DEFAULT_SCENARIOS = ("clear", "turbid", "caustics", "light_change", "line_loss", "slope",
                      "fast", "altitude_sweep", "wobble", "murk", "lamp_dimmed",
-                     "gravel_drift", "yaw_turns", "sway_steps")
+                     "gravel_drift", "yaw_turns", "sway_steps", "snow_mjpeg")
 def scenario_config(scene: SyntheticScene) -> Config:
     config = load_config(None)
     config = config.replace("camera", **dataclasses.asdict(scene.camera))

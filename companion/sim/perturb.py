@@ -113,3 +113,31 @@ def murk_image(kind: str, shape: tuple[int, int], rng: np.random.Generator,
     else:
         raise ValueError(f"unknown murk kind {kind!r}")
     return sensor(np.ascontiguousarray(img, np.float32), rng, sigma, 1.0)
+
+
+def marine_snow(img: np.ndarray, index: int, seed: int, count: int,
+                drift_px: tuple[float, float]) -> None:
+    """Add ``count`` bright, out-of-focus particles, in place (float32 BGR).
+
+    Each particle has a fixed random start, size (Gaussian sigma 1.5-6 px) and
+    brightness (40-160 DN) and drifts by ``drift_px`` (times its own 0.5-1.5 speed factor)
+    per frame, wrapping around the image: it moves unlike the seabed, as suspended matter
+    near the camera does.
+    """
+    if count <= 0:
+        return
+    h, w = img.shape[:2]
+    rng = np.random.default_rng([seed, 7])
+    start = rng.random((count, 2)) * (w, h)
+    speed = rng.uniform(0.5, 1.5, count)[:, None]
+    sigma = rng.uniform(1.5, 6.0, count)
+    peak = rng.uniform(40.0, 160.0, count).astype(np.float32)
+    pos = (start + index * speed * np.asarray(drift_px)) % (w, h)
+    for (x, y), s, a in zip(pos, sigma, peak, strict=True):
+        add_spots(img, np.array([[x, y]]), np.array([s]), np.full(3, a, np.float32))
+
+
+def jpeg(img: np.ndarray, quality: int) -> np.ndarray:
+    """The uint8 BGR frame through a JPEG encoder and decoder at ``quality`` (1-100)."""
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR) if ok else img

@@ -358,7 +358,9 @@ class SyntheticScene:
         if pt.exposure_s > 0:
             img = perturb.motion_blur(img, self._image_motion(t, pt.exposure_s))
         gamma = 1.0 + pt.gamma_amp * np.sin(2 * np.pi * t / pt.gamma_period_s)
-        return perturb.sensor(img, rng, pt.noise_sigma, gamma), truth
+        perturb.marine_snow(img, index, self.seed, pt.marine_snow, pt.snow_drift_px)
+        out = perturb.sensor(img, rng, pt.noise_sigma, gamma)
+        return (perturb.jpeg(out, pt.jpeg_quality) if pt.jpeg_quality else out), truth
 
     def _image_motion(self, t: float, exposure_s: float) -> np.ndarray:
         """Pixel displacement, over the exposure, of the seabed point seen at the centre."""

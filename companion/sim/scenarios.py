@@ -35,6 +35,11 @@ class Perturbations:
     exposure_s: float = 0.0  # motion blur from the image motion during the exposure
     # Frames [start, end) with nothing usable: "haze", "black" or "white".
     murk: tuple[tuple[int, int, str], ...] = ()
+    # Marine snow: this many bright out-of-focus particles between camera and bed,
+    # drifting at snow_drift_px per frame (image plane), each blurred to 3-12 px.
+    marine_snow: int = 0
+    snow_drift_px: tuple[float, float] = (1.5, 4.0)
+    jpeg_quality: int = 0  # the frame through a JPEG encoder (MJPEG cameras); 0 = off
 
 
 @dataclass(frozen=True)
@@ -150,6 +155,12 @@ SCENARIOS: dict[str, Scenario] = {
             trajectory=Trajectory(excursions=((1.5, 3.5, 0.12), (4.5, 6.5, -0.12),
                                               (7.5, 9.5, 0.12)),
                                   excursion_ramp_s=1.0, sway_amp_m=0.0),
+        ),
+        Scenario(
+            "snow_mjpeg",
+            "marine snow (150 bright out-of-focus particles drifting across the view) and "
+            "MJPEG compression at quality 60, high-gain noise",
+            perturbations=Perturbations(marine_snow=150, jpeg_quality=60, noise_sigma=4.0),
         ),
     ]
 }
