@@ -246,6 +246,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="starts of the service timed for the start-up table (0: none)")
     bench.add_argument("--web-frames", type=int, default=50,
                        help="frames for the commissioning page's cost (0: not measured)")
+    bench.add_argument("--camera-only", action="store_true",
+                       help="neither the pipeline nor the peers get the attitude and rates")
     bench.set_defaults(func=cmd_bench)
     _add_calibrate(sub)
     return parser

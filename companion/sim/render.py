@@ -112,8 +112,8 @@ class SyntheticScene:
         self.n_frames = int(sc.n_frames)
         self.model = CameraModel(sc.camera)
         self.motion = VehicleMotion(sc.trajectory, sc.path, sc.seabed)
-        self._texture = seabed_texture(self.seed)
-        self._texture_half = seabed_texture_half(self.seed)
+        self._texture = seabed_texture(self.seed, kind=sc.texture)
+        self._texture_half = seabed_texture_half(self.seed, kind=sc.texture)
         self._caustics = caustic_texture(self.seed) if sc.perturbations.caustics > 0 else None
         self._canvas = _Canvas(self.model)
 
@@ -307,9 +307,11 @@ class SyntheticScene:
             light *= (1.0 + np.float32(0.4 * pt.caustics) * (0.5 * net[:h, :w] - 1.0))[..., None]
         return light
 
-    def _gain(self, t: float) -> float:
+    def _gain(self, t: float, steps: tuple[tuple[float, float], ...] | None = None) -> float:
+        """The factor of the last step ``(t_start, factor)`` begun by ``t`` (gain steps
+        by default), 1 before the first."""
         gain = 1.0
-        for start, g in self.scenario.perturbations.gain_steps:
+        for start, g in self.scenario.perturbations.gain_steps if steps is None else steps:
             if t >= start:
                 gain = g
         return gain
@@ -326,13 +328,14 @@ class SyntheticScene:
         t = truth.t
         pose = self.motion.pose(t)
         gain = self._gain(t)
+        lamp = gain * self._gain(t, pt.lamp_steps)
         veil = 1.0 - np.exp(-2.0 * pt.turbidity_per_m * pose.altitude_m)
         albedo = self._seabed_albedo(pose)
-        factor = self._lighting(pose, t, perturb.water_tint(pose.altitude_m) * gain * (1 - veil))
+        factor = self._lighting(pose, t, perturb.water_tint(pose.altitude_m) * lamp * (1 - veil))
         img = cv2.multiply(albedo, factor, dtype=cv2.CV_32F)
         self._draw_line(img, factor, pose)
         if veil > 0:
-            img = cv2.add(img, (*(np.asarray(pt.haze_bgr) * veil * gain), 0.0))
+            img = cv2.add(img, (*(np.asarray(pt.haze_bgr) * veil * lamp), 0.0))
         if pt.blur_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), pt.blur_px * pose.altitude_m)
         img = self._canvas.to_image(img)
@@ -347,7 +350,9 @@ class SyntheticScene:
         if pt.exposure_s > 0:
             img = perturb.motion_blur(img, self._image_motion(t, pt.exposure_s))
         gamma = 1.0 + pt.gamma_amp * np.sin(2 * np.pi * t / pt.gamma_period_s)
-        return perturb.sensor(img, rng, pt.noise_sigma, gamma), truth
+        perturb.marine_snow(img, index, self.seed, pt.marine_snow, pt.snow_drift_px)
+        out = perturb.sensor(img, rng, pt.noise_sigma, gamma)
+        return (perturb.jpeg(out, pt.jpeg_quality) if pt.jpeg_quality else out), truth
 
     def _image_motion(self, t: float, exposure_s: float) -> np.ndarray:
         """Pixel displacement, over the exposure, of the seabed point seen at the centre."""

@@ -16,6 +16,9 @@ class Perturbations:
     noise_sigma: float = 1.5  # sensor noise, DN (std at mid-grey)
     # Light: gain steps (t_start, gain) held until the next step; gamma 1 + amp sin(2 pi t/T).
     gain_steps: tuple[tuple[float, float], ...] = ()
+    # The lamp alone dimmed (t_start, factor): the seabed and the haze it lights, not
+    # the lasers.
+    lamp_steps: tuple[tuple[float, float], ...] = ()
     gamma_amp: float = 0.0
     gamma_period_s: float = 4.0
     # Vehicle lights: fall-off strength 0..1 around where the lights point; the centre sits
@@ -32,6 +35,11 @@ class Perturbations:
     exposure_s: float = 0.0  # motion blur from the image motion during the exposure
     # Frames [start, end) with nothing usable: "haze", "black" or "white".
     murk: tuple[tuple[int, int, str], ...] = ()
+    # Marine snow: this many bright out-of-focus particles between camera and bed,
+    # drifting at snow_drift_px per frame (image plane), each blurred to 3-12 px.
+    marine_snow: int = 0
+    snow_drift_px: tuple[float, float] = (1.5, 4.0)
+    jpeg_quality: int = 0  # the frame through a JPEG encoder (MJPEG cameras); 0 = off
 
 
 @dataclass(frozen=True)
@@ -46,6 +54,7 @@ class Scenario:
     path: LinePath = field(default_factory=LinePath)
     seabed: Seabed = field(default_factory=Seabed)
     perturbations: Perturbations = field(default_factory=Perturbations)
+    texture: str = "sand"  # the seabed's albedo: "sand" or "gravel" (dense dark and pale stones)
 
 
 _deg = np.radians
@@ -115,6 +124,43 @@ SCENARIOS: dict[str, Scenario] = {
                 murk=((45, 75, "haze"), (120, 135, "black"), (190, 205, "white"),
                       (250, 270, "haze")),
             ),
+        ),
+        Scenario(
+            "lamp_dimmed",
+            "the lamp dimmed to a quarter (mean grey ~25) and a sixth (~16) of its light, "
+            "line and texture still visible, then a blackout (noise only)",
+            perturbations=Perturbations(
+                lamp_steps=((2.0, 0.27), (5.0, 0.16), (7.0, 1.0)),
+                murk=((255, 270, "black"),),
+            ),
+        ),
+        Scenario(
+            "gravel_drift",
+            "the vehicle drifts off the line over a gravel bed of dark and pale stones "
+            "(the line out of view for stretches)",
+            n_frames=450,
+            trajectory=Trajectory(excursions=((1.5, 6.0, 0.9), (8.5, 13.0, -0.9))),
+            texture="gravel",
+        ),
+        Scenario(
+            "yaw_turns",
+            "yaw turns +-25 deg at 7.85 s (peak rate 20 deg/s), no roll or pitch",
+            trajectory=Trajectory(yaw_amp_rad=float(_deg(25.0)), yaw_period_s=7.85),
+        ),
+        Scenario(
+            "sway_steps",
+            "sideways manoeuvres: the sway acceleration steps from 0 to +-0.6 m/s^2 at "
+            "once (12 cm excursions, raised-cosine ramps of 1 s out and back) at 1.5, "
+            "4.5 and 7.5 s, and back to 0 at once 2 s later",
+            trajectory=Trajectory(excursions=((1.5, 3.5, 0.12), (4.5, 6.5, -0.12),
+                                              (7.5, 9.5, 0.12)),
+                                  excursion_ramp_s=1.0, sway_amp_m=0.0),
+        ),
+        Scenario(
+            "snow_mjpeg",
+            "marine snow (150 bright out-of-focus particles drifting across the view) and "
+            "MJPEG compression at quality 60, high-gain noise",
+            perturbations=Perturbations(marine_snow=150, jpeg_quality=60, noise_sigma=4.0),
         ),
     ]
 }
