@@ -9,7 +9,7 @@ descriptors do not grow (``--max-growth``; descriptors at most +2; file pages ma
 late are no leak), VmRSS stays within ``--max-rss-mb``, the
 CPU time per frame of the second half stays within ``--max-drift`` of the first half's (CPU,
 not wall time: on a shared machine frames/s measure the neighbours too), and the service
-stays alive, logs no Traceback or ERROR and VISION_POSITION_DELTA keeps arriving at the
+stays alive, logs no Traceback or ERROR and navigation messages keep arriving at the
 peer. Exit status 0 on PASS, 1 otherwise.
 """
 
@@ -42,12 +42,17 @@ class Sample:
     fds: int
     fps: float  # mean of the status lines since the previous sample
     cpu_ms_per_frame: float
-    vpd: int  # VISION_POSITION_DELTA received by the peer since the previous sample
+    nav: int  # navigation messages received by the peer since the previous sample
     anon_kb: int = 0  # RssAnon: the heap; VmRSS also holds mapped files (textures, libraries)
 
 
+NAVIGATION = ("VISION_POSITION_ESTIMATE", "VISION_POSITION_DELTA")
+
+
 class Peer(threading.Thread):
-    """A minimal ArduSub on loopback UDP: HEARTBEAT, ATTITUDE to whoever talks to it."""
+    """A minimal ArduSub SITL on loopback UDP: HEARTBEAT, ATTITUDE and SIM_STATE (a
+    simulator shows itself by it; a synthetic or file source feeds nothing else) to whoever
+    talks to it."""
 
     def __init__(self) -> None:
         super().__init__(name="soak-peer", daemon=True)
@@ -59,9 +64,14 @@ class Peer(threading.Thread):
         self.received: dict[str, int] = {}
         self.stop = threading.Event()
 
+    def navigation(self) -> int:
+        """Navigation messages received so far: VISION_POSITION_ESTIMATE (the default set)
+        or VISION_POSITION_DELTA (body odometry)."""
+        return sum(self.received.get(k, 0) for k in NAVIGATION)
+
     def run(self) -> None:
         t0 = time.monotonic()
-        next_hb = next_att = t0
+        next_hb = next_att = next_sim = t0
         peer = None
         while not self.stop.is_set():
             try:
@@ -83,6 +93,10 @@ class Peer(threading.Thread):
                 next_att = max(next_att + 0.02, now)
                 out.append(mavlink2.MAVLink_attitude_message(
                     int((now - t0) * 1000), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+            if now >= next_sim:
+                next_sim = max(next_sim + 0.2, now)
+                out.append(mavlink2.MAVLink_sim_state_message(
+                    1, 0, 0, 0, 0, 0, 0, 0, 0, -9.81, 0, 0, 0, 0, 0, -2.0, 0, 0, 0, 0, 0, 0, 0))
             for msg in out:
                 try:
                     self.sock.sendto(msg.pack(self.mav), peer)
@@ -116,11 +130,13 @@ def verdict(samples: list[Sample], stderr: str, alive: bool, duration_s: float,
     if len(after) < 4:
         return False, [f"FAIL: only {len(after)} samples after the {warm:.0f} s warm-up"]
     base = after[0]
-    # Growth of the heap (RssAnon): a leak grows it; mapped files (libraries, page-ins of
-    # data read through a mapping) are no leak.
-    rss_growth = (max(s.anon_kb for s in after) - base.anon_kb) / max(base.anon_kb, 1)
-    fd_growth = max(s.fds for s in after) - base.fds
     half = len(after) // 2
+    # Growth of the heap (RssAnon), peak against peak: a leak raises the later peaks, while
+    # the allocator's sawtooth (freed arrays given back in bursts) reaches the same peak in
+    # both halves. Mapped files (libraries, page-ins through a mapping) are no leak.
+    peak1 = max(s.anon_kb for s in after[:half])
+    rss_growth = max(s.anon_kb for s in after[half:]) / max(peak1, 1) - 1.0
+    fd_growth = max(s.fds for s in after) - base.fds
     first = statistics.median(s.cpu_ms_per_frame for s in after[:half])
     second = statistics.median(s.cpu_ms_per_frame for s in after[half:])
     drift = second / first - 1.0
@@ -128,7 +144,7 @@ def verdict(samples: list[Sample], stderr: str, alive: bool, duration_s: float,
     fps2 = statistics.median(s.fps for s in after[half:])
     errors = [line for line in stderr.splitlines() if "Traceback" in line or " ERROR " in line]
     checks = [
-        (rss_growth <= max_growth, f"memory: RssAnon {base.anon_kb} kB after warm-up, growth "
+        (rss_growth <= max_growth, f"memory: RssAnon peak {peak1} kB in the first half, growth "
                                    f"{100 * rss_growth:+.1f} % (limit {100 * max_growth:.0f} %)"),
         (fd_growth <= 2, f"descriptors: {base.fds} after warm-up, growth {fd_growth:+d}"),
         (abs(drift) <= max_drift, f"frame time: {first:.2f} -> {second:.2f} CPU ms/frame, "
@@ -140,7 +156,7 @@ def verdict(samples: list[Sample], stderr: str, alive: bool, duration_s: float,
          f"resident memory: at most {max(s.rss_kb for s in after) / 1024:.0f} MB after warm-up"
          + (f" (limit {max_rss_mb:.0f} MB)" if max_rss_mb else "")),
         (alive, "service alive to the end" if alive else "service died"),
-        (after[-1].vpd > 0, f"peer: {after[-1].vpd} VISION_POSITION_DELTA in the last sample"),
+        (after[-1].nav > 0, f"peer: {after[-1].nav} navigation messages in the last sample"),
     ]
     for ok, text in checks:
         notes.append(("ok:   " if ok else "FAIL: ") + text)
@@ -190,11 +206,11 @@ def _sample(proc: subprocess.Popen, peer: Peer, err_path: Path, duration: float,
             interval_s: float, out) -> list[Sample]:
     t0 = time.monotonic()
     samples: list[Sample] = []
-    print(f"{'t_s':>7} {'rss_kB':>8} {'fds':>4} {'fps':>6} {'cpu_ms/frame':>12} {'vpd':>5} "
+    print(f"{'t_s':>7} {'rss_kB':>8} {'fds':>4} {'fps':>6} {'cpu_ms/frame':>12} {'nav':>5} "
           f"{'anon_kB':>8}",
           file=out, flush=True)
     seen_lines = 0
-    cpu_prev, t_prev, vpd_prev = _cpu_s(proc.pid), time.monotonic(), 0
+    cpu_prev, t_prev, nav_prev = _cpu_s(proc.pid), time.monotonic(), 0
     while time.monotonic() - t0 < duration and proc.poll() is None:
         time.sleep(min(interval_s, max(0.0, duration - (time.monotonic() - t0))))
         if proc.poll() is not None:
@@ -206,16 +222,16 @@ def _sample(proc: subprocess.Popen, peer: Peer, err_path: Path, duration: float,
         seen_lines = len(fps_all)
         fps = statistics.fmean(fps_new) if fps_new else 0.0
         frames = fps * (now - t_prev)
-        vpd = peer.received.get("VISION_POSITION_DELTA", 0)
+        nav = peer.navigation()
         s = Sample(
             t=now - t0, rss_kb=_rss_kb(proc.pid), fds=len(os.listdir(f"/proc/{proc.pid}/fd")),
             fps=fps, cpu_ms_per_frame=1e3 * (cpu - cpu_prev) / frames if frames else 0.0,
-            vpd=vpd - vpd_prev, anon_kb=_rss_kb(proc.pid, "RssAnon"),
+            nav=nav - nav_prev, anon_kb=_rss_kb(proc.pid, "RssAnon"),
         )
-        cpu_prev, t_prev, vpd_prev = cpu, now, vpd
+        cpu_prev, t_prev, nav_prev = cpu, now, nav
         samples.append(s)
         print(f"{s.t:7.1f} {s.rss_kb:8d} {s.fds:4d} {s.fps:6.1f} {s.cpu_ms_per_frame:12.2f} "
-              f"{s.vpd:5d} {s.anon_kb:8d}", file=out, flush=True)
+              f"{s.nav:5d} {s.anon_kb:8d}", file=out, flush=True)
     return samples
 
 

@@ -5,6 +5,22 @@ from __future__ import annotations
 import subprocess
 import sys
 
+from companion.soak import Sample, verdict
+
+
+def _heap(kb: list[int]) -> list[Sample]:
+    return [Sample(t=12.0 + 2 * i, rss_kb=k + 50_000, fds=11, fps=30.0, cpu_ms_per_frame=15.0,
+                   nav=30, anon_kb=k) for i, k in enumerate(kb)]
+
+
+def test_the_heap_check_tells_a_leak_from_the_allocators_sawtooth():
+    sawtooth = [120_000, 134_000, 121_000, 136_000, 122_000, 135_000, 120_000, 136_000]
+    leak = [120_000 + 3_000 * i for i in range(8)]  # +20 % over the run
+    ok, notes = verdict(_heap(sawtooth), "", True, 60.0, 0.05, 0.15)
+    assert ok, notes
+    ok, notes = verdict(_heap(leak), "", True, 60.0, 0.05, 0.15)
+    assert not ok and any(n.startswith("FAIL: memory") for n in notes), notes
+
 
 def test_one_minute_soak_passes(tmp_path):
     out = tmp_path / "soak.txt"

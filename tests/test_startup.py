@@ -13,7 +13,7 @@ def test_startup_table_times_real_starts_and_the_replay():
     rows = dict(re.findall(r"^\| (file|synthetic) \| ([\d.]+) \|", text, re.M))
     assert set(rows) == {"file", "synthetic"}, text
     for source, median in rows.items():
-        # a VISION_POSITION_DELTA arrived, after the process had at least been started
+        # a navigation message arrived, after the process had at least been started
         assert 0.0 < float(median) < 60.0, (source, text)
     m = re.search(r"([\d.]+) s wall = ([\d.]+) s processing \+ (-?[\d.]+) s start-up", text)
     assert m, text

@@ -217,10 +217,11 @@ def test_service_runs_under_the_units_restrictions(tmp_path, policy, video, link
     if link == "udp":
         port = free_udp_port()
         peer = Peer(tmp_path, "--udpin", f"127.0.0.1:{port}", "--hb-hz", "2",
-                    "--attitude-hz", "20")
+                    "--attitude-hz", "20", "--sim-state-hz", "5")
         conn = f"udpout:127.0.0.1:{port}"
     else:
-        peer = Peer(tmp_path, "--pty", "--hb-hz", "2", "--attitude-hz", "20")
+        peer = Peer(tmp_path, "--pty", "--hb-hz", "2", "--attitude-hz", "20",
+                    "--sim-state-hz", "5")
         conn = f"{peer.address},115200"
     notify = NotifySocket(tmp_path)
     cfg = tmp_path / "c.toml"
@@ -233,7 +234,7 @@ def test_service_runs_under_the_units_restrictions(tmp_path, policy, video, link
                   str(tlog), "--record", str(rec)),
         stdout=subprocess.DEVNULL, stderr=err, env={**os.environ, "NOTIFY_SOCKET": notify.path})
     try:
-        assert wait_for(lambda: len(peer.messages("VISION_POSITION_DELTA")) >= 5, 60.0), \
+        assert wait_for(lambda: len(peer.messages("VISION_POSITION_ESTIMATE")) >= 5, 60.0), \
             (tmp_path / "service.stderr").read_text()
         assert notify.states("READY=1")
     finally:
@@ -246,7 +247,7 @@ def test_service_runs_under_the_units_restrictions(tmp_path, policy, video, link
     assert code == 0 and "Traceback" not in stderr and " ERROR " not in stderr, stderr
     assert stat.S_IMODE(tlog.stat().st_mode) == 0o600  # UMask=0077
     kinds = {line.split()[2] for line in mavlogdump(tlog)}
-    assert {"HEARTBEAT", "VISION_POSITION_DELTA"} <= kinds
+    assert {"HEARTBEAT", "VISION_POSITION_ESTIMATE"} <= kinds
     recorded = list(rec.iterdir())
     assert any(p.suffix == ".avi" and p.stat().st_size > 0 for p in recorded), recorded
     assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in recorded)

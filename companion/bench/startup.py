@@ -1,4 +1,4 @@
-"""Start-up: process start to the first VISION_POSITION_DELTA at a MAVLink peer.
+"""Start-up: process start to the first navigation message at a MAVLink peer.
 
 The service is started as its own process (``python -m companion run``) sending to a
 pymavlink peer in this process (the soak's: HEARTBEAT and ATTITUDE back over loopback UDP);
@@ -34,7 +34,7 @@ class StartupRow:
 
 def first_delta_seconds(source: str, timeout_s: float = 30.0) -> float:
     """Seconds from spawning ``companion run --source SOURCE`` to the peer's first
-    VISION_POSITION_DELTA (NaN if none within ``timeout_s``)."""
+    navigation message, VISION_POSITION_ESTIMATE or _DELTA (NaN if none within ``timeout_s``)."""
     peer = Peer()
     peer.start()
     t0 = time.monotonic()
@@ -44,7 +44,7 @@ def first_delta_seconds(source: str, timeout_s: float = 30.0) -> float:
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         while time.monotonic() - t0 < timeout_s and proc.poll() is None:
-            if peer.received.get("VISION_POSITION_DELTA", 0):
+            if peer.navigation():
                 return time.monotonic() - t0
             time.sleep(0.002)
         return float("nan")
@@ -89,7 +89,8 @@ def measure(starts: int = 5, frames: int = 60) -> str:
 
 
 def render(rows: list[StartupRow], frames: int, wall: float, processing: float) -> str:
-    lines = ["", "Start-up: process start to the first VISION_POSITION_DELTA at a pymavlink "
+    lines = ["", "Start-up: process start to the first navigation message "
+             "(VISION_POSITION_ESTIMATE or _DELTA) at a pymavlink "
              f"peer (median of {len(rows[0].seconds)} starts)", "",
              "| source | median s | min s | max s | target s | |", "|---|---:|---:|---:|---:|---|"]
     for row in rows:
