@@ -178,6 +178,11 @@ class MavlinkBridge:
         simulator (require_simulator)."""
         return self._refused
 
+    def nav_allowed(self) -> bool:
+        """False while navigation messages are withheld: a simulated camera before the
+        first SIM_STATE, or refused by an autopilot that is not a simulator."""
+        return self._nav_allowed()
+
     def stats(self) -> dict:
         link = self._link.snapshot() if self._link is not None else {"sent": {}, "received": {}}
         with self._lock:

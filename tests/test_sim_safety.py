@@ -44,11 +44,16 @@ def test_simulated_camera_refuses_an_autopilot_without_sim_state(tmp_path, peers
         assert nav == []  # nothing, not even before the wait ran out
         assert any("no SIM_STATE" in t for t in texts), texts
         assert "not a simulator" in stderr and "allow_simulated_on_real" in stderr
+        # and it does not claim to deliver: its health says why, its HEARTBEAT is not ACTIVE
+        assert any("waiting for a simulator" in t for t in texts), texts
+        ours = [m for m in peer.messages("HEARTBEAT") if m["src"][1] != 1]
+        assert ours and all(m["fields"]["system_status"] != 4 for m in ours)  # 4: ACTIVE
     else:
         kinds = {m["type"] for m in nav}
         assert {"VISION_POSITION_DELTA", "DISTANCE_SENSOR"} <= kinds
         assert len([m for m in nav if m["type"] == "VISION_POSITION_DELTA"]) > 30
         assert not any("no SIM_STATE" in t for t in texts)
+        assert any(t == "delivering" for t in texts), texts
 
 
 def test_told_explicitly_it_feeds_a_real_autopilot(tmp_path, peers):

@@ -154,11 +154,12 @@ class Service:
                     if self.recorder is not None:
                         self.recorder.write(frame, attitude)
                     self.processed += 1
-                    state = self._state(est, m.verdict.reason)
+                    state = self._state(est, m.verdict.reason, self.bridge.nav_allowed())
                     if self.web is not None:
                         self.web.state = state
                         self.web.publish(self.pipeline, frame, m, est, now_latency)
-                    self.bridge.set_health(est.speed_ok or est.altitude_ok, state)
+                    self.bridge.set_health((est.speed_ok or est.altitude_ok)
+                                           and self.bridge.nav_allowed(), state)
                     if not ready:
                         ready = True
                         self.notifier.notify("READY=1", f"STATUS={state}")
@@ -202,8 +203,10 @@ class Service:
         return got_frame or (self.capture.stats.lost and self.capture.alive(now))
 
     @staticmethod
-    def _state(est: Estimate, reason: str) -> str:
+    def _state(est: Estimate, reason: str, nav_allowed: bool = True) -> str:
         # Kept coarse: each change of this text goes to the autopilot as a STATUSTEXT.
+        if not nav_allowed:
+            return "simulated camera: waiting for a simulator"
         if est.speed_ok:
             return "delivering"
         return f"gate closed ({reason})" if reason else "gate closed"
