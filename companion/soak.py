@@ -104,6 +104,19 @@ class Peer(threading.Thread):
                     pass
 
 
+def stop(proc: subprocess.Popen, peer: Peer) -> None:
+    """SIGTERM the service (SIGKILL after 10 s), then stop the peer."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    peer.stop.set()
+    peer.join(2)
+
+
 def _rss_kb(pid: int, field: str = "VmRSS") -> int:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith(field + ":"):
@@ -185,15 +198,7 @@ def soak(minutes: float, source: str, interval_s: float, max_growth: float,
             samples = _sample(proc, peer, err_path, duration, interval_s, out)
             alive = proc.poll() is None
         finally:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(5)
-            peer.stop.set()
-            peer.join(2)
+            stop(proc, peer)
         stderr = err_path.read_text()
     ok, notes = verdict(samples, stderr, alive, duration, max_growth, max_drift, max_rss_mb)
     for line in notes:

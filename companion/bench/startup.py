@@ -17,7 +17,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from companion.soak import Peer
+from companion.soak import Peer, stop
 
 TARGETS_S = {"file": 1.0, "synthetic": 1.5}  # issue 18: camera or file 1.0 s, synthetic 1.5 s
 
@@ -49,14 +49,7 @@ def first_delta_seconds(source: str, timeout_s: float = 30.0) -> float:
             time.sleep(0.002)
         return float("nan")
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-        peer.stop.set()
-        peer.join(2)
+        stop(proc, peer)
 
 
 def replay_overhead(video: Path, config: Path, out_dir: Path) -> tuple[float, float]:
