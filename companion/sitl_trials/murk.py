@@ -53,17 +53,21 @@ def run(ardusub: Path, out: Path, message_set: str = "position", instance: int =
         n, e, _, _ = ekf_in_true_north(x, psi)
         err.append((x.t, n - x.north, e - x.east))
     err = np.array(err)
-    k0 = int(np.searchsorted(err[:, 0], c0))
-    span = (err[:, 0] >= c0) & (err[:, 0] <= c1 + 5.0)
-    jump = np.hypot(err[span, 1] - err[k0, 1], err[span, 2] - err[k0, 2])
+    k0, k1 = (int(np.searchsorted(err[:, 0], c)) for c in (c0, c1))
+    # The jump is what the EKF's error does once the view is back (the recovery); what it
+    # did while blind is its inertial drift, reported beside it.
+    span = (err[:, 0] >= c1) & (err[:, 0] <= c1 + 5.0)
+    jump = np.hypot(err[span, 1] - err[k1, 1], err[span, 2] - err[k1, 2])
+    drift = np.hypot(err[k1, 1] - err[k0, 1], err[k1, 2] - err[k0, 2])
     result.figures += [
         Figure("cloud frames with the gate open", float(gate_open), 0.0, ""),
         Figure("reset_counter rise after the cloud",
                float(after[-1] - before[-1]) if before and after else 0.0, 1.0, "", False),
-        Figure("EKF position jump (cloud → +5 s)", 100 * float(jump.max()), 10.0, "cm"),
+        Figure("EKF position jump (re-acquisition → +5 s)", 100 * float(jump.max()), 10.0,
+               "cm"),
     ]
     modes = sorted({x.mode for x in samples if c0 <= x.t <= c1})
     result.notes.append(f"cloud {c1 - c0:.1f} s ({len(cloud)} frames); modes meanwhile "
-                        f"{modes}; EKF error change in the cloud {100 * jump.max():.1f} cm")
+                        f"{modes}; EKF error grew {100 * drift:.1f} cm while blind")
     result.files += [csv_path, write_samples(out / f"murk-{message_set}.csv", samples, psi)]
     return result
