@@ -88,6 +88,16 @@ def rss_kb(pid: int) -> int:
     raise AssertionError("no VmRSS")
 
 
+def rss_peak_kb(pid: int, seconds: float) -> int:
+    """The largest VmRSS over ``seconds``: the allocator returns freed frames in bursts,
+    so one reading can sit anywhere in a sawtooth of ~10 MB."""
+    peak, end = 0, time.monotonic() + seconds
+    while time.monotonic() < end:
+        peak = max(peak, rss_kb(pid))
+        time.sleep(0.05)
+    return peak
+
+
 def cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
@@ -221,18 +231,17 @@ def test_udp_peer_gone_10s_returns_as_rebooted_autopilot_then_sigkill(tmp_path, 
                   f"udpout:127.0.0.1:{port}", "--tlog", str(tlog))
     assert wait_for(lambda: len(p1.messages("VISION_SPEED_ESTIMATE")) > 40, 40.0, 0.1), \
         svc.stderr[-3000:]
-    rss_before = rss_kb(svc.proc.pid)
+    rss_before = rss_peak_kb(svc.proc.pid, 2.0)
     p1.stop()
     gone_unix, gone = time.time(), time.monotonic()
-    sleep_until(gone + 10.0, svc)
-    rss_gone = rss_kb(svc.proc.pid)
+    sleep_until(gone + 8.0, svc)
+    rss_gone = rss_peak_kb(svc.proc.pid, 2.0)
     # the autopilot rebooted: boot time back near 0, ATTITUDE only once requested, yaw 90
     p2 = peer(tmp_path, procs, port, "--attitude-hz", "0", "--yaw-deg", "90", name="peer2")
     back = time.monotonic()
     assert wait_for(lambda: len(p2.messages("VISION_SPEED_ESTIMATE")) > 20, 15.0, 0.1), \
         svc.stderr[-3000:]
-    rss_back = rss_kb(svc.proc.pid)
-    sleep_until(time.monotonic() + 1.0, svc)
+    rss_back = rss_peak_kb(svc.proc.pid, 1.0)
     assert svc.proc.poll() is None
     kill_unix = time.time()
     code, _ = svc.stop(signal.SIGKILL)
