@@ -174,13 +174,17 @@ def _add_calibrate(sub) -> None:
     las = what.add_parser("lasers", help="from a flat target at known distances or the "
                           "autopilot's rangefinder")
     las.add_argument("source", help="folder (one sub-folder per distance, or frames in "
-                     "order) or a video; with --reference a `run --record` recording")
+                     "order) or a video; with --reference TLOG a `run --record` recording, "
+                     "with --reference CONN a live source as `run --source` takes it")
     las.add_argument("--config", required=True, help="config with the calibrated [camera]")
     ref = las.add_mutually_exclusive_group(required=True)
     ref.add_argument("--distances", help="target distances D1,D2,... in metres, one per "
                      "sub-folder, or per stretch of frames the target stood still, in order")
     ref.add_argument("--reference", help="tlog with the rangefinder's DISTANCE_SENSOR "
-                     "or RANGEFINDER and ATTITUDE")
+                     "or RANGEFINDER and ATTITUDE, or a MAVLink connection to record them live")
+    las.add_argument("--duration", type=float, default=60.0,
+                     help="with --reference CONN: seconds to record (default 60)")
+    las.add_argument("--keep", help="with --reference CONN: keep the recording in this folder")
     las.add_argument("--time-offset", type=float, help="recording clock minus autopilot "
                      "boot clock, s (default: found by matching the attitude)")
     las.add_argument("--sonar-offset", type=float, default=0.0,

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.calibrate import intrinsics, laser_rays, reference, report
+from companion.calibrate import intrinsics, laser_rays, live, reference, report
 from companion.calibrate.frames import CalibrationError, frame_groups, frames
 from companion.config import load_config
 from companion.vision.camera import CameraModel, CameraParams
@@ -109,10 +109,14 @@ def lasers(args: argparse.Namespace) -> int:
         fit = laser_rays.fit_rays(depth, xy, config.camera.fx, config.camera.fy)
         how = "distances"
     else:
-        depth, xy = _route_spots(source, args, model, config)
+        if live.is_live(args.reference):
+            depth, xy = _live_route(args, model, config)
+            how = "frames against the rangefinder, recorded live"
+        else:
+            depth, xy = _route_spots(source, Path(args.reference), args, model, config)
+            how = "frames against the rangefinder"
         fit = laser_rays.fit_rays(depth, xy, config.camera.fx, config.camera.fy,
                                   noisy_depth=True)
-        how = "frames against the rangefinder"
     text = report.section_toml("lasers", laser_rays.laser_params(fit)) + report.lasers_text(
         fit, how)
     sys.stdout.write(text)
@@ -171,16 +175,29 @@ def _sequence_spots(source: Path, depth: np.ndarray, model: CameraModel, config
                      for run in runs])
 
 
-def _route_spots(source: Path, args, model: CameraModel, config
+def _live_route(args, model: CameraModel, config) -> tuple[np.ndarray, np.ndarray]:
+    """Record the route from the live source and link (into --keep or a temporary
+    folder), then match it as a recorded one."""
+    import tempfile
+
+    if not args.duration > 0:
+        raise CalibrationError(f"--duration {args.duration}: must be a positive number of s")
+    with tempfile.TemporaryDirectory(prefix="companion-cal-") as tmp:
+        out = Path(args.keep) if args.keep else Path(tmp)
+        rec = live.record(args.source, args.reference, config, args.duration, out)
+        print(f"companion: recorded {rec.frames} frames to {rec.video} and {rec.tlog}",
+              file=sys.stderr)
+        return _route_spots(rec.video, rec.tlog, args, model, config)
+
+
+def _route_spots(source: Path, ref: Path, args, model: CameraModel, config
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Rangefinder distance and normalized spot coordinates of each usable route frame."""
     from mavlink_bridge.rangefinder import RangeLogError, read_tlog
 
-    ref = Path(args.reference)
     if not ref.is_file():
-        raise CalibrationError(f"--reference {args.reference}: no such tlog (a live link is "
-                               "not supported yet: record with `companion run --record "
-                               "--tlog` and calibrate from the recording)")
+        raise CalibrationError(f"--reference {args.reference}: no such tlog (nor a MAVLink "
+                               "connection: udpin:/udpout:/tcp:HOST:PORT or a serial device)")
     try:
         log = read_tlog(ref, own_component=config.mavlink.source_component)
     except RangeLogError as e:
@@ -206,7 +223,7 @@ def _route_spots(source: Path, args, model: CameraModel, config
             f"(need {MIN_ROUTE_FRAMES}); {missing} frames lacked a spot (a laser "
             "blocked or out of view?)")
     depth = np.array(depth)
-    laser_rays.check_depths(depth, f"{args.reference} (rangefinder)")
+    laser_rays.check_depths(depth, f"{ref} (rangefinder)")
     print(f"companion: {len(depth)} frames matched to the {log.kind} samples "
           f"(clock offset {offset:.3f} s)", file=sys.stderr)
     return depth, np.stack(xy)
