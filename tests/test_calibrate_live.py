@@ -15,8 +15,9 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
+import pytest
 from mav_peer import free_udp_port
-from test_calibrate import altitude_errors, companion, message
+from test_calibrate import altitude_errors, companion
 
 from companion.calibrate.report import section_toml
 from companion.sim.calibration import PERTURBED_LASERS, TRUE_CAMERA, Route, write_route
@@ -67,12 +68,18 @@ def test_lasers_from_a_live_route(tmp_path: Path):
     assert asked == {30, 132, 173}  # ATTITUDE, DISTANCE_SENSOR, RANGEFINDER
 
 
-def test_live_reference_without_an_autopilot_exit_2(tmp_path: Path):
-    port = free_udp_port()
-    r = companion("calibrate", "lasers", "camera:0", "--config", str(_config(tmp_path)),
-                  "--reference", f"udpin:127.0.0.1:{port}", cwd=tmp_path)
+@pytest.mark.parametrize("case", ["no_autopilot", "no_serial_port", "no_video"])
+def test_live_reference_bad_input_exit_2(tmp_path: Path, case: str):
+    source, conn = "camera:0", f"udpin:127.0.0.1:{free_udp_port()}"
+    expect = "no autopilot HEARTBEAT in 5 s"
+    if case == "no_serial_port":
+        conn, expect = str(tmp_path / "ttyNONE"), "could not open port"
+    elif case == "no_video":
+        source, expect = str(tmp_path / "none.avi"), "no such video file"
+    r = companion("calibrate", "lasers", source, "--config", str(_config(tmp_path)),
+                  "--reference", conn, cwd=tmp_path)
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr
-    lines = message(r)
-    assert len(lines) == 1 and "no autopilot HEARTBEAT" in lines[0], lines
-    assert lines[0].startswith("companion: ")
+    lines = r.stderr.splitlines()  # no progress bar comes before these
+    assert len(lines) == 1 and expect in lines[0], lines
+    assert lines[0].startswith(f"companion: {'--reference ' if case != 'no_video' else ''}")

@@ -8,6 +8,7 @@ disturb the vehicle's EKF. The recording then goes through the tlog route unchan
 
 from __future__ import annotations
 
+import logging
 import sys
 import time
 from collections import Counter, deque
@@ -25,7 +26,7 @@ from mavlink_bridge import messages
 from mavlink_bridge.attitude import AttitudeHistory
 from mavlink_bridge.link import Link
 from mavlink_bridge.tlog import TlogWriter
-from mavlink_bridge.transport import check_connection
+from mavlink_bridge.transport import LinkError, check_connection, open_transport
 
 HEARTBEAT_WAIT_S = 5.0
 REQUEST_PERIOD_S = 2.0  # the stream requests are repeated until the streams arrive
@@ -116,17 +117,35 @@ def record(source: str, connection: str, config: Config, duration_s: float,
             key = load_signing_key(mav.signing_key_file)
         except (OSError, ValueError) as e:
             raise CalibrationError(f"signing key: {e}") from None
+    try:  # a port that cannot be opened at all is a one-line error, not a retry loop
+        open_transport(connection, mav.serial_write_timeout_s).close()
+    except LinkError as e:
+        raise CalibrationError(f"--reference {connection}: {e}") from None
+    # the link's own warnings ("down, reconnecting") would break the one-line message and
+    # the progress line: what matters is reported by the errors below
+    bridge_log = logging.getLogger("mavlink_bridge")
+    level = bridge_log.level
+    bridge_log.setLevel(logging.ERROR)
+    try:
+        return _record_route(source, connection, config, duration_s, out_dir, key)
+    finally:
+        bridge_log.setLevel(level)
+
+
+def _record_route(source: str, connection: str, config: Config, duration_s: float,
+                  out_dir: Path, key: bytes | None) -> LiveRecording:
+    mav = config.mavlink
     tlog = TlogWriter(out_dir / "calibration.tlog", max_bytes=1 << 31, max_total_bytes=1 << 32)
     link = Link(connection, source_system=mav.source_system,
                 source_component=mav.source_component, signing_key=key, tlog=tlog,
                 reconnect_min_s=mav.reconnect_min_s, reconnect_max_s=mav.reconnect_max_s)
     ap = _Autopilot(link, (mav.source_system, mav.source_component))
     try:
-        _wait_for_autopilot(ap, connection)
         try:
             src = open_source(source, config.camera, config.service)
         except SourceError as e:
             raise CalibrationError(str(e)) from None
+        _wait_for_autopilot(ap, connection)
         rec = Recorder(out_dir, config)
         capture = Capture(src, config.service)
         try:
