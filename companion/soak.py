@@ -2,7 +2,7 @@
 
 ``python -m companion.soak --minutes M [--source S] [--out FILE]`` runs ``companion run
 --fast`` on a synthetic scene or a video file (looped) in a subprocess, against a small
-autopilot peer (HEARTBEAT, ATTITUDE over loopback UDP) in this process, and samples its
+autopilot peer (HEARTBEAT, ATTITUDE, SIM_STATE over loopback UDP) in this process, and samples its
 resident memory (VmRSS, and RssAnon: the heap), open descriptors, frames/s and CPU time per
 frame. After a warm-up (a fifth of the run, at least 10 s) it passes when the heap and the
 descriptors do not grow (``--max-growth``; descriptors at most +2; file pages mapped in
