@@ -462,11 +462,13 @@ class MavlinkBridge:
 
     def _check_simulator(self, now: float) -> None:
         """Request SIM_STATE and LOCAL_POSITION_NED (every 2 s while under half their
-        rate); refuse a real autopilot when a simulated camera requires a simulator."""
+        rate); refuse a real autopilot when a simulated camera requires a simulator.
+        LOCAL_POSITION_NED resumes the integrated position and gives a follow hold its
+        point."""
+        wants_position = self.params.send_position_estimate or self._follow is not None
         rates = {mavlink2.MAVLINK_MSG_ID_SIM_STATE: self._sim_state_hz,
                  mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: max(
-                     self._sim_state_hz, LOCAL_POSITION_HZ if self.params.send_position_estimate
-                     else 0.0)}
+                     self._sim_state_hz, LOCAL_POSITION_HZ if wants_position else 0.0)}
         if now - self._last_stream_request >= ATTITUDE_REQUEST_PERIOD_S:
             for msg_id, rx in self._stream_rx.items():
                 hz = rates[msg_id]
@@ -573,11 +575,12 @@ class MavlinkBridge:
             return  # a simulated camera never steers a real vehicle
         with self._lock:
             latest = self._follow_latest
-        cmd = gate.due(now, latest)
+        cmd = gate.due(now, latest, self._ekf_position())
         if cmd is not None:
             att = self._attitude.at(now, self.params.attitude_timeout_s)
             self._send(position_target(self._target, cmd, self._time_boot_ms(now),
-                                       math.nan if att is None else att.yaw))
+                                       math.nan if att is None else att.yaw,
+                                       gate.hold_position))
         self._send_follow_texts()
 
     def _send_follow_texts(self) -> None:

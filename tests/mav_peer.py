@@ -70,6 +70,9 @@ def parse_args(argv):
                     help="take the key of a SETUP_SIGNING and require signed traffic after")
     ap.add_argument("--sim-state-hz", type=float, default=0.0,
                     help="also send SIM_STATE (as a simulator does); 0: never")
+    ap.add_argument("--local-position-vn", type=float,
+                    help="also send LOCAL_POSITION_NED at 10 Hz, moving north at this speed "
+                    "from (0, 2, 5) m; each one sent is recorded")
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--statustext", action="append", default=[],
                     help="a STATUSTEXT to send every 5 s, as an autopilot repeats none")
@@ -103,7 +106,7 @@ def main(argv):
 
     t0 = time.monotonic()
     att_hz = a.attitude_hz
-    next_hb = next_att = next_sim = t0
+    next_hb = next_att = next_sim = next_lp = t0
     next_text = t0 + 1.0
     rebooting_until = 0.0  # MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: silent for 2.5 s
     rpy = [math.radians(a.roll_deg), math.radians(a.pitch_deg), math.radians(a.yaw_deg)]
@@ -149,6 +152,12 @@ def main(argv):
             lat, lon = -35.3632621, 149.1652374
             mav.sim_state_send(1, 0, 0, 0, *rpy, 0, 0, -9.81, 0, 0, 0, lat * 1e7, lon * 1e7,
                                -2.0, 0, 0, 0, 0, 0, int(lat * 1e7), int(lon * 1e7))
+        if a.local_position_vn is not None and now >= next_lp:
+            next_lp = max(next_lp + 0.1, now)
+            lp = (a.local_position_vn * (now - t0), 2.0, 5.0, a.local_position_vn, 0.0, 0.0)
+            mav.local_position_ned_send(boot_ms(), *lp)
+            record.write(json.dumps({"mono": time.monotonic(), "type": "SENT_LOCAL_POSITION",
+                                     "fields": {"x": lp[0], "y": lp[1], "z": lp[2]}}) + "\n")
         wait = min(next_hb, next_att if att_hz > 0 else next_hb) - time.monotonic()
         select.select([conn.fd], [], [], max(0.0, min(wait, 0.01)))
         while True:

@@ -20,12 +20,20 @@ from service_harness import ServiceProcess
 from companion.follow import FollowController, FollowParams
 from companion.types import FollowInput
 from mavlink_bridge import MavlinkBridge, MavlinkParams
-from mavlink_bridge.follow import IGNORE_ACC, IGNORE_POS, IGNORE_YAW_RATE, YAW_LEAD_RAD
+from mavlink_bridge.follow import (
+    IGNORE_ACC,
+    IGNORE_POS,
+    IGNORE_VEL,
+    IGNORE_YAW_RATE,
+    YAW_LEAD_RAD,
+)
 
 ARMED = 128 | 1  # MAV_MODE_FLAG_SAFETY_ARMED | MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 GUIDED, MANUAL = 4, 19
 FOLLOW_MASK = IGNORE_POS | IGNORE_ACC  # velocity + yaw + yaw rate used: 455
 HOLD_MASK = FOLLOW_MASK | IGNORE_YAW_RATE  # velocity (zero) + yaw: 2503
+POSITION_HOLD_MASK = IGNORE_VEL | IGNORE_ACC | IGNORE_YAW_RATE  # position + yaw: 3064
+BODY_NED, LOCAL_NED = 8, 1
 TARGET = "SET_POSITION_TARGET_LOCAL_NED"
 YAW_DEG = 30.0
 
@@ -37,13 +45,14 @@ def set_mode(path, custom: int, armed: bool = True) -> None:
     os.replace(tmp, path)
 
 
-def start_peer(tmp_path, peers, mode: int, armed: bool = True, hb_hz: float = 1.0):
+def start_peer(tmp_path, peers, mode: int, armed: bool = True, hb_hz: float = 1.0,
+               *extra: str):
     mode_file = tmp_path / "mode"
     set_mode(mode_file, mode, armed)
     port = free_udp_port()
     peer = Peer(tmp_path, "--udpin", f"127.0.0.1:{port}", "--attitude-hz", "50",
                 "--yaw-deg", str(YAW_DEG), "--hb-hz", str(hb_hz), "--sysid", "3",
-                "--mode-file", str(mode_file))
+                "--mode-file", str(mode_file), *extra)
     peers.append(peer)
     return peer, port, mode_file
 
@@ -192,6 +201,39 @@ def test_line_lost_holds_after_half_a_second_murk_at_once_and_both_resume(
         "follow: started (line in view)", "follow: hold (line lost)",
         "follow: resumed (line in view)", "follow: hold (image unusable)",
         "follow: resumed (line in view)"]
+
+
+def test_with_the_autopilots_position_a_hold_is_a_fixed_position_target(
+        tmp_path, peers, follow_bridge):
+    """The peer moves north at 0.3 m/s in its LOCAL_POSITION_NED; each hold holds the
+    position of its first moment (MAV_FRAME_LOCAL_NED), which does not move with the
+    vehicle, and following goes back to body velocities."""
+    peer, port, _ = start_peer(tmp_path, peers, GUIDED, True, 1.0,
+                               "--local-position-vn", "0.3")
+    bridge, ctrl = follow_bridge(port)
+    assert wait_for(bridge.follow_engaged, 5.0)
+    assert wait_for(bridge.local_position, 5.0)
+    drive(bridge, ctrl, 1.5)
+    t_murk = time.monotonic()
+    drive(bridge, ctrl, 1.5, image_usable=False, line_ok=False, speed_ok=False)
+    t_clear = time.monotonic()
+    drive(bridge, ctrl, 1.0)
+
+    held = targets(peer, t_murk, t_clear + 0.05)
+    held = [m["fields"] for m in held if m["fields"]["coordinate_frame"] == LOCAL_NED]
+    assert len(held) >= 12  # 1.5 s at 10 Hz, the first within a tick of the murk
+    sent = [(m["mono"], m["fields"]) for m in peer.messages("SENT_LOCAL_POSITION")]
+    at_start = [f for t, f in sent if t <= t_murk + 0.15][-1]
+    for f in held:
+        assert f["type_mask"] == POSITION_HOLD_MASK
+        assert (f["x"], f["y"], f["z"]) == pytest.approx(
+            (at_start["x"], 2.0, 5.0), abs=0.3 * 0.15 + 1e-3)
+        assert f["x"] == held[0]["x"]  # fixed, while the peer's position runs on
+        assert math.degrees(f["yaw"]) == pytest.approx(YAW_DEG, abs=0.01)
+    assert [f for t, f in sent if t <= t_clear][-1]["x"] - held[0]["x"] > 0.3
+    after = targets(peer, t_clear + 0.3)
+    assert after and all(m["fields"]["coordinate_frame"] == BODY_NED
+                         and m["fields"]["type_mask"] == FOLLOW_MASK for m in after)
 
 
 def test_a_stalled_vision_loop_becomes_a_hold_and_a_close_sends_zero(
