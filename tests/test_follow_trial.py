@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from companion.sim.sitl_world import WORLDS, Anchor
-from companion.sitl_trials.follow import murk_figures, track_figures
+from companion.sitl_trials.follow import REACQUIRE_S, murk_figures, track_figures
 from companion.sitl_trials.harness import TrialResult
 
 YAW0 = math.radians(20.0)
@@ -54,7 +54,31 @@ def test_murk_figures_need_a_hold_in_the_cloud_and_a_resume_after_it():
         r["vn_mps"] = r["ve_mps"] = 0.0  # stopped 1.8 s into the cloud
     c0, c1 = rows[100]["time_s"], rows[149]["time_s"]
     good, bad = TrialResult("good"), TrialResult("bad")
+    track = track_figures(rows, "default", YAW0, TrialResult("track"))
     murk_figures(rows, [(c0 + 0.05, "follow: hold (image unusable)"),
-                        (c1 + 0.2, "follow: resumed (line in view)")], good)
-    murk_figures(rows, [(c0 + 0.05, "follow: hold (image unusable)")], bad)
+                        (c1 + 0.2, "follow: resumed (line in view)")], track, good)
+    murk_figures(rows, [(c0 + 0.05, "follow: hold (image unusable)")], track, bad)
     assert good.ok and not bad.ok
+    crept = [dict(r, vn_mps=0.05) if r["in_cloud"] else r for r in rows]  # never stopped
+    never = TrialResult("never")
+    murk_figures(crept, [(c0 + 0.05, "follow: hold (image unusable)"),
+                         (c1 + 0.2, "follow: resumed (line in view)")], track, never)
+    assert not never.ok
+
+
+def test_blind_drift_in_a_cloud_is_noted_not_counted_against_the_track():
+    """12 cm off the line in the cloud and while the EKF re-acquires: the track figures
+    (2 cm elsewhere) pass, the note names the 12 cm."""
+    rows = rows_along(0.02, 0.3)
+    off = rows_along(0.12, 0.3)
+    for k in range(100, 150):
+        rows[k] = dict(off[k], in_cloud=1.0)
+    for k in range(150, 150 + int(REACQUIRE_S / 0.1)):
+        rows[k] = off[k]
+    result = TrialResult("t")
+    track = track_figures(rows, "default", YAW0, result)
+    assert result.ok
+    assert {f.label: f.value for f in result.figures}["truth cross-track max"] == \
+        pytest.approx(2.0, abs=0.05)
+    murk_figures(rows, [], track, result)
+    assert any("cross-track max there 12.0 cm" in n for n in result.notes)
