@@ -51,6 +51,10 @@ class LineFix:
     offset_m: float = float("nan")  # line_offset_m, DESIGN.md signs
     angle_rad: float = float("nan")  # line_angle_rad, DESIGN.md signs
     n_centroids: int = 0
+    # Where the line ends inside the view: how far ahead of the point below the camera
+    # (body x, level seabed, m) its last pattern patch lies; inf while it runs on out of
+    # the frame (a bend's corner or the line's end not yet in view).
+    end_ahead_m: float = float("inf")
 
 
 @dataclass(frozen=True)
@@ -147,6 +151,7 @@ class FollowInput:
     image_usable: bool  # the supervisor's verdict on the image itself
     heading_rad: float = float("nan")  # autopilot yaw (ATTITUDE), NaN if unknown
     yaw_rate_rps: float = float("nan")  # autopilot body yaw rate r, NaN if unknown
+    line_end_ahead_m: float = float("inf")  # LineFix.end_ahead_m
 
 
 @dataclass(frozen=True)

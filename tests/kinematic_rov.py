@@ -92,7 +92,11 @@ def simulate(vertices: np.ndarray, start: np.ndarray, heading: float, seconds: f
         usable = not (blind and blind[0] <= t < blind[1])
         ok = usable and len(inside) * 0.01 >= min_visible_m
         offset = angle = math.nan
+        end_ahead = math.inf
         if ok:
+            # the line stops in the view (more than 1.5 periods of 9 cm short of its edge)
+            last = float(inside[:, 0].max())
+            end_ahead = last if half_fov[0] - last > 1.5 * 0.09 else math.inf
             mean = inside.mean(axis=0)
             _, _, vt = np.linalg.svd(inside - mean, full_matrices=False)
             offset, angle = line_errors(mean, mean + vt[0])
@@ -101,7 +105,8 @@ def simulate(vertices: np.ndarray, start: np.ndarray, heading: float, seconds: f
         pending.append(FollowInput(
             t=t, line_ok=ok, line_offset_m=offset, line_angle_rad=angle, speed_ok=usable,
             u=float(vel[0]), v=float(vel[1]), altitude_ok=usable, altitude_m=1.0,
-            image_usable=usable, heading_rad=psi, yaw_rate_rps=float(vel[2])))
+            image_usable=usable, heading_rad=psi, yaw_rate_rps=float(vel[2]),
+            line_end_ahead_m=end_ahead))
         if len(pending) > n_delay:
             cmd = ctrl.update(pending.popleft(), engaged=True)
             cmds.append(cmd)

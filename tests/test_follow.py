@@ -76,6 +76,22 @@ def test_end_of_line_stops_within_half_a_metre_and_holds():
     assert abs(run.surge[-1]) < 1e-3
 
 
+def test_the_line_end_coming_into_view_slows_the_vehicle_before_it_is_lost():
+    """With ``end_slow_m`` the surge is down to the bend fraction (0.4 x 0.3 m/s) by the
+    time the line leaves the view, and the stop is shorter than without it."""
+    start = LINE[1] + 7.0 * (LINE[2] - LINE[1]) / np.linalg.norm(LINE[2] - LINE[1])
+    stops, at_loss = [], []
+    for end_slow in (0.35, 0.0):
+        run = simulate(LINE, start, math.radians(30.0), 25.0,
+                       FollowParams(enabled=True, end_slow_m=end_slow))
+        _, _, past_end = truth(run)
+        lost = int(np.argmax(~run.line_seen))
+        stops.append(past_end.max())
+        at_loss.append(run.surge[lost])
+    assert at_loss[0] < 0.4 * 0.3 + 0.02 < at_loss[1]
+    assert stops[0] < stops[1] - 0.05
+
+
 def test_murk_holds_then_resumes_by_itself():
     run = simulate(LINE, np.array([3.0, 0.0]), 0.0, 25.0, blind=(8.0, 13.0))
     states = [(c.t, c.state, c.reason) for c in run.commands]
@@ -205,3 +221,14 @@ def test_a_weak_sway_is_made_up_by_the_line_of_sight():
         enabled=True, lookahead_m=0.0), velocity_gain=weak)
     xt_n, _, _ = truth(no_los)
     assert np.sqrt(np.mean(xt_n[no_los.t >= 8.0] ** 2)) > 0.015  # sway alone: slow
+
+
+def test_end_ahead_is_the_last_patch_only_when_the_line_stops_in_view():
+    from companion.vision.line_geometry import end_ahead
+
+    ends = np.array([-0.5, 0.52])  # the fitted line meets the frame 0.52 m ahead
+    running = np.arange(-0.45, 0.47, 0.09)  # patches up to the frame's edge
+    assert end_ahead(ends, running, 0.09) == math.inf
+    stopping = running[running < 0.2]
+    assert end_ahead(ends, stopping, 0.09) == pytest.approx(stopping.max())
+    assert end_ahead(ends, np.array([]), 0.09) == math.inf

@@ -87,7 +87,8 @@ class FollowController:
                                    r_meas, r_line, p.latency_s)
             u_ref = surge_target(p.speed_mps, th, e, self.confidence,
                                  bend_angle=p.bend_angle_rad, offset_slow=p.offset_slow_m,
-                                 fraction=p.bend_speed_fraction, confidence_min=p.confidence_min)
+                                 fraction=p.bend_speed_fraction, confidence_min=p.confidence_min,
+                                 end_ahead=inp.line_end_ahead_m, end_slow=p.end_slow_m)
             if abs(e) < p.offset_i_zone_m:
                 self.integral = clip(self.integral + p.k_offset_i * e * dt,
                                      p.offset_i_limit_mps)

@@ -54,17 +54,23 @@ def yaw_rate_target(angle: float, line_rate: float, k_angle: float) -> float:
 
 def surge_target(speed: float, angle: float, offset: float, confidence: float, *,
                  bend_angle: float, offset_slow: float, fraction: float,
-                 confidence_min: float) -> float:
-    """Cruise speed scaled down in bends, far off the line and with a doubtful line.
+                 confidence_min: float, end_ahead: float = math.inf,
+                 end_slow: float = 0.0) -> float:
+    """Cruise speed scaled down in bends, far off the line, where it ends ahead, and with
+    a doubtful line.
 
     Each of |angle|/bend_angle and |offset|/offset_slow brings the speed linearly down to
-    ``fraction`` of ``speed`` (the smaller factor wins); the line confidence scales it
-    linearly from 0 at ``confidence_min`` to 1 at 1.
+    ``fraction`` of ``speed``, as does the line's end (or a corner) coming nearer than
+    ``end_slow`` ahead (the smallest factor wins); the line confidence scales it linearly
+    from 0 at ``confidence_min`` to 1 at 1.
     """
     s_bend = 1.0 - (1.0 - fraction) * min(1.0, abs(angle) / bend_angle)
     s_off = 1.0 - (1.0 - fraction) * min(1.0, abs(offset) / offset_slow)
+    s_end = 1.0
+    if end_slow > 0 and math.isfinite(end_ahead):
+        s_end = 1.0 - (1.0 - fraction) * (1.0 - max(0.0, min(1.0, end_ahead / end_slow)))
     s_conf = max(0.0, min(1.0, (confidence - confidence_min) / (1.0 - confidence_min)))
-    return speed * min(s_bend, s_off) * s_conf
+    return speed * min(s_bend, s_off, s_end) * s_conf
 
 
 def heave_target(altitude: float, target: float, k_altitude: float) -> float:

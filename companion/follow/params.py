@@ -56,6 +56,9 @@ class FollowParams:
         0.4, "surge fraction kept in a bend or far off the line", lo=0.0, hi=1.0)
     offset_slow_m: float = param(
         0.3, "offset at which surge is down to bend_speed_fraction, m", lo=0.01, hi=5.0)
+    end_slow_m: float = param(
+        0.35, "surge slows (to bend_speed_fraction) as the line's end or a bend's corner, "
+        "seen ahead in the image, comes nearer than this; 0 = off, m", lo=0.0, hi=5.0)
     confidence_tau_s: float = param(
         0.5, "time constant of the line confidence (recent fraction of frames with the "
         "line), s", lo=0.01, hi=10.0)

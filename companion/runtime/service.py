@@ -251,6 +251,7 @@ def follow_input(est: Estimate, m: Measurement, att: Attitude | None) -> FollowI
         altitude_ok=est.altitude_ok, altitude_m=est.altitude_m,
         image_usable=m.verdict.image_usable, heading_rad=nan if att is None else att.yaw,
         yaw_rate_rps=nan if att is None else att.r,
+        line_end_ahead_m=m.line.end_ahead_m if est.line_ok else float("inf"),
     )
 
 

@@ -615,7 +615,7 @@ class LineDetector:
             return self._miss()
         full_area = areas[flags] / (s * s)
         self._adapt_zone(line, full_area)  # J
-        return self._fix(line, int(flags.sum()), alt if alt_ok else float("nan"), attitude)
+        return self._fix(line, pts[flags], alt if alt_ok else float("nan"), attitude)
 
     # -- step G ------------------------------------------------------------------------
     def _confidence_zone(self, pts: np.ndarray, axes: np.ndarray) -> list[np.ndarray]:
@@ -711,8 +711,11 @@ class LineDetector:
         return LineFix(ok=False)
 
     # -- output ------------------------------------------------------------------------
-    def _fix(self, line: Line, n: int, altitude_m: float, attitude: Attitude | None
-             ) -> LineFix:
+    def _fix(self, line: Line, patches: np.ndarray, altitude_m: float,
+             attitude: Attitude | None) -> LineFix:
+        """The output of the cycle: errors of the line through the frame, and where it
+        ends if it ends in view (:func:`end_ahead`); ``patches`` are the zone's centroids
+        (undistorted full-resolution pixels)."""
         cam = self.camera.params
         ends = clip_to_frame(line, cam.width, cam.height)
         if ends is None:
@@ -720,13 +723,34 @@ class LineDetector:
         e0, e1 = ends
         mid = self._distorted(0.5 * (e0 + e1)[None])[0]
         offset = angle = float("nan")
+        ahead = float("inf")
         if np.isfinite(altitude_m):
-            level = level_seabed_points(np.array([e0, e1]), self.camera, altitude_m, attitude)
+            level = level_seabed_points(np.vstack((e0, e1, patches)), self.camera,
+                                        altitude_m, attitude)
             offset, angle = line_errors(level[0], level[1])
+            ahead = end_ahead(level[:2, 0], level[2:, 0], self.params.patch_period_m)
         return LineFix(
             ok=True, alpha_rad=slant(line.d), midpoint_px=(float(mid[0]), float(mid[1])),
-            offset_m=offset, angle_rad=angle, n_centroids=n,
+            offset_m=offset, angle_rad=angle, n_centroids=len(patches), end_ahead_m=ahead,
         )
+
+
+def end_ahead(ends_x: np.ndarray, patches_x: np.ndarray, period_m: float) -> float:
+    """How far ahead the line ends in view, or inf when it runs on out of the frame.
+
+    ``ends_x`` are the body-x (forward, m) of the fitted line's two ends where the frame
+    clips it, ``patches_x`` those of the pattern's patches on it. A line that leaves the
+    frame ahead has patches up to about one period from the frame's edge; a gap of more
+    than 1.5 periods there means the line stops in the view (its end, or a bend's corner,
+    whose new leg lies outside the confidence zone): its last patch is returned.
+
+    Added to seed 000, whose sensor gives the errors only: the follower slows before a
+    bend or the end instead of after it.
+    """
+    if len(patches_x) == 0:
+        return float("inf")
+    last = float(np.max(patches_x))
+    return last if float(np.max(ends_x)) - last > 1.5 * period_m else float("inf")
 
 
 def level_seabed_points(und_px: np.ndarray, camera: CameraModel, altitude_m: float,
