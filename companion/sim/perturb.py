@@ -42,6 +42,23 @@ def illumination(
     return big[s // 2 : s // 2 + h, s // 2 : s // 2 + w]
 
 
+def hotspots(shape: tuple[int, int], centres_px: list[tuple[float, float]], gain: float,
+             sigma_px: float, scale_bgr: np.ndarray) -> np.ndarray:
+    """Light added by the lamps' hotspots, HxWx3: ``gain * exp(-r^2 / 2 sigma^2)`` around
+    each centre times ``scale_bgr``; on a 1/8 grid and enlarged, like :func:`illumination`."""
+    h, w = shape
+    s = 8
+    ys = np.arange(0, h + s, s, dtype=np.float32)[:, None]
+    xs = np.arange(0, w + s, s, dtype=np.float32)[None, :]
+    small = np.zeros((ys.shape[0], xs.shape[1]), np.float32)
+    for cx, cy in centres_px:
+        small += np.exp(-((xs - cx) ** 2 + (ys - cy) ** 2) / (2.0 * sigma_px**2))
+    small = (gain * small)[..., None] * np.asarray(scale_bgr, np.float32)
+    big = cv2.resize(small.astype(np.float32), (xs.shape[1] * s, ys.shape[0] * s),
+                     interpolation=cv2.INTER_LINEAR)
+    return big[s // 2 : s // 2 + h, s // 2 : s // 2 + w]
+
+
 def add_spots(img: np.ndarray, centres_px: np.ndarray, sigmas_px: np.ndarray,
               amplitude_bgr: np.ndarray) -> None:
     """Add Gaussian laser spots (peak ``amplitude_bgr``) at sub-pixel centres, in place."""

@@ -7,8 +7,9 @@ white bands, projected outlines filled anti-aliased; (3) light: the lamps' fall-
 caustics drifting on the seabed, gain steps; (4) water: per-channel attenuation over the
 2 h light path, backscatter veil, forward-scatter blur; (5) lens distortion, by remapping
 the ideal pinhole canvas; (6) Gaussian laser spots at the ray/plane intersections; (7)
-motion blur (the truth is the pose at mid-exposure), sensor noise, quantisation, gamma.
-Murk frames replace the whole image.
+motion blur (the truth is the pose at mid-exposure), marine snow, sensor noise,
+quantisation, gamma; (8) the camera's compression, JPEG or H.264. Murk frames replace the
+image before (8).
 """
 
 from __future__ import annotations
@@ -19,16 +20,10 @@ import cv2
 import numpy as np
 
 from companion.sim import perturb
-from companion.sim.scenarios import SCENARIOS, Scenario
-from companion.sim.texture import (
-    CAUSTIC_SIZE,
-    CAUSTIC_TEXEL_M,
-    SEABED_SIZE,
-    SEABED_TEXEL_M,
-    caustic_texture,
-    seabed_texture,
-    seabed_texture_half,
-)
+from companion.sim.codec import H264Stream
+from companion.sim.scenarios import SCENARIOS, Scenario, require_extra
+from companion.sim.seabeds import seabed
+from companion.sim.texture import CAUSTIC_SIZE, CAUSTIC_TEXEL_M, caustic_texture
 from companion.sim.trajectory import Pose, VehicleMotion
 from companion.types import Attitude
 from companion.vision.camera import CameraModel, line_errors
@@ -112,8 +107,11 @@ class SyntheticScene:
         self.n_frames = int(sc.n_frames)
         self.model = CameraModel(sc.camera)
         self.motion = VehicleMotion(sc.trajectory, sc.path, sc.seabed)
-        self._texture = seabed_texture(self.seed, kind=sc.texture)
-        self._texture_half = seabed_texture_half(self.seed, kind=sc.texture)
+        require_extra(sc)
+        self._seabed = seabed(sc.texture, self.seed)
+        pt = sc.perturbations
+        self._h264 = (H264Stream(sc.camera.width, sc.camera.height, sc.fps, pt.h264_kbps,
+                                 pt.h264_gop) if pt.h264_kbps else None)
         self._caustics = caustic_texture(self.seed) if sc.perturbations.caustics > 0 else None
         self._canvas = _Canvas(self.model)
 
@@ -229,21 +227,22 @@ class SyntheticScene:
     def _seabed_albedo(self, pose: Pose) -> np.ndarray:
         """Warp of the texture level whose texel best matches a pixel's footprint.
 
-        Level 0 (1.5 mm) while a pixel covers up to 1.2 texels, the 2 x 2 average (3 mm)
-        beyond 1.6, a blend between (no aliasing of the grain, no sudden change of
-        sharpness during an altitude sweep).
+        Level 0 (1.5 mm for the procedural beds) while a pixel covers up to 1.2 texels,
+        the 2 x 2 average beyond 1.6, a blend between (no aliasing of the grain, no sudden
+        change of sharpness during an altitude sweep).
         """
-        ratio = pose.altitude_m / self._canvas.K[0, 0] / SEABED_TEXEL_M
+        tex = self._seabed
+        ratio = pose.altitude_m / self._canvas.K[0, 0] / tex.texel_m
         blend = float(np.clip((ratio - 1.2) / 0.4, 0.0, 1.0))
         levels = []
         if blend < 1.0:
-            H = self._plane_homography(pose, SEABED_TEXEL_M, SEABED_SIZE)
-            levels.append(self._warp(self._texture, H))
+            H = self._plane_homography(pose, tex.texel_m, tex.size)
+            levels.append(self._warp(tex.full, H))
         if blend > 0.0:
             # Half-resolution texel a is centred at level-0 coordinate 2a + 0.5.
-            shift = (0.5 * SEABED_TEXEL_M, 0.5 * SEABED_TEXEL_M)
-            H = self._plane_homography(pose, 2 * SEABED_TEXEL_M, SEABED_SIZE // 2, shift)
-            levels.append(self._warp(self._texture_half, H))
+            shift = (0.5 * tex.texel_m, 0.5 * tex.texel_m)
+            H = self._plane_homography(pose, 2 * tex.texel_m, tex.size // 2, shift)
+            levels.append(self._warp(tex.half, H))
         if len(levels) == 1:
             return levels[0]
         return cv2.addWeighted(levels[0], 1.0 - blend, levels[1], blend, 0.0)
@@ -293,6 +292,11 @@ class SyntheticScene:
         centre = (K[0, 2] + K[0, 0] * ox / z, K[1, 2] + K[1, 1] * oy / z)
         w, h = self._canvas.size
         light = perturb.illumination((h, w), centre, pt.vignetting, LIGHT_SIGMA_PX, scale_bgr)
+        if pt.hotspot_gain > 0 and pt.hotspots_m:
+            spots = [(K[0, 2] + K[0, 0] * x / z, K[1, 2] + K[1, 1] * y / z)
+                     for x, y in pt.hotspots_m]
+            light += perturb.hotspots((h, w), spots, pt.hotspot_gain, pt.hotspot_sigma_px,
+                                      scale_bgr)
         if self._caustics is not None:
             # The network is smooth at the pixel scale: warp it at half resolution
             # (half-res pixel i is full-res 2 i + 0.5, as cv2.resize assumes).
@@ -318,6 +322,13 @@ class SyntheticScene:
 
     def render(self, index: int) -> tuple[np.ndarray, Truth]:
         """BGR uint8 image of frame ``index`` and its ground truth."""
+        image, truth = self._camera_image(index)
+        if self._h264 is not None:
+            image = self._h264.frame(index, image, lambda j: self._camera_image(j)[0])
+        return image, truth
+
+    def _camera_image(self, index: int) -> tuple[np.ndarray, Truth]:
+        """Frame ``index`` as the sensor (and an MJPEG encoder) gives it, before H.264."""
         truth = self.truth(index)
         pt = self.scenario.perturbations
         rng = np.random.default_rng([self.seed, 3, index])

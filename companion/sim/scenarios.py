@@ -1,7 +1,18 @@
-"""Named scenarios: trajectory, seabed, camera and the perturbations with their strengths."""
+"""Named scenarios: trajectory, seabed, camera and the perturbations with their strengths.
+
+Two families: the first (``family`` 1) is the scenes the pipeline was tuned on; the
+second (``family`` 2, issue 15) is scenes it had not seen: scikit-image's photographs as
+the seabed, marine snow, MJPEG and H.264 at camera bit rates, high-gain noise, strong
+vignetting with lamp hotspots, low-texture sand, abrupt manoeuvres and turns, each with
+its own line and trajectory. The second family needs the optional extra ``scenes``
+(scikit-image for the photographs, PyAV for H.264): :func:`require_extra` says so in one
+line. ``Scenario.roll_pitch`` and ``Scenario.light_changes`` tell the bench which of its
+targets apply to a scene.
+"""
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +51,23 @@ class Perturbations:
     marine_snow: int = 0
     snow_drift_px: tuple[float, float] = (1.5, 4.0)
     jpeg_quality: int = 0  # the frame through a JPEG encoder (MJPEG cameras); 0 = off
+    # Lamp hotspots: lamps at these camera-frame (x, y) offsets, m, beams along the optical
+    # axis, each adding a blob of hotspot_gain times the lamps' light (Gaussian sigma
+    # hotspot_sigma_px) at f * offset / Z from the principal point: it moves with altitude.
+    hotspots_m: tuple[tuple[float, float], ...] = ()
+    hotspot_gain: float = 0.0
+    hotspot_sigma_px: float = 45.0
+    # The stream through H.264 (companion.sim.codec) at this bit rate, kbit/s (0 = off),
+    # a keyframe every h264_gop frames.
+    h264_kbps: int = 0
+    h264_gop: int = 30
+
+    @property
+    def light_changes(self) -> bool:
+        """The light level changes during the scene: gain or lamp steps, a varying gamma,
+        the lamps' swing (caustics and murk frames are not counted)."""
+        return bool(self.gain_steps or self.lamp_steps or self.gamma_amp
+                    or self.light_swing_m)
 
 
 @dataclass(frozen=True)
@@ -54,14 +82,43 @@ class Scenario:
     path: LinePath = field(default_factory=LinePath)
     seabed: Seabed = field(default_factory=Seabed)
     perturbations: Perturbations = field(default_factory=Perturbations)
-    texture: str = "sand"  # the seabed's albedo: "sand" or "gravel" (dense dark and pale stones)
+    # The seabed's albedo (companion.sim.seabeds): "sand", "gravel" (dense dark and pale
+    # stones), "fine_sand" (low texture) or "photo:NAME" (a scikit-image photograph).
+    texture: str = "sand"
+    family: int = 1
+
+    @property
+    def roll_pitch(self) -> bool:
+        """The vehicle rolls or pitches during the scene."""
+        return bool(self.trajectory.roll_amp_rad or self.trajectory.pitch_amp_rad)
+
+    @property
+    def light_changes(self) -> bool:
+        return self.perturbations.light_changes
+
+
+EXTRA = "scenes"
+
+
+class MissingExtra(RuntimeError):
+    """A second-family scene asked for without scikit-image and PyAV installed."""
+
+
+def require_extra(scenario: Scenario) -> None:
+    """Raise :class:`MissingExtra`, one line naming the extra, if ``scenario`` needs it."""
+    if scenario.family < 2:
+        return
+    missing = [pkg for mod, pkg in (("skimage", "scikit-image"), ("av", "av"))
+               if importlib.util.find_spec(mod) is None]
+    if missing:
+        raise MissingExtra(
+            f"scene {scenario.name!r} (family 2) needs {' and '.join(missing)}: "
+            f"pip install 'rov-vision-companion[{EXTRA}]'")
 
 
 _deg = np.radians
 
-SCENARIOS: dict[str, Scenario] = {
-    s.name: s
-    for s in [
+_FAMILY_1 = [
         Scenario(
             "clear",
             "altitude 0.6-1.0 m, surge 0.2-0.4 m/s along the line, offset +-10 cm, "
@@ -162,5 +219,167 @@ SCENARIOS: dict[str, Scenario] = {
             "MJPEG compression at quality 60, high-gain noise",
             perturbations=Perturbations(marine_snow=150, jpeg_quality=60, noise_sigma=4.0),
         ),
-    ]
-}
+]
+
+_F2 = {"family": 2}
+_FAMILY_2 = [
+    Scenario(
+        "photo_gravel",
+        "scikit-image's gravel photograph (stones 3-5 cm), clear water, a slow survey at "
+        "0.6-0.9 m",
+        path=LinePath(heading_rad=-0.8, amplitudes_m=(0.18, 0.05), wavelengths_m=(5.0, 2.2),
+                      phases_rad=(0.5, 2.0)),
+        trajectory=Trajectory(surge_mps=0.22, surge_amp_mps=0.06, surge_period_s=6.0,
+                              sway_amp_m=0.06, sway_period_s=4.3, yaw_amp_rad=float(_deg(8)),
+                              yaw_period_s=6.5, altitude_m=0.75, altitude_amp_m=0.15,
+                              altitude_period_s=9.0),
+        texture="photo:gravel", **_F2,
+    ),
+    Scenario(
+        "grass_h264",
+        "a weed bed (scikit-image's grass) streamed as H.264 at 1.5 Mbit/s, keyframe every "
+        "second",
+        path=LinePath(heading_rad=1.2, amplitudes_m=(0.3,), wavelengths_m=(9.0,),
+                      phases_rad=(1.0,)),
+        trajectory=Trajectory(surge_mps=0.35, surge_amp_mps=0.08, surge_period_s=8.0,
+                              sway_amp_m=0.08, sway_period_s=3.7, yaw_amp_rad=float(_deg(10)),
+                              yaw_period_s=5.5, altitude_m=0.9, altitude_amp_m=0.15,
+                              altitude_period_s=12.0),
+        perturbations=Perturbations(h264_kbps=1500, h264_gop=30, noise_sigma=2.0),
+        texture="photo:grass", **_F2,
+    ),
+    Scenario(
+        "moon_snow",
+        "a pitted, mostly smooth silt (scikit-image's moon) under heavy marine snow (250 "
+        "particles) in slightly turbid water",
+        path=LinePath(heading_rad=2.5, amplitudes_m=(0.12, 0.04), wavelengths_m=(6.0, 2.8),
+                      phases_rad=(2.0, 0.3)),
+        trajectory=Trajectory(surge_mps=0.25, surge_amp_mps=0.05, surge_period_s=5.0,
+                              sway_amp_m=0.05, sway_period_s=6.0, yaw_amp_rad=float(_deg(6)),
+                              yaw_period_s=9.0, altitude_m=0.7, altitude_amp_m=0.1,
+                              altitude_period_s=8.0),
+        perturbations=Perturbations(marine_snow=250, snow_drift_px=(-2.5, 3.0),
+                                    turbidity_per_m=0.2, noise_sigma=2.0),
+        texture="photo:moon", **_F2,
+    ),
+    Scenario(
+        "brick_mjpeg",
+        "a paved bottom (scikit-image's brick) through MJPEG at quality 30, noise 3 DN",
+        path=LinePath(heading_rad=-2.0, amplitudes_m=(0.1,), wavelengths_m=(6.0,),
+                      phases_rad=(0.0,)),
+        trajectory=Trajectory(surge_mps=0.3, surge_amp_mps=0.1, surge_period_s=9.0,
+                              sway_amp_m=0.07, sway_period_s=5.5, yaw_amp_rad=float(_deg(12)),
+                              yaw_period_s=7.0, altitude_m=0.85, altitude_amp_m=0.2,
+                              altitude_period_s=11.0),
+        perturbations=Perturbations(jpeg_quality=30, noise_sigma=3.0),
+        texture="photo:brick", **_F2,
+    ),
+    Scenario(
+        "h264_fast",
+        "gravel photograph at surge ~0.7 m/s, motion blur, H.264 at 1 Mbit/s with a "
+        "keyframe every 2 s",
+        path=LinePath(heading_rad=0.6, amplitudes_m=(0.2,), wavelengths_m=(12.0,),
+                      phases_rad=(0.4,)),
+        trajectory=Trajectory(surge_mps=0.7, surge_amp_mps=0.15, surge_period_s=6.0,
+                              sway_amp_m=0.05, sway_period_s=4.0, yaw_amp_rad=float(_deg(5)),
+                              yaw_period_s=5.0, altitude_m=1.0, altitude_amp_m=0.15,
+                              altitude_period_s=10.0),
+        perturbations=Perturbations(h264_kbps=1000, h264_gop=60, exposure_s=0.004),
+        texture="photo:gravel", **_F2,
+    ),
+    Scenario(
+        "high_gain",
+        "the camera's gain turned up: sensor noise 10 DN at mid-grey over the weed bed",
+        path=LinePath(heading_rad=-0.2, amplitudes_m=(0.22, 0.06), wavelengths_m=(8.0, 3.0),
+                      phases_rad=(1.5, 0.0)),
+        trajectory=Trajectory(surge_mps=0.28, surge_amp_mps=0.07, surge_period_s=7.5,
+                              sway_amp_m=0.09, sway_period_s=4.8, yaw_amp_rad=float(_deg(9)),
+                              yaw_period_s=6.0, altitude_m=0.8, altitude_amp_m=0.12,
+                              altitude_period_s=7.0),
+        perturbations=Perturbations(noise_sigma=10.0),
+        texture="photo:grass", **_F2,
+    ),
+    Scenario(
+        "lamp_hotspots",
+        "strong vignetting (0.85) and two lamp hotspots that saturate, moving with the "
+        "altitude (0.5-1.1 m)",
+        path=LinePath(heading_rad=1.9, amplitudes_m=(0.15,), wavelengths_m=(5.5,),
+                      phases_rad=(2.5,)),
+        trajectory=Trajectory(surge_mps=0.3, surge_amp_mps=0.05, surge_period_s=6.0,
+                              sway_amp_m=0.06, sway_period_s=5.0, yaw_amp_rad=float(_deg(7)),
+                              yaw_period_s=8.0, altitude_m=0.8, altitude_amp_m=0.3,
+                              altitude_period_s=10.0),
+        perturbations=Perturbations(vignetting=0.85, hotspots_m=((-0.15, -0.05), (0.15, -0.05)),
+                                    hotspot_gain=1.6, hotspot_sigma_px=45.0),
+        **_F2,
+    ),
+    Scenario(
+        "fine_sand",
+        "low-texture sand: the sand's albedo contrast scaled to a fifth",
+        path=LinePath(heading_rad=-1.3, amplitudes_m=(0.2, 0.03), wavelengths_m=(7.5, 2.5),
+                      phases_rad=(0.8, 1.7)),
+        trajectory=Trajectory(surge_mps=0.3, surge_amp_mps=0.08, surge_period_s=6.5,
+                              sway_amp_m=0.07, sway_period_s=4.5, yaw_amp_rad=float(_deg(10)),
+                              yaw_period_s=7.0, altitude_m=0.8, altitude_amp_m=0.2,
+                              altitude_period_s=9.5),
+        texture="fine_sand", **_F2,
+    ),
+    Scenario(
+        "abrupt",
+        "abrupt manoeuvres over the gravel photograph: surge steps of 0.3 m/s at 0.6 m/s^2, "
+        "sideways steps (0.6 m/s^2 at once), turns at 20 deg/s",
+        path=LinePath(heading_rad=0.1, amplitudes_m=(0.1,), wavelengths_m=(10.0,),
+                      phases_rad=(0.0,)),
+        trajectory=Trajectory(
+            surge_mps=0.2, surge_amp_mps=0.0, sway_amp_m=0.0, yaw_amp_rad=0.0,
+            surge_steps=((1.0, 0.5, 0.3), (3.5, 0.5, -0.3), (6.0, 0.5, 0.3), (8.5, 0.5, -0.3)),
+            excursions=((2.0, 3.5, 0.12), (5.0, 6.5, -0.12)), excursion_ramp_s=1.0,
+            yaw_turns=((1.5, 3.25, float(_deg(20))), (6.5, 8.25, float(_deg(-20)))),
+            altitude_m=0.8, altitude_amp_m=0.1, altitude_period_s=8.0),
+        texture="photo:gravel", **_F2,
+    ),
+    Scenario(
+        "lamp_flicker",
+        "light changes over a gravel bed: gain steps x0.45-x1.3, the lamp dimmed to 0.4, "
+        "gamma changes, the lamps swinging",
+        path=LinePath(heading_rad=-0.5, amplitudes_m=(0.16,), wavelengths_m=(6.5,),
+                      phases_rad=(1.2,)),
+        trajectory=Trajectory(surge_mps=0.27, surge_amp_mps=0.06, surge_period_s=5.5,
+                              sway_amp_m=0.08, sway_period_s=6.5, yaw_amp_rad=float(_deg(11)),
+                              yaw_period_s=6.0, altitude_m=0.75, altitude_amp_m=0.15,
+                              altitude_period_s=8.5),
+        perturbations=Perturbations(
+            gain_steps=((1.0, 0.6), (2.5, 1.3), (4.0, 0.45), (6.0, 1.0)),
+            lamp_steps=((7.0, 0.4), (8.5, 1.0)), gamma_amp=0.25, gamma_period_s=3.0,
+            light_swing_m=0.06, light_swing_period_s=2.2),
+        texture="gravel", **_F2,
+    ),
+    Scenario(
+        "swell",
+        "roll +-5 deg and pitch +-4 deg in a swell, heave 0.6-1.0 m, over the moon's silt",
+        path=LinePath(heading_rad=2.9, amplitudes_m=(0.14,), wavelengths_m=(8.5,),
+                      phases_rad=(0.2,)),
+        trajectory=Trajectory(surge_mps=0.25, surge_amp_mps=0.05, surge_period_s=7.0,
+                              sway_amp_m=0.05, sway_period_s=5.0, yaw_amp_rad=float(_deg(6)),
+                              yaw_period_s=7.5, altitude_m=0.8, altitude_amp_m=0.2,
+                              altitude_period_s=6.0, roll_amp_rad=float(_deg(5)),
+                              roll_period_s=3.1, pitch_amp_rad=float(_deg(4)),
+                              pitch_period_s=4.2),
+        texture="photo:moon", **_F2,
+    ),
+    Scenario(
+        "brick_offline",
+        "off the line over the paved bottom (dark straight joints) for two stretches, "
+        "~40 % of the frames without the line",
+        path=LinePath(heading_rad=-2.6, amplitudes_m=(0.12,), wavelengths_m=(7.0,),
+                      phases_rad=(0.9,)),
+        trajectory=Trajectory(surge_mps=0.3, surge_amp_mps=0.06, surge_period_s=6.0,
+                              sway_amp_m=0.05, sway_period_s=5.0, yaw_amp_rad=float(_deg(8)),
+                              yaw_period_s=7.0, altitude_m=0.8, altitude_amp_m=0.1,
+                              excursions=((1.0, 4.5, 0.85), (6.0, 9.5, -0.85)),
+                              excursion_ramp_s=1.5),
+        texture="photo:brick", **_F2,
+    ),
+]
+
+SCENARIOS: dict[str, Scenario] = {s.name: s for s in _FAMILY_1 + _FAMILY_2}

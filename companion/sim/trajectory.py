@@ -2,10 +2,12 @@
 
 In the path frame the vehicle advances ``xi(t) = integral of surge(t)`` and sits at
 ``eta = f(xi) + e(t)``: ``e`` is the gentle sway around the line plus the excursions that
-take it off the line. Yaw follows the path tangent plus an oscillation and an optional
-constant rate; altitude, roll and pitch are sinusoids. Every term is smooth, so the body
-velocity and rates (central differences with a 0.1 ms step of the closed-form pose) are
-exact to ~1e-9.
+take it off the line. Yaw follows the path tangent plus an oscillation, an optional
+constant rate and turns; altitude, roll and pitch are sinusoids. Abrupt manoeuvres (surge
+steps, turns) are piecewise-quadratic ramps with an acceleration step at each end; the
+pose stays continuously differentiable, so the body velocity and rates (central
+differences with a 0.1 ms step of the closed-form pose) are exact to ~1e-9 away from the
+0.1 ms around a step.
 """
 
 from __future__ import annotations
@@ -35,6 +37,12 @@ class Trajectory:
     yaw_amp_rad: float = float(np.radians(14.0))
     yaw_period_s: float = 8.0
     yaw_rate_rps: float = 0.0
+    # Surge steps (t_start, duration_s, delta_mps): the surge changes by delta at the
+    # constant acceleration delta / duration. Turns (t_start, t_end, rate_rps): the yaw
+    # rate ramps linearly to rate over yaw_turn_ramp_s, holds, and ramps back by t_end.
+    surge_steps: tuple[tuple[float, float, float], ...] = ()
+    yaw_turns: tuple[tuple[float, float, float], ...] = ()
+    yaw_turn_ramp_s: float = 0.25
     altitude_m: float = 0.8  # mean
     altitude_amp_m: float = 0.2  # h(t) = mean - amp * cos(2 pi t / period)
     altitude_period_s: float = 10.0
@@ -64,6 +72,15 @@ def _ramp(t: float, t0: float, t1: float, ramp: float) -> float:
     return float(0.5 * (1 - np.cos(np.pi * min(up, down))))
 
 
+def _ramp_integral(t: float, t0: float, duration: float) -> float:
+    """Integral from -inf to ``t`` of the ramp ``clip((s - t0) / duration, 0, 1)``."""
+    if t <= t0:
+        return 0.0
+    if t < t0 + duration:
+        return (t - t0) ** 2 / (2.0 * duration)
+    return duration / 2.0 + (t - t0 - duration)
+
+
 @dataclass(frozen=True)
 class VehicleMotion:
     trajectory: Trajectory
@@ -74,6 +91,7 @@ class VehicleMotion:
         tr = self.trajectory
         w = 2 * np.pi / tr.surge_period_s
         xi = tr.surge_mps * t + tr.surge_amp_mps / w * (1 - np.cos(w * t))
+        xi += sum(dv * _ramp_integral(t, t0, d) for t0, d, dv in tr.surge_steps)
         e = tr.sway_bias_m + tr.sway_amp_m * np.sin(2 * np.pi * t / tr.sway_period_s + 0.7)
         e += sum(a * _ramp(t, t0, t1, tr.excursion_ramp_s) for t0, t1, a in tr.excursions)
         xy = self.path.to_ned(np.array([xi, float(self.path.f(xi)) + e]))
@@ -85,6 +103,9 @@ class VehicleMotion:
             + tr.yaw_bias_rad
             + tr.yaw_amp_rad * np.sin(2 * np.pi * t / tr.yaw_period_s)
             + tr.yaw_rate_rps * t
+            + sum(r * (_ramp_integral(t, t0, tr.yaw_turn_ramp_s)
+                       - _ramp_integral(t, t1 - tr.yaw_turn_ramp_s, tr.yaw_turn_ramp_s))
+                  for t0, t1, r in tr.yaw_turns)
         )
         roll = tr.roll_amp_rad * np.sin(2 * np.pi * t / tr.roll_period_s)
         pitch = tr.pitch_amp_rad * np.sin(2 * np.pi * t / tr.pitch_period_s + 1.0)
