@@ -96,6 +96,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from companion.sim import SCENARIOS, SyntheticScene, write_dataset
+    from companion.sim.scenarios import MissingExtra
 
     if args.scenario == "calibration":
         from companion.sim.calibration import write_calibration_set
@@ -106,7 +107,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(f"companion: unknown scenario {args.scenario!r}; known: "
               f"{', '.join(SCENARIOS)}", file=sys.stderr)
         return EXIT_CONFIG
-    scene = SyntheticScene(args.scenario, seed=args.seed)
+    try:
+        scene = SyntheticScene(args.scenario, seed=args.seed)
+    except MissingExtra as e:
+        print(f"companion: {e}", file=sys.stderr)
+        return EXIT_CONFIG
     out = write_dataset(scene, Path(args.out), n_frames=args.frames)
     print(f"wrote {out}", file=sys.stderr)
     return 0
@@ -251,7 +256,15 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--web-frames", type=int, default=50,
                        help="frames for the commissioning page's cost (0: not measured)")
     bench.add_argument("--camera-only", action="store_true",
-                       help="neither the pipeline nor the peers get the attitude and rates")
+                       help="neither the pipeline nor the peers get the attitude and rates "
+                       "(= --mode camera-only)")
+    bench.add_argument("--mode", choices=("attitude", "camera-only", "both"),
+                       default="attitude", help="with the attitude (default), camera-only, "
+                       "or both, one report part each")
+    bench.add_argument("--family", choices=("1", "2", "all"), default="all",
+                       help="scene family when --scenarios is not given: 1 (the scenes the "
+                       "pipeline was tuned on: the bench as it was), 2 (issue 15's unseen "
+                       "scenes, needs the extra 'scenes'), all (default)")
     bench.set_defaults(func=cmd_bench)
     _add_calibrate(sub)
     return parser

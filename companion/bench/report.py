@@ -9,7 +9,8 @@ none), the same for each line peer with its own ok flag; supervisor agreement =
 mean(supervisor_ok == truth.line_visible), usable agreement = mean(verdict.image_usable ==
 truth.image_usable). Pipeline frames/s count pipeline.process plus the MAVLink encoding,
 token-velocity frames/s the lasers + tokens + motion stages; latency is capture to packed
-messages.
+messages. Raw channels: tokens (Measurement.tokens) and rate (the line template,
+Measurement.rate), both unfused. Scene targets (issue 15): see :func:`scene_checks`.
 """
 
 from __future__ import annotations
@@ -24,7 +25,13 @@ from companion.bench.traces import STAGES, LineTrace, PeerTrace, ScenarioRun
 PIPELINE_FPS_TARGET = 200.0
 TOKEN_VS_DIS_TARGET = 2.0
 TOKEN_STAGES = ("lasers", "tokens", "motion")
-OURS = ("ours", "tokens")  # the fused estimate and the raw token velocity it fuses
+OURS = ("ours", "tokens", "rate")  # the fused estimate and the raw channels it fuses
+RAW = ("tokens", "rate")
+CAMERA_ONLY_VS_DIS = 1.0  # camera-only, no roll/pitch: fused <= this x DIS median flow
+ATTITUDE_VS_BEST_PEER = 0.5  # with attitude: fused <= this x the best peer
+SUPERVISOR_AGREEMENT_MIN = 0.98  # in scenes with light changes
+LINE_FP_MAX = 0.005  # of the frames without the line
+LINE_RECALL_MIN = 0.98
 
 
 def rmse(err: np.ndarray) -> float:
@@ -75,6 +82,10 @@ class Metrics:
     latency_p99_ms: float
     peak_rss_mb: float
     line_peers: dict[str, LineAccuracy] = field(default_factory=dict)
+    roll_pitch: bool = False
+    light_changes: bool = False
+    camera_only: bool = False
+    frames_without_line: int = 0
 
 
 def line_metrics(truth: dict[str, np.ndarray], ok: np.ndarray, offset: np.ndarray,
@@ -111,6 +122,9 @@ def metrics(run: ScenarioRun) -> Metrics:
         "tokens": velocity_metrics(run, np.asarray(run.tokens.ok, bool),
                                    np.asarray(run.tokens.u, float),
                                    np.asarray(run.tokens.v, float), token_s),
+        "rate": velocity_metrics(run, np.asarray(run.rate.ok, bool),
+                                 np.asarray(run.rate.u, float), np.asarray(run.rate.v, float),
+                                 run.stage_seconds.get("rate", 0.0)),
     }
     for name, trace in run.peers.items():
         velocity[name] = velocity_metrics(run, np.asarray(trace.ok, bool),
@@ -143,6 +157,10 @@ def metrics(run: ScenarioRun) -> Metrics:
         latency_p99_ms=1e3 * float(np.percentile(latency, 99)),
         peak_rss_mb=run.peak_rss_mb,
         line_peers=line_peers,
+        roll_pitch=run.roll_pitch,
+        light_changes=run.light_changes,
+        camera_only=run.camera_only,
+        frames_without_line=int(np.count_nonzero(~visible)),
     )
 
 
@@ -163,13 +181,15 @@ def _extend_line(dst: LineTrace, src: LineTrace) -> None:
 def pooled(runs: list[ScenarioRun]) -> ScenarioRun:
     """All scenarios' frames as one run (for the "all" rows)."""
     out = ScenarioRun("all", peers={name: PeerTrace() for name in runs[0].peers},
-                      line_peers={name: LineTrace() for name in runs[0].line_peers})
+                      line_peers={name: LineTrace() for name in runs[0].line_peers},
+                      camera_only=runs[0].camera_only)
     for run in runs:
         for group in ("truth", "ours"):
             for key, values in getattr(run, group).items():
                 getattr(out, group)[key].extend(values)
         out.verdict_usable.extend(run.verdict_usable)
         _extend(out.tokens, run.tokens)
+        _extend(out.rate, run.rate)
         out.process_s.extend(run.process_s)
         out.encode_s.extend(run.encode_s)
         for name, trace in run.peers.items():
@@ -286,6 +306,88 @@ def targets(per_scenario: list[Metrics], overall: Metrics) -> list[tuple[bool, s
     return out
 
 
+@dataclass(frozen=True)
+class Check:
+    """One scene target on one scene: ``applies`` False when the target excludes it."""
+
+    applies: bool
+    ok: bool = True
+    text: str = "n/a"
+
+
+def _mm(x: float) -> str:
+    return fmt(x, 1, 1e3)
+
+
+def _compare(value: float, limit: float, what: str = "", unit: str = "") -> Check:
+    """``value <= limit`` (NaN fails); the figures in mm/s unless ``unit`` says %."""
+    if not (math.isfinite(value) and math.isfinite(limit)):
+        return Check(True, False, f"fail: no estimate {what}".rstrip())
+    ok = value <= limit
+    shown = (fmt(value, 2, 100.0), fmt(limit, 1, 100.0)) if unit == "%" else (
+        _mm(value), _mm(limit))
+    return Check(True, ok, f"{'pass' if ok else 'fail'} {shown[0]}{unit} "
+                           f"{'<=' if ok else '>'} {shown[1]}{unit}{f' ({what})' if what else ''}")
+
+
+def scene_checks(m: Metrics) -> dict[str, Check]:
+    """The issue-15 targets on one scene, each where it applies.
+
+    Camera-only runs: fused velocity RMSE <= DIS median flow's (given the true altitude)
+    where the vehicle neither rolls nor pitches. Runs with attitude: fused <= half the best
+    peer's. Both: fused <= the better raw channel (tokens, line rate); supervisor agreement
+    >= 98 % where the light changes; line false positives <= 0.5 % of the frames without
+    the line (where there are some), recall >= 98 %.
+    """
+    vel = {k: v.rmse for k, v in m.velocity.items()}
+    ours = vel["ours"]
+    out: dict[str, Check] = {}
+    if m.camera_only:
+        out["fused <= DIS, camera-only"] = (
+            Check(False, text="n/a (roll/pitch)") if m.roll_pitch
+            else _compare(ours, CAMERA_ONLY_VS_DIS * vel["dis"], "DIS"))
+    else:
+        peers = {k: v for k, v in vel.items() if k not in OURS and math.isfinite(v)}
+        best = min(peers, key=peers.get) if peers else "none"
+        out["fused <= 1/2 best peer"] = _compare(
+            ours, ATTITUDE_VS_BEST_PEER * peers.get(best, math.nan),
+            f"{best} {_mm(peers.get(best, math.nan))}")
+    raw = {k: vel[k] for k in RAW if math.isfinite(vel[k])}
+    best_raw = min(raw, key=raw.get) if raw else "none"
+    out["fused <= best raw"] = _compare(ours, raw.get(best_raw, math.nan), best_raw)
+    out["supervisor >= 98 %"] = (
+        _at_least(m.supervisor_agreement, SUPERVISOR_AGREEMENT_MIN) if m.light_changes
+        else Check(False, text="n/a (light steady)"))
+    out["line FP <= 0.5 %"] = (
+        Check(False, text="n/a (line always in view)") if m.frames_without_line == 0
+        else _compare(m.false_positives, LINE_FP_MAX, f"of {m.frames_without_line}", "%"))
+    out["line recall >= 98 %"] = _at_least(m.recall, LINE_RECALL_MIN)
+    return out
+
+
+def _at_least(value: float, limit: float) -> Check:
+    """A fraction ``value >= limit`` (NaN fails), shown in %."""
+    ok = math.isfinite(value) and value >= limit
+    return Check(True, ok, f"{'pass' if ok else 'fail'} {fmt(value, 1, 100.0)} %")
+
+
+def scene_targets(per_scenario: list[Metrics]) -> str:
+    """The issue-15 targets per scene (a table) and, per target, how many scenes pass."""
+    checks = {m.name: scene_checks(m) for m in per_scenario}
+    names = list(next(iter(checks.values())))
+    rows = [[name] + [c[k].text for k in names] for name, c in checks.items()]
+    lines = [table(["scenario"] + names, rows), "\n"]
+    for k in names:
+        applied = [n for n, c in checks.items() if c[k].applies]
+        failed = [n for n in applied if not checks[n][k].ok]
+        if not applied:
+            lines.append(f"- {k}: no scene it applies to\n")
+            continue
+        lines.append(f"- {k}: {len(applied) - len(failed)} of {len(applied)} scenes pass"
+                     + (f"; fail: {', '.join(failed)}" if failed else "") + "\n")
+    return "".join(lines)
+
+
 def render(runs: list[ScenarioRun]) -> str:
     """The whole report: accuracy table, timing table and the targets."""
     per = [metrics(r) for r in runs]
@@ -295,8 +397,11 @@ def render(runs: list[ScenarioRun]) -> str:
     parts = [
         "## Accuracy\n\n",
         "ours = fused estimate (speed_ok), tokens = the raw token velocity (Measurement."
-        f"tokens.ok, unfused, a diagnostic); peers ({peers}) given the true altitude and true body "
-        "rates (derotated); velocity RMSE is of the 2-D body error over usable frames "
+        "tokens.ok, unfused, a diagnostic), rate = the line template's raw velocity "
+        f"(Measurement.rate.ok); peers ({peers}) given the true altitude"
+        + ("" if runs[0].camera_only else " and true body rates (derotated)")
+        + (", no attitude for anyone (camera-only)" if runs[0].camera_only else "")
+        + "; velocity RMSE is of the 2-D body error over usable frames "
         "with an estimate; availability over usable frames. Line columns without a name "
         f"are ours (line_ok); line peers ({', '.join(per[0].line_peers) or 'none'}) are "
         "given the true altitude and true image_usable, roll/pitch/slope ignored.\n\n",
@@ -309,4 +414,7 @@ def render(runs: list[ScenarioRun]) -> str:
         "\n## Targets\n\n",
     ]
     parts += [f"- {'MET' if ok else 'MISSED'}: {text}\n" for ok, text in targets(per, overall)]
+    parts += ["\n## Scene targets (issue 15, "
+              + ("camera-only" if runs[0].camera_only else "with attitude") + ")\n\n",
+              scene_targets(per)]
     return "".join(parts)

@@ -4,6 +4,9 @@ Each frame is rendered once (not timed) and handed to the pipeline, then to the 
 encoding of its estimate, then to each velocity peer and each line peer; each is timed
 with ``time.perf_counter``.
 OpenCV runs on one thread (``cv2.setNumThreads(1)``), restored afterwards.
+``--family 1|2|all`` picks the scene families (default all; 1 is the bench as it was),
+``--mode attitude|camera-only|both`` (``--camera-only`` = camera-only) what the pipeline
+and the peers are given; with more than one (family, mode) the report has one part each.
 """
 
 from __future__ import annotations
@@ -32,12 +35,17 @@ from companion.bench.traces import (
 from companion.config import Config, load_config
 from companion.pipeline import Pipeline
 from companion.sim import SCENARIOS, SyntheticScene
+from companion.sim.scenarios import MissingExtra, require_extra
 from companion.types import Attitude, Estimate, Frame
 from mavlink_bridge import messages
 
 DEFAULT_SCENARIOS = ("clear", "turbid", "caustics", "light_change", "line_loss", "slope",
                      "fast", "altitude_sweep", "wobble", "murk", "lamp_dimmed",
                      "gravel_drift", "yaw_turns", "sway_steps", "snow_mjpeg")
+FAMILIES = ("1", "2", "all")
+MODES = ("attitude", "camera-only", "both")
+
+
 def scenario_config(scene: SyntheticScene) -> Config:
     config = load_config(None)
     config = config.replace("camera", **dataclasses.asdict(scene.camera))
@@ -102,9 +110,12 @@ def run_scenario(name: str, n_frames: int, seed: int = 0, camera_only: bool = Fa
     encoder = MessageEncoder(config)
     peers: list[Peer] = [cls(scene.model) for cls in PEERS.values()]
     line_peers: list[HoughLine] = [cls(scene.model) for cls in LINE_PEERS.values()]
+    sc = scene.scenario
     run = ScenarioRun(name, peers={p.name: PeerTrace() for p in peers},
                       line_peers={p.name: LineTrace() for p in line_peers},
-                      scene_rss_mb=(rss_before, rss_after))
+                      scene_rss_mb=(rss_before, rss_after), family=sc.family,
+                      roll_pitch=sc.roll_pitch, light_changes=sc.light_changes,
+                      camera_only=camera_only)
     try:
         for i in range(n_frames):
             image, truth = scene.render(i)
@@ -125,6 +136,9 @@ def run_scenario(name: str, n_frames: int, seed: int = 0, camera_only: bool = Fa
             run.tokens.ok.append(m.tokens.ok)
             run.tokens.u.append(m.tokens.u)
             run.tokens.v.append(m.tokens.v)
+            run.rate.ok.append(m.rate.ok)
+            run.rate.u.append(m.rate.u)
+            run.rate.v.append(m.rate.v)
             rates = None if camera_only else (truth.p, truth.q, truth.r)
             for peer in peers:
                 t0 = time.perf_counter()
@@ -154,9 +168,12 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def scenario_names(spec: str) -> list[str]:
+def scenario_names(spec: str, family: str = "1") -> list[str]:
+    """The scenes of ``spec`` (comma-separated), else of ``family`` ("1", "2", "all")."""
     if not spec:
-        return [s for s in DEFAULT_SCENARIOS if s in SCENARIOS]
+        first = [s for s in DEFAULT_SCENARIOS if s in SCENARIOS]
+        second = [s for s, sc in SCENARIOS.items() if sc.family == 2]
+        return {"1": first, "2": second, "all": first + second}[family]
     names = [s.strip() for s in spec.split(",") if s.strip()]
     unknown = [s for s in names if s not in SCENARIOS]
     if unknown:
@@ -165,27 +182,46 @@ def scenario_names(spec: str) -> list[str]:
     return names
 
 
+def _modes(args: argparse.Namespace) -> list[bool]:
+    """camera_only per pass, from --mode (and --camera-only, which wins)."""
+    if getattr(args, "camera_only", False):
+        return [True]
+    mode = getattr(args, "mode", "attitude")
+    return {"attitude": [False], "camera-only": [True], "both": [False, True]}[mode]
+
+
 def main(args: argparse.Namespace) -> int:
     try:
-        names = scenario_names(getattr(args, "scenarios", ""))
-    except ValueError as e:
+        names = scenario_names(getattr(args, "scenarios", ""), getattr(args, "family", "1"))
+        for name in names:
+            require_extra(SCENARIOS[name])
+    except (ValueError, MissingExtra) as e:
         print(f"companion bench: {e}", file=sys.stderr)
         return 2
     n_frames = int(getattr(args, "frames", 300))
     if n_frames < 2:
         print("companion bench: --frames must be at least 2", file=sys.stderr)
         return 2
+    families = sorted({SCENARIOS[n].family for n in names})
+    groups: list[tuple[str, list]] = []
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        runs = []
-        for name in names:
-            print(f"bench: {name} ({n_frames} frames)", file=sys.stderr, flush=True)
-            runs.append(run_scenario(name, n_frames,
-                                     camera_only=bool(getattr(args, "camera_only", False))))
+        for camera_only in _modes(args):
+            mode = "camera-only" if camera_only else "with attitude"
+            for family in families:
+                runs = []
+                for name in (n for n in names if SCENARIOS[n].family == family):
+                    print(f"bench: {name} ({n_frames} frames, {mode})", file=sys.stderr,
+                          flush=True)
+                    runs.append(run_scenario(name, n_frames, camera_only=camera_only))
+                groups.append((f"family {family}, {mode}", runs))
     finally:
         cv2.setNumThreads(threads)
-    sys.stdout.write(report.render(runs))
+    for title, runs in groups:
+        if len(groups) > 1:
+            sys.stdout.write(f"# Scenes of {title}\n\n")
+        sys.stdout.write(report.render(runs) + ("\n" if len(groups) > 1 else ""))
     web_frames = int(getattr(args, "web_frames", min(n_frames, 50)))
     if web_frames >= 2:
         from companion.web.bench import measure, render
@@ -203,6 +239,9 @@ def main(args: argparse.Namespace) -> int:
         sys.stdout.flush()
     if not getattr(args, "no_plots", False):
         out = Path(getattr(args, "out", "bench_out"))
-        written = plots.write_all(runs, out)
+        written = []
+        for title, runs in groups:
+            sub = out / title.replace(", ", "_").replace(" ", "") if len(groups) > 1 else out
+            written += plots.write_all(runs, sub)
         print(f"bench: {len(written)} plots in {out}", file=sys.stderr)
     return 0

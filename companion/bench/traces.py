@@ -42,6 +42,7 @@ class ScenarioRun:
     ours: dict[str, list] = field(default_factory=lambda: {k: [] for k in OURS_FIELDS})
     verdict_usable: list[bool] = field(default_factory=list)
     tokens: PeerTrace = field(default_factory=PeerTrace)  # the raw token velocity, unfused
+    rate: PeerTrace = field(default_factory=PeerTrace)  # the line template's, unfused
     peers: dict[str, PeerTrace] = field(default_factory=dict)
     line_peers: dict[str, LineTrace] = field(default_factory=dict)
     process_s: list[float] = field(default_factory=list)  # pipeline.process per frame
@@ -49,6 +50,10 @@ class ScenarioRun:
     stage_seconds: dict[str, float] = field(default_factory=dict)
     peak_rss_mb: float = float("nan")
     scene_rss_mb: tuple[float, float] = (float("nan"), float("nan"))  # peak before/after scene
+    family: int = 1  # the scene's (companion.sim.scenarios)
+    roll_pitch: bool = False  # the vehicle rolls or pitches in the scene
+    light_changes: bool = False  # the light level changes in the scene
+    camera_only: bool = False  # neither we nor the peers had the attitude
 
     @property
     def n_frames(self) -> int:

@@ -138,12 +138,16 @@ class SyntheticSource:
 
     def __init__(self, scenario: str, service: ServiceParams, seed: int = 0) -> None:
         from companion.sim import SCENARIOS, SyntheticScene
+        from companion.sim.scenarios import MissingExtra
 
         if scenario not in SCENARIOS:
             raise SourceError(
                 f"synthetic:{scenario}: unknown scenario; known: {', '.join(SCENARIOS)}"
             )
-        self.scene = SyntheticScene(scenario, seed=seed)
+        try:
+            self.scene = SyntheticScene(scenario, seed=seed)
+        except MissingExtra as e:
+            raise SourceError(f"synthetic:{scenario}: {e}") from None
         self.name = f"synthetic:{scenario}"
         self.fps = self.scene.fps
         self.finished = False
