@@ -58,6 +58,8 @@ def test_metrics_definitions():
                     line_angle_rad=[0.0, 0.0, nan, nan], supervisor_ok=[True, True, False, True])
     run.verdict_usable[:] = [True, True, True, True]
     run.tokens = PeerTrace([False] * 4, [nan] * 4, [nan] * 4, 0.1)
+    run.rate = PeerTrace([True, False, True, False], [0.02, nan, 7.0, nan], [0.0, nan, 0.0, nan],
+                         0.1)
     run.line_peers["hough"] = LineTrace([True, False, True, True], [0.1, nan, 0.0, 0.24],
                                         [0.02, nan, 0.0, 0.1 - 2 * math.pi], 0.008)
     run.process_s[:] = run.encode_s[:] = [0.01] * 4
@@ -68,6 +70,7 @@ def test_metrics_definitions():
     assert m.velocity["dis"].rmse == pytest.approx(0.1)
     assert m.velocity["dis"].fps == pytest.approx(20.0)
     assert math.isnan(m.velocity["tokens"].rmse) and m.velocity["tokens"].availability == 0
+    assert m.velocity["rate"].rmse == pytest.approx(0.02)  # frame 2 is not usable
     assert m.altitude_rmse == pytest.approx(0.1 / math.sqrt(3))
     assert m.offset_rmse == pytest.approx(0.03)
     assert m.recall == 0.5 and m.false_positives == 0.5
@@ -138,3 +141,46 @@ def test_bench_camera_only_beats_dis_given_the_true_altitude():
     m = metrics(run_scenario("clear", 90, camera_only=True))
     assert m.velocity["ours"].availability > 0.95
     assert m.velocity["ours"].rmse < m.velocity["dis"].rmse
+
+
+def _scene(camera_only: bool, name: str = "s", roll_pitch: bool = False,
+           light_changes: bool = False, ours: float = 0.002, fp: float = 0.0,
+           without_line: int = 0, recall: float = 1.0, agreement: float = 1.0):
+    from companion.bench.report import Metrics, Velocity
+
+    rmse = {"ours": ours, "tokens": 0.003, "rate": 0.010, "dis": 0.0028, "phase": 0.006,
+            "lk": nan}
+    return Metrics(
+        name=name, n_frames=300, velocity={k: Velocity(v, 1.0, 100.0) for k, v in rmse.items()},
+        altitude_rmse=0.001, offset_rmse=0.003, angle_rmse=0.003, recall=recall,
+        false_positives=fp, supervisor_agreement=agreement, usable_agreement=1.0,
+        stage_ms={}, encode_ms=0.0, latency_p50_ms=1.0, latency_p99_ms=1.0, peak_rss_mb=1.0,
+        roll_pitch=roll_pitch, light_changes=light_changes, camera_only=camera_only,
+        frames_without_line=without_line)
+
+
+def test_scene_checks_apply_the_issue_targets_where_they_belong():
+    from companion.bench.report import scene_checks, scene_targets
+
+    cam = scene_checks(_scene(True))
+    assert cam["fused <= DIS, camera-only"].ok  # 2.0 <= 2.8 mm/s
+    assert "pass 2.0 <= 2.8 (DIS)" == cam["fused <= DIS, camera-only"].text
+    assert not scene_checks(_scene(True, ours=0.0029))["fused <= DIS, camera-only"].ok
+    assert not scene_checks(_scene(True, roll_pitch=True))["fused <= DIS, camera-only"].applies
+    att = scene_checks(_scene(False))  # half the best peer (DIS 2.8; LK gave none): 1.4
+    assert "fused <= DIS, camera-only" not in att
+    half = att["fused <= 1/2 best peer"]
+    assert not half.ok and "(dis 2.8)" in half.text
+    assert scene_checks(_scene(False, ours=0.0014))["fused <= 1/2 best peer"].ok
+    assert att["fused <= best raw"].ok and "(tokens)" in att["fused <= best raw"].text
+    assert not scene_checks(_scene(False, ours=0.0031))["fused <= best raw"].ok
+    assert not att["supervisor >= 98 %"].applies and not att["line FP <= 0.5 %"].applies
+    light = scene_checks(_scene(False, light_changes=True, agreement=0.97))
+    assert light["supervisor >= 98 %"].applies and not light["supervisor >= 98 %"].ok
+    line = scene_checks(_scene(False, fp=0.006, without_line=170, recall=0.985))
+    assert not line["line FP <= 0.5 %"].ok and "of 170" in line["line FP <= 0.5 %"].text
+    assert line["line recall >= 98 %"].ok
+    assert not scene_checks(_scene(False, recall=nan))["line recall >= 98 %"].ok
+    text = scene_targets([_scene(False), _scene(False, "t", ours=0.0014)])
+    assert "- fused <= 1/2 best peer: 1 of 2 scenes pass; fail: s" in text
+    assert "- supervisor >= 98 %: no scene it applies to" in text

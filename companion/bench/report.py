@@ -373,13 +373,13 @@ def _at_least(value: float, limit: float) -> Check:
 
 def scene_targets(per_scenario: list[Metrics]) -> str:
     """The issue-15 targets per scene (a table) and, per target, how many scenes pass."""
-    checks = {m.name: scene_checks(m) for m in per_scenario}
-    names = list(next(iter(checks.values())))
-    rows = [[name] + [c[k].text for k in names] for name, c in checks.items()]
+    checks = [(m.name, scene_checks(m)) for m in per_scenario]
+    names = list(checks[0][1])
+    rows = [[name] + [c[k].text for k in names] for name, c in checks]
     lines = [table(["scenario"] + names, rows), "\n"]
     for k in names:
-        applied = [n for n, c in checks.items() if c[k].applies]
-        failed = [n for n in applied if not checks[n][k].ok]
+        applied = [(n, c[k]) for n, c in checks if c[k].applies]
+        failed = [n for n, check in applied if not check.ok]
         if not applied:
             lines.append(f"- {k}: no scene it applies to\n")
             continue
