@@ -144,6 +144,7 @@ def test_h264_at_camera_bit_rates():
     assert np.mean(low_psnr) < np.mean(psnr[:gop]) - 1.5
     fresh = _still("grass_h264", h264_gop=gop)
     assert np.array_equal(fresh.render(gop + 3)[0], frames[gop + 3])
+    assert np.array_equal(fresh.render(gop + 7)[0], frames[gop + 7])  # skipped 4 frames
     assert np.array_equal(fresh.render(2)[0], frames[2])  # backwards: from keyframe 0
 
 

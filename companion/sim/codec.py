@@ -6,9 +6,10 @@ second VBV buffer (``vbv-maxrate`` = ``vbv-bufsize`` = the bit rate), x264's ``v
 preset with ``zerolatency`` (one packet out per frame in), decoded by FFmpeg's h264
 decoder to BGR. The encoder holds state (reference frames, rate control), so each group
 of pictures is encoded by a fresh encoder from its keyframe: in-order rendering encodes
-each frame once; ``frame(i)`` out of order re-encodes from the keyframe at or before
-``i``. Either way frame ``i`` comes out identical (x264 on one thread is deterministic),
-so the scene's render(i) stays a pure function of (seed, i).
+each frame once; a skip forward within the group encodes the skipped frames; any other
+jump re-encodes from the keyframe at or before ``i``. Either way frame ``i`` comes out
+identical (x264 on one thread is deterministic), so the scene's render(i) stays a pure
+function of (seed, i).
 """
 
 from __future__ import annotations
@@ -70,10 +71,13 @@ class H264Stream:
         """Frame ``index`` as decoded; ``image`` is it before the codec, ``raw(j)`` gives
         frame ``j`` before the codec when the group has to be encoded from its keyframe."""
         start = index - index % self.gop
-        if index == start or self._next != index:
+        if self._next is not None and start < self._next <= index:
+            first = self._next  # the open encoder is in this group, not past the frame
+        else:
             self._open()
-            for j in range(start, index):
-                self._code(j, raw(j))
+            first = start
+        for j in range(first, index):
+            self._code(j, raw(j))
         out = self._code(index, image)
         if out is None:
             raise RuntimeError("the H.264 decoder returned no frame for its packet")
