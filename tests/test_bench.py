@@ -164,13 +164,13 @@ def test_scene_checks_apply_the_issue_targets_where_they_belong():
 
     cam = scene_checks(_scene(True))
     assert cam["fused <= DIS, camera-only"].ok  # 2.0 <= 2.8 mm/s
-    assert "pass 2.0 <= 2.8 (DIS)" == cam["fused <= DIS, camera-only"].text
+    assert "pass 2.00 <= 2.80 (DIS)" == cam["fused <= DIS, camera-only"].text
     assert not scene_checks(_scene(True, ours=0.0029))["fused <= DIS, camera-only"].ok
     assert not scene_checks(_scene(True, roll_pitch=True))["fused <= DIS, camera-only"].applies
     att = scene_checks(_scene(False))  # half the best peer (DIS 2.8; LK gave none): 1.4
     assert "fused <= DIS, camera-only" not in att
     half = att["fused <= 1/2 best peer"]
-    assert not half.ok and "(dis 2.8)" in half.text
+    assert not half.ok and "(dis 2.80)" in half.text
     assert scene_checks(_scene(False, ours=0.0014))["fused <= 1/2 best peer"].ok
     assert att["fused <= best raw"].ok and "(tokens)" in att["fused <= best raw"].text
     assert not scene_checks(_scene(False, ours=0.0031))["fused <= best raw"].ok

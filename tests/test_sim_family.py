@@ -51,6 +51,15 @@ def test_the_family_covers_the_issue():
     assert any(p.noise_sigma >= 8 for p in pt)
 
 
+@pytest.mark.parametrize("name", sorted(FAMILY_2))
+def test_the_truth_velocity_never_jumps(name):
+    """Each step is of the acceleration, not of the velocity: between 10 ms samples the
+    body velocity changes at most at 1 m/s^2 (manoeuvres and the turns' rotation of it)."""
+    motion = SyntheticScene(name).motion
+    uv = np.array([motion.rates(x)[0][:2] for x in np.arange(0.0, 10.0, 0.01)])
+    assert np.abs(np.diff(uv, axis=0)).max() / 0.01 < 1.0
+
+
 def test_a_scene_leaves_the_line_for_stretches():
     scene = SyntheticScene("brick_offline")
     visible = np.array([scene.truth(i).line_visible for i in range(0, 300, 3)])

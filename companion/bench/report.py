@@ -316,7 +316,7 @@ class Check:
 
 
 def _mm(x: float) -> str:
-    return fmt(x, 1, 1e3)
+    return fmt(x, 2, 1e3)
 
 
 def _compare(value: float, limit: float, what: str = "", unit: str = "") -> Check:

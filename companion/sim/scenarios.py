@@ -333,7 +333,7 @@ _FAMILY_2 = [
         trajectory=Trajectory(
             surge_mps=0.2, surge_amp_mps=0.0, sway_amp_m=0.0, yaw_amp_rad=0.0,
             surge_steps=((1.0, 0.5, 0.3), (3.5, 0.5, -0.3), (6.0, 0.5, 0.3), (8.5, 0.5, -0.3)),
-            excursions=((2.0, 3.5, 0.12), (5.0, 6.5, -0.12)), excursion_ramp_s=1.0,
+            excursions=((2.0, 4.0, 0.12), (5.0, 7.0, -0.12)), excursion_ramp_s=1.0,
             yaw_turns=((1.5, 3.25, float(_deg(20))), (6.5, 8.25, float(_deg(-20)))),
             altitude_m=0.8, altitude_amp_m=0.1, altitude_period_s=8.0),
         texture="photo:gravel", **_F2,
@@ -376,8 +376,8 @@ _FAMILY_2 = [
         trajectory=Trajectory(surge_mps=0.3, surge_amp_mps=0.06, surge_period_s=6.0,
                               sway_amp_m=0.05, sway_period_s=5.0, yaw_amp_rad=float(_deg(8)),
                               yaw_period_s=7.0, altitude_m=0.8, altitude_amp_m=0.1,
-                              excursions=((1.0, 4.5, 0.85), (6.0, 9.5, -0.85)),
-                              excursion_ramp_s=1.5),
+                              excursions=((0.5, 4.8, 0.75), (5.2, 9.5, -0.75)),
+                              excursion_ramp_s=2.0),
         texture="photo:brick", **_F2,
     ),
 ]
