@@ -53,6 +53,11 @@ class LineParams:
     threshold_floor: float = param(
         8.0, "... and by at least this many grey levels (step B)", lo=0.0, hi=255.0
     )
+    threshold_floor_frac: float = param(
+        0.09, "... or by this fraction of the frame's median local mean if that is less "
+        "(a dimmed lamp or a lower gain scales the patches' contrast down with it)",
+        lo=0.0, hi=1.0,
+    )
     kernel_px: int = param(
         3, "side of the square structuring element of step C, working-scale pixels",
         lo=3, hi=9,
@@ -553,6 +558,7 @@ class LineDetector:
         self.misses = 0
         self._moments: np.ndarray | None = None  # step I b accumulator
         self._line: Line | None = None  # corrected line (step I)
+        self.floor = self.params.threshold_floor  # this frame's contrast floor, grey levels
         self.centroids = np.empty((0, 2))  # last frame's centroids, undistorted pixels
         self.flags = np.zeros(0, bool)  # ... and which were in the zone
 
@@ -573,14 +579,16 @@ class LineDetector:
         ridge = min(p.ridge_px * s, RIDGE_PATCH_FRAC * p.patch_length_m * px_per_m)
         grey = strip_ridges(grey, ridge)
         stats = local_stats(grey, int(round(p.threshold_window_m * px_per_m)))
-        mask = threshold_speckles(grey, stats, p.threshold_k, p.threshold_floor)  # B
+        self.floor = floor = min(p.threshold_floor,
+                                 p.threshold_floor_frac * float(np.median(stats.mean)))
+        mask = threshold_speckles(grey, stats, p.threshold_k, floor)  # B
         mask = morphological_filter(mask, p.kernel_px)  # C
         expected = p.patch_length_m * p.patch_width_m * px_per_m**2
         cents, areas = speckle_contours(  # D, E, F
             mask, (p.area_min_frac * expected, p.area_max_frac * expected), p.compactness_min
         )
         axes = rope_axes(grey, stats, cents, 0.5 * p.patch_period_m * px_per_m,
-                         p.rope_k, p.threshold_floor, p.rope_ratio)
+                         p.rope_k, floor, p.rope_ratio)
         on_rope = axes.any(axis=1)
         cents, areas, axes = cents[on_rope], areas[on_rope], axes[on_rope]
         if len(cents) < p.min_contours:
@@ -651,7 +659,7 @@ class LineDetector:
         und = e0 + np.linspace(0.0, 1.0, n)[:, None] * (e1 - e0)
         ws = (self._distorted(und) + 0.5) * p.scale - 0.5
         rope, stations = rope_points(grey, ws, line.normal, side_px, p.rope_ratio,
-                                     p.threshold_floor, stats.black)
+                                     self.floor, stats.black)
         if len(rope) < 2:
             return np.empty((0, 2)), 0.0
         xn = self.camera.normalize((rope + 0.5) / p.scale - 0.5)
