@@ -92,7 +92,7 @@ class LineParams:
         2, "fewest contours for a fix (step E); the fit needs one pair (step H)", lo=2, hi=50
     )
     min_span: float = param(
-        0.25, "shortest stretch of line between the outermost centroids used, as a fraction "
+        0.3, "shortest stretch of line between the outermost centroids used, as a fraction "
         "of the image height: a line just cutting a corner is not reported", lo=0.0, hi=1.0,
     )
     acquire_inliers: int = param(
@@ -331,21 +331,25 @@ def rope_points(grey: np.ndarray, centre_ws: np.ndarray, normal_ws: np.ndarray,
     on a dark band about the rope's width. The rope's centre at that station is the mean
     of its rope offsets. On the patterned line the rope covers (period - patch length) /
     period of the stretch (two thirds); a chain of caustic blobs, or bright speckles on
-    the bare seabed, has no dark band running along it. Returns the rope centres (K, 2)
-    and the number of stations inside the image.
+    the bare seabed, has no dark band running along it. Where one side lies beyond the
+    frame's edge (the line running along it) the other side alone is compared. Returns the
+    rope centres (K, 2) and the number of stations inside the image.
     """
     h, w = grey.shape
     reach = max(1, int(side_px / 2))
     off = np.arange(-reach, reach + 1, dtype=float)
     c = centre_ws[:, None, :] + off[None, :, None] * normal_ws  # (M, O, 2)
     pts = np.stack((c, c + side_px * normal_ws, c - side_px * normal_ws))  # (3, M, O, 2)
-    inside = ((pts[..., 0] >= 0) & (pts[..., 0] <= w - 1) & (pts[..., 1] >= 0)
-              & (pts[..., 1] <= h - 1)).all(axis=(0, 2))
+    within = ((pts[..., 0] >= 0) & (pts[..., 0] <= w - 1) & (pts[..., 1] >= 0)
+              & (pts[..., 1] <= h - 1)).all(axis=2)  # (3, M)
+    inside = within[0] & (within[1] | within[2])
     if inside.sum() < 4:
         return np.empty((0, 2)), 0
-    p = np.rint(pts[:, inside]).astype(int)
+    p = np.rint(np.clip(pts[:, inside], 0, (w - 1, h - 1))).astype(int)
     g = grey[p[..., 1], p[..., 0]].astype(np.float32) - np.float32(black)
-    side = np.minimum(g[1], g[2])
+    big = np.float32(np.inf)
+    side = np.minimum(np.where(within[1, inside, None], g[1], big),
+                      np.where(within[2, inside, None], g[2], big))
     rope = (g[0] < ratio * side) & (g[0] < side - floor)  # (M', O)
     count = rope.sum(axis=1)
     found = count > 0
