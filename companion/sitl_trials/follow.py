@@ -30,9 +30,9 @@ def follow_until_stopped(g, timeout_s: float = 150.0, hold_s: float = 8.0
                          ) -> tuple[float, float]:
     """GUIDED, then wait until the companion has been holding for ``hold_s`` on a lost
     line (the line's end) after having moved, or ``timeout_s``."""
+    t0 = time.monotonic()  # before the request: the companion's "started" may come first
     if not g.set_mode("GUIDED", timeout=5.0):
         raise RuntimeError("GUIDED refused")
-    t0 = time.monotonic()
     moved = False
     while time.monotonic() - t0 < timeout_s:
         s = g.samples[-1]
