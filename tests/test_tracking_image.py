@@ -59,3 +59,27 @@ def test_bright_ridge_ratio_tells_caustics_from_texture():
                                   / 0.08) ** 2))
     lit = np.clip(tex * folds, 0, 255).astype(np.uint8)
     assert bright_ridge_ratio(lit) > 1.3
+
+
+def test_a_bright_particle_is_clipped_and_a_plain_texture_kept():
+    """A marine-snow particle (Gaussian, sigma 4 px, 60 levels) on a texture of std 4
+    is cut to about the texture's median + 2 robust deviations (the particle widens them
+    a little); the texture alone, and the same
+    texture with a dark mark of the same size (the rope), pass unchanged."""
+    from companion.vision.tracking_image import bright_intruder, clip_bright_tail
+
+    rng = np.random.default_rng(3)
+    texture = (100.0 + 4.0 * rng.standard_normal((3, 40, 40))).astype(np.float32)
+    yy, xx = np.mgrid[:40, :40]
+    blob = (60.0 * np.exp(-((xx - 20) ** 2 + (yy - 18) ** 2) / 32.0)).astype(np.float32)
+    windows = texture.copy()
+    windows[1] += blob
+    windows[2] -= blob
+    assert bright_intruder(windows, 1.5).tolist() == [False, True, False]
+    out = clip_bright_tail(windows, 2.0, 1.5)
+    np.testing.assert_array_equal(out[0], windows[0])
+    np.testing.assert_array_equal(out[2], windows[2])
+    assert windows[1].max() > 150.0
+    assert 100.0 + 4.0 < out[1].max() < 100.0 + 4.0 * 4.0
+    assert np.mean(out[1] != windows[1]) < 0.25  # the texture around it is kept
+    np.testing.assert_array_equal(clip_bright_tail(windows, 0.0, 1.5), windows)

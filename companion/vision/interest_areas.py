@@ -10,7 +10,8 @@ weak peak or one on the search border, on leaving the image or meeting a laser s
 spots stay still while the seabed moves); the template is cut again each frame, so a pair
 spans one interval. Both run at full resolution on :mod:`companion.vision.tracking_image`
 (added to the paper), whose caustic filters are on only while the frame shows caustics, as
-elsewhere they only cost fine texture.
+elsewhere they only cost fine texture, and whose windows with a bright intruder (marine
+snow) are clipped.
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ from companion.vision import correlation
 from companion.vision.camera import CameraModel
 from companion.vision.pyramid import downscale
 from companion.vision.tracking_image import (
+    bright_intruder,
     bright_ridge_ratio,
+    clip_bright_tail,
     tracked_channel,
     tracking_image,
     tracking_windows,
@@ -53,6 +56,14 @@ class TokenParams:
         1.25, "the opening and high-pass are used while the frame's bright/dark fine-detail "
         "ratio exceeds this (caustics add bright ridges only; switching on above +0.05, "
         "off below -0.05); 0 = always", lo=0.0, hi=100.0,
+    )
+    snow_clip_k: float = param(
+        2.0, "a window whose bright tail outweighs its dark one (marine snow) is clipped at "
+        "its median + this many robust deviations; 0 = off", lo=0.0, hi=100.0,
+    )
+    snow_asymmetry: float = param(
+        1.5, "... outweighs: its 99th percentile lies this many times as far above the "
+        "median as its 1st lies below", lo=1.0, hi=100.0,
     )
     grid_cols: int = param(5, "sub-images across the image", lo=1, hi=32)
     grid_rows: int = param(4, "sub-images down the image", lo=1, hi=32)
@@ -178,9 +189,12 @@ class TokenTracker:
         return (p.ridge_px, p.highpass_px) if self.caustics else (0, 0)
 
     def _windows_of(self, image_bgr: np.ndarray, corners: np.ndarray, side: int) -> np.ndarray:
-        """The tracking image on square windows of ``side`` at ``corners`` (N, 2)."""
-        return tracking_windows(image_bgr, corners, (side, side), *self._filters(),
-                                channel=self.params.channel)
+        """The tracking image on square windows of ``side`` at ``corners`` (N, 2), the
+        ones with a bright intruder clipped (:func:`clip_bright_tail`)."""
+        p = self.params
+        windows = tracking_windows(image_bgr, corners, (side, side), *self._filters(),
+                                   channel=p.channel)
+        return clip_bright_tail(windows, p.snow_clip_k, p.snow_asymmetry)
 
     def _small_channel(self, image_bgr: np.ndarray) -> np.ndarray:
         """The tracked channel averaged and sub-sampled by S (eq. 9)."""
@@ -276,7 +290,8 @@ class TokenTracker:
         frames only, on the detection image; in each free sub-image the sub-sampled pixel
         of highest variance above the threshold wins, skipping places too near another
         token (inhibition) or a spot. The templates are then cut from the tracking image;
-        a flat one is refused and its sub-image waits for the next search.
+        a flat one, or one holding a bright intruder (marine snow), is refused and its
+        sub-image waits for the next search.
         """
         p = self.params
         s, t = p.subsample, self._t
@@ -311,8 +326,11 @@ class TokenTracker:
         if not len(new):
             return
         corners = np.floor(new - (t - 1) / 2 + 0.5).astype(int)
-        templates = self._windows_of(image_bgr, corners, t)
+        raw = tracking_windows(image_bgr, corners, (t, t), *self._filters(), channel=p.channel)
+        templates = clip_bright_tail(raw, p.snow_clip_k, p.snow_asymmetry)
         flat = templates.reshape(len(new), -1).std(axis=1) < p.min_template_std
+        if p.snow_clip_k > 0:  # a particle is no token: it drifts unlike the seabed
+            flat |= bright_intruder(raw, p.snow_asymmetry)
         self._templates = np.concatenate((self._templates, templates[~flat]))
         self._pos = np.vstack((self._pos, corners[~flat] + (t - 1) / 2))
         self._vel = np.vstack((self._vel, np.full((int((~flat).sum()), 2), np.nan)))

@@ -9,7 +9,7 @@ the folds — and keeps the dark marks, and (4) a box high-pass (``highpass_px``
 the remaining glow and slow light changes. :func:`tracking_windows` gives exactly the whole
 image's values on a set of windows (what the tokens need), gathered with a
 :func:`filter_margin` into one mosaic row so that the filters run once (OpenCV's filters
-cost per row).
+cost per row); :func:`clip_bright_tail` then bounds marine snow within each window.
 """
 
 from __future__ import annotations
@@ -108,3 +108,40 @@ def tracking_windows(image: np.ndarray, corners: np.ndarray, size: tuple[int, in
         mosaic = tracked_channel(mosaic, channel)
     out = _filter(mosaic, ridge_px, highpass_px).reshape(bh, n, bw).transpose(1, 0, 2)
     return out[:, m:m + h, m:m + w]
+
+
+def bright_intruder(windows: np.ndarray, asymmetry: float) -> np.ndarray:
+    """Which windows (N, h, w) have a bright tail ``asymmetry`` times longer than their
+    dark one (99th and 1st percentiles against the median): see :func:`clip_bright_tail`."""
+    flat = np.asarray(windows, np.float32).reshape(len(windows), -1)
+    if len(flat) == 0:
+        return np.zeros(0, bool)
+    lo, med, hi = np.percentile(flat, [1.0, 50.0, 99.0], axis=1)
+    return hi - med > asymmetry * (med - lo)
+
+
+def clip_bright_tail(windows: np.ndarray, k: float, asymmetry: float) -> np.ndarray:
+    """Windows (N, h, w) whose bright tail outweighs their dark one, clipped at
+    ``median + k * 1.4826 MAD``; the others unchanged (a new array either way).
+
+    Notes
+    -----
+    Marine snow is bright, out of focus and drifts unlike the seabed: a particle inside a
+    token's window pulls its correlation peak with it while the token still agrees well
+    enough with the others to stay an inlier. A seabed's texture (and the line's white
+    patches on the dark rope) spreads about as far below the window's median as above;
+    a window whose 99th percentile lies more than ``asymmetry`` times as far above the
+    median as its 1st lies below holds a bright intruder, and clipping it keeps the
+    texture while flattening the particle. ``k`` = 0 turns this off.
+    """
+    out = np.array(windows, dtype=np.float32, copy=True)
+    if k <= 0 or len(out) == 0:
+        return out
+    flat = out.reshape(len(out), -1)
+    med = np.median(flat, axis=1)
+    mad = 1.4826 * np.median(np.abs(flat - med[:, None]), axis=1)
+    bright = bright_intruder(out, asymmetry)
+    if bright.any():
+        top = (med + k * np.maximum(mad, 0.5))[bright]
+        out[bright] = np.minimum(out[bright], top[:, None, None])
+    return out
