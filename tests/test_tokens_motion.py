@@ -302,8 +302,8 @@ def test_caustic_filters_follow_the_scene_and_a_switch_restarts_the_tokens():
     clear, caustics = sim.SyntheticScene("clear", seed=0), sim.SyntheticScene("caustics", seed=0)
     tr = TokenTracker(TokenParams(), CameraModel(clear.camera))
     tr.update(clear.render(0)[0])
-    # 20 sub-images; the line's white patches make a bright tail, so the one or two on the
-    # line get no token (refused as marine snow would be)
+    # 20 sub-images; those whose best template has a bright tail (the line's white
+    # patches, pale grains) get no token, refused as marine snow would be (17 without)
     assert len(tr.update(clear.render(1)[0])) >= 10 and tr.caustics is False
     assert len(tr.update(caustics.render(40)[0])) == 0 and tr.caustics  # restarted ...
     assert len(tr.positions) >= 12  # ... with new tokens at once

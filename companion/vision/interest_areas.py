@@ -65,6 +65,11 @@ class TokenParams:
         1.5, "... outweighs: its 99th percentile lies this many times as far above the "
         "median as its 1st lies below", lo=1.0, hi=100.0,
     )
+    snow_refuse_asymmetry: float = param(
+        2.0, "a new token's template whose bright tail outweighs its dark one this many "
+        "times is refused (marine snow; pale stones and the line's patches reach ~1.5)",
+        lo=1.0, hi=100.0,
+    )
     grid_cols: int = param(5, "sub-images across the image", lo=1, hi=32)
     grid_rows: int = param(4, "sub-images down the image", lo=1, hi=32)
     template_px: int = param(32, "token (template) side, pixels", lo=8, hi=128)
@@ -330,7 +335,7 @@ class TokenTracker:
         templates = clip_bright_tail(raw, p.snow_clip_k, p.snow_asymmetry)
         flat = templates.reshape(len(new), -1).std(axis=1) < p.min_template_std
         if p.snow_clip_k > 0:  # a particle is no token: it drifts unlike the seabed
-            flat |= bright_intruder(raw, p.snow_asymmetry)
+            flat |= bright_intruder(raw, p.snow_refuse_asymmetry)
         self._templates = np.concatenate((self._templates, templates[~flat]))
         self._pos = np.vstack((self._pos, corners[~flat] + (t - 1) / 2))
         self._vel = np.vstack((self._vel, np.full((int((~flat).sum()), 2), np.nan)))
