@@ -380,7 +380,7 @@ def test_tcp_reset_refused_and_stalled_reconnects_with_bounded_memory(tmp_path, 
                       f"tcp:127.0.0.1:{ap.port}")
         assert wait_for(lambda: ap.conns and ap.conns[0].get("DISTANCE_SENSOR", 0) > 10,
                         40.0, 0.1), svc.stderr[-3000:]
-        rss0 = rss_kb(svc.proc.pid)
+        rss0 = rss_peak_kb(svc.proc.pid, 2.0)  # peak to peak: see rss_peak_kb
         ap.unlisten()
         ap.reset()  # connection reset by peer, and nobody listens for 3 s
         sleep_until(time.monotonic() + 3.0, svc)
@@ -389,8 +389,8 @@ def test_tcp_reset_refused_and_stalled_reconnects_with_bounded_memory(tmp_path, 
                         > 10, 10.0, 0.1), svc.stderr[-3000:]
         assert ap.conns[1].get("HEARTBEAT", 0) >= 1
         ap.reading.clear()  # the peer stops reading: the socket buffers fill up
-        sleep_until(time.monotonic() + 4.0, svc)
-        rss_stalled = rss_kb(svc.proc.pid)
+        sleep_until(time.monotonic() + 2.0, svc)
+        rss_stalled = rss_peak_kb(svc.proc.pid, 2.0)
         before = sum(ap.conns[-1].values())
         ap.reading.set()
         assert wait_for(lambda: sum(ap.conns[-1].values()) > before + 100, 10.0, 0.1)
