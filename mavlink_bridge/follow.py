@@ -39,6 +39,10 @@ def mode_name(custom_mode: int | None) -> str:
     return SUB_MODES.get(custom_mode, f"mode {custom_mode}")
 
 
+def wrap_pi(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
 def position_target(target: tuple[int, int], cmd: FollowCommand, time_boot_ms: int,
                     heading_now: float,
                     hold_position: tuple[float, float, float] | None = None
@@ -70,11 +74,11 @@ def position_target(target: tuple[int, int], cmd: FollowCommand, time_boot_ms: i
         heading = cmd.heading_rad if math.isfinite(cmd.heading_rad) else heading_now
         mask = IGNORE_VEL | IGNORE_ACC | IGNORE_YAW_RATE | (
             0 if math.isfinite(heading) else IGNORE_YAW)
-        yaw = (heading + math.pi) % (2.0 * math.pi) - math.pi if math.isfinite(heading) else 0.0
         x, y, z = hold_position
         return mavlink2.MAVLink_set_position_target_local_ned_message(
             time_boot_ms & 0xFFFFFFFF, target[0], target[1], mavlink2.MAV_FRAME_LOCAL_NED,
-            mask, float(x), float(y), float(z), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(yaw), 0.0)
+            mask, float(x), float(y), float(z), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            float(wrap_pi(heading)) if math.isfinite(heading) else 0.0, 0.0)
     vx, vy, vz = (cmd.u, cmd.v, 0.0) if hold else (cmd.u, cmd.v, cmd.w)
     yaw = yaw_rate = 0.0
     if hold:
@@ -88,7 +92,7 @@ def position_target(target: tuple[int, int], cmd: FollowCommand, time_boot_ms: i
         yaw_rate = max(abs(cmd.yaw_rate_rps), MIN_SLEW_RPS)
     else:
         yaw_rate, mask = cmd.yaw_rate_rps, mask | IGNORE_YAW
-    yaw = (yaw + math.pi) % (2.0 * math.pi) - math.pi
+    yaw = wrap_pi(yaw)
     return mavlink2.MAVLink_set_position_target_local_ned_message(
         time_boot_ms & 0xFFFFFFFF, target[0], target[1], mavlink2.MAV_FRAME_BODY_NED, mask,
         0.0, 0.0, 0.0, float(vx), float(vy), float(vz), 0.0, 0.0, 0.0, float(yaw),

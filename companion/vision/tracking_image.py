@@ -110,14 +110,17 @@ def tracking_windows(image: np.ndarray, corners: np.ndarray, size: tuple[int, in
     return out[:, m:m + h, m:m + w]
 
 
+def _tails(flat: np.ndarray, asymmetry: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per row: whether its bright tail is ``asymmetry`` times its dark one, and its median."""
+    lo, med, hi = np.percentile(flat, [1.0, 50.0, 99.0], axis=1)
+    return hi - med > asymmetry * (med - lo), med
+
+
 def bright_intruder(windows: np.ndarray, asymmetry: float) -> np.ndarray:
     """Which windows (N, h, w) have a bright tail ``asymmetry`` times longer than their
     dark one (99th and 1st percentiles against the median): see :func:`clip_bright_tail`."""
     flat = np.asarray(windows, np.float32).reshape(len(windows), -1)
-    if len(flat) == 0:
-        return np.zeros(0, bool)
-    lo, med, hi = np.percentile(flat, [1.0, 50.0, 99.0], axis=1)
-    return hi - med > asymmetry * (med - lo)
+    return _tails(flat, asymmetry)[0] if len(flat) else np.zeros(0, bool)
 
 
 def clip_bright_tail(windows: np.ndarray, k: float, asymmetry: float) -> np.ndarray:
@@ -138,10 +141,10 @@ def clip_bright_tail(windows: np.ndarray, k: float, asymmetry: float) -> np.ndar
     if k <= 0 or len(out) == 0:
         return out
     flat = out.reshape(len(out), -1)
-    med = np.median(flat, axis=1)
-    mad = 1.4826 * np.median(np.abs(flat - med[:, None]), axis=1)
-    bright = bright_intruder(out, asymmetry)
-    if bright.any():
-        top = (med + k * np.maximum(mad, 0.5))[bright]
+    bright, med = _tails(flat, asymmetry)
+    if bright.any():  # the deviation only where it is used
+        med = med[bright]
+        mad = 1.4826 * np.median(np.abs(flat[bright] - med[:, None]), axis=1)
+        top = med + k * np.maximum(mad, 0.5)
         out[bright] = np.minimum(out[bright], top[:, None, None])
     return out
