@@ -132,8 +132,10 @@ def test_image_updates(page):
     # new images keep coming (10 a second on an idle machine; the wait allows a busy one)
     assert _until(page, lambda p: _stats(p)["images"] >= before["images"] + 5, 30)
     assert _stats(page)["lastFrame"] > before["lastFrame"]
-    width = page.execute_script("return document.getElementById('camera').naturalWidth")
-    assert width == load_config(None).camera.width
+    # naturalWidth reads 0 while the next image is being swapped in: wait for a loaded one
+    width = load_config(None).camera.width
+    assert _until(page, lambda p: p.execute_script(
+        "return document.getElementById('camera').naturalWidth") == width)
 
 
 def test_plot_advances_and_link_is_shown(page, service):
