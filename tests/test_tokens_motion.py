@@ -106,7 +106,10 @@ def _synthetic_pairs(rng, v_body, w_body, plane, n=20, noise=0.0, outliers=0):
     Z = token_depths(xy, plane)
     X = np.column_stack((xy * Z[:, None], Z))
     rot, _ = cv2.Rodrigues(R.T @ np.asarray(w_body, float) * DT)
-    Xn = (X - R.T @ np.asarray(v_body, float) * DT) @ rot  # R^T (X - d), row-wise
+    # A constant body velocity under a constant turn: its displacement, in the previous
+    # frame's axes, is the velocity turned by half the interval's rotation.
+    half, _ = cv2.Rodrigues(np.asarray(w_body, float) * (DT / 2))
+    Xn = (X - R.T @ half @ np.asarray(v_body, float) * DT) @ rot  # R^T (X - d), row-wise
     px2 = CAM.project(Xn) + rng.normal(0, noise, (n, 2))
     px2[:outliers] += rng.choice([-1, 1], (outliers, 2)) * rng.uniform(3, 10, (outliers, 2))
     A = np.column_stack((Xn[:, :2], np.ones(n)))
@@ -139,7 +142,8 @@ def test_motion_exact_with_rotation_heave_and_outliers(heave_known):
     pairs, plane = _synthetic_pairs(rng, v, w, (0.1, -0.05, 0.9), outliers=4)
     tv = me.update(pairs, DT, plane, v[2] if heave_known else None, tuple(w))
     assert tv.ok and tv.n_inliers == 16
-    assert np.allclose([tv.u, tv.v, tv.w], v, atol=1e-6)
+    # Known, the heave fixes the previous frame's body z (not the interval's middle one).
+    assert np.allclose([tv.u, tv.v, tv.w], v, atol=1e-4 if heave_known else 1e-6)
     wrong = me.update(pairs, DT, plane, v[2] if heave_known else None, None)
     assert abs(wrong.u - v[0]) > 0.02  # pitch rate read as surge without derotation
 

@@ -427,8 +427,12 @@ class MotionEstimator:
             return TokenVelocity(ok=False, n_tokens=n, n_inliers=inliers)
         if rates is None:
             self._turn_rate = turn / dt
-        yaw_rate = float((self.R @ (omega + np.array([0.0, 0.0, turn / dt])))[2])
+        w_body = self.R @ (omega + np.array([0.0, 0.0, turn / dt]))
         d_body = RN @ s if d0 is None else RN @ s + Re * (float(heave_w) * dt)
+        # d is in the previous frame's axes; the mean velocity of the interval lies in
+        # the axes of its middle, half the turn on.
+        if w_body.any():
+            d_body = cv2.Rodrigues(w_body * (-0.5 * dt))[0] @ d_body
         u, v, w = (d_body / dt).tolist()
         if cov_s is None:
             cov_ls = np.full((2, 2), np.inf)
@@ -437,5 +441,5 @@ class MotionEstimator:
             cov_ls = T @ cov_s @ T.T * (1.0 / dt**2)
         self._observe((u, v), cov_ls, dt)
         return TokenVelocity(ok=True, u=u, v=v, w=w, cov=cov_ls + self.common_floor(),
-                             n_tokens=n, n_inliers=inliers, yaw_rate=yaw_rate,
+                             n_tokens=n, n_inliers=inliers, yaw_rate=float(w_body[2]),
                              turn_from_image=solve_turn)

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 # Grey level to 255 log(1 + I) / log(256): light gain becomes an offset, in 8 bits.
+_LOG_SCALE = 255.0 / float(np.log(256.0))
 _LOG_LUT = np.round(255.0 * np.log1p(np.arange(256)) / np.log(256.0)).astype(np.uint8)
 
 
@@ -33,14 +34,14 @@ def filter_margin(ridge_px: int, highpass_px: int) -> int:
 
 def _filter(channel: np.ndarray, ridge_px: int, highpass_px: int) -> np.ndarray:
     """Steps 2-4 on a uint8 image whose borders are margin (their values are not used)."""
-    img = cv2.LUT(channel, _LOG_LUT)
+    img = cv2.log(channel.astype(np.float32) + 1.0) * _LOG_SCALE
     if ridge_px > 1:
         k = _odd(ridge_px)
         img = cv2.morphologyEx(img, cv2.MORPH_OPEN, np.ones((k, k), np.uint8))
     if highpass_px > 1:
         k = _odd(highpass_px)
-        return cv2.subtract(img, cv2.blur(img, (k, k)), dtype=cv2.CV_32F)
-    return img.astype(np.float32)
+        return cv2.subtract(img, cv2.blur(img, (k, k)))
+    return img
 
 
 def tracked_channel(image_bgr: np.ndarray, channel: str) -> np.ndarray:
