@@ -85,8 +85,10 @@ class IMMEstimator:
     -----
     One cycle (Bar-Shalom et al. 11.6.6): mixing probabilities
     ``omega[i, j] = M[i, j] mu[i] / cbar[j]`` with ``cbar = mu M``; each model starts
-    its prediction from the mixture of all models' states weighted by ``omega[:, j]``;
-    after the update ``mu = cbar * likelihood``, normalised; the output ``x``, ``P`` is
+    its prediction from the mixture of all models' states weighted by ``omega[:, j]``,
+    and ``cbar`` is the predicted ``mu``; each update multiplies ``mu`` by the models'
+    likelihoods and normalises (several updates in one cycle: independent measurements
+    of the same moment, the switching applied once); the output ``x``, ``P`` is
     the probability-weighted combination, spread of the means included.
     """
 
@@ -110,15 +112,15 @@ class IMMEstimator:
         for j, f in enumerate(self.filters):
             f.x, f.P = _mixture(xs, Ps, omega[:, j])
             f.predict()
+        self.mu = cbar  # the predicted model probabilities
         self._combine()
 
     def update(self, z: np.ndarray) -> None:
-        cbar = self.mu @ self.M
         likelihood = np.empty(len(self.filters))
         for i, f in enumerate(self.filters):
             f.update(z)
             likelihood[i] = f.likelihood
-        self.mu = cbar * likelihood
+        self.mu = self.mu * likelihood
         self.mu /= np.sum(self.mu)
         self._combine()
 

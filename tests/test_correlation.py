@@ -4,6 +4,7 @@ import cv2
 import numpy as np
 
 from companion.vision import correlation
+from companion.vision.interest_areas import parabolic_peaks
 
 
 def _textures(rng, n, side):
@@ -43,3 +44,37 @@ def test_climb_outcomes_border_weak_flat_and_image_bounds():
     outcome, *_ = correlation.track(windows, templates, lo, hi, 0.75, 1.0)
     assert list(outcome) == [correlation.BORDER, correlation.WEAK, correlation.FLAT,
                              correlation.BORDER]
+
+
+def _fourier_shift(img, d):
+    """``img`` moved by ``d = (dx, dy)`` pixels, exactly for a periodic band-limited image."""
+    ky = np.fft.fftfreq(img.shape[0])[:, None]
+    kx = np.fft.fftfreq(img.shape[1])[None, :]
+    phase = np.exp(-2j * np.pi * (kx * d[0] + ky * d[1]))
+    return np.real(np.fft.ifft2(np.fft.fft2(img) * phase)).astype(np.float32)
+
+
+def test_gauss_newton_removes_the_parabola_s_shared_sub_pixel_bias():
+    rng = np.random.default_rng(1)
+    bed = cv2.GaussianBlur(rng.normal(0, 1, (256, 256)).astype(np.float32), (0, 0), 1.5)
+    bed = (bed - bed.min()) / (bed.max() - bed.min()) * 200 + 20
+    t, r = 32, 4
+    at = [(x, y) for y in range(40, 200, 40) for x in range(40, 200, 40)]
+    templates = np.stack([bed[y:y + t, x:x + t] for x, y in at])
+    n = len(at)
+    lo, hi = np.zeros((n, 2), int), np.full((n, 2), 2 * r)
+    parabola_bias, refined_bias = [], []
+    for f in (0.0, 0.25, 0.5, 0.75):
+        d = np.array([f, 0.4 - f / 2])
+        moved = _fourier_shift(bed, d)
+        windows = np.stack([moved[y - r:y + t + r, x - r:x + t + r] for x, y in at])
+        outcome, peak, hood, _ = correlation.track(windows, templates, lo, hi, 0.75, 1.0)
+        assert np.all(outcome == correlation.FOUND)
+        start = peak + parabolic_peaks(hood)
+        refined = correlation.refine(windows, templates, start, 2)
+        # The bias all tokens share, pixels: the parabola's does not average out.
+        parabola_bias.append(np.abs((start - r - d).mean(axis=0)).max())
+        refined_bias.append(np.abs((refined - r - d).mean(axis=0)).max())
+        assert np.abs(refined - r - d).max() < 0.03
+    assert max(parabola_bias) > 0.03
+    assert max(refined_bias) < 0.015

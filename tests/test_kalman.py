@@ -63,3 +63,32 @@ def test_imm_moves_to_the_manoeuvre_model_after_a_step():
         imm.update(np.array([[pos]]))
         (quiet if k < 40 else after).append(imm.mu[1])
     assert max(quiet[10:]) < 0.2 and max(after[:10]) > 0.8
+
+
+def _stacked_filter(q: float) -> KalmanFilter:
+    """A constant-velocity model measured twice per cycle: position and velocity."""
+    f = _cv_filter(q)
+    f.H, f.R = np.eye(2), np.diag([0.01, 0.04])
+    return f
+
+
+def test_imm_updates_of_one_cycle_are_one_stacked_update():
+    """Two channels measured at the same moment, one after the other, are the stacked
+    measurement: the Markov switching is applied once per cycle, not once per update."""
+    rng = np.random.default_rng(6)
+    M = np.array([[0.9, 0.1], [0.3, 0.7]])
+    seq = IMMEstimator([_cv_filter(0.05), _cv_filter(20.0)], mu=np.array([0.6, 0.4]), M=M)
+    stacked = IMMEstimator([_stacked_filter(0.05), _stacked_filter(20.0)],
+                           mu=np.array([0.6, 0.4]), M=M)
+    for k in range(30):
+        z = np.array([0.3 * k * 0.1, 0.3]) + rng.normal(0, [0.1, 0.2])
+        seq.predict()
+        for f in seq.filters:
+            f.H, f.R = np.array([[1.0, 0.0]]), np.array([[0.01]])
+        seq.update(z[:1, None])
+        for f in seq.filters:
+            f.H, f.R = np.array([[0.0, 1.0]]), np.array([[0.04]])
+        seq.update(z[1:, None])
+        stacked.predict()
+        stacked.update(z[:, None])
+        assert np.allclose(seq.mu, stacked.mu) and np.allclose(seq.x, stacked.x)

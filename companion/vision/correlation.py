@@ -19,6 +19,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 FOUND, WEAK, BORDER, FLAT = 0, 1, 2, 3  # outcome of a token's search
+_HUBER_C = 1.345  # Huber's constant, in robust deviations: 95 % efficiency under Gaussian noise
 
 # The 3 x 3 neighbourhood, row by row: the first of equal maxima wins, the centre (index 4)
 # only when no neighbour before it ties.
@@ -144,3 +145,81 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
         flat = c.var(axis=(1, 2)) < min_std * min_std
         outcome[found[flat]] = FLAT
     return outcome, peak, hood, cut
+
+
+def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
+           iterations: int, margin: int = 2) -> np.ndarray:
+    """Sub-pixel template placements by Gauss-Newton on the squared difference.
+
+    Parameters
+    ----------
+    windows, templates : ndarray (N, S, S) and (N, t, t)
+        As for :func:`track`.
+    start : ndarray (N, 2)
+        Sub-pixel placements ``(x, y)`` to start from (the parabolic peaks), inside the
+        allowed placements.
+    iterations : int
+        Gauss-Newton steps.
+    margin : int
+        Template rows and columns left out at each side (their central difference would
+        read beyond the template).
+
+    Returns
+    -------
+    ndarray (N, 2)
+        The placements, each within one pixel of its start (a step beyond is refused).
+
+    Notes
+    -----
+    A parabola through three correlation samples is biased toward the integer placement
+    by a fraction of a pixel that depends on the fractional shift, and all tokens share
+    the shift: the bias does not average out over them. The inverse-compositional
+    Lucas-Kanade step (Baker & Matthews 2004) matches the template's own linearization
+    ``T(x + D) ~ T(x) + grad T D`` against the window resampled bilinearly at the
+    placement (bicubic resampling, on these textures, was biased more), gain and offset
+    removed as in ``TM_CCOEFF_NORMED``. The pixels are Huber-weighted: a marine-snow
+    particle crossing the window is a few bright pixels the squared difference would
+    follow.
+
+    References
+    ----------
+    S. Baker and I. Matthews, "Lucas-Kanade 20 years on: a unifying framework", IJCV 56(3),
+    2004, section 3.2.
+    """
+    n, side, _ = windows.shape
+    t = templates.shape[1]
+    if n == 0:
+        return np.zeros((0, 2))
+    m = margin
+    inner = t - 2 * m
+    T = np.asarray(templates, np.float32)
+    gx = 0.5 * (T[:, m:t - m, m + 1:t - m + 1] - T[:, m:t - m, m - 1:t - m - 1])
+    gy = 0.5 * (T[:, m + 1:t - m + 1, m:t - m] - T[:, m - 1:t - m - 1, m:t - m])
+    T0 = T[:, m:t - m, m:t - m].reshape(n, -1)
+    T0 = T0 - T0.mean(axis=1, keepdims=True)
+    t_norm = np.sqrt((T0 * T0).sum(axis=1))
+    G = np.stack((gx.reshape(n, -1), gy.reshape(n, -1)), axis=2)  # (n, inner^2, 2)
+    grid = np.arange(inner, dtype=np.float32) + m
+    stack = np.asarray(windows, np.float32).reshape(n * side, side)
+    rows = (np.arange(n, dtype=np.float32) * side)[:, None, None]
+    p = np.array(start, np.float64)
+    for _ in range(iterations):
+        map_x = np.broadcast_to((p[:, 0, None, None] + grid[None, None, :]).astype(np.float32),
+                                (n, inner, inner)).reshape(n * inner, inner)
+        map_y = np.broadcast_to((p[:, 1, None, None] + grid[None, :, None]).astype(np.float32)
+                                + rows, (n, inner, inner)).reshape(n * inner, inner)
+        P = cv2.remap(stack, map_x, map_y, cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_REPLICATE).reshape(n, -1)
+        P -= P.mean(axis=1, keepdims=True)
+        P *= (t_norm / np.maximum(np.sqrt((P * P).sum(axis=1)), 1e-9))[:, None]
+        e = P - T0
+        scale = 1.4826 * np.median(np.abs(e), axis=1, keepdims=True) + 1e-6
+        w = np.minimum(1.0, (_HUBER_C * scale) / np.maximum(np.abs(e), 1e-12))
+        H = np.einsum("kpi,kp,kpj->kij", G, w, G)
+        ok = np.linalg.det(H) > 1e-9
+        H[~ok] = np.eye(2)
+        step = np.linalg.solve(H, np.einsum("kpi,kp->ki", G, w * e)[..., None])[..., 0]
+        p -= np.where(ok[:, None], step, 0.0)
+    far = np.any(np.abs(p - start) > 1.0, axis=1)
+    p[far] = np.asarray(start, float)[far]
+    return p

@@ -5,7 +5,8 @@ sub-sampling (eq. 9) and the 8-neighbour Laplacian (eq. 10), its local variance 
 templates in order of variance above a threshold with inhibition near chosen ones, sought
 (as in the paper's experiments) only in grid sub-images holding no token and no laser spot.
 Tracking: normalized correlation climbed from the linear-motion prediction
-(:mod:`companion.vision.correlation`), parabolic sub-pixel peak; a token is dropped on a
+(:mod:`companion.vision.correlation`), a parabolic sub-pixel peak refined by Gauss-Newton
+outside caustics (added to the paper, which gives no sub-pixel step); a token is dropped on a
 weak peak or one on the search border, on leaving the image or meeting a laser spot (the
 spots stay still while the seabed moves); the template is cut again each frame, so a pair
 spans one interval. Both run at full resolution on :mod:`companion.vision.tracking_image`
@@ -86,6 +87,10 @@ class TokenParams:
     )
     min_correlation: float = param(
         0.75, "tracking fails below this normalized correlation", lo=0.0, hi=1.0
+    )
+    subpixel_iterations: int = param(
+        2, "Gauss-Newton steps refining each match's parabolic sub-pixel peak while the "
+        "caustic filters are off (0: the parabola alone)", lo=0, hi=20,
     )
     search_radius_px: int = param(
         4, "half-size of the search around the predicted position, pixels", lo=1, hi=200,
@@ -266,7 +271,8 @@ class TokenTracker:
     def _track(self, image_bgr: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Find every token near its prediction (normalized correlation climbed from it,
-        :mod:`companion.vision.correlation`; sub-pixel peak).
+        :mod:`companion.vision.correlation`; sub-pixel peak refined by
+        :func:`companion.vision.correlation.refine`).
 
         Returns the indices kept, their new centres (sub-pixel), and the matched placements
         (integer centres) with their templates (K, T, T): the tokens' next templates.
@@ -283,8 +289,14 @@ class TokenTracker:
             windows[idx], self._templates[idx], lo[idx], hi[idx],
             self.params.min_correlation, self.params.min_template_std)
         found = outcome == correlation.FOUND
-        placed = corners[idx[found]] + peak[found] + (t - 1) / 2
-        return idx[found], placed + parabolic_peaks(hood[found]), placed, cut[found]
+        k = idx[found]
+        start = peak[found] + parabolic_peaks(hood[found])
+        # The opening is not shift-invariant below a pixel: with the caustic filters on
+        # the image is locked to the pixel grid, and resampling it would chase that.
+        steps = 0 if self.caustics else self.params.subpixel_iterations
+        sub = correlation.refine(windows[k], self._templates[k], start, steps)
+        centre = corners[k] + (t - 1) / 2
+        return k, centre + sub, centre + peak[found], cut[found]
 
     def _spawn(self, image_bgr: np.ndarray, spots: np.ndarray, busy: set[tuple[int, int]]
                ) -> None:
