@@ -249,3 +249,21 @@ def test_marine_snow_and_mjpeg():
     b2, _ = SyntheticScene(raw, seed=0).render(15)
     moved = (b2.astype(int) - SyntheticScene(plain, seed=0).render(15)[0]).max(axis=2) > 30
     assert (moved & brighter).mean() < 0.5 * brighter.mean()  # drifted away in 10 frames
+
+
+@pytest.mark.parametrize("motion", [(0.965, 6.143), (1.0, 6.0), (-5.5, 0.3), (3.3, -2.2)])
+def test_motion_blur_spreads_without_moving_the_content(motion):
+    """The blur is a line over the exposure's motion centred on the pixel: its centroid
+    stays put (a cv2.line kernel's jumped 0.43 px at the first motion here) and its
+    spread along the motion is that of a uniform segment, length^2 / 12, plus the
+    bilinear spreading's (about 1/6 px^2)."""
+    from companion.sim import perturb
+    img = np.zeros((41, 41), np.float32)
+    img[20, 20] = 1.0
+    out = perturb.motion_blur(img, np.array(motion))
+    yy, xx = np.mgrid[:41, :41]
+    d = np.array(motion)
+    along = ((xx - 20) * d[0] + (yy - 20) * d[1]) / np.hypot(*d)
+    assert out.sum() == pytest.approx(1.0, rel=1e-5)
+    assert abs((out * xx).sum() - 20) < 1e-4 and abs((out * yy).sum() - 20) < 1e-4
+    assert (out * along**2).sum() == pytest.approx(np.hypot(*d) ** 2 / 12 + 1 / 6, rel=0.15)

@@ -77,18 +77,28 @@ def add_spots(img: np.ndarray, centres_px: np.ndarray, sigmas_px: np.ndarray,
 
 
 def motion_blur(img: np.ndarray, displacement_px: np.ndarray) -> np.ndarray:
-    """Blur along the image motion during the exposure (a line kernel)."""
-    length = float(np.hypot(*displacement_px))
+    """Blur along the image motion during the exposure (a line kernel).
+
+    The line is points every quarter pixel, symmetric about the kernel's centre, each
+    spread bilinearly over its four pixels: the kernel's centroid is its centre exactly,
+    so the blur moves no content (an anti-aliased ``cv2.line`` kernel's centroid jumped
+    by up to 0.43 px as the motion changed, against the ground truth).
+    """
+    d = np.asarray(displacement_px, float)
+    length = float(np.hypot(*d))
     if length < 0.5:
         return img
     k = 2 * int(np.ceil(length / 2)) + 1
-    kernel = np.zeros((k, k), np.float32)
     c = (k - 1) / 2.0
-    dx, dy = displacement_px / 2.0
-    shift = 4
-    p0 = (int(round((c - dx) * 16)), int(round((c - dy) * 16)))
-    p1 = (int(round((c + dx) * 16)), int(round((c + dy) * 16)))
-    cv2.line(kernel, p0, p1, 1.0, 1, cv2.LINE_AA, shift)
+    s = np.linspace(-0.5, 0.5, 2 * int(np.ceil(2 * length)) + 1)
+    x, y = c + s * d[0], c + s * d[1]
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    kernel = np.zeros((k + 1, k + 1), np.float64)
+    for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)),
+                      (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        np.add.at(kernel, (y0 + dy, x0 + dx), w)
+    kernel = kernel[:k, :k].astype(np.float32)
     kernel /= kernel.sum()
     return cv2.filter2D(img, -1, kernel, borderType=cv2.BORDER_REFLECT)
 
