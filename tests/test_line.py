@@ -7,6 +7,7 @@ and the project's synthetic scene (companion.sim) for the acceptance numbers.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 
@@ -237,6 +238,45 @@ def test_rate_rejects_flat_template():
     assert not any(rate.update(flat, fix, 0.8, 1 / 30).ok for _ in range(3))
 
 
+def _paint(w: World, p0: np.ndarray, a: float, b: float, colour: tuple) -> None:
+    """Fill the stretch ``a``..``b`` m along the line's direction from ``p0``, the rope's
+    width across, with ``colour`` on the world's canvas."""
+    nrm = np.array([-w.d[1], w.d[0]])
+    quad = [p0 + a * w.d + 0.02 * nrm, p0 + b * w.d + 0.02 * nrm,
+            p0 + b * w.d - 0.02 * nrm, p0 + a * w.d - 0.02 * nrm]
+    px = np.array([w._canvas(q) for q in quad])
+    cv2.fillPoly(w.img, [np.round(px * 16).astype(np.int32)], colour, cv2.LINE_AA, 4)
+
+
+def test_detector_follows_the_rope_along_the_last_fix():
+    """Step G on the last fix: a frame whose zone keeps a single patch (caustics dim the
+    others below the threshold or merge them with the lit seabed) is still reported, from
+    the rope along the last fix; not without a last fix, nor where no rope runs along it.
+    Elsewhere in the frame a rope stub with a patch (an on-rope speckle out of the zone)."""
+    rope, band = (30, 28, 12), (235, 230, 110)
+    w = World(angle=0.15, lateral=0.04, seed=4)
+    nrm = np.array([-w.d[1], w.d[0]])
+    det = LineDetector(LineParams(), CAM)
+    for k in range(3):
+        assert det.update(w.render(np.array([0.02 * k, 0.0]), 0.8, seed=k), 0.8).ok
+    pos = np.array([0.06, 0.0])
+    one = copy.copy(w)
+    one.img = w.img.copy()
+    _paint(one, w.p0, -3.0, 3.0, rope)  # the patches gone but one
+    _paint(one, w.p0, 0.045, 0.075, band)
+    gone = World(angle=0.15, lateral=1.5, seed=4)  # the line out of view
+    for world_, lateral in ((one, 0.22), (gone, 0.22), (gone, -0.2)):
+        _paint(world_, w.p0 + lateral * nrm, -0.1, 0.2, rope)
+        _paint(world_, w.p0 + lateral * nrm, 0.035, 0.065, band)
+    img = one.render(pos, 0.8, seed=5)
+    fix = copy.deepcopy(det).update(img, 0.8)
+    off, ang = w.truth(pos)
+    assert fix.ok and fix.n_centroids == 1
+    assert abs(fix.offset_m - off) < 0.004 and np.degrees(abs(fix.angle_rad - ang)) < 0.6
+    assert not LineDetector(LineParams(), CAM).update(img, 0.8).ok  # no last fix
+    assert not copy.deepcopy(det).update(gone.render(pos, 0.8, seed=5), 0.8).ok
+
+
 # --- acceptance on the synthetic scene ----------------------------------------------------
 
 sim = pytest.importorskip("companion.sim")
@@ -368,7 +408,10 @@ def test_scene_caustics():
     axes, rope support and rope centres keep caustic blobs out of the fit; the rate is
     matched on the illumination-invariant image."""
     s = line_scores(run_scene("caustics"))
-    assert s["reported_visible"] >= 0.90 and s["reported_hidden"] <= 0.01  # 0.98 measured
+    # The rope along the last fix carries the line over frames whose confidence zone
+    # keeps fewer than two patches (0.98 without it).
+    assert s["reported_visible"] >= 0.99 and s["reported_hidden"] <= 0.01  # 1.0 measured
+    assert s["supervisor_agrees"] >= 0.99
     assert s["offset_rmse_m"] <= 0.020 and s["angle_rmse_deg"] <= 2.0
     assert s["rate_frames"] >= 0.8 * N_FRAMES
     assert_rate(s)

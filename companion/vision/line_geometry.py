@@ -620,7 +620,10 @@ class LineDetector:
             if support >= p.rope_support_min and span(used, raw) >= p.min_span * cam.height:
                 break
         else:
-            return self._miss()
+            found = self._follow_rope(grey, stats, pts, side_px, period_px)
+            if found is None:
+                return self._miss()
+            flags, used = found
         self.flags = flags
         line = self._correct(used)  # I
         if line is None:
@@ -646,6 +649,36 @@ class LineDetector:
             flags[idx[inl]] = True
             out.append(flags)
         return out
+
+    def _follow_rope(self, grey: np.ndarray, stats: LocalStats, pts: np.ndarray,
+                     side_px: float, period_px: float
+                     ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Step G when no pair of the zone's centroids gives a line: the last fix (the
+        zone's centre line, step K) is the candidate, and the rope along it decides.
+
+        Caustics dim some patches below the threshold of step B and merge others with
+        the lit seabed beside them, so a frame can leave the zone with fewer than two
+        patches while the dark rope runs on under the light. The rope centres found
+        across the last fix (:meth:`_rope_points`) must cover ``rope_support_min`` of the
+        visible stretch; the zone's centroids within ``acquire_tol_px`` of the line
+        through them join them and must match the pattern's period; the stretch they
+        cover must reach ``min_span``. Returns the inlier flags and the points to fit
+        (step H), or None.
+        """
+        p = self.params
+        if self.zone is None:
+            return None
+        rope, support = self._rope_points(grey, stats, self.zone, side_px)
+        raw = fit_line(rope)
+        if raw is None or support < p.rope_support_min:
+            return None
+        flags = raw.distance(pts) <= p.acquire_tol_px
+        if period_match(pts[flags], raw, period_px, p.period_tol) < p.period_match_min:
+            return None
+        used = np.vstack((pts[flags], rope))
+        if span(used, raw) < p.min_span * self.camera.params.height:
+            return None
+        return flags, used
 
     def _rope_points(self, grey: np.ndarray, stats: LocalStats, line: Line, side_px: float
                      ) -> tuple[np.ndarray, float]:
@@ -706,8 +739,9 @@ class LineDetector:
     # -- step J ------------------------------------------------------------------------
     def _adapt_zone(self, line: Line, areas_full_px: np.ndarray) -> None:
         p = self.params
-        half = p.zone_gain * float(np.sqrt(np.mean(areas_full_px)))
-        self.zone_half_width = float(np.clip(half, p.zone_min_px, p.zone_max_px))
+        if len(areas_full_px):  # else (the rope alone, :meth:`_follow_rope`) unchanged
+            half = p.zone_gain * float(np.sqrt(np.mean(areas_full_px)))
+            self.zone_half_width = float(np.clip(half, p.zone_min_px, p.zone_max_px))
         self.zone = line
         self.misses = 0
 
