@@ -2,9 +2,8 @@
 
 The cycle: A grey image (then a grey opening against caustic folds, added), B adaptive
 threshold, C two erosions and a dilation, D contours, E size filter and count, F
-centroids, G confidence zone (and, when no pair of its centroids gives a line, the rope
-along the last fix, added), H least-squares line, I statistical correction, J zone
-adaptation, K next frame.
+centroids, G confidence zone (or the rope along the last fix, added), H least-squares
+line, I statistical correction, J zone adaptation, K next frame.
 
 Coordinates. Steps A-F run on a downscaled image (``LineParams.scale``); the centroids
 are mapped back to full-resolution pixels and undistorted (``CameraModel.normalize``),
