@@ -30,7 +30,7 @@ H_ALT = np.array([[1.0, 0.0]])
 @dataclass(frozen=True)
 class FusionParams:
     jerk_noise_mps3: float = param(
-        0.05, "horizontal jerk noise of the quiet model, m/s^3 per sqrt(s)", lo=1e-4, hi=1000,
+        0.1, "horizontal jerk noise of the quiet model, m/s^3 per sqrt(s)", lo=1e-4, hi=1000,
     )
     maneuver_jerk_noise_mps3: float = param(
         1.0, "horizontal jerk noise of the manoeuvre model, m/s^3 per sqrt(s)", lo=1e-4,
@@ -128,7 +128,7 @@ class VelocityFilter:
             f.x = np.array([[z[0]], [z[1]], [0.0], [0.0]])
             f.P = np.zeros((4, 4))
             f.P[:2, :2] = R
-            f.P[2:, 2:] = np.eye(2) * 0.25  # (0.5 m/s^2)^2: unknown at start
+            f.P[2:, 2:] = np.eye(2) * 0.04  # (0.2 m/s^2)^2: a third of a thruster step
         self.imm.mu = np.array([0.9, 0.1])
         self.imm.x, self.imm.P = self.filters[0].x.copy(), self.filters[0].P.copy()
 
