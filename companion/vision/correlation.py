@@ -14,12 +14,15 @@ its Fourier set-up) per token. No compiler: see docs/decisions.md (2026-12-15).
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 FOUND, WEAK, BORDER, FLAT = 0, 1, 2, 3  # outcome of a token's search
-_HUBER_C = 1.345  # Huber's constant, in robust deviations: 95 % efficiency under Gaussian noise
+_HUBER_C = 1.345  # Huber's constant, in deviations: 95 % efficiency under Gaussian noise
+_MAD_TO_SIGMA = math.sqrt(math.pi / 2)  # mean absolute deviation to sigma, Gaussian noise
 
 # The 3 x 3 neighbourhood, row by row: the first of equal maxima wins, the centre (index 4)
 # only when no neighbour before it ties.
@@ -213,12 +216,14 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
         P -= P.mean(axis=1, keepdims=True)
         P *= (t_norm / np.maximum(np.sqrt((P * P).sum(axis=1)), 1e-9))[:, None]
         e = P - T0
-        scale = 1.4826 * np.median(np.abs(e), axis=1, keepdims=True) + 1e-6
-        w = np.minimum(1.0, (_HUBER_C * scale) / np.maximum(np.abs(e), 1e-12))
-        H = np.einsum("kpi,kp,kpj->kij", G, w, G)
+        a = np.abs(e)
+        scale = _MAD_TO_SIGMA * a.mean(axis=1, keepdims=True) + 1e-6
+        w = np.minimum(1.0, (_HUBER_C * scale) / np.maximum(a, 1e-12))
+        GwT = (G * w[:, :, None]).transpose(0, 2, 1)  # (n, 2, inner^2)
+        H = GwT @ G
         ok = np.linalg.det(H) > 1e-9
         H[~ok] = np.eye(2)
-        step = np.linalg.solve(H, np.einsum("kpi,kp->ki", G, w * e)[..., None])[..., 0]
+        step = np.linalg.solve(H, GwT @ e[:, :, None])[..., 0]
         p -= np.where(ok[:, None], step, 0.0)
     far = np.any(np.abs(p - start) > 1.0, axis=1)
     p[far] = np.asarray(start, float)[far]
