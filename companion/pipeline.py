@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import time
 from collections import defaultdict
 
@@ -49,7 +48,7 @@ class VisionSensor:
         self._pattern_was_present = False
         self._rates_prev: tuple[float, float, float] | None = None
         self.token_pairs = np.zeros((0, 2, 2))  # last frame's matched tokens (previous, now)
-        self._image_yaw_rate = float("nan")  # the tokens' last turn rate from the image, rad/s
+        self._image_rates: tuple[float, float, float] | None = None  # tokens', from the image
 
     def _timed(self, stage: str, fn, *args, **kwargs):
         t0 = time.perf_counter()
@@ -85,8 +84,7 @@ class VisionSensor:
         rates = self._interval_rates(attitude if fresh else None)
         # Camera-only, the line template is derotated by the turn the tokens measured on
         # the last frame (the tokens come after it; a turn changes little in a frame).
-        line_rates = rates if rates is not None or not math.isfinite(self._image_yaw_rate) \
-            else (0.0, 0.0, self._image_yaw_rate)
+        line_rates = rates if rates is not None else self._image_rates
         if verdict.pattern_present:
             rate = self._timed("rate", self.rate.update, image, line, altitude, dt,
                                rates=line_rates)
@@ -100,10 +98,9 @@ class VisionSensor:
         plane = alt.plane if alt.ok and alt.n_spots >= 3 else altitude
         tokens = self._timed(
             "motion", self.motion.update, pairs, dt, plane=plane, heave_w=heave_w,
-            rates=rates,
+            rates=rates, tilt=not self.tokens.caustics,
         )
-        self._image_yaw_rate = tokens.yaw_rate if tokens.ok and tokens.turn_from_image \
-            else float("nan")
+        self._image_rates = tokens.rates if tokens.ok and tokens.rates_from_image else None
         return Measurement(frame.index, frame.t, dt, verdict, line, rate, alt, tokens)
 
     def _interval_rates(self, attitude: Attitude | None) -> tuple[float, float, float] | None:
@@ -123,7 +120,7 @@ class VisionSensor:
         self._pattern_was_present = False
         self._rates_prev = None
         self.token_pairs = np.zeros((0, 2, 2))
-        self._image_yaw_rate = float("nan")
+        self._image_rates = None
         verdict = verdict or SupervisorVerdict(False, False, reason)
         return Measurement(frame.index, frame.t, dt, verdict, LineFix(ok=False),
                            LineRate(ok=False), AltimeterFix(ok=False), TokenVelocity(ok=False))

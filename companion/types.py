@@ -94,8 +94,8 @@ class TokenVelocity:
     cov: np.ndarray = field(default_factory=lambda: np.full((2, 2), np.nan))  # of (u, v)
     n_tokens: int = 0
     n_inliers: int = 0
-    yaw_rate: float = float("nan")  # body r used, rad/s (from the image when camera-only)
-    turn_from_image: bool = False  # the turn about the optical axis was solved from the image
+    rates: tuple[float, float, float] = (float("nan"),) * 3  # body (p, q, r) used, rad/s
+    rates_from_image: bool = False  # the rotation was solved from the image
 
 
 @dataclass(frozen=True)

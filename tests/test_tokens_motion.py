@@ -324,12 +324,44 @@ def test_camera_only_solves_the_turn_with_the_translation():
     v, w = np.array([0.3, -0.1, 0.0]), np.array([0.0, 0.0, np.radians(20.0)])
     pairs, plane = _synthetic_pairs(rng, v, w, (0.0, 0.0, 0.8), n=20, noise=0.05, outliers=5)
     tv = MotionEstimator(MotionParams(), CAM).update(pairs, DT, plane, 0.0, None)
-    assert tv.ok and tv.turn_from_image and tv.n_inliers == 15
+    assert tv.ok and tv.rates_from_image and tv.n_inliers == 15
     assert np.hypot(tv.u - v[0], tv.v - v[1]) < 0.002
-    assert tv.yaw_rate == pytest.approx(w[2], abs=0.01)
+    assert tv.rates[2] == pytest.approx(w[2], abs=0.01)
+    assert tv.rates[:2] == (0.0, 0.0)  # roll and pitch unchecked on one frame: none
     fixed = MotionEstimator(MotionParams(turn_iterations=0), CAM).update(pairs, DT, plane, 0.0,
                                                                           None)
     assert np.hypot(fixed.u - v[0], fixed.v - v[1]) > 0.005
+
+
+def _tilting_run(tilt_rates, plane_turns: bool, n_frames=30, seed=24):
+    """Camera-only frames of exact pairs under ``tilt_rates`` (roll, pitch, rad/s); the
+    laser plane turns with the camera or stays still. The last frame's result."""
+    rng = np.random.default_rng(seed)
+    v = np.array([0.3, -0.1, 0.0])
+    w = np.array([*tilt_rates, np.radians(5.0)])
+    turn = CAM.R_body_cam.T @ w * DT if plane_turns else np.zeros(3)  # camera frame
+    me = MotionEstimator(MotionParams(), CAM)
+    a = b = 0.0
+    for _ in range(n_frames):
+        pairs, _ = _synthetic_pairs(rng, v, w, (a, b, 0.8), n=20, noise=0.02)
+        b -= turn[0]
+        a += turn[1]  # the seabed's normal turns against the camera (TiltCheck)
+        tv = me.update(pairs, DT, (a, b, 0.8), 0.0, None)
+    return v, w, tv
+
+
+def test_camera_only_roll_and_pitch_when_the_laser_plane_turns_with_them():
+    """No rates: 10 deg/s of roll and pitch read as ~0.14 m/s of translation at 0.8 m.
+    The tokens' second-order flow solves them; they are used once the laser plane has
+    turned with them over the check's window."""
+    rate = np.radians(10.0)
+    v, w, tv = _tilting_run((rate, -rate), True)
+    assert tv.ok and tv.rates_from_image
+    assert tv.rates == pytest.approx(tuple(w), abs=np.radians(2.0))
+    assert np.hypot(tv.u - v[0], tv.v - v[1]) < 0.02
+    # The same tokens, the plane still: an unconfirmed tilt is taken as zero.
+    v, w, still = _tilting_run((rate, -rate), False)
+    assert still.rates[:2] == (0.0, 0.0) and np.hypot(still.u - v[0], still.v - v[1]) > 0.1
 
 
 def test_autopilot_rates_are_checked_against_the_image():
@@ -339,12 +371,12 @@ def test_autopilot_rates_are_checked_against_the_image():
     v, w = np.array([0.25, 0.05, 0.0]), np.array([0.02, -0.03, np.radians(20.0)])
     pairs, plane = _synthetic_pairs(rng, v, w, (0.0, 0.0, 0.8), n=20, noise=0.05)
     right = MotionEstimator(MotionParams(), CAM).update(pairs, DT, plane, 0.0, tuple(w))
-    assert right.ok and not right.turn_from_image and right.yaw_rate == pytest.approx(w[2])
+    assert right.ok and not right.rates_from_image and right.rates == pytest.approx(tuple(w))
     assert np.hypot(right.u - v[0], right.v - v[1]) < 0.002
     wrong = MotionEstimator(MotionParams(), CAM).update(pairs, DT, plane, 0.0,
                                                         (w[0], w[1], 0.0))
-    assert wrong.ok and wrong.turn_from_image
-    assert wrong.yaw_rate == pytest.approx(w[2], abs=0.01)
+    assert wrong.ok and wrong.rates_from_image
+    assert wrong.rates[2] == pytest.approx(w[2], abs=0.01)
     assert np.hypot(wrong.u - v[0], wrong.v - v[1]) < 0.002
 
 

@@ -6,7 +6,8 @@ each token's depth from the current laser plane (eq. 6). With the heave known th
 translation is the least-squares mean (eq. 16), else eq. 17 solves for (u, v, w). The
 camera's rotation, ``exp([w dt]x)`` from the body rates, is removed exactly from the rays
 first; without fresh rates (camera-only), or when the image disagrees with them, the turn
-about the optical axis is one more unknown of eqs. 16-17. Added: an exhaustive RANSAC over the
+about the optical axis is one more unknown of eqs. 16-17 (camera-only, roll and pitch too,
+once the laser plane confirms them). Added: an exhaustive RANSAC over the
 single-token solutions picks the largest coherent group (the rigid seabed, even when tokens
 caught by drifting caustics move coherently too), then Tukey-biweight IRLS; and a floor for
 the errors all tokens share (caustic leakage, derotation, depth), which do not shrink with
@@ -46,6 +47,20 @@ class MotionParams:
         5, "without the autopilot's rates: most passes that solve the turn about the "
         "optical axis with the translation (each re-derotates and refits; they stop once "
         "the turn changes by under 0.1 mrad); 0 = none", lo=0, hi=20,
+    )
+    tilt_window: int = param(
+        20, "without the autopilot's rates: frames over which the roll and pitch the tokens "
+        "show are checked against the laser plane's turn before they are used; 0 = never "
+        "solved (taken as zero)", lo=0, hi=1000,
+    )
+    tilt_evidence: float = param(
+        2.0, "... and only on frames where they cut the tokens' weighted mean squared "
+        "residual this many times", lo=1.0, hi=1000.0,
+    )
+    tilt_tolerance_rad: float = param(
+        0.02, "... the check passes while both turned by more than this over the window "
+        "and differ by less than this plus a third of the laser plane's turn, rad",
+        lo=0.0, hi=1.0,
     )
     turn_check_rps: float = param(
         0.05, "with the autopilot's rates: a turn rate about the optical axis left in the "
@@ -100,31 +115,49 @@ def translation_system(xy_prev: np.ndarray, xy_cur: np.ndarray, depth: np.ndarra
     return Ab
 
 
-def turn_column(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
-    """The image motion, times depth, of a small turn ``theta`` about the optical axis per
-    unit ``theta``, (n, 2): ``Z' (y, -x)``.
+def rotation_columns(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """The image motion, times depth, of small rotations about the camera's x, y and z
+    axes per unit angle, (n, 2, 3).
 
     Notes
     -----
-    The rotational flow ``(y wz, -x wz)`` (module docstring) does not depend on the
-    depth; multiplied by ``Z'`` it joins the translation's rows of eq. 17 as one more
-    unknown, ``theta = wz dt``.
+    The rotational flow (module docstring, the first-order field) of ``theta = w dt``:
+    about x ``(x y, 1 + y^2)``, about y ``(-(1 + x^2), -x y)``, about the optical axis
+    ``(y, -x)``. It does not depend on the depth; multiplied by ``Z'`` each joins the
+    translation's rows of eq. 17 as one more unknown. About the optical axis it differs
+    from a translation at first order; about x and y only by the ``x^2``, ``x y``, ``y^2``
+    terms and the depths, so those two are weakly told from a translation.
     """
-    out = np.empty((len(xy), 2))
-    np.multiply(xy[:, 1], depth, out=out[:, 0])
-    np.multiply(xy[:, 0], -depth, out=out[:, 1])
+    x, y = xy[:, 0], xy[:, 1]
+    out = np.empty((len(xy), 2, 3))
+    out[:, 0, 0] = x * y
+    out[:, 1, 0] = 1.0 + y * y
+    out[:, 0, 1] = -(1.0 + x * x)
+    out[:, 1, 1] = -out[:, 0, 0]
+    out[:, 0, 2] = y
+    out[:, 1, 2] = -x
+    out *= depth[:, None, None]
     return out
 
 
-def turn_step(Ab: np.ndarray, column: np.ndarray, weights: np.ndarray) -> float | None:
-    """The turn ``theta`` left in ``A_i N s + c_i theta = b_i`` (weighted least squares
-    over the translation ``s`` and ``theta`` together, per-token ``weights``), or None when
-    the tokens cannot tell a turn from a translation (singular normal matrix).
+def weighted_residual(Ab: np.ndarray, s: np.ndarray, weights: np.ndarray) -> float:
+    """Weighted mean squared residual of ``A_i N s = b_i`` over the tokens."""
+    k = Ab.shape[2] - 1
+    r = Ab[:, :, k] - Ab[:, :, :k] @ s
+    return float(weights @ (r * r).sum(axis=1)) / max(float(weights.sum()), 1e-12)
 
-    ``Ab`` as :func:`translation_system` returns it, ``column`` from :func:`turn_column`.
+
+def rotation_step(Ab: np.ndarray, columns: np.ndarray, weights: np.ndarray
+                  ) -> np.ndarray | None:
+    """The rotation ``theta`` (m,) left in ``A_i N s + C_i theta = b_i`` (weighted least
+    squares over the translation ``s`` and ``theta`` together, per-token ``weights``), or
+    None when the tokens cannot tell it from a translation (singular normal matrix).
+
+    ``Ab`` as :func:`translation_system` returns it, ``columns`` (n, 2, m) from
+    :func:`rotation_columns`.
     """
     k = Ab.shape[2] - 1
-    M = np.concatenate((Ab[:, :, :k], column[:, :, None]), axis=2)  # (n, 2, k + 1)
+    M = np.concatenate((Ab[:, :, :k], columns), axis=2)  # (n, 2, k + m)
     Mw = M * weights[:, None, None]
     normal = np.einsum("nij,nik->jk", Mw, M)
     rhs = np.einsum("nij,ni->j", Mw, Ab[:, :, k])
@@ -132,7 +165,7 @@ def turn_step(Ab: np.ndarray, column: np.ndarray, weights: np.ndarray) -> float 
         sol = np.linalg.solve(normal, rhs)
     except np.linalg.LinAlgError:
         return None
-    return float(sol[k]) if np.isfinite(sol[k]) else None
+    return sol[k:] if np.all(np.isfinite(sol[k:])) else None
 
 
 def tukey_weights(r2: np.ndarray, scale: float) -> np.ndarray:
@@ -293,6 +326,47 @@ def _constant_block_inverse(N: np.ndarray) -> np.ndarray | None:
     return None if N[2, :2].any() else np.linalg.inv(-N[:2, :2])
 
 
+class TiltCheck:
+    """Roll and pitch from the tokens, checked against the laser plane's turn.
+
+    The tokens tell a roll or pitch from a translation only by second-order terms
+    (:func:`rotation_columns`), which model errors mimic too (a drifting light layer,
+    the plane's depths). A turn of the camera by ``theta`` turns the seabed's normal
+    ``(-a, -b, 1)`` (eq. 6's plane) the other way: ``a`` grows by ``theta_y`` and ``b``
+    falls by ``theta_x``. Over ``window`` frames the tokens' summed roll and pitch must
+    match the plane's change, and the plane must have turned by more than
+    ``tolerance``; else they are taken as zero.
+    """
+
+    def __init__(self, window: int, tolerance: float) -> None:
+        self.window = window
+        self.tolerance = tolerance
+        self._steps: list[np.ndarray] = []  # per frame: (theta_x, theta_y) from the tokens
+        self._planes: list[np.ndarray] = []  # per frame: the plane's (a, b)
+
+    def reset(self) -> None:
+        self._steps, self._planes = [], []
+
+    def agrees(self, theta_xy: np.ndarray, plane: tuple[float, float, float]) -> bool:
+        """Record this frame's candidate turn and plane; whether the window agrees."""
+        if self.window == 0 or plane[0] == 0.0 and plane[1] == 0.0:
+            self.reset()  # no laser plane: a level seabed assumed, nothing to check
+            return False
+        self._steps = (self._steps + [np.asarray(theta_xy, float)])[-self.window:]
+        self._planes = (self._planes + [np.array(plane[:2], float)])[-(self.window + 1):]
+        if len(self._planes) <= self.window:
+            return False
+        # The plane's noise (a few mrad a frame) averaged over the window's two ends.
+        m = max(1, self.window // 4)
+        da, db = np.mean(self._planes[-m:], axis=0) - np.mean(self._planes[:m], axis=0)
+        laser = np.array([-db, da])  # the plane's turn about x and y
+        half = (m - 1) // 2
+        image = np.sum(self._steps[half:len(self._steps) - (m - 1 - half)], axis=0)
+        turned = float(np.hypot(*laser))
+        return turned > self.tolerance and float(np.hypot(*image)) > self.tolerance and \
+            float(np.hypot(*(image - laser))) < self.tolerance + turned / 3.0
+
+
 class MotionEstimator:
     """Translational velocity of the vehicle from token pairs, laser depth and heave."""
 
@@ -311,7 +385,8 @@ class MotionEstimator:
         self._d2 = [0.0, 0.0, 0.0]  # running mean of the second differences' outer product
         self._ls = [0.0, 0.0, 0.0]  # running mean of the least-squares covariance (xx, xy, yy)
         self._n_d2 = 0
-        self._turn_rate = 0.0  # last turn rate about the optical axis from the image, rad/s
+        self._image_rates = np.zeros(3)  # last rotation rates from the image (camera), rad/s
+        self._tilt = TiltCheck(params.tilt_window, params.tilt_tolerance_rad)
 
     def common_floor(self) -> np.ndarray:
         """Covariance (2 x 2, (m/s)^2) of the errors shared by all tokens (module docstring).
@@ -355,24 +430,29 @@ class MotionEstimator:
     def update(self, pairs: np.ndarray, dt: float,
                plane: tuple[float, float, float] | float,
                heave_w: float | None = None,
-               rates: tuple[float, float, float] | None = None) -> TokenVelocity:
+               rates: tuple[float, float, float] | None = None, tilt: bool = True
+               ) -> TokenVelocity:
         """Body-frame (u, v, w) from this frame's token pairs (see the module docstring).
 
         ``pairs`` (N, 2, 2) pixels (previous, current) as TokenTracker returns them;
         ``plane`` the current frame's laser plane ``(a, b, c)`` in the camera frame, or the
         scene depth (a level seabed); ``heave_w`` the body heave (m/s, down positive, e.g.
         minus the altitude's rate), or None to solve for it (eq. 17); ``rates`` the body
-        angular rates (p, q, r) over the interval, or None (camera-only).
+        angular rates (p, q, r) over the interval, or None (camera-only); ``tilt`` whether
+        roll and pitch may be solved from the image (not under a drifting light layer,
+        whose flow is of their order).
 
         Notes
         -----
         Camera-only, the turn about the optical axis (the yaw of a downward camera) is an
-        unknown of the fit beside the translation (:func:`turn_step`, eqs. 16-17 with one
-        more column), solved in ``turn_iterations`` passes that each derotate exactly
-        and refit robustly; roll and pitch rates are taken as zero. With the autopilot's
-        rates the image checks them: a turn left after derotation above
-        ``turn_check_rps`` is solved for likewise (the image overrules the rates about
-        the optical axis). The result's ``yaw_rate`` is the body r so used.
+        unknown of the fit beside the translation (:func:`rotation_step`, eqs. 16-17 with
+        one more column), solved in ``turn_iterations`` passes that each derotate exactly
+        and refit robustly; roll and pitch are solved likewise (two more columns) and
+        used only where :class:`TiltCheck` and ``tilt_evidence`` confirm them, else taken
+        as zero. With the autopilot's rates the image checks them: a turn left after
+        derotation above ``turn_check_rps`` is solved for likewise (the image overrules
+        the rates about the optical axis). The result's ``rates`` are the body rates so
+        used.
         """
         p = self.params
         pairs = np.asarray(pairs, dtype=float).reshape(-1, 2, 2)
@@ -397,37 +477,52 @@ class MotionEstimator:
             d0 = self._e * (float(heave_w) * dt)
         px_to_b = float(np.partition(depth, n // 2)[n // 2]) / self._f  # a pixel, in b's units
 
-        def fit(turn: float):
-            w_cam = omega if turn == 0.0 else omega + np.array([0.0, 0.0, turn / dt])
+        def fit(theta: np.ndarray):
+            """Derotate by the rates and ``theta`` (camera frame, over the interval), fit."""
+            w_cam = omega + theta / dt
             cur, z = derotate(xy_cur, depth, w_cam if w_cam.any() else None, dt)
             Ab = translation_system(xy_prev, cur, z, d0, N)
-            return (Ab, z, *robust_translation(Ab, p.irls_iterations, p.min_scale_px * px_to_b,
-                                               p.consensus_px * px_to_b, block_inv))
+            return theta, (Ab, z, *robust_translation(
+                Ab, p.irls_iterations, p.min_scale_px * px_to_b, p.consensus_px * px_to_b,
+                block_inv))
 
-        # The turn about the optical axis (theta = wz dt): from the image when the rates
-        # are missing (started from the last frame's), or when the image disagrees with the
-        # autopilot's by more than turn_check_rps.
-        turn = self._turn_rate * dt if rates is None else 0.0
-        Ab, z, s, cov_s, w_tok = fit(turn)
-        solve_turn = rates is None and p.turn_iterations > 0
-        if rates is not None and p.turn_check_rps > 0:
-            step = turn_step(Ab, turn_column(xy_prev, z), w_tok)
-            solve_turn = step is not None and abs(step) > p.turn_check_rps * dt
-        if solve_turn:
+        def solve(axes: slice, start: np.ndarray):
+            """Passes that solve the rotation about ``axes`` with the translation."""
+            theta, out = fit(start)
             for _ in range(p.turn_iterations):
-                step = turn_step(Ab, turn_column(xy_prev, z), w_tok)
-                if step is None or abs(step) < TURN_TOL_RAD:
+                step = rotation_step(out[0], rotation_columns(xy_prev, out[1])[:, :, axes],
+                                     out[4])
+                if step is None or np.abs(step).max() < TURN_TOL_RAD:
                     break
-                turn += step
-                Ab, z, s, cov_s, w_tok = fit(turn)
+                theta = theta.copy()
+                theta[axes] += step
+                theta, out = fit(theta)
+            return theta, out
+
+        yaw = slice(2, 3)
+        from_image = rates is None and p.turn_iterations > 0
+        start = np.array([0.0, 0.0, self._image_rates[2] * dt]) if rates is None \
+            else np.zeros(3)
+        theta, (Ab, z, s, cov_s, w_tok) = fit(start)
+        if rates is not None and p.turn_check_rps > 0:
+            step = rotation_step(Ab, rotation_columns(xy_prev, z)[:, :, yaw], w_tok)
+            from_image = step is not None and abs(step[0]) > p.turn_check_rps * dt
+        if from_image:
+            theta, (Ab, z, s, cov_s, w_tok) = solve(yaw, theta)
+        if rates is None and p.tilt_window > 0 and tilt:
+            tilted, fit3 = solve(slice(0, 3), np.append(self._image_rates[:2] * dt, theta[2]))
+            better = weighted_residual(Ab, s, w_tok) >= p.tilt_evidence * weighted_residual(
+                fit3[0], fit3[2], fit3[4])
+            if self._tilt.agrees(tilted[:2], plane) and better:
+                theta, (Ab, z, s, cov_s, w_tok) = tilted, fit3
         inliers = int(np.count_nonzero(w_tok))
         if inliers < p.min_tokens:
-            self._turn_rate = 0.0
+            self._image_rates = np.zeros(3)
             self._observe(None, None, dt)
             return TokenVelocity(ok=False, n_tokens=n, n_inliers=inliers)
         if rates is None:
-            self._turn_rate = turn / dt
-        w_body = self.R @ (omega + np.array([0.0, 0.0, turn / dt]))
+            self._image_rates = theta / dt
+        w_body = self.R @ (omega + theta / dt)
         d_body = RN @ s if d0 is None else RN @ s + Re * (float(heave_w) * dt)
         # d is in the previous frame's axes; the mean velocity of the interval lies in
         # the axes of its middle, half the turn on.
@@ -441,5 +536,5 @@ class MotionEstimator:
             cov_ls = T @ cov_s @ T.T * (1.0 / dt**2)
         self._observe((u, v), cov_ls, dt)
         return TokenVelocity(ok=True, u=u, v=v, w=w, cov=cov_ls + self.common_floor(),
-                             n_tokens=n, n_inliers=inliers, yaw_rate=float(w_body[2]),
-                             turn_from_image=solve_turn)
+                             n_tokens=n, n_inliers=inliers,
+                             rates=tuple(float(c) for c in w_body), rates_from_image=from_image)
