@@ -482,13 +482,13 @@ class MotionEstimator:
             w_cam = omega + theta / dt
             cur, z = derotate(xy_cur, depth, w_cam if w_cam.any() else None, dt)
             Ab = translation_system(xy_prev, cur, z, d0, N)
-            return theta, (Ab, z, *robust_translation(
+            return (Ab, z, *robust_translation(
                 Ab, p.irls_iterations, p.min_scale_px * px_to_b, p.consensus_px * px_to_b,
                 block_inv))
 
-        def solve(axes: slice, start: np.ndarray):
+        def solve(axes: slice, theta: np.ndarray):
             """Passes that solve the rotation about ``axes`` with the translation."""
-            theta, out = fit(start)
+            out = fit(theta)
             for _ in range(p.turn_iterations):
                 step = rotation_step(out[0], rotation_columns(xy_prev, out[1])[:, :, axes],
                                      out[4])
@@ -496,14 +496,14 @@ class MotionEstimator:
                     break
                 theta = theta.copy()
                 theta[axes] += step
-                theta, out = fit(theta)
+                out = fit(theta)
             return theta, out
 
         yaw = slice(2, 3)
         from_image = rates is None and p.turn_iterations > 0
-        start = np.array([0.0, 0.0, self._image_rates[2] * dt]) if rates is None \
+        theta = np.array([0.0, 0.0, self._image_rates[2] * dt]) if rates is None \
             else np.zeros(3)
-        theta, (Ab, z, s, cov_s, w_tok) = fit(start)
+        Ab, z, s, cov_s, w_tok = fit(theta)
         if rates is not None and p.turn_check_rps > 0:
             step = rotation_step(Ab, rotation_columns(xy_prev, z)[:, :, yaw], w_tok)
             from_image = step is not None and abs(step[0]) > p.turn_check_rps * dt

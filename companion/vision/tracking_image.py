@@ -17,9 +17,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-# Grey level to 255 log(1 + I) / log(256): light gain becomes an offset, in 8 bits.
+# Grey level to 255 log(1 + I) / log(256): light gain becomes an offset (the LUT: in 8 bits,
+# for the caustics' detail ratio only).
 _LOG_SCALE = 255.0 / float(np.log(256.0))
-_LOG_LUT = np.round(255.0 * np.log1p(np.arange(256)) / np.log(256.0)).astype(np.uint8)
+_LOG_LUT = np.round(_LOG_SCALE * np.log1p(np.arange(256))).astype(np.uint8)
 
 
 def _odd(n: float) -> int:
