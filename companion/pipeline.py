@@ -93,7 +93,8 @@ class VisionSensor:
             line = LineFix(ok=False)
 
         exclude = [p for p in alt.spots_px if np.all(np.isfinite(p))]
-        pairs = self._timed("tokens", self.tokens.update, image, exclude_px=exclude)
+        pairs = self._timed("tokens", self.tokens.update, image, exclude_px=exclude,
+                            dt=dt)
         self.token_pairs = pairs
         plane = alt.plane if alt.ok and alt.n_spots >= 3 else altitude
         tokens = self._timed(

@@ -12,6 +12,7 @@ import os
 import re
 import signal
 import socket
+import statistics
 import struct
 import subprocess
 import sys
@@ -381,6 +382,8 @@ def test_tcp_reset_refused_and_stalled_reconnects_with_bounded_memory(tmp_path, 
         assert wait_for(lambda: ap.conns and ap.conns[0].get("DISTANCE_SENSOR", 0) > 10,
                         40.0, 0.1), svc.stderr[-3000:]
         rss0 = rss_peak_kb(svc.proc.pid, 2.0)  # peak to peak: see rss_peak_kb
+        fps0 = statistics.median(float(status_value(line, "fps"))
+                                 for line in status_lines(svc)[1:])
         ap.unlisten()
         ap.reset()  # connection reset by peer, and nobody listens for 3 s
         sleep_until(time.monotonic() + 3.0, svc)
@@ -389,14 +392,17 @@ def test_tcp_reset_refused_and_stalled_reconnects_with_bounded_memory(tmp_path, 
                         > 10, 10.0, 0.1), svc.stderr[-3000:]
         assert ap.conns[1].get("HEARTBEAT", 0) >= 1
         ap.reading.clear()  # the peer stops reading: the socket buffers fill up
+        stalled_from = len(status_lines(svc))
         sleep_until(time.monotonic() + 2.0, svc)
         rss_stalled = rss_peak_kb(svc.proc.pid, 2.0)
         before = sum(ap.conns[-1].values())
         ap.reading.set()
         assert wait_for(lambda: sum(ap.conns[-1].values()) > before + 100, 10.0, 0.1)
         assert wait_for(lambda: ap.conns[-1].get("DISTANCE_SENSOR", 0) > 60, 10.0, 0.1)
-        lines = status_lines(svc)
-        assert float(status_value(lines[-1], "fps")) > 20  # the vision loop never waited
+        # The vision loop never waited on the socket: frames flowed through the stall as
+        # before it (relative to the same run: this machine's speed is not the test's).
+        stalled = [float(status_value(line, "fps")) for line in status_lines(svc)[stalled_from:]]
+        assert stalled and min(stalled) > 0.4 * fps0, (fps0, stalled)
         stop_cleanly(svc)
     finally:
         ap.close()

@@ -154,3 +154,27 @@ def test_camera_only_line_rate_derotated_by_the_image_turn():
     tok, line, fused = _channel_errors(rows)
     assert line <= 0.013
     assert fused <= min(tok, line)
+
+
+@pytest.mark.parametrize("camera_only", [False, True])
+def test_frames_dropped_by_a_busy_computer_keep_the_velocity(camera_only):
+    """A loaded companion drops 0-3 frames between two it processes (intervals of 1-4
+    frames at random): tokens and line template predict over the real interval, so no
+    token slips by a band period (it did: surge -0.3 to -0.9 m/s for 0.4 m/s, 98 mm/s
+    worst error; now 1.3 mm/s RMS, under 7 worst)."""
+    scene = SyntheticScene("clear", seed=0)
+    config = (load_config(None).replace("camera", **dataclasses.asdict(scene.camera))
+              .replace("lasers", **dataclasses.asdict(scene.lasers)))
+    pipeline = Pipeline(config)
+    rng = np.random.default_rng(1)
+    i, errs = 0, []
+    while i < 360:
+        image, truth = scene.render(i)
+        att = None if camera_only else scene.attitude(truth.t)
+        _, e = pipeline.process(Frame(i, truth.t, image), att)
+        if e.speed_ok and i > 10:
+            errs.append((e.u - truth.u, e.v - truth.v))
+        i += int(rng.choice([1, 2, 3, 4], p=[0.3, 0.2, 0.2, 0.3]))
+    worst = np.max(np.hypot(*np.transpose(errs)))
+    assert len(errs) > 120
+    assert rmse(errs) < 0.003 and worst < 0.015, (rmse(errs), worst)

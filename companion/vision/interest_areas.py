@@ -182,7 +182,8 @@ class TokenTracker:
 
     def reset(self) -> None:
         self._pos = np.zeros((0, 2))  # template centres in the last frame
-        self._vel = np.zeros((0, 2))  # last displacement, pixels/frame (NaN: not known)
+        self._vel = np.zeros((0, 2))  # last displacement, pixels per interval (NaN: not known)
+        self._dt = 0.0  # that interval, seconds (0: unknown)
         self._templates = np.zeros((0, self._t, self._t), np.float32)
         self._motion: np.ndarray | None = None  # median displacement of the last frame
         self._frame = 0
@@ -244,19 +245,21 @@ class TokenTracker:
         d = np.abs(pos[:, None, :] - spots[None, :, :])
         return np.any((d[..., 0] < reach) & (d[..., 1] < reach), axis=1)
 
-    def _windows(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _windows(self, image_bgr: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Search windows (N, S, S) of the tracking image and their top-left pixels (N, 2).
 
-        Each is centred on the token's prediction: linear motion (its last displacement),
-        else the median displacement of the last frame's tokens with the same search;
-        while no displacement is known at all (new tokens only), the phase correlation of
-        the last two detection images with the wider search.
+        Each is centred on the token's prediction: linear motion (its last displacement
+        scaled to this interval ``dt``, as a frame dropped by a busy computer doubles the
+        interval), else the median displacement of the last frame's tokens with the same
+        search; while no displacement is known at all (new tokens only), the phase
+        correlation of the last two detection images with the wider search.
         """
         p, t = self.params, self._t
         if self._motion is not None:
             r = p.search_radius_px
             known = np.isfinite(self._vel[:, 0])
-            step = np.where(known[:, None], self._vel, self._motion)
+            scale = dt / self._dt if dt > 0 and self._dt > 0 else 1.0
+            step = np.where(known[:, None], self._vel, self._motion) * scale
             corners = np.rint(self._pos + step - (t - 1) / 2).astype(int) - r
             return self._windows_of(image_bgr, corners, t + 2 * r), corners
         r = p.initial_search_radius_px
@@ -268,7 +271,7 @@ class TokenTracker:
         corners = np.rint(self._pos + guess - (t - 1) / 2).astype(int) - r
         return self._windows_of(image_bgr, corners, t + 2 * r), corners
 
-    def _track(self, image_bgr: np.ndarray
+    def _track(self, image_bgr: np.ndarray, dt: float
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Find every token near its prediction (normalized correlation climbed from it,
         :mod:`companion.vision.correlation`; sub-pixel peak refined by
@@ -278,7 +281,7 @@ class TokenTracker:
         (integer centres) with their templates (K, T, T): the tokens' next templates.
         """
         t = self._t
-        windows, corners = self._windows(image_bgr)
+        windows, corners = self._windows(image_bgr, dt)
         n_place = windows.shape[1] - t + 1
         # Placements whose template lies inside the image, per axis: [lo, hi]; a token
         # left with fewer than three per axis has left the image.
@@ -358,10 +361,12 @@ class TokenTracker:
         cw, ch = self.width / p.grid_cols, self.height / p.grid_rows
         return {(int(x // cw), int(y // ch)) for x, y in np.vstack((self._pos, spots))}
 
-    def update(self, image_bgr: np.ndarray, exclude_px: np.ndarray | None = None) -> np.ndarray:
+    def update(self, image_bgr: np.ndarray, exclude_px: np.ndarray | None = None,
+               dt: float = 0.0) -> np.ndarray:
         """Track the tokens into this frame and replenish empty sub-images.
 
-        ``exclude_px`` are the laser spots' pixels (rows with NaN ignored). Returns the
+        ``exclude_px`` are the laser spots' pixels (rows with NaN ignored); ``dt`` the
+        interval since the last frame, seconds (0: as long as the last one). Returns the
         matched pairs, shape (N, 2, 2), pixels: ``pairs[:, 0]`` the previous place,
         ``pairs[:, 1]`` the current one (sub-pixel).
         """
@@ -372,7 +377,7 @@ class TokenTracker:
         if exclude_px is not None:
             spots = np.asarray(exclude_px, dtype=float).reshape(-1, 2)
             spots = spots[np.all(np.isfinite(spots), axis=1)]
-        idx, cur, placed, templates = self._track(image_bgr) if len(self._pos) else \
+        idx, cur, placed, templates = self._track(image_bgr, dt) if len(self._pos) else \
             (np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2)), self._templates)
         before = self._pos[idx]
         keep = ~self._near_spot(cur, spots)
@@ -383,6 +388,7 @@ class TokenTracker:
         self._templates = templates[keep]
         self._pos = placed[keep]
         self._vel = (cur - before)[keep]
+        self._dt = dt if dt > 0 else self._dt
         spawn = len(self._pos) < p.min_tokens or self._frame % p.spawn_interval == 0
         busy = self._busy_cells(spots) if spawn and len(self._pos) < p.max_tokens else None
         if busy is not None and len(busy) < p.grid_cols * p.grid_rows:

@@ -134,6 +134,7 @@ class LineRateEstimator:
         self.template: np.ndarray | None = None
         self.centre: np.ndarray | None = None  # template centre, working-scale pixels
         self.disp: np.ndarray | None = None  # filtered displacement, full-res px/frame
+        self._dt = 0.0  # the interval it spans, seconds (0: unknown)
         self._image: np.ndarray | None = None  # the matching image the template came from
         self._altitude = float("nan")  # ... and its altitude
         self.search: tuple[np.ndarray, float] | None = None  # last zone: centre, radius (px)
@@ -143,6 +144,11 @@ class LineRateEstimator:
         """One cycle D-H; ``rates`` are the body rates (p, q, r), rad/s, for derotation."""
         p = self.params
         s = p.scale
+        if self.disp is not None and dt > 0 and self._dt > 0:
+            # The paper's fixed frame rate generalized: a frame dropped by a busy computer
+            # doubles the interval, and the displacement to predict and filter with it.
+            self.disp = self.disp * (dt / self._dt)
+        self._dt = dt if dt > 0 else self._dt
         img = self._matching_image(image_bgr)
         flow = np.zeros(2)
         if self.centre is not None:
