@@ -7,8 +7,8 @@ resident memory (VmRSS, and RssAnon: the heap), open descriptors, frames/s and C
 frame. After a warm-up (a fifth of the run, at least 10 s) it passes when the heap and the
 descriptors do not grow (``--max-growth``; descriptors at most +2; file pages mapped in
 late are no leak), VmRSS stays within ``--max-rss-mb``, the
-CPU time per frame of the second half stays within ``--max-drift`` of the first half's (CPU,
-not wall time: on a shared machine frames/s measure the neighbours too), and the service
+least CPU time per frame of the second half stays within ``--max-drift`` of the first half's
+(CPU, not wall time: on a shared machine frames/s measure the neighbours too), and the service
 stays alive, logs no Traceback or ERROR and navigation messages keep arriving at the
 peer. Exit status 0 on PASS, 1 otherwise.
 """
@@ -150,8 +150,10 @@ def verdict(samples: list[Sample], stderr: str, alive: bool, duration_s: float,
     peak1 = max(s.anon_kb for s in after[:half])
     rss_growth = max(s.anon_kb for s in after[half:]) / max(peak1, 1) - 1.0
     fd_growth = max(s.fds for s in after) - base.fds
-    first = statistics.median(s.cpu_ms_per_frame for s in after[:half])
-    second = statistics.median(s.cpu_ms_per_frame for s in after[half:])
+    # The lower envelope: a neighbour on a shared machine only adds to a sample's CPU time
+    # (cache and memory contention), while work that grows with the run raises them all.
+    first = min(s.cpu_ms_per_frame for s in after[:half])
+    second = min(s.cpu_ms_per_frame for s in after[half:])
     drift = second / first - 1.0
     fps1 = statistics.median(s.fps for s in after[:half])
     fps2 = statistics.median(s.fps for s in after[half:])
