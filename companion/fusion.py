@@ -271,13 +271,14 @@ class Fusion:
         """Predict to the frame's time, update with what it measured, apply the gate."""
         p = self.params
         self.channels_to_reset = set()
-        if self._t is not None and m.t > self._t:
-            dt = m.t - self._t
+        t = m.t if m.t_camera is None else m.t_camera
+        if self._t is not None and t > self._t:
+            dt = t - self._t
             if self._vel_t is not None:
                 self.velocity.predict(dt)
             if self._alt_t is not None:
                 self.alt.predict(dt)
-        self._t = m.t
+        self._t = t
         usable = m.verdict.image_usable
         if not usable:
             self._vel_t = None  # a gap: the next velocity restarts the estimate

@@ -58,8 +58,9 @@ class VisionSensor:
 
     def measure(self, frame: Frame, *, altitude_prior: float | None,
                 heave_w: float | None, attitude: Attitude | None) -> Measurement:
-        dt = 0.0 if self._t is None else max(frame.t - self._t, 0.0)
-        self._t = frame.t
+        t = frame.t if frame.t_camera is None else frame.t_camera
+        dt = 0.0 if self._t is None else max(t - self._t, 0.0)
+        self._t = t
         problem = frame_problem(frame.image, self.config.camera.width,
                                 self.config.camera.height)
         if problem is not None:
@@ -102,7 +103,8 @@ class VisionSensor:
             rates=rates, tilt=not self.tokens.caustics,
         )
         self._image_rates = tokens.rates if tokens.ok and tokens.rates_from_image else None
-        return Measurement(frame.index, frame.t, dt, verdict, line, rate, alt, tokens)
+        return Measurement(frame.index, frame.t, dt, verdict, line, rate, alt, tokens,
+                           frame.t_camera)
 
     def _interval_rates(self, attitude: Attitude | None) -> tuple[float, float, float] | None:
         """Body rates over the frame interval: the mean of the rates at its two ends (the
@@ -124,7 +126,8 @@ class VisionSensor:
         self._image_rates = None
         verdict = verdict or SupervisorVerdict(False, False, reason)
         return Measurement(frame.index, frame.t, dt, verdict, LineFix(ok=False),
-                           LineRate(ok=False), AltimeterFix(ok=False), TokenVelocity(ok=False))
+                           LineRate(ok=False), AltimeterFix(ok=False), TokenVelocity(ok=False),
+                           frame.t_camera)
 
 
 class Pipeline:

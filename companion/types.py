@@ -17,6 +17,9 @@ class Frame:
     index: int  # 0-based index in the stream
     t: float  # capture time, seconds on the monotonic clock (or video time in replay)
     image: np.ndarray  # H x W x 3 uint8, BGR as OpenCV delivers it
+    # the same on the camera's own clock, whose differences are the frame intervals
+    # (companion.runtime.frame_time); None: t's
+    t_camera: float | None = None
 
 
 @dataclass(frozen=True)
@@ -110,6 +113,7 @@ class Measurement:
     rate: LineRate
     altimeter: AltimeterFix
     tokens: TokenVelocity
+    t_camera: float | None = None  # Frame.t_camera: the filter predicts over its intervals
 
 
 @dataclass(frozen=True)

@@ -178,3 +178,23 @@ def test_frames_dropped_by_a_busy_computer_keep_the_velocity(camera_only):
     worst = np.max(np.hypot(*np.transpose(errs)))
     assert len(errs) > 120
     assert rmse(errs) < 0.003 and worst < 0.015, (rmse(errs), worst)
+
+
+def test_intervals_come_from_the_camera_clock_not_the_arrival():
+    """Frames that reach the pipeline 0-30 ms late at random (a busy computer) but carry
+    their camera's clock (Frame.t_camera): the velocity is that of a run without the
+    delays (1.07 mm/s in clear water; 114 mm/s when the arrival times are taken as
+    capture times)."""
+    scene = SyntheticScene("clear", seed=0)
+    config = (load_config(None).replace("camera", **dataclasses.asdict(scene.camera))
+              .replace("lasers", **dataclasses.asdict(scene.lasers)))
+    late = np.random.default_rng(3).uniform(0.0, 0.03, 150)
+    pipeline = Pipeline(config)
+    errs = []
+    for i in range(150):
+        image, truth = scene.render(i)
+        frame = Frame(i, truth.t + late[i], image, t_camera=100.0 + truth.t)
+        _, e = pipeline.process(frame, scene.attitude(truth.t))
+        if e.speed_ok and i > 10:
+            errs.append((e.u - truth.u, e.v - truth.v))
+    assert len(errs) > 120 and rmse(errs) < 0.0015, rmse(errs)

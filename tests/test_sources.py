@@ -11,6 +11,7 @@ import pytest
 from companion.pipeline import frame_problem
 from companion.runtime.capture import Capture
 from companion.runtime.faults import open_planned_source
+from companion.runtime.frame_time import SourceClock
 from companion.runtime.service_params import ServiceParams
 from companion.runtime.sources import SourceError, open_source
 from companion.vision.camera import CameraParams
@@ -116,3 +117,120 @@ def test_network_stream_url(tmp_path):
         server.shutdown()
     assert len(means) == 8
     assert np.allclose(means, [30 * i for i in range(8)], atol=3)
+
+
+# --- frame times from the camera's own clock (companion.runtime.frame_time) ------------
+
+def _stamps(arrivals, source_s):
+    clock = SourceClock()
+    return [clock.stamp(s, a) for s, a in zip(source_s, arrivals, strict=True)]
+
+
+def test_source_clock_keeps_the_intervals_through_jitter_and_a_backlog():
+    """30 frames/s on a clock of its own (a stream's PTS from 0.033 s); arrivals late by
+    transport (2 ms) plus 0-30 ms of scheduling, and the first 20 delivered at once, as
+    a decoder's backlog after a (re)connection."""
+    rng = np.random.default_rng(0)
+    n, base = 200, 5000.0
+    pts = np.arange(1, n + 1) / 30.0
+    arrival = base + pts + 0.002 + rng.uniform(0.0, 0.03, n)
+    arrival[:20] = arrival[20] - np.linspace(0.002, 0.0, 20)
+    st = _stamps(arrival, pts)
+    cam = np.array([s.t_camera for s in st])
+    t = np.array([s.t for s in st])
+    assert np.allclose(np.diff(cam), 1 / 30.0, atol=1e-9)  # jitter and backlog gone
+    assert np.all(t <= arrival + 1e-12)  # never stamped after it came
+    # once a frame has come with no more than ~1 ms of scheduling delay (a few seconds
+    # here), t is the capture time to within it, plus the transport delay
+    err = t - (base + pts)
+    assert np.all(np.abs(err[60:] - 0.002) < 0.0015), err[60:].max()
+    assert np.std(np.diff(arrival[20:])) > 0.008  # what the arrival times would have given
+
+
+def test_source_clock_drift_restart_and_missing_timestamps():
+    n = 900  # 30 s
+    pts = np.arange(1, n + 1) / 30.0
+    capture = 100.0 + pts * (1 + 1e-4)  # the camera's clock 100 ppm slow
+    arrival = capture + 0.003 + np.random.default_rng(2).uniform(0.0, 0.03, n)
+    err = np.array([s.t for s in _stamps(arrival, pts)]) - capture
+    assert np.all(np.abs(err[60:] - 0.003) < 0.0015), err[60:].max()
+    # a restart: the timestamps begin again; a new epoch starts at the arrival time
+    clock = SourceClock()
+    for k in range(10):
+        clock.stamp(pts[k], arrival[k])
+    s = clock.stamp(pts[0], arrival[10])
+    assert s.t == pytest.approx(arrival[10]) and s.t_camera == pytest.approx(arrival[10])
+    # no timestamp (a driver that gives 0, or NaN): the arrival time
+    for missing in (0.0, float("nan")):
+        s = clock.stamp(missing, arrival[11])
+        assert s.t == s.t_camera == arrival[11]
+
+
+def _mpegts(n: int, fps: int) -> tuple[bytes, list[int]]:
+    """An H.264 MPEG-TS stream of ``n`` numbered frames and the byte offset after each."""
+    import io
+    from fractions import Fraction
+
+    av = pytest.importorskip("av")
+    buf = io.BytesIO()
+    out = av.open(buf, "w", format="mpegts")
+    stream = out.add_stream("libx264", rate=fps)
+    stream.width, stream.height, stream.pix_fmt = 160, 120, "yuv420p"
+    stream.options = {"tune": "zerolatency", "preset": "ultrafast", "g": "10"}
+    ends = []
+    for i in range(n):
+        img = np.full((120, 160, 3), 40, np.uint8)
+        cv2.putText(img, str(i), (20, 90), cv2.FONT_HERSHEY_SIMPLEX, 2, (230, 230, 230), 4)
+        frame = av.VideoFrame.from_ndarray(img, format="bgr24")
+        frame.pts, frame.time_base = i, Fraction(1, fps)
+        for packet in stream.encode(frame):
+            out.mux(packet)
+        ends.append(buf.tell())
+    for packet in stream.encode():
+        out.mux(packet)
+    out.close()
+    data = buf.getvalue()
+    ends[-1] = len(data)
+    return data, ends
+
+
+def test_live_stream_frames_are_stamped_on_its_own_clock():
+    """A live H.264 stream over TCP on loopback, sent at 30 frames/s with 0-30 ms of
+    jitter: FFmpeg's reader delivers its start as a backlog and the rest as sent, yet
+    the frames' intervals are the stream's (the velocity's dt is made of them)."""
+    import socket
+    import threading
+
+    fps, n = 30, 75
+    data, ends = _mpegts(n, fps)
+    server = socket.create_server(("127.0.0.1", 0))
+    rng = np.random.default_rng(1)
+
+    def send() -> None:
+        conn, _ = server.accept()
+        with conn:
+            t0, start = time.monotonic(), 0
+            for i, end in enumerate(ends):
+                delay = t0 + i / fps + rng.uniform(0.0, 0.03) - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                conn.sendall(data[start:end])
+                start = end
+            time.sleep(0.3)
+
+    threading.Thread(target=send, daemon=True).start()
+    src = open_source(f"tcp://127.0.0.1:{server.getsockname()[1]}", CameraParams(),
+                      ServiceParams())
+    src.open()
+    cam, arrived = [], []
+    try:
+        while src.read() is not None:
+            cam.append(src.last_t_camera)
+            arrived.append(time.monotonic())
+    finally:
+        src.close()
+        server.close()
+    assert len(cam) >= n - 2
+    steps = np.diff(cam[1:])  # the first frame has PTS 0: no timestamp, its arrival time
+    assert np.allclose(steps, 1 / fps, atol=1e-3), steps
+    assert np.diff(arrived).min() < 0.005 and np.std(np.diff(arrived)) > 0.005

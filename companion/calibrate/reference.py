@@ -29,10 +29,10 @@ def frame_clock(video: Path) -> tuple[np.ndarray, np.ndarray | None]:
         raise CalibrationError(
             f"{video}: no {sidecar_path(video).name} beside it; --reference needs a recording "
             "made with `companion run --record` (its frame times and attitude)")
-    t = np.array([r[0] for r in rows])
-    if any(a is None for _, a in rows):
+    t = np.array([r.t for r in rows])
+    if any(r.attitude is None for r in rows):
         return t, None
-    return t, np.array([(a.roll, a.pitch, a.yaw) for _, a in rows])
+    return t, np.array([(r.attitude.roll, r.attitude.pitch, r.attitude.yaw) for r in rows])
 
 
 def _series(log: RangeLog) -> np.ndarray:

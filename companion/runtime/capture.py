@@ -79,7 +79,8 @@ class Capture:
             return self._frame
 
     def _publish(self, image: np.ndarray) -> None:
-        frame = Frame(index=self._index, t=self.source.last_t, image=image)
+        frame = Frame(index=self._index, t=self.source.last_t, image=image,
+                      t_camera=self.source.last_t_camera)
         self._index += 1
         with self._cond:
             if self.lossless:

@@ -84,6 +84,10 @@ class FaultySource:
         return self.inner.last_t
 
     @property
+    def last_t_camera(self) -> float:
+        return self.inner.last_t_camera
+
+    @property
     def finished(self) -> bool:
         return getattr(self.inner, "finished", False)
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -20,7 +21,16 @@ from companion.types import Attitude, Frame
 
 log = logging.getLogger("companion.runtime.recording")
 
-SIDECAR_FIELDS = ["index", "t", "roll", "pitch", "yaw", "p", "q", "r"]
+SIDECAR_FIELDS = ["index", "t", "roll", "pitch", "yaw", "p", "q", "r", "t_camera"]
+
+
+@dataclass(frozen=True)
+class SidecarRow:
+    """One frame of a recording's sidecar."""
+
+    t: float  # capture time, monotonic seconds
+    t_camera: float | None  # on the camera's clock (Frame.t_camera); None in older sidecars
+    attitude: Attitude | None
 
 
 def sidecar_path(video: Path) -> Path:
@@ -69,7 +79,8 @@ class Recorder:
             # repr: the full float, so that replay computes with the very same numbers
             att = [""] * 6 if a is None else [repr(x) for x in (a.roll, a.pitch, a.yaw, a.p,
                                                                  a.q, a.r)]
-            self._rows.writerow([frame.index, repr(frame.t), *att])
+            t_camera = "" if frame.t_camera is None else repr(frame.t_camera)
+            self._rows.writerow([frame.index, repr(frame.t), *att, t_camera])
             self._csv.flush()
         except (OSError, cv2.error) as e:
             self._fail(e)
@@ -87,17 +98,18 @@ class Recorder:
             self._rows = None
 
 
-def read_sidecar(video: Path) -> list[tuple[float, Attitude | None]] | None:
-    """Per-frame (capture time, attitude) of a recording, None if it has no sidecar."""
+def read_sidecar(video: Path) -> list[SidecarRow] | None:
+    """Per-frame capture times and attitude of a recording, None if it has no sidecar."""
     path = sidecar_path(video)
     if not path.is_file():
         return None
-    out: list[tuple[float, Attitude | None]] = []
+    out: list[SidecarRow] = []
     with open(path, newline="") as f:
         for row in csv.DictReader(f):
             t = float(row["t"])
             att = None
             if row["roll"]:
-                att = Attitude(t, *(float(row[k]) for k in SIDECAR_FIELDS[2:]))
-            out.append((t, att))
+                att = Attitude(t, *(float(row[k]) for k in SIDECAR_FIELDS[2:8]))
+            t_camera = row.get("t_camera") or None
+            out.append(SidecarRow(t, None if t_camera is None else float(t_camera), att))
     return out

@@ -100,10 +100,11 @@ def replay(video: Path, config: Config, csv_path: Path, *, tlog_path: Path | Non
                 if not ok:
                     break
                 time_s = index / fps
-                t, attitude = (time_s, None)
+                frame, attitude = Frame(index, time_s, image), None
                 if sidecar is not None and index < len(sidecar):
-                    t, attitude = sidecar[index]
-                m, e = pipeline.process(Frame(index, t, image), attitude)
+                    row = sidecar[index]
+                    frame, attitude = Frame(index, row.t, image, row.t_camera), row.attitude
+                m, e = pipeline.process(frame, attitude)
                 rows.writerow(csv_row(time_s, m, e))
                 if recorder is not None:
                     recorder.record(e, attitude)

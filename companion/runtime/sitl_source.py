@@ -54,7 +54,7 @@ class SitlSource:
         self.name = f"sitl:{world}"
         self.fps = camera.fps
         self.finished = False
-        self.last_t = 0.0
+        self.last_t = self.last_t_camera = 0.0
         self.world = WORLDS[world]
         self._sim_state = sim_state
         self._scene = SitlScene(self.world, Anchor(0.0, 0.0, 0.0), camera, lasers)
@@ -96,7 +96,7 @@ class SitlSource:
         image, truth = self._scene.render_pose(clock.i - 1, pose)
         self.render_s += time.perf_counter() - t_render
         self.rendered += 1
-        self.last_t = t
+        self.last_t = self.last_t_camera = t
         self._truths[t] = (pose, truth)
         while len(self._truths) > 64:
             self._truths.popitem(last=False)

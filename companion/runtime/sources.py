@@ -15,6 +15,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+from companion.runtime.frame_time import SourceClock
 from companion.runtime.service_params import ServiceParams
 from companion.vision.camera import CameraParams
 
@@ -27,11 +28,14 @@ class SourceError(RuntimeError):
 
 class FrameSource(Protocol):
     """``read`` returns the next image or None; ``last_t`` is that image's capture time
-    on the monotonic clock (what the velocity's dt and the MAVLink ``usec`` are made of)."""
+    on the monotonic clock (what attitude lookup and the MAVLink ``usec`` are made of),
+    ``last_t_camera`` the same on the camera's own clock where it has one
+    (:mod:`companion.runtime.frame_time`; the velocity's dt is made of it)."""
 
     name: str
     fps: float
     last_t: float
+    last_t_camera: float
 
     def open(self) -> None: ...
     def read(self) -> np.ndarray | None: ...
@@ -91,9 +95,10 @@ class VideoCaptureSource:
         self.is_file = is_file
         self.fps = camera.fps
         self.finished = False
-        self.last_t = 0.0
+        self.last_t = self.last_t_camera = 0.0
         self._cap: cv2.VideoCapture | None = None
         self._clock: FrameClock | None = None
+        self._source_clock = SourceClock()
 
     def open(self) -> None:
         cap = cv2.VideoCapture(self.target)
@@ -111,6 +116,7 @@ class VideoCaptureSource:
         self.fps = fps if fps and 0 < fps < 1000 else self.camera.fps
         self._cap = cap
         self._clock = FrameClock(self.fps, self.service.realtime) if self.is_file else None
+        self._source_clock = SourceClock()
 
     def read(self) -> np.ndarray | None:
         if self._cap is None:
@@ -124,7 +130,13 @@ class VideoCaptureSource:
                 self.finished = True
             return None
         clock = self._clock
-        self.last_t = time.monotonic() if clock is None else clock.stamp(clock.i)
+        if clock is not None:
+            self.last_t = self.last_t_camera = clock.stamp(clock.i)
+            return image
+        # V4L2's buffer time or the stream's presentation time, in milliseconds
+        stamp = self._source_clock.stamp(1e-3 * self._cap.get(cv2.CAP_PROP_POS_MSEC),
+                                         time.monotonic())
+        self.last_t, self.last_t_camera = stamp.t, stamp.t_camera
         return image
 
     def close(self) -> None:
@@ -151,7 +163,7 @@ class SyntheticSource:
         self.name = f"synthetic:{scenario}"
         self.fps = self.scene.fps
         self.finished = False
-        self.last_t = 0.0
+        self.last_t = self.last_t_camera = 0.0
         self._clock = FrameClock(self.fps, service.realtime)
 
     def open(self) -> None:
@@ -162,7 +174,7 @@ class SyntheticSource:
         # due now (skipping the ones missed), stamped with the time it was "taken".
         clock = self._clock
         index = clock.due() if clock.realtime else clock.i
-        self.last_t = clock.stamp(index)
+        self.last_t = self.last_t_camera = clock.stamp(index)
         image, _ = self.scene.render(index)
         return image
 

@@ -70,14 +70,15 @@ def serve_replay(video: Path, config: Config, config_path: Path | None, *,
                 stop.wait(TICK_S)
                 continue
             time_s = index / fps
-            t, attitude = time_s, None
+            frame, attitude = Frame(index, time_s, image), None
             if sidecar is not None and index < len(sidecar):
-                t, attitude = sidecar[index]
+                row = sidecar[index]
+                frame, attitude = Frame(index, row.t, image, row.t_camera), row.attitude
             delay = start + time_s - time.monotonic()
             if delay > 0:
                 stop.wait(delay)
             t0 = time.monotonic()
-            m, e = pipeline.process(Frame(index, t, image), attitude)
+            m, e = pipeline.process(frame, attitude)
             hub.state = "delivering" if e.speed_ok else f"gate closed ({m.verdict.reason})"
             hub.publish(pipeline, Frame(index, time_s, image), m, e, time.monotonic() - t0)
             if rows:
