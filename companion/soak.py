@@ -154,7 +154,7 @@ def verdict(samples: list[Sample], stderr: str, alive: bool, duration_s: float,
     # (cache and memory contention), while work that grows with the run raises them all.
     first = min(s.cpu_ms_per_frame for s in after[:half])
     second = min(s.cpu_ms_per_frame for s in after[half:])
-    drift = second / first - 1.0
+    drift = second / max(first, 1e-6) - 1.0
     fps1 = statistics.median(s.fps for s in after[:half])
     fps2 = statistics.median(s.fps for s in after[half:])
     errors = [line for line in stderr.splitlines() if "Traceback" in line or " ERROR " in line]
