@@ -160,6 +160,9 @@ def test_source_clock_drift_restart_and_missing_timestamps():
         clock.stamp(pts[k], arrival[k])
     s = clock.stamp(pts[0], arrival[10])
     assert s.t == pytest.approx(arrival[10]) and s.t_camera == pytest.approx(arrival[10])
+    # a clock set forward 2 s while running: a new epoch, not a 2-s interval
+    s = clock.stamp(pts[1] + 2.0, arrival[11])
+    assert s.t_camera == pytest.approx(arrival[11])
     # no timestamp (a driver that gives 0, or NaN): the arrival time
     for missing in (0.0, float("nan")):
         s = clock.stamp(missing, arrival[11])

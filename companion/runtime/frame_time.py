@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 MAX_DRIFT = 2e-4  # s/s: how fast the offset may rise (a camera clock drifts by <100 ppm)
 MAX_GAP_S = 5.0  # a longer step of the source's clock, or one backwards, starts a new epoch
+MAX_DISAGREE_S = 1.0  # ... as does a step this much longer or shorter than the arrivals'
 
 
 @dataclass(frozen=True)
@@ -33,13 +34,14 @@ class SourceClock:
     the smallest offset so far is the difference (up to the least delay). It follows a
     smaller one at once and rises by at most ``MAX_DRIFT`` per second of source time, so
     that jitter never moves it but a drifting camera clock is tracked. Timestamps that are
-    missing (0, not finite), go backwards or jump by more than ``MAX_GAP_S`` start a new
-    epoch; a missing one falls back to the arrival time. ``t_camera`` keeps the offset of
+    missing (0, not finite), go backwards, jump by more than ``MAX_GAP_S`` or step
+    ``MAX_DISAGREE_S`` away from the arrivals' step (a clock set while running) start a
+    new epoch; a missing one falls back to the arrival time. ``t_camera`` keeps the offset of
     the epoch's first frame, so that no change of the offset enters an interval.
     """
 
     def __init__(self) -> None:
-        self._offset = self._epoch_offset = self._last = math.nan
+        self._offset = self._epoch_offset = self._last = self._last_arrival = math.nan
 
     def stamp(self, source_s: float, arrival: float) -> FrameTime:
         if not (math.isfinite(source_s) and source_s > 0.0):
@@ -47,9 +49,11 @@ class SourceClock:
             return FrameTime(arrival, arrival)
         step = source_s - self._last
         delay = arrival - source_s
-        if not 0.0 < step <= MAX_GAP_S:  # first frame, restart or NaN (no epoch yet)
+        # first frame (NaN: no epoch yet), restart, or a clock that is not the frames'
+        if not (0.0 < step <= MAX_GAP_S
+                and abs(step - (arrival - self._last_arrival)) <= MAX_DISAGREE_S):
             self._offset = self._epoch_offset = delay
         else:
             self._offset = min(delay, self._offset + MAX_DRIFT * step)
-        self._last = source_s
+        self._last, self._last_arrival = source_s, arrival
         return FrameTime(source_s + self._offset, source_s + self._epoch_offset)
