@@ -139,3 +139,25 @@ def test_progress_bar_on_a_terminal(tmp_path):
     os.close(master)
     assert proc.wait(120) == 0
     assert b"\r[" in seen and b"20/20 frames" in seen
+
+
+def test_sidecar_keeps_the_camera_clock_and_reads_older_ones(tmp_path):
+    """The recording's sidecar carries each frame's camera time (its intervals are the
+    live dt) to the last bit; one written before that column existed still reads."""
+    from companion.config import load_config
+    from companion.runtime.recording import Recorder, SidecarRow, read_sidecar, sidecar_path
+    from companion.types import Attitude, Frame
+
+    rec = Recorder(tmp_path, load_config(None))
+    image = np.zeros((48, 64, 3), np.uint8)
+    rec.write(Frame(0, 10.0123, image, t_camera=10.0),
+              Attitude(10.0123, 0.1, 0.2, 0.3, 0.01, 0.02, 0.03))
+    rec.write(Frame(1, 10.0571, image, t_camera=10.0 + 1 / 30), None)
+    rec.close()
+    rows = read_sidecar(rec.video_path)
+    assert [r.t for r in rows] == [10.0123, 10.0571]
+    assert [r.t_camera for r in rows] == [10.0, 10.0 + 1 / 30]
+    assert rows[0].attitude.yaw == 0.3 and rows[0].attitude.r == 0.03
+    assert rows[1].attitude is None
+    sidecar_path(rec.video_path).write_text("index,t,roll,pitch,yaw,p,q,r\n0,5.0,,,,,,\n")
+    assert read_sidecar(rec.video_path) == [SidecarRow(5.0, None, None)]
