@@ -21,7 +21,8 @@ from companion.types import Attitude, Frame
 
 log = logging.getLogger("companion.runtime.recording")
 
-SIDECAR_FIELDS = ["index", "t", "roll", "pitch", "yaw", "p", "q", "r", "t_camera"]
+ATTITUDE_FIELDS = ["roll", "pitch", "yaw", "p", "q", "r"]
+SIDECAR_FIELDS = ["index", "t", *ATTITUDE_FIELDS, "t_camera"]
 
 
 @dataclass(frozen=True)
@@ -109,7 +110,7 @@ def read_sidecar(video: Path) -> list[SidecarRow] | None:
             t = float(row["t"])
             att = None
             if row["roll"]:
-                att = Attitude(t, *(float(row[k]) for k in SIDECAR_FIELDS[2:8]))
+                att = Attitude(t, *(float(row[k]) for k in ATTITUDE_FIELDS))
             t_camera = row.get("t_camera") or None
             out.append(SidecarRow(t, None if t_camera is None else float(t_camera), att))
     return out
