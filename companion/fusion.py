@@ -5,12 +5,15 @@ and a manoeuvre constant-acceleration model: an ROV glides, then a thruster step
 its acceleration at once, which no single process noise fits. Altitude ``[h, h_dot]`` is a
 constant-velocity ``KalmanFilter``. A frame pair measures the mean velocity over
 [t - dt, t], hence the measurement row ``u - a_u dt / 2``: the fused velocity is the one at
-the frame's time. Measurements are gated on their innovation's Mahalanobis distance (seed
-000 §V-C's "maximum difference" filter, with the covariance) and count as lying on the gate
-beyond it; a channel rejected ``max_rejections`` times running is re-initialised, one whose
-innovations outgrow its covariance has it scaled up. The gate (DESIGN.md): speed goes out
-only while the image is usable, data is fresher than ``max_gap_s`` and the sigma is below
-``max_speed_sigma_mps``; reopening restarts the velocity and bumps ``reset_counter``.
+the frame's time. Both velocity channels scale the image's motion by the frame's own laser
+altitude (seed 001 eqs. 6 and 16; the line template by its altitude), so they are rescaled
+to the fused altitude, which is updated first. Measurements are gated on their innovation's
+Mahalanobis distance (seed 000 §V-C's "maximum difference" filter, with the covariance) and
+count as lying on the gate beyond it; a channel rejected ``max_rejections`` times running
+is re-initialised, one whose innovations outgrow its covariance has it scaled up. The gate
+(DESIGN.md): speed goes out only while the image is usable, data is fresher than
+``max_gap_s`` and the sigma is below ``max_speed_sigma_mps``; reopening restarts the
+velocity and bumps ``reset_counter``.
 """
 
 from __future__ import annotations
@@ -264,7 +267,28 @@ class Fusion:
         if p.use_line_rate and m.rate.ok and m.verdict.pattern_present:
             out.append(("line_rate", np.array([m.rate.u, m.rate.v]),
                         np.eye(2) * p.line_rate_sigma_mps**2))
-        return [c for c in out if np.all(np.isfinite(c[1]))]
+        out = [c for c in out if np.all(np.isfinite(c[1]))]
+        return [(c, *self._to_fused_altitude(m, z, R)) for c, z, R in out]
+
+    def _to_fused_altitude(self, m: Measurement, z: np.ndarray, R: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """A velocity measured at the frame's laser altitude, at the fused one instead.
+
+        Notes
+        -----
+        Eqs. 11-17 are linear in the depths: the plane scaled by ``s`` scales the
+        translation by ``s``, and so does the template's metres per pixel. The laser
+        altitude of one frame is noisy where the spots are (compressed video smears them
+        along the motion); the fused one averages it. The fused altitude's own error is
+        left out of R: it is slow and common to both channels, which white noise in R
+        would not model but only make the filter lag.
+        """
+        a = m.altimeter
+        h = self.altitude
+        if h is None or not (a.ok and np.isfinite(a.altitude_m) and a.altitude_m > 0):
+            return z, R
+        s = h / a.altitude_m
+        return z * s, R * (s * s)
 
     # -- per frame ------------------------------------------------------------------
     def update(self, m: Measurement) -> Estimate:
@@ -283,6 +307,7 @@ class Fusion:
         if not usable:
             self._vel_t = None  # a gap: the next velocity restarts the estimate
         else:
+            self._update_altitude(m)
             H = h_mean_velocity(m.dt)
             for channel, z, R in self._velocity_channels(m):
                 if self._vel_t is None or m.t - self._vel_t > p.max_gap_s:
@@ -293,7 +318,6 @@ class Fusion:
                     self._accepted_t[channel] = self._vel_t = m.t
                 elif self._gated_update(channel, self.velocity, z, R, H, m.t):
                     self._vel_t = m.t
-            self._update_altitude(m)
 
         speed_ok = usable and self._speed_open(m.t)
         self._vel_ever_open |= speed_ok

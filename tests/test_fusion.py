@@ -55,21 +55,18 @@ def test_chi2_quantiles_match_tables():
 def test_fused_velocity_beats_each_channel_and_is_consistent():
     n = 600
     f, est = simulate(n, lambda i, t, rng: measurement(i, t, rng))
-    rng = np.random.default_rng(1)
-    err, err_tok, nees = [], [], []
+    err, nees = [], []
     for i, e in enumerate(est[30:], start=30):
         u, v, _ = truth(i * DT)
         d = np.array([e.u - u, e.v - v])
         err.append(d)
         nees.append(float(d @ np.linalg.solve(e.cov_uv, d)))
         assert e.speed_ok
-    del rng
     rmse = float(np.sqrt(np.mean(np.sum(np.square(err), axis=1) / 2)))
     assert rmse < 0.01 * 0.8  # at least 20 % below the best channel's sigma of 1 cm/s
     lo, hi = 0.0506, 7.378  # 95 % two-sided band of chi-square with 2 dof
     inside = np.mean([(lo <= x <= hi) for x in nees])
     assert inside >= 0.90, inside
-    del err_tok
 
 
 def test_altitude_fused_to_millimetres():
@@ -77,6 +74,31 @@ def test_altitude_fused_to_millimetres():
     errs = [e.altitude_m - truth(i * DT)[2] for i, e in enumerate(est) if i > 10]
     assert np.sqrt(np.mean(np.square(errs))) < 0.002
     assert all(e.altitude_ok for e in est[1:])
+
+
+def test_velocity_scaled_by_the_fused_altitude_not_by_one_frames_laser():
+    # The tokens' velocity is proportional to the depth the frame's laser plane gave them:
+    # a 1 % error of that frame's altitude (compressed video) is a 1 % error of its speed.
+    rng = np.random.default_rng(4)
+    f = Fusion(FusionParams())
+    err, err_tokens = [], []
+    for i in range(600):
+        t = i * DT
+        u, v, h = 0.8 + 0.1 * np.sin(0.5 * t), 0.1 * np.cos(0.7 * t), 1.0 + 0.1 * np.sin(0.3 * t)
+        s = 1.0 + rng.normal(0, 0.01)  # this frame's laser altitude over the true one
+        zu, zv = u * s + rng.normal(0, 0.002), v * s + rng.normal(0, 0.002)
+        tokens = TokenVelocity(ok=True, u=zu, v=zv, w=0.0, cov=np.eye(2) * 0.002**2,
+                               n_tokens=20, n_inliers=20)
+        alt = AltimeterFix(ok=True, altitude_m=h * s, quality=20, n_spots=4)  # sigma 1 cm
+        e = f.update(Measurement(i, t, DT, SupervisorVerdict(True, False), LineFix(ok=False),
+                                 LineRate(ok=False), alt, tokens))
+        if i >= 30:
+            err.append((e.u - u, e.v - v))
+            err_tokens.append((zu - u, zv - v))
+    rmse = float(np.sqrt(np.mean(np.sum(np.square(err), axis=1))))
+    rmse_tokens = float(np.sqrt(np.mean(np.sum(np.square(err_tokens), axis=1))))
+    assert rmse_tokens > 0.0075
+    assert rmse < 0.0075  # 0.011 m/s when each frame's laser altitude scales its velocity
 
 
 def test_outlier_rejected_by_innovation_gate():
