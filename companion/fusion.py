@@ -40,7 +40,7 @@ class FusionParams:
         hi=1000,
     )
     maneuver_switch_probability: float = param(
-        0.02, "probability per frame of switching between the quiet and manoeuvre models",
+        0.04, "probability per frame of switching between the quiet and manoeuvre models",
         lo=1e-6, hi=0.5,
     )
     vertical_accel_noise_mps2: float = param(
