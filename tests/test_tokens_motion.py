@@ -98,10 +98,12 @@ def test_tracking_image_removes_caustic_folds_and_light_gain():
     assert ncc(clean.astype(float), lit.astype(float)) < 0.35
 
 
-def _synthetic_pairs(rng, v_body, w_body, plane, n=20, noise=0.0, outliers=0):
-    """Pairs from projecting seabed points before/after a known motion (exact geometry)."""
+def _synthetic_pairs(rng, v_body, w_body, plane, n=20, noise=0.0, outliers=0,
+                     box=((40, 40), (600, 440))):
+    """Pairs from projecting seabed points before/after a known motion (exact geometry),
+    the points drawn in the pixel ``box``."""
     R = CAM.R_body_cam
-    px = rng.uniform([40, 40], [600, 440], (n, 2))
+    px = rng.uniform(*box, (n, 2))
     xy = CAM.normalize(px)
     Z = token_depths(xy, plane)
     X = np.column_stack((xy * Z[:, None], Z))
@@ -115,6 +117,23 @@ def _synthetic_pairs(rng, v_body, w_body, plane, n=20, noise=0.0, outliers=0):
     A = np.column_stack((Xn[:, :2], np.ones(n)))
     plane_now = np.linalg.lstsq(A, Xn[:, 2], rcond=None)[0]
     return np.stack((px, px2), axis=1), tuple(plane_now)
+
+
+def test_heave_prior_holds_the_divergence_of_a_clustered_few_tokens():
+    # Tokens in one corner: their divergence barely tells dz from a translation, and eq. 17
+    # alone trades one for the other; the altitude's rate as a prior keeps (u, v).
+    rng = np.random.default_rng(5)
+    me = MotionEstimator(MotionParams(), CAM)
+    v = np.array([0.3, 0.1, 0.1])
+    err = {None: [], 0.1: []}
+    for _ in range(40):
+        pairs, plane = _synthetic_pairs(rng, v, np.zeros(3), (0.0, 0.0, 1.0), n=8,
+                                        noise=0.05, box=((420, 300), (600, 440)))
+        for prior, e in err.items():
+            tv = me.update(pairs, DT, plane, prior, (0.0, 0.0, 0.0))
+            e.append(np.hypot(tv.u - v[0], tv.v - v[1]))
+    alone, held = (float(np.sqrt(np.mean(np.square(err[k])))) for k in (None, 0.1))
+    assert held < 0.75 * alone, (held, alone)  # 0.6 (seeds: 0.5-0.6)
 
 
 def test_rotational_flow_signs_match_first_order_field():
@@ -134,17 +153,17 @@ def test_rotational_flow_signs_match_first_order_field():
     assert np.allclose(back, xy, atol=1e-12)
 
 
-@pytest.mark.parametrize("heave_known", [True, False])
-def test_motion_exact_with_rotation_heave_and_outliers(heave_known):
+@pytest.mark.parametrize("heave_prior", [None, 0.04])
+def test_motion_exact_with_rotation_heave_and_outliers(heave_prior):
     rng = np.random.default_rng(2)
     me = MotionEstimator(MotionParams(), CAM)
     v, w = np.array([0.25, -0.1, 0.04]), np.array([0.05, -0.04, 0.17])
     pairs, plane = _synthetic_pairs(rng, v, w, (0.1, -0.05, 0.9), outliers=4)
-    tv = me.update(pairs, DT, plane, v[2] if heave_known else None, tuple(w))
+    tv = me.update(pairs, DT, plane, heave_prior, tuple(w))
     assert tv.ok and tv.n_inliers == 16
-    # Known, the heave fixes the previous frame's body z (not the interval's middle one).
-    assert np.allclose([tv.u, tv.v, tv.w], v, atol=1e-4 if heave_known else 1e-6)
-    wrong = me.update(pairs, DT, plane, v[2] if heave_known else None, None)
+    # The prior is of the previous frame's body z (not the interval's middle one's).
+    assert np.allclose([tv.u, tv.v, tv.w], v, atol=1e-6 if heave_prior is None else 1e-5)
+    wrong = me.update(pairs, DT, plane, heave_prior, None)
     assert abs(wrong.u - v[0]) > 0.02  # pitch rate read as surge without derotation
 
 

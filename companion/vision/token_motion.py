@@ -2,17 +2,18 @@
 
 A seabed point at normalized ``x`` before and depth ``Z'`` after a camera translation ``d``
 moves by (eq. 11, finite form) ``Z' (x' - x) = -dx + x dz``, ``Z' (y' - y) = -dy + y dz``,
-each token's depth from the current laser plane (eq. 6). With the heave known the
-translation is the least-squares mean (eq. 16), else eq. 17 solves for (u, v, w). The
-camera's rotation, ``exp([w dt]x)`` from the body rates, is removed exactly from the rays
-first; without fresh rates (camera-only), or when the image disagrees with them, the turn
-about the optical axis is one more unknown of eqs. 16-17 (camera-only, roll and pitch too,
-once the laser plane confirms them). Added: an exhaustive RANSAC over the
-single-token solutions picks the largest coherent group (the rigid seabed, even when tokens
-caught by drifting caustics move coherently too), then Tukey-biweight IRLS; and a floor for
-the errors all tokens share (caustic leakage, derotation, depth), which do not shrink with
-N: von Neumann's second difference of three estimates has covariance ``6 C`` for white
-errors ``C``, and its running mean over 6, less the least-squares part, is added.
+each token's depth from the current laser plane (eq. 6). Eq. 17 solves for (u, v, w); the
+heave from the altitude's rate enters as a prior of one more weighted equation (eq. 16 is
+its limit, an exact heave). The camera's rotation, ``exp([w dt]x)`` from the body rates, is
+removed exactly from the rays first; without fresh rates (camera-only), or when the image
+disagrees with them, the turn about the optical axis is one more unknown of eq. 17
+(camera-only, roll and pitch too, once the laser plane confirms them). Added: an exhaustive
+RANSAC over the single-token solutions picks the largest coherent group (the rigid seabed,
+even when tokens caught by drifting caustics move coherently too), then Tukey-biweight
+IRLS; and a floor for the errors all tokens share (caustic leakage, derotation, depth),
+which do not shrink with N: von Neumann's second difference of three estimates has
+covariance ``6 C`` for white errors ``C``, and its running mean over 6, less the
+least-squares part, is added.
 """
 
 from __future__ import annotations
@@ -72,6 +73,10 @@ class MotionParams:
         "come from lies within this of the frame's time, seconds; else camera-only",
         lo=0.0, hi=10.0,
     )
+    heave_sigma_mps: float = param(
+        0.008, "standard deviation of the heave prior (the altitude's rate) weighed against "
+        "the tokens' divergence in eq. 17, m/s", lo=1e-5, hi=10.0,
+    )
     noise_frames: int = param(
         30, "frames averaged by the common-mode error floor of the covariance (successive "
         "second differences of the estimate); 0 = least-squares covariance only", lo=0, hi=10000,
@@ -96,22 +101,17 @@ def derotate(xy: np.ndarray, depth: np.ndarray, omega_cam: np.ndarray | None, dt
     return rays[:, :2] / z[:, None], depth * z
 
 
-def translation_system(xy_prev: np.ndarray, xy_cur: np.ndarray, depth: np.ndarray,
-                       d0: np.ndarray | None, N: np.ndarray) -> np.ndarray:
-    """Per-token blocks of ``A (d0 + N s) = b`` for the unknown ``s`` (eq. 17, finite form).
-
-    Token i's rows of ``A`` are ``(-1, 0, x_i)`` and ``(0, -1, y_i)``, its ``b_i`` is
-    ``Z' (x' - x, y' - y)``; returned is ``[A_i N | b_i - A_i d0]`` (n, 2, k + 1) (``d0``
-    None: zero), without forming ``A``.
-    """
-    k = N.shape[1]
-    Ab = np.empty((len(xy_prev), 2, k + 1))
-    np.subtract(xy_prev[:, :, None] * N[2], N[:2], out=Ab[:, :, :k])
-    bn = Ab[:, :, k]
-    np.subtract(xy_cur, xy_prev, out=bn)
-    bn *= depth[:, None]
-    if d0 is not None:
-        bn += d0[:2] - xy_prev * d0[2]
+def translation_system(xy_prev: np.ndarray, xy_cur: np.ndarray, depth: np.ndarray
+                       ) -> np.ndarray:
+    """Per-token blocks of ``A d = b`` for the camera displacement ``d`` (eq. 17, finite
+    form): token i's rows of ``A`` are ``(-1, 0, x_i)`` and ``(0, -1, y_i)``, its ``b_i``
+    is ``Z' (x' - x, y' - y)``; returned is ``[A_i | b_i]`` (n, 2, 4)."""
+    Ab = np.empty((len(xy_prev), 2, 4))
+    Ab[:, 0, :2] = (-1.0, 0.0)
+    Ab[:, 1, :2] = (0.0, -1.0)
+    Ab[:, :, 2] = xy_prev
+    np.subtract(xy_cur, xy_prev, out=Ab[:, :, 3])
+    Ab[:, :, 3] *= depth[:, None]
     return Ab
 
 
@@ -178,22 +178,10 @@ def tukey_weights(r2: np.ndarray, scale: float) -> np.ndarray:
     return t
 
 
-def single_token_translations(Ab: np.ndarray, block_inv: np.ndarray | None = None
-                              ) -> np.ndarray:
-    """Every token's own rigid-seabed solution of its 2 x 2 block ``A_i N[:, :2]`` (eq. 16
-    with one token, eq. 17 with dz = 0), rows x and y: (2, n). ``block_inv`` is the
-    blocks' inverse when they are all the same (``N``'s third row zero there: the camera
-    axis is the body z or the heave is unknown), else Cramer's rule token by token."""
-    bn = Ab[:, :, -1]
-    if block_inv is not None:
-        return block_inv @ bn.T
-    a11, a12, a21, a22 = Ab[:, 0, 0], Ab[:, 0, 1], Ab[:, 1, 0], Ab[:, 1, 1]
-    b1, b2 = bn[:, 0], bn[:, 1]
-    out = np.empty((2, len(Ab)))
-    det = a11 * a22 - a12 * a21
-    np.divide(a22 * b1 - a12 * b2, det, out=out[0])
-    np.divide(a11 * b2 - a21 * b1, det, out=out[1])
-    return out
+def single_token_translations(Ab: np.ndarray) -> np.ndarray:
+    """Every token's own rigid-seabed solution (eq. 17 with one token and dz = 0: its
+    block ``A_i[:, :2]`` is ``-I``), rows x and y: (2, n)."""
+    return -Ab[:, :, 3].T
 
 
 def rigid_start(per_token: np.ndarray, consensus: float) -> np.ndarray:
@@ -212,15 +200,9 @@ def rigid_start(per_token: np.ndarray, consensus: float) -> np.ndarray:
     return support[int(score.sum(axis=1).argmax())]
 
 
-def _solve_sym(m: list[float], k: int) -> list[float] | None:
-    """``M s = q`` from ``m = [M | q]`` (row-major, ``M`` symmetric k x k, k = 2 or 3);
-    None if ``M`` is singular."""
-    if k == 2:
-        m00, m01, q0, _, m11, q1 = m[:6]
-        det = m00 * m11 - m01 * m01
-        if det == 0.0:
-            return None
-        return [(m11 * q0 - m01 * q1) / det, (m00 * q1 - m01 * q0) / det]
+def _solve_sym(m: list[float]) -> list[float] | None:
+    """``M s = q`` from ``m = [M | q]`` (row-major, ``M`` symmetric 3 x 3); None if ``M``
+    is singular."""
     inv = _inv_sym3(m[0], m[1], m[2], m[5], m[6], m[10])
     if inv is None:
         return None
@@ -241,48 +223,63 @@ def _inv_sym3(a: float, b: float, c: float, d: float, e: float, f: float
             (a * d - b * b) / det]
 
 
-def _inv_sym(m: list[float], k: int) -> np.ndarray | None:
+def _inv_sym(m: list[float]) -> np.ndarray | None:
     """Inverse of the symmetric ``M`` of ``m = [M | q]`` (see ``_solve_sym``)."""
-    if k == 2:
-        m00, m01, _, _, m11, _ = m[:6]
-        det = m00 * m11 - m01 * m01
-        return None if det == 0.0 else np.array([[m11, -m01], [-m01, m00]]) / det
     i = _inv_sym3(m[0], m[1], m[2], m[5], m[6], m[10])
     return None if i is None else np.array([[i[0], i[1], i[2]], [i[1], i[3], i[4]],
                                             [i[2], i[4], i[5]]])
 
 
 def robust_translation(Ab: np.ndarray, iterations: int, min_scale: float, consensus: float,
-                       block_inv: np.ndarray | None = None
+                       prior: tuple[np.ndarray, float, float] | None = None
                        ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-    """Tukey-IRLS solution ``s`` of ``A_i N s = b_i - A_i d0`` over the tokens i.
+    """Tukey-IRLS solution ``d`` of ``A_i d = b_i`` over the tokens i (eq. 17).
 
-    ``Ab`` (n, 2, k + 1) from :func:`translation_system`; the columns of ``N`` span the
-    unknown part of ``d`` (eq. 16: dx, dy; eq. 17: dx, dy, dz). Returns ``s``, its
-    covariance (None if the weighted normal matrix is singular) and the per-token weights.
-    ``consensus`` is the RANSAC inlier distance in the units of ``b``; ``block_inv`` as in
-    :func:`single_token_translations`. The weighted normal equations
-    ``sum_i w_i (A_i N)^T [A_i N | bn_i]`` are one product of the weights with per-token
-    terms formed once, the residuals ``[A_i N | bn_i] (-s, 1)`` one product, without the
-    2n x k matrix.
+    Parameters
+    ----------
+    Ab : (n, 2, 4) from :func:`translation_system`.
+    iterations, min_scale : reweighting passes and the floor of the residual scale (units
+        of ``b``).
+    consensus : the RANSAC inlier distance, units of ``b``.
+    prior : ``(e, value, sigma)``: ``e . d = value`` known to ``sigma`` (units of ``b``),
+        one more equation of the normal equations, weighted against the tokens by their
+        residual variance; None: the tokens alone.
+
+    Returns
+    -------
+    ``d``, its covariance (None if the weighted normal matrix is singular) and the
+    per-token weights.
+
+    Notes
+    -----
+    The weighted normal equations ``sum_i w_i A_i^T [A_i | b_i]`` are one product of the
+    weights with per-token terms formed once, the residuals ``[A_i | b_i] (-d, 1)`` one
+    product, without the 2n x 3 matrix. The divergence that gives dz is the weakest part
+    of the fit (a few tokens near the image's centre, a codec's blocks): the prior (the
+    heave from the altitude's rate) holds it where the tokens cannot, and yields to them
+    where they can.
     """
-    n_tok, _, k1 = Ab.shape
-    k = k1 - 1
-    Ab2 = Ab.reshape(-1, k1)
-    # Per-token terms: [An_i^T An_i | An_i^T bn_i] row-major, then 1 (the weights' sum).
-    terms = np.empty((n_tok, k * k1 + 1))
-    terms[:, :-1] = (Ab[:, :, :k].transpose(0, 2, 1) @ Ab).reshape(n_tok, -1)
+    n_tok = len(Ab)
+    Ab2 = Ab.reshape(-1, 4)
+    # Per-token terms: [A_i^T A_i | A_i^T b_i] row-major, then 1 (the weights' sum).
+    terms = np.empty((n_tok, 13))
+    terms[:, :-1] = (Ab[:, :, :3].transpose(0, 2, 1) @ Ab).reshape(n_tok, -1)
     terms[:, -1] = 1.0
-    # Start: every token alone gives the rigid-seabed translation (eq. 16 with one token,
-    # eq. 17 with dz = 0); the hypothesis most tokens agree with within ``consensus``
-    # wins (exhaustive RANSAC), and the mean of its supporters starts the reweighting.
-    # Other coherent groups (tokens following the caustic layers) then get zero weight,
-    # even when together they outnumber the seabed's tokens.
-    per_token = single_token_translations(Ab, block_inv)
+    prior_terms = None
+    if prior is not None:
+        e, value, sigma = prior
+        prior_terms = (np.outer(e, np.append(e, 1.0)) * [1.0, 1.0, 1.0, value]).ravel()
+        prior_terms = [float(x) / sigma**2 for x in prior_terms]
+    # Start: every token alone gives the rigid-seabed translation (eq. 17 with dz = 0);
+    # the hypothesis most tokens agree with within ``consensus`` wins (exhaustive
+    # RANSAC), and the mean of its supporters starts the reweighting. Other coherent
+    # groups (tokens following the caustic layers) then get zero weight, even when
+    # together they outnumber the seabed's tokens.
+    per_token = single_token_translations(Ab)
     active = rigid_start(per_token, consensus)
     start = per_token[:, active]
     s = start.sum(axis=1) / start.shape[1]
-    s = [float(s[0]), float(s[1])] + [0.0] * (k - 2)
+    s = [float(s[0]), float(s[1]), 0.0]
     w_prev = None
     r2 = None
     for _ in range(iterations + 1):
@@ -300,11 +297,17 @@ def robust_translation(Ab: np.ndarray, iterations: int, min_scale: float, consen
         sums = (w_tok @ terms).tolist()
         if sums[-1] < 1e-9:
             break
+        if prior_terms is not None:
+            # A token's residual variance per axis: the median of chi-square with two
+            # degrees of freedom is 2 ln 2.
+            var = (scale / 1.4826) ** 2 / (2.0 * math.log(2.0))
+            sums[:12] = [a + var * b for a, b in zip(sums[:12], prior_terms, strict=True)]
         if w_prev is not None and np.abs(w_tok - w_prev).max() < 1e-3:
-            break  # converged: s already solves with these weights
+            break  # converged: d already solves with these weights
         w_prev = w_tok
-        # One token gives 2 equations: enough for (dx, dy), too few with dz.
-        sol = _solve_sym(sums, k) if k == 2 or np.count_nonzero(active) > 1 else None
+        # One token gives 2 equations: too few for (dx, dy, dz) without the prior.
+        enough = prior is not None or np.count_nonzero(active) > 1
+        sol = _solve_sym(sums) if enough else None
         if sol is None:
             break  # too few tokens left for the unknowns: keep the last solution
         s = sol
@@ -313,17 +316,11 @@ def robust_translation(Ab: np.ndarray, iterations: int, min_scale: float, consen
         r = Ab2 @ np.array([-x for x in s] + [1.0])
         r *= r
         r2 = r[0::2] + r[1::2]
-    sigma2 = float(w_tok @ r2) / max(2.0 * sums[-1] - k, 1.0)
-    for i in range(0, k * k1, k + 2):
+    sigma2 = float(w_tok @ r2) / max(2.0 * sums[-1] - 3, 1.0)
+    for i in (0, 5, 10):
         sums[i] += 1e-18
-    inv = _inv_sym(sums, k)
+    inv = _inv_sym(sums)
     return np.array(s), None if inv is None else sigma2 * inv, w_tok
-
-
-def _constant_block_inverse(N: np.ndarray) -> np.ndarray | None:
-    """Inverse of the single-token blocks ``A_i N[:, :2]`` when they do not depend on the
-    token (``N[2, :2] = 0``), else None."""
-    return None if N[2, :2].any() else np.linalg.inv(-N[:2, :2])
 
 
 class TiltCheck:
@@ -375,11 +372,6 @@ class MotionEstimator:
         self.camera = camera
         self.R = camera.R_body_cam
         self._e = self.R[2]  # body z expressed in the camera frame
-        self._N_heave = np.linalg.svd(self._e[None, :])[2][1:].T  # its orthogonal complement
-        # Per case (eq. 17, eq. 16): N, the single-token block inverse, R N and R e.
-        self._cases = ((np.eye(3), _constant_block_inverse(np.eye(3)), self.R, None),
-                       (self._N_heave, _constant_block_inverse(self._N_heave),
-                        self.R @ self._N_heave, self.R @ self._e))
         self._f = 0.5 * (camera.params.fx + camera.params.fy)
         self._last: list[tuple[float, float, float]] = []  # up to two (u, v, dt): consecutive
         self._d2 = [0.0, 0.0, 0.0]  # running mean of the second differences' outer product
@@ -436,8 +428,9 @@ class MotionEstimator:
 
         ``pairs`` (N, 2, 2) pixels (previous, current) as TokenTracker returns them;
         ``plane`` the current frame's laser plane ``(a, b, c)`` in the camera frame, or the
-        scene depth (a level seabed); ``heave_w`` the body heave (m/s, down positive, e.g.
-        minus the altitude's rate), or None to solve for it (eq. 17); ``rates`` the body
+        scene depth (a level seabed); ``heave_w`` a prior for the body heave (m/s, down
+        positive, e.g. minus the altitude's rate) of ``heave_sigma_mps``, or None: the
+        tokens' divergence alone (eq. 17 either way); ``rates`` the body
         angular rates (p, q, r) over the interval, or None (camera-only); ``tilt`` whether
         roll and pitch may be solved from the image (not under a drifting light layer,
         whose flow is of their order).
@@ -469,22 +462,18 @@ class MotionEstimator:
         xy_prev, xy_cur = xy[:, 0], xy[:, 1]
         depth = token_depths(xy_cur, plane)
         omega = np.zeros(3) if rates is None else self.R.T @ np.asarray(rates, dtype=float)
-        if heave_w is None:  # eq. 17: all three components unknown
-            N, block_inv, RN, Re = self._cases[0]
-            d0 = None
-        else:  # eq. 16: the body heave fixes one direction of the camera displacement
-            N, block_inv, RN, Re = self._cases[1]
-            d0 = self._e * (float(heave_w) * dt)
         px_to_b = float(np.partition(depth, n // 2)[n // 2]) / self._f  # a pixel, in b's units
+        prior = None if heave_w is None else \
+            (self._e, float(heave_w) * dt, p.heave_sigma_mps * dt)
 
         def fit(theta: np.ndarray):
             """Derotate by the rates and ``theta`` (camera frame, over the interval), fit."""
             w_cam = omega + theta / dt
             cur, z = derotate(xy_cur, depth, w_cam if w_cam.any() else None, dt)
-            Ab = translation_system(xy_prev, cur, z, d0, N)
+            Ab = translation_system(xy_prev, cur, z)
             return (Ab, z, *robust_translation(
                 Ab, p.irls_iterations, p.min_scale_px * px_to_b, p.consensus_px * px_to_b,
-                block_inv))
+                prior))
 
         def solve(axes: slice, theta: np.ndarray):
             """Passes that solve the rotation about ``axes`` with the translation."""
@@ -523,7 +512,7 @@ class MotionEstimator:
         if rates is None:
             self._image_rates = theta / dt
         w_body = self.R @ (omega + theta / dt)
-        d_body = RN @ s if d0 is None else RN @ s + Re * (float(heave_w) * dt)
+        d_body = self.R @ s
         # d is in the previous frame's axes; the mean velocity of the interval lies in
         # the axes of its middle, half the turn on.
         if w_body.any():
@@ -532,7 +521,7 @@ class MotionEstimator:
         if cov_s is None:
             cov_ls = np.full((2, 2), np.inf)
         else:
-            T = RN[:2]
+            T = self.R[:2]
             cov_ls = T @ cov_s @ T.T * (1.0 / dt**2)
         self._observe((u, v), cov_ls, dt)
         return TokenVelocity(ok=True, u=u, v=v, w=w, cov=cov_ls + self.common_floor(),
