@@ -8,12 +8,12 @@ constant-velocity ``KalmanFilter``. A frame pair measures the mean velocity over
 the frame's time. Both velocity channels scale the image's motion by the frame's own laser
 altitude (seed 001 eqs. 6 and 16; the line template by its altitude), so they are rescaled
 to the fused altitude, which is updated first. Measurements are gated on their innovation's
-Mahalanobis distance (seed 000 §V-C's "maximum difference" filter, with the covariance) and
-count as lying on the gate beyond it; a channel rejected ``max_rejections`` times running
-is re-initialised, one whose innovations outgrow its covariance has it scaled up. The gate
-(DESIGN.md): speed goes out only while the image is usable, data is fresher than
-``max_gap_s`` and the sigma is below ``max_speed_sigma_mps``; reopening restarts the
-velocity and bumps ``reset_counter``.
+Mahalanobis distance from the model that explains them best (seed 000 §V-C's "maximum
+difference" filter, with the covariance) and count as lying on the gate beyond it; a
+channel rejected ``max_rejections`` times running is re-initialised, one whose innovations
+outgrow its covariance has it scaled up. The gate (DESIGN.md): speed goes out only while
+the image is usable, data is fresher than ``max_gap_s`` and the sigma is below
+``max_speed_sigma_mps``; reopening restarts the velocity and bumps ``reset_counter``.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ class FusionParams:
         hi=1000,
     )
     maneuver_switch_probability: float = param(
-        0.04, "probability per frame of switching between the quiet and manoeuvre models",
+        0.005, "probability per frame of switching between the quiet and manoeuvre models",
         lo=1e-6, hi=0.5,
     )
     vertical_accel_noise_mps2: float = param(
@@ -48,7 +48,7 @@ class FusionParams:
         lo=1e-4, hi=100,
     )
     token_sigma_floor_mps: float = param(
-        0.001, "smallest standard deviation accepted from the token velocity, m/s",
+        0.0007, "smallest standard deviation accepted from the token velocity, m/s",
         lo=1e-5, hi=10,
     )
     use_line_rate: bool = param(True, "fuse the line-template velocity")
@@ -96,6 +96,11 @@ def chi2_quantile(p: float, dof: int) -> float:
             lo, hi = (mid, hi) if math.erf(mid / math.sqrt(2.0)) < p else (lo, mid)
         return lo * lo
     raise ValueError("dof must be 1 or 2")
+
+
+def mahalanobis2(y: np.ndarray, S: np.ndarray) -> float:
+    """``y^T S^-1 y``."""
+    return float(y @ np.linalg.solve(S, y))
 
 
 def white_jerk_q(dt: float, q: float) -> np.ndarray:
@@ -151,6 +156,18 @@ class VelocityFilter:
             f.H, f.R = H, R
         self.imm.update(z.reshape(-1, 1))
 
+    def distance(self, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> float:
+        """Squared Mahalanobis distance of ``z`` from the model that explains it best.
+
+        Notes
+        -----
+        A thruster step's first innovation is far for the quiet model and the mixture, near
+        for the manoeuvre model: gated on the mixture, it was bounded, and the IMM, seeing
+        it with the bound's inflated covariance, could not switch. Only a measurement no
+        model explains is an outlier.
+        """
+        return min(mahalanobis2(z - (H @ f.x)[:, 0], H @ f.P @ H.T + R) for f in self.filters)
+
 
 class AltitudeFilter:
     """Constant-velocity model of the altitude and its rate."""
@@ -178,6 +195,10 @@ class AltitudeFilter:
 
     def update(self, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> None:
         self.kf.update(z.reshape(-1, 1), R=R, H=H)
+
+    def distance(self, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> float:
+        """Squared Mahalanobis distance of ``z`` from the prediction."""
+        return mahalanobis2(z - (H @ self.kf.x)[:, 0], H @ self.kf.P @ H.T + R)
 
 
 class Fusion:
@@ -208,12 +229,11 @@ class Fusion:
                       H: np.ndarray, t: float) -> bool:
         """Update ``model`` if the innovation passes the chi-square gate (else a bounded
         update); True if the channel supported the state on this frame."""
-        y = z - H @ model.x
-        HPH = H @ model.P @ H.T
         if channel != "altitude":
-            self._track_consistency(channel, float(y @ np.linalg.solve(HPH + R, y)) / len(z))
+            y = z - H @ model.x
+            self._track_consistency(channel, mahalanobis2(y, H @ model.P @ H.T + R) / len(z))
             R = R * self._inflation.get(channel, 1.0)
-        d2 = float(y @ np.linalg.solve(HPH + R, y))
+        d2 = model.distance(z, R, H)
         self.nis[channel] = d2
         gate = self._gate[len(z)]
         if d2 <= gate:

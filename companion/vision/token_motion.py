@@ -178,10 +178,10 @@ def tukey_weights(r2: np.ndarray, scale: float) -> np.ndarray:
     return t
 
 
-def single_token_translations(Ab: np.ndarray) -> np.ndarray:
-    """Every token's own rigid-seabed solution (eq. 17 with one token and dz = 0: its
-    block ``A_i[:, :2]`` is ``-I``), rows x and y: (2, n)."""
-    return -Ab[:, :, 3].T
+def single_token_translations(Ab: np.ndarray, dz: float = 0.0) -> np.ndarray:
+    """Every token's own rigid-seabed solution of eq. 17 with one token and ``dz`` given
+    (``-dx + x dz = b_x``), rows x and y: (2, n)."""
+    return (Ab[:, :, 2] * dz - Ab[:, :, 3]).T
 
 
 def rigid_start(per_token: np.ndarray, consensus: float) -> np.ndarray:
@@ -270,16 +270,18 @@ def robust_translation(Ab: np.ndarray, iterations: int, min_scale: float, consen
         e, value, sigma = prior
         prior_terms = (np.outer(e, np.append(e, 1.0)) * [1.0, 1.0, 1.0, value]).ravel()
         prior_terms = [float(x) / sigma**2 for x in prior_terms]
-    # Start: every token alone gives the rigid-seabed translation (eq. 17 with dz = 0);
+    # Start: every token alone gives the rigid-seabed translation (eq. 17 with the prior's
+    # dz, else 0: over a few dropped frames a heave's radial flow would split the tokens);
     # the hypothesis most tokens agree with within ``consensus`` wins (exhaustive
     # RANSAC), and the mean of its supporters starts the reweighting. Other coherent
     # groups (tokens following the caustic layers) then get zero weight, even when
     # together they outnumber the seabed's tokens.
-    per_token = single_token_translations(Ab)
+    dz = prior[1] / prior[0][2] if prior is not None and abs(prior[0][2]) > 0.5 else 0.0
+    per_token = single_token_translations(Ab, dz)
     active = rigid_start(per_token, consensus)
     start = per_token[:, active]
     s = start.sum(axis=1) / start.shape[1]
-    s = [float(s[0]), float(s[1]), 0.0]
+    s = [float(s[0]), float(s[1]), float(dz)]
     w_prev = None
     r2 = None
     for _ in range(iterations + 1):
