@@ -72,6 +72,16 @@ def test_fused_velocity_no_worse_in_clear_water(scenes):
     assert fused <= min(tokens, rate), (fused, tokens, rate)
 
 
+def test_manoeuvres_without_the_line_follow_the_tokens():
+    """line_loss: 0.6 m/s^2 steps with the line out of view (tokens alone). A step's
+    first innovations lie far from the quiet model and the mixture but near the manoeuvre
+    model: gated against the model that explains them they pass (3.9 mm/s over these
+    frames; gated against the mixture they were bounded, 4.6)."""
+    rows = run("line_loss", 180)[15:]
+    fused = [(e.u - t.u, e.v - t.v) for t, _, e in rows if e.speed_ok and t.image_usable]
+    assert len(fused) > 150 and rmse(fused) < 0.0042, rmse(fused)
+
+
 def test_filter_is_consistent_in_clear_water(scenes):
     nees = []
     for truth, _, e in scenes["clear"][10:]:
