@@ -5,9 +5,8 @@ and a manoeuvre constant-acceleration model: an ROV glides, then a thruster step
 its acceleration at once, which no single process noise fits. Altitude ``[h, h_dot]`` is a
 constant-velocity ``KalmanFilter``. A frame pair measures the mean velocity over
 [t - dt, t], hence the measurement row ``u - a_u dt / 2``: the fused velocity is the one at
-the frame's time. Both velocity channels scale the image's motion by the frame's own laser
-altitude (seed 001 eqs. 6 and 16; the line template by its altitude), so they are rescaled
-to the fused altitude, which is updated first. Measurements are gated on their innovation's
+the frame's time. Both velocity channels, scaled by the frame's own laser altitude, are
+rescaled to the fused one (updated first). Measurements are gated on their innovation's
 Mahalanobis distance from the model that explains them best (seed 000 §V-C's "maximum
 difference" filter, with the covariance) and count as lying on the gate beyond it; a
 channel rejected ``max_rejections`` times running is re-initialised, one whose innovations

@@ -2,18 +2,17 @@
 
 A seabed point at normalized ``x`` before and depth ``Z'`` after a camera translation ``d``
 moves by (eq. 11, finite form) ``Z' (x' - x) = -dx + x dz``, ``Z' (y' - y) = -dy + y dz``,
-each token's depth from the current laser plane (eq. 6). Eq. 17 solves for (u, v, w); the
-heave from the altitude's rate enters as a prior of one more weighted equation (eq. 16 is
-its limit, an exact heave). The camera's rotation, ``exp([w dt]x)`` from the body rates, is
-removed exactly from the rays first; without fresh rates (camera-only), or when the image
-disagrees with them, the turn about the optical axis is one more unknown of eq. 17
-(camera-only, roll and pitch too, once the laser plane confirms them). Added: an exhaustive
-RANSAC over the single-token solutions picks the largest coherent group (the rigid seabed,
-even when tokens caught by drifting caustics move coherently too), then Tukey-biweight
-IRLS; and a floor for the errors all tokens share (caustic leakage, derotation, depth),
-which do not shrink with N: von Neumann's second difference of three estimates has
-covariance ``6 C`` for white errors ``C``, and its running mean over 6, less the
-least-squares part, is added.
+each token's depth from the current laser plane (eq. 6). Eq. 17 solves for (u, v, w), with
+the altitude's rate as a weighted prior on the heave (eq. 16 is its exact limit). The
+camera's rotation, ``exp([w dt]x)`` from the body rates, is removed exactly from the rays
+first; without fresh rates (camera-only), or when the image disagrees with them, the turn
+about the optical axis is one more unknown (camera-only, roll and pitch too, once the laser
+plane confirms them). Added: an exhaustive RANSAC over the single-token solutions picks the
+largest coherent group (the rigid seabed, even when tokens caught by drifting caustics move
+coherently too), then Tukey-biweight IRLS; and a floor for the errors all tokens share
+(caustic leakage, derotation, depth), which do not shrink with N: von Neumann's second
+difference of three estimates has covariance ``6 C`` for white errors ``C``, and its running
+mean over 6, less the least-squares part, is added.
 """
 
 from __future__ import annotations
