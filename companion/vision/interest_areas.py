@@ -73,7 +73,7 @@ class TokenParams:
     )
     grid_cols: int = param(5, "sub-images across the image", lo=1, hi=32)
     grid_rows: int = param(4, "sub-images down the image", lo=1, hi=32)
-    template_px: int = param(32, "token (template) side, pixels", lo=8, hi=128)
+    template_px: int = param(40, "token (template) side, pixels", lo=8, hi=128)
     subsample: int = param(
         4, "averaging and sub-sampling interval S of the detection band-pass (eq. 9), "
         "pixels", lo=1, hi=16,
