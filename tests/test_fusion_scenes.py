@@ -82,6 +82,17 @@ def test_manoeuvres_without_the_line_follow_the_tokens():
     assert len(fused) > 150 and rmse(fused) < 0.0042, rmse(fused)
 
 
+def test_heave_at_the_top_of_an_altitude_sweep_stays_out_of_the_velocity():
+    """altitude_sweep near 1.5 m, where the vertical speed turns: the altitude's rate lags
+    there by 2-4 cm/s, and when eq. 16 took it as the heave, off-centre tokens read the
+    error as a translation (3.4 mm/s over these frames). Eq. 17, the rate only a prior:
+    0.7."""
+    rows = run("altitude_sweep", 180)[110:]
+    assert max(t.altitude_m for t, _, _ in rows) > 1.45
+    fused = [(e.u - t.u, e.v - t.v) for t, _, e in rows if e.speed_ok and t.image_usable]
+    assert len(fused) > 60 and rmse(fused) < 0.0015, rmse(fused)
+
+
 def test_filter_is_consistent_in_clear_water(scenes):
     nees = []
     for truth, _, e in scenes["clear"][10:]:
