@@ -97,6 +97,13 @@ def chi2_quantile(p: float, dof: int) -> float:
     raise ValueError("dof must be 1 or 2")
 
 
+def laser_altitude(m: Measurement) -> float | None:
+    """The frame's laser altitude (m) where the altimeter gave a usable one, else None."""
+    a = m.altimeter
+    ok = a.ok and a.quality > 0 and math.isfinite(a.altitude_m) and a.altitude_m > 0
+    return a.altitude_m if ok else None
+
+
 def mahalanobis2(y: np.ndarray, S: np.ndarray) -> float:
     """``y^T S^-1 y``."""
     return float(y @ np.linalg.solve(S, y))
@@ -302,11 +309,10 @@ class Fusion:
         left out of R: it is slow and common to both channels, which white noise in R
         would not model but only make the filter lag.
         """
-        a = m.altimeter
-        h = self.altitude
-        if h is None or not (a.ok and np.isfinite(a.altitude_m) and a.altitude_m > 0):
+        h, laser = self.altitude, laser_altitude(m)
+        if h is None or laser is None:
             return z, R
-        s = h / a.altitude_m
+        s = h / laser
         return z * s, R * (s * s)
 
     # -- per frame ------------------------------------------------------------------
@@ -364,7 +370,7 @@ class Fusion:
 
     def _update_altitude(self, m: Measurement) -> None:
         a = m.altimeter
-        if not (a.ok and np.isfinite(a.altitude_m) and a.quality > 0):
+        if laser_altitude(m) is None:
             return
         var = (self.params.altitude_sigma_m * 100.0 / a.quality) ** 2
         if self._alt_t is None or m.t - self._alt_t > self.params.max_gap_s:

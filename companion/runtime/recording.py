@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from companion.config import Config, dump_toml
 from companion.types import Attitude, Frame
@@ -97,6 +98,16 @@ class Recorder:
                 pass
             self._csv = None
             self._rows = None
+
+
+def replayed_frame(sidecar: list[SidecarRow] | None, index: int, image: np.ndarray,
+                   video_t: float) -> tuple[Frame, Attitude | None]:
+    """Frame ``index`` of a recording as it was taken: its sidecar's capture times and
+    attitude, else the video's time and no attitude (a plain video, or past the sidecar)."""
+    if sidecar is None or index >= len(sidecar):
+        return Frame(index, video_t, image), None
+    row = sidecar[index]
+    return Frame(index, row.t, image, row.t_camera), row.attitude
 
 
 def read_sidecar(video: Path) -> list[SidecarRow] | None:

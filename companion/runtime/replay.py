@@ -20,8 +20,8 @@ import cv2
 
 from companion.config import Config
 from companion.pipeline import Pipeline
-from companion.runtime.recording import read_sidecar
-from companion.types import Estimate, Frame, Measurement
+from companion.runtime.recording import read_sidecar, replayed_frame
+from companion.types import Estimate, Measurement
 
 CSV_COLUMNS = [
     "frame", "time_s", "supervisor_ok", "line_ok", "line_offset_m", "line_angle_rad",
@@ -100,10 +100,7 @@ def replay(video: Path, config: Config, csv_path: Path, *, tlog_path: Path | Non
                 if not ok:
                     break
                 time_s = index / fps
-                frame, attitude = Frame(index, time_s, image), None
-                if sidecar is not None and index < len(sidecar):
-                    row = sidecar[index]
-                    frame, attitude = Frame(index, row.t, image, row.t_camera), row.attitude
+                frame, attitude = replayed_frame(sidecar, index, image, time_s)
                 m, e = pipeline.process(frame, attitude)
                 rows.writerow(csv_row(time_s, m, e))
                 if recorder is not None:

@@ -264,23 +264,24 @@ def robust_translation(Ab: np.ndarray, iterations: int, min_scale: float, consen
     terms = np.empty((n_tok, 13))
     terms[:, :-1] = (Ab[:, :, :3].transpose(0, 2, 1) @ Ab).reshape(n_tok, -1)
     terms[:, -1] = 1.0
-    prior_terms = None
+    prior_terms, dz = None, 0.0
     if prior is not None:
         e, value, sigma = prior
         prior_terms = (np.outer(e, np.append(e, 1.0)) * [1.0, 1.0, 1.0, value]).ravel()
         prior_terms = [float(x) / sigma**2 for x in prior_terms]
+        if abs(e[2]) > 0.5:  # the camera looks along the body z: the prior's dz
+            dz = float(value / e[2])
     # Start: every token alone gives the rigid-seabed translation (eq. 17 with the prior's
     # dz, else 0: over a few dropped frames a heave's radial flow would split the tokens);
     # the hypothesis most tokens agree with within ``consensus`` wins (exhaustive
     # RANSAC), and the mean of its supporters starts the reweighting. Other coherent
     # groups (tokens following the caustic layers) then get zero weight, even when
     # together they outnumber the seabed's tokens.
-    dz = prior[1] / prior[0][2] if prior is not None and abs(prior[0][2]) > 0.5 else 0.0
     per_token = single_token_translations(Ab, dz)
     active = rigid_start(per_token, consensus)
     start = per_token[:, active]
     s = start.sum(axis=1) / start.shape[1]
-    s = [float(s[0]), float(s[1]), float(dz)]
+    s = [float(s[0]), float(s[1]), dz]
     w_prev = None
     r2 = None
     for _ in range(iterations + 1):

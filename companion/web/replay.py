@@ -19,7 +19,7 @@ import cv2
 
 from companion.config import Config
 from companion.pipeline import Pipeline
-from companion.runtime.recording import read_sidecar
+from companion.runtime.recording import read_sidecar, replayed_frame
 from companion.runtime.replay import CSV_COLUMNS, ReplayError, csv_row
 from companion.types import Frame
 from companion.web import start_page
@@ -70,10 +70,7 @@ def serve_replay(video: Path, config: Config, config_path: Path | None, *,
                 stop.wait(TICK_S)
                 continue
             time_s = index / fps
-            frame, attitude = Frame(index, time_s, image), None
-            if sidecar is not None and index < len(sidecar):
-                row = sidecar[index]
-                frame, attitude = Frame(index, row.t, image, row.t_camera), row.attitude
+            frame, attitude = replayed_frame(sidecar, index, image, time_s)
             delay = start + time_s - time.monotonic()
             if delay > 0:
                 stop.wait(delay)
