@@ -72,6 +72,39 @@ def test_tracker_subpixel_shift_and_spot_exclusion(params, rms, bias):
     assert np.abs(np.median(errs, axis=0)).max() < bias
 
 
+def _half_grating(rng):
+    """The texture with its left half replaced by strong stripes that vary along x only
+    (a joint, a straight edge: structure in one direction)."""
+    tex = _texture(rng)
+    x = np.arange(tex.shape[1], dtype=np.float32)
+    stripes = 110 + 90 * np.sin(2 * np.pi * x / 24)
+    tex[:, :620] = stripes[None, :620]
+    return tex
+
+
+@pytest.mark.parametrize("ratio", [0.0, TokenParams().min_structure_ratio])
+def test_tokens_need_structure_in_two_directions(ratio):
+    rng = np.random.default_rng(5)
+    tex = _half_grating(rng)
+    tr = TokenTracker(TokenParams(min_structure_ratio=ratio), CAM)
+    off, step, errs, xs = np.array([300.0, 300.0]), np.array([3.3, -1.7]), [], []
+    for _ in range(15):
+        pairs = tr.update(_shifted(tex, *off, rng))
+        if len(pairs):
+            errs.append(pairs[:, 1] - pairs[:, 0] + step)
+            xs.append(pairs[:, 1, 0] + off[0])  # where on the texture
+        off = off + step
+    errs, xs = np.vstack(errs), np.concatenate(xs)
+    on_stripes = xs < 620 - TokenParams().template_px / 2
+    if ratio == 0.0:
+        # The stripes' variance wins the paper's test; along them a match slides.
+        assert on_stripes.mean() > 0.3
+        assert np.percentile(np.abs(errs[on_stripes, 1]), 90) > 0.5
+    else:
+        assert not on_stripes.any()
+        assert np.sqrt(np.mean(errs**2)) < 0.1
+
+
 def test_tracking_image_removes_caustic_folds_and_light_gain():
     """Thin bright folds multiplying the light, and a gain change, all but vanish from the
     tracking image (steps 2-4 of the tokens module); raw intensity keeps them."""

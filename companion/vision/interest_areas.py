@@ -3,16 +3,16 @@
 Detection (Misu et al., as the paper summarizes it): a band-pass of averaging with
 sub-sampling (eq. 9) and the 8-neighbour Laplacian (eq. 10), its local variance as contrast,
 templates in order of variance above a threshold with inhibition near chosen ones, sought
-(as in the paper's experiments) only in grid sub-images holding no token and no laser spot.
+(as in the paper's experiments) only in grid sub-images holding no token and no laser spot;
+added: only where the structure tensor shows texture in two directions (Shi and Tomasi).
 Tracking: normalized correlation climbed from the linear-motion prediction
 (:mod:`companion.vision.correlation`), a parabolic sub-pixel peak refined by Gauss-Newton
 outside caustics (added to the paper, which gives no sub-pixel step); a token is dropped on a
 weak peak or one on the search border, on leaving the image or meeting a laser spot (the
 spots stay still while the seabed moves); the template is cut again each frame, so a pair
-spans one interval. Both run at full resolution on :mod:`companion.vision.tracking_image`
-(added to the paper), whose caustic filters are on only while the frame shows caustics, as
-elsewhere they only cost fine texture, and whose windows with a bright intruder (marine
-snow) are clipped.
+spans one interval. Both run on :mod:`companion.vision.tracking_image` (added), whose
+caustic filters are on only while the frame shows caustics, and whose windows with a bright
+intruder (marine snow) are clipped.
 """
 
 from __future__ import annotations
@@ -40,6 +40,9 @@ _LAPLACIAN_8 = np.ones((3, 3), np.float32)
 _LAPLACIAN_8[1, 1] = -8.0
 
 _TRIES = 32  # best-variance pixels tried per sub-image
+# The structure tensor is summed on the frame halved: a joint's aperture is a structure of
+# the template's size, and half the pixels cost a quarter.
+_STRUCTURE_SCALE = 2
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,11 @@ class TokenParams:
     )
     min_variance: float = param(
         4.5, "local variance of the band-pass image a new token must exceed", lo=0.0, hi=1e6
+    )
+    min_structure_ratio: float = param(
+        0.3, "a new token's window must hold structure in two directions: the smaller "
+        "eigenvalue of its structure tensor at least this fraction of the larger (on a "
+        "straight edge or a joint a match slides along it); 0 = off", lo=0.0, hi=1.0,
     )
     min_template_std: float = param(
         1.0, "templates flatter than this standard deviation (tracking-image levels) are "
@@ -125,6 +133,22 @@ def local_variance(img: np.ndarray, window: int) -> np.ndarray:
     mean = cv2.boxFilter(img, cv2.CV_32F, (window, window), borderType=cv2.BORDER_REFLECT)
     sq = cv2.sqrBoxFilter(img, cv2.CV_32F, (window, window), borderType=cv2.BORDER_REFLECT)
     return np.maximum(sq - mean * mean, 0.0)
+
+
+def structure_ratio(img: np.ndarray, window: int) -> np.ndarray:
+    """Smaller over larger eigenvalue of the structure tensor summed over a sliding
+    ``window`` x ``window`` box (Shi and Tomasi's test for a window that can be tracked in
+    both directions), float32 in [0, 1]."""
+    img = img.astype(np.float32)
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT)
+    box = {"ksize": (window, window), "normalize": False, "borderType": cv2.BORDER_REFLECT}
+    a = cv2.boxFilter(gx * gx, cv2.CV_32F, **box)
+    b = cv2.boxFilter(gx * gy, cv2.CV_32F, **box)
+    c = cv2.boxFilter(gy * gy, cv2.CV_32F, **box)
+    half_trace = 0.5 * (a + c)
+    root = np.sqrt(0.25 * (a - c) ** 2 + b * b)
+    return (half_trace - root) / np.maximum(half_trace + root, 1e-12)
 
 
 def parabolic_peaks(patches: np.ndarray) -> np.ndarray:
@@ -315,8 +339,17 @@ class TokenTracker:
         """
         p = self.params
         s, t = p.subsample, self._t
-        var = local_variance(laplacian_8(self._detection_image(image_bgr)), max(1, t // s))
+        small = self._detection_image(image_bgr)
+        var = local_variance(laplacian_8(small), max(1, t // s))
         values = np.append(var.ravel(), -np.inf)  # the last: padding of the cells' lists
+        if p.min_structure_ratio > 0:
+            f = _STRUCTURE_SCALE
+            ratio = structure_ratio(tracked_channel(downscale(image_bgr, f), p.channel),
+                                    max(1, t // f))
+            cx, cy = (np.rint((self._centres[:-1] + 0.5) / f - 0.5).astype(int)).T
+            two_way = ratio[np.clip(cy, 0, ratio.shape[0] - 1),
+                            np.clip(cx, 0, ratio.shape[1] - 1)] >= p.min_structure_ratio
+            values[:-1][~two_way] = -np.inf
         free = [k for k, cell in enumerate(self._cells) if cell not in busy]
         members = self._cell_members[free]
         # Each free cell's best-variance pixels, best first.
