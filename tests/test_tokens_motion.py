@@ -4,6 +4,10 @@ import cv2
 import numpy as np
 import pytest
 
+from companion.bench.run import scenario_config
+from companion.pipeline import Pipeline
+from companion.sim import SyntheticScene
+from companion.types import Frame
 from companion.vision.camera import CameraModel, CameraParams
 from companion.vision.interest_areas import (
     TokenParams,
@@ -103,6 +107,31 @@ def test_tokens_need_structure_in_two_directions(ratio):
     else:
         assert not on_stripes.any()
         assert np.sqrt(np.mean(errs**2)) < 0.1
+
+
+def _snow_token_rmse(exclude_asymmetry: float, n: int = 240) -> float:
+    """The pipeline's token velocity RMSE (m/s, scaled to the true altitude, against the
+    interval's mean velocity) over the first ``n`` frames of snow_mjpeg, with attitude."""
+    scene = SyntheticScene("snow_mjpeg", seed=0)
+    cfg = scenario_config(scene).replace("tokens", snow_exclude_asymmetry=exclude_asymmetry)
+    pipe, errs, prev = Pipeline(cfg), [], None
+    for i in range(n):
+        image, truth = scene.render(i)
+        m, _ = pipe.process(Frame(i, i / scene.fps, image), scene.attitude(i / scene.fps))
+        if prev is not None and m.tokens.ok and m.altimeter.ok:
+            s = truth.altitude_m / m.altimeter.altitude_m
+            errs.append((m.tokens.u * s - (truth.u + prev.u) / 2,
+                         m.tokens.v * s - (truth.v + prev.v) / 2))
+        prev = truth
+    assert len(errs) > 0.95 * n
+    return float(np.sqrt(np.mean(np.sum(np.square(errs), axis=1))))
+
+
+def test_tokens_with_a_snow_particle_are_left_out_of_the_motion():
+    # 150 particles: most frames have a third of the tokens' windows or more with one.
+    kept = _snow_token_rmse(TokenParams().snow_exclude_asymmetry)
+    every = _snow_token_rmse(0.0)
+    assert kept < 0.85 * every
 
 
 def test_tracking_image_removes_caustic_folds_and_light_gain():

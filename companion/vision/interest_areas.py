@@ -11,8 +11,8 @@ outside caustics (added to the paper, which gives no sub-pixel step); a token is
 weak peak or one on the search border, on leaving the image or meeting a laser spot (the
 spots stay still while the seabed moves); the template is cut again each frame, so a pair
 spans one interval. Both run on :mod:`companion.vision.tracking_image` (added), whose
-caustic filters are on only while the frame shows caustics, and whose windows with a bright
-intruder (marine snow) are clipped.
+caustic filters are on only while the frame shows caustics; windows with a bright intruder
+(marine snow) are clipped, and left out of the motion where snow is common.
 """
 
 from __future__ import annotations
@@ -73,6 +73,15 @@ class TokenParams:
         2.0, "a new token's template whose bright tail outweighs its dark one this many "
         "times is refused (marine snow; pale stones and the line's patches reach ~1.5)",
         lo=1.0, hi=100.0,
+    )
+    snow_exclude_asymmetry: float = param(
+        1.3, "a token whose window or template has a bright tail this many times its dark "
+        "one is tracked but left out of the motion (while at least min_tokens others are "
+        "not); 0 = never", lo=0.0, hi=100.0,
+    )
+    snow_fraction: float = param(
+        0.3, "... on frames where at least this fraction of the tokens has one (marine snow; "
+        "pale stones and the line's patches give fewer)", lo=0.0, hi=1.0,
     )
     grid_cols: int = param(5, "sub-images across the image", lo=1, hi=32)
     grid_rows: int = param(4, "sub-images down the image", lo=1, hi=32)
@@ -207,6 +216,7 @@ class TokenTracker:
     def reset(self) -> None:
         self._pos = np.zeros((0, 2))  # template centres in the last frame
         self._vel = np.zeros((0, 2))  # last displacement, pixels per interval (NaN: not known)
+        self._snowy = np.zeros(0, bool)  # whether the template holds a bright intruder
         self._dt = 0.0  # that interval, seconds (0: unknown)
         self._templates = np.zeros((0, self._t, self._t), np.float32)
         self._motion: np.ndarray | None = None  # median displacement of the last frame
@@ -223,13 +233,20 @@ class TokenTracker:
         p = self.params
         return (p.ridge_px, p.highpass_px) if self.caustics else (0, 0)
 
-    def _windows_of(self, image_bgr: np.ndarray, corners: np.ndarray, side: int) -> np.ndarray:
+    def _windows_of(self, image_bgr: np.ndarray, corners: np.ndarray, side: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
         """The tracking image on square windows of ``side`` at ``corners`` (N, 2), the
-        ones with a bright intruder clipped (:func:`clip_bright_tail`)."""
+        ones with a bright intruder clipped (:func:`clip_bright_tail`), and which hold one
+        (``snow_exclude_asymmetry``)."""
         p = self.params
         windows = tracking_windows(image_bgr, corners, (side, side), *self._filters(),
                                    channel=p.channel)
-        return clip_bright_tail(windows, p.snow_clip_k, p.snow_asymmetry)
+        return (clip_bright_tail(windows, p.snow_clip_k, p.snow_asymmetry),
+                self._snowy_of(windows))
+
+    def _snowy_of(self, raw: np.ndarray) -> np.ndarray:
+        a = self.params.snow_exclude_asymmetry
+        return bright_intruder(raw, a) if a > 0 and len(raw) else np.zeros(len(raw), bool)
 
     def _small_channel(self, image_bgr: np.ndarray) -> np.ndarray:
         """The tracked channel averaged and sub-sampled by S (eq. 9)."""
@@ -269,7 +286,8 @@ class TokenTracker:
         d = np.abs(pos[:, None, :] - spots[None, :, :])
         return np.any((d[..., 0] < reach) & (d[..., 1] < reach), axis=1)
 
-    def _windows(self, image_bgr: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def _windows(self, image_bgr: np.ndarray, dt: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Search windows (N, S, S) of the tracking image and their top-left pixels (N, 2).
 
         Each is centred on the token's prediction: linear motion (its last displacement
@@ -285,7 +303,7 @@ class TokenTracker:
             scale = dt / self._dt if dt > 0 and self._dt > 0 else 1.0
             step = np.where(known[:, None], self._vel, self._motion) * scale
             corners = np.rint(self._pos + step - (t - 1) / 2).astype(int) - r
-            return self._windows_of(image_bgr, corners, t + 2 * r), corners
+            return *self._windows_of(image_bgr, corners, t + 2 * r), corners
         r = p.initial_search_radius_px
         prev = self._small
         img = self._detection_image(image_bgr)
@@ -293,7 +311,7 @@ class TokenTracker:
         if prev is not None and prev[0] == self._frame - 1:
             guess = np.array(cv2.phaseCorrelate(prev[1], img)[0]) * p.subsample
         corners = np.rint(self._pos + guess - (t - 1) / 2).astype(int) - r
-        return self._windows_of(image_bgr, corners, t + 2 * r), corners
+        return *self._windows_of(image_bgr, corners, t + 2 * r), corners
 
     def _track(self, image_bgr: np.ndarray, dt: float
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -301,11 +319,12 @@ class TokenTracker:
         :mod:`companion.vision.correlation`; sub-pixel peak refined by
         :func:`companion.vision.correlation.refine`).
 
-        Returns the indices kept, their new centres (sub-pixel), and the matched placements
-        (integer centres) with their templates (K, T, T): the tokens' next templates.
+        Returns the indices kept, their new centres (sub-pixel), the matched placements
+        (integer centres) with their templates (K, T, T): the tokens' next templates, and
+        whether each one's window holds a bright intruder.
         """
         t = self._t
-        windows, corners = self._windows(image_bgr, dt)
+        windows, snowy, corners = self._windows(image_bgr, dt)
         n_place = windows.shape[1] - t + 1
         # Placements whose template lies inside the image, per axis: [lo, hi]; a token
         # left with fewer than three per axis has left the image.
@@ -323,7 +342,7 @@ class TokenTracker:
         steps = 0 if self.caustics else self.params.subpixel_iterations
         sub = correlation.refine(windows[k], self._templates[k], start, steps)
         centre = corners[k] + (t - 1) / 2
-        return k, centre + sub, centre + peak[found], cut[found]
+        return k, centre + sub, centre + peak[found], cut[found], snowy[k]
 
     def _spawn(self, image_bgr: np.ndarray, spots: np.ndarray, busy: set[tuple[int, int]]
                ) -> None:
@@ -387,6 +406,7 @@ class TokenTracker:
         self._templates = np.concatenate((self._templates, templates[~flat]))
         self._pos = np.vstack((self._pos, corners[~flat] + (t - 1) / 2))
         self._vel = np.vstack((self._vel, np.full((int((~flat).sum()), 2), np.nan)))
+        self._snowy = np.concatenate((self._snowy, self._snowy_of(raw[~flat])))
 
     def _busy_cells(self, spots: np.ndarray) -> set[tuple[int, int]]:
         """Sub-images (column, row) holding a token or a laser spot."""
@@ -402,6 +422,14 @@ class TokenTracker:
         interval since the last frame, seconds (0: as long as the last one). Returns the
         matched pairs, shape (N, 2, 2), pixels: ``pairs[:, 0]`` the previous place,
         ``pairs[:, 1]`` the current one (sub-pixel).
+
+        Notes
+        -----
+        Out-of-focus marine snow drifts through most templates of a snowy frame, and a
+        particle the clipping leaves as a bright plateau still drags the match. A seabed's
+        pale stones and the line's white patches make a few windows' bright tails long; a
+        particle makes many. On a frame where at least ``snow_fraction`` of the tokens have
+        one in their template or window, those are still tracked but not paired.
         """
         p = self.params
         self._choose_filters(image_bgr)
@@ -410,17 +438,23 @@ class TokenTracker:
         if exclude_px is not None:
             spots = np.asarray(exclude_px, dtype=float).reshape(-1, 2)
             spots = spots[np.all(np.isfinite(spots), axis=1)]
-        idx, cur, placed, templates = self._track(image_bgr, dt) if len(self._pos) else \
-            (np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2)), self._templates)
+        idx, cur, placed, templates, snowy = self._track(image_bgr, dt) if len(self._pos) \
+            else (np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 2)), self._templates,
+                  np.zeros(0, bool))
         before = self._pos[idx]
         keep = ~self._near_spot(cur, spots)
-        pairs = np.stack((before[keep], cur[keep]), axis=1)
+        intruded = (snowy | self._snowy[idx]) & keep
+        clean = keep & ~intruded
+        snowing = np.count_nonzero(intruded) >= p.snow_fraction * max(np.count_nonzero(keep), 1)
+        use = clean if snowing and np.count_nonzero(clean) >= p.min_tokens else keep
+        pairs = np.stack((before[use], cur[use]), axis=1)
         # Median displacement (the upper one for an even count): the fallback prediction.
         d = np.sort(pairs[:, 1] - pairs[:, 0], axis=0)
         self._motion = d[len(d) // 2] if len(d) else None
         self._templates = templates[keep]
         self._pos = placed[keep]
         self._vel = (cur - before)[keep]
+        self._snowy = snowy[keep]
         self._dt = dt if dt > 0 else self._dt
         spawn = len(self._pos) < p.min_tokens or self._frame % p.spawn_interval == 0
         busy = self._busy_cells(spots) if spawn and len(self._pos) < p.max_tokens else None
