@@ -21,7 +21,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 FOUND, WEAK, BORDER, FLAT = 0, 1, 2, 3  # outcome of a token's search
-_HUBER_C = 1.345  # Huber's constant, in deviations: 95 % efficiency under Gaussian noise
+_TUKEY_C = 4.685  # biweight constant, in deviations: 95 % efficiency under Gaussian noise
 _MAD_TO_SIGMA = math.sqrt(math.pi / 2)  # mean absolute deviation to sigma, Gaussian noise
 
 # The 3 x 3 neighbourhood, row by row: the first of equal maxima wins, the centre (index 4)
@@ -180,9 +180,10 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     Lucas-Kanade step (Baker & Matthews 2004) matches the template's own linearization
     ``T(x + D) ~ T(x) + grad T D`` against the window resampled bilinearly at the
     placement (bicubic resampling, on these textures, was biased more), gain and offset
-    removed as in ``TM_CCOEFF_NORMED``. The pixels are Huber-weighted: a marine-snow
-    particle crossing the window is a few bright pixels the squared difference would
-    follow.
+    removed as in ``TM_CCOEFF_NORMED``. The pixels are weighted by Tukey's biweight: a
+    marine-snow particle crossing the window is a few bright pixels the squared
+    difference would follow, and a redescending weight drops them where Huber's only
+    bounded their pull.
 
     References
     ----------
@@ -218,7 +219,7 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
         e = P - T0
         a = np.abs(e)
         scale = _MAD_TO_SIGMA * a.mean(axis=1, keepdims=True) + 1e-6
-        w = np.minimum(1.0, (_HUBER_C * scale) / np.maximum(a, 1e-12))
+        w = np.maximum(1.0 - (a / (_TUKEY_C * scale)) ** 2, 0.0) ** 2
         GwT = (G * w[:, :, None]).transpose(0, 2, 1)  # (n, 2, inner^2)
         H = GwT @ G
         ok = np.linalg.det(H) > 1e-9

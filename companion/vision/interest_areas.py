@@ -75,9 +75,11 @@ class TokenParams:
         lo=1.0, hi=100.0,
     )
     snow_exclude_asymmetry: float = param(
-        1.3, "a token whose window or template has a bright tail this many times its dark "
-        "one is tracked but left out of the motion (while at least min_tokens others are "
-        "not); 0 = never", lo=0.0, hi=100.0,
+        1.2, "a token whose window or template has a bright tail this many times its dark "
+        "one is tracked but left out of the motion; 0 = never", lo=0.0, hi=100.0,
+    )
+    snow_min_clean: int = param(
+        5, "... while at least this many other tokens are left", lo=1, hi=1000,
     )
     snow_fraction: float = param(
         0.3, "... on frames where at least this fraction of the tokens has one (marine snow; "
@@ -446,7 +448,7 @@ class TokenTracker:
         intruded = (snowy | self._snowy[idx]) & keep
         clean = keep & ~intruded
         snowing = np.count_nonzero(intruded) >= p.snow_fraction * max(np.count_nonzero(keep), 1)
-        use = clean if snowing and np.count_nonzero(clean) >= p.min_tokens else keep
+        use = clean if snowing and np.count_nonzero(clean) >= p.snow_min_clean else keep
         pairs = np.stack((before[use], cur[use]), axis=1)
         # Median displacement (the upper one for an even count): the fallback prediction.
         d = np.sort(pairs[:, 1] - pairs[:, 0], axis=0)
