@@ -78,3 +78,30 @@ def test_gauss_newton_removes_the_parabola_s_shared_sub_pixel_bias():
         assert np.abs(refined - r - d).max() < 0.03
     assert max(parabola_bias) > 0.03
     assert max(refined_bias) < 0.015
+
+
+def test_gauss_newton_drops_a_snow_particle_s_pixels():
+    rng = np.random.default_rng(1)
+    bed = cv2.GaussianBlur(rng.normal(0, 1, (256, 256)).astype(np.float32), (0, 0), 1.5)
+    bed = (bed - bed.min()) / (bed.max() - bed.min()) * 60 + 80
+    t, r = 32, 4
+    at = [(x, y) for y in range(40, 200, 40) for x in range(40, 200, 40)]
+    templates = np.stack([bed[y:y + t, x:x + t] for x, y in at])
+    n = len(at)
+    lo, hi = np.zeros((n, 2), int), np.full((n, 2), 2 * r)
+    d = np.array([0.3, -0.2])
+    moved = _fourier_shift(bed, d)
+    windows = np.stack([moved[y - r:y + t + r, x - r:x + t + r] for x, y in at])
+    # One out-of-focus particle (peak 50 grey levels, sigma 3 px) in each window.
+    yy, xx = np.mgrid[0:t + 2 * r, 0:t + 2 * r]
+    c = rng.uniform(r + 6, t + r - 6, (n, 2))
+    windows = windows + 50 * np.exp(-((xx - c[:, 0, None, None]) ** 2
+                                      + (yy - c[:, 1, None, None]) ** 2) / 18.0)
+    outcome, peak, hood, _ = correlation.track(windows, templates, lo, hi, 0.5, 1.0)
+    found = outcome == correlation.FOUND
+    assert found.sum() >= 12
+    start = (peak + parabolic_peaks(hood))[found]
+    refined = correlation.refine(windows[found], templates[found], start, 2)
+    rms = [np.sqrt(np.mean((p - r - d) ** 2)) for p in (start, refined)]
+    # Tukey's weights: 0.71 of the parabola's error (Huber's, bounding the pull: 0.79).
+    assert rms[1] < 0.75 * rms[0]
