@@ -66,7 +66,7 @@ def test_a_bright_particle_is_clipped_and_a_plain_texture_kept():
     is cut to about the texture's median + 2 robust deviations (the particle widens them
     a little); the texture alone, and the same
     texture with a dark mark of the same size (the rope), pass unchanged."""
-    from companion.vision.tracking_image import bright_intruder, clip_bright_tail
+    from companion.vision.tracking_image import bright_intruder, clip_bright_tail, window_tails
 
     rng = np.random.default_rng(3)
     texture = (100.0 + 4.0 * rng.standard_normal((3, 40, 40))).astype(np.float32)
@@ -75,7 +75,7 @@ def test_a_bright_particle_is_clipped_and_a_plain_texture_kept():
     windows = texture.copy()
     windows[1] += blob
     windows[2] -= blob
-    assert bright_intruder(windows, 1.5).tolist() == [False, True, False]
+    assert bright_intruder(window_tails(windows), 1.5).tolist() == [False, True, False]
     out = clip_bright_tail(windows, 2.0, 1.5)
     np.testing.assert_array_equal(out[0], windows[0])
     np.testing.assert_array_equal(out[2], windows[2])

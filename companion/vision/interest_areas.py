@@ -33,6 +33,7 @@ from companion.vision.tracking_image import (
     tracked_channel,
     tracking_image,
     tracking_windows,
+    window_tails,
 )
 
 # 8-neighbour Laplacian (eq. 10): the sum over the 3x3 neighbourhood minus 9 times the centre.
@@ -243,12 +244,13 @@ class TokenTracker:
         p = self.params
         windows = tracking_windows(image_bgr, corners, (side, side), *self._filters(),
                                    channel=p.channel)
-        return (clip_bright_tail(windows, p.snow_clip_k, p.snow_asymmetry),
-                self._snowy_of(windows))
+        tails = window_tails(windows)
+        return (clip_bright_tail(windows, p.snow_clip_k, p.snow_asymmetry, tails),
+                self._intruded(tails))
 
-    def _snowy_of(self, raw: np.ndarray) -> np.ndarray:
+    def _intruded(self, tails: np.ndarray) -> np.ndarray:
         a = self.params.snow_exclude_asymmetry
-        return bright_intruder(raw, a) if a > 0 and len(raw) else np.zeros(len(raw), bool)
+        return bright_intruder(tails, a) if a > 0 else np.zeros(len(tails), bool)
 
     def _small_channel(self, image_bgr: np.ndarray) -> np.ndarray:
         """The tracked channel averaged and sub-sampled by S (eq. 9)."""
@@ -401,14 +403,15 @@ class TokenTracker:
             return
         corners = np.floor(new - (t - 1) / 2 + 0.5).astype(int)
         raw = tracking_windows(image_bgr, corners, (t, t), *self._filters(), channel=p.channel)
-        templates = clip_bright_tail(raw, p.snow_clip_k, p.snow_asymmetry)
+        tails = window_tails(raw)
+        templates = clip_bright_tail(raw, p.snow_clip_k, p.snow_asymmetry, tails)
         flat = templates.reshape(len(new), -1).std(axis=1) < p.min_template_std
         if p.snow_clip_k > 0:  # a particle is no token: it drifts unlike the seabed
-            flat |= bright_intruder(raw, p.snow_refuse_asymmetry)
+            flat |= bright_intruder(tails, p.snow_refuse_asymmetry)
         self._templates = np.concatenate((self._templates, templates[~flat]))
         self._pos = np.vstack((self._pos, corners[~flat] + (t - 1) / 2))
         self._vel = np.vstack((self._vel, np.full((int((~flat).sum()), 2), np.nan)))
-        self._snowy = np.concatenate((self._snowy, self._snowy_of(raw[~flat])))
+        self._snowy = np.concatenate((self._snowy, self._intruded(tails[~flat])))
 
     def _busy_cells(self, spots: np.ndarray) -> set[tuple[int, int]]:
         """Sub-images (column, row) holding a token or a laser spot."""

@@ -112,22 +112,27 @@ def tracking_windows(image: np.ndarray, corners: np.ndarray, size: tuple[int, in
     return out[:, m:m + h, m:m + w]
 
 
-def _tails(flat: np.ndarray, asymmetry: float) -> tuple[np.ndarray, np.ndarray]:
-    """Per row: whether its bright tail is ``asymmetry`` times its dark one, and its median."""
-    lo, med, hi = np.percentile(flat, [1.0, 50.0, 99.0], axis=1)
-    return hi - med > asymmetry * (med - lo), med
-
-
-def bright_intruder(windows: np.ndarray, asymmetry: float) -> np.ndarray:
-    """Which windows (N, h, w) have a bright tail ``asymmetry`` times longer than their
-    dark one (99th and 1st percentiles against the median): see :func:`clip_bright_tail`."""
+def window_tails(windows: np.ndarray) -> np.ndarray:
+    """Per window (N, h, w): its bright tail (the 99th percentile less the median), its dark
+    tail (the median less the 1st percentile) and its median, (N, 3)."""
     flat = np.asarray(windows, np.float32).reshape(len(windows), -1)
-    return _tails(flat, asymmetry)[0] if len(flat) else np.zeros(0, bool)
+    if not len(flat):
+        return np.zeros((0, 3))
+    lo, med, hi = np.percentile(flat, [1.0, 50.0, 99.0], axis=1)
+    return np.stack((hi - med, med - lo, med), axis=1)
 
 
-def clip_bright_tail(windows: np.ndarray, k: float, asymmetry: float) -> np.ndarray:
+def bright_intruder(tails: np.ndarray, asymmetry: float) -> np.ndarray:
+    """Which windows' bright tail is ``asymmetry`` times longer than their dark one, from
+    their :func:`window_tails`: see :func:`clip_bright_tail`."""
+    return tails[:, 0] > asymmetry * tails[:, 1]
+
+
+def clip_bright_tail(windows: np.ndarray, k: float, asymmetry: float,
+                     tails: np.ndarray | None = None) -> np.ndarray:
     """Windows (N, h, w) whose bright tail outweighs their dark one, clipped at
-    ``median + k * 1.4826 MAD``; the others unchanged (a new array either way).
+    ``median + k * 1.4826 MAD``; the others unchanged (a new array either way). ``tails``:
+    the windows' :func:`window_tails`, if already known.
 
     Notes
     -----
@@ -143,9 +148,10 @@ def clip_bright_tail(windows: np.ndarray, k: float, asymmetry: float) -> np.ndar
     if k <= 0 or len(out) == 0:
         return out
     flat = out.reshape(len(out), -1)
-    bright, med = _tails(flat, asymmetry)
+    tails = window_tails(out) if tails is None else tails
+    bright = bright_intruder(tails, asymmetry)
     if bright.any():  # the deviation only where it is used
-        med = med[bright]
+        med = tails[bright, 2]
         mad = 1.4826 * np.median(np.abs(flat[bright] - med[:, None]), axis=1)
         top = med + k * np.maximum(mad, 0.5)
         out[bright] = np.minimum(out[bright], top[:, None, None])
