@@ -128,7 +128,7 @@ def _snow_token_rmse(exclude_asymmetry: float, n: int = 240) -> float:
 
 
 def test_tokens_with_a_snow_particle_are_left_out_of_the_motion():
-    # 150 particles: most frames have a third of the tokens' windows or more with one.
+    # 150 particles: a quarter of the frames have half the tokens' windows with one.
     kept = _snow_token_rmse(TokenParams().snow_exclude_asymmetry)
     every = _snow_token_rmse(0.0)
     assert kept < 0.85 * every

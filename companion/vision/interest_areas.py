@@ -83,8 +83,9 @@ class TokenParams:
         5, "... while at least this many other tokens are left", lo=1, hi=1000,
     )
     snow_fraction: float = param(
-        0.3, "... on frames where at least this fraction of the tokens has one (marine snow; "
-        "pale stones and the line's patches give fewer)", lo=0.0, hi=1.0,
+        0.45, "... on frames where at least this fraction of the tokens has one (marine "
+        "snow; a seabed's pale stones and pits and the line's patches give fewer)",
+        lo=0.0, hi=1.0,
     )
     grid_cols: int = param(5, "sub-images across the image", lo=1, hi=32)
     grid_rows: int = param(4, "sub-images down the image", lo=1, hi=32)
