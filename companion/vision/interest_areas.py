@@ -41,8 +41,8 @@ _LAPLACIAN_8 = np.ones((3, 3), np.float32)
 _LAPLACIAN_8[1, 1] = -8.0
 
 _TRIES = 32  # best-variance pixels tried per sub-image
-# The structure tensor is summed on the frame halved: a joint's aperture is a structure of
-# the template's size, and half the pixels cost a quarter.
+# The structure tensor is summed on the frame halved: a joint is a structure of the
+# template's size, and a quarter of the pixels cost a quarter.
 _STRUCTURE_SCALE = 2
 
 
@@ -319,7 +319,7 @@ class TokenTracker:
         return *self._windows_of(image_bgr, corners, t + 2 * r), corners
 
     def _track(self, image_bgr: np.ndarray, dt: float
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Find every token near its prediction (normalized correlation climbed from it,
         :mod:`companion.vision.correlation`; sub-pixel peak refined by
         :func:`companion.vision.correlation.refine`).
@@ -357,7 +357,9 @@ class TokenTracker:
         The band-pass (eqs. 9-10) and its local variance are computed on the spawning
         frames only, on the detection image; in each free sub-image the sub-sampled pixel
         of highest variance above the threshold wins, skipping places too near another
-        token (inhibition) or a spot. The templates are then cut from the tracking image;
+        token (inhibition) or a spot, and places whose window has texture in one direction
+        only (:func:`structure_ratio`, on the frame halved). The templates are then cut from
+        the tracking image;
         a flat one, or one holding a bright intruder (marine snow), is refused and its
         sub-image waits for the next search.
         """
