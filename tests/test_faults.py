@@ -592,5 +592,7 @@ def test_full_disk_and_unwritable_directory_stop_logging_not_sensing(tmp_path, p
     assert len([e for e in errors if "recording" in e and str(blocker) in e]) == 1, errors
     assert len(errors) == 2, errors
     vse = between(pr.messages("VISION_SPEED_ESTIMATE"), failed + 0.5, failed + 3.5)
-    assert len(vse) >= 45  # 15 Hz or more, after logging stopped
+    # Sensing went on after logging stopped: no gap, whatever this machine's frame rate.
+    gaps = [b["mono"] - a["mono"] for a, b in zip(vse, vse[1:], strict=False)]
+    assert len(vse) >= 20 and max(gaps) < 0.5, (len(vse), max(gaps, default=None))
     assert len(between(pr.messages("DISTANCE_SENSOR"), failed + 0.5, failed + 3.5)) >= 27

@@ -39,10 +39,13 @@ def test_the_drift_check_tells_a_slower_frame_from_a_busy_neighbour():
 def test_one_minute_soak_passes(tmp_path):
     out = tmp_path / "soak.txt"
     # One minute on a shared machine: neighbours come and go within it, so the drift limit
-    # is twice the long soak's (15 %), which would still catch a frame time growing.
+    # is twice the long soak's (15 %), which would still catch a frame time growing. The
+    # memory limit likewise: a 2 s sample can land on the transient arrays of a token
+    # search (RssAnon 126-142 MB within one healthy minute), which a ten-minute soak's
+    # halves average out; a leak of a frame's image (0.9 MB) per second still fails.
     r = subprocess.run([sys.executable, "-m", "companion.soak", "--minutes", "1", "--out",
-                        str(out), "--max-drift", "0.3"], capture_output=True, text=True,
-                       timeout=180)
+                        str(out), "--max-drift", "0.3", "--max-growth", "0.12"],
+                       capture_output=True, text=True, timeout=180)
     report = out.read_text()
     assert r.returncode == 0 and "verdict: PASS" in report, report + r.stderr[-2000:]
     rows = [line for line in report.splitlines() if line[:7].strip().replace(".", "").isdigit()]
