@@ -54,20 +54,32 @@ def _fourier_shift(img, d):
     return np.real(np.fft.ifft2(np.fft.fft2(img) * phase)).astype(np.float32)
 
 
-def test_gauss_newton_removes_the_parabola_s_shared_sub_pixel_bias():
-    rng = np.random.default_rng(1)
+T_SIDE, RADIUS = 32, 4  # template side and search radius of the refinement tests
+_AT = [(x, y) for y in range(40, 200, 40) for x in range(40, 200, 40)]
+
+
+def _bed_and_templates(rng, low, span):
+    """A blurred-noise seabed of grey levels [low, low + span] and 16 templates cut from it."""
     bed = cv2.GaussianBlur(rng.normal(0, 1, (256, 256)).astype(np.float32), (0, 0), 1.5)
-    bed = (bed - bed.min()) / (bed.max() - bed.min()) * 200 + 20
-    t, r = 32, 4
-    at = [(x, y) for y in range(40, 200, 40) for x in range(40, 200, 40)]
-    templates = np.stack([bed[y:y + t, x:x + t] for x, y in at])
-    n = len(at)
+    bed = (bed - bed.min()) / (bed.max() - bed.min()) * span + low
+    t = T_SIDE
+    return bed, np.stack([bed[y:y + t, x:x + t] for x, y in _AT])
+
+
+def _windows(bed, d):
+    """The search windows around each template's place after the bed moved by ``d``."""
+    moved, t, r = _fourier_shift(bed, d), T_SIDE, RADIUS
+    return np.stack([moved[y - r:y + t + r, x - r:x + t + r] for x, y in _AT])
+
+
+def test_gauss_newton_removes_the_parabola_s_shared_sub_pixel_bias():
+    bed, templates = _bed_and_templates(np.random.default_rng(1), 20, 200)
+    r, n = RADIUS, len(_AT)
     lo, hi = np.zeros((n, 2), int), np.full((n, 2), 2 * r)
     parabola_bias, refined_bias = [], []
     for f in (0.0, 0.25, 0.5, 0.75):
         d = np.array([f, 0.4 - f / 2])
-        moved = _fourier_shift(bed, d)
-        windows = np.stack([moved[y - r:y + t + r, x - r:x + t + r] for x, y in at])
+        windows = _windows(bed, d)
         outcome, peak, hood, _ = correlation.track(windows, templates, lo, hi, 0.75, 1.0)
         assert np.all(outcome == correlation.FOUND)
         start = peak + parabolic_peaks(hood)
@@ -82,16 +94,11 @@ def test_gauss_newton_removes_the_parabola_s_shared_sub_pixel_bias():
 
 def test_gauss_newton_drops_a_snow_particle_s_pixels():
     rng = np.random.default_rng(1)
-    bed = cv2.GaussianBlur(rng.normal(0, 1, (256, 256)).astype(np.float32), (0, 0), 1.5)
-    bed = (bed - bed.min()) / (bed.max() - bed.min()) * 60 + 80
-    t, r = 32, 4
-    at = [(x, y) for y in range(40, 200, 40) for x in range(40, 200, 40)]
-    templates = np.stack([bed[y:y + t, x:x + t] for x, y in at])
-    n = len(at)
+    bed, templates = _bed_and_templates(rng, 80, 60)
+    t, r, n = T_SIDE, RADIUS, len(_AT)
     lo, hi = np.zeros((n, 2), int), np.full((n, 2), 2 * r)
     d = np.array([0.3, -0.2])
-    moved = _fourier_shift(bed, d)
-    windows = np.stack([moved[y - r:y + t + r, x - r:x + t + r] for x, y in at])
+    windows = _windows(bed, d)
     # One out-of-focus particle (peak 50 grey levels, sigma 3 px) in each window.
     yy, xx = np.mgrid[0:t + 2 * r, 0:t + 2 * r]
     c = rng.uniform(r + 6, t + r - 6, (n, 2))
