@@ -445,6 +445,33 @@ def test_camera_only_roll_and_pitch_when_the_laser_plane_turns_with_them():
     assert still.rates[:2] == (0.0, 0.0) and np.hypot(still.u - v[0], still.v - v[1]) > 0.1
 
 
+def test_camera_only_tilt_holds_through_a_reversal():
+    """No rates: roll and pitch of +-3 deg at 2.5 and 3.3 s (wobble's; peaks of 7.5 and
+    5.7 deg/s, up to 0.1 m/s of false translation at 0.8 m). Where the check's window lies
+    astride a reversal the plane's net turn is too small to tell, but the rates at its end
+    are not: the last verdict holds, and on every frame from the first agreement the
+    velocity is within 2 cm/s (a verdict dropped there errs by up to 0.1 m/s)."""
+    rng = np.random.default_rng(25)
+    v = np.array([0.3, -0.1, 0.0])
+    amp = np.radians(3.0)
+    me = MotionEstimator(MotionParams(), CAM)
+    a = b = 0.0
+    errors, agreed = [], False
+    for k in range(150):
+        w = np.array([amp * 2 * np.pi / p * np.cos(2 * np.pi * k * DT / p) for p in (2.5, 3.3)]
+                     + [np.radians(5.0)])
+        pairs, _ = _synthetic_pairs(rng, v, w, (a, b, 0.8), n=20, noise=0.02)
+        turn = CAM.R_body_cam.T @ w * DT
+        b -= turn[0]
+        a += turn[1]
+        tv = me.update(pairs, DT, (a, b, 0.8), 0.0, None)
+        agreed |= tv.rates[:2] != (0.0, 0.0)
+        if agreed and np.hypot(*w[:2]) > np.radians(3.0):
+            errors.append(np.hypot(tv.u - v[0], tv.v - v[1]))
+    assert len(errors) > 100
+    assert max(errors) < 0.02
+
+
 def test_autopilot_rates_are_checked_against_the_image():
     """Right rates: used as they are. A yaw rate of zero while the vehicle turns at
     20 deg/s (a stale or wrong ATTITUDE): the image overrules it about the optical axis."""

@@ -58,8 +58,9 @@ class MotionParams:
         "residual this many times", lo=1.0, hi=1000.0,
     )
     tilt_tolerance_rad: float = param(
-        0.02, "... the check passes while both turned by more than this over the window "
-        "and differ by less than this plus a third of the laser plane's turn, rad",
+        0.02, "... they disagree where the two turns over the window differ by this plus a "
+        "third of the plane's, agree where not and both exceed this; else the last "
+        "verdict holds, rad",
         lo=0.0, hi=1.0,
     )
     turn_check_rps: float = param(
@@ -332,9 +333,12 @@ class TiltCheck:
     (:func:`rotation_columns`), which model errors mimic too (a drifting light layer,
     the plane's depths). A turn of the camera by ``theta`` turns the seabed's normal
     ``(-a, -b, 1)`` (eq. 6's plane) the other way: ``a`` grows by ``theta_y`` and ``b``
-    falls by ``theta_x``. Over ``window`` frames the tokens' summed roll and pitch must
-    match the plane's change, and the plane must have turned by more than
-    ``tolerance``; else they are taken as zero.
+    falls by ``theta_x``. Over the last ``window`` frames (from a quarter of it after a
+    reset) the tokens' summed roll and pitch are compared with the plane's change: they
+    disagree when the two differ by ``tolerance`` plus a third of the plane's turn, agree
+    when they do not and both turned by more than ``tolerance``; in between (a turn too
+    small to tell, the window astride a reversal) the last verdict stands. Until a first
+    agreement roll and pitch are taken as zero.
     """
 
     def __init__(self, window: int, tolerance: float) -> None:
@@ -342,9 +346,10 @@ class TiltCheck:
         self.tolerance = tolerance
         self._steps: list[np.ndarray] = []  # per frame: (theta_x, theta_y) from the tokens
         self._planes: list[np.ndarray] = []  # per frame: the plane's (a, b)
+        self._verdict = False
 
     def reset(self) -> None:
-        self._steps, self._planes = [], []
+        self._steps, self._planes, self._verdict = [], [], False
 
     def agrees(self, theta_xy: np.ndarray, plane: tuple[float, float, float]) -> bool:
         """Record this frame's candidate turn and plane; whether the window agrees."""
@@ -353,17 +358,22 @@ class TiltCheck:
             return False
         self._steps = (self._steps + [np.asarray(theta_xy, float)])[-self.window:]
         self._planes = (self._planes + [np.array(plane[:2], float)])[-(self.window + 1):]
-        if len(self._planes) <= self.window:
+        n = len(self._planes) - 1
+        if n < max(1, self.window // 4):
             return False
         # The plane's noise (a few mrad a frame) averaged over the window's two ends.
-        m = max(1, self.window // 4)
+        m = max(1, n // 4)
         da, db = np.mean(self._planes[-m:], axis=0) - np.mean(self._planes[:m], axis=0)
         laser = np.array([-db, da])  # the plane's turn about x and y
         half = (m - 1) // 2
-        image = np.sum(self._steps[half:len(self._steps) - (m - 1 - half)], axis=0)
-        turned = float(np.hypot(*laser))
-        return turned > self.tolerance and float(np.hypot(*image)) > self.tolerance and \
-            float(np.hypot(*(image - laser))) < self.tolerance + turned / 3.0
+        steps = self._steps[-n:]  # the turns between the planes' frames
+        image = np.sum(steps[half:n - (m - 1 - half)], axis=0)
+        turned, seen = float(np.hypot(*laser)), float(np.hypot(*image))
+        if float(np.hypot(*(image - laser))) >= self.tolerance + turned / 3.0:
+            self._verdict = False
+        elif turned > self.tolerance and seen > self.tolerance:
+            self._verdict = True
+        return self._verdict
 
 
 class MotionEstimator:
