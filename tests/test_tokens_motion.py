@@ -382,6 +382,24 @@ def test_motion_common_floor_is_the_psd_projection_of_the_excess(excess):
     assert np.allclose(me.common_floor(), (vec * np.maximum(val, 0.0)) @ vec.T, atol=1e-15)
 
 
+def test_common_floor_leaves_out_the_laser_altitude_s_frame_to_frame_noise():
+    """The lasers' depth jitters by 1 % a frame (compressed video smears the spots): the
+    token velocity, scaled by it, jitters by 3 mm/s at 0.3 m/s. The fusion rescales both
+    channels to its smoothed altitude, so that jitter is no error of what it fuses: the
+    covariance's common-mode floor is measured on the image motion per unit depth and
+    stays near the least-squares part (measured on the velocity it took the jitter in:
+    about 3 mm/s)."""
+    rng = np.random.default_rng(26)
+    v = np.array([0.3, -0.1, 0.0])
+    me = MotionEstimator(MotionParams(), CAM)
+    for _ in range(60):
+        pairs, _ = _synthetic_pairs(rng, v, np.zeros(3), (0.0, 0.0, 0.8), n=20, noise=0.02)
+        c = 0.8 * (1.0 + 0.01 * rng.standard_normal())
+        tv = me.update(pairs, DT, (0.0, 0.0, c), 0.0, (0.0, 0.0, 0.0))
+        assert tv.ok and tv.u == pytest.approx(v[0] * c / 0.8, abs=0.002)
+    assert np.sqrt(np.linalg.eigvalsh(tv.cov).max()) < 0.001
+
+
 def test_caustic_filters_follow_the_scene_and_a_switch_restarts_the_tokens():
     sim = pytest.importorskip("companion.sim")
     clear, caustics = sim.SyntheticScene("clear", seed=0), sim.SyntheticScene("caustics", seed=0)

@@ -393,7 +393,11 @@ class MotionEstimator:
         self._tilt = TiltCheck(params.tilt_window, params.tilt_tolerance_rad)
 
     def common_floor(self) -> np.ndarray:
-        """Covariance (2 x 2, (m/s)^2) of the errors shared by all tokens (module docstring).
+        """Covariance (2 x 2, (1/s)^2) of the errors shared by all tokens (module docstring)
+        per unit depth: measured on the velocity divided by the laser plane's depth, it
+        leaves out the lasers' own frame-to-frame jitter, which scales every token alike and
+        which the fusion removes by rescaling to its smoothed altitude. The velocity's
+        covariance adds it times the frame's depth squared.
 
         The projection onto the positive semi-definite cone in closed form: with the
         eigenvalues ``l1 >= l2`` of the symmetric excess ``E``, ``E`` itself when
@@ -535,7 +539,8 @@ class MotionEstimator:
         else:
             T = self.R[:2]
             cov_ls = T @ cov_s @ T.T * (1.0 / dt**2)
-        self._observe((u, v), cov_ls, dt)
-        return TokenVelocity(ok=True, u=u, v=v, w=w, cov=cov_ls + self.common_floor(),
+        c = plane[2]
+        self._observe((u / c, v / c), cov_ls / (c * c), dt)
+        return TokenVelocity(ok=True, u=u, v=v, w=w, cov=cov_ls + self.common_floor() * (c * c),
                              n_tokens=n, n_inliers=inliers,
                              rates=tuple(float(c) for c in w_body), rates_from_image=from_image)
