@@ -102,7 +102,7 @@ def test_tokens_need_structure_in_two_directions(ratio):
     on_stripes = xs < 620 - TokenParams().template_px / 2
     if ratio == 0.0:
         # The stripes' variance wins the paper's test; along them a match slides.
-        assert on_stripes.mean() > 0.3
+        assert on_stripes.mean() > 0.2
         assert np.percentile(np.abs(errs[on_stripes, 1]), 90) > 0.5
     else:
         assert not on_stripes.any()
@@ -405,12 +405,12 @@ def test_caustic_filters_follow_the_scene_and_a_switch_restarts_the_tokens():
     clear, caustics = sim.SyntheticScene("clear", seed=0), sim.SyntheticScene("caustics", seed=0)
     tr = TokenTracker(TokenParams(), CameraModel(clear.camera))
     tr.update(clear.render(0)[0])
-    # 20 sub-images; those whose best template has a bright tail (the line's white
-    # patches, pale grains) get no token, refused as marine snow would be (17 without)
-    assert len(tr.update(clear.render(1)[0])) >= 10 and tr.caustics is False
+    # 40 sub-images; those whose best template has a bright tail (the line's white
+    # patches, pale grains) get no token, refused as marine snow would be (35; 38 without)
+    assert len(tr.update(clear.render(1)[0])) >= 30 and tr.caustics is False
     assert len(tr.update(caustics.render(40)[0])) == 0 and tr.caustics  # restarted ...
-    assert len(tr.positions) >= 12  # ... with new tokens at once
-    assert len(tr.update(caustics.render(41)[0])) >= 8 and tr.caustics
+    assert len(tr.positions) >= 30  # ... with new tokens at once
+    assert len(tr.update(caustics.render(41)[0])) >= 15 and tr.caustics
     always = TokenTracker(TokenParams(caustics_ratio=0.0), CameraModel(clear.camera))
     always.update(clear.render(0)[0])
     assert always.caustics
@@ -461,6 +461,23 @@ def test_camera_only_roll_and_pitch_when_the_laser_plane_turns_with_them():
     # The same tokens, the plane still: an unconfirmed tilt is taken as zero.
     v, w, still = _tilting_run((rate, -rate), False)
     assert still.rates[:2] == (0.0, 0.0) and np.hypot(still.u - v[0], still.v - v[1]) > 0.1
+
+
+def test_an_unconfirmed_tilt_is_in_the_covariance():
+    """Before the laser plane has confirmed the roll and pitch the tokens show (the first
+    frames), they are left out, and the velocity errs by ~0.2 m/s: its covariance holds
+    what they would have changed, so the fusion does not hold on to it once they are
+    used. The same tokens without roll and pitch: no such term."""
+    rate = np.radians(10.0)
+    for n_frames, tilted in ((3, True), (3, False)):
+        v, w, tv = _tilting_run((rate, -rate) if tilted else (0.0, 0.0), True, n_frames)
+        error = np.hypot(tv.u - v[0], tv.v - v[1])
+        sigma = np.sqrt(np.linalg.eigvalsh(tv.cov).max())
+        assert tv.rates[:2] == (0.0, 0.0)
+        if tilted:
+            assert error > 0.1 and sigma > 0.5 * error
+        else:
+            assert error < 0.005 and sigma < 0.005
 
 
 def test_camera_only_tilt_holds_through_a_reversal():

@@ -87,9 +87,9 @@ class TokenParams:
         "snow; a seabed's pale stones and pits and the line's patches give fewer)",
         lo=0.0, hi=1.0,
     )
-    grid_cols: int = param(5, "sub-images across the image", lo=1, hi=32)
-    grid_rows: int = param(4, "sub-images down the image", lo=1, hi=32)
-    template_px: int = param(40, "token (template) side, pixels", lo=8, hi=128)
+    grid_cols: int = param(8, "sub-images across the image", lo=1, hi=32)
+    grid_rows: int = param(5, "sub-images down the image", lo=1, hi=32)
+    template_px: int = param(32, "token (template) side, pixels", lo=8, hi=128)
     subsample: int = param(
         4, "averaging and sub-sampling interval S of the detection band-pass (eq. 9), "
         "pixels", lo=1, hi=16,
@@ -120,14 +120,14 @@ class TokenParams:
         16, "search half-size around the phase-correlation guess while no token motion is "
         "known yet, pixels", lo=1, hi=300,
     )
-    max_tokens: int = param(20, "most tokens tracked at once", lo=1, hi=1000)
+    max_tokens: int = param(40, "most tokens tracked at once", lo=1, hi=1000)
     spawn_interval: int = param(
         3, "frames between searches for new tokens (every frame below min_tokens)",
         lo=1, hi=100,
     )
     min_tokens: int = param(8, "below this many tokens new ones are sought at once", lo=0, hi=1000)
     inhibit_px: float = param(
-        32.0, "a new token is refused this close to another token, pixels", lo=0.0, hi=1000.0,
+        24.0, "a new token is refused this close to another token, pixels", lo=0.0, hi=1000.0,
     )
     exclude_radius_px: float = param(
         10.0, "radius of a laser spot's neighbourhood no template may overlap, pixels",

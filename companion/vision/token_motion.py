@@ -458,7 +458,9 @@ class MotionEstimator:
         one more column), solved in ``turn_iterations`` passes that each derotate exactly
         and refit robustly; roll and pitch are solved likewise (two more columns) and
         used only where :class:`TiltCheck` and ``tilt_evidence`` confirm them, else taken
-        as zero. With the autopilot's rates the image checks them: a turn left after
+        as zero; where only the check is missing, the change they would make to the
+        translation joins the covariance (an honest one while the check waits). With the
+        autopilot's rates the image checks them: a turn left after
         derotation above ``turn_check_rps`` is solved for likewise (the image overrules
         the rates about the optical axis). The result's ``rates`` are the body rates so
         used.
@@ -506,6 +508,7 @@ class MotionEstimator:
 
         yaw = slice(2, 3)
         from_image = rates is None and p.turn_iterations > 0
+        unsolved = np.zeros(3)  # the translation's change had the roll and pitch been used
         theta = np.array([0.0, 0.0, self._image_rates[2] * dt]) if rates is None \
             else np.zeros(3)
         Ab, z, s, cov_s, w_tok = fit(theta)
@@ -520,6 +523,8 @@ class MotionEstimator:
                 fit3[0], fit3[2], fit3[4])
             if self._tilt.agrees(tilted[:2], plane) and better:
                 theta, (Ab, z, s, cov_s, w_tok) = tilted, fit3
+            elif better:
+                unsolved = s - fit3[2]
         inliers = int(np.count_nonzero(w_tok))
         if inliers < p.min_tokens:
             self._image_rates = np.zeros(3)
@@ -541,6 +546,8 @@ class MotionEstimator:
             cov_ls = T @ cov_s @ T.T * (1.0 / dt**2)
         c = plane[2]
         self._observe((u / c, v / c), cov_ls / (c * c), dt)
-        return TokenVelocity(ok=True, u=u, v=v, w=w, cov=cov_ls + self.common_floor() * (c * c),
+        tilt_uv = self.R[:2] @ unsolved / dt
+        cov = cov_ls + self.common_floor() * (c * c) + np.outer(tilt_uv, tilt_uv)
+        return TokenVelocity(ok=True, u=u, v=v, w=w, cov=cov,
                              n_tokens=n, n_inliers=inliers,
                              rates=tuple(float(c) for c in w_body), rates_from_image=from_image)
