@@ -459,8 +459,8 @@ class MotionEstimator:
         and refit robustly; roll and pitch are solved likewise (two more columns) and
         used only where :class:`TiltCheck` and ``tilt_evidence`` confirm them, else taken
         as zero; where only the check is missing, the change they would make to the
-        translation joins the covariance (an honest one while the check waits). With the
-        autopilot's rates the image checks them: a turn left after
+        translation joins the covariance, so that the fusion trusts the tokens less while
+        the check waits. With the autopilot's rates the image checks them: a turn left after
         derotation above ``turn_check_rps`` is solved for likewise (the image overrules
         the rates about the optical axis). The result's ``rates`` are the body rates so
         used.
@@ -544,10 +544,10 @@ class MotionEstimator:
         else:
             T = self.R[:2]
             cov_ls = T @ cov_s @ T.T * (1.0 / dt**2)
-        c = plane[2]
-        self._observe((u / c, v / c), cov_ls / (c * c), dt)
+        depth = plane[2]
+        self._observe((u / depth, v / depth), cov_ls / depth**2, dt)
         tilt_uv = self.R[:2] @ unsolved / dt
-        cov = cov_ls + self.common_floor() * (c * c) + np.outer(tilt_uv, tilt_uv)
+        cov = cov_ls + self.common_floor() * depth**2 + np.outer(tilt_uv, tilt_uv)
         return TokenVelocity(ok=True, u=u, v=v, w=w, cov=cov,
                              n_tokens=n, n_inliers=inliers,
                              rates=tuple(float(c) for c in w_body), rates_from_image=from_image)
