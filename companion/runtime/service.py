@@ -99,23 +99,32 @@ class Service:
         self.skipped = 0
         self.web = None
         self.web_server = None
+        self._page_start: threading.Thread | None = None
 
     def _start_page(self) -> None:
+        """Start the commissioning page; run in its own thread, so that importing aiohttp
+        and binding do not hold back the first frames. ``self.web`` is set last: the frame
+        loop publishes only to a hub that is ready."""
         from companion.web import start_page
 
-        self.web, self.web_server = start_page(
-            self.config, source=self.source.name, mode="run", config_path=self.config_path)
-        if self.web is None:
+        try:
+            web, self.web_server = start_page(
+                self.config, source=self.source.name, mode="run", config_path=self.config_path)
+        except Exception:
+            log.exception("commissioning page not started; the sensor runs on")
+            return
+        if web is None:
             return
         cs = self.capture.stats
-        self.web.link_stats = self.bridge.stats
-        self.web.status = lambda: {"dropped": cs.dropped, "skipped": self.skipped,
-                                   "camera": "lost" if cs.lost else "ok",
-                                   "reopens": cs.reopens}
-        self.web.downloads = {
+        web.link_stats = self.bridge.stats
+        web.status = lambda: {"dropped": cs.dropped, "skipped": self.skipped,
+                              "camera": "lost" if cs.lost else "ok",
+                              "reopens": cs.reopens}
+        web.downloads = {
             "tlog": lambda: latest_file(self.config.service.tlog, "*.tlog*"),
             "recording": lambda: latest_file(self.config.service.record_dir, "*.avi", True),
         }
+        self.web = web
 
     def request_stop(self, *_: object) -> None:
         self.stop_event.set()
@@ -123,9 +132,11 @@ class Service:
     def run(self) -> int:
         svc = self.config.service
         self.bridge.start()
-        if self.config.web.listen:
-            self._start_page()
         self.capture.start()
+        if self.config.web.listen:
+            self._page_start = threading.Thread(target=self._start_page, name="web-start",
+                                                daemon=True)
+            self._page_start.start()
         ready = False
         last_status = last_watchdog = time.monotonic()
         last_frame_t = time.monotonic()
@@ -186,6 +197,8 @@ class Service:
                     self.notifier.notify(f"STATUS={line}")
         finally:
             self.notifier.notify("STOPPING=1")
+            if self._page_start is not None:
+                self._page_start.join(timeout=5.0)
             if self.web_server is not None:
                 self.web_server.stop()
             self.capture.stop(timeout=0.5)
