@@ -188,8 +188,11 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
 
     lines = status_lines(svc)
     skipped = int(status_value(lines[-1], "skipped"))
-    corrupt_s = sum(b - a for k, a, b in CAMERA_PLAN if k in CORRUPT)
-    assert 0.6 * 30 * corrupt_s <= skipped <= 30 * corrupt_s + 5, skipped
+    corrupt = [(a, b) for k, a, b in CAMERA_PLAN if k in CORRUPT]
+    corrupt_s = sum(b - a for a, b in corrupt)
+    # a frame is corrupted by the wall clock at its read, which jitters under load: a 1 s
+    # window can hold a frame more at each edge (counting the repeat window's 30 would not)
+    assert 0.6 * 30 * corrupt_s <= skipped <= 30 * corrupt_s + 2 * len(corrupt), skipped
     assert any(status_value(line, "camera") == "lost" for line in lines)
     assert status_value(lines[-1], "camera") == "ok"
     texts = {m["fields"]["text"] for m in pr.messages("STATUSTEXT")}
