@@ -72,7 +72,7 @@ class VisionSensor:
             verdict = self.supervisor.update(image, None)
             return self._unusable(frame, dt, verdict.reason, verdict)
 
-        alt = self._timed("lasers", self.altimeter.update, image, attitude)
+        alt = self._timed("lasers", self.altimeter.update, image, attitude, t)
         altitude = alt.altitude_m if alt.ok else (altitude_prior or DEFAULT_ALTITUDE_M)
         line = self._timed("line", self.line.update, image, altitude, attitude=attitude)
         verdict = self._timed("supervisor", self.supervisor.update, image, line)
@@ -97,7 +97,7 @@ class VisionSensor:
         pairs = self._timed("tokens", self.tokens.update, image, exclude_px=exclude,
                             dt=dt)
         self.token_pairs = pairs
-        plane = alt.plane if alt.ok and alt.n_spots >= 3 else altitude
+        plane = alt.plane if alt.ok and alt.tilt_known else altitude
         tokens = self._timed(
             "motion", self.motion.update, pairs, dt, plane=plane, heave_w=heave_w,
             rates=rates, tilt=not self.tokens.caustics,

@@ -80,6 +80,7 @@ class AltimeterFix:
     quality: int = 0  # 0..100
     n_spots: int = 0
     plane: tuple[float, float, float] = (0.0, 0.0, float("nan"))  # Z = aX + bY + c, eq. 7
+    tilt_known: bool = False  # the plane's tilt is measured (3+ spots, or filtered)
     slope_rad: float = float("nan")  # seabed maximum slope
     slope_dir_rad: float = float("nan")  # its orientation in the camera frame
     area_altitude_m: float = float("nan")  # eq. 8 cross-check

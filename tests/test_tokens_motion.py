@@ -549,3 +549,50 @@ def test_camera_only_yaw_turns_against_dis():
     assert np.sqrt(np.mean(np.square(ours))) <= 1.1 * np.sqrt(np.mean(np.square(peer)))
     runs = np.diff(np.flatnonzero(np.diff(np.concatenate(([0], over, [0])))))[::2]
     assert runs.max(initial=0) <= 2
+
+
+def test_one_wild_frame_does_not_widen_the_common_floor():
+    """Tokens locked onto drifting snow for one frame (all 20 moved 0.3 m/s too fast,
+    coherently: the fit cannot tell) put one huge second difference into the floor; it is
+    shrunk to three times the running RMS, so five frames later the covariance is back
+    under 3 mm/s (taken whole, it was still 5 cm/s)."""
+    rng = np.random.default_rng(27)
+    v = np.array([0.3, -0.1, 0.0])
+    me = MotionEstimator(MotionParams(), CAM)
+    for k in range(46):
+        wild = k == 40
+        pairs, plane = _synthetic_pairs(rng, v + (0.3, 0.0, 0.0) if wild else v, np.zeros(3),
+                                        (0.0, 0.0, 0.8), n=20, noise=0.05)
+        tv = me.update(pairs, DT, plane, 0.0, (0.0, 0.0, 0.0))
+        if k == 39:
+            before = np.sqrt(np.linalg.eigvalsh(tv.cov).max())
+    assert before < 0.002
+    assert np.sqrt(np.linalg.eigvalsh(tv.cov).max()) < 0.003
+
+
+def _token_window_errors(name, life, n, window=8):
+    """RMS error (m/s) of the token velocity averaged over ``window`` frames against the
+    truth's, each frame's scaled to the true altitude (the lasers' share left out)."""
+    scene = SyntheticScene(name, seed=0)
+    pipeline = Pipeline(scenario_config(scene).replace("tokens", template_life=life))
+    rows = []
+    for i in range(n):
+        image, truth = scene.render(i)
+        m, _ = pipeline.process(Frame(i, i / scene.fps, image), scene.attitude(truth.t))
+        s = truth.altitude_m / m.altimeter.plane[2] if m.altimeter.ok else np.nan
+        rows.append((m.tokens.u * s, m.tokens.v * s, truth.u, truth.v))
+    r = np.array(rows)
+    # A pair measures the interval's mean velocity: against the mean of its ends' truth.
+    err = r[1:, :2] - 0.5 * (r[1:, 2:] + r[:-1, 2:])
+    err = err[10:][np.all(np.isfinite(err[10:]), axis=1)]
+    means = [err[j:j + window].mean(axis=0) for j in range(len(err) - window)]
+    return float(np.sqrt(np.mean(np.sum(np.square(means), axis=1))))
+
+
+def test_a_template_kept_two_frames_cancels_its_own_error():
+    """MJPEG at quality 30: a template cut from one frame carries that frame's blocks. Kept
+    for two frames, its error enters one pair with + and the next with -: the tokens'
+    velocity over 8 frames errs by 0.7 mm/s, against 1.3 cut each frame."""
+    once = _token_window_errors("brick_mjpeg", 1, 100)
+    kept = _token_window_errors("brick_mjpeg", 2, 100)
+    assert kept < 0.7 * once and kept < 0.001

@@ -2,17 +2,17 @@
 
 Detection (Misu et al., as the paper summarizes it): a band-pass of averaging with
 sub-sampling (eq. 9) and the 8-neighbour Laplacian (eq. 10), its local variance as contrast,
-templates in order of variance above a threshold with inhibition near chosen ones, sought
-(as in the paper's experiments) only in grid sub-images holding no token and no laser spot;
-added: only where the structure tensor shows texture in two directions (Shi and Tomasi).
+templates by variance above a threshold with inhibition near chosen ones, sought only in
+grid sub-images free of tokens and spots; added: with texture in two directions (Shi-Tomasi).
 Tracking: normalized correlation climbed from the linear-motion prediction
 (:mod:`companion.vision.correlation`), a parabolic sub-pixel peak refined by Gauss-Newton
-outside caustics (added to the paper, which gives no sub-pixel step); a token is dropped on a
-weak peak or one on the search border, on leaving the image or meeting a laser spot (the
-spots stay still while the seabed moves); the template is cut again each frame, so a pair
-spans one interval. Both run on :mod:`companion.vision.tracking_image` (added), whose
-caustic filters are on only while the frame shows caustics; windows with a bright intruder
-(marine snow) are clipped, and left out of the motion where snow is common.
+outside caustics (added); a token is dropped on a weak peak, one on the search border, on
+leaving the image or meeting a laser spot (they stay still while the seabed moves); a
+template is kept for ``template_life`` frames, then cut again at its match: the pairs it
+spans share its own error (a codec's blocks), which cancels in their sum. Both run on
+:mod:`companion.vision.tracking_image` (added), whose caustic filters are on only while the
+frame shows caustics; windows with a bright intruder (marine snow) are clipped, and left
+out of the motion where snow is common.
 """
 
 from __future__ import annotations
@@ -120,6 +120,10 @@ class TokenParams:
         16, "search half-size around the phase-correlation guess while no token motion is "
         "known yet, pixels", lo=1, hi=300,
     )
+    template_life: int = param(
+        2, "frames a token's template is kept before it is cut again at the match (1: "
+        "every frame)", lo=1, hi=1000,
+    )
     max_tokens: int = param(40, "most tokens tracked at once", lo=1, hi=1000)
     spawn_interval: int = param(
         3, "frames between searches for new tokens (every frame below min_tokens)",
@@ -221,6 +225,7 @@ class TokenTracker:
         self._pos = np.zeros((0, 2))  # template centres in the last frame
         self._vel = np.zeros((0, 2))  # last displacement, pixels per interval (NaN: not known)
         self._snowy = np.zeros(0, bool)  # whether the template holds a bright intruder
+        self._age = np.zeros(0, int)  # frames since each template was cut
         self._dt = 0.0  # that interval, seconds (0: unknown)
         self._templates = np.zeros((0, self._t, self._t), np.float32)
         self._motion: np.ndarray | None = None  # median displacement of the last frame
@@ -415,6 +420,7 @@ class TokenTracker:
         self._pos = np.vstack((self._pos, corners[~flat] + (t - 1) / 2))
         self._vel = np.vstack((self._vel, np.full((int((~flat).sum()), 2), np.nan)))
         self._snowy = np.concatenate((self._snowy, self._intruded(tails[~flat])))
+        self._age = np.concatenate((self._age, np.zeros(int((~flat).sum()), int)))
 
     def _busy_cells(self, spots: np.ndarray) -> set[tuple[int, int]]:
         """Sub-images (column, row) holding a token or a laser spot."""
@@ -459,10 +465,13 @@ class TokenTracker:
         # Median displacement (the upper one for an even count): the fallback prediction.
         d = np.sort(pairs[:, 1] - pairs[:, 0], axis=0)
         self._motion = d[len(d) // 2] if len(d) else None
-        self._templates = templates[keep]
-        self._pos = placed[keep]
+        age = self._age[idx] + 1
+        recut = age >= p.template_life
+        self._templates = np.where(recut[:, None, None], templates, self._templates[idx])[keep]
+        self._pos = np.where(recut[:, None], placed, cur)[keep]
+        self._age = np.where(recut, 0, age)[keep]
         self._vel = (cur - before)[keep]
-        self._snowy = snowy[keep]
+        self._snowy = np.where(recut, snowy, self._snowy[idx])[keep]
         self._dt = dt if dt > 0 else self._dt
         spawn = len(self._pos) < p.min_tokens or self._frame % p.spawn_interval == 0
         busy = self._busy_cells(spots) if spawn and len(self._pos) < p.max_tokens else None

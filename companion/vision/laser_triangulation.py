@@ -25,9 +25,11 @@ import numpy as np
 from companion.params import param
 from companion.types import AltimeterFix, Attitude
 from companion.vision.camera import CameraModel, LaserParams
+from companion.vision.seabed_tilt import TiltFilter, camera_tilt, gradient_of, world_from_camera
 
 # Quality for a fix from 4, 3, 2, 1 spots before penalties (ArduSub trusts >= 90).
 _BASE_QUALITY = {4: 100, 3: 95, 2: 70, 1: 50}
+TILT_MAX_GAP_S = 1.0  # a longer gap in the spots restarts the tilt filter
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,16 @@ class AltimeterParams:
     image_margin_px: int = param(
         6, "spots closer than this to the image edge count as out of view (range limits)",
         lo=0, hi=100,
+    )
+    filter_tilt: bool = param(
+        True, "with the autopilot's attitude, the seabed's tilt is filtered over frames in "
+        "the world frame (companion.vision.seabed_tilt) and each frame's plane refitted "
+        "through its spots with that tilt")
+    tilt_gradient_noise: float = param(
+        0.05, "how fast the seabed's gradient may change, per sqrt(second)", lo=1e-6, hi=100.0,
+    )
+    tilt_noise_window: int = param(
+        30, "frames over which the tilt's measurement noise is averaged", lo=1, hi=10000,
     )
 
 
@@ -334,6 +346,8 @@ class LaserAltimeter:
         self._mask, self._boxes = self._trajectory_mask()
         self._roi = cv2.boundingRect(self._mask)  # where the global search looks for peaks
         self._R_cam_body = camera.R_body_cam.T
+        self.tilt = TiltFilter(params.tilt_gradient_noise, params.tilt_noise_window,
+                               TILT_MAX_GAP_S)
 
     def _trajectory_mask(self) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
         """255 where a spot can be: within the gate (+ the centroid window) of a trajectory.
@@ -371,6 +385,7 @@ class LaserAltimeter:
 
     def reset(self) -> None:
         self._last = [None] * self.n_lasers
+        self.tilt.reset()
 
     def distance_limits(self) -> tuple[float, float]:
         """Depth range over which every spot stays in the image, within the bounds.
@@ -491,8 +506,10 @@ class LaserAltimeter:
         bound = p.depth_outlier_rel * med + p.depth_outlier_abs_m
         return [j for j in idx if abs(depth[j] - med) <= bound]
 
-    def update(self, image_bgr: np.ndarray, attitude: Attitude | None = None) -> AltimeterFix:
-        """Process one frame; ``attitude`` (roll, pitch) sets the vertical, else camera-level."""
+    def update(self, image_bgr: np.ndarray, attitude: Attitude | None = None,
+               t: float | None = None) -> AltimeterFix:
+        """Process one frame taken at ``t`` (s); ``attitude`` (roll, pitch) sets the
+        vertical, else camera-level, and with ``t`` lets the tilt be filtered."""
         p = self.params
         spots, xy = self._detect(image_bgr)
         spots_px = tuple((s[0], s[1]) if s is not None else (np.nan, np.nan) for s in spots)
@@ -512,12 +529,18 @@ class LaserAltimeter:
                 plane, rms = fit_plane(self._spot_points(idx, depth))
             area_z = area_law_depth(xy[idx], self.origins[idx], self.slopes[idx],
                                     self.camera.params.fx, self.camera.params.fy)
-            slope, slope_dir = plane_slope(plane, down)
         else:
-            plane = np.array([0.0, 0.0, sum(depth[j] for j in idx) / len(idx)])
-            slope, slope_dir = float("nan"), float("nan")
+            plane = None
             if len(idx) == 2:
                 rms = abs(depth[idx[0]] - depth[idx[1]]) / 2
+        if p.filter_tilt and attitude is not None and t is not None:
+            plane = self._filtered_plane(plane, self._spot_points(idx, depth), attitude, t)
+        tilt_known = plane is not None
+        if plane is None:
+            plane = np.array([0.0, 0.0, sum(depth[j] for j in idx) / len(idx)])
+            slope, slope_dir = float("nan"), float("nan")
+        else:
+            slope, slope_dir = plane_slope(plane, down)
         altitude = plane_altitude(plane, down)
         # Track only the spots kept; a rejected or missing one is searched globally next time.
         self._last = [spots_px[j] if j in idx else None for j in range(self.n_lasers)]
@@ -526,9 +549,25 @@ class LaserAltimeter:
         quality = self._quality(len(idx), rms, area_z, c, contrast)
         return AltimeterFix(
             ok=True, altitude_m=altitude, quality=quality, n_spots=len(idx), plane=(a, b, c),
+            tilt_known=tilt_known,
             slope_rad=slope, slope_dir_rad=slope_dir, area_altitude_m=area_z,
             spots_px=spots_px,
         )
+
+    def _filtered_plane(self, plane: np.ndarray | None, points: np.ndarray,
+                        attitude: Attitude, t: float) -> np.ndarray | None:
+        """The plane through ``points`` (camera frame) with the filtered tilt: this frame's
+        own tilt (``plane``, None below 3 spots) is the filter's measurement; the depth at
+        the image centre is then refitted with the tilt held (least squares, one unknown).
+        None while no tilt is known."""
+        R_wc = world_from_camera(attitude, self.camera.R_body_cam)
+        g = self.tilt.predict(t) if plane is None else \
+            self.tilt.update(gradient_of(plane, R_wc), t)
+        if g is None:
+            return None
+        a, b = camera_tilt(g, R_wc)
+        c = float(np.mean(points[:, 2] - a * points[:, 0] - b * points[:, 1]))
+        return np.array((a, b, c))
 
     def _spot_points(self, idx: list[int], depth: list[float]) -> np.ndarray:
         """:func:`spot_points` of the spots ``idx``."""

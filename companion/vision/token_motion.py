@@ -27,6 +27,7 @@ from companion.params import param
 from companion.types import TokenVelocity
 from companion.vision.camera import CameraModel
 
+FLOOR_CLIP = 9.0  # (3 sigma)^2: the common floor's bound on one second difference
 TURN_TOL_RAD = 1e-4  # a turn step below this moves an image corner by < 0.05 px
 _TUKEY_C = 4.685  # biweight constant for 95 % efficiency under Gaussian noise
 
@@ -426,6 +427,13 @@ class MotionEstimator:
         if len(self._last) == 2:
             (u0, v0, _), (u1, v1, _) = self._last
             du, dv = uv[0] - 2.0 * u1 + u0, uv[1] - 2.0 * v1 + v0
+            # One wild estimate (the tokens locked onto drifting snow) must not widen the
+            # floor for a whole window: a second difference beyond FLOOR_CLIP times the
+            # running mean square is shrunk onto that bound (a winsorised mean).
+            ms = self._d2[0] + self._d2[2]
+            if self._n_d2 >= 3 and ms > 0 and du * du + dv * dv > FLOOR_CLIP * ms:
+                k = math.sqrt(FLOOR_CLIP * ms / (du * du + dv * dv))
+                du, dv = k * du, k * dv
             self._n_d2 += 1
             a = 1.0 / min(self._n_d2, self.params.noise_frames)
             (cxx, cxy), (cyx, cyy) = cov_ls.tolist()

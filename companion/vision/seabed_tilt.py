@@ -1,0 +1,104 @@
+"""The seabed's tilt, filtered over frames in the world frame.
+
+One frame's laser plane (Caccia, seed 001, eq. 7) carries its spots' noise in its tilt, and
+its tilt sets every token's depth (eq. 6). The seabed's gradient does not turn with the
+vehicle: expressed in the world frame (from the autopilot's roll, pitch and yaw) it changes
+only as the vehicle moves over the bed, so a Kalman filter with a random-walk gradient
+averages the spots' noise out, and the noise it averages is measured from the frames
+themselves. Added to the paper, which fits each frame alone.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from companion.types import Attitude
+from companion.vision.camera import rotation_rpy
+
+
+def world_from_camera(attitude: Attitude, R_body_cam: np.ndarray) -> np.ndarray:
+    """Rotation camera to world (NED) at ``attitude``."""
+    return rotation_rpy(attitude.roll, attitude.pitch, attitude.yaw) @ R_body_cam
+
+
+def gradient_of(plane: np.ndarray, R_world_cam: np.ndarray) -> np.ndarray:
+    """World-frame gradient ``(gx, gy)`` of the plane ``Z = aX + bY + c`` (camera frame):
+    the bed's depth below the camera grows by ``gx`` per metre north, ``gy`` east."""
+    a, b = float(plane[0]), float(plane[1])
+    n = R_world_cam @ np.array([-a, -b, 1.0])
+    return -n[:2] / n[2]
+
+
+def camera_tilt(gradient: np.ndarray, R_world_cam: np.ndarray) -> tuple[float, float]:
+    """The camera-frame ``(a, b)`` of a plane with the world ``gradient`` (inverse of
+    :func:`gradient_of`)."""
+    n = R_world_cam.T @ np.array([-gradient[0], -gradient[1], 1.0])
+    return float(-n[0] / n[2]), float(-n[1] / n[2])
+
+
+class TiltFilter:
+    """Kalman filter of the seabed's world gradient, one random walk per component.
+
+    Parameters
+    ----------
+    gradient_noise : float
+        Process noise of the gradient, per sqrt(second): how fast the bed's slope may
+        change under a moving vehicle.
+    window : int
+        Frames over which the measurement noise is averaged.
+    max_gap_s : float
+        A gap this long restarts the filter.
+
+    Notes
+    -----
+    The measurement noise ``R`` is half the running mean square of the change between
+    consecutive measured gradients (von Neumann): the bed's own change over one frame is
+    far below the spots' noise, so the filter follows a clean laser plane closely and
+    averages a compressed video's over many frames, with no setting per camera.
+    """
+
+    def __init__(self, gradient_noise: float, window: int, max_gap_s: float) -> None:
+        self.q2 = gradient_noise**2
+        self.beta = 1.0 - 1.0 / max(window, 1)
+        self.max_gap_s = max_gap_s
+        self.reset()
+
+    def reset(self) -> None:
+        self.x: np.ndarray | None = None  # gradient (gx, gy)
+        self.P = 0.0  # its variance per component (the components are alike)
+        self.R: float | None = None
+        self._t: float | None = None
+        self._last: tuple[float, np.ndarray] | None = None  # the last measurement
+
+    def predict(self, t: float) -> np.ndarray | None:
+        """The gradient at ``t``, None before the first measurement or after a gap."""
+        if self.x is None or self._t is None:
+            return None
+        dt = t - self._t
+        if dt > self.max_gap_s:
+            self.reset()
+            return None
+        if dt > 0:
+            self.P += self.q2 * dt
+            self._t = t
+        return self.x
+
+    def update(self, z: np.ndarray, t: float) -> np.ndarray:
+        """Correct with a measured gradient ``z`` at ``t``; returns the filtered one."""
+        self.predict(t)
+        last, self._last = self._last, (t, z)
+        if last is not None and 0 < t - last[0] <= self.max_gap_s:
+            d2 = 0.5 * float(np.mean((z - last[1]) ** 2))
+            self.R = d2 if self.R is None else self.beta * self.R + (1 - self.beta) * d2
+        if self.x is None or self.R is None:
+            self.x, self.P, self._t = z.copy(), math.inf, t
+            return self.x
+        if not math.isfinite(self.P):
+            self.P = self.R
+        k = self.P / (self.P + max(self.R, 1e-12))
+        self.x = self.x + k * (z - self.x)
+        self.P = (1.0 - k) * self.P
+        self._t = t
+        return self.x

@@ -1,0 +1,93 @@
+"""The seabed's tilt filtered in the world frame (companion.vision.seabed_tilt)."""
+
+import numpy as np
+import pytest
+
+from companion.types import Attitude
+from companion.vision.camera import CameraModel, CameraParams
+from companion.vision.laser_triangulation import AltimeterParams, LaserAltimeter
+from companion.vision.seabed_tilt import (
+    TiltFilter,
+    camera_tilt,
+    gradient_of,
+    world_from_camera,
+)
+
+CAM = CameraModel(CameraParams())
+DT = 1.0 / 30.0
+
+
+def _camera_plane(gradient, attitude):
+    """The camera-frame plane Z = aX + bY + c of a seabed z = gx x + gy y + d (NED) seen
+    from ``attitude``: the points of three NED rays' hits, refitted in the camera frame."""
+    R_wc = world_from_camera(attitude, CAM.R_body_cam)
+    pts = []
+    for ray in ((0.0, 0.0, 1.0), (0.3, 0.1, 1.0), (-0.2, 0.25, 1.0)):
+        r = R_wc @ np.array(ray)
+        # camera at the origin, seabed at depth 1 below it: z = gx x + gy y + 1
+        s = 1.0 / (r[2] - gradient[0] * r[0] - gradient[1] * r[1])
+        pts.append(R_wc.T @ (s * r))
+    A = np.column_stack((np.array(pts)[:, :2], np.ones(3)))
+    return np.linalg.solve(A, np.array(pts)[:, 2])
+
+
+def test_the_world_gradient_does_not_turn_with_the_vehicle():
+    g = np.array([0.12, -0.05])
+    for roll, pitch, yaw in ((0.0, 0.0, 0.0), (0.1, -0.08, 1.0), (-0.2, 0.15, -2.5)):
+        att = Attitude(0.0, roll, pitch, yaw, 0.0, 0.0, 0.0)
+        plane = _camera_plane(g, att)
+        R_wc = world_from_camera(att, CAM.R_body_cam)
+        assert gradient_of(plane, R_wc) == pytest.approx(g, abs=1e-9)
+        assert camera_tilt(g, R_wc) == pytest.approx(tuple(plane[:2]), abs=1e-9)
+    # a yaw alone turns the camera-frame tilt but not the world gradient
+    a0 = _camera_plane(g, Attitude(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))[:2]
+    a1 = _camera_plane(g, Attitude(0.0, 0.0, 0.0, np.pi / 2, 0.0, 0.0, 0.0))[:2]
+    assert np.hypot(*(a1 - a0)) > 0.1
+
+
+def test_the_filter_averages_noisy_planes_and_follows_clean_ones():
+    """No setting per camera: the noise is measured from the frames. Planes 0.05 off a
+    frame (a compressed video's spots) are averaged to 0.4 of that; planes 0.002 off
+    (clean video) follow a 0.1 change of gradient (the vehicle onto another slope) within
+    0.01 after a quarter of a second."""
+    rng = np.random.default_rng(3)
+    noisy = TiltFilter(0.05, 30, 1.0)
+    g = np.array([0.05, -0.02])
+    err = []
+    for k in range(150):
+        x = noisy.update(g + 0.05 * rng.standard_normal(2), k * DT)
+        if k >= 60:
+            err.append(x - g)
+    assert np.sqrt(np.mean(np.square(err))) < 0.4 * 0.05
+    clean = TiltFilter(0.05, 30, 1.0)
+    for k in range(60):
+        clean.update(g + 0.002 * rng.standard_normal(2), k * DT)
+    g2 = g + np.array([0.1, 0.0])
+    for k in range(60, 68):
+        x = clean.update(g2 + 0.002 * rng.standard_normal(2), k * DT)
+    assert np.abs(x - g2).max() < 0.01
+    # a gap restarts it
+    assert clean.predict(68 * DT + 2.0) is None
+
+
+def _tilt_errors(params, n):
+    sim = pytest.importorskip("companion.sim")
+    scene = sim.SyntheticScene("h264_fast", seed=0)
+    alt = LaserAltimeter(params, CameraModel(scene.camera), scene.lasers)
+    err = []
+    for i in range(n):
+        img, truth = scene.render(i)
+        fix = alt.update(img, scene.attitude(truth.t), truth.t)
+        if fix.ok and fix.tilt_known and i >= 30:
+            err.append(fix.slope_rad - truth.slope_rad)
+    return np.degrees(err)
+
+
+def test_h264_spots_tilt_the_plane_less_once_filtered():
+    """H.264 at 1 Mbit/s smears the spots (chroma, copied along the motion vectors): one
+    frame's plane is ~3.5 degrees off (flat seabed, level vehicle); filtered, half that."""
+    raw = _tilt_errors(AltimeterParams(filter_tilt=False), 120)
+    filtered = _tilt_errors(AltimeterParams(), 120)
+    assert len(filtered) >= 80
+    rms_raw, rms = np.sqrt(np.mean(raw**2)), np.sqrt(np.mean(filtered**2))
+    assert rms_raw > 2.5 and rms < 0.6 * rms_raw
