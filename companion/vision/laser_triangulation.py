@@ -9,7 +9,9 @@ not by order — a ray's spot at depth Z lies at ``(aX + X0 / Z, aY + Y0 / Z)``,
 over the configured depth range (which separates two lasers on one diagonal) — by brute
 force over the few injective maps; altitude is the distance to the plane along the
 vertical, from the roll and pitch of an :class:`~companion.types.Attitude` when one is
-given, else along the camera z axis.
+given, else along the camera z axis; with the attitude and the frame's time, the plane's
+tilt is the one filtered over frames (:mod:`companion.vision.seabed_tilt`) and the frame's
+spots set its depth.
 """
 
 from __future__ import annotations
