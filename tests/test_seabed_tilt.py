@@ -66,8 +66,11 @@ def test_the_filter_averages_noisy_planes_and_follows_clean_ones():
     for k in range(60, 68):
         x = clean.update(g2 + 0.002 * rng.standard_normal(2), k * DT)
     assert np.abs(x - g2).max() < 0.01
-    # a gap restarts it
-    assert clean.predict(68 * DT + 2.0) is None
+    # frames without a tilt of their own (1-2 spots) get the filtered one for a second
+    # after the last measured, then none: the filter restarts
+    t_last = 67 * DT
+    assert all(clean.predict(t_last + dt) is not None for dt in (0.3, 0.6, 0.9))
+    assert clean.predict(t_last + 1.2) is None and clean.x is None
 
 
 def _tilt_errors(params, n):

@@ -31,7 +31,7 @@ from companion.vision.seabed_tilt import TiltFilter, camera_tilt, gradient_of, w
 
 # Quality for a fix from 4, 3, 2, 1 spots before penalties (ArduSub trusts >= 90).
 _BASE_QUALITY = {4: 100, 3: 95, 2: 70, 1: 50}
-TILT_MAX_GAP_S = 1.0  # a longer gap in the spots restarts the tilt filter
+TILT_MAX_GAP_S = 1.0  # longer without a tilt measured (3+ spots): the tilt filter restarts
 
 
 @dataclass(frozen=True)

@@ -49,7 +49,7 @@ class TiltFilter:
     window : int
         Frames over which the measurement noise is averaged.
     max_gap_s : float
-        A gap this long restarts the filter.
+        A longer time without a measurement restarts the filter.
 
     Notes
     -----
@@ -73,32 +73,28 @@ class TiltFilter:
         self._last: tuple[float, np.ndarray] | None = None  # the last measurement
 
     def predict(self, t: float) -> np.ndarray | None:
-        """The gradient at ``t``, None before the first measurement or after a gap."""
+        """The gradient at ``t``; None before the first measurement or more than
+        ``max_gap_s`` after the last one (the filter restarts)."""
         if self.x is None or self._t is None:
             return None
-        dt = t - self._t
-        if dt > self.max_gap_s:
+        if t - self._t > self.max_gap_s:
             self.reset()
             return None
-        if dt > 0:
-            self.P += self.q2 * dt
-            self._t = t
         return self.x
 
     def update(self, z: np.ndarray, t: float) -> np.ndarray:
         """Correct with a measured gradient ``z`` at ``t``; returns the filtered one."""
         self.predict(t)
         last, self._last = self._last, (t, z)
-        if last is not None and 0 < t - last[0] <= self.max_gap_s:
+        if last is not None:
             d2 = 0.5 * float(np.mean((z - last[1]) ** 2))
             self.R = d2 if self.R is None else self.beta * self.R + (1 - self.beta) * d2
-        if self.x is None or self.R is None:
+        if self.x is None or self.R is None or self._t is None:
             self.x, self.P, self._t = z.copy(), math.inf, t
             return self.x
-        if not math.isfinite(self.P):
-            self.P = self.R
-        k = self.P / (self.P + max(self.R, 1e-12))
+        P = self.R if not math.isfinite(self.P) else self.P + self.q2 * max(t - self._t, 0.0)
+        k = P / (P + max(self.R, 1e-12))
         self.x = self.x + k * (z - self.x)
-        self.P = (1.0 - k) * self.P
+        self.P = (1.0 - k) * P
         self._t = t
         return self.x
