@@ -523,12 +523,14 @@ class LaserAltimeter:
 
         down = self._down_cam(attitude)
         rms, area_z = 0.0, float("nan")
+        points = self._spot_points(idx, depth)
         if len(idx) >= 3:
-            plane, rms = fit_plane(self._spot_points(idx, depth))
+            plane, rms = fit_plane(points)
             if len(idx) == 4 and rms > p.plane_residual_m:
                 med = few_median([depth[j] for j in idx])
                 idx.remove(max(idx, key=lambda j: abs(depth[j] - med)))
-                plane, rms = fit_plane(self._spot_points(idx, depth))
+                points = self._spot_points(idx, depth)
+                plane, rms = fit_plane(points)
             area_z = area_law_depth(xy[idx], self.origins[idx], self.slopes[idx],
                                     self.camera.params.fx, self.camera.params.fy)
         else:
@@ -536,10 +538,10 @@ class LaserAltimeter:
             if len(idx) == 2:
                 rms = abs(depth[idx[0]] - depth[idx[1]]) / 2
         if p.filter_tilt and attitude is not None and t is not None:
-            plane = self._filtered_plane(plane, self._spot_points(idx, depth), attitude, t)
+            plane = self._filtered_plane(plane, points, attitude, t)
         tilt_known = plane is not None
         if plane is None:
-            plane = np.array([0.0, 0.0, sum(depth[j] for j in idx) / len(idx)])
+            plane = np.array([0.0, 0.0, float(points[:, 2].mean())])
             slope, slope_dir = float("nan"), float("nan")
         else:
             slope, slope_dir = plane_slope(plane, down)

@@ -70,7 +70,7 @@ class TiltFilter:
         self.P = 0.0  # its variance per component (the components are alike)
         self.R: float | None = None
         self._t: float | None = None
-        self._last: tuple[float, np.ndarray] | None = None  # the last measurement
+        self._last: np.ndarray | None = None  # the last measurement
 
     def predict(self, t: float) -> np.ndarray | None:
         """The gradient at ``t``; None before the first measurement or more than
@@ -85,11 +85,11 @@ class TiltFilter:
     def update(self, z: np.ndarray, t: float) -> np.ndarray:
         """Correct with a measured gradient ``z`` at ``t``; returns the filtered one."""
         self.predict(t)
-        last, self._last = self._last, (t, z)
+        last, self._last = self._last, z
         if last is not None:
-            d2 = 0.5 * float(np.mean((z - last[1]) ** 2))
+            d2 = 0.5 * float(np.mean((z - last) ** 2))
             self.R = d2 if self.R is None else self.beta * self.R + (1 - self.beta) * d2
-        if self.x is None or self.R is None or self._t is None:
+        if self.x is None or self._t is None or self.R is None:
             self.x, self.P, self._t = z.copy(), math.inf, t
             return self.x
         P = self.R if not math.isfinite(self.P) else self.P + self.q2 * max(t - self._t, 0.0)

@@ -430,9 +430,9 @@ class MotionEstimator:
             # One wild estimate (the tokens locked onto drifting snow) must not widen the
             # floor for a whole window: a second difference beyond FLOOR_CLIP times the
             # running mean square is shrunk onto that bound (a winsorised mean).
-            ms = self._d2[0] + self._d2[2]
-            if self._n_d2 >= 3 and ms > 0 and du * du + dv * dv > FLOOR_CLIP * ms:
-                k = math.sqrt(FLOOR_CLIP * ms / (du * du + dv * dv))
+            ms, r2 = self._d2[0] + self._d2[2], du * du + dv * dv
+            if self._n_d2 >= 3 and ms > 0 and r2 > FLOOR_CLIP * ms:
+                k = math.sqrt(FLOOR_CLIP * ms / r2)
                 du, dv = k * du, k * dv
             self._n_d2 += 1
             a = 1.0 / min(self._n_d2, self.params.noise_frames)
