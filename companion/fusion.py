@@ -1,17 +1,17 @@
 """Kalman fusion of token velocity, line-template velocity and laser altitude, and the gate.
 
-Velocity ``[u, v, a_u, a_v]`` (body frame) is an IMM (companion.kalman) of a quiet
-and a manoeuvre constant-acceleration model: an ROV glides, then a thruster step changes
-its acceleration at once, which no single process noise fits. Altitude ``[h, h_dot]`` is a
+Velocity ``[u, v, a_u, a_v, j_u, j_v]`` (body frame) is an IMM (companion.kalman) of a
+quiet constant-jerk and a manoeuvre constant-acceleration model (no single process noise
+fits both a smooth sway and a thruster's step). Altitude ``[h, h_dot]`` is a
 constant-velocity ``KalmanFilter``. A frame pair measures the mean velocity over
-[t - dt, t], hence the measurement row ``u - a_u dt / 2``: the fused velocity is the one at
-the frame's time. Both velocity channels, scaled by the frame's own laser altitude, are
-rescaled to the fused one (updated first). Measurements are gated on their innovation's
-Mahalanobis distance from the model that explains them best (seed 000 §V-C's "maximum
-difference" filter, with the covariance) and count as lying on the gate beyond it; a
+[t - dt, t], hence the row ``u - a_u dt/2 + j_u dt^2/6``: the fused velocity is the
+frame's. Both velocity channels, scaled by the frame's laser altitude, are rescaled to the
+fused one; frames an H.264 keyframe starved are predicted through. Measurements are gated
+on their innovation's Mahalanobis distance from the model that explains them best (seed
+000 §V-C's "maximum difference" filter) and count as lying on the gate beyond it; a
 channel rejected ``max_rejections`` times running is re-initialised, one whose innovations
 outgrow its covariance has it scaled up. The gate (DESIGN.md): speed goes out only while
-the image is usable, data is fresher than ``max_gap_s`` and the sigma is below
+the image is usable, data is fresher than ``max_gap_s`` and the sigma below
 ``max_speed_sigma_mps``; reopening restarts the velocity and bumps ``reset_counter``.
 """
 
@@ -31,8 +31,9 @@ H_ALT = np.array([[1.0, 0.0]])
 
 @dataclass(frozen=True)
 class FusionParams:
-    jerk_noise_mps3: float = param(
-        0.1, "horizontal jerk noise of the quiet model, m/s^3 per sqrt(s)", lo=1e-4, hi=1000,
+    snap_noise_mps4: float = param(
+        0.3, "horizontal snap (rate of jerk) noise of the quiet constant-jerk model, m/s^4 "
+        "per sqrt(s)", lo=1e-4, hi=1000,
     )
     maneuver_jerk_noise_mps3: float = param(
         1.0, "horizontal jerk noise of the manoeuvre model, m/s^3 per sqrt(s)", lo=1e-4,
@@ -114,17 +115,37 @@ def white_jerk_q(dt: float, q: float) -> np.ndarray:
     return q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
 
 
+def white_snap_q(dt: float, q: float) -> np.ndarray:
+    """Discrete process noise of (value, rate, rate of rate) driven by white noise of
+    density q on the last (Bar-Shalom et al. 2001, 6.3.3, one order up)."""
+    return q * np.array([[dt**5 / 20, dt**4 / 8, dt**3 / 6],
+                         [dt**4 / 8, dt**3 / 3, dt**2 / 2],
+                         [dt**3 / 6, dt**2 / 2, dt]])
+
+
 def h_mean_velocity(dt: float) -> np.ndarray:
     """Measurement matrix of the mean velocity over the last interval dt."""
-    return np.array([[1.0, 0.0, -dt / 2.0, 0.0], [0.0, 1.0, 0.0, -dt / 2.0]])
+    H = np.zeros((2, 6))
+    H[0, 0] = H[1, 1] = 1.0
+    H[0, 2] = H[1, 3] = -dt / 2.0
+    H[0, 4] = H[1, 5] = dt * dt / 6.0
+    return H
 
 
 class VelocityFilter:
-    """IMM of two constant-acceleration models of (u, v)."""
+    """IMM of a constant-jerk (quiet) and a constant-acceleration (manoeuvre) model of
+    (u, v).
+
+    Notes
+    -----
+    A constant-acceleration quiet model lags a sway's or a turn's steadily changing
+    acceleration; one order up it follows it, while a thruster's step in acceleration
+    still needs the manoeuvre model, whose jerk is not a state (held at zero).
+    """
 
     def __init__(self, params: FusionParams) -> None:
         self.params = params
-        self.filters = [KalmanFilter(dim_x=4, dim_z=2) for _ in range(2)]
+        self.filters = [KalmanFilter(dim_x=6, dim_z=2) for _ in range(2)]
         p = params.maneuver_switch_probability
         self.imm = IMMEstimator(self.filters, mu=np.array([0.9, 0.1]),
                                 M=np.array([[1 - p, p], [p, 1 - p]]))
@@ -139,22 +160,28 @@ class VelocityFilter:
 
     def init(self, z: np.ndarray, R: np.ndarray) -> None:
         for f in self.filters:
-            f.x = np.array([[z[0]], [z[1]], [0.0], [0.0]])
-            f.P = np.zeros((4, 4))
+            f.x = np.zeros((6, 1))
+            f.x[:2, 0] = z
+            f.P = np.zeros((6, 6))
             f.P[:2, :2] = R
-            f.P[2:, 2:] = np.eye(2) * 0.04  # (0.2 m/s^2)^2: a third of a thruster step
+            f.P[2:4, 2:4] = np.eye(2) * 0.04  # (0.2 m/s^2)^2: a third of a thruster step
+            f.P[4:, 4:] = np.eye(2) * 0.04  # (0.2 m/s^3)^2: a sway's
         self.imm.mu = np.array([0.9, 0.1])
         self.imm.x, self.imm.P = self.filters[0].x.copy(), self.filters[0].P.copy()
 
     def predict(self, dt: float) -> None:
-        F = np.eye(4)
-        F[0, 2] = F[1, 3] = dt
-        for f, q in zip(self.filters, (self.params.jerk_noise_mps3,
-                                       self.params.maneuver_jerk_noise_mps3), strict=True):
-            Q = np.zeros((4, 4))
-            for i in (0, 1):
-                Q[np.ix_([i, i + 2], [i, i + 2])] = white_jerk_q(dt, q**2)
-            f.F, f.Q = F, Q
+        quiet, manoeuvre = self.filters
+        quiet.F = np.eye(6)
+        quiet.F[0, 2] = quiet.F[1, 3] = quiet.F[2, 4] = quiet.F[3, 5] = dt
+        quiet.F[0, 4] = quiet.F[1, 5] = dt * dt / 2.0
+        manoeuvre.F = np.diag([1.0, 1.0, 1.0, 1.0, 0.0, 0.0])
+        manoeuvre.F[0, 2] = manoeuvre.F[1, 3] = dt
+        quiet.Q, manoeuvre.Q = np.zeros((6, 6)), np.zeros((6, 6))
+        q_snap = white_snap_q(dt, self.params.snap_noise_mps4**2)
+        q_jerk = white_jerk_q(dt, self.params.maneuver_jerk_noise_mps3**2)
+        for i in (0, 1):
+            quiet.Q[np.ix_([i, i + 2, i + 4], [i, i + 2, i + 4])] = q_snap
+            manoeuvre.Q[np.ix_([i, i + 2], [i, i + 2])] = q_jerk
         self.imm.predict()
 
     def update(self, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> None:
@@ -331,7 +358,7 @@ class Fusion:
         usable = m.verdict.image_usable
         if not usable:
             self._vel_t = None  # a gap: the next velocity restarts the estimate
-        else:
+        elif not m.verdict.settling:  # a starved frame's motion is the encoder's: predicted
             self._update_altitude(m)
             H = h_mean_velocity(m.dt)
             for channel, z, R in self._velocity_channels(m):

@@ -42,6 +42,9 @@ class SupervisorVerdict:
     image_usable: bool  # not murk, blackout, whiteout, frozen or corrupt
     pattern_present: bool  # the patterned line is visible (sigma/rho rule)
     reason: str = ""  # short word when a verdict is False, for the status line
+    # usable, but one of the frames an H.264 keyframe starved (keyframe_refresh): its
+    # motion and laser spots are the encoder's, so the fusion leaves them out
+    settling: bool = False
 
 
 @dataclass(frozen=True)

@@ -193,3 +193,26 @@ def test_thruster_step_is_followed_without_a_reset():
     errs = [e.u - u_of(i * DT) for i, e in enumerate(est) if 55 <= i <= 100]
     assert np.sqrt(np.mean(np.square(errs))) < 0.01
     assert all(e.speed_ok for e in est[1:]) and est[-1].reset_counter == 0
+
+
+def test_a_smooth_sway_is_followed_without_the_lag_of_constant_acceleration():
+    """A sway of 0.1 m/s at 4 s period (its acceleration turning steadily, jerk 0.25
+    m/s^3) under 2 mm/s of token noise: the quiet constant-jerk model follows the turning
+    acceleration that a constant-acceleration model lags behind."""
+    w = 2 * np.pi / 4.0
+
+    def v_of(t):
+        return 0.1 * np.sin(w * t)
+
+    def make(i, t, rng):
+        mean_v = (v_of(t) + v_of(t - DT)) / 2
+        tv = TokenVelocity(ok=True, u=0.3 + rng.normal(0, 0.002),
+                           v=mean_v + rng.normal(0, 0.002), w=0.0,
+                           cov=np.eye(2) * 0.002**2, n_tokens=20, n_inliers=20)
+        alt = AltimeterFix(ok=True, altitude_m=0.8, quality=100, n_spots=4)
+        return Measurement(i, t, DT, SupervisorVerdict(True, False), LineFix(ok=False),
+                           LineRate(ok=False), alt, tv)
+
+    f, est = simulate(300, make)
+    errs = [e.v - v_of(i * DT) for i, e in enumerate(est) if i >= 60]
+    assert np.sqrt(np.mean(np.square(errs))) < 0.0014  # constant acceleration: 1.53 mm/s

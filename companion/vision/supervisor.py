@@ -15,13 +15,14 @@ caller resets the line and rate estimators (§VI).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from companion.params import param
 from companion.types import LineFix, SupervisorVerdict
+from companion.vision.keyframe_refresh import RefreshDetector
 from companion.vision.pyramid import downscale
 
 SCALE = 0.25  # the statistics run on a quarter-resolution grey image
@@ -70,6 +71,15 @@ class SupervisorParams:
     saturated_fraction: float = param(
         0.5, "an image with more than this fraction of pixels at 255 is bright",
         lo=0.0, hi=1.0,
+    )
+    refresh_jump: float = param(
+        1.15, "an H.264 keyframe is a frame whose sharpness rose by this factor over the "
+        "frame before and fell back by half as much in the next, the brightness steady; "
+        "the frames it starves are not fused (0 = off)", lo=0.0, hi=10.0,
+    )
+    refresh_settle_frames: int = param(
+        2, "frames after such a keyframe whose motion and laser spots are not fused",
+        lo=0, hi=100,
     )
 
 
@@ -172,6 +182,7 @@ class Supervisor:
 
     def __init__(self, params: SupervisorParams):
         self.params = params
+        self.refresh = RefreshDetector(params.refresh_jump, params.refresh_settle_frames)
         self.reset()
 
     def reset(self) -> None:
@@ -185,6 +196,8 @@ class Supervisor:
         self.detail = float("nan")
         self.noise = float("nan")
         self._mean = float("nan")
+        self._settling = False
+        self.refresh.reset()
 
     @property
     def last_grey(self) -> np.ndarray | None:
@@ -226,6 +239,10 @@ class Supervisor:
         """One frame's verdict."""
         verdict = self.image_verdict(image_bgr) or self._line_verdict(line)
         self._checked = None  # the next frame is tested afresh, even the same array
+        if not verdict.image_usable:
+            self.refresh.reset()  # the keyframe test needs consecutive frames
+        elif self._settling:
+            verdict = replace(verdict, settling=True)
         self.reacquired = verdict.pattern_present and not self._present
         self._present = verdict.pattern_present
         return verdict
@@ -264,6 +281,7 @@ class Supervisor:
         self.noise = detail_floor(image)
         if self.detail <= p.detail_snr * self.noise:
             return SupervisorVerdict(False, False, "murk")
+        self._settling = self.refresh.update(image, mean)
         return None
 
     def _line_verdict(self, line: LineFix | None) -> SupervisorVerdict:

@@ -1,0 +1,64 @@
+"""The frames a keyframe of a constant-bit-rate H.264 stream starves, told from the image.
+
+Added to the seeds: a camera's low-latency encoder spends much of its bit budget on each
+keyframe, which comes out sharper than the frames around it; the P frames after it get few
+bits and are mostly its blocks moved by the encoder's motion vectors, the laser spots
+dragged along with the seabed. Their motion is the encoder's, not the vehicle's.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+MEAN_STEADY = 0.03  # a keyframe keeps the mean grey; a lamp or the murk changes it
+
+
+def sharpness(channel: np.ndarray) -> float:
+    """Variance of the full-resolution Laplacian of one uint8 channel (grey levels^2)."""
+    lap = cv2.Laplacian(channel, cv2.CV_16S)
+    return float(cv2.meanStdDev(lap)[1][0, 0]) ** 2
+
+
+class RefreshDetector:
+    """Flags the ``settle_frames`` frames after an H.264 keyframe.
+
+    Parameters
+    ----------
+    jump : float
+        A frame is a keyframe when its sharpness rose by this factor over the frame before
+        and the next frame's fell back by half as much, the mean grey steady; 0 is off.
+    settle_frames : int
+        Frames flagged from the first after the keyframe on.
+
+    Notes
+    -----
+    The fall is what a keyframe has and a scene does not: a stone or the rope coming into
+    view raises the sharpness for good. The keyframe is known one frame late, on the first
+    starved frame, which is the first one flagged.
+    """
+
+    def __init__(self, jump: float, settle_frames: int) -> None:
+        self.jump = jump
+        self.settle_frames = settle_frames
+        self.reset()
+
+    def reset(self) -> None:
+        self._history: list[tuple[float, float]] = []  # (sharpness, mean grey), last three
+        self._left = 0
+
+    def update(self, image_bgr: np.ndarray, mean_grey: float) -> bool:
+        """Whether this frame is one a keyframe starved."""
+        if self.jump <= 0 or self.settle_frames == 0:
+            return False
+        s = sharpness(cv2.extractChannel(image_bgr, 1))
+        self._history = (self._history + [(s, mean_grey)])[-3:]
+        if len(self._history) == 3:
+            (s0, m0), (s1, m1), (s2, _) = self._history
+            fall = 1.0 + (self.jump - 1.0) / 2.0
+            if (s1 > self.jump * s0 and s1 > fall * s2 and m0 > 0
+                    and abs(m1 / m0 - 1.0) < MEAN_STEADY):
+                self._left = self.settle_frames
+        settling = self._left > 0
+        self._left = max(self._left - 1, 0)
+        return settling
