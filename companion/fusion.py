@@ -2,17 +2,17 @@
 
 Velocity ``[u, v, a_u, a_v, j_u, j_v]`` (body frame) is an IMM (companion.kalman) of a
 quiet constant-jerk and a manoeuvre constant-acceleration model (no single process noise
-fits both a smooth sway and a thruster's step). Altitude ``[h, h_dot]`` is a
-constant-velocity ``KalmanFilter``. A frame pair measures the mean velocity over
-[t - dt, t], hence the row ``u - a_u dt/2 + j_u dt^2/6``: the fused velocity is the
-frame's. Both velocity channels, scaled by the frame's laser altitude, are rescaled to the
-fused one; frames an H.264 keyframe starved are predicted through. Measurements are gated
-on their innovation's Mahalanobis distance from the model that explains them best (seed
-000 §V-C's "maximum difference" filter) and count as lying on the gate beyond it; a
-channel rejected ``max_rejections`` times running is re-initialised, one whose innovations
-outgrow its covariance has it scaled up. The gate (DESIGN.md): speed goes out only while
-the image is usable, data is fresher than ``max_gap_s`` and the sigma below
-``max_speed_sigma_mps``; reopening restarts the velocity and bumps ``reset_counter``.
+fits both a smooth sway and a thruster's step). Altitude ``[h, h_dot]`` is a constant-
+velocity ``KalmanFilter`` of the lasers and the tokens' heave. A frame pair measures the
+mean velocity over [t - dt, t], hence the row ``u - a_u dt/2 + j_u dt^2/6``: the fused
+velocity is the frame's. Both velocity channels, scaled by the frame's laser altitude, are
+rescaled to the fused one; frames an H.264 keyframe starved are predicted through.
+Measurements are gated on their innovation's Mahalanobis distance from the model that
+explains them best (seed 000 §V-C's "maximum difference" filter) and count as lying on the
+gate beyond it; a channel rejected ``max_rejections`` times running is re-initialised, one
+whose innovations outgrow its covariance has it scaled up. The gate (DESIGN.md): speed
+goes out only while the image is usable, data is fresher than ``max_gap_s`` and the sigma
+below ``max_speed_sigma_mps``; reopening restarts the velocity and bumps ``reset_counter``.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from companion.params import param
 from companion.types import Estimate, Measurement
 
 H_ALT = np.array([[1.0, 0.0]])
+H_RATE = np.array([[0.0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,10 @@ class FusionParams:
     use_line_rate: bool = param(True, "fuse the line-template velocity")
     line_rate_sigma_mps: float = param(
         0.01, "standard deviation of the line-template velocity, m/s", lo=1e-4, hi=10
+    )
+    heave_sigma_mps: float = param(
+        0.015, "standard deviation of the altitude rate the tokens' heave gives (eq. 17), "
+        "m/s; 0 = not fused", lo=0.0, hi=10,
     )
     altitude_sigma_m: float = param(
         0.002, "standard deviation of a laser altitude of quality 100, m (grows as "
@@ -397,7 +402,8 @@ class Fusion:
 
     def _update_altitude(self, m: Measurement) -> None:
         a = m.altimeter
-        if laser_altitude(m) is None:
+        laser = laser_altitude(m)
+        if laser is None:
             return
         var = (self.params.altitude_sigma_m * 100.0 / a.quality) ** 2
         if self._alt_t is None or m.t - self._alt_t > self.params.max_gap_s:
@@ -407,6 +413,28 @@ class Fusion:
                                 np.array([[var]]), H_ALT, m.t):
             self._alt_t = m.t
         self.last_quality = a.quality
+        self._update_altitude_rate(m, laser)
+
+    def _update_altitude_rate(self, m: Measurement, laser: float) -> None:
+        """The tokens' heave as a measurement of the altitude's rate (eq. 17's dz).
+
+        Notes
+        -----
+        The laser altitude of compressed video wanders by millimetres over tens of frames;
+        the image's divergence measures the rate directly and lets the filter average the
+        lasers over longer. The heave leans on the altitude's rate as its prior (of
+        ``motion.heave_sigma_mps``); fused with a wider sigma, what moves the rate is the
+        tokens' divergence. Like the velocity it is rescaled to the fused altitude; an
+        innovation beyond the gate is left out.
+        """
+        sigma = self.params.heave_sigma_mps
+        rate = m.tokens.altitude_rate
+        if sigma <= 0 or not m.tokens.ok or not math.isfinite(rate):
+            return
+        z = np.array([rate * self.alt.x[0] / laser])
+        R = np.array([[sigma**2]])
+        if self.alt.distance(z, R, H_RATE) <= self._gate[1]:
+            self.alt.update(z, R, H_RATE)
 
     def _speed_open(self, t: float) -> bool:
         if self._vel_t is None or t - self._vel_t > self.params.max_gap_s:

@@ -103,6 +103,9 @@ class TokenVelocity:
     n_inliers: int = 0
     rates: tuple[float, float, float] = (float("nan"),) * 3  # body (p, q, r) used, rad/s
     rates_from_image: bool = False  # the rotation was solved from the image
+    # the plane's depth rate a u_c + b v_c - w_c (camera frame) the heave gives: the
+    # altitude's rate, m/s, up positive
+    altitude_rate: float = float("nan")
 
 
 @dataclass(frozen=True)

@@ -216,3 +216,31 @@ def test_a_smooth_sway_is_followed_without_the_lag_of_constant_acceleration():
     f, est = simulate(300, make)
     errs = [e.v - v_of(i * DT) for i, e in enumerate(est) if i >= 60]
     assert np.sqrt(np.mean(np.square(errs))) < 0.0014  # constant acceleration: 1.53 mm/s
+
+
+def test_the_tokens_heave_lets_the_altitude_average_the_lasers_longer():
+    """Lasers 4 mm off a frame and 2 mm more that wanders over ~10 frames (compressed
+    video's spots), the altitude rising and falling 0.15 m over 10 s; the tokens' heave,
+    10 mm/s off, measures the rate: with it the fused altitude is under 0.7 of without."""
+    def h_of(t):
+        return 1.0 - 0.15 * np.cos(2 * np.pi * t / 10.0)
+
+    def run(heave_sigma):
+        rng = np.random.default_rng(4)
+        f = Fusion(FusionParams(heave_sigma_mps=heave_sigma))
+        wander, errs = 0.0, []
+        for i in range(450):
+            t = i * DT
+            wander = 0.9 * wander + rng.normal(0, 0.002 * np.sqrt(1 - 0.9**2))
+            rate = (h_of(t) - h_of(t - DT)) / DT + rng.normal(0, 0.01)
+            tv = TokenVelocity(ok=True, u=0.3, v=0.0, w=0.0, cov=np.eye(2) * 1e-6,
+                               n_tokens=20, n_inliers=20, altitude_rate=rate)
+            laser = h_of(t) + wander + rng.normal(0, 0.004)
+            alt = AltimeterFix(ok=True, altitude_m=laser, quality=100, n_spots=4)
+            e = f.update(Measurement(i, t, DT, SupervisorVerdict(True, False),
+                                     LineFix(ok=False), LineRate(ok=False), alt, tv))
+            if i >= 30:
+                errs.append(e.altitude_m - h_of(t))
+        return np.sqrt(np.mean(np.square(errs)))
+
+    assert run(0.015) < 0.7 * run(0.0)

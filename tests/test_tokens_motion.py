@@ -131,7 +131,7 @@ def test_tokens_with_a_snow_particle_are_left_out_of_the_motion():
     # 150 particles: a quarter of the frames have half the tokens' windows with one.
     kept = _snow_token_rmse(TokenParams().snow_exclude_asymmetry)
     every = _snow_token_rmse(0.0)
-    assert kept < 0.85 * every
+    assert kept < 0.9 * every and kept < 0.0045
 
 
 def test_tracking_image_removes_caustic_folds_and_light_gain():
@@ -596,3 +596,23 @@ def test_a_template_kept_two_frames_cancels_its_own_error():
     once = _token_window_errors("brick_mjpeg", 1, 100)
     kept = _token_window_errors("brick_mjpeg", 2, 100)
     assert kept < 0.7 * once and kept < 0.001
+
+
+def test_the_heave_gives_the_altitude_rate_over_a_slope():
+    """slope (10 degrees across the track): the plane's depth changes with the horizontal
+    motion as well as with the heave (dc/dt = a u + b v - w); the tokens' altitude rate
+    follows the truth's to a few mm/s, where minus the heave alone is 14 mm/s off."""
+    scene = SyntheticScene("slope", seed=0)
+    pipe, rate, heave, dh = Pipeline(scenario_config(scene)), [], [], []
+    prev = None
+    for i in range(120):
+        image, truth = scene.render(i)
+        m, _ = pipe.process(Frame(i, i / scene.fps, image), scene.attitude(i / scene.fps))
+        if prev is not None and i >= 10 and m.tokens.ok:
+            rate.append(m.tokens.altitude_rate)
+            heave.append(-m.tokens.w)
+            dh.append((truth.altitude_m - prev.altitude_m) * scene.fps)
+        prev = truth
+    rms = np.sqrt(np.mean(np.square(np.subtract(rate, dh))))
+    rms_heave = np.sqrt(np.mean(np.square(np.subtract(heave, dh))))
+    assert len(rate) > 100 and rms < 0.005 and rms_heave > 2 * rms

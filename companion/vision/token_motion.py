@@ -556,6 +556,9 @@ class MotionEstimator:
         self._observe((u / depth, v / depth), cov_ls / depth**2, dt)
         tilt_uv = self.R[:2] @ unsolved / dt
         cov = cov_ls + self.common_floor() * depth**2 + np.outer(tilt_uv, tilt_uv)
+        v_cam = self.R.T @ (d_body / dt)
         return TokenVelocity(ok=True, u=u, v=v, w=w, cov=cov,
                              n_tokens=n, n_inliers=inliers,
-                             rates=tuple(float(c) for c in w_body), rates_from_image=from_image)
+                             rates=tuple(float(c) for c in w_body), rates_from_image=from_image,
+                             altitude_rate=float(plane[0] * v_cam[0] + plane[1] * v_cam[1]
+                                                 - v_cam[2]))
