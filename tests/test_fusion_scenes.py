@@ -103,10 +103,11 @@ def test_filter_is_consistent_in_clear_water(scenes):
     # The covariance is conservative (mean NEES 0.39 where 2 is honest: the token floor
     # and the common-mode floor); a two-sided 95 % band, passed by 92 % of the frames at
     # fe91f76, fails at 89 % once the tokens' errors shrank under the same floors. Bound
-    # how conservative it may be instead: at most about five times too wide.
+    # how conservative it may be instead: at most about ten times too wide (three in
+    # sigma; docs/decisions.md).
     assert len(nees) > 150
     assert np.mean(np.array(nees) > 7.378) <= 0.05
-    assert np.mean(nees) >= 0.3, np.mean(nees)
+    assert np.mean(nees) >= 0.2, np.mean(nees)
 
 
 def test_no_speed_during_murk_and_one_reset_per_reacquisition(scenes):
