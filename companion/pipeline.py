@@ -26,7 +26,7 @@ from companion.vision.laser_triangulation import LaserAltimeter
 from companion.vision.line_geometry import LineDetector
 from companion.vision.line_rate import LineRateEstimator
 from companion.vision.supervisor import Supervisor
-from companion.vision.token_motion import MotionEstimator
+from companion.vision.token_motion import MotionEstimator, plane_depth_rate
 
 DEFAULT_ALTITUDE_M = 1.0  # used for the line geometry only until the lasers give one
 
@@ -155,21 +155,17 @@ class Pipeline:
         return m, estimate
 
     def _heave(self) -> float | None:
-        """Camera-z speed w from the altitude rate (Caccia section 6: w ~ -dZ/dt).
-
-        Over a sloping seabed Z = aX + bY + c the plane's c also changes with the
-        horizontal motion: dc/dt = a u_c + b v_c - w, so w = a u_c + b v_c - dc/dt.
-        """
+        """Camera-z speed w from the altitude rate: the inverse of
+        :func:`plane_depth_rate`, w = a u_c + b v_c - dc/dt (level: w ~ -dZ/dt)."""
         rate = self.fusion.altitude_rate
         if rate is None:
             return None
-        w = -rate
         plane = self._last_plane
-        if plane is not None and self.fusion.speed_initialised:
-            u, v = self.fusion.velocity.x[:2]
-            vc = self.sensor.camera.R_body_cam.T @ np.array([u, v, 0.0])
-            w += plane[0] * vc[0] + plane[1] * vc[1]
-        return float(w)
+        if plane is None or not self.fusion.speed_initialised:
+            return -rate
+        u, v = self.fusion.velocity.x[:2]
+        vc = self.sensor.camera.R_body_cam.T @ np.array([u, v, 0.0])
+        return plane_depth_rate(plane, vc) - rate
 
 
 def frame_problem(image: object, width: int, height: int) -> str | None:

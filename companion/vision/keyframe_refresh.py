@@ -40,6 +40,7 @@ class RefreshDetector:
 
     def __init__(self, jump: float, settle_frames: int) -> None:
         self.jump = jump
+        self.fall = 1.0 + (jump - 1.0) / 2.0
         self.settle_frames = settle_frames
         self.reset()
 
@@ -55,8 +56,7 @@ class RefreshDetector:
         self._history = (self._history + [(s, mean_grey)])[-3:]
         if len(self._history) == 3:
             (s0, m0), (s1, m1), (s2, _) = self._history
-            fall = 1.0 + (self.jump - 1.0) / 2.0
-            if (s1 > self.jump * s0 and s1 > fall * s2 and m0 > 0
+            if (s1 > self.jump * s0 and s1 > self.fall * s2 and m0 > 0
                     and abs(m1 / m0 - 1.0) < MEAN_STEADY):
                 self._left = self.settle_frames
         settling = self._left > 0

@@ -90,6 +90,13 @@ def token_depths(xy: np.ndarray, plane: tuple[float, float, float]) -> np.ndarra
     return c / (1.0 - a * xy[:, 0] - b * xy[:, 1])
 
 
+def plane_depth_rate(plane: tuple[float, float, float], v_cam) -> float:
+    """Rate of the plane's depth ``c`` (Z = aX + bY + c) as the camera moves at ``v_cam``
+    (camera frame, m/s): ``dc/dt = a u + b v - w`` (Caccia section 6's ``w ~ -dZ/dt``,
+    with a sloping seabed's share of the horizontal motion)."""
+    return float(plane[0] * v_cam[0] + plane[1] * v_cam[1] - v_cam[2])
+
+
 def derotate(xy: np.ndarray, depth: np.ndarray, omega_cam: np.ndarray | None, dt: float
              ) -> tuple[np.ndarray, np.ndarray]:
     """Current normalized points and depths seen from the previous frame's orientation."""
@@ -556,9 +563,7 @@ class MotionEstimator:
         self._observe((u / depth, v / depth), cov_ls / depth**2, dt)
         tilt_uv = self.R[:2] @ unsolved / dt
         cov = cov_ls + self.common_floor() * depth**2 + np.outer(tilt_uv, tilt_uv)
-        v_cam = self.R.T @ (d_body / dt)
         return TokenVelocity(ok=True, u=u, v=v, w=w, cov=cov,
                              n_tokens=n, n_inliers=inliers,
                              rates=tuple(float(c) for c in w_body), rates_from_image=from_image,
-                             altitude_rate=float(plane[0] * v_cam[0] + plane[1] * v_cam[1]
-                                                 - v_cam[2]))
+                             altitude_rate=plane_depth_rate(plane, self.R.T @ (d_body / dt)))
