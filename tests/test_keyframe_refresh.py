@@ -28,6 +28,18 @@ def test_the_two_frames_after_a_keyframe_are_flagged():
     assert not any(_flags(seq, RefreshDetector(0.0, 2)))  # off
 
 
+def test_a_stream_opens_with_a_keyframe_and_reopens_with_one_after_a_reset():
+    """The first frame has no frame before it to rise from: it is a keyframe when the next
+    is less sharp by the whole jump, at the start and again after a reset (a camera
+    reconnected), but not when the first frames are alike."""
+    seq = [_frame(True)] + [_frame(False)] * 4
+    d = RefreshDetector(1.15, 2)
+    assert _flags(seq, d) == [False, True, True, False, False]
+    d.reset()
+    assert _flags(seq, d) == [False, True, True, False, False]
+    assert not any(_flags([_frame(False)] * 5))
+
+
 def test_a_lasting_rise_or_a_lamp_is_no_keyframe():
     """A sharper scene that stays sharp (stones coming into view) and a lamp's step (the
     mean grey changes with the contrast) are not the encoder."""
@@ -63,7 +75,7 @@ def test_h264_keyframes_are_found_and_their_aftermath_predicted_through():
     carry 10-17 mm/s of token error and centimetres of laser altitude; predicted through
     instead of fused, the velocity's error is less than 0.6 of what it was."""
     flagged, rms = _run("grass_h264", 125)
-    assert flagged == [31, 32, 61, 62, 91, 92, 121, 122]
+    assert flagged == [1, 2, 31, 32, 61, 62, 91, 92, 121, 122]
     none, rms_fused = _run("grass_h264", 125, refresh_jump=0.0)
     assert none == []
     assert rms < 0.6 * rms_fused

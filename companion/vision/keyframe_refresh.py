@@ -35,7 +35,9 @@ class RefreshDetector:
     -----
     The fall is what a keyframe has and a scene does not: a stone or the rope coming into
     view raises the sharpness for good. The keyframe is known one frame late, on the first
-    starved frame, which is the first one flagged.
+    starved frame, which is the first one flagged. A stream begins with a keyframe, and so
+    does one resumed after a lost camera: the first frame since :meth:`reset` has no rise
+    to show, so it is a keyframe when the next one's sharpness fell by the whole ``jump``.
     """
 
     def __init__(self, jump: float, settle_frames: int) -> None:
@@ -54,11 +56,22 @@ class RefreshDetector:
             return False
         s = sharpness(cv2.extractChannel(image_bgr, 1))
         self._history = (self._history + [(s, mean_grey)])[-3:]
-        if len(self._history) == 3:
-            (s0, m0), (s1, m1), (s2, _) = self._history
-            if (s1 > self.jump * s0 and s1 > self.fall * s2 and m0 > 0
-                    and abs(m1 / m0 - 1.0) < MEAN_STEADY):
-                self._left = self.settle_frames
+        if self._keyframe_before():
+            self._left = self.settle_frames
         settling = self._left > 0
         self._left = max(self._left - 1, 0)
         return settling
+
+    def _keyframe_before(self) -> bool:
+        """Whether the frame before this one was a keyframe."""
+        if len(self._history) == 2:  # the first frame since a reset: its rise is unknown
+            (s1, m1), (s2, m2) = self._history
+            return s1 > self.jump * s2 and _steady(m1, m2)
+        if len(self._history) == 3:
+            (s0, m0), (s1, m1), (s2, _) = self._history
+            return s1 > self.jump * s0 and s1 > self.fall * s2 and _steady(m0, m1)
+        return False
+
+
+def _steady(mean_before: float, mean_after: float) -> bool:
+    return mean_before > 0 and abs(mean_after / mean_before - 1.0) < MEAN_STEADY
