@@ -49,7 +49,7 @@ class FusionParams:
         lo=1e-4, hi=100,
     )
     token_sigma_floor_mps: float = param(
-        0.0007, "smallest standard deviation accepted from the token velocity, m/s",
+        0.00035, "smallest standard deviation accepted from the token velocity, m/s",
         lo=1e-5, hi=10,
     )
     use_line_rate: bool = param(True, "fuse the line-template velocity")

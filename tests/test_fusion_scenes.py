@@ -100,11 +100,8 @@ def test_filter_is_consistent_in_clear_water(scenes):
             d = np.array([e.u - truth.u, e.v - truth.v])
             nees.append(float(d @ np.linalg.solve(e.cov_uv, d)))
     # Overconfidence is what misleads EKF3: at most 5 % beyond chi-square's 97.5 % (2 dof).
-    # The covariance is conservative (mean NEES 0.39 where 2 is honest: the token floor
-    # and the common-mode floor); a two-sided 95 % band, passed by 92 % of the frames at
-    # fe91f76, fails at 89 % once the tokens' errors shrank under the same floors. Bound
-    # how conservative it may be instead: at most about ten times too wide (three in
-    # sigma; docs/decisions.md).
+    # The covariance is conservative here (the tokens' sigma floor): bound how conservative
+    # it may be, at most about ten times too wide (three in sigma; docs/decisions.md).
     assert len(nees) > 150
     assert np.mean(np.array(nees) > 7.378) <= 0.05
     assert np.mean(nees) >= 0.2, np.mean(nees)

@@ -46,29 +46,30 @@ def test_the_world_gradient_does_not_turn_with_the_vehicle():
 
 
 def test_the_filter_averages_noisy_planes_and_follows_clean_ones():
-    """No setting per camera: the noise is measured from the frames. Planes 0.05 off a
-    frame (a compressed video's spots) are averaged to 0.4 of that; planes 0.002 off
-    (clean video) follow a 0.1 change of gradient (the vehicle onto another slope) within
-    0.01 after a quarter of a second."""
+    """No setting per camera: the noise is measured from the frames. With the default
+    process noise, planes 0.05 off a frame (a compressed video's spots) are averaged to 0.2
+    of that; planes 0.002 off (clean video) follow a 0.1 change of gradient (the vehicle
+    onto another slope) within 0.01 after half a second, the noisy ones within 0.02 after
+    two seconds."""
+    q = AltimeterParams().tilt_gradient_noise
     rng = np.random.default_rng(3)
-    noisy = TiltFilter(0.05, 30, 1.0)
-    g = np.array([0.05, -0.02])
-    err = []
-    for k in range(150):
-        x = noisy.update(g + 0.05 * rng.standard_normal(2), k * DT)
-        if k >= 60:
-            err.append(x - g)
-    assert np.sqrt(np.mean(np.square(err))) < 0.4 * 0.05
-    clean = TiltFilter(0.05, 30, 1.0)
-    for k in range(60):
-        clean.update(g + 0.002 * rng.standard_normal(2), k * DT)
-    g2 = g + np.array([0.1, 0.0])
-    for k in range(60, 68):
-        x = clean.update(g2 + 0.002 * rng.standard_normal(2), k * DT)
-    assert np.abs(x - g2).max() < 0.01
+    g, g2 = np.array([0.05, -0.02]), np.array([0.15, -0.02])
+
+    def step(sigma, frames_after):
+        f = TiltFilter(q, 30, 1.0)
+        before = [f.update(g + sigma * rng.standard_normal(2), k * DT) - g for k in range(150)]
+        for k in range(150, 150 + frames_after):
+            x = f.update(g2 + sigma * rng.standard_normal(2), k * DT)
+        return np.sqrt(np.mean(np.square(before[60:]))), np.abs(x - g2).max(), f
+
+    rms_noisy, after_noisy, _ = step(0.05, 60)
+    assert rms_noisy < 0.2 * 0.05
+    assert after_noisy < 0.02
+    _, after_clean, clean = step(0.002, 15)
+    assert after_clean < 0.01
     # frames without a tilt of their own (1-2 spots) get the filtered one for a second
     # after the last measured, then none: the filter restarts
-    t_last = 67 * DT
+    t_last = 164 * DT
     assert all(clean.predict(t_last + dt) is not None for dt in (0.3, 0.6, 0.9))
     assert clean.predict(t_last + 1.2) is None and clean.x is None
 
@@ -88,9 +89,9 @@ def _tilt_errors(params, n):
 
 def test_h264_spots_tilt_the_plane_less_once_filtered():
     """H.264 at 1 Mbit/s smears the spots (chroma, copied along the motion vectors): one
-    frame's plane is ~3.5 degrees off (flat seabed, level vehicle); filtered, half that."""
+    frame's plane is ~3.5 degrees off (flat seabed, level vehicle); filtered, a fifth."""
     raw = _tilt_errors(AltimeterParams(filter_tilt=False), 120)
     filtered = _tilt_errors(AltimeterParams(), 120)
     assert len(filtered) >= 80
     rms_raw, rms = np.sqrt(np.mean(raw**2)), np.sqrt(np.mean(filtered**2))
-    assert rms_raw > 2.5 and rms < 0.6 * rms_raw
+    assert rms_raw > 2.5 and rms < 0.3 * rms_raw

@@ -85,7 +85,7 @@ class AltimeterParams:
         "the world frame (companion.vision.seabed_tilt) and each frame's plane refitted "
         "through its spots with that tilt")
     tilt_gradient_noise: float = param(
-        0.05, "how fast the seabed's gradient may change, per sqrt(second)", lo=1e-6, hi=100.0,
+        0.01, "how fast the seabed's gradient may change, per sqrt(second)", lo=1e-6, hi=100.0,
     )
     tilt_noise_window: int = param(
         30, "frames over which the tilt's measurement noise is averaged", lo=1, hi=10000,
