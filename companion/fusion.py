@@ -364,9 +364,10 @@ class Fusion:
         if not usable:
             self._vel_t = None  # a gap: the next velocity restarts the estimate
         elif not m.verdict.settling:  # a starved frame's motion is the encoder's: predicted
-            self._update_altitude(m)
+            pair_ok = not m.verdict.after_settling  # nor is a pair with one trusted
+            self._update_altitude(m, heave=pair_ok)
             H = h_mean_velocity(m.dt)
-            for channel, z, R in self._velocity_channels(m):
+            for channel, z, R in self._velocity_channels(m) if pair_ok else ():
                 if self._vel_t is None or m.t - self._vel_t > p.max_gap_s:
                     self.velocity.init(z, R)
                     if self._vel_ever_open:
@@ -400,7 +401,7 @@ class Fusion:
             reset_counter=self.reset_counter, confidence=int(confidence),
         )
 
-    def _update_altitude(self, m: Measurement) -> None:
+    def _update_altitude(self, m: Measurement, heave: bool) -> None:
         a = m.altimeter
         laser = laser_altitude(m)
         if laser is None:
@@ -413,7 +414,8 @@ class Fusion:
                                 np.array([[var]]), H_ALT, m.t):
             self._alt_t = m.t
         self.last_quality = a.quality
-        self._update_altitude_rate(m, laser)
+        if heave:
+            self._update_altitude_rate(m, laser)
 
     def _update_altitude_rate(self, m: Measurement, laser: float) -> None:
         """The tokens' heave as a measurement of the altitude's rate (eq. 17's dz).

@@ -45,6 +45,9 @@ class SupervisorVerdict:
     # usable, but one of the frames an H.264 keyframe starved (keyframe_refresh): its
     # motion and laser spots are the encoder's, so the fusion leaves them out
     settling: bool = False
+    # the first frame after the settling ones: what it measures paired with the frame
+    # before (tokens, the line's rate) is left out, its own laser spots are kept
+    after_settling: bool = False
 
 
 @dataclass(frozen=True)

@@ -244,3 +244,31 @@ def test_the_tokens_heave_lets_the_altitude_average_the_lasers_longer():
         return np.sqrt(np.mean(np.square(errs)))
 
     assert run(0.015) < 0.7 * run(0.0)
+
+
+def test_a_pair_with_a_starved_frame_leaves_the_velocity_and_keeps_the_lasers():
+    """The frame after an H.264 keyframe's starved ones: its tokens were measured against
+    a starved frame (the encoder's motion, here 5 cm/s off), its own laser spots are
+    fine. The velocity is left as predicted, the altitude takes the laser."""
+    def run(after_settling):
+        rng = np.random.default_rng(1)
+        f = Fusion(FusionParams(line_rate_sigma_mps=0.03))
+        for i in range(60):
+            f.update(measurement(i, i * DT, rng))
+        t = 60 * DT
+        m = measurement(60, t, rng, line=False)
+        u, v, h = truth(t)
+        m = Measurement(
+            60, t, DT,
+            SupervisorVerdict(True, False, after_settling=after_settling), m.line, m.rate,
+            AltimeterFix(ok=True, altitude_m=h + 0.004, quality=100, n_spots=4),
+            TokenVelocity(ok=True, u=u + 0.05, v=v, w=0.0, cov=np.eye(2) * 0.01**2,
+                          n_tokens=20, n_inliers=20))
+        before = f.altitude
+        e = f.update(m)
+        return e.u - u, e.altitude_m - before
+
+    du_left, dh_left = run(True)
+    du_fused, dh_fused = run(False)
+    assert abs(du_left) < 0.004 < du_fused
+    assert dh_left > 0.0005 and dh_left == pytest.approx(dh_fused, rel=0.2)

@@ -25,6 +25,9 @@ def _flags(sequence, detector=None):
 def test_the_two_frames_after_a_keyframe_are_flagged():
     seq = [_frame(False)] * 4 + [_frame(True)] + [_frame(False)] * 5
     assert _flags(seq) == [False] * 5 + [True, True] + [False] * 3
+    d = RefreshDetector(1.15, 2)
+    after = [(d.update(img, float(img.mean())), d.after_settling)[1] for img in seq]
+    assert after == [False] * 7 + [True] + [False] * 2  # its pair holds a starved frame
     assert not any(_flags(seq, RefreshDetector(0.0, 2)))  # off
 
 

@@ -29,7 +29,8 @@ class RefreshDetector:
         A frame is a keyframe when its sharpness rose by this factor over the frame before
         and the next frame's fell back by half as much, the mean grey steady; 0 is off.
     settle_frames : int
-        Frames flagged from the first after the keyframe on.
+        Frames flagged from the first after the keyframe on. The frame after them is
+        ``after_settling``: its pair with the last starved frame is the encoder's too.
 
     Notes
     -----
@@ -49,6 +50,8 @@ class RefreshDetector:
     def reset(self) -> None:
         self._history: list[tuple[float, float]] = []  # (sharpness, mean grey), last three
         self._left = 0
+        self._was_settling = False
+        self.after_settling = False  # the last frame was the first after the flagged ones
 
     def update(self, image_bgr: np.ndarray, mean_grey: float) -> bool:
         """Whether this frame is one a keyframe starved."""
@@ -59,6 +62,8 @@ class RefreshDetector:
         if self._keyframe_before():
             self._left = self.settle_frames
         settling = self._left > 0
+        self.after_settling = self._left == 0 and self._was_settling
+        self._was_settling = settling
         self._left = max(self._left - 1, 0)
         return settling
 

@@ -243,6 +243,8 @@ class Supervisor:
             self.refresh.reset()  # the keyframe test needs consecutive frames
         elif self._settling:
             verdict = replace(verdict, settling=True)
+        elif self.refresh.after_settling:
+            verdict = replace(verdict, after_settling=True)
         self.reacquired = verdict.pattern_present and not self._present
         self._present = verdict.pattern_present
         return verdict
