@@ -426,15 +426,18 @@ class Fusion:
         the image's divergence measures the rate directly and lets the filter average the
         lasers over longer. The heave leans on the altitude's rate as its prior (of
         ``motion.heave_sigma_mps``); fused with a wider sigma, what moves the rate is the
-        tokens' divergence. Like the velocity it is rescaled to the fused altitude; an
-        innovation beyond the gate is left out.
+        tokens' divergence. Its ``a u + b v`` is as good as the plane's tilt, whose
+        variance joins R (``altitude_rate_var``: large while the tilt filter is young).
+        Like the velocity it is rescaled to the fused altitude; an innovation beyond the
+        gate is left out.
         """
         sigma = self.params.heave_sigma_mps
-        rate = m.tokens.altitude_rate
-        if sigma <= 0 or not m.tokens.ok or not math.isfinite(rate):
+        rate, var_tilt = m.tokens.altitude_rate, m.tokens.altitude_rate_var
+        if sigma <= 0 or not m.tokens.ok or not math.isfinite(rate + var_tilt):
             return
-        z = np.array([rate * self.alt.x[0] / laser])
-        R = np.array([[sigma**2]])
+        scale = self.alt.x[0] / laser
+        z = np.array([rate * scale])
+        R = np.array([[sigma**2 + var_tilt * scale**2]])
         if self.alt.distance(z, R, H_RATE) <= self._gate[1]:
             self.alt.update(z, R, H_RATE)
 

@@ -87,6 +87,7 @@ class AltimeterFix:
     n_spots: int = 0
     plane: tuple[float, float, float] = (0.0, 0.0, float("nan"))  # Z = aX + bY + c, eq. 7
     tilt_known: bool = False  # the plane's tilt is measured (3+ spots, or filtered)
+    tilt_var: float = 0.0  # variance of each of the filtered tilt's a and b (0: not filtered)
     slope_rad: float = float("nan")  # seabed maximum slope
     slope_dir_rad: float = float("nan")  # its orientation in the camera frame
     area_altitude_m: float = float("nan")  # eq. 8 cross-check
@@ -109,6 +110,7 @@ class TokenVelocity:
     # the plane's depth rate a u_c + b v_c - w_c (camera frame) the heave gives: the
     # altitude's rate, m/s, up positive
     altitude_rate: float = float("nan")
+    altitude_rate_var: float = 0.0  # what the tilt's variance adds to it, (m/s)^2
 
 
 @dataclass(frozen=True)

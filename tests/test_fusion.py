@@ -272,3 +272,26 @@ def test_a_pair_with_a_starved_frame_leaves_the_velocity_and_keeps_the_lasers():
     du_fused, dh_fused = run(False)
     assert abs(du_left) < 0.004 < du_fused
     assert dh_left > 0.0005 and dh_left == pytest.approx(dh_fused, rel=0.2)
+
+
+def test_the_heave_weighs_less_while_the_tilt_under_it_is_uncertain():
+    """The heave's a u + b v carries the plane's tilt error times the speed: 30 mm/s off
+    for a second (a tilt 0.04 off at 0.75 m/s). Fused with that variance in R, the
+    altitude follows the lasers; without it, the bias drags it off."""
+    def run(rate_var):
+        rng = np.random.default_rng(2)
+        f = Fusion(FusionParams())
+        errs = []
+        for i in range(90):
+            t = i * DT
+            m = measurement(i, t, rng, line=False)
+            h_rate = 0.03 * np.cos(0.3 * t)  # the truth's dh/dt
+            tv = TokenVelocity(ok=True, u=m.tokens.u, v=m.tokens.v, w=0.0, cov=m.tokens.cov,
+                               n_tokens=20, n_inliers=20, altitude_rate=h_rate + 0.03,
+                               altitude_rate_var=rate_var)
+            e = f.update(Measurement(i, t, DT, m.verdict, m.line, m.rate, m.altimeter, tv))
+            if i >= 30:
+                errs.append(e.altitude_m - truth(t)[2])
+        return float(np.sqrt(np.mean(np.square(errs))))
+
+    assert run(0.03**2) < 0.7 * run(0.0)

@@ -95,3 +95,19 @@ def test_h264_spots_tilt_the_plane_less_once_filtered():
     assert len(filtered) >= 80
     rms_raw, rms = np.sqrt(np.mean(raw**2)), np.sqrt(np.mean(filtered**2))
     assert rms_raw > 2.5 and rms < 0.3 * rms_raw
+
+
+def test_a_young_filter_owns_to_one_measurement_s_noise():
+    """Until the noise window has been seen, how far the filtered gradient may be off is
+    one measurement's R (the average is not trusted yet); after it, the filter's P, which
+    shrinks with the frames averaged, grown by the process noise since the last one."""
+    rng = np.random.default_rng(4)
+    f = TiltFilter(0.01, 30, 1.0)
+    assert f.variance(0.0) == np.inf
+    for k in range(29):
+        f.update(0.05 * rng.standard_normal(2), k * DT)
+    assert f.variance(28 * DT) == f.R
+    f.update(0.05 * rng.standard_normal(2), 29 * DT)
+    young, settled = f.R, f.variance(29 * DT)
+    assert settled < 0.2 * young
+    assert f.variance(29 * DT + 0.5) == pytest.approx(settled + 0.01**2 * 0.5)

@@ -537,7 +537,8 @@ class LaserAltimeter:
             plane = None
             if len(idx) == 2:
                 rms = abs(depth[idx[0]] - depth[idx[1]]) / 2
-        if p.filter_tilt and attitude is not None and t is not None:
+        filtered = p.filter_tilt and attitude is not None and t is not None
+        if filtered:
             plane = self._filtered_plane(plane, points, attitude, t)
         tilt_known = plane is not None
         if plane is None:
@@ -554,6 +555,7 @@ class LaserAltimeter:
         return AltimeterFix(
             ok=True, altitude_m=altitude, quality=quality, n_spots=len(idx), plane=(a, b, c),
             tilt_known=tilt_known,
+            tilt_var=self.tilt.variance(t) if tilt_known and filtered else 0.0,
             slope_rad=slope, slope_dir_rad=slope_dir, area_altitude_m=area_z,
             spots_px=spots_px,
         )

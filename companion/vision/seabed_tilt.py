@@ -61,7 +61,8 @@ class TiltFilter:
 
     def __init__(self, gradient_noise: float, window: int, max_gap_s: float) -> None:
         self.q2 = gradient_noise**2
-        self.beta = 1.0 - 1.0 / max(window, 1)
+        self.window = max(window, 1)
+        self.beta = 1.0 - 1.0 / self.window
         self.max_gap_s = max_gap_s
         self.reset()
 
@@ -71,6 +72,18 @@ class TiltFilter:
         self.R: float | None = None
         self._t: float | None = None
         self._last: np.ndarray | None = None  # the last measurement
+        self.n = 0  # measurements since the (re)start
+
+    def variance(self, t: float) -> float:
+        """How far each component of the filtered gradient may be off at ``t``: ``P`` grown
+        by the process noise since the last measurement, or, while fewer measurements than
+        the noise ``window`` have come (``R`` itself not yet measured, and a compressed
+        video's noise correlated over frames), one measurement's ``R``."""
+        if self._t is None or self.R is None or not math.isfinite(self.P):
+            return math.inf
+        if self.n < self.window:
+            return self.R
+        return self.P + self.q2 * max(t - self._t, 0.0)
 
     def predict(self, t: float) -> np.ndarray | None:
         """The gradient at ``t``; None before the first measurement or more than
@@ -85,6 +98,7 @@ class TiltFilter:
     def update(self, z: np.ndarray, t: float) -> np.ndarray:
         """Correct with a measured gradient ``z`` at ``t``; returns the filtered one."""
         self.predict(t)
+        self.n += 1
         last, self._last = self._last, z
         if last is not None:
             d2 = 0.5 * float(np.mean((z - last) ** 2))

@@ -453,8 +453,8 @@ class MotionEstimator:
     def update(self, pairs: np.ndarray, dt: float,
                plane: tuple[float, float, float] | float,
                heave_w: float | None = None,
-               rates: tuple[float, float, float] | None = None, tilt: bool = True
-               ) -> TokenVelocity:
+               rates: tuple[float, float, float] | None = None, tilt: bool = True,
+               tilt_var: float = 0.0) -> TokenVelocity:
         """Body-frame (u, v, w) from this frame's token pairs (see the module docstring).
 
         ``pairs`` (N, 2, 2) pixels (previous, current) as TokenTracker returns them;
@@ -464,7 +464,8 @@ class MotionEstimator:
         tokens' divergence alone (eq. 17 either way); ``rates`` the body
         angular rates (p, q, r) over the interval, or None (camera-only); ``tilt`` whether
         roll and pitch may be solved from the image (not under a drifting light layer,
-        whose flow is of their order).
+        whose flow is of their order); ``tilt_var`` the variance of the plane's ``a`` and
+        ``b``, which the heave's ``a u + b v`` carries into ``altitude_rate_var``.
 
         Notes
         -----
@@ -561,9 +562,11 @@ class MotionEstimator:
             cov_ls = T @ cov_s @ T.T * (1.0 / dt**2)
         depth = plane[2]
         self._observe((u / depth, v / depth), cov_ls / depth**2, dt)
+        v_cam = self.R.T @ (d_body / dt)
         tilt_uv = self.R[:2] @ unsolved / dt
         cov = cov_ls + self.common_floor() * depth**2 + np.outer(tilt_uv, tilt_uv)
         return TokenVelocity(ok=True, u=u, v=v, w=w, cov=cov,
                              n_tokens=n, n_inliers=inliers,
                              rates=tuple(float(c) for c in w_body), rates_from_image=from_image,
-                             altitude_rate=plane_depth_rate(plane, self.R.T @ (d_body / dt)))
+                             altitude_rate=plane_depth_rate(plane, v_cam),
+                             altitude_rate_var=tilt_var * float(v_cam[0]**2 + v_cam[1]**2))
