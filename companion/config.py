@@ -84,6 +84,13 @@ def load_config(path: str | Path | None = None) -> Config:
     return config_from_dict(data)
 
 
+# keys an older release read, and what took their place
+RETIRED_KEYS = {
+    ("fusion", "jerk_noise_mps3"): "the quiet model is constant-jerk now: set "
+    "snap_noise_mps4 instead (white snap, m/s^4 per sqrt(s); 0.3 by default)",
+}
+
+
 def config_from_dict(data: dict[str, Any]) -> Config:
     for name, value in data.items():
         if name not in SECTIONS:
@@ -98,6 +105,8 @@ def build_section(name: str, values: dict[str, Any]) -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     hints = typing.get_type_hints(cls)
     for key in values:
+        if (name, key) in RETIRED_KEYS:
+            raise ConfigError(f"{name}.{key}: no longer a key; {RETIRED_KEYS[name, key]}")
         if key not in fields:
             raise ConfigError(
                 f"{name}.{key}: unknown key; allowed: {', '.join(sorted(fields))}"

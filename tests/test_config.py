@@ -60,6 +60,12 @@ def test_bad_values_name_the_key(data, named):
         config_from_dict(data)
 
 
+def test_a_retired_key_names_what_took_its_place():
+    """An older release's key is not merely unknown: the message says what to set."""
+    with pytest.raises(ConfigError, match=r"fusion\.jerk_noise_mps3.*snap_noise_mps4"):
+        config_from_dict({"fusion": {"jerk_noise_mps3": 0.1}})
+
+
 def test_bad_config_exits_2_with_one_line_naming_key(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[camera]\nfx = 0.0\n")
