@@ -87,7 +87,8 @@ class AltimeterFix:
     n_spots: int = 0
     plane: tuple[float, float, float] = (0.0, 0.0, float("nan"))  # Z = aX + bY + c, eq. 7
     tilt_known: bool = False  # the plane's tilt is measured (3+ spots, or filtered)
-    tilt_var: float = 0.0  # variance of each of the filtered tilt's a and b (0: not filtered)
+    # variance of the filtered tilt's a, and of its b (0: not filtered; inf: one plane yet)
+    tilt_var: float = 0.0
     slope_rad: float = float("nan")  # seabed maximum slope
     slope_dir_rad: float = float("nan")  # its orientation in the camera frame
     area_altitude_m: float = float("nan")  # eq. 8 cross-check
