@@ -424,10 +424,11 @@ class Fusion:
         -----
         The laser altitude of compressed video wanders by millimetres over tens of frames;
         the image's divergence measures the rate directly and lets the filter average the
-        lasers over longer. The heave leans on the altitude's rate as its prior (of
-        ``motion.heave_sigma_mps``); fused with a wider sigma, what moves the rate is the
-        tokens' divergence. Its ``a u + b v`` is as good as the plane's tilt, whose
-        variance joins R (``altitude_rate_var``: large while the tilt filter is young).
+        lasers over longer. Eq. 17 holds its heave with this filter's rate as a prior; the
+        rate fused here is the tokens' divergence alone
+        (:func:`~companion.vision.token_motion.tokens_alone_dz`), lest the filter count its
+        own prediction again. That variance and the plane's tilt's (its ``a u + b v``,
+        large while the tilt filter is young) join R (``altitude_rate_var``).
         Like the velocity it is rescaled to the fused altitude; an innovation beyond the
         gate is left out.
         """

@@ -111,7 +111,7 @@ class TokenVelocity:
     # the plane's depth rate a u_c + b v_c - w_c (camera frame) the heave gives: the
     # altitude's rate, m/s, up positive
     altitude_rate: float = float("nan")
-    altitude_rate_var: float = 0.0  # what the tilt's variance adds to it, (m/s)^2
+    altitude_rate_var: float = 0.0  # its variance: the divergence's and the tilt's, (m/s)^2
 
 
 @dataclass(frozen=True)

@@ -616,3 +616,25 @@ def test_the_heave_gives_the_altitude_rate_over_a_slope():
     rms = np.sqrt(np.mean(np.square(np.subtract(rate, dh))))
     rms_heave = np.sqrt(np.mean(np.square(np.subtract(heave, dh))))
     assert len(rate) > 100 and rms < 0.005 and rms_heave > 2 * rms
+
+
+def test_the_altitude_rate_is_the_tokens_own_not_the_prior_fed_back():
+    """Descending at 0.3 m/s at 2.5 m while the prior (the filter's lagging rate) still
+    says level: eq. 17's heave is held by the prior (w near 0), but the altitude's rate
+    the fusion gets is what the tokens' divergence alone gives, with its own variance.
+    Fed the prior back, the altitude filter followed itself through ArduSub's descents
+    (14 cm off in SITL)."""
+    rng = np.random.default_rng(6)
+    me = MotionEstimator(MotionParams(), CAM)
+    v = np.array([0.0, 0.0, 0.3])
+    rates, held, sds = [], [], []
+    for _ in range(30):
+        pairs, plane = _synthetic_pairs(rng, v, np.zeros(3), (0.0, 0.0, 2.5), n=20,
+                                        noise=0.05)
+        tv = me.update(pairs, DT, plane, 0.0, (0.0, 0.0, 0.0))
+        rates.append(tv.altitude_rate)
+        held.append(tv.w)
+        sds.append(np.sqrt(tv.altitude_rate_var))
+    assert abs(np.mean(held)) < 0.05  # the prior holds the fit's heave
+    assert np.mean(rates) == pytest.approx(-0.3, abs=0.01)
+    assert 0.5 < np.std(rates) / np.mean(sds) < 2.0  # its variance is about right

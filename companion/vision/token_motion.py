@@ -334,6 +334,28 @@ def robust_translation(Ab: np.ndarray, iterations: int, min_scale: float, consen
     return np.array(s), None if inv is None else sigma2 * inv, w_tok
 
 
+def tokens_alone_dz(Ab: np.ndarray, w_tok: np.ndarray) -> tuple[float, float]:
+    """The ``dz`` of eq. 17 from the tokens alone, with the robust fit's weights, and its
+    variance (units of ``b``); ``(nan, inf)`` where they do not determine it.
+
+    Notes
+    -----
+    The fit holds ``dz`` with a prior, the altitude's rate; a filter fed that ``dz`` back
+    as a measurement of its rate would count its own prediction again, and follow itself
+    through a reversal of the vertical speed. What the tokens' divergence adds is this.
+    """
+    if np.count_nonzero(w_tok) < 2:
+        return float("nan"), float("inf")
+    terms = (Ab[:, :, :3].transpose(0, 2, 1) @ Ab).reshape(len(Ab), -1)
+    sums = (w_tok @ terms).tolist() + [float(w_tok.sum())]
+    sol, inv = _solve_sym(sums), _inv_sym(sums)
+    if sol is None or inv is None:
+        return float("nan"), float("inf")
+    r = Ab.reshape(-1, 4) @ np.array([-sol[0], -sol[1], -sol[2], 1.0])
+    sigma2 = float(w_tok @ (r[0::2] ** 2 + r[1::2] ** 2)) / max(2.0 * sums[-1] - 3, 1.0)
+    return sol[2], sigma2 * float(inv[2, 2])
+
+
 class TiltCheck:
     """Roll and pitch from the tokens, checked against the laser plane's turn.
 
@@ -563,10 +585,13 @@ class MotionEstimator:
         depth = plane[2]
         self._observe((u / depth, v / depth), cov_ls / depth**2, dt)
         v_cam = self.R.T @ (d_body / dt)
+        dz, var_dz = tokens_alone_dz(Ab, w_tok)
+        v_heave = np.array([v_cam[0], v_cam[1], dz / dt])
         tilt_uv = self.R[:2] @ unsolved / dt
         cov = cov_ls + self.common_floor() * depth**2 + np.outer(tilt_uv, tilt_uv)
         return TokenVelocity(ok=True, u=u, v=v, w=w, cov=cov,
                              n_tokens=n, n_inliers=inliers,
                              rates=tuple(float(c) for c in w_body), rates_from_image=from_image,
-                             altitude_rate=plane_depth_rate(plane, v_cam),
-                             altitude_rate_var=tilt_var * float(v_cam[0]**2 + v_cam[1]**2))
+                             altitude_rate=plane_depth_rate(plane, v_heave),
+                             altitude_rate_var=var_dz / dt**2
+                             + tilt_var * float(v_cam[0]**2 + v_cam[1]**2))
