@@ -267,12 +267,8 @@ def robust_translation(Ab: np.ndarray, iterations: int, min_scale: float, consen
     heave from the altitude's rate) holds it where the tokens cannot, and yields to them
     where they can.
     """
-    n_tok = len(Ab)
     Ab2 = Ab.reshape(-1, 4)
-    # Per-token terms: [A_i^T A_i | A_i^T b_i] row-major, then 1 (the weights' sum).
-    terms = np.empty((n_tok, 13))
-    terms[:, :-1] = (Ab[:, :, :3].transpose(0, 2, 1) @ Ab).reshape(n_tok, -1)
-    terms[:, -1] = 1.0
+    terms = _normal_terms(Ab)
     prior_terms, dz = None, 0.0
     if prior is not None:
         e, value, sigma = prior
@@ -323,15 +319,33 @@ def robust_translation(Ab: np.ndarray, iterations: int, min_scale: float, consen
             break  # too few tokens left for the unknowns: keep the last solution
         s = sol
         r2 = None
+    return np.array(s), _fit_covariance(Ab2, s, w_tok, sums, r2), w_tok
+
+
+def _normal_terms(Ab: np.ndarray) -> np.ndarray:
+    """Per-token terms of the normal equations: ``[A_i^T A_i | A_i^T b_i]`` row-major,
+    then 1 (the weights' sum), (n, 13)."""
+    terms = np.empty((len(Ab), 13))
+    terms[:, :-1] = (Ab[:, :, :3].transpose(0, 2, 1) @ Ab).reshape(len(Ab), -1)
+    terms[:, -1] = 1.0
+    return terms
+
+
+def _fit_covariance(Ab2: np.ndarray, s, w_tok: np.ndarray, sums: list[float],
+                    r2: np.ndarray | None = None) -> np.ndarray | None:
+    """Covariance of the weighted solution ``s`` of the normal equations ``sums``: their
+    inverse times the tokens' residual variance (``r2``, squared residuals, if known);
+    None if singular."""
     if r2 is None:
         r = Ab2 @ np.array([-x for x in s] + [1.0])
         r *= r
         r2 = r[0::2] + r[1::2]
     sigma2 = float(w_tok @ r2) / max(2.0 * sums[-1] - 3, 1.0)
+    sums = list(sums)
     for i in (0, 5, 10):
         sums[i] += 1e-18
     inv = _inv_sym(sums)
-    return np.array(s), None if inv is None else sigma2 * inv, w_tok
+    return None if inv is None else sigma2 * inv
 
 
 def tokens_alone_dz(Ab: np.ndarray, w_tok: np.ndarray) -> tuple[float, float]:
@@ -346,14 +360,12 @@ def tokens_alone_dz(Ab: np.ndarray, w_tok: np.ndarray) -> tuple[float, float]:
     """
     if np.count_nonzero(w_tok) < 2:
         return float("nan"), float("inf")
-    terms = (Ab[:, :, :3].transpose(0, 2, 1) @ Ab).reshape(len(Ab), -1)
-    sums = (w_tok @ terms).tolist() + [float(w_tok.sum())]
-    sol, inv = _solve_sym(sums), _inv_sym(sums)
-    if sol is None or inv is None:
+    sums = (w_tok @ _normal_terms(Ab)).tolist()
+    sol = _solve_sym(sums)
+    cov = None if sol is None else _fit_covariance(Ab.reshape(-1, 4), sol, w_tok, sums)
+    if cov is None:
         return float("nan"), float("inf")
-    r = Ab.reshape(-1, 4) @ np.array([-sol[0], -sol[1], -sol[2], 1.0])
-    sigma2 = float(w_tok @ (r[0::2] ** 2 + r[1::2] ** 2)) / max(2.0 * sums[-1] - 3, 1.0)
-    return sol[2], sigma2 * float(inv[2, 2])
+    return sol[2], float(cov[2, 2])
 
 
 class TiltCheck:
@@ -585,7 +597,11 @@ class MotionEstimator:
         depth = plane[2]
         self._observe((u / depth, v / depth), cov_ls / depth**2, dt)
         v_cam = self.R.T @ (d_body / dt)
-        dz, var_dz = tokens_alone_dz(Ab, w_tok)
+        if heave_w is None:  # the fit was the tokens' alone already
+            dz = float(s[2])
+            var_dz = float(cov_s[2, 2]) if cov_s is not None else float("inf")
+        else:
+            dz, var_dz = tokens_alone_dz(Ab, w_tok)
         v_heave = np.array([v_cam[0], v_cam[1], dz / dt])
         tilt_uv = self.R[:2] @ unsolved / dt
         cov = cov_ls + self.common_floor() * depth**2 + np.outer(tilt_uv, tilt_uv)
