@@ -12,6 +12,7 @@ from companion.vision.laser_triangulation import (
     find_peaks,
     fit_plane,
     ray_depth,
+    spot_centroid,
     spot_points,
     spot_score,
     window_peaks,
@@ -136,6 +137,34 @@ def test_scene_altitude_rmse(name, n, step, bound_mm):
     if name == "altitude_sweep":
         alts = [t.altitude_m for _, t in res]
         assert min(alts) < 0.6 and max(alts) > 1.4
+
+
+def test_compressed_spots_wander_less_with_the_half_maximum_centroid():
+    # H.264 at a camera's bitrate rings around the spots and moves them by fractions of a
+    # pixel for many frames; the laser altitude's slow error (its 15-frame running mean)
+    # is what the fusion cannot average away. The quarter-contrast centroid gave 4.4 mm.
+    res = _run_scene("h264_fast", 150)
+    err = np.array([f.altitude_m - t.altitude_m if f.ok else np.nan for f, t in res])
+    assert np.isfinite(err).mean() >= 0.95
+    slow = np.convolve(np.where(np.isfinite(err), err, 0.0), np.ones(15), "valid") / \
+        np.convolve(np.isfinite(err).astype(float), np.ones(15), "valid")
+    assert np.sqrt(np.mean(slow**2)) * 1e3 < 2.5
+
+
+def test_small_spots_are_centred_on_enough_pixels():
+    # Far away a spot is a pixel or two across: its half maximum keeps a handful of pixels,
+    # whose centre locks to the grid (0.052 px here with the half maximum alone). Drawn
+    # spots of a far laser, sub-pixel positions all over.
+    rng = np.random.default_rng(5)
+    yy, xx = np.mgrid[0:21, 0:21]
+    errs = []
+    for _ in range(200):
+        x, y = 10 + rng.uniform(-0.5, 0.5, 2)
+        g = np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 0.9**2))
+        red = np.clip(40 + 180 * g + rng.normal(0, 1.0, g.shape), 0, 255).astype(np.uint8)
+        cx, cy, _ = spot_centroid(red, (10, 10), 5)
+        errs.append(np.hypot(cx - x, cy - y))
+    assert np.sqrt(np.mean(np.square(errs))) < 0.035
 
 
 def test_scene_slope():

@@ -31,6 +31,7 @@ from companion.vision.seabed_tilt import TiltFilter, camera_tilt, gradient_of, w
 
 # Quality for a fix from 4, 3, 2, 1 spots before penalties (ArduSub trusts >= 90).
 _BASE_QUALITY = {4: 100, 3: 95, 2: 70, 1: 50}
+CENTROID_PIXELS = 13  # fewest pixels a spot's centroid weighs (spot_centroid)
 TILT_MAX_GAP_S = 1.0  # longer without a tilt measured (3+ spots): the tilt filter restarts
 
 
@@ -114,19 +115,27 @@ def spot_centroid(red: np.ndarray, peak_xy: tuple[int, int], radius: int
                   ) -> tuple[float, float, float]:
     """Intensity centre of the spot around a peak on the red channel: ``(x, y, contrast)``.
 
-    The weights are the red above the window's median plus a quarter of the peak's
-    contrast, which drops the background texture and keeps the symmetric spot body. Red,
-    not the detection score, because underwater the seabed's texture is faint in red and
-    the score (red minus the other channels) would carry the green-blue texture into it.
+    Notes
+    -----
+    The weights are the red above a threshold: the spot's half maximum (the window's
+    median plus half the peak's contrast), which drops the background texture and the
+    codec's ringing around the spot and keeps its symmetric core; for a small spot, no
+    higher than its ``CENTROID_PIXELS + 1``-th brightest pixel (fewer pixels lock the
+    centre to the pixel grid) nor lower than a quarter of the contrast. Red, not the
+    detection score, because underwater the seabed's texture is faint in red and the
+    score (red minus the other channels) would carry the green-blue texture into it.
     """
     h, w = red.shape
     x, y = peak_xy
     x0, x1 = max(0, x - radius), min(w, x + radius + 1)
     y0, y1 = max(0, y - radius), min(h, y + radius + 1)
     win = red[y0:y1, x0:x1].astype(np.float32)
-    bg = median(win)
-    contrast = float(win.max()) - bg
-    m = cv2.moments(np.maximum(win - np.float32(bg + 0.25 * contrast), 0.0))
+    ordered = np.sort(win, axis=None)
+    bg, peak = float(ordered[ordered.size // 2]), float(ordered[-1])
+    contrast = peak - bg
+    kth = float(ordered[-min(CENTROID_PIXELS + 1, ordered.size)])
+    threshold = min(0.5 * (bg + peak), max(kth, bg + 0.25 * contrast))
+    m = cv2.moments(np.maximum(win - np.float32(threshold), 0.0))
     if m["m00"] <= 0.0:
         return float(x), float(y), contrast
     return x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"], contrast
@@ -188,7 +197,9 @@ def window_peaks(score: np.ndarray, red: np.ndarray, radius: int, min_contrast: 
     bg_score = np.partition(np.reshape(score_wins, (m, size)), mid, axis=1)[:, mid].tolist()
     red_win = np.reshape(red_wins, (m, size)).astype(np.int64)
     ordered = np.sort(red_win, axis=1)
-    thr = 3 * ordered[:, mid] + ordered[:, -1]  # 4 (bg + contrast / 4)
+    red_bg, red_peak = ordered[:, mid], ordered[:, -1]
+    kth = ordered[:, -min(CENTROID_PIXELS + 1, size)]
+    thr = np.minimum(2 * (red_bg + red_peak), np.maximum(4 * kth, 3 * red_bg + red_peak))  # 4x
     weight = np.maximum(4 * red_win - thr[:, None], 0)
     moments = (weight @ _centroid_basis(radius)).tolist()
     for (k, x, y, peak), bg, (m00, m10, m01) in zip(peaks, bg_score, moments, strict=True):
