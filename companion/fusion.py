@@ -384,7 +384,7 @@ class Fusion:
             and math.sqrt(self.alt.P[0, 0]) <= p.max_altitude_sigma_m
         )
         x = self.velocity.x
-        cov_uv = self.velocity.P[:2, :2].copy()
+        cov_uv = self.velocity.P[:2, :2] + self._scale_covariance(x[:2])
         sigma = math.sqrt(max(np.linalg.eigvalsh(cov_uv).max(), 0.0))
         confidence = round(100 * max(0.0, 1 - sigma / p.max_speed_sigma_mps)) if speed_ok else 0
         line_ok = bool(usable and m.verdict.pattern_present and m.line.ok)
@@ -400,6 +400,20 @@ class Fusion:
             supervisor_ok=bool(usable and m.verdict.pattern_present),
             reset_counter=self.reset_counter, confidence=int(confidence),
         )
+
+    def _scale_covariance(self, uv: np.ndarray) -> np.ndarray:
+        """The velocity's covariance from the fused altitude's: ``uv uv^T var_h / h^2``.
+
+        Notes
+        -----
+        Both channels measure an angular rate scaled by the fused altitude
+        (:meth:`_to_fused_altitude`), so its error scales the velocity. Slow and common to
+        the channels, it is left out of their R; it belongs in the covariance reported.
+        """
+        h = self.altitude
+        if h is None or h <= 0:
+            return np.zeros((2, 2))
+        return np.outer(uv, uv) * (float(self.alt.P[0, 0]) / (h * h))
 
     def _update_altitude(self, m: Measurement, heave: bool) -> None:
         a = m.altimeter

@@ -107,6 +107,20 @@ def test_filter_is_consistent_in_clear_water(scenes):
     assert np.mean(nees) >= 0.2, np.mean(nees)
 
 
+def test_the_reported_covariance_owns_to_the_altitude_under_h264():
+    # h264_fast: the fused altitude is millimetres off for tens of frames, and that error
+    # scales the velocity (~2 mm/s at 0.8 m/s). Without its share in the reported
+    # covariance 14 % of the frames fell beyond chi-square's 97.5 % (mean NEES 3.5).
+    nees = []
+    for truth, _, e in run("h264_fast", 300)[10:]:
+        if e.speed_ok and truth.image_usable:
+            d = np.array([e.u - truth.u, e.v - truth.v])
+            nees.append(float(d @ np.linalg.solve(e.cov_uv, d)))
+    assert len(nees) > 250
+    assert np.mean(np.array(nees) > 7.378) <= 0.07
+    assert np.mean(nees) < 2.6, np.mean(nees)
+
+
 def test_no_speed_during_murk_and_one_reset_per_reacquisition(scenes):
     rows = scenes["murk"]
     usable = np.array([t.image_usable for t, _, _ in rows])
