@@ -87,7 +87,8 @@ class AltimeterFix:
     n_spots: int = 0
     plane: tuple[float, float, float] = (0.0, 0.0, float("nan"))  # Z = aX + bY + c, eq. 7
     tilt_known: bool = False  # the plane's tilt is measured (3+ spots, or filtered)
-    # variance of the filtered tilt's a, and of its b (0: not filtered; inf: one plane yet)
+    # variance of the tilt's a, and of its b: the filter's, or unfiltered one frame's plane's
+    # noise (seabed_tilt.ConsecutiveNoise); inf: one plane yet, 0: tilt not known
     tilt_var: float = 0.0
     slope_rad: float = float("nan")  # seabed maximum slope
     slope_dir_rad: float = float("nan")  # its orientation in the camera frame

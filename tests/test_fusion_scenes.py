@@ -26,7 +26,7 @@ from companion.types import Frame
 N = 180
 
 
-def run(name: str, n: int = N):
+def run(name: str, n: int = N, attitude: bool = True):
     scene = SyntheticScene(name, seed=0)
     config = (load_config(None).replace("camera", **dataclasses.asdict(scene.camera))
               .replace("lasers", **dataclasses.asdict(scene.lasers)))
@@ -34,7 +34,8 @@ def run(name: str, n: int = N):
     rows = []
     for i in range(n):
         image, truth = scene.render(i)
-        m, e = pipeline.process(Frame(i, truth.t, image), scene.attitude(truth.t))
+        m, e = pipeline.process(Frame(i, truth.t, image),
+                                scene.attitude(truth.t) if attitude else None)
         rows.append((truth, m, e))
     return rows
 
@@ -119,6 +120,15 @@ def test_the_reported_covariance_owns_to_the_altitude_under_h264():
     assert len(nees) > 250
     assert np.mean(np.array(nees) > 7.378) <= 0.07
     assert np.mean(nees) < 2.6, np.mean(nees)
+
+
+def test_camera_only_the_heave_owns_to_one_plane_s_tilt_noise():
+    # Camera-only, H.264: the heave's a u + b v takes one frame's noisy plane. With that
+    # plane's tilt variance in the heave's R (ConsecutiveNoise) h264_fast is 2.8 mm/s;
+    # without it (R from the divergence alone) 3.2.
+    rows = run("h264_fast", 300, attitude=False)
+    fused = [(e.u - t.u, e.v - t.v) for t, _, e in rows if e.speed_ok and t.image_usable]
+    assert len(fused) > 250 and rmse(fused) < 0.0030, rmse(fused)
 
 
 def test_no_speed_during_murk_and_one_reset_per_reacquisition(scenes):

@@ -7,6 +7,7 @@ from companion.types import Attitude
 from companion.vision.camera import CameraModel, CameraParams
 from companion.vision.laser_triangulation import AltimeterParams, LaserAltimeter
 from companion.vision.seabed_tilt import (
+    ConsecutiveNoise,
     TiltFilter,
     camera_tilt,
     gradient_of,
@@ -111,3 +112,34 @@ def test_a_young_filter_owns_to_one_measurement_s_noise():
     young, settled = f.R, f.variance(29 * DT)
     assert settled < 0.2 * young
     assert f.variance(29 * DT + 0.5) == pytest.approx(settled + 0.01**2 * 0.5)
+
+
+def test_consecutive_noise_is_the_variance_of_white_noise_and_restarts_after_a_gap():
+    rng = np.random.default_rng(6)
+    noise = ConsecutiveNoise(30)
+    assert noise.update(np.array([0.1, -0.2])) is None  # one measurement: no change yet
+    for _ in range(600):
+        R = noise.update(np.array([0.1, -0.2]) + 0.02 * rng.standard_normal(2))
+    assert R == pytest.approx(0.02**2, rel=0.25)
+    noise.forget_last()  # a jump across a gap is not noise
+    assert noise.update(np.array([5.0, 5.0])) == R
+
+
+def test_without_the_attitude_a_frame_s_plane_owns_to_its_tilt_noise():
+    """Camera-only there is no tilt filter: the heave's a u + b v takes one frame's plane,
+    whose H.264 noise (the bed is flat, the camera level) its variance now carries (it was
+    0). Consecutive changes see the codec's fast part: a third of the truth here."""
+    sim = pytest.importorskip("companion.sim")
+    scene = sim.SyntheticScene("h264_fast", seed=0)
+    alt = LaserAltimeter(AltimeterParams(), CameraModel(scene.camera), scene.lasers)
+    reported, actual = [], []
+    for i in range(120):
+        img, truth = scene.render(i)
+        fix = alt.update(img, None, truth.t)
+        if i == 0:
+            assert fix.tilt_var == np.inf  # one plane: no noise measured yet
+        if fix.ok and fix.tilt_known and i >= 30:
+            reported.append(fix.tilt_var)
+            actual.append(0.5 * (fix.plane[0] ** 2 + fix.plane[1] ** 2))
+    assert len(reported) >= 80
+    assert 0.2 < np.mean(reported) / np.mean(actual) < 2.0

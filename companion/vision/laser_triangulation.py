@@ -27,7 +27,13 @@ import numpy as np
 from companion.params import param
 from companion.types import AltimeterFix, Attitude
 from companion.vision.camera import CameraModel, LaserParams
-from companion.vision.seabed_tilt import TiltFilter, camera_tilt, gradient_of, world_from_camera
+from companion.vision.seabed_tilt import (
+    ConsecutiveNoise,
+    TiltFilter,
+    camera_tilt,
+    gradient_of,
+    world_from_camera,
+)
 
 # Quality for a fix from 4, 3, 2, 1 spots before penalties (ArduSub trusts >= 90).
 _BASE_QUALITY = {4: 100, 3: 95, 2: 70, 1: 50}
@@ -361,6 +367,7 @@ class LaserAltimeter:
         self._R_cam_body = camera.R_body_cam.T
         self.tilt = TiltFilter(params.tilt_gradient_noise, params.tilt_noise_window,
                                TILT_MAX_GAP_S)
+        self.tilt_noise = ConsecutiveNoise(params.tilt_noise_window)  # unfiltered planes'
 
     def _trajectory_mask(self) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
         """255 where a spot can be: within the gate (+ the centroid window) of a trajectory.
@@ -399,6 +406,7 @@ class LaserAltimeter:
     def reset(self) -> None:
         self._last = [None] * self.n_lasers
         self.tilt.reset()
+        self.tilt_noise.reset()
 
     def distance_limits(self) -> tuple[float, float]:
         """Depth range over which every spot stays in the image, within the bounds.
@@ -549,8 +557,14 @@ class LaserAltimeter:
             if len(idx) == 2:
                 rms = abs(depth[idx[0]] - depth[idx[1]]) / 2
         filtered = p.filter_tilt and attitude is not None and t is not None
+        tilt_var: float | None = None
         if filtered:
             plane = self._filtered_plane(plane, points, attitude, t)
+            tilt_var = self.tilt.variance(t)
+        elif plane is None:
+            self.tilt_noise.forget_last()
+        else:
+            tilt_var = self.tilt_noise.update(plane[:2])
         tilt_known = plane is not None
         if plane is None:
             plane = np.array([0.0, 0.0, float(points[:, 2].mean())])
@@ -566,7 +580,7 @@ class LaserAltimeter:
         return AltimeterFix(
             ok=True, altitude_m=altitude, quality=quality, n_spots=len(idx), plane=(a, b, c),
             tilt_known=tilt_known,
-            tilt_var=self.tilt.variance(t) if tilt_known and filtered else 0.0,
+            tilt_var=(math.inf if tilt_var is None else tilt_var) if tilt_known else 0.0,
             slope_rad=slope, slope_dir_rad=slope_dir, area_altitude_m=area_z,
             spots_px=spots_px,
         )

@@ -38,6 +38,35 @@ def camera_tilt(gradient: np.ndarray, R_world_cam: np.ndarray) -> tuple[float, f
     return float(-n[0] / n[2]), float(-n[1] / n[2])
 
 
+class ConsecutiveNoise:
+    """Measurement noise of a slowly changing quantity, from the measurements themselves.
+
+    Half the mean square of the change between consecutive measurements (von Neumann),
+    averaged over ``window`` of them: where the quantity's own change over one frame is
+    far below the noise, that is the noise's variance per component.
+    """
+
+    def __init__(self, window: int) -> None:
+        self.beta = 1.0 - 1.0 / max(window, 1)
+        self.reset()
+
+    def reset(self) -> None:
+        self.R: float | None = None
+        self.forget_last()
+
+    def forget_last(self) -> None:
+        """The next measurement does not follow the last one (a gap)."""
+        self._last: np.ndarray | None = None
+
+    def update(self, z: np.ndarray) -> float | None:
+        """Take a measurement; returns ``R``, None until two have come in a row."""
+        last, self._last = self._last, z
+        if last is not None:
+            d2 = 0.5 * float(np.mean((z - last) ** 2))
+            self.R = d2 if self.R is None else self.beta * self.R + (1 - self.beta) * d2
+        return self.R
+
+
 class TiltFilter:
     """Kalman filter of the seabed's world gradient, one random walk per component.
 
@@ -62,16 +91,20 @@ class TiltFilter:
     def __init__(self, gradient_noise: float, window: int, max_gap_s: float) -> None:
         self.q2 = gradient_noise**2
         self.window = max(window, 1)
-        self.beta = 1.0 - 1.0 / self.window
         self.max_gap_s = max_gap_s
+        self.noise = ConsecutiveNoise(self.window)
         self.reset()
+
+    @property
+    def R(self) -> float | None:
+        """The measurement noise per component, None before two measurements."""
+        return self.noise.R
 
     def reset(self) -> None:
         self.x: np.ndarray | None = None  # gradient (gx, gy)
         self.P = 0.0  # its variance per component (the components are alike)
-        self.R: float | None = None
+        self.noise.reset()
         self._t: float | None = None
-        self._last: np.ndarray | None = None  # the last measurement
         self.n = 0  # measurements since the (re)start
 
     def variance(self, t: float) -> float:
@@ -99,10 +132,7 @@ class TiltFilter:
         """Correct with a measured gradient ``z`` at ``t``; returns the filtered one."""
         self.predict(t)
         self.n += 1
-        last, self._last = self._last, z
-        if last is not None:
-            d2 = 0.5 * float(np.mean((z - last) ** 2))
-            self.R = d2 if self.R is None else self.beta * self.R + (1 - self.beta) * d2
+        self.noise.update(z)
         if self.x is None or self._t is None or self.R is None:
             self.x, self.P, self._t = z.copy(), math.inf, t
             return self.x
