@@ -97,11 +97,10 @@ class VisionSensor:
         pairs = self._timed("tokens", self.tokens.update, image, exclude_px=exclude,
                             dt=dt)
         self.token_pairs = pairs
-        tilt_known = alt.ok and alt.tilt_known
         tokens = self._timed(
-            "motion", self.motion.update, pairs, dt, plane=alt.plane if tilt_known else altitude,
-            heave_w=heave_w, rates=rates, tilt=not self.tokens.caustics,
-            tilt_var=alt.tilt_var if tilt_known else 0.0,
+            "motion", self.motion.update, pairs, dt,
+            plane=alt.plane if alt.ok and alt.tilt_known else altitude, heave_w=heave_w,
+            rates=rates, tilt=not self.tokens.caustics, tilt_var=alt.tilt_var,
         )
         self._image_rates = tokens.rates if tokens.ok and tokens.rates_from_image else None
         return Measurement(frame.index, frame.t, dt, verdict, line, rate, alt, tokens,

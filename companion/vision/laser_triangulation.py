@@ -137,14 +137,20 @@ def spot_centroid(red: np.ndarray, peak_xy: tuple[int, int], radius: int
     y0, y1 = max(0, y - radius), min(h, y + radius + 1)
     win = red[y0:y1, x0:x1].astype(np.float32)
     ordered = np.sort(win, axis=None)
-    bg, peak = float(ordered[ordered.size // 2]), float(ordered[-1])
-    contrast = peak - bg
-    kth = float(ordered[-min(CENTROID_PIXELS + 1, ordered.size)])
-    threshold = min(0.5 * (bg + peak), max(kth, bg + 0.25 * contrast))
-    m = cv2.moments(np.maximum(win - np.float32(threshold), 0.0))
+    contrast = float(ordered[-1] - ordered[ordered.size // 2])
+    m = cv2.moments(np.maximum(4 * win - centroid_threshold4(ordered), 0.0))
     if m["m00"] <= 0.0:
         return float(x), float(y), contrast
     return x0 + m["m10"] / m["m00"], y0 + m["m01"] / m["m00"], contrast
+
+
+def centroid_threshold4(ordered: np.ndarray) -> np.ndarray:
+    """Four times :func:`spot_centroid`'s threshold from the window's values sorted along
+    the last axis (exact integers for integer values)."""
+    size = ordered.shape[-1]
+    bg, peak = ordered[..., size // 2], ordered[..., -1]
+    kth = ordered[..., -min(CENTROID_PIXELS + 1, size)]
+    return np.minimum(2 * (bg + peak), np.maximum(4 * kth, 3 * bg + peak))
 
 
 def find_peaks(score: np.ndarray, red: np.ndarray, count: int, radius: int,
@@ -202,10 +208,7 @@ def window_peaks(score: np.ndarray, red: np.ndarray, radius: int, min_contrast: 
     mid = size // 2
     bg_score = np.partition(np.reshape(score_wins, (m, size)), mid, axis=1)[:, mid].tolist()
     red_win = np.reshape(red_wins, (m, size)).astype(np.int64)
-    ordered = np.sort(red_win, axis=1)
-    red_bg, red_peak = ordered[:, mid], ordered[:, -1]
-    kth = ordered[:, -min(CENTROID_PIXELS + 1, size)]
-    thr = np.minimum(2 * (red_bg + red_peak), np.maximum(4 * kth, 3 * red_bg + red_peak))  # 4x
+    thr = centroid_threshold4(np.sort(red_win, axis=1))
     weight = np.maximum(4 * red_win - thr[:, None], 0)
     moments = (weight @ _centroid_basis(radius)).tolist()
     for (k, x, y, peak), bg, (m00, m10, m01) in zip(peaks, bg_score, moments, strict=True):
@@ -538,6 +541,7 @@ class LaserAltimeter:
         idx = self._reject_outliers([j for j, z in enumerate(depth) if z > 0], depth)
         if not idx:
             self._last = [None] * self.n_lasers
+            self.tilt_noise.forget_last()
             return AltimeterFix(ok=False, spots_px=spots_px)
 
         down = self._down_cam(attitude)
@@ -557,14 +561,14 @@ class LaserAltimeter:
             if len(idx) == 2:
                 rms = abs(depth[idx[0]] - depth[idx[1]]) / 2
         filtered = p.filter_tilt and attitude is not None and t is not None
-        tilt_var: float | None = None
+        tilt_var = math.inf
+        if plane is None or filtered:  # the unfiltered planes' sequence breaks
+            self.tilt_noise.forget_last()
+        elif (R := self.tilt_noise.update(plane[:2])) is not None:
+            tilt_var = R
         if filtered:
             plane = self._filtered_plane(plane, points, attitude, t)
             tilt_var = self.tilt.variance(t)
-        elif plane is None:
-            self.tilt_noise.forget_last()
-        else:
-            tilt_var = self.tilt_noise.update(plane[:2])
         tilt_known = plane is not None
         if plane is None:
             plane = np.array([0.0, 0.0, float(points[:, 2].mean())])
@@ -580,7 +584,7 @@ class LaserAltimeter:
         return AltimeterFix(
             ok=True, altitude_m=altitude, quality=quality, n_spots=len(idx), plane=(a, b, c),
             tilt_known=tilt_known,
-            tilt_var=(math.inf if tilt_var is None else tilt_var) if tilt_known else 0.0,
+            tilt_var=tilt_var if tilt_known else 0.0,
             slope_rad=slope, slope_dir_rad=slope_dir, area_altitude_m=area_z,
             spots_px=spots_px,
         )
