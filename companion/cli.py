@@ -12,6 +12,15 @@ from companion.config import Config, ConfigError, dump_toml, load_config
 
 EXIT_CONFIG = 2
 
+# What to install for a module a command needs and the base install may lack.
+_MISSING_MODULE_HINT = {
+    "cv2": "OpenCV: pip install 'rov-vision-companion[opencv]', or Debian's python3-opencv "
+           "under a venv made with --system-site-packages (deploy/install.sh does either)",
+    "matplotlib": "the extra 'bench': pip install 'rov-vision-companion[bench]'",
+    "av": "the extra 'scenes': pip install 'rov-vision-companion[scenes]'",
+    "skimage": "the extra 'scenes': pip install 'rov-vision-companion[scenes]'",
+}
+
 _PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
              logging.CRITICAL: 2}
 
@@ -139,6 +148,10 @@ def cmd_setup_autopilot(args: argparse.Namespace, rest: list[str]) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    if not getattr(args, "no_plots", False) and importlib.util.find_spec("matplotlib") is None:
+        raise ModuleNotFoundError("the bench's plots need matplotlib", name="matplotlib")
     from companion.bench import main as bench_main
 
     return bench_main(args)
@@ -283,6 +296,13 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     except ConfigError as e:
         print(f"companion: {e}", file=sys.stderr)
+        return EXIT_CONFIG
+    except ModuleNotFoundError as e:
+        top = (e.name or "").split(".")[0]
+        if top not in _MISSING_MODULE_HINT:
+            raise
+        print(f"companion: the module {top} is not installed; it comes with "
+              f"{_MISSING_MODULE_HINT[top]}", file=sys.stderr)
         return EXIT_CONFIG
     except KeyboardInterrupt:
         return 130
