@@ -59,8 +59,7 @@ def test_install_script_refuses_a_wrong_argument_in_one_line():
 
 def test_install_script_refuses_an_old_python(tmp_path):
     old = tmp_path / "python3.9"
-    old.write_text('#!/bin/sh\nexec "%s" -c "import sys; print(\'Python 3.9.2\'); '
-                   'sys.exit(1)" "$@"\n' % sys.executable)
+    old.write_text("#!/bin/sh\necho Python 3.9.2\nexit 1\n")  # every question: too old
     old.chmod(0o755)
     r = subprocess.run(["sh", str(INSTALL), "--opencv", "pypi", "--prefix", str(tmp_path / "o")],
                        capture_output=True, text=True, timeout=30, env={**os.environ,
