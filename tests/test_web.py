@@ -257,3 +257,20 @@ def test_replay_web_pauses(tmp_path):
     finally:
         stop.set()
         t.join(5)
+
+
+def test_register_service_for_blueos(served):
+    """BlueOS's helper GETs /register_service on every listening port (no token, no
+    Origin) and lists the page from it; its ServiceMetadata needs these strings."""
+    from importlib.metadata import version
+
+    server = served[0]
+    status, j = _request(server.port, "GET", "/register_service")
+    assert status == 200
+    for key in ("name", "description", "icon", "company", "version", "webpage", "api"):
+        assert isinstance(j[key], str), key
+    assert j["name"] and j["description"] and j["icon"].startswith("mdi-")
+    assert j["version"] == version("rov-vision-companion")
+    assert j["new_page"] is False and j["works_in_relative_paths"] is False
+    status, _ = _request(server.port, "POST", "/register_service", {})
+    assert status == 405  # read-only

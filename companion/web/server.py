@@ -15,12 +15,14 @@ import json
 import logging
 import math
 import threading
+from importlib.metadata import PackageNotFoundError, metadata
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
 from aiohttp import WSMsgType, web
 
+from companion import __version__
 from companion.config import ConfigError, dump_toml
 from companion.vision.camera import CameraModel
 from companion.web import overlay, tuning
@@ -112,12 +114,18 @@ class WebServer:
         app.router.add_get("/download/{name}", self._download_latest)
         app.router.add_get("/files/", self._list_files)
         app.router.add_get("/files/{path:.+}", self._file)
+        app.router.add_get("/register_service", self._register_service)
         return app
 
     # --- pages and live data ----------------------------------------------------------
 
     async def _index(self, request: web.Request) -> web.StreamResponse:
         return web.FileResponse(STATIC / "index.html")
+
+    async def _register_service(self, request: web.Request) -> web.Response:
+        """What BlueOS's helper reads from every listening port to list an extension's page
+        in its menu (docs/blueos.md). Read-only, so no token; nothing in it is secret."""
+        return web.json_response(register_service())
 
     async def _ws(self, request: web.Request) -> web.WebSocketResponse:
         ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=4096)
@@ -293,6 +301,37 @@ class WebServer:
             return _error(e.status, str(e))
         return web.FileResponse(path, headers={
             "Content-Disposition": f'attachment; filename="{path.name}"'})
+
+
+def register_service() -> dict[str, Any]:
+    """BlueOS's service metadata (its helper's ServiceMetadata): shown in BlueOS's menu, the
+    page opened in an iframe at this port's root (its links are absolute, so not through
+    BlueOS's relative-path proxy)."""
+    version, webpage = _package()
+    return {
+        "name": "ROV vision companion",
+        "description": "Line offset and heading, ground velocity and laser altitude from a "
+                       "downward camera and four lasers, sent to ArduSub over MAVLink: the "
+                       "commissioning page",
+        "icon": "mdi-camera-iris",
+        "company": "ROV vision companion",
+        "version": version,
+        "webpage": webpage,
+        "new_page": False,
+        "works_in_relative_paths": False,
+        "api": "",
+    }
+
+
+def _package() -> tuple[str, str]:
+    """The installed package's version and home page ('' when its metadata names none);
+    the source's version when it is not installed."""
+    try:
+        meta = metadata("rov-vision-companion")
+    except PackageNotFoundError:
+        return __version__, ""
+    urls = [u.split(",", 1)[-1].strip() for u in meta.get_all("Project-URL") or []]
+    return meta["Version"], meta.get("Home-page") or (urls[0] if urls else "")
 
 
 def _error(status: int, message: str) -> web.Response:
