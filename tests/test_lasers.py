@@ -168,10 +168,7 @@ def test_small_spots_are_centred_on_enough_pixels():
 
 
 def test_scene_slope():
-    try:
-        res = _run_scene("slope", 40, 2)
-    except AttributeError as e:  # the scene needs cv2.undistortPointsIter (OpenCV 4)
-        pytest.skip(f"slope scene unavailable: {e}")
+    res = _run_scene("slope", 40, 2)
     err = np.degrees([f.slope_rad - t.slope_rad for f, t in res if f.ok])
     assert len(err) >= 0.95 * len(res)
     assert np.sqrt(np.mean(err**2)) < 1.0

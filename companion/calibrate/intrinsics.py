@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from companion.calibrate.frames import CalibrationError, frames, grid_coverage, sharpness
+from companion.vision import cv_compat
 
 MIN_VIEWS = 4
 MIN_CHARUCO_CORNERS = 6
@@ -69,9 +70,10 @@ class BoardDetector:
                 raise CalibrationError(f"--dictionary {spec.dictionary}: not an OpenCV ArUco "
                                        "dictionary (e.g. DICT_4X4_50, DICT_5X5_100)")
             d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, spec.dictionary))
-            self.board = cv2.aruco.CharucoBoard((spec.cols, spec.rows), spec.square_m,
-                                                spec.marker_m, d)
-            self.charuco = cv2.aruco.CharucoDetector(self.board)
+            self.board = cv_compat.charuco_board(spec.cols, spec.rows, spec.square_m,
+                                                 spec.marker_m, d)
+            self.charuco = cv_compat.CharucoFinder(self.board)
+            self.board_points = cv_compat.charuco_object_points(self.board)
         else:
             self.pattern = (spec.cols - 1, spec.rows - 1)
             ii, jj = np.meshgrid(np.arange(self.pattern[0]), np.arange(self.pattern[1]))
@@ -80,11 +82,10 @@ class BoardDetector:
 
     def detect(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         if self.spec.kind == "charuco":
-            corners, ids, _, _ = self.charuco.detectBoard(gray)
-            if corners is None or len(corners) < MIN_CHARUCO_CORNERS:
+            hit = self.charuco.find(gray)
+            if hit is None or len(hit[0]) < MIN_CHARUCO_CORNERS:
                 return None
-            obj = self.board.getChessboardCorners()[ids.ravel()]
-            return corners.reshape(-1, 2).astype(np.float32), obj.astype(np.float32)
+            return hit[0], self.board_points[hit[1]]
         flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
         ok, corners = cv2.findChessboardCornersSB(gray, self.pattern, flags=flags)
         if not ok:

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from companion.sim import perturb
+from companion.vision import cv_compat
 from companion.vision.camera import CameraModel, CameraParams, LaserParams, rotation_rpy
 from mavlink_bridge.rangefinder import write_route_tlog
 
@@ -48,14 +49,14 @@ class Board:
 
     def charuco(self) -> cv2.aruco.CharucoBoard:
         d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
-        return cv2.aruco.CharucoBoard((self.cols, self.rows), self.square_m, self.marker_m, d)
+        return cv_compat.charuco_board(self.cols, self.rows, self.square_m, self.marker_m, d)
 
     def texture(self) -> np.ndarray:
         """The board's picture, one square margin, ``TEXTURE_PX_PER_SQUARE`` a square."""
         s = TEXTURE_PX_PER_SQUARE
         size = ((self.cols + 2) * s, (self.rows + 2) * s)
         if self.kind == "charuco":
-            return self.charuco().generateImage(size, marginSize=s, borderBits=1)
+            return cv_compat.charuco_image(self.charuco(), size, s, border_bits=1)
         img = np.full(size[::-1], 255, np.uint8)
         for r in range(self.rows):
             for c in range(self.cols):
@@ -77,7 +78,7 @@ class BoardRenderer:
                            (np.arange(h * ss) + 0.5) / ss - 0.5)
         pts = np.column_stack((u.ravel(), v.ravel())).reshape(-1, 1, 2)
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-        und = cv2.undistortPoints(pts, self.model.K, self.model.dist, None, None, None, crit)
+        und = cv_compat.undistort_points(pts, self.model.K, self.model.dist, None, crit)
         self.rays = np.column_stack((und.reshape(-1, 2), np.ones(len(pts))))
 
     def render(self, rvec: np.ndarray, tvec: np.ndarray, rng: np.random.Generator,

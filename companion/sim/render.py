@@ -26,6 +26,7 @@ from companion.sim.seabeds import seabed
 from companion.sim.texture import CAUSTIC_SIZE, CAUSTIC_TEXEL_M, caustic_texture
 from companion.sim.trajectory import Pose, VehicleMotion
 from companion.types import Attitude
+from companion.vision import cv_compat
 from companion.vision.camera import CameraModel, line_errors
 
 ROPE_BGR = np.array([32.0, 36.0, 40.0], np.float32)  # albedo of the dark rope
@@ -78,7 +79,7 @@ class _Canvas:
                              np.arange(p.height, dtype=np.float64))
         pts = np.column_stack((xs.ravel(), ys.ravel())).reshape(-1, 1, 2)
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-        und = cv2.undistortPoints(pts, model.K, model.dist, None, None, model.K, crit)
+        und = cv_compat.undistort_points(pts, model.K, model.dist, model.K, crit)
         und = und.reshape(p.height, p.width, 2)
         lo = np.floor(und.reshape(-1, 2).min(0)) - 2
         hi = np.ceil(und.reshape(-1, 2).max(0)) + 2
