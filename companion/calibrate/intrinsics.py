@@ -100,7 +100,7 @@ class BoardDetector:
 def collect_views(source: Path, spec: BoardSpec) -> tuple[list[View], tuple[int, int], int]:
     """Detect the board in every image / frame; keep the sharpest of repeated poses.
 
-    Views are considered sharpest first; one whose outer corners lie within ``SAME_VIEW``
+    Views are considered sharpest first; one whose board outline lies within ``SAME_VIEW``
     of a kept view's (the board held still in a video) is left out, up to ``MAX_VIEWS``.
     Returns the views, the image size and the number of images read.
     """
@@ -123,7 +123,7 @@ def collect_views(source: Path, spec: BoardSpec) -> tuple[list[View], tuple[int,
     kept: list[View] = []
     keys: list[np.ndarray] = []
     for v in sorted(found, key=lambda v: -v.sharpness):
-        key = _outline(v.image_points) / np.array(size, np.float32)
+        key = _outline(v, spec) / np.array(size, np.float32)
         if all(np.abs(key - k).max() > SAME_VIEW for k in keys) and len(kept) < MAX_VIEWS:
             kept.append(v)
             keys.append(key)
@@ -131,10 +131,18 @@ def collect_views(source: Path, spec: BoardSpec) -> tuple[list[View], tuple[int,
     return kept, size, n
 
 
-def _outline(points: np.ndarray) -> np.ndarray:
-    """The detected corners' extreme points (min/max of x + y and x - y): a pose key."""
-    s, d = points.sum(axis=1), points[:, 0] - points[:, 1]
-    return points[[s.argmin(), s.argmax(), d.argmin(), d.argmax()]]
+def _outline(view: View, spec: BoardSpec) -> np.ndarray:
+    """The board's four outer corners in the image, by the homography of the corners found
+    (a pose key that does not depend on which corners a blurred frame gave); the found
+    corners' extreme points where no homography fits."""
+    pts = view.image_points
+    H, _ = cv2.findHomography(view.object_points[:, :2], pts, 0)
+    if H is None:
+        s, d = pts.sum(axis=1), pts[:, 0] - pts[:, 1]
+        return pts[[s.argmin(), s.argmax(), d.argmin(), d.argmax()]]
+    w, h = spec.cols * spec.square_m, spec.rows * spec.square_m
+    box = np.array([[[0, 0]], [[w, 0]], [[w, h]], [[0, h]]], np.float64)
+    return cv2.perspectiveTransform(box, H).reshape(4, 2)
 
 
 def calibrate(views: list[View], size: tuple[int, int]) -> Intrinsics:
