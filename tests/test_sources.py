@@ -7,11 +7,13 @@ import time
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from companion.pipeline import frame_problem
 from companion.runtime.capture import Capture
 from companion.runtime.faults import open_planned_source
-from companion.runtime.frame_time import SourceClock
+from companion.runtime.frame_time import SourceClock, least_delay_line
 from companion.runtime.service_params import ServiceParams
 from companion.runtime.sources import SourceError, open_source
 from companion.vision.camera import CameraParams
@@ -152,8 +154,10 @@ def test_source_clock_drift_restart_and_missing_timestamps():
     pts = np.arange(1, n + 1) / 30.0
     capture = 100.0 + pts * (1 + 1e-4)  # the camera's clock 100 ppm slow
     arrival = capture + 0.003 + np.random.default_rng(2).uniform(0.0, 0.03, n)
-    err = np.array([s.t for s in _stamps(arrival, pts)]) - capture
+    clock = SourceClock()
+    err = np.array([clock.stamp(s, a).t for s, a in zip(pts, arrival, strict=True)]) - capture
     assert np.all(np.abs(err[60:] - 0.003) < 0.0015), err[60:].max()
+    assert clock.decided and clock.clock == "source" and abs(clock.rate - 1.0) < 5e-3
     # a restart: the timestamps begin again; a new epoch starts at the arrival time
     clock = SourceClock()
     for k in range(10):
@@ -163,10 +167,137 @@ def test_source_clock_drift_restart_and_missing_timestamps():
     # a clock set forward 2 s while running: a new epoch, not a 2-s interval
     s = clock.stamp(pts[1] + 2.0, arrival[11])
     assert s.t_camera == pytest.approx(arrival[11])
-    # no timestamp (a driver that gives 0, or NaN): the arrival time
-    for missing in (0.0, float("nan")):
-        s = clock.stamp(missing, arrival[11])
-        assert s.t == s.t_camera == arrival[11]
+    # a frame without a timestamp (a driver that gives 0, or NaN) in a stream that has
+    # them: the arrival filter's time, t_camera going on from the source's
+    s = clock.stamp(pts[2] + 2.0, arrival[12])
+    for k, missing in ((13, 0.0), (14, float("nan"))):
+        prev, s = s, clock.stamp(missing, arrival[k])
+        assert s.t <= arrival[k]
+        assert s.t_camera - prev.t_camera == pytest.approx(arrival[k] - arrival[k - 1])
+
+
+def _arrivals(fps: float, seconds: float, seed: int = 0, jitter: float = 0.03):
+    """Capture times at ``fps`` from 1000 s and their arrivals: 3 ms of transport plus
+    0-``jitter`` of scheduling, in order."""
+    n = round(seconds * fps)
+    capture = 1000.0 + np.arange(n) / fps
+    rng = np.random.default_rng(seed)
+    return capture, np.maximum.accumulate(capture + 0.003 + rng.uniform(0.0, jitter, n))
+
+
+def _run(clock: SourceClock, source_s, arrival):
+    st = [clock.stamp(s, a) for s, a in zip(source_s, arrival, strict=True)]
+    return np.array([s.t for s in st]), np.array([s.t_camera for s in st])
+
+
+@pytest.mark.parametrize("fps", [10.0, 15.0, 30.0])
+def test_a_made_up_clock_gives_way_to_the_arrivals(fps):
+    """FFmpeg numbers the frames of a clockless stream (MJPEG over HTTP) at 25 per
+    second whatever their rate: judged against the arrivals, that clock is not the
+    camera's, and the arrival times filtered on the frame interval take its place."""
+    capture, arrival = _arrivals(fps, 40.0)
+    made_up = np.arange(len(capture)) / 25.0
+    clock = SourceClock()
+    t, cam = _run(clock, made_up, arrival)
+    assert clock.decided and clock.clock == "arrival"
+    assert clock.rate == pytest.approx(25.0 / fps, rel=0.02)
+    assert clock.filter.period == pytest.approx(1 / fps, rel=1e-4)
+    after = capture > capture[0] + 4.0  # the judgement takes 3 s, the filter 1 s more
+    err = np.diff(cam)[after[1:]] - 1 / fps
+    assert np.abs(err).max() < 0.002, np.abs(err).max()  # the issue's bound
+    assert np.sqrt(np.mean(err ** 2)) < 0.0005
+    # t: the capture time plus the least delay, never after the arrival
+    assert np.all(t <= arrival)
+    off = np.abs(t - capture - 0.003)
+    assert off[after].max() < 0.015 and off[capture > capture[0] + 15.0].max() < 0.002
+    # the intervals across the switch from the made-up clock have no jump
+    switch = np.diff(cam)[(capture[1:] > capture[0] + 2.5) & ~after[1:]]
+    assert switch.min() > 0.5 / 25 and switch.max() < 1.5 / fps
+
+
+def test_the_arrival_filter_ignores_jitter_and_a_late_frame_and_follows_a_skip():
+    fps = 15.0
+    capture, arrival = _arrivals(fps, 30.0, seed=3)
+    arrival[200] += 0.9 / fps  # a frame late by most of a period (the next ones not)
+    skip = 300
+    keep = np.ones(len(capture), bool)
+    keep[skip:skip + 2] = False  # the sender skipped two frames
+    capture, arrival = capture[keep], np.maximum.accumulate(arrival[keep])
+    clock = SourceClock()
+    _, cam = _run(clock, np.zeros(len(capture)), arrival)  # no timestamps at all
+    assert clock.decided and clock.clock == "arrival" and np.isnan(clock.rate)
+    steps = np.diff(cam)
+    truth = np.diff(capture)
+    assert np.abs(steps - truth)[4 * 15:skip - 1].max() < 0.002  # the late frame too
+    # the skip is taken in within a second: an interval of three periods, spread over
+    # the frames since it, then the grid again
+    assert sum(steps[skip - 1:skip + 15]) == pytest.approx(sum(truth[skip - 1:skip + 15]),
+                                                           abs=0.002)
+    assert np.abs(steps - truth)[skip + 15:].max() < 0.002
+    err = cam - capture
+    assert np.ptp(err[10 * 15:skip - 1]) < 0.002 and np.ptp(err[skip + 15:]) < 0.002
+
+
+def test_the_arrival_filter_restarts_after_a_stall():
+    """A sender restarted after 2 s with another phase: a new epoch, settled again."""
+    fps = 15.0
+    c1, a1 = _arrivals(fps, 10.0, seed=4)
+    c2, a2 = _arrivals(fps, 10.0, seed=5)
+    shift = c1[-1] + 2.021 - c2[0]
+    c2, a2 = c2 + shift, a2 + shift
+    capture, arrival = np.concatenate([c1, c2]), np.concatenate([a1, a2])
+    clock = SourceClock()
+    _, cam = _run(clock, np.arange(len(capture)) / 25.0, arrival)
+    assert clock.clock == "arrival"
+    steps, truth = np.diff(cam), np.diff(capture)
+    restart = len(c1) - 1
+    assert 0.0 <= steps[restart] - (c2[0] - c1[-1]) < 0.035  # the gap, as it came
+    late = slice(restart + round(2 * fps), None)
+    assert np.abs(steps - truth)[late].max() < 0.002
+
+
+def test_a_true_clock_is_kept_through_jitter_and_a_late_frame():
+    """A camera's own clock (V4L2's buffer time, RTP) 100 ppm off the computer's, its
+    frames delivered with jitter and one of them 100 ms late: ``source``, and every
+    interval its own."""
+    for fps in (10.0, 30.0):
+        capture, arrival = _arrivals(fps, 20.0, seed=6)
+        arrival[round(5 * fps)] += 0.1
+        arrival = np.maximum.accumulate(arrival)
+        own = 50.0 + (capture - capture[0]) * (1 - 1e-4)
+        clock = SourceClock()
+        _, cam = _run(clock, own, arrival)
+        assert clock.decided and clock.clock == "source"
+        assert abs(clock.rate - 1.0) < 5e-3
+        assert np.allclose(np.diff(cam), np.diff(own), atol=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 30), st.floats(0.0, 1.0)), min_size=2,
+                max_size=25))
+def test_least_delay_line_is_the_linear_programme(points):
+    """The line below all points with the least sum of heights above it (Moon, Skelly &
+    Towsley 1999), against all lines through two of the points."""
+    points.sort()
+    x = [float(p[0]) for p in points]
+    y = [p[1] for p in points]
+    line = least_delay_line(x, y)
+    xs, ys = np.array(x), np.array(y)
+    best = None
+    for i in range(len(x)):
+        for j in range(len(x)):
+            if xs[j] > xs[i]:
+                a = (ys[j] - ys[i]) / (xs[j] - xs[i])
+                b = ys[i] - a * xs[i]
+                if np.all(ys - a * xs - b >= -1e-9):
+                    cost = np.sum(ys - a * xs - b)
+                    best = cost if best is None else min(best, cost)
+    if best is None:
+        assert line is None
+        return
+    a, b = line
+    assert np.all(ys - a * xs - b >= -1e-9)
+    assert np.sum(ys - a * xs - b) == pytest.approx(best, abs=1e-9)
 
 
 def _mpegts(n: int, fps: int) -> tuple[bytes, list[int]]:
