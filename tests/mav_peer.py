@@ -53,6 +53,8 @@ class PtyMaster(mavutil.mavfile):
 def parse_args(argv):
     ap = argparse.ArgumentParser()
     ap.add_argument("--udpin", help="HOST:PORT to bind")
+    ap.add_argument("--udpout", help="HOST:PORT to send to from an ephemeral port, as a "
+                    "mavlink-router UDP client endpoint does (the companion listens: udpin)")
     ap.add_argument("--pty", action="store_true", help="create a pty pair, print its slave")
     ap.add_argument("--sysid", type=int, default=1)
     ap.add_argument("--compid", type=int, default=1)
@@ -88,6 +90,10 @@ def main(argv):
         tty.setraw(slave)
         conn = PtyMaster(master, "pty", a.sysid, a.compid)
         address = os.ttyname(slave)
+    elif a.udpout:
+        conn = mavutil.mavlink_connection("udpout:" + a.udpout, source_system=a.sysid,
+                                          source_component=a.compid)
+        address = a.udpout
     else:
         conn = mavutil.mavlink_connection("udpin:" + a.udpin, source_system=a.sysid,
                                           source_component=a.compid)
