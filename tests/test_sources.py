@@ -13,9 +13,9 @@ from hypothesis import strategies as st
 from companion.pipeline import frame_problem
 from companion.runtime.capture import Capture
 from companion.runtime.faults import open_planned_source
-from companion.runtime.frame_time import SourceClock, least_delay_line
+from companion.runtime.frame_time import FrameTime, SourceClock, least_delay_line
 from companion.runtime.service_params import ServiceParams
-from companion.runtime.sources import SourceError, open_source
+from companion.runtime.sources import SourceError, clock_of, open_source
 from companion.vision.camera import CameraParams
 
 
@@ -270,6 +270,20 @@ def test_a_true_clock_is_kept_through_jitter_and_a_late_frame():
         assert clock.decided and clock.clock == "source"
         assert abs(clock.rate - 1.0) < 5e-3
         assert np.allclose(np.diff(cam), np.diff(own), atol=1e-9)
+
+
+def test_a_reconnection_keeps_the_judgement_and_the_page_names_it():
+    """A reconnection to the same stream (SourceClock(decided)) stamps by the arrivals
+    from its first frame; ``clock_of`` sees through a fault plan."""
+    clock = SourceClock("arrival")
+    assert clock.decided and clock.clock == "arrival"
+    assert clock.stamp(0.04, 7.0) == FrameTime(7.0, 7.0)  # the arrival, not the timestamp
+    plan = open_planned_source("synthetic:clear?faults=black@1-2", CameraParams(),
+                               ServiceParams())
+    assert clock_of(plan) == "source"
+    stream = open_source("http://127.0.0.1:9/video.mjpg", CameraParams(), ServiceParams())
+    stream._source_clock = clock
+    assert clock_of(stream) == "arrival"
 
 
 @settings(max_examples=200, deadline=None)

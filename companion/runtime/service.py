@@ -26,7 +26,7 @@ from companion.runtime.faults import open_planned_source
 from companion.runtime.recording import Recorder
 from companion.runtime.sdnotify import Notifier
 from companion.runtime.sitl_source import SitlSource, csv_path_for
-from companion.runtime.sources import is_simulated
+from companion.runtime.sources import clock_of, is_simulated
 from companion.types import Attitude, Estimate, FollowInput, Measurement
 from mavlink_bridge import MavlinkBridge, MavlinkConfigError
 
@@ -119,7 +119,7 @@ class Service:
         web.link_stats = self.bridge.stats
         web.status = lambda: {"dropped": cs.dropped, "skipped": self.skipped,
                               "camera": "lost" if cs.lost else "ok",
-                              "reopens": cs.reopens}
+                              "clock": clock_of(self.source), "reopens": cs.reopens}
         web.downloads = {
             "tlog": lambda: latest_file(self.config.service.tlog, "*.tlog*"),
             "recording": lambda: latest_file(self.config.service.record_dir, "*.avi", True),
@@ -234,7 +234,8 @@ class Service:
         line = (
             f"status fps={fps:.1f} latency_ms_p50={p50:.1f} latency_ms_p99={p99:.1f} "
             f"state=\"{state}\" dropped={cs.dropped} skipped={self.skipped} "
-            f"camera={'lost' if cs.lost else 'ok'} link={'up' if st.get('link_up') else 'down'} "
+            f"camera={'lost' if cs.lost else 'ok'} clock={clock_of(self.source)} "
+            f"link={'up' if st.get('link_up') else 'down'} "
             f"sent={sent_s or '-'}"
         )
         if self.verbose:

@@ -8,6 +8,7 @@ frame rate, as a camera would deliver it, unless the service runs ``--fast``.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from pathlib import Path
 from typing import Protocol
@@ -99,6 +100,7 @@ class VideoCaptureSource:
         self._cap: cv2.VideoCapture | None = None
         self._clock: FrameClock | None = None
         self._source_clock = SourceClock()
+        self._logged = False  # the judgement of its clock
 
     def open(self) -> None:
         cap = cv2.VideoCapture(self.target)
@@ -116,7 +118,9 @@ class VideoCaptureSource:
         self.fps = fps if fps and 0 < fps < 1000 else self.camera.fps
         self._cap = cap
         self._clock = FrameClock(self.fps, self.service.realtime) if self.is_file else None
-        self._source_clock = SourceClock()
+        # a reconnection to the same source keeps the judgement of its clock
+        old = self._source_clock
+        self._source_clock = SourceClock(old.clock if old.decided else None)
 
     def read(self) -> np.ndarray | None:
         if self._cap is None:
@@ -134,10 +138,23 @@ class VideoCaptureSource:
             self.last_t = self.last_t_camera = clock.stamp(clock.i)
             return image
         # V4L2's buffer time or the stream's presentation time, in milliseconds
-        stamp = self._source_clock.stamp(1e-3 * self._cap.get(cv2.CAP_PROP_POS_MSEC),
-                                         time.monotonic())
+        sc = self._source_clock
+        stamp = sc.stamp(1e-3 * self._cap.get(cv2.CAP_PROP_POS_MSEC), time.monotonic())
         self.last_t, self.last_t_camera = stamp.t, stamp.t_camera
+        if sc.decided and not self._logged:
+            self._logged = True
+            log.info("%s: clock=%s: %s; frame times from %s", self.name, sc.clock,
+                     "no timestamps" if math.isnan(sc.rate) else
+                     f"its timestamps advance {1 / sc.rate:.4f} s per second of arrivals",
+                     "its timestamps" if sc.clock == "source" else
+                     f"the arrivals, filtered on their interval "
+                     f"({1e3 * sc.filter.period:.1f} ms)")
         return image
+
+    @property
+    def clock(self) -> str:
+        """``source`` (the camera's timestamps, a file's frame rate) or ``arrival``."""
+        return "source" if self._clock is not None else self._source_clock.clock
 
     def close(self) -> None:
         if self._cap is not None:
@@ -180,6 +197,13 @@ class SyntheticSource:
 
     def close(self) -> None:
         pass
+
+
+def clock_of(source: object) -> str:
+    """What a source's frame times come from: ``arrival`` for a live stream whose own
+    clock is not the camera's (:mod:`companion.runtime.frame_time`), else ``source``."""
+    source = getattr(source, "inner", source)  # a FaultySource
+    return getattr(source, "clock", "source")
 
 
 def is_simulated(spec: str) -> bool:
