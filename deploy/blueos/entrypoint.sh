@@ -17,7 +17,10 @@ if [ "$(id -u)" = 0 ]; then
   # The page's "save" writes companion.toml.tmp and renames it, keeping companion.toml.bak.
   chown companion:companion "$DATA"
   find "$DATA" -maxdepth 1 -name 'companion.toml*' -exec chown companion:companion {} +
-  [ ! -d "$DATA/tlogs" ] || chown -R companion:companion "$DATA/tlogs"
+  # Folders made or filled as root (BlueOS's terminal, File Browser) become the service's.
+  for dir in tlogs recordings; do
+    [ ! -d "$DATA/$dir" ] || chown -R companion:companion "$DATA/$dir"
+  done
   RUN_AS="setpriv --reuid=companion --regid=companion --init-groups --no-new-privs
           --inh-caps=-all --bounding-set=-all"
 else
