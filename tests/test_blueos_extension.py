@@ -33,7 +33,10 @@ from tests.service_harness import mavlogdump
 REPO = Path(__file__).resolve().parents[1]
 BUILD = REPO / "deploy" / "blueos" / "build_image.sh"
 FIRST_START = REPO / "deploy" / "blueos" / "first_start.py"
-IMAGE = "rov-vision-companion:test-amd64"
+# ROV_COMPANION_TEST_OPENCV=pypi tests the image of `build_image.sh --opencv pypi` instead
+# (PyPI's OpenCV and numpy wheels, not Debian's packages as on the Pi; not run by CI).
+OPENCV = os.environ.get("ROV_COMPANION_TEST_OPENCV", "debian")
+IMAGE = f"rov-vision-companion:test-amd64{'' if OPENCV == 'debian' else '-' + OPENCV}"
 BLUEOS_DATA = "/usr/blueos/extensions/rov-companion"
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 
@@ -127,7 +130,8 @@ def image():
     if why:
         pytest.skip(f"BlueOS extension image: {why}")
     t0 = time.monotonic()
-    r = subprocess.run([str(BUILD), "--platform", "linux/amd64", "--tag", IMAGE],
+    r = subprocess.run([str(BUILD), "--platform", "linux/amd64", "--tag", IMAGE,
+                        "--opencv", OPENCV],
                        capture_output=True, text=True, timeout=1800)
     assert r.returncode == 0, f"build_image.sh failed:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
     print(f"\nbuild_image.sh: {time.monotonic() - t0:.0f} s; "
