@@ -26,7 +26,7 @@ from companion.runtime.faults import open_planned_source
 from companion.runtime.recording import Recorder
 from companion.runtime.sdnotify import Notifier
 from companion.runtime.sitl_source import SitlSource, csv_path_for
-from companion.runtime.sources import clock_of, is_simulated
+from companion.runtime.sources import clock_judged, clock_of, is_simulated
 from companion.types import Attitude, Estimate, FollowInput, Measurement
 from mavlink_bridge import MavlinkBridge, MavlinkConfigError
 
@@ -34,6 +34,7 @@ log = logging.getLogger("companion")
 
 EXIT_CONFIG = 2  # as companion.cli: a configuration the service cannot use
 SIM_STATE_HZ = 50.0  # the sitl source renders from the newest: keep it a few ms old
+JUDGING = "gate closed (judging the camera's clock)"
 
 
 class LatencyWindow:
@@ -147,7 +148,17 @@ class Service:
             while not self.stop_event.is_set():
                 frame = self.capture.latest(timeout=0.1)
                 now = time.monotonic()
-                if frame is not None:
+                if frame is not None and not clock_judged(self.source, frame.t):
+                    # A live stream's first seconds: its frames may carry a made-up clock
+                    # (companion.runtime.frame_time) that would make the velocity's dt
+                    # wrong; held closed, and not processed, until it is judged.
+                    last_frame_t = now
+                    state = JUDGING
+                    self.bridge.submit(_closed_estimate(frame.t, frame.index, reset_counter))
+                    self.bridge.set_health(False, state)
+                    if self.web is not None:
+                        self.web.state = state
+                elif frame is not None:
                     last_frame_t = now
                     attitude = self.bridge.attitude_at(frame.t)
                     m, est = self.pipeline.process(frame, attitude)

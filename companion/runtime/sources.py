@@ -3,12 +3,24 @@
 A source opens, reads one BGR image at a time (None when none came) and closes; it
 stamps each image with its capture time (``last_t``). A video file plays at its own
 frame rate, as a camera would deliver it, unless the service runs ``--fast``.
+
+A network stream (``rtsp://``, an ``.sdp`` file of RTP/UDP, ``http://``, ``udp://`` ...)
+goes through OpenCV's FFmpeg reader with low-delay options (:func:`stream_options`):
+no input buffering, one decoder thread (FFmpeg's frame threads hold each frame back by
+one interval per extra thread: 155 ms instead of 89 on a 15 frames/s RTSP stream with
+two cores, a Raspberry Pi 4's four would add three intervals), an SDP file's protocols
+allowed, and open and read timeouts so that a vanished server is noticed and reopened
+within ``frame_timeout_s`` (FFmpeg's own wait is 30 s). ``rtspt://`` (TCP) and
+``rtspu://`` (UDP), GStreamer's spellings, choose RTSP's transport; plain ``rtsp://``
+tries TCP first (OpenCV's default).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
+import threading
 import time
 from pathlib import Path
 from typing import Protocol
@@ -21,6 +33,10 @@ from companion.runtime.service_params import ServiceParams
 from companion.vision.camera import CameraParams
 
 log = logging.getLogger("companion.runtime.sources")
+
+OPEN_TIMEOUT_S = 10.0  # a stream's connection and first frames (FFmpeg probes ~2 s)
+_ENV = "OPENCV_FFMPEG_CAPTURE_OPTIONS"  # read by OpenCV at each open: set under a lock
+_env_lock = threading.Lock()
 
 
 class SourceError(RuntimeError):
@@ -78,6 +94,48 @@ class FrameClock:
         return t
 
 
+def is_stream(spec: str) -> bool:
+    """A network stream: a URL, or an SDP file describing an RTP stream."""
+    return "://" in spec or spec.lower().endswith(".sdp")
+
+
+def stream_options(spec: str, service: ServiceParams) -> tuple[str, str, list[int]]:
+    """``(url, FFmpeg options, VideoCapture parameters)`` of a network stream: the URL
+    FFmpeg opens (``rtspt://``/``rtspu://`` as ``rtsp://``), the low-delay options in
+    OPENCV_FFMPEG_CAPTURE_OPTIONS's form (``key;value|key;value``; the user's own from
+    the environment appended, so that theirs win) and the open parameters."""
+    options = {"fflags": "nobuffer"}
+    scheme, sep, rest = spec.partition("://")
+    if sep and scheme.lower() in ("rtspt", "rtspu"):
+        options["rtsp_transport"] = "tcp" if scheme.lower() == "rtspt" else "udp"
+        spec = "rtsp://" + rest
+    elif sep and scheme.lower() == "rtsp":
+        options["rtsp_flags"] = "prefer_tcp"
+    if spec.lower().endswith(".sdp"):
+        options["protocol_whitelist"] = "file,udp,rtp"
+    text = "|".join(f"{k};{v}" for k, v in options.items())
+    user = os.environ.get(_ENV, "")
+    params = [cv2.CAP_PROP_N_THREADS, 1,
+              cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, round(1e3 * OPEN_TIMEOUT_S),
+              cv2.CAP_PROP_READ_TIMEOUT_MSEC, round(1e3 * service.frame_timeout_s)]
+    return spec, f"{text}|{user}" if user else text, params
+
+
+def open_stream(spec: str, service: ServiceParams) -> cv2.VideoCapture:
+    """A network stream opened with :func:`stream_options`."""
+    url, options, params = stream_options(spec, service)
+    with _env_lock:
+        user = os.environ.get(_ENV)
+        os.environ[_ENV] = options
+        try:
+            return cv2.VideoCapture(url, cv2.CAP_FFMPEG, params)
+        finally:
+            if user is None:
+                del os.environ[_ENV]
+            else:
+                os.environ[_ENV] = user
+
+
 class VideoCaptureSource:
     """A camera by index or device path, a stream URL, or a video file (cv2.VideoCapture).
 
@@ -101,9 +159,13 @@ class VideoCaptureSource:
         self._clock: FrameClock | None = None
         self._source_clock = SourceClock()
         self._logged = False  # the judgement of its clock
+        self.judged_t = -math.inf  # frames from this capture time on carry the judged clock
 
     def open(self) -> None:
-        cap = cv2.VideoCapture(self.target)
+        if isinstance(self.target, str) and not self.is_file and is_stream(self.target):
+            cap = open_stream(self.target, self.service)
+        else:
+            cap = cv2.VideoCapture(self.target)
         if not cap.isOpened():
             cap.release()
             raise SourceError(f"{self.name}: cannot be opened")
@@ -143,6 +205,7 @@ class VideoCaptureSource:
         self.last_t, self.last_t_camera = stamp.t, stamp.t_camera
         if sc.decided and not self._logged:
             self._logged = True
+            self.judged_t = stamp.t
             log.info("%s: clock=%s: %s; frame times from %s", self.name, sc.clock,
                      "no timestamps" if math.isnan(sc.rate) else
                      f"its timestamps advance {1 / sc.rate:.4f} s per second of arrivals",
@@ -155,6 +218,11 @@ class VideoCaptureSource:
     def clock(self) -> str:
         """``source`` (the camera's timestamps, a file's frame rate) or ``arrival``."""
         return "source" if self._clock is not None else self._source_clock.clock
+
+    def judged(self, t: float) -> bool:
+        """Whether the frame captured at ``t`` carries the judged clock (a file's frame
+        rate always; a live source's from the frame its clock was judged on)."""
+        return self._clock is not None or self._source_clock.decided and t >= self.judged_t
 
     def close(self) -> None:
         if self._cap is not None:
@@ -206,12 +274,21 @@ def clock_of(source: object) -> str:
     return getattr(source, "clock", "source")
 
 
+def clock_judged(source: object, t: float) -> bool:
+    """Whether the frame captured at ``t`` carries a judged clock: always but for a live
+    stream's first seconds, until :class:`SourceClock` has judged its clock (the gate is
+    held closed meanwhile: the frames may carry a made-up one)."""
+    source = getattr(source, "inner", source)  # a FaultySource
+    judged = getattr(source, "judged", None)
+    return judged is None or judged(t)
+
+
 def is_simulated(spec: str) -> bool:
     """A source that is not a live camera: the synthetic scene, SITL, a video file."""
-    spec = spec.partition("?")[0]
+    spec = spec.partition("?faults=")[0]
     if spec.startswith(("synthetic", "sitl")):
         return True
-    return not (spec.startswith(("camera:", "/dev/")) or "://" in spec)
+    return not (spec.startswith(("camera:", "/dev/")) or is_stream(spec))
 
 
 def open_source(spec: str, camera: CameraParams, service: ServiceParams) -> FrameSource:
@@ -227,7 +304,11 @@ def open_source(spec: str, camera: CameraParams, service: ServiceParams) -> Fram
         return VideoCaptureSource(spec, camera, service)
     if "://" in spec:
         return VideoCaptureSource(spec, camera, service)
+    if spec.lower().endswith(".sdp"):
+        if not Path(spec).is_file():
+            raise SourceError(f"{spec}: no such SDP file (an RTP stream's description)")
+        return VideoCaptureSource(spec, camera, service)
     if not Path(spec).is_file():
         raise SourceError(f"{spec}: no such video file (or use camera:N, /dev/videoN, a "
-                          "stream URL or synthetic[:SCENARIO])")
+                          "stream URL, an .sdp file or synthetic[:SCENARIO])")
     return VideoCaptureSource(spec, camera, service, is_file=True)
