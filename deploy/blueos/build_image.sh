@@ -9,7 +9,8 @@
 # 1. debootstraps a minimal Debian bookworm root filesystem for the platform's Debian
 #    architecture (amd64, armhf, arm64), cached as a tarball under
 #    /var/cache/rov-companion/ (ROV_COMPANION_CACHE), outside the repository;
-# 2. `docker import`s it as the base image rov-companion-base:bookworm-ARCH;
+# 2. `docker load`s it as the base image rov-companion-base:bookworm-ARCH, labelled with
+#    the platform (Docker 20.10's `docker import` labels any image with the host's);
 # 3. `docker build --network host`s deploy/blueos/Dockerfile on it (build arg BASE), which
 #    installs the companion with deploy/install.sh, as on a Raspberry Pi;
 # 4. prints the image's size and the time each step took.
@@ -49,10 +50,11 @@ while [ $# -gt 0 ]; do
   esac
 done
 
+# The Debian architecture, and Docker's architecture and variant.
 case "$PLATFORM" in
-  linux/amd64) ARCH=amd64 ;;
-  linux/arm/v7) ARCH=armhf ;;
-  linux/arm64|linux/arm64/v8) ARCH=arm64 ;;
+  linux/amd64) ARCH=amd64 DOCKER_ARCH=amd64 VARIANT= ;;
+  linux/arm/v7) ARCH=armhf DOCKER_ARCH=arm VARIANT=v7 ;;
+  linux/arm64|linux/arm64/v8) ARCH=arm64 DOCKER_ARCH=arm64 VARIANT=v8 ;;
   *) die "--platform is linux/amd64, linux/arm/v7 or linux/arm64, not $PLATFORM" ;;
 esac
 
@@ -134,9 +136,35 @@ else
   say "base root filesystem from the cache: $BASE_TAR"
 fi
 t1=$(now)
-if ! docker image inspect "$BASE_IMAGE" >/dev/null 2>&1; then
-  docker import --platform "$PLATFORM" --change 'CMD ["/bin/bash"]' "$BASE_TAR" "$BASE_IMAGE" >/dev/null
-  say "imported $BASE_IMAGE in $(( $(now) - t1 )) s"
+# The base image: the tarball as the one layer of a `docker save` archive whose image
+# configuration names the platform, so that `docker build --platform` accepts it and every
+# layer built on it inherits it (`docker import --platform` of Docker 20.10 records the
+# host's architecture whatever the platform, and the build then refuses its own layers).
+# Its time is the tarball's, so that loading the same tarball again gives the same image
+# and the build's cache holds.
+base_platform() {
+  docker image inspect --format '{{.Os}}/{{.Architecture}}{{if .Variant}}/{{.Variant}}{{end}}' \
+    "$BASE_IMAGE" 2>/dev/null || true
+}
+WANT="linux/$DOCKER_ARCH${VARIANT:+/$VARIANT}"
+if [ "$(base_platform)" != "$WANT" ]; then
+  docker image rm -f "$BASE_IMAGE-localca" "$BASE_IMAGE" >/dev/null 2>&1 || true
+  LOAD=$(mktemp -d)
+  LAYER=$(basename "$BASE_TAR")
+  CREATED=$(date -u -r "$BASE_TAR" +%Y-%m-%dT%H:%M:%SZ)
+  DIFF_ID=$(sha256sum "$BASE_TAR" | cut -d ' ' -f 1)
+  printf '{"architecture":"%s",%s"os":"linux","created":"%s",%s,%s,%s}\n' \
+    "$DOCKER_ARCH" "${VARIANT:+\"variant\":\"$VARIANT\",}" "$CREATED" \
+    '"config":{"Env":["PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin"],"Cmd":["/bin/bash"]}' \
+    "\"rootfs\":{\"type\":\"layers\",\"diff_ids\":[\"sha256:$DIFF_ID\"]}" \
+    "\"history\":[{\"created\":\"$CREATED\",\"created_by\":\"debootstrap --variant=minbase --arch=$ARCH $SUITE (build_image.sh)\"}]" \
+    > "$LOAD/config.json"
+  printf '[{"Config":"config.json","RepoTags":["%s"],"Layers":["%s"]}]\n' \
+    "$BASE_IMAGE" "$LAYER" > "$LOAD/manifest.json"
+  tar -cf - -C "$LOAD" config.json manifest.json -C "$CACHE" "$LAYER" | docker load -q >/dev/null
+  rm -rf "$LOAD"
+  [ "$(base_platform)" = "$WANT" ] || die "the base image $BASE_IMAGE is $(base_platform), not $WANT"
+  say "loaded $BASE_IMAGE ($WANT) in $(( $(now) - t1 )) s"
 fi
 # The build machine's locally added CA certificates (e.g. those of a proxy pip has to go
 # through), for the build only: in a layer of their own above the base; the extension's
