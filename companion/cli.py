@@ -144,6 +144,12 @@ def cmd_default_config(args: argparse.Namespace) -> int:
 def cmd_setup_autopilot(args: argparse.Namespace, rest: list[str]) -> int:
     from mavlink_bridge.setup_autopilot import main as setup_main
 
+    if not any(a == "--latency-ms" or a.startswith("--latency-ms=") for a in rest) and \
+            not any(a in ("-h", "--help", "--restore") for a in rest):
+        print("companion setup-autopilot: VISO_DELAY_MS 50 ms (the default); for your camera "
+              "and computer give --latency-ms with the viso_delay_ms= of `companion run`'s "
+              "status line (its processing latency plus what the frame times leave out: one "
+              "frame interval + ~20 ms for H.264 over RTSP or RTP)", file=sys.stderr)
     return setup_main(rest)
 
 

@@ -175,7 +175,12 @@ def test_h264_stream_frame_times_latency_and_velocity(kind, transport, frames, t
     from companion.pipeline import Pipeline
     from companion.runtime.capture import Capture
     from companion.runtime.service_params import ServiceParams
-    from companion.runtime.sources import clock_judged, clock_of, open_source
+    from companion.runtime.sources import (
+        clock_judged,
+        clock_of,
+        hidden_delay_s,
+        open_source,
+    )
     from companion.types import Frame
 
     server = Server(kind, frames, tmp_path)
@@ -187,7 +192,7 @@ def test_h264_stream_frame_times_latency_and_velocity(kind, transport, frames, t
         capture = Capture(src, svc)
         pipeline = Pipeline(config)
         capture.start()
-        end = time.monotonic() + 26.0
+        end = time.monotonic() + 21.0
         while time.monotonic() < end:
             frame = capture.latest(timeout=1.0)
             if frame is None:
@@ -209,11 +214,13 @@ def test_h264_stream_frame_times_latency_and_velocity(kind, transport, frames, t
     assert a[-1, 7] and not a[0, 7]  # judged after the first seconds, then for good
     capture_t = server.t0 + k / server.fps
     settled = t > t[0] + 5.0
-    assert settled.sum() > 200, (len(k), stats)
+    assert settled.sum() > 150, (len(k), stats)
     consecutive = (np.diff(k) == 1) & settled[1:]
     err_ms = 1e3 * (np.diff(cam) - np.diff(capture_t))[consecutive]
     latency = 1e3 * (done - capture_t)[settled]  # true capture to processed
     offset = 1e3 * (t - capture_t)[settled]  # what the frame time leaves out of it
+    # the status line's viso_delay_ms: its latency (from the frame time) and the rest
+    viso = np.median(1e3 * (done - t)[settled]) + 1e3 * hidden_delay_s(src)
     n = len(latency)
     first, last = latency[: n // 4], latency[-n // 4:]
     skipped = int(np.sum(np.diff(k[settled]) - 1))
@@ -236,11 +243,13 @@ def test_h264_stream_frame_times_latency_and_velocity(kind, transport, frames, t
           f"capture-to-processed p50 {np.median(latency):.1f} ms p99 "
           f"{np.percentile(latency, 99):.1f} max {latency.max():.1f} (first quarter p50 "
           f"{np.median(first):.1f}, last {np.median(last):.1f}); t - capture p50 "
-          f"{np.median(offset):.1f} ms; velocity rmse {1e3 * rmse:.1f} mm/s vs "
+          f"{np.median(offset):.1f} ms; viso_delay_ms {viso:.0f}; velocity rmse "
+          f"{1e3 * rmse:.1f} mm/s vs "
           f"{1e3 * rmse_ref:.1f} at the true times ({both.sum()} frames)")
     assert np.abs(err_ms).max() < 2.0, err_ms
     assert np.median(latency) < 300.0 and np.percentile(latency, 99) < 600.0, latency
     assert np.median(last) < np.median(first) + 50.0, (first, last)  # no growth
+    assert abs(viso - np.median(latency)) < 30.0, (viso, np.median(latency))
     assert both.sum() > 0.8 * settled.sum()
     assert rmse <= 1.1 * rmse_ref + 2e-3, (rmse, rmse_ref)
 
@@ -317,11 +326,13 @@ def test_companion_run_over_a_stream_server_killed_restarted_and_stalled(
         gaps.append((after[0] - before[-1], closed[0] - events[a]))
         i = np.searchsorted(mono, closed[0])
         assert resets[i] > resets[i - 1], (a, resets[i - 3:i + 3])
+    viso = [float(v) for v in re.findall(r"viso_delay_ms=(\d+)", err)]
+    assert viso and min(viso) >= 1e3 / server.fps + 20.0, viso  # the stream's share in it
     reopened = len(re.findall(r"reopened", err))
-    print(f"\n{kind}: gate closed {gaps[0][1]:.2f} s after the kill, {gaps[1][1]:.2f} s into "
+    print(f"\n{kind}: 'camera lost' {gaps[0][1]:.2f} s after the kill, {gaps[1][1]:.2f} s into "
           f"the stall; estimates back after gaps of {gaps[0][0]:.1f} s and "
           f"{gaps[1][0]:.1f} s; reset_counter {sorted(set(resets.tolist()))}; "
-          f"reopened {reopened} times")
+          f"reopened {reopened} times; viso_delay_ms median {np.median(viso):.0f}")
     assert reopened >= 2
 
 

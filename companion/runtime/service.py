@@ -26,7 +26,12 @@ from companion.runtime.faults import open_planned_source
 from companion.runtime.recording import Recorder
 from companion.runtime.sdnotify import Notifier
 from companion.runtime.sitl_source import SitlSource, csv_path_for
-from companion.runtime.sources import clock_judged, clock_of, is_simulated
+from companion.runtime.sources import (
+    clock_judged,
+    clock_of,
+    hidden_delay_s,
+    is_simulated,
+)
 from companion.types import Attitude, Estimate, FollowInput, Measurement
 from mavlink_bridge import MavlinkBridge, MavlinkConfigError
 
@@ -244,6 +249,7 @@ class Service:
         cs = self.capture.stats
         line = (
             f"status fps={fps:.1f} latency_ms_p50={p50:.1f} latency_ms_p99={p99:.1f} "
+            f"viso_delay_ms={p50 + 1e3 * hidden_delay_s(self.source):.0f} "
             f"state=\"{state}\" dropped={cs.dropped} skipped={self.skipped} "
             f"camera={'lost' if cs.lost else 'ok'} clock={clock_of(self.source)} "
             f"link={'up' if st.get('link_up') else 'down'} "

@@ -283,6 +283,28 @@ def clock_judged(source: object, t: float) -> bool:
     return judged is None or judged(t)
 
 
+# What a frame's time (the least-delay mapping, the arrival filter) leaves out of the true
+# capture-to-message latency, measured on loopback (docs/decisions.md, issue 31): FFmpeg's
+# H.264 parser closes a frame when the next one begins (one interval), then transport and
+# decoding (5-22 ms: ffmpeg's RTP sender, GStreamer's RTSP server); MJPEG over HTTP ~3 ms.
+# A camera's own encoder adds its delay to these; V4L2's buffer time is the capture's.
+H264_HIDDEN_S = 0.02
+MJPEG_HIDDEN_S = 0.003
+
+
+def hidden_delay_s(source: object) -> float:
+    """The part of a source's capture-to-message latency its frame times leave out:
+    ``VISO_DELAY_MS`` is the status line's ``latency_ms_p50`` plus this (``viso_delay_ms``)."""
+    source = getattr(source, "inner", source)  # a FaultySource
+    target = getattr(source, "target", None)
+    if not isinstance(target, str) or getattr(source, "is_file", True) or \
+            not is_stream(target):
+        return 0.0
+    if target.lower().startswith(("http://", "https://")):
+        return MJPEG_HIDDEN_S
+    return 1.0 / max(source.fps, 1.0) + H264_HIDDEN_S
+
+
 def is_simulated(spec: str) -> bool:
     """A source that is not a live camera: the synthetic scene, SITL, a video file."""
     spec = spec.partition("?faults=")[0]
