@@ -311,7 +311,8 @@ def test_least_delay_line_is_the_linear_programme(points):
         return
     a, b = line
     assert np.all(ys - a * xs - b >= -1e-9)
-    assert np.sum(ys - a * xs - b) == pytest.approx(best, abs=1e-9)
+    # (the reference's lines may pass 1e-9 above a point: its cost that much lower each)
+    assert np.sum(ys - a * xs - b) == pytest.approx(best, abs=1e-9 * (len(x) + 1))
 
 
 def _mpegts(n: int, fps: int) -> tuple[bytes, list[int]]:

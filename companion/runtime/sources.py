@@ -6,10 +6,10 @@ frame rate, as a camera would deliver it, unless the service runs ``--fast``.
 
 A network stream (``rtsp://``, an ``.sdp`` file of RTP/UDP, ``http://``, ``udp://`` ...)
 goes through OpenCV's FFmpeg reader with low-delay options (:func:`stream_options`):
-no input buffering, one decoder thread (FFmpeg's frame threads hold each frame back by
-one interval per extra thread: 155 ms instead of 89 on a 15 frames/s RTSP stream with
-two cores, a Raspberry Pi 4's four would add three intervals), an SDP file's protocols
-allowed, and open and read timeouts so that a vanished server is noticed and reopened
+no input buffering of RTP and UDP, one decoder thread (FFmpeg's frame threads hold each
+frame back by one interval per extra thread: 155 ms instead of 89 on a 15 frames/s RTSP
+stream with two cores; a Raspberry Pi 4's four would add three intervals), an SDP file's
+protocols allowed, and open and read timeouts so that a vanished server is noticed and reopened
 within ``frame_timeout_s`` (FFmpeg's own wait is 30 s). ``rtspt://`` (TCP) and
 ``rtspu://`` (UDP), GStreamer's spellings, choose RTSP's transport; plain ``rtsp://``
 tries TCP first (OpenCV's default).
@@ -104,8 +104,13 @@ def stream_options(spec: str, service: ServiceParams) -> tuple[str, str, list[in
     FFmpeg opens (``rtspt://``/``rtspu://`` as ``rtsp://``), the low-delay options in
     OPENCV_FFMPEG_CAPTURE_OPTIONS's form (``key;value|key;value``; the user's own from
     the environment appended, so that theirs win) and the open parameters."""
-    options = {"fflags": "nobuffer"}
+    options = {}
     scheme, sep, rest = spec.partition("://")
+    if spec.lower().endswith(".sdp") or scheme.lower() in ("rtsp", "rtspt", "rtspu", "rtp",
+                                                            "udp"):
+        # the probe's packets not kept for the decoder: no backlog of ~2 s at each
+        # (re)connection (over HTTP or TCP a file's first frames would be lost with them)
+        options["fflags"] = "nobuffer"
     if sep and scheme.lower() in ("rtspt", "rtspu"):
         options["rtsp_transport"] = "tcp" if scheme.lower() == "rtspt" else "udp"
         spec = "rtsp://" + rest
