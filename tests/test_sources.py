@@ -15,7 +15,15 @@ from companion.runtime.capture import Capture
 from companion.runtime.faults import open_planned_source
 from companion.runtime.frame_time import FrameTime, SourceClock, least_delay_line
 from companion.runtime.service_params import ServiceParams
-from companion.runtime.sources import SourceError, clock_of, open_source
+from companion.runtime.sources import (
+    SourceError,
+    clock_judged,
+    clock_of,
+    hidden_delay_s,
+    is_simulated,
+    open_source,
+    stream_options,
+)
 from companion.vision.camera import CameraParams
 
 
@@ -76,6 +84,61 @@ def test_bad_specs_are_refused_with_their_name():
         open_source("synthetic:nosuch", CameraParams(), ServiceParams())
     with pytest.raises(SourceError, match="faults"):
         open_planned_source("synthetic:clear?faults=melt@1", CameraParams(), ServiceParams())
+
+
+def test_stream_specs_and_their_low_delay_options(tmp_path, monkeypatch):
+    """RTSP's transport by its scheme (GStreamer's rtspt:// and rtspu://), an .sdp file
+    as an RTP stream (a live camera, not a video file), one decoder thread and the read
+    timeout of frame_timeout_s; the user's own FFmpeg options appended, so theirs win."""
+    svc = ServiceParams(frame_timeout_s=1.5)
+    monkeypatch.delenv("OPENCV_FFMPEG_CAPTURE_OPTIONS", raising=False)
+    url, options, params = stream_options("rtspu://192.168.2.2:8554/video_stream__dev_video2",
+                                          svc)
+    assert url == "rtsp://192.168.2.2:8554/video_stream__dev_video2"
+    assert options == "fflags;nobuffer|rtsp_transport;udp"
+    got = dict(zip(params[::2], params[1::2], strict=True))
+    assert got[cv2.CAP_PROP_N_THREADS] == 1 and got[cv2.CAP_PROP_READ_TIMEOUT_MSEC] == 1500
+    assert "rtsp_transport;tcp" in stream_options("rtspt://h/p", svc)[1]
+    assert stream_options("rtsp://h/p", svc)[1] == "fflags;nobuffer|rtsp_flags;prefer_tcp"
+    assert stream_options("/x/cam.sdp", svc)[1] == \
+        "fflags;nobuffer|protocol_whitelist;file,udp,rtp"
+    assert stream_options("http://h:8080/?action=stream", svc)[1] == ""  # a file's 1st frame
+    monkeypatch.setenv("OPENCV_FFMPEG_CAPTURE_OPTIONS", "rtsp_transport;tcp")
+    assert stream_options("rtspu://h/p", svc)[1].endswith("rtsp_transport;udp|"
+                                                          "rtsp_transport;tcp")
+    sdp = tmp_path / "blueos.sdp"
+    assert not is_simulated(str(sdp)) and not is_simulated("rtsp://h/p?x=1")
+    assert is_simulated("synthetic:clear?faults=black@1-2") and is_simulated("v.mkv")
+    with pytest.raises(SourceError, match="no such SDP file"):
+        open_source(str(sdp), CameraParams(), svc)
+    sdp.write_text("v=0\n")
+    src = open_source(str(sdp), CameraParams(), svc)
+    assert not src.is_file and hidden_delay_s(src) == pytest.approx(1 / 30 + 0.02)
+    assert hidden_delay_s(open_source("http://h/video.mjpg", CameraParams(), svc)) < 0.01
+    assert hidden_delay_s(open_planned_source("synthetic:clear?faults=black@1-2",
+                                              CameraParams(), svc)) == 0.0
+
+
+def test_the_gate_waits_for_a_live_streams_clock_to_be_judged():
+    """``clock_judged`` is False for a live stream's frames until its clock is judged,
+    True from the frame it was judged on, and at once on a reconnection (kept) and for
+    sources with a clock of their own (the synthetic scene, a file)."""
+    stream = open_source("http://127.0.0.1:9/video.mjpg", CameraParams(), ServiceParams())
+    clock = stream._source_clock
+    t, judged = 100.0, []
+    for i in range(150):  # 15 frames/s numbered at 25/s: judged "arrival" after ~2 s
+        arrival = t + i / 15
+        stamp = clock.stamp(i / 25, arrival)
+        if clock.decided and not np.isfinite(stream.judged_t):
+            stream.judged_t = stamp.t
+        judged.append(clock_judged(stream, stamp.t))
+    first = judged.index(True)
+    assert 15 < first < 60 and all(judged[first:]), first
+    assert clock.clock == "arrival"
+    stream._source_clock = SourceClock(clock.clock)  # as a reopen does
+    assert clock_judged(stream, t + 20.0)
+    assert clock_judged(open_planned_source("synthetic:clear?faults=black@1-2",
+                                            CameraParams(), ServiceParams()), 0.0)
 
 
 @pytest.mark.parametrize(
