@@ -84,6 +84,11 @@ def test_bad_specs_are_refused_with_their_name():
         open_source("synthetic:nosuch", CameraParams(), ServiceParams())
     with pytest.raises(SourceError, match="faults"):
         open_planned_source("synthetic:clear?faults=melt@1", CameraParams(), ServiceParams())
+    with pytest.raises(SourceError, match="FOURCC"):
+        open_source("/dev/video0?format=MJPEG", CameraParams(), ServiceParams())
+    src = open_source("/dev/video0?format=mjpg", CameraParams(), ServiceParams())
+    assert src.target == "/dev/video0" and src.pixel_format == "MJPG"
+    assert open_source("camera:2?format=YUYV", CameraParams(), ServiceParams()).target == 2
 
 
 def test_stream_specs_and_their_low_delay_options(tmp_path, monkeypatch):

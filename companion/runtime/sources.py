@@ -151,9 +151,10 @@ class VideoCaptureSource:
     """
 
     def __init__(self, target: int | str, camera: CameraParams, service: ServiceParams,
-                 is_file: bool = False) -> None:
+                 is_file: bool = False, pixel_format: str = "") -> None:
         self.target = target
         self.name = f"camera:{target}" if isinstance(target, int) else str(target)
+        self.pixel_format = pixel_format  # a V4L2 device's FOURCC (MJPG, YUYV), or the default
         self.camera = camera
         self.service = service
         self.is_file = is_file
@@ -175,6 +176,8 @@ class VideoCaptureSource:
             cap.release()
             raise SourceError(f"{self.name}: cannot be opened")
         if not self.is_file:
+            if self.pixel_format:  # before the size: V4L2 sizes depend on the format
+                cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.pixel_format))
             cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.camera.width)
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.camera.height)
             cap.set(cv2.CAP_PROP_FPS, self.camera.fps)
@@ -322,13 +325,17 @@ def open_source(spec: str, camera: CameraParams, service: ServiceParams) -> Fram
     """A source from its command-line spelling (DESIGN.md ``--source``)."""
     if spec == "synthetic" or spec.startswith("synthetic:"):
         return SyntheticSource(spec.partition(":")[2] or "clear", service)
-    if spec.startswith("camera:"):
-        index = spec.partition(":")[2]
+    if spec.startswith(("camera:", "/dev/")):
+        device, _, fmt = spec.partition("?format=")
+        if fmt and not (len(fmt) == 4 and fmt.isascii() and fmt.isalnum()):
+            raise SourceError(f"{spec}: the pixel format is a V4L2 FOURCC, e.g. "
+                              f"{device}?format=MJPG or ?format=YUYV")
+        if device.startswith("/dev/"):
+            return VideoCaptureSource(device, camera, service, pixel_format=fmt.upper())
+        index = device.partition(":")[2]
         if not index.isdigit():
             raise SourceError(f"{spec}: camera index must be a number, e.g. camera:0")
-        return VideoCaptureSource(int(index), camera, service)
-    if spec.startswith("/dev/"):
-        return VideoCaptureSource(spec, camera, service)
+        return VideoCaptureSource(int(index), camera, service, pixel_format=fmt.upper())
     if "://" in spec:
         return VideoCaptureSource(spec, camera, service)
     if spec.lower().endswith(".sdp"):
