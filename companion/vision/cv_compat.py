@@ -1,35 +1,17 @@
 """The OpenCV calls whose Python API differs between OpenCV 4.6 and OpenCV 4.7+ / 5.x.
 
-The project runs on two stacks: PyPI's wheels (OpenCV 5.1 in the development venv) and,
-on 32-bit ARM where PyPI has no wheels, Debian bookworm's python3-opencv 4.6.0. Every
-difference is written here once, chosen by feature detection (``hasattr`` on ``cv2`` and
-``cv2.aruco``), never by parsing ``cv2.__version__``:
+PyPI's wheels (OpenCV 5.1 in the development venv) and Debian bookworm's python3-opencv
+4.6.0 (the only OpenCV on 32-bit ARM without compiling) spell three things differently;
+each is chosen here by feature detection (``hasattr``), never by ``cv2.__version__``:
 
-- :func:`undistort_points`: undistortion iterated to a termination criterion. OpenCV 4.x
-  exposes that overload as ``cv2.undistortPointsIter(src, K, dist, R, P, criteria)``;
-  OpenCV 5 has no ``undistortPointsIter`` and takes ``criteria`` as the 7th argument of
-  ``cv2.undistortPoints(src, K, dist, dst, R, P, criteria)``. Same algorithm, same bits.
-- ChArUco boards. OpenCV 4.6 (opencv_contrib's aruco) builds them with
-  ``cv2.aruco.CharucoBoard_create(cols, rows, ...)``, draws them with ``board.draw``, keeps
-  the corners in the attribute ``board.chessboardCorners`` and finds them with
-  ``cv2.aruco.detectMarkers`` + ``cv2.aruco.interpolateCornersCharuco``. OpenCV 4.7+ / 5
-  (aruco moved into the main repository) have ``cv2.aruco.CharucoBoard((cols, rows), ...)``,
-  ``board.generateImage``, ``board.getChessboardCorners()`` and
-  ``cv2.aruco.CharucoDetector(board).detectBoard``. :func:`charuco_board`,
-  :func:`charuco_image`, :func:`charuco_object_points` and :class:`CharucoFinder` hide it.
-  Both draw the same board bit for bit, for even row counts too (4.6.0 already has the
-  pattern that 4.8+ call non-legacy, and it is 4.8+'s default).
-- The ChArUco corners' half pixel. From opencv_contrib 4.5.4 (PR 3024) the corners are
-  shifted by -0.5 px before ``cornerSubPix`` and by +0.5 px after it, which converges to
-  the true saddle anyway: every corner comes out +0.5 px in x and y. That is 4.6's
-  ``interpolateCornersCharuco`` and 4.7-4.12's ``detectBoard``; OpenCV 5.1 (and 4.13,
-  opencv PR 28380) dropped the shift. No name tells them apart, so
-  :func:`charuco_half_pixel_bias` finds out once by detecting a board drawn with known
-  corners, and :class:`CharucoFinder` takes the 0.5 px back off where it is there.
-
-The tests in tests/test_cv_compat.py exercise whichever branch the installed OpenCV
-selects: the development venv (and CI) runs the 4.7+/5 branches, the Debian-stack run
-(``--system-site-packages`` over python3-opencv 4.6.0) the 4.6 branches.
+- :func:`undistort_points` to a termination criterion: ``cv2.undistortPointsIter`` in
+  4.x, a 7th argument of ``cv2.undistortPoints`` in 5.
+- ChArUco boards (:func:`charuco_board`, :func:`charuco_image`,
+  :func:`charuco_object_points`, :class:`CharucoFinder`): contrib's ``CharucoBoard_create``,
+  ``draw``, ``interpolateCornersCharuco`` in 4.6; ``CharucoBoard``, ``generateImage``,
+  ``CharucoDetector`` from 4.7. Both draw the same board bit for bit.
+- The corners' half pixel: 4.5.4-4.12 return every ChArUco corner +0.5 px in x and y
+  (opencv_contrib PR 3024), 5.1 does not (:func:`charuco_half_pixel_bias`).
 """
 
 from __future__ import annotations
@@ -122,7 +104,9 @@ _HALF_PIXEL_BIAS: bool | None = None
 
 
 def charuco_half_pixel_bias() -> bool:
-    """Whether this OpenCV's ChArUco corners come out +0.5 px (see the module's docstring).
+    """Whether this OpenCV's ChArUco corners come out +0.5 px: 4.6's contrib and 4.7-4.12's
+    ``detectBoard`` shift the corners by -0.5 px before ``cornerSubPix`` and +0.5 px after,
+    5.1 and 4.13 (opencv PR 28380) do not, and no name tells them apart.
 
     Found once: a 5 x 4 board drawn 40 px a square (its inner corners exactly between
     pixels, at ``40 k - 0.5``), slightly blurred, detected without any correction; the
