@@ -102,7 +102,10 @@ def test_stream_specs_and_their_low_delay_options(tmp_path, monkeypatch):
     assert url == "rtsp://192.168.2.2:8554/video_stream__dev_video2"
     assert options == "fflags;nobuffer|rtsp_transport;udp"
     got = dict(zip(params[::2], params[1::2], strict=True))
-    assert got[cv2.CAP_PROP_N_THREADS] == 1 and got[cv2.CAP_PROP_READ_TIMEOUT_MSEC] == 1500
+    assert got[cv2.CAP_PROP_READ_TIMEOUT_MSEC] == 1500
+    # one decoder thread where OpenCV can be told (4.7+); Debian's 4.6 has no such property
+    assert got.get(getattr(cv2, "CAP_PROP_N_THREADS", None)) == \
+        (1 if hasattr(cv2, "CAP_PROP_N_THREADS") else None)
     assert "rtsp_transport;tcp" in stream_options("rtspt://h/p", svc)[1]
     assert stream_options("rtsp://h/p", svc)[1] == "fflags;nobuffer|rtsp_flags;prefer_tcp"
     assert stream_options("/x/cam.sdp", svc)[1] == \

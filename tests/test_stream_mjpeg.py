@@ -203,9 +203,12 @@ def test_mjpeg_over_http_through_companion_run(tmp_path):
         server.stop()
     err = svc.stderr
     assert code == 0 and "Traceback" not in err, err[-3000:]
-    decisions = re.findall(r"clock=(\w+): its timestamps advance (\S+) s per second", err)
+    # FFmpeg's 25/s numbering (PyPI's OpenCV 5), or no timestamps at all (Debian's 4.6)
+    decisions = re.findall(r"clock=(\w+): (?:its timestamps advance (\S+) s per second|"
+                           r"no timestamps)", err)
     assert len(decisions) == 1, err[-3000:]
-    assert decisions[0][0] == "arrival" and abs(float(decisions[0][1]) - 0.6) < 0.01
+    assert decisions[0][0] == "arrival"
+    assert not decisions[0][1] or abs(float(decisions[0][1]) - 0.6) < 0.01
     status = _status(err)
     after = [s for s in status if s[0] == "arrival"]
     assert status[-len(after):] == after  # once judged, always arrival

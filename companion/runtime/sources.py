@@ -120,9 +120,10 @@ def stream_options(spec: str, service: ServiceParams) -> tuple[str, str, list[in
         options["protocol_whitelist"] = "file,udp,rtp"
     text = "|".join(f"{k};{v}" for k, v in options.items())
     user = os.environ.get(_ENV, "")
-    params = [cv2.CAP_PROP_N_THREADS, 1,
-              cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, round(1e3 * OPEN_TIMEOUT_S),
+    params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, round(1e3 * OPEN_TIMEOUT_S),
               cv2.CAP_PROP_READ_TIMEOUT_MSEC, round(1e3 * service.frame_timeout_s)]
+    if hasattr(cv2, "CAP_PROP_N_THREADS"):  # OpenCV 4.7+; Debian's 4.6 picks its own
+        params += [cv2.CAP_PROP_N_THREADS, 1]
     return spec, f"{text}|{user}" if user else text, params
 
 
