@@ -1,25 +1,18 @@
 """Capture times of a live source: its own clock when it is the camera's, else the arrivals.
 
-A frame's arrival in this process carries the scheduling of a busy computer and, after a
-stream (re)connects, the decoder's backlog: twenty frames may come within a millisecond.
-A source's own timestamps (V4L2's buffer time, an RTP or MPEG-TS presentation time) keep
-the true intervals; they are mapped onto the monotonic clock by the least delay seen, the
-offset that a frame delayed by nothing but transport would give (:class:`LeastDelayMap`).
+Arrivals carry a busy computer's scheduling and, after a (re)connection, the decoder's
+backlog. A source's own timestamps (V4L2's buffer time, an RTP presentation time) keep the
+true intervals and are mapped onto the monotonic clock by the least delay seen
+(:class:`LeastDelayMap`). Some sources have no clock or a made-up one (FFmpeg numbers MJPEG
+over HTTP at 25/s whatever the rate): :class:`SourceClock` judges the source's clock by
+its rate against the arrivals over ``DECIDE_S`` after ``SETTLE_S``; one ``MAX_RATE_ERROR``
+or more away is not the camera's, and the arrivals filtered on the frame interval
+(:class:`ArrivalFilter`) take its place (``clock``: ``source`` or ``arrival``).
 
-Some sources have no clock, or a made-up one: FFmpeg numbers the frames of an MJPEG
-stream over HTTP at 25 per second whatever their rate (DESIGN.md "Camera sources").
-:class:`SourceClock` judges the source's clock by its rate against the arrivals (the
-slope of the least-delay line of arrival against source time, :func:`least_delay_line`)
-over ``DECIDE_S`` after the first ``SETTLE_S`` (a connection's backlog); one that runs
-``MAX_RATE_ERROR`` or more away is not the camera's (issue 31), and the arrival times
-filtered on the frame interval (:class:`ArrivalFilter`) take its place: ``clock`` says
-which (``source`` or ``arrival``).
-
-The least-delay line is the linear-programming skew estimate of Moon, Skelly & Towsley,
-"Estimation and removal of clock skew from network delay measurements" (INFOCOM 1999):
-the line below every (send, receive) point that minimises the sum of the delays above it,
-an edge of the points' lower convex hull. Jitter, a late frame and a backlog lie above it
-and move it not at all.
+The rate is the slope of :func:`least_delay_line`, the linear-programming skew estimate of
+Moon, Skelly & Towsley, "Estimation and removal of clock skew from network delay
+measurements" (INFOCOM 1999): the line below every point that minimises the sum of the
+delays above it. Jitter, a late frame and a backlog lie above it and move it not at all.
 """
 
 from __future__ import annotations
