@@ -16,6 +16,7 @@ from companion.runtime.faults import open_planned_source
 from companion.runtime.frame_time import FrameTime, SourceClock, least_delay_line
 from companion.runtime.service_params import ServiceParams
 from companion.runtime.sources import (
+    DECODER_FRAMES,
     SourceError,
     clock_judged,
     clock_of,
@@ -121,7 +122,7 @@ def test_stream_specs_and_their_low_delay_options(tmp_path, monkeypatch):
         open_source(str(sdp), CameraParams(), svc)
     sdp.write_text("v=0\n")
     src = open_source(str(sdp), CameraParams(), svc)
-    assert not src.is_file and hidden_delay_s(src) == pytest.approx(1 / 30 + 0.02)
+    assert not src.is_file and hidden_delay_s(src) == pytest.approx(DECODER_FRAMES / 30 + 0.02)
     assert hidden_delay_s(open_source("http://h/video.mjpg", CameraParams(), svc)) < 0.01
     assert hidden_delay_s(open_planned_source("synthetic:clear?faults=black@1-2",
                                               CameraParams(), svc)) == 0.0

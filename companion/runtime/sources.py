@@ -299,6 +299,11 @@ def clock_judged(source: object, t: float) -> bool:
 # A camera's own encoder adds its delay to these; V4L2's buffer time is the capture's.
 H264_HIDDEN_S = 0.02
 MJPEG_HIDDEN_S = 0.003
+# Frames the H.264 decoder holds: one with a single decoder thread (OpenCV 4.7+'s
+# CAP_PROP_N_THREADS); OpenCV 4.6 (Debian's, the vehicle's) gives FFmpeg one frame thread
+# per CPU, each holding a frame one interval more, and takes no option against it
+# (measured on 2 cores: RTSP p50 174 ms against 106-128 with one thread).
+DECODER_FRAMES = 1 if hasattr(cv2, "CAP_PROP_N_THREADS") else min(os.cpu_count() or 1, 16)
 
 
 def hidden_delay_s(source: object) -> float:
@@ -311,7 +316,7 @@ def hidden_delay_s(source: object) -> float:
         return 0.0
     if target.lower().startswith(("http://", "https://")):
         return MJPEG_HIDDEN_S
-    return 1.0 / max(source.fps, 1.0) + H264_HIDDEN_S
+    return DECODER_FRAMES / max(source.fps, 1.0) + H264_HIDDEN_S
 
 
 def is_simulated(spec: str) -> bool:
