@@ -159,8 +159,7 @@ class Service:
                     # wrong; held closed, and not processed, until it is judged.
                     last_frame_t = now
                     state = JUDGING
-                    self.bridge.submit(_closed_estimate(frame.t, frame.index, reset_counter))
-                    self.bridge.set_health(False, state)
+                    self._hold_closed(frame.t, frame.index, reset_counter, state)
                     if self.web is not None:
                         self.web.state = state
                 elif frame is not None:
@@ -194,8 +193,7 @@ class Service:
                                  self.source.name, svc.mavlink)
                 elif now - last_frame_t > svc.frame_timeout_s:
                     state = "camera lost" if not self.capture.stats.finished else "end of video"
-                    self.bridge.submit(_closed_estimate(now, -1, reset_counter))
-                    self.bridge.set_health(False, state)
+                    self._hold_closed(now, -1, reset_counter, state)
                     if self.capture.stats.finished:
                         break
                 if self.web is not None:
@@ -230,6 +228,11 @@ class Service:
     def _pipeline_alive(self, now: float, got_frame: bool) -> bool:
         """Watchdog condition: frames flow, or the capture thread is visibly retrying."""
         return got_frame or (self.capture.stats.lost and self.capture.alive(now))
+
+    def _hold_closed(self, t: float, index: int, reset_counter: int, state: str) -> None:
+        """The gate closed: a closed estimate for time ``t`` and the link unhealthy."""
+        self.bridge.submit(_closed_estimate(t, index, reset_counter))
+        self.bridge.set_health(False, state)
 
     @staticmethod
     def _state(est: Estimate, reason: str, nav_allowed: bool = True) -> str:

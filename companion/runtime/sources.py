@@ -6,9 +6,9 @@ frame rate, as a camera would deliver it, unless the service runs ``--fast``.
 
 A network stream (``rtsp://``, an ``.sdp`` file of RTP/UDP, ``http://``, ``udp://`` ...)
 goes through OpenCV's FFmpeg reader with low-delay options (:func:`stream_options`):
-no input buffering of RTP and UDP, one decoder thread (FFmpeg's frame threads hold each
-frame back by one interval per extra thread: 155 ms instead of 89 on a 15 frames/s RTSP
-stream with two cores; a Raspberry Pi 4's four would add three intervals), an SDP file's
+no input buffering of RTP and UDP, one decoder thread where OpenCV 4.7+ allows it
+(FFmpeg's frame threads hold each frame back by one interval per extra thread: 155 ms
+instead of 89 on a 15 frames/s RTSP stream with two cores; see ``DECODER_FRAMES``), an SDP file's
 protocols allowed, and open and read timeouts so that a vanished server is noticed and reopened
 within ``frame_timeout_s`` (FFmpeg's own wait is 30 s). ``rtspt://`` (TCP) and
 ``rtspu://`` (UDP), GStreamer's spellings, choose RTSP's transport; plain ``rtsp://``
@@ -106,17 +106,18 @@ def stream_options(spec: str, service: ServiceParams) -> tuple[str, str, list[in
     the environment appended, so that theirs win) and the open parameters."""
     options = {}
     scheme, sep, rest = spec.partition("://")
-    if spec.lower().endswith(".sdp") or scheme.lower() in ("rtsp", "rtspt", "rtspu", "rtp",
-                                                            "udp"):
+    scheme = scheme.lower()
+    sdp = spec.lower().endswith(".sdp")
+    if sdp or scheme in ("rtsp", "rtspt", "rtspu", "rtp", "udp"):
         # the probe's packets not kept for the decoder: no backlog of ~2 s at each
         # (re)connection (over HTTP or TCP a file's first frames would be lost with them)
         options["fflags"] = "nobuffer"
-    if sep and scheme.lower() in ("rtspt", "rtspu"):
-        options["rtsp_transport"] = "tcp" if scheme.lower() == "rtspt" else "udp"
+    if sep and scheme in ("rtspt", "rtspu"):
+        options["rtsp_transport"] = "tcp" if scheme == "rtspt" else "udp"
         spec = "rtsp://" + rest
-    elif sep and scheme.lower() == "rtsp":
+    elif sep and scheme == "rtsp":
         options["rtsp_flags"] = "prefer_tcp"
-    if spec.lower().endswith(".sdp"):
+    if sdp:
         options["protocol_whitelist"] = "file,udp,rtp"
     text = "|".join(f"{k};{v}" for k, v in options.items())
     user = os.environ.get(_ENV, "")
@@ -165,7 +166,6 @@ class VideoCaptureSource:
         self._cap: cv2.VideoCapture | None = None
         self._clock: FrameClock | None = None
         self._source_clock = SourceClock()
-        self._logged = False  # the judgement of its clock
         self.judged_t = -math.inf  # frames from this capture time on carry the judged clock
 
     def open(self) -> None:
@@ -212,8 +212,7 @@ class VideoCaptureSource:
         sc = self._source_clock
         stamp = sc.stamp(1e-3 * self._cap.get(cv2.CAP_PROP_POS_MSEC), time.monotonic())
         self.last_t, self.last_t_camera = stamp.t, stamp.t_camera
-        if sc.decided and not self._logged:
-            self._logged = True
+        if sc.decided and self.judged_t == -math.inf:  # logged once
             self.judged_t = stamp.t
             log.info("%s: clock=%s: %s; frame times from %s", self.name, sc.clock,
                      "no timestamps" if math.isnan(sc.rate) else
@@ -276,10 +275,15 @@ class SyntheticSource:
         pass
 
 
+def _unwrapped(source: object) -> object:
+    """The source a FaultySource (companion.runtime.faults) wraps, or the source."""
+    return getattr(source, "inner", source)
+
+
 def clock_of(source: object) -> str:
     """What a source's frame times come from: ``arrival`` for a live stream whose own
     clock is not the camera's (:mod:`companion.runtime.frame_time`), else ``source``."""
-    source = getattr(source, "inner", source)  # a FaultySource
+    source = _unwrapped(source)
     return getattr(source, "clock", "source")
 
 
@@ -287,7 +291,7 @@ def clock_judged(source: object, t: float) -> bool:
     """Whether the frame captured at ``t`` carries a judged clock: always but for a live
     stream's first seconds, until :class:`SourceClock` has judged its clock (the gate is
     held closed meanwhile: the frames may carry a made-up one)."""
-    source = getattr(source, "inner", source)  # a FaultySource
+    source = _unwrapped(source)
     judged = getattr(source, "judged", None)
     return judged is None or judged(t)
 
@@ -309,7 +313,7 @@ DECODER_FRAMES = 1 if hasattr(cv2, "CAP_PROP_N_THREADS") else min(os.cpu_count()
 def hidden_delay_s(source: object) -> float:
     """The part of a source's capture-to-message latency its frame times leave out:
     ``VISO_DELAY_MS`` is the status line's ``latency_ms_p50`` plus this (``viso_delay_ms``)."""
-    source = getattr(source, "inner", source)  # a FaultySource
+    source = _unwrapped(source)
     target = getattr(source, "target", None)
     if not isinstance(target, str) or getattr(source, "is_file", True) or \
             not is_stream(target):
