@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from companion.config import Config, ConfigError, dump_toml, load_config
+from companion.runtime.cpu_quota import QuotaUnavailable
 
 EXIT_CONFIG = 2
 
@@ -217,6 +218,20 @@ def _add_calibrate(sub) -> None:
     las.set_defaults(func=cmd_calibrate)
 
 
+def _enter_cpu_quota(percent: float) -> None:
+    """``--cpu-quota``: the process (every thread, and children) on ``percent`` of one
+    core from here on (:mod:`companion.runtime.cpu_quota`)."""
+    from companion.runtime import cpu_quota
+
+    cpu_quota.enter(percent)
+
+
+def _add_cpu_quota(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--cpu-quota", type=float, metavar="PERCENT",
+                        help="run under a cgroup CPU quota of PERCENT of one core (25: a "
+                        "Raspberry Pi 4 core's worth of a recent PC; needs root)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="companion", description=__doc__)
     parser.add_argument("--verbose", "-v", action="store_true", help="more log output")
@@ -236,6 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="process video files / the synthetic scene as fast as possible")
     run.add_argument("--web", metavar="HOST:PORT",
                      help="serve the commissioning page here ([web] listen; empty for none)")
+    _add_cpu_quota(run)
     run.set_defaults(func=cmd_run)
 
     rp = sub.add_parser("replay", help="run the pipeline over a video, one CSV row a frame")
@@ -246,6 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--web", metavar="HOST:PORT",
                     help="serve the commissioning page over the recording, at its frame "
                     "rate, pausable, until Ctrl-C")
+    _add_cpu_quota(rp)
     rp.set_defaults(func=cmd_replay)
 
     sim = sub.add_parser("simulate", help="write a synthetic scenario with its ground truth")
@@ -284,6 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="scene family when --scenarios is not given: 1 (the scenes the "
                        "pipeline was tuned on: the bench as it was), 2 (issue 15's unseen "
                        "scenes, needs the extra 'scenes'), all (default)")
+    _add_cpu_quota(bench)
     bench.set_defaults(func=cmd_bench)
     _add_calibrate(sub)
     return parser
@@ -299,8 +317,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     setup_logging(args.verbose)
     try:
+        if getattr(args, "cpu_quota", None) is not None:
+            _enter_cpu_quota(args.cpu_quota)
         return args.func(args)
-    except ConfigError as e:
+    except (ConfigError, QuotaUnavailable) as e:
         print(f"companion: {e}", file=sys.stderr)
         return EXIT_CONFIG
     except ModuleNotFoundError as e:

@@ -22,7 +22,7 @@ import numpy as np
 
 from companion.bench.traces import STAGES, LineTrace, PeerTrace, ScenarioRun
 
-PIPELINE_FPS_TARGET = 200.0
+PIPELINE_FPS_TARGET = 250.0
 TOKEN_VS_DIS_TARGET = 2.0
 TOKEN_STAGES = ("lasers", "tokens", "motion")
 OURS = ("ours", "tokens", "rate")  # the fused estimate and the raw channels it fuses
@@ -279,13 +279,17 @@ def _stage_ms(m: Metrics, column: str) -> float:
     return m.stage_ms[column]
 
 
-def targets(per_scenario: list[Metrics], overall: Metrics) -> list[tuple[bool, str]]:
-    """The three targets of the bench, each (met, explanation)."""
+def targets(per_scenario: list[Metrics], overall: Metrics, cpu_quota: float | None = None
+            ) -> list[tuple[bool, str]]:
+    """The three targets of the bench, each (met, explanation); under a CPU quota the
+    frame rate's target is its share of the one-core target."""
     out = []
     fps = {m.name: m.velocity["ours"].fps for m in per_scenario}
     worst = min(fps, key=lambda k: fps[k] if math.isfinite(fps[k]) else -1.0)
-    out.append((all(f >= PIPELINE_FPS_TARGET for f in fps.values()),
-                f"whole pipeline >= {PIPELINE_FPS_TARGET:.0f} frames/s on one core: "
+    share = 1.0 if cpu_quota is None else cpu_quota / 100.0
+    where = "on one core" if cpu_quota is None else f"on {cpu_quota:g} % of one core"
+    out.append((all(f >= share * PIPELINE_FPS_TARGET for f in fps.values()),
+                f"whole pipeline >= {share * PIPELINE_FPS_TARGET:.0f} frames/s {where}: "
                 f"{overall.velocity['ours'].fps:.0f} overall, worst {worst} {fps[worst]:.0f}"))
     ratios = {m.name: m.velocity["tokens"].fps / m.velocity["dis"].fps for m in per_scenario}
     worst = min(ratios, key=lambda k: ratios[k] if math.isfinite(ratios[k]) else -1.0)
@@ -388,8 +392,9 @@ def scene_targets(per_scenario: list[Metrics]) -> str:
     return "".join(lines)
 
 
-def render(runs: list[ScenarioRun]) -> str:
-    """The whole report: accuracy table, timing table and the targets."""
+def render(runs: list[ScenarioRun], cpu_quota: float | None = None) -> str:
+    """The whole report: accuracy table, timing table and the targets; ``cpu_quota``:
+    the percentage of one core the bench ran on (``--cpu-quota``), None for a whole one."""
     per = [metrics(r) for r in runs]
     overall = metrics(pooled(runs))
     rows = per + [overall] if len(per) > 1 else per
@@ -406,14 +411,17 @@ def render(runs: list[ScenarioRun]) -> str:
         f"are ours (line_ok); line peers ({', '.join(per[0].line_peers) or 'none'}) are "
         "given the true altitude and true image_usable, roll/pitch/slope ignored.\n\n",
         accuracy_table(rows),
-        "\n## Speed (one OpenCV thread)\n\n",
+        "\n## Speed (one OpenCV thread"
+        + ("" if cpu_quota is None else f", under a CPU quota of {cpu_quota:g} % of one core")
+        + ")\n\n",
         timing_table(rows),
         "\npeak RSS (getrusage) is the whole process, the synthetic renderer included: "
         f"building the first scene raised it from {runs[0].scene_rss_mb[0]:.0f} to "
         f"{runs[0].scene_rss_mb[1]:.0f} MB.\n",
         "\n## Targets\n\n",
     ]
-    parts += [f"- {'MET' if ok else 'MISSED'}: {text}\n" for ok, text in targets(per, overall)]
+    parts += [f"- {'MET' if ok else 'MISSED'}: {text}\n"
+              for ok, text in targets(per, overall, cpu_quota)]
     parts += ["\n## Scene targets (issue 15, "
               + ("camera-only" if runs[0].camera_only else "with attitude") + ")\n\n",
               scene_targets(per)]

@@ -221,7 +221,8 @@ def main(args: argparse.Namespace) -> int:
     for title, runs in groups:
         if len(groups) > 1:
             sys.stdout.write(f"# Scenes of {title}\n\n")
-        sys.stdout.write(report.render(runs) + ("\n" if len(groups) > 1 else ""))
+        sys.stdout.write(report.render(runs, getattr(args, "cpu_quota", None))
+                         + ("\n" if len(groups) > 1 else ""))
     web_frames = int(getattr(args, "web_frames", min(n_frames, 50)))
     if web_frames >= 2:
         from companion.web.bench import measure, render
