@@ -49,6 +49,7 @@ class VisionSensor:
         self._rates_prev: tuple[float, float, float] | None = None
         self.token_pairs = np.zeros((0, 2, 2))  # last frame's matched tokens (previous, now)
         self._image_rates: tuple[float, float, float] | None = None  # tokens', from the image
+        self.shed_rate = False  # the line template's velocity not computed (load shedding)
 
     def _timed(self, stage: str, fn, *args, **kwargs):
         t0 = time.perf_counter()
@@ -86,11 +87,12 @@ class VisionSensor:
         # Camera-only, the line template is derotated by the turn the tokens measured on
         # the last frame (the tokens come after it; a turn changes little in a frame).
         line_rates = rates if rates is not None else self._image_rates
-        if verdict.pattern_present:
+        if verdict.pattern_present and not self.shed_rate:
             rate = self._timed("rate", self.rate.update, image, line, altitude, dt,
                                rates=line_rates)
         else:
             rate = LineRate(ok=False)
+        if not verdict.pattern_present:
             line = LineFix(ok=False)
 
         exclude = [p for p in alt.spots_px if np.all(np.isfinite(p))]

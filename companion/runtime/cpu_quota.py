@@ -114,11 +114,3 @@ def leave(quota: CpuQuota, pid: int | None = None) -> None:
     except OSError:
         pass  # still has members; the kernel keeps an empty group harmlessly
 
-
-def throttled_us(quota: CpuQuota) -> int:
-    """Time the group was held back so far, microseconds (``cpu.stat``)."""
-    text = (quota.path / "cpu.stat").read_text()
-    fields = dict(line.split() for line in text.splitlines() if line.strip())
-    if "throttled_usec" in fields:
-        return int(fields["throttled_usec"])
-    return int(fields.get("throttled_time", 0)) // 1000

@@ -23,6 +23,7 @@ from companion.follow import FollowController
 from companion.pipeline import Pipeline
 from companion.runtime.capture import Capture
 from companion.runtime.faults import open_planned_source
+from companion.runtime.load_shed import LoadShedder, shed_token_params
 from companion.runtime.recording import Recorder
 from companion.runtime.sdnotify import Notifier
 from companion.runtime.sitl_source import SitlSource, csv_path_for
@@ -101,6 +102,7 @@ class Service:
         self.recorder = Recorder(Path(svc.record_dir), config) if svc.record_dir else None
         self.notifier = Notifier()
         self.latency = LatencyWindow()
+        self.shedder = LoadShedder(svc)
         self.processed = 0
         self.skipped = 0
         self.web = None
@@ -164,6 +166,7 @@ class Service:
                         self.web.state = state
                 elif frame is not None:
                     last_frame_t = now
+                    busy_from = time.perf_counter()
                     attitude = self.bridge.attitude_at(frame.t)
                     m, est = self.pipeline.process(frame, attitude)
                     if not m.verdict.image_usable and m.verdict.reason.startswith("corrupt"):
@@ -184,6 +187,8 @@ class Service:
                     if self.web is not None:
                         self.web.state = state
                         self.web.publish(self.pipeline, frame, m, est, now_latency)
+                    if self.shedder.update(time.perf_counter() - busy_from, time.monotonic()):
+                        self._shed(self.shedder.shed)
                     self.bridge.set_health((est.speed_ok or est.altitude_ok)
                                            and self.bridge.nav_allowed(), state)
                     if not ready:
@@ -225,6 +230,17 @@ class Service:
             log.info("stopped after %d frames", self.processed)
         return 0
 
+    def _shed(self, shed: tuple[str, ...]) -> None:
+        """Apply the shed steps (:mod:`companion.runtime.load_shed`) to the stages."""
+        sensor = self.pipeline.sensor
+        sensor.tokens.params = shed_token_params(shed, self.config.tokens)
+        sensor.tokens.keep_at_most(sensor.tokens.params.max_tokens)
+        if "line_rate" in shed and not sensor.shed_rate:
+            sensor.rate.reset()  # its template would be stale when restored
+        sensor.shed_rate = "line_rate" in shed
+        if self.web is not None:
+            self.web.shed_page = "page" in shed
+
     def _pipeline_alive(self, now: float, got_frame: bool) -> bool:
         """Watchdog condition: frames flow, or the capture thread is visibly retrying."""
         return got_frame or (self.capture.stats.lost and self.capture.alive(now))
@@ -255,6 +271,7 @@ class Service:
             f"viso_delay_ms={p50 + 1e3 * hidden_delay_s(self.source):.0f} "
             f"state=\"{state}\" dropped={cs.dropped} skipped={self.skipped} "
             f"camera={'lost' if cs.lost else 'ok'} clock={clock_of(self.source)} "
+            f"shed={','.join(self.shedder.shed) or '-'} "
             f"link={'up' if st.get('link_up') else 'down'} "
             f"sent={sent_s or '-'}"
         )

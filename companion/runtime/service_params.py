@@ -49,6 +49,18 @@ class ServiceParams:
         1, "OpenCV worker threads for the vision pipeline (0 = OpenCV's default)", lo=0,
         hi=64,
     )
+    shed_load: bool = param(
+        True, "when the loop is busy more than shed_above of the time, shed work in the "
+        "documented order (the page's overlays, then fewer tokens, then the line "
+        "template's velocity) instead of dropping frames; restored when it calms down"
+    )
+    shed_above: float = param(
+        0.9, "share of the wall time the loop spends on frames above which one more step "
+        "is shed (per second)", lo=0.1, hi=1.0,
+    )
+    restore_below: float = param(
+        0.6, "... below which, for 5 s, the last step shed is restored", lo=0.0, hi=1.0,
+    )
     allow_simulated_on_real: bool = param(
         False, "let a simulated camera (synthetic, sitl, a video file) feed an autopilot "
         "that is not a simulator (sends no SIM_STATE); off, navigation messages are "
@@ -62,3 +74,5 @@ class ServiceParams:
     def __post_init__(self) -> None:
         if self.reopen_backoff_max_s < self.reopen_backoff_min_s:
             raise ValueError("reopen_backoff_max_s must be >= reopen_backoff_min_s")
+        if self.restore_below >= self.shed_above:
+            raise ValueError("restore_below must be < shed_above")

@@ -237,6 +237,11 @@ class TokenTracker:
         """Current token centres (pixels), (N, 2)."""
         return self._pos.copy()
 
+    def keep_at_most(self, n: int) -> None:
+        """Drop all but the ``n`` longest-tracked tokens (load shedding)."""
+        self._pos, self._vel, self._snowy = self._pos[:n], self._vel[:n], self._snowy[:n]
+        self._age, self._templates = self._age[:n], self._templates[:n]
+
     def _filters(self) -> tuple[int, int]:
         """Opening and high-pass sizes now in use: off in water without caustics."""
         p = self.params

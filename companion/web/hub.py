@@ -23,6 +23,7 @@ from companion.pipeline import Pipeline
 from companion.types import Estimate, Frame, Measurement
 
 HISTORY_S = 60.0
+SHED_PAGE_HZ = 2.0
 HISTORY_ROWS = 60 * 120  # enough for 60 s at 120 frames/s
 # per-frame history columns; stage times are per frame, milliseconds
 COLUMNS = ("t", "u", "v", "altitude", "line_offset", "line_angle", "latency_ms",
@@ -74,6 +75,9 @@ class WebHub:
         self.downloads: dict[str, Callable[[], Path | None]] = {}  # name -> latest file
         self.paused = threading.Event()  # replay only: the loop holds the current frame
         self.changes: queue.SimpleQueue[Change] = queue.SimpleQueue()
+        # the loop sheds the page's cost first (companion.runtime.load_shed): images at
+        # SHED_PAGE_HZ, without overlays
+        self.shed_page = False
         self._stage_prev: dict[str, float] = {}
 
     # --- the loop's side --------------------------------------------------------------

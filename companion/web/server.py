@@ -27,7 +27,7 @@ from companion.config import ConfigError, dump_toml
 from companion.vision.camera import CameraModel
 from companion.web import overlay, tuning
 from companion.web.files import FileRefused, confined
-from companion.web.hub import Change, WebHub
+from companion.web.hub import SHED_PAGE_HZ, Change, WebHub
 from companion.web.params import is_loopback, parse_listen
 
 log = logging.getLogger("companion.web")
@@ -146,12 +146,15 @@ class WebServer:
                 if state["series"]["t"]:
                     last_t = state["series"]["t"][-1]
                 await ws.send_str(json.dumps(state, allow_nan=False))
+                shed = self.hub.shed_page
                 if snap is not None and snap.frame.index != last_index:
                     last_index = snap.frame.index
-                    await ws.send_bytes(overlay.jpeg(overlay.draw(snap, self._cam())))
+                    image = snap.frame.image if shed else overlay.draw(snap, self._cam())
+                    await ws.send_bytes(overlay.jpeg(image))
                 else:
                     shown.set()  # no new image: nothing to wait for
-                await asyncio.sleep(max(0.0, self.period - (loop.time() - t0)))
+                period = max(self.period, 1.0 / SHED_PAGE_HZ) if shed else self.period
+                await asyncio.sleep(max(0.0, period - (loop.time() - t0)))
         except ConnectionError:
             pass
         finally:

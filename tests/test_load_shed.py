@@ -1,0 +1,118 @@
+"""Budget mode (issue 34): the CPU quota's cgroup and the order in which work is shed."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from companion.config import load_config
+from companion.runtime import cpu_quota
+from companion.runtime.load_shed import STEPS, LoadShedder, shed_token_params, token_limit
+
+
+def _drive(shedder: LoadShedder, duty: float, seconds: float, t: float,
+           interval: float = 1 / 30) -> tuple[float, list[tuple[float, int]]]:
+    """Frames every ``interval`` with the loop busy ``duty`` of it; the level changes."""
+    changes = []
+    for _ in range(round(seconds / interval)):
+        t += interval
+        if shedder.update(duty * interval, t):
+            changes.append((round(t, 2), shedder.level))
+    return t, changes
+
+
+def test_overload_sheds_one_step_a_second_in_order_and_calm_restores_them():
+    shedder = LoadShedder(load_config(None).service)
+    t, changes = _drive(shedder, 0.5, 3.0, 0.0)
+    assert changes == [] and shedder.shed == ()
+    t, changes = _drive(shedder, 0.97, 6.0, t)
+    assert [lvl for _, lvl in changes] == [1, 2, 3, 4]
+    steps = [b - a for (a, _), (b, _) in zip(changes, changes[1:], strict=False)]
+    assert all(0.9 <= s <= 1.1 for s in steps), changes
+    assert shedder.shed == STEPS == ("page", "tokens24", "tokens16", "line_rate")
+    # between the two thresholds nothing moves
+    t, changes = _drive(shedder, 0.75, 10.0, t)
+    assert changes == []
+    # calm: one step back per 5 s, the last shed first
+    t, changes = _drive(shedder, 0.3, 21.0, t)
+    assert [lvl for _, lvl in changes] == [3, 2, 1, 0]
+    steps = [b - a for (a, _), (b, _) in zip(changes, changes[1:], strict=False)]
+    assert all(4.9 <= s <= 5.3 for s in steps), changes  # windows end on frames
+
+
+def test_a_frame_that_takes_longer_than_a_second_counts_as_its_whole_duty():
+    shedder = LoadShedder(load_config(None).service)
+    assert shedder.update(1.5, 1.5)  # one frame, 1.5 s busy: duty 1.0
+    assert shedder.duty == pytest.approx(1.0) and shedder.level == 1
+
+
+def test_shedding_off_keeps_every_stage():
+    config = load_config(None).replace("service", shed_load=False)
+    shedder = LoadShedder(config.service)
+    _drive(shedder, 1.0, 5.0, 0.0)
+    assert shedder.level == 0 and shedder.duty == pytest.approx(1.0)
+
+
+def test_token_limits_follow_the_shed_steps():
+    tokens = load_config(None).tokens
+    assert shed_token_params((), tokens) is tokens
+    assert shed_token_params(("page",), tokens) is tokens
+    fewer = shed_token_params(STEPS[:2], tokens)
+    assert (fewer.max_tokens, fewer.spawn_interval) == (24, 2 * tokens.spawn_interval)
+    assert token_limit(STEPS, tokens.max_tokens) == 16
+    assert token_limit(STEPS, 10) == 10  # a configured limit below the steps' stays
+
+
+def test_thresholds_must_leave_a_band():
+    from companion.config import ConfigError
+
+    with pytest.raises((ConfigError, ValueError)):
+        load_config(None).replace("service", shed_above=0.5, restore_below=0.6)
+
+
+def _writable_cpu_controller() -> str | None:
+    if os.geteuid() != 0:
+        return "needs root to create a cgroup"
+    if not cpu_quota._mounts(cpu_quota.CGROUP_ROOT):
+        return "no cgroup CPU controller (v2 cpu.max or v1 cpu.cfs_quota_us) on this machine"
+    return None
+
+
+@pytest.mark.skipif(_writable_cpu_controller() is not None,
+                    reason=_writable_cpu_controller() or "")
+def test_quota_holds_a_busy_process_to_its_share_and_the_group_goes_at_exit():
+    code = (
+        "import time, sys\n"
+        "from companion.runtime import cpu_quota\n"
+        "q = cpu_quota.enter(25)\n"
+        "print(q.path, q.version, q.quota_us, flush=True)\n"
+        "t0, c0 = time.monotonic(), time.process_time()\n"
+        "while time.monotonic() - t0 < 2.0: pass\n"
+        "share = (time.process_time() - c0) / (time.monotonic() - t0)\n"
+        "mine = q.path.name in open('/proc/self/cgroup').read()\n"
+        "print(share, mine)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True).stdout.split()
+    path, version, quota, share, inside = out
+    assert int(quota) == 2500  # of a 10 ms period
+    assert float(share) <= 0.30, share  # 25 % of a core, never more
+    assert inside == "True"  # the kernel lists the process in the group
+    assert not os.path.exists(path), "the cgroup outlived its process"
+
+
+def test_quota_out_of_range_is_one_line():
+    with pytest.raises(cpu_quota.QuotaUnavailable, match="out of range"):
+        cpu_quota.quota_us(0.0)
+
+
+def test_cli_quota_error_is_one_line_exit_2(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "companion", "replay", "none.avi",
+                           "--config", "none.toml", "--cpu-quota", "-5"],
+                          capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0, proc.stderr
+    assert "CPU quota of -5 % is out of range" in proc.stderr
