@@ -60,7 +60,7 @@ class LatencyWindow:
         return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
-def _closed_estimate(t: float, index: int, reset_counter: int) -> Estimate:
+def closed_estimate(t: float, index: int, reset_counter: int) -> Estimate:
     nan = float("nan")
     return Estimate(
         index=index, t=t, dt=0.0, u=nan, v=nan, altitude_m=nan,
@@ -247,7 +247,7 @@ class Service:
 
     def _hold_closed(self, t: float, index: int, reset_counter: int, state: str) -> None:
         """The gate closed: a closed estimate for time ``t`` and the link unhealthy."""
-        self.bridge.submit(_closed_estimate(t, index, reset_counter))
+        self.bridge.submit(closed_estimate(t, index, reset_counter))
         self.bridge.set_health(False, state)
 
     @staticmethod

@@ -20,10 +20,10 @@ def altitude_rows(path: Path, t0: float, t1: float) -> list[dict]:
 
 
 def run(ardusub: Path, out: Path, message_set: str = "position", instance: int = 5,
-        **_: object) -> TrialResult:
+        **options: object) -> TrialResult:
     result = TrialResult(f"altitude[{message_set}]")
     with Session(ardusub, out, f"altitude-{message_set}", world="slope",
-                 message_set=message_set, instance=instance) as s:
+                 message_set=message_set, instance=instance, **options) as s:
         prepare(s)
         g = s.gcs
         if not g.set_mode("SURFTRAK", timeout=5.0):

@@ -178,11 +178,11 @@ def plot(path: Path, rows: list[dict], track: dict, psi: float, title: str) -> P
 
 
 def run(ardusub: Path, out: Path, message_set: str = "odometry", instance: int = 5,
-        world: str = "default", **_: object) -> TrialResult:
+        world: str = "default", **options: object) -> TrialResult:
     name = f"follow-{world}-{message_set}"
     result = TrialResult(f"follow[{world},{message_set}]")
     with Session(ardusub, out, name, world=world, message_set=message_set,
-                 instance=instance, companion_toml=TOML) as s:
+                 instance=instance, companion_toml=TOML, **options) as s:
         prepare(s)
         g = s.gcs
         time.sleep(2.0)

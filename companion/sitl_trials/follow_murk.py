@@ -11,6 +11,6 @@ from companion.sitl_trials.harness import TrialResult
 
 
 def run(ardusub: Path, out: Path, message_set: str = "odometry", instance: int = 5,
-        **_: object) -> TrialResult:
+        **options: object) -> TrialResult:
     return follow.run(ardusub, out, message_set=message_set, instance=instance,
-                      world="murk_passing")
+                      world="murk_passing", **options)

@@ -32,6 +32,10 @@ HOME = (-35.363262, 149.165237)  # SITL's default SIM_OPOS_LAT / SIM_OPOS_LNG
 # Message sets the trials compare: the companion's [mavlink] keys and the autopilot's
 # EKF3 sources that go with them (see setup-autopilot --messages).
 MESSAGE_SETS = ("odometry", "position")
+# The companion's camera: rendered inside it (--source sitl), or served to it by a process
+# of its own as MJPEG over HTTP or RTSP H.264 (companion.sitl_trials.camera_server).
+CAMERAS = ("sitl", "mjpeg", "rtsp")
+CAMERA_PORT = 8600  # + instance: the served camera's port
 
 
 @dataclass
@@ -229,7 +233,8 @@ class Session:
     def __init__(self, ardusub: Path, out_dir: Path, name: str, world: str = "default",
                  message_set: str = "position", instance: int = 5,
                  sim_params: dict[str, float] | None = None,
-                 companion_toml: str = "") -> None:
+                 companion_toml: str = "", camera: str = "sitl",
+                 cpu_quota: float | None = None) -> None:
         self.ardusub = Path(ardusub)
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -239,6 +244,8 @@ class Session:
         self.instance = instance
         self.sim_params = sim_params or {}
         self.companion_toml = companion_toml
+        self.camera = camera  # CAMERAS: rendered in the companion, or served to it
+        self.cpu_quota = cpu_quota  # the companion's share of one core (--cpu-quota)
         self.tmp = Path(tempfile.mkdtemp(prefix=f"sitl-{name}-"))
         self.procs: list[subprocess.Popen] = []
         self.gcs: GroundStation | None = None
@@ -289,11 +296,30 @@ class Session:
                "odometry": "send_speed_estimate = false\nsend_position_delta = true\n"
                "send_position_estimate = false\n"}[self.message_set]
         cfg.write_text(f"[camera]\nfps = 15.0\n\n[mavlink]\n{mav}\n{self.companion_toml}")
+        source = f"sitl:{self.world}" if self.camera == "sitl" else self._serve_camera(cfg)
+        quota = [] if self.cpu_quota is None else ["--cpu-quota", f"{self.cpu_quota:g}"]
         self.companion_started = time.monotonic()
         self.companion = self._spawn(
             [sys.executable, "-m", "companion", "run", "--config", str(cfg), "--source",
-             f"sitl:{self.world}", "--mavlink", f"tcp:127.0.0.1:{self.port + 2}",
-             "--tlog", str(self.tlog)], "companion.log")
+             source, "--mavlink", f"tcp:127.0.0.1:{self.port + 2}", "--tlog",
+             str(self.tlog), *quota], "companion.log")
+
+    def _serve_camera(self, cfg: Path) -> str:
+        """Start the network camera (:mod:`companion.sitl_trials.camera_server`) on SITL's
+        serial 2 (TCP +3); it writes the truth CSV. Returns the stream's URL."""
+        log = open(self.tmp / "camera.log", "w")  # noqa: SIM115
+        p = subprocess.Popen(
+            [sys.executable, "-m", "companion.sitl_trials.camera_server", "--mavlink",
+             f"tcp:127.0.0.1:{self.port + 3}", "--config", str(cfg), "--world", self.world,
+             "--serve", self.camera, "--port", str(CAMERA_PORT + self.instance),
+             "--csv", str(self.sitl_csv)],
+            cwd=self.tmp, stdout=subprocess.PIPE, stderr=log, text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.procs.append(p)
+        ready = p.stdout.readline().split()
+        if len(ready) != 2 or ready[0] != "READY":
+            raise RuntimeError(f"the camera server did not start: {ready}; see camera.log")
+        return ready[1]
 
     def stop_companion(self) -> None:
         if self.companion is not None and self.companion.poll() is None:
@@ -332,7 +358,7 @@ class Session:
                     p.wait(10)
                 except subprocess.TimeoutExpired:
                     p.kill()
-        for name in ("companion.log", "ardusub.log", "setup.log"):
+        for name in ("companion.log", "ardusub.log", "setup.log", "camera.log"):
             if (self.tmp / name).exists():
                 shutil.copy(self.tmp / name, self.out / f"{self.name}.{name}")
         shutil.rmtree(self.tmp, ignore_errors=True)

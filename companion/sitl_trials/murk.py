@@ -26,10 +26,10 @@ DISTANCE_M = 20.0
 
 
 def run(ardusub: Path, out: Path, message_set: str = "position", instance: int = 5,
-        **_: object) -> TrialResult:
+        **options: object) -> TrialResult:
     result = TrialResult(f"murk[{message_set}]")
     with Session(ardusub, out, f"murk-{message_set}", world="murk", message_set=message_set,
-                 instance=instance) as s:
+                 instance=instance, **options) as s:
         prepare(s)
         g = s.gcs
         time.sleep(2.0)

@@ -11,10 +11,10 @@ TARGET_S = 5.0
 
 
 def run(ardusub: Path, out: Path, message_set: str = "position", instance: int = 5,
-        **_: object) -> TrialResult:
+        **options: object) -> TrialResult:
     result = TrialResult(f"readiness[{message_set}]")
     with Session(ardusub, out, f"readiness-{message_set}", message_set=message_set,
-                 instance=instance) as s:
+                 instance=instance, **options) as s:
         readiness = prepare(s, poshold_wait_s=60.0)
         shown = readiness if math.isfinite(readiness) else 999.0  # never accepted
         result.figures.append(Figure("arming → POSHOLD accepted", shown, TARGET_S, "s"))

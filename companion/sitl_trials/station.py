@@ -24,10 +24,10 @@ CURRENT = {"SIM_WIND_SPD": 0.2, "SIM_WIND_DIR": 90.0}  # from the east (ArduPilo
 
 
 def run(ardusub: Path, out: Path, message_set: str = "position", instance: int = 5,
-        **_: object) -> TrialResult:
+        **options: object) -> TrialResult:
     result = TrialResult(f"station[{message_set}]")
     with Session(ardusub, out, f"station-{message_set}", message_set=message_set,
-                 instance=instance) as s:
+                 instance=instance, **options) as s:
         readiness = prepare(s)
         g = s.gcs
         if not math.isfinite(readiness):

@@ -49,10 +49,10 @@ def figures(samples, t0: float, t1: float, distance: float, result: TrialResult)
 
 
 def run(ardusub: Path, out: Path, message_set: str = "position", instance: int = 5,
-        **_: object) -> TrialResult:
+        **options: object) -> TrialResult:
     result = TrialResult(f"transect[{message_set}]")
     with Session(ardusub, out, f"transect-{message_set}", message_set=message_set,
-                 instance=instance) as s:
+                 instance=instance, **options) as s:
         prepare(s)
         g = s.gcs
         time.sleep(3.0)
