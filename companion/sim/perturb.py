@@ -122,6 +122,34 @@ def sensor(img: np.ndarray, rng: np.random.Generator, sigma: float, gamma: float
     return out
 
 
+class NoiseBank:
+    """:func:`sensor`'s noise (``gamma`` 1) drawn once, each frame's taken from it at a
+    random offset: two passes over the image and no random numbers per frame.
+
+    ``sensor``'s ``img (1 - 127.5 k/256) + img b k/256 - 63.75 k + 0.5 k b`` (``b`` uniform
+    bytes, ``k = sigma / 73.9``) is ``img (1 + n/256) + n/2`` with ``n = k (b - 127.5)``:
+    the bank holds ``1 + n/256`` and ``n/2`` for twice a frame's values; frame noise
+    is the ``size`` values from a random flat offset (a shift of hundreds of rows and a
+    fraction of a pixel from any other frame's: no pattern moving with the image).
+    """
+
+    def __init__(self, shape: tuple[int, ...], sigma: float, seed: int) -> None:
+        self.shape = tuple(shape)
+        self.size = int(np.prod(shape))
+        b = np.random.default_rng([seed, 11]).integers(0, 256, 2 * self.size, np.uint8)
+        n = (np.float32(sigma / 73.9) * (b.astype(np.float32) - np.float32(127.5)))
+        self._gain = 1.0 + n / np.float32(256.0)
+        self._offset = 0.5 * n
+
+    def sensor(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """``img`` (float32, overwritten) with noise, quantised to BGR uint8."""
+        o = int(rng.integers(0, self.size + 1))
+        gain = self._gain[o : o + self.size].reshape(self.shape)
+        cv2.multiply(img, gain, dst=img)
+        return cv2.add(img, self._offset[o : o + self.size].reshape(self.shape),
+                       dtype=cv2.CV_8U)
+
+
 def murk_image(kind: str, shape: tuple[int, int], rng: np.random.Generator,
                haze_bgr: tuple[float, float, float]) -> np.ndarray:
     """A frame with nothing usable: near-uniform haze, blackout or whiteout, BGR uint8."""

@@ -34,6 +34,7 @@ BAND_BGR = np.array([235.0, 240.0, 240.0], np.float32)  # white tape bands
 BAND_WIDTH_FACTOR = 1.15  # bands wrap around the rope, a little wider than it
 LIGHT_SIGMA_PX = 330.0  # angular width of the lamps' beam, in pixels
 NAN = float("nan")
+COMPOSITE_ROWS = 32  # the rope is composited in strips of this many rows
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,69 @@ class _Canvas:
             return canvas
         return cv2.remap(canvas, self.map[..., 0], self.map[..., 1], cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE)
+
+
+def _footprint(M: np.ndarray, size: tuple[int, int], tex_w: int, tex_h: int
+               ) -> tuple[int, int, int, int] | None:
+    """Texel box ``(x, y, w, h)`` holding every texel that bilinear sampling through ``M``
+    (canvas -> texel) reads for a canvas of ``size``; None if the canvas sees the
+    horizon or more than a period.
+
+    The canvas rectangle maps to the convex quadrilateral of its corners' images as long
+    as all four lie in front of the camera (the homogeneous scale is affine in the pixel).
+    """
+    w, h = size
+    c = M @ np.array([[0.0, w - 1.0, 0.0, w - 1.0], [0.0, 0.0, h - 1.0, h - 1.0],
+                      [1.0, 1.0, 1.0, 1.0]])
+    if np.any(c[2] <= 0):
+        return None
+    xy = c[:2] / c[2]
+    lo = np.floor(xy.min(1)).astype(int) - 2  # margin: fixed-point rounding, 2 x 2 taps
+    span = np.ceil(xy.max(1)).astype(int) + 3 - lo
+    if span[0] > tex_w or span[1] > tex_h:
+        return None
+    return int(lo[0]), int(lo[1]), int(span[0]), int(span[1])
+
+
+def _wrap_slices(a: int, n: int, period: int) -> list[slice]:
+    """Indices ``a .. a + n - 1`` modulo ``period`` (``n <= period``), as slices."""
+    a %= period
+    return [slice(a, a + n)] if a + n <= period else [slice(a, period),
+                                                      slice(0, a + n - period)]
+
+
+def _wrapped_crop(tex: np.ndarray, x: int, y: int, w: int, h: int) -> np.ndarray:
+    """``tex[y:y+h, x:x+w]`` of the periodic tile: a view, or a copy across an edge."""
+    rows = _wrap_slices(y, h, tex.shape[0])
+    cols = _wrap_slices(x, w, tex.shape[1])
+    if len(rows) == len(cols) == 1:
+        return tex[rows[0], cols[0]]
+    out = np.empty((h, w, *tex.shape[2:]), tex.dtype)  # block copies (np.concatenate of
+    y = 0  # the strided views costs 20 times as much)
+    for r in rows:
+        x = 0
+        for c in cols:
+            block = tex[r, c]
+            out[y : y + block.shape[0], x : x + block.shape[1]] = block
+            x += block.shape[1]
+        y += block.shape[0]
+    return out
+
+
+def _composite(img: np.ndarray, factor: np.ndarray, mask: np.ndarray, x: int, y: int,
+               colour: np.ndarray) -> None:
+    """``img += (factor colour - img) alpha`` with ``alpha = mask / 255``, the mask's
+    top-left corner at image pixel (x, y); strip by strip over each strip's own bounding
+    box (a slanting rope's box is most of the image)."""
+    for r in range(0, mask.shape[0], COMPOSITE_ROWS):
+        strip = mask[r : r + COMPOSITE_ROWS]
+        sx, sy, w, h = cv2.boundingRect(strip)
+        if w == 0 or h == 0:
+            continue
+        x0, y0 = x + sx, y + r + sy
+        roi = img[y0 : y0 + h, x0 : x0 + w]
+        alpha = strip[sy : sy + h, sx : sx + w, None].astype(np.float32) * np.float32(1 / 255)
+        roi += (factor[y0 : y0 + h, x0 : x0 + w] * colour - roi) * alpha
 
 
 class SyntheticScene:
@@ -220,10 +284,24 @@ class SyntheticScene:
 
     def _warp(self, texture: np.ndarray, H: np.ndarray,
               size: tuple[int, int] | None = None) -> np.ndarray:
-        return cv2.warpPerspective(
-            texture, np.linalg.inv(H), size or self._canvas.size,
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP,
-        )
+        """The periodic ``texture`` seen through ``H`` (texel -> canvas pixel).
+
+        Only the texels the canvas sees are warped, cut out of the tile (a view, or a
+        copy across the period's edge) with ``BORDER_REPLICATE``: OpenCV's
+        ``BORDER_WRAP`` path costs twice as much. Over the whole tile with
+        ``BORDER_WRAP`` when the view spans a period or more (or the horizon).
+        """
+        size = size or self._canvas.size
+        M = np.linalg.inv(H)
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        box = _footprint(M, size, texture.shape[1], texture.shape[0])
+        if box is None:
+            return cv2.warpPerspective(texture, M, size, flags=flags,
+                                       borderMode=cv2.BORDER_WRAP)
+        x, y, w, h = box
+        shift = np.array([[1.0, 0.0, -x], [0.0, 1.0, -y], [0.0, 0.0, 1.0]])
+        return cv2.warpPerspective(_wrapped_crop(texture, x, y, w, h), shift @ M, size,
+                                   flags=flags, borderMode=cv2.BORDER_REPLICATE)
 
     def _seabed_albedo(self, pose: Pose) -> np.ndarray:
         """Warp of the texture level whose texel best matches a pixel's footprint.
@@ -268,18 +346,23 @@ class SyntheticScene:
                    path.points(a, hb)]
         px = self._project_canvas(pose, np.concatenate(outline + corners))
         n = 2 * len(xi)
-        rope = px[:n]
+        rope = px[None, :n]
         bands = px[n:].reshape(4, len(k), 2).transpose(1, 0, 2)
-        for polys, colour in (([rope], ROPE_BGR), (list(bands), BAND_BGR)):
-            mask = np.zeros(img.shape[:2], np.uint8)
-            fixed = [np.round(pp * 16).astype(np.int32) for pp in polys]
-            cv2.fillPoly(mask, fixed, 255, cv2.LINE_AA, shift=4)
-            x, y, w, h = cv2.boundingRect(mask)
-            if w == 0 or h == 0:
+        height, width = img.shape[:2]
+        for polys, colour in ((rope, ROPE_BGR), (bands, BAND_BGR)):
+            if polys.size == 0:
                 continue
-            roi = img[y : y + h, x : x + w]
-            alpha = mask[y : y + h, x : x + w, None].astype(np.float32) * np.float32(1 / 255)
-            roi += (factor[y : y + h, x : x + w] * colour - roi) * alpha
+            fixed = np.round(polys * 16)
+            # The mask covers the outlines' bounding box in the image (+1 px for the
+            # anti-aliased edge), not the whole image.
+            lo = np.maximum(np.floor(fixed.min((0, 1)) / 16) - 1, 0).astype(int)
+            hi = np.minimum(np.ceil(fixed.max((0, 1)) / 16) + 2, (width, height)).astype(int)
+            if np.any(hi <= lo):
+                continue
+            mask = np.zeros((hi[1] - lo[1], hi[0] - lo[0]), np.uint8)
+            cv2.fillPoly(mask, list((fixed - 16 * lo).astype(np.int32, order="C")), 255,
+                         cv2.LINE_AA, shift=4)
+            _composite(img, factor, mask, lo[0], lo[1], colour)
 
     def _lighting(self, pose: Pose, t: float, scale_bgr: np.ndarray) -> np.ndarray:
         """Light per unit albedo reaching each canvas pixel, HxWx3 float32: the lamps'
@@ -351,13 +434,7 @@ class SyntheticScene:
         if pt.blur_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), pt.blur_px * pose.altitude_m)
         img = self._canvas.to_image(img)
-
-        spots_cam = self.laser_points(pose)
-        spots_px = self.model.project(spots_cam)
-        sigma = np.maximum(self.camera.fx * perturb.LASER_DOT_M / spots_cam[:, 2], 1.0)
-        sigma = np.hypot(sigma, pt.blur_px * pose.altitude_m)
-        amp = perturb.LASER_BGR * np.float32(gain * (1.0 - 0.6 * veil))
-        perturb.add_spots(img, spots_px, sigma, amp)
+        self._add_lasers(img, pose, gain, veil)
 
         if pt.exposure_s > 0:
             img = perturb.motion_blur(img, self._image_motion(t, pt.exposure_s))
@@ -365,6 +442,15 @@ class SyntheticScene:
         perturb.marine_snow(img, index, self.seed, pt.marine_snow, pt.snow_drift_px)
         out = perturb.sensor(img, rng, pt.noise_sigma, gamma)
         return (perturb.jpeg(out, pt.jpeg_quality) if pt.jpeg_quality else out), truth
+
+    def _add_lasers(self, img: np.ndarray, pose: Pose, gain: float, veil: float) -> None:
+        """The four laser spots, Gaussian, at their exact (distorted) pixels, in place."""
+        spots_cam = self.laser_points(pose)
+        spots_px = self.model.project(spots_cam)
+        sigma = np.maximum(self.camera.fx * perturb.LASER_DOT_M / spots_cam[:, 2], 1.0)
+        sigma = np.hypot(sigma, self.scenario.perturbations.blur_px * pose.altitude_m)
+        amp = perturb.LASER_BGR * np.float32(gain * (1.0 - 0.6 * veil))
+        perturb.add_spots(img, spots_px, sigma, amp)
 
     def _image_motion(self, t: float, exposure_s: float) -> np.ndarray:
         """Pixel displacement, over the exposure, of the seabed point seen at the centre."""

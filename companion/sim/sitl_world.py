@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -62,7 +63,7 @@ class PolylinePath:
     band_period_m: float = 0.09
     band_length_m: float = 0.03
 
-    @property
+    @cached_property
     def _geometry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         v = np.asarray(self.vertices, float)
         d = np.diff(v, axis=0)
