@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -150,3 +151,27 @@ def test_a_passing_cloud_clears_five_seconds_after_entry():
     assert w.murky(a, 9.6, 0.0, 5.9, entered)
     assert not w.murky(a, 9.6, 0.0, 6.0, entered)  # cleared, though still inside
     assert WORLDS["murk"].murky(a, 9.6, 0.0, 100.0, {})  # the stationary patch stays
+
+
+
+def test_the_fast_frame_is_the_renderers_frame_but_for_its_noise():
+    """SitlScene's frame (light kept per 5 mm of altitude, noise from a bank) differs from
+    render.py's for the same pose as two of render.py's noise draws differ."""
+    from companion.sim.render import SyntheticScene
+
+    cfg = load_config(None)
+    a = Anchor.at(state(yaw=math.radians(90)))
+    scene = SitlScene(WORLDS["default"], a, cfg.camera, cfg.lasers)
+    seabed = WORLDS["default"].seabed(a)
+    north = 0.1 / LOCATION_SCALING_FACTOR
+    for i, alt in enumerate((-2.0, -1.77, -1.55)):  # 1.0, 1.23 (two levels), 1.45 m up
+        pose = sim_pose(state(dlat_e7=north, alt=alt, roll=0.05, pitch=-0.03,
+                              yaw=math.radians(80)), a, seabed)
+        fast, truth = scene.render_pose(i, pose)
+        assert truth.line_visible
+        slow = [SyntheticScene._camera_image(scene, j)[0].astype(np.float32)
+                for j in (i, i + 100)]
+        for d in (fast - slow[0], slow[1] - slow[0]):
+            assert abs(d.mean()) < 0.01  # DN
+            assert np.abs(cv2.blur(d, (15, 15))).mean() < 0.11  # nothing but noise
+            assert 1.8 < d.std() < 1.9  # two draws of 1.5 DN (0.5 + I/256)

@@ -288,7 +288,7 @@ class Session:
                "send_position_estimate = true\n",
                "odometry": "send_speed_estimate = false\nsend_position_delta = true\n"
                "send_position_estimate = false\n"}[self.message_set]
-        cfg.write_text(f"[camera]\nfps = 15.0\n\n[mavlink]\n{mav}\n{self.companion_toml}")
+        cfg.write_text(f"[mavlink]\n{mav}\n{self.companion_toml}")
         self.companion_started = time.monotonic()
         self.companion = self._spawn(
             [sys.executable, "-m", "companion", "run", "--config", str(cfg), "--source",
