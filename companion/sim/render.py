@@ -96,53 +96,6 @@ class _Canvas:
                          borderMode=cv2.BORDER_REPLICATE)
 
 
-def _footprint(M: np.ndarray, size: tuple[int, int], tex_w: int, tex_h: int
-               ) -> tuple[int, int, int, int] | None:
-    """Texel box ``(x, y, w, h)`` holding every texel that bilinear sampling through ``M``
-    (canvas -> texel) reads for a canvas of ``size``; None if the canvas sees the
-    horizon or more than a period.
-
-    The canvas rectangle maps to the convex quadrilateral of its corners' images as long
-    as all four lie in front of the camera (the homogeneous scale is affine in the pixel).
-    """
-    w, h = size
-    c = M @ np.array([[0.0, w - 1.0, 0.0, w - 1.0], [0.0, 0.0, h - 1.0, h - 1.0],
-                      [1.0, 1.0, 1.0, 1.0]])
-    if np.any(c[2] <= 0):
-        return None
-    xy = c[:2] / c[2]
-    lo = np.floor(xy.min(1)).astype(int) - 2  # margin: fixed-point rounding, 2 x 2 taps
-    span = np.ceil(xy.max(1)).astype(int) + 3 - lo
-    if span[0] > tex_w or span[1] > tex_h:
-        return None
-    return int(lo[0]), int(lo[1]), int(span[0]), int(span[1])
-
-
-def _wrap_slices(a: int, n: int, period: int) -> list[slice]:
-    """Indices ``a .. a + n - 1`` modulo ``period`` (``n <= period``), as slices."""
-    a %= period
-    return [slice(a, a + n)] if a + n <= period else [slice(a, period),
-                                                      slice(0, a + n - period)]
-
-
-def _wrapped_crop(tex: np.ndarray, x: int, y: int, w: int, h: int) -> np.ndarray:
-    """``tex[y:y+h, x:x+w]`` of the periodic tile: a view, or a copy across an edge."""
-    rows = _wrap_slices(y, h, tex.shape[0])
-    cols = _wrap_slices(x, w, tex.shape[1])
-    if len(rows) == len(cols) == 1:
-        return tex[rows[0], cols[0]]
-    out = np.empty((h, w, *tex.shape[2:]), tex.dtype)  # block copies (np.concatenate of
-    y = 0  # the strided views costs 20 times as much)
-    for r in rows:
-        x = 0
-        for c in cols:
-            block = tex[r, c]
-            out[y : y + block.shape[0], x : x + block.shape[1]] = block
-            x += block.shape[1]
-        y += block.shape[0]
-    return out
-
-
 def _composite(img: np.ndarray, factor: np.ndarray, mask: np.ndarray, x: int, y: int,
                colour: np.ndarray) -> None:
     """``img += (factor colour - img) alpha`` with ``alpha = mask / 255``, the mask's
@@ -284,24 +237,10 @@ class SyntheticScene:
 
     def _warp(self, texture: np.ndarray, H: np.ndarray,
               size: tuple[int, int] | None = None) -> np.ndarray:
-        """The periodic ``texture`` seen through ``H`` (texel -> canvas pixel).
-
-        Only the texels the canvas sees are warped, cut out of the tile (a view, or a
-        copy across the period's edge) with ``BORDER_REPLICATE``: OpenCV's
-        ``BORDER_WRAP`` path costs twice as much. Over the whole tile with
-        ``BORDER_WRAP`` when the view spans a period or more (or the horizon).
-        """
-        size = size or self._canvas.size
-        M = np.linalg.inv(H)
-        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-        box = _footprint(M, size, texture.shape[1], texture.shape[0])
-        if box is None:
-            return cv2.warpPerspective(texture, M, size, flags=flags,
-                                       borderMode=cv2.BORDER_WRAP)
-        x, y, w, h = box
-        shift = np.array([[1.0, 0.0, -x], [0.0, 1.0, -y], [0.0, 0.0, 1.0]])
-        return cv2.warpPerspective(_wrapped_crop(texture, x, y, w, h), shift @ M, size,
-                                   flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        return cv2.warpPerspective(
+            texture, np.linalg.inv(H), size or self._canvas.size,
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP,
+        )
 
     def _seabed_albedo(self, pose: Pose) -> np.ndarray:
         """Warp of the texture level whose texel best matches a pixel's footprint.

@@ -5,10 +5,12 @@ noise) is reused; instead of a closed-form trajectory, the pose comes from the s
 (companion.sim.sitl_world.sim_pose), and a sediment cloud of the world replaces the image
 with murk. A world has the default perturbations only (sensor noise, the lamps' fall-off,
 the water's tint): the frame is the warped albedo times the light, the rope, the spots and
-the sensor, rendered in real time beside the companion and the simulator. Hence the light
-(lamps and water) is kept while the altitude stays within ``LIGHT_STEP_M`` of where it
-was computed, the noise comes from a :class:`companion.sim.perturb.NoiseBank`, and the
-float image is one buffer reused frame after frame.
+the sensor, rendered in real time beside the companion and the simulator. Hence only the
+texels in view are warped, with OpenCV's fast border path (the bench's scenes keep
+``BORDER_WRAP``: its frames are unchanged to the bit), the light (lamps and water) is
+kept while the altitude stays within ``LIGHT_STEP_M`` of where it was computed, the
+noise comes from a :class:`companion.sim.perturb.NoiseBank`, and the float image is one
+buffer reused frame after frame.
 """
 
 from __future__ import annotations
@@ -28,6 +30,54 @@ from companion.vision.camera import CameraParams, LaserParams
 # The light is computed at the altitude rounded to this: 5 mm moves the lamps' centre by
 # 0.25 px at 1 m and changes the red channel's transmission by 0.35 % (0.2 DN).
 LIGHT_STEP_M = 0.005
+
+
+def _footprint(M: np.ndarray, size: tuple[int, int], tex_w: int, tex_h: int
+               ) -> tuple[int, int, int, int] | None:
+    """Texel box ``(x, y, w, h)`` holding every texel that bilinear sampling through ``M``
+    (canvas -> texel) reads for a canvas of ``size``; None if the canvas sees the
+    horizon or more than a period.
+
+    The canvas rectangle maps to the convex quadrilateral of its corners' images as long
+    as all four lie in front of the camera (the homogeneous scale is affine in the pixel).
+    """
+    w, h = size
+    c = M @ np.array([[0.0, w - 1.0, 0.0, w - 1.0], [0.0, 0.0, h - 1.0, h - 1.0],
+                      [1.0, 1.0, 1.0, 1.0]])
+    if np.any(c[2] <= 0):
+        return None
+    xy = c[:2] / c[2]
+    lo = np.floor(xy.min(1)).astype(int) - 2  # margin: fixed-point rounding, 2 x 2 taps
+    span = np.ceil(xy.max(1)).astype(int) + 3 - lo
+    if span[0] > tex_w or span[1] > tex_h:
+        return None
+    return int(lo[0]), int(lo[1]), int(span[0]), int(span[1])
+
+
+def _wrap_slices(a: int, n: int, period: int) -> list[slice]:
+    """Indices ``a .. a + n - 1`` modulo ``period`` (``n <= period``), as slices."""
+    a %= period
+    return [slice(a, a + n)] if a + n <= period else [slice(a, period),
+                                                      slice(0, a + n - period)]
+
+
+def _wrapped_crop(tex: np.ndarray, x: int, y: int, w: int, h: int) -> np.ndarray:
+    """``tex[y:y+h, x:x+w]`` of the periodic tile: a view, or a copy across an edge."""
+    rows = _wrap_slices(y, h, tex.shape[0])
+    cols = _wrap_slices(x, w, tex.shape[1])
+    if len(rows) == len(cols) == 1:
+        return tex[rows[0], cols[0]]
+    # Block copies: np.concatenate of the strided views costs 20 times as much.
+    out = np.empty((h, w, *tex.shape[2:]), tex.dtype)
+    top = 0
+    for r in rows:
+        left = 0
+        for c in cols:
+            block = tex[r, c]
+            out[top : top + block.shape[0], left : left + block.shape[1]] = block
+            left += block.shape[1]
+        top += block.shape[0]
+    return out
 
 
 class _HeldMotion:
@@ -69,6 +119,25 @@ class SitlScene(SyntheticScene):
         p = pose.position
         murky = self.world.murky(self.anchor, p[0], p[1], pose.t, self._cloud_entries)
         return "haze" if murky else None
+
+    def _warp(self, texture: np.ndarray, H: np.ndarray,
+              size: tuple[int, int] | None = None) -> np.ndarray:
+        """render.py's warp of the periodic ``texture`` through ``H`` (texel -> canvas
+        pixel), of only the texels the canvas sees, cut out of the tile (a view, or a copy
+        across the period's edge), with ``BORDER_REPLICATE``: OpenCV's ``BORDER_WRAP``
+        path costs twice as much. The same image but for the rounding of a few pixels
+        by 1 DN (the two paths round the sample positions apart). Over the whole tile
+        when the view spans a period or more (or the horizon)."""
+        size = size or self._canvas.size
+        M = np.linalg.inv(H)
+        box = _footprint(M, size, texture.shape[1], texture.shape[0])
+        if box is None:
+            return super()._warp(texture, H, size)
+        x, y, w, h = box
+        shift = np.array([[1.0, 0.0, -x], [0.0, 1.0, -y], [0.0, 0.0, 1.0]])
+        return cv2.warpPerspective(_wrapped_crop(texture, x, y, w, h), shift @ M, size,
+                                   flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                   borderMode=cv2.BORDER_REPLICATE)
 
     def _light_at(self, altitude_m: float) -> np.ndarray:
         """The lamps' fall-off times the water's tint at ``altitude_m`` rounded to
