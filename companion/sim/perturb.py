@@ -128,9 +128,9 @@ class NoiseBank:
 
     ``sensor``'s ``img (1 - 127.5 k/256) + img b k/256 - 63.75 k + 0.5 k b`` (``b`` uniform
     bytes, ``k = sigma / 73.9``) is ``img (1 + n/256) + n/2`` with ``n = k (b - 127.5)``:
-    the bank holds ``1 + n/256`` and ``n/2`` for twice a frame's values; frame noise
-    is the ``size`` values from a random flat offset (a shift of hundreds of rows and a
-    fraction of a pixel from any other frame's: no pattern moving with the image).
+    the bank holds ``1 + n/256`` and ``n/2`` for twice a frame's values; a frame's noise
+    is the ``size`` values from a random flat offset (another frame's shifted by a random
+    number of rows, columns and channels: no pattern moving with the image).
     """
 
     def __init__(self, shape: tuple[int, ...], sigma: float, seed: int) -> None:
