@@ -295,7 +295,7 @@ class Session:
                "send_position_estimate = true\n",
                "odometry": "send_speed_estimate = false\nsend_position_delta = true\n"
                "send_position_estimate = false\n"}[self.message_set]
-        cfg.write_text(f"[camera]\nfps = 15.0\n\n[mavlink]\n{mav}\n{self.companion_toml}")
+        cfg.write_text(f"[mavlink]\n{mav}\n{self.companion_toml}")
         source = f"sitl:{self.world}" if self.camera == "sitl" else self._serve_camera(cfg)
         quota = [] if self.cpu_quota is None else ["--cpu-quota", f"{self.cpu_quota:g}"]
         self.companion_started = time.monotonic()
