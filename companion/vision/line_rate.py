@@ -23,10 +23,9 @@ import numpy as np
 from companion.params import param
 from companion.types import LineFix, LineRate
 from companion.vision.camera import CameraModel
-from companion.vision.interest_areas import parabolic_peaks
 from companion.vision.line_geometry import grey_image
 from companion.vision.token_motion import derotate
-from companion.vision.tracking_image import tracking_image
+from companion.vision.tracking_image import tracking_image, tracking_windows
 
 MATCHING_IMAGES = ("invariant", "grey")
 
@@ -94,26 +93,36 @@ def parabolic_peak(res: np.ndarray, loc: tuple[int, int]) -> tuple[float, float]
     """Sub-pixel position of a correlation maximum (the tokens' parabola per axis on the
     3x3), kept within half a pixel of the integer maximum."""
     x, y = loc
-    dx, dy = np.clip(parabolic_peaks(res[None, y - 1:y + 2, x - 1:x + 2])[0], -0.5, 0.5)
-    return x + float(dx), y + float(dy)
+    c, le, ri, up, dn = (float(res[y, x]), float(res[y, x - 1]), float(res[y, x + 1]),
+                         float(res[y - 1, x]), float(res[y + 1, x]))
+    return x + _vertex(le, c, ri), y + _vertex(up, c, dn)
 
 
-def match(grey: np.ndarray, template: np.ndarray, centre: np.ndarray, radius: int
-          ) -> tuple[np.ndarray, float] | None:
+def _vertex(before: float, at: float, after: float) -> float:
+    """Offset of a parabola's vertex through three samples, within half a pixel (0 when
+    not a maximum)."""
+    den = before - 2.0 * at + after
+    return min(max(0.5 * (before - after) / den, -0.5), 0.5) if den < 0 else 0.0
+
+
+def match(window, template: np.ndarray, centre: np.ndarray, radius: int,
+          shape: tuple[int, int]) -> tuple[np.ndarray, float] | None:
     """Steps D-E: where the template's centre went, searched within ``radius`` of ``centre``.
 
-    Returns the sub-pixel centre and the correlation maximum, or None when the search zone
-    leaves the image or the maximum lies on its border (the true one may be outside).
+    ``window(x0, y0, x1, y1)`` gives the matching image on that rectangle of an image of
+    ``shape`` (only the search zone is made). Returns the sub-pixel centre and the
+    correlation maximum, or None when the search zone leaves the image or the maximum lies
+    on its border (the true one may be outside).
     """
     th, tw = template.shape
     x0 = int(round(centre[0] - tw / 2)) - radius
     y0 = int(round(centre[1] - th / 2)) - radius
     x1, y1 = x0 + tw + 2 * radius, y0 + th + 2 * radius
-    h, w = grey.shape
+    h, w = shape
     x0c, y0c, x1c, y1c = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
     if x1c - x0c < tw + 2 or y1c - y0c < th + 2:
         return None
-    res = cv2.matchTemplate(grey[y0c:y1c, x0c:x1c], template, cv2.TM_CCOEFF_NORMED)
+    res = cv2.matchTemplate(window(x0c, y0c, x1c, y1c), template, cv2.TM_CCOEFF_NORMED)
     _, peak, _, loc = cv2.minMaxLoc(res)
     if not (0 < loc[0] < res.shape[1] - 1 and 0 < loc[1] < res.shape[0] - 1):
         return None
@@ -135,7 +144,12 @@ class LineRateEstimator:
         self.centre: np.ndarray | None = None  # template centre, working-scale pixels
         self.disp: np.ndarray | None = None  # filtered displacement, full-res px/frame
         self._dt = 0.0  # the interval it spans, seconds (0: unknown)
-        self._image: np.ndarray | None = None  # the matching image the template came from
+        # The whole matching image the template came from, kept only while the next frame
+        # needs it: for the phase correlation of the first match after a reset.
+        self._image: np.ndarray | None = None
+        self._grey: np.ndarray | None = None  # this frame's grey image (step A)
+        self._whole: np.ndarray | None = None  # ... and its whole matching image, if made
+        self._made: tuple[tuple[int, int, int, int], np.ndarray] | None = None  # a window
         self._altitude = float("nan")  # ... and its altitude
         self.search: tuple[np.ndarray, float] | None = None  # last zone: centre, radius (px)
 
@@ -149,11 +163,12 @@ class LineRateEstimator:
             # doubles the interval, and the displacement to predict and filter with it.
             self.disp = self.disp * (dt / self._dt)
         self._dt = dt if dt > 0 else self._dt
-        img = self._matching_image(image_bgr)
+        self._grey = grey_image(image_bgr, p.grey_weights, s)
+        self._whole = self._made = None
         flow = np.zeros(2)
         if self.centre is not None:
             flow = self._flow((self.centre + 0.5) / s - 0.5, rates, dt, altitude_m)
-        measured = self._measure(img, altitude_m, flow)
+        measured = self._measure(altitude_m, flow, self._template_box(line, None))
         result = LineRate(ok=False)
         found = None
         if measured is not None:
@@ -163,20 +178,46 @@ class LineRateEstimator:
                 ok=True, disp_px=(float(disp[0]), float(disp[1])), correlation=corr,
                 **self._velocity((found + 0.5) / s - 0.5, disp, altitude_m, dt),
             )
-        self._select_template(img, line, found)
-        self._image = img if self.template is not None else None
+        self._select_template(self._template_box(line, found))
+        self._image = self._whole_image() if self.template is not None and self.disp is None \
+            else None
         self._altitude = altitude_m
         return result
 
-    def _matching_image(self, image_bgr: np.ndarray) -> np.ndarray:
-        """The grey image (step A of section IV) at the working scale, by default made
-        illumination-invariant as the tokens' (``companion.vision.tracking_image``)."""
+    def _whole_image(self) -> np.ndarray:
+        """This frame's matching image: the grey image (step A of section IV) at the
+        working scale, by default made illumination-invariant as the tokens'
+        (``companion.vision.tracking_image``)."""
+        if self._whole is None:
+            p = self.params
+            s = p.scale
+            self._whole = self._grey if p.matching_image == "grey" else tracking_image(
+                self._grey, round(p.ridge_px * s), round(p.highpass_px * s))
+        return self._whole
+
+    def _region(self, x0: int, y0: int, x1: int, y1: int,
+                also: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """The matching image on a rectangle inside the frame: made there only (the
+        tracking image's windows are exactly the whole image's), unless it is whole.
+
+        The window made is kept for the frame and also covers the rectangle ``also``
+        (the search zone and the next template are made at once)."""
         p = self.params
-        grey = grey_image(image_bgr, p.grey_weights, p.scale)
-        if p.matching_image == "grey":
-            return grey
+        if self._whole is not None or p.matching_image == "grey":
+            return self._whole_image()[y0:y1, x0:x1]
+        if self._made is not None:
+            (a0, b0, a1, b1), win = self._made
+            if a0 <= x0 and b0 <= y0 and x1 <= a1 and y1 <= b1:
+                return win[y0 - b0:y1 - b0, x0 - a0:x1 - a0]
+        box = (x0, y0, x1, y1)
+        if also is not None:
+            box = (min(x0, also[0]), min(y0, also[1]), max(x1, also[2]), max(y1, also[3]))
         s = p.scale
-        return tracking_image(grey, round(p.ridge_px * s), round(p.highpass_px * s))
+        win = tracking_windows(self._grey, np.array([box[:2]]), (box[2] - box[0],
+                               box[3] - box[1]), round(p.ridge_px * s),
+                               round(p.highpass_px * s))[0]
+        self._made = box, win
+        return win[y0 - box[1]:y1 - box[1], x0 - box[0]:x1 - box[0]]
 
     # -- steps D, E --------------------------------------------------------------------
     def _flow(self, at_px: np.ndarray, rates: tuple[float, float, float] | None, dt: float,
@@ -200,19 +241,21 @@ class LineRateEstimator:
             return ends[1] - ends[0]
         return (now[0] - xn[0]) * np.array([cam.fx, cam.fy])
 
-    def _measure(self, img: np.ndarray, altitude_m: float, flow: np.ndarray
+    def _measure(self, altitude_m: float, flow: np.ndarray,
+                 planned: tuple[int, int, int, int] | None
                  ) -> tuple[np.ndarray, float, np.ndarray] | None:
         """Steps D-E around the prediction: the previous displacement plus ``flow``, or
         on the first match after a reset the whole-image phase correlation with the
-        template's image. The radius stays below half a patch period."""
+        template's image. The radius stays below half a patch period. The matching
+        image is made on the search zone and the ``planned`` box of the next template."""
         p = self.params
         self.search = None
-        if self.template is None or self.centre is None or self._image is None:
+        if self.template is None or self.centre is None:
             return None
         s = p.scale
         cam = self.camera.params
         if self.disp is None:
-            radius, predicted = p.initial_search_px, self._phase_shift(img)
+            radius, predicted = p.initial_search_px, self._phase_shift()
         else:
             radius, predicted = p.search_px, self.disp + flow
         if np.isfinite(altitude_m) and altitude_m > 0:
@@ -220,16 +263,18 @@ class LineRateEstimator:
             radius = min(radius, 0.45 * period_px)
         at = self.centre + predicted * s
         self.search = ((at + 0.5) / s - 0.5, radius)  # full-res, for the commissioning view
-        hit = match(img, self.template, at, max(2, int(radius * s)))
+        hit = match(lambda *box: self._region(*box, also=planned), self.template, at,
+                    max(2, int(radius * s)), self._grey.shape)
         if hit is None or hit[1] < p.min_correlation:
             return None
         found, corr = hit
         return (found - self.centre) / s, corr, found
 
-    def _phase_shift(self, img: np.ndarray) -> np.ndarray:
+    def _phase_shift(self) -> np.ndarray:
         """Shift of the whole image since the template's frame, full-res px (phase
         correlation at half the working scale): the seabed dominates the view, so the
         guess does not suffer from the line's periodicity."""
+        img = self._whole_image()
         h, w = img.shape
         a, b = (cv2.resize(np.float32(x), (w // 2, h // 2), interpolation=cv2.INTER_AREA)
                 for x in (self._image, img))
@@ -264,27 +309,34 @@ class LineRateEstimator:
         return {"u": float(v_body[0]), "v": float(v_body[1])}
 
     # -- step H ------------------------------------------------------------------------
-    def _select_template(self, grey: np.ndarray, line: LineFix, found: np.ndarray | None
-                         ) -> None:
+    def _template_box(self, line: LineFix, found: np.ndarray | None
+                      ) -> tuple[int, int, int, int] | None:
+        """Where the next template is cut (x0, y0, x1, y1), working-scale pixels: on the
+        line per the time-scale correction, or without a line on the matched content."""
         p = self.params
         s = p.scale
-        h, w = grey.shape
+        h, w = self._grey.shape
         centre = self._attracted_centre(line, h / s, w / s)
         if centre is not None:
             centre = centre * s
         elif found is not None:
             centre = found  # no line: keep following the matched content
-        self.template = None
-        if centre is None:
-            return
         half = max(4, int(p.template_px * s) // 2)
-        cx = int(np.clip(round(centre[0]), half, w - half))
-        cy = int(np.clip(round(centre[1]), half, h - half))
-        tpl = grey[cy - half:cy + half, cx - half:cx + half]
-        if tpl.shape != (2 * half, 2 * half) or float(tpl.std()) < p.min_template_std:
+        if centre is None or 2 * half > min(h, w):
+            return None
+        cx = min(max(round(float(centre[0])), half), w - half)
+        cy = min(max(round(float(centre[1])), half), h - half)
+        return cx - half, cy - half, cx + half, cy + half
+
+    def _select_template(self, box: tuple[int, int, int, int] | None) -> None:
+        self.template = None
+        if box is None:
+            return
+        tpl = self._region(*box)
+        if float(cv2.meanStdDev(tpl)[1][0, 0]) < self.params.min_template_std:
             return
         self.template = tpl.copy()
-        self.centre = np.array([cx, cy], float)
+        self.centre = np.array([0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3])])
 
     def _attracted_centre(self, line: LineFix, height: float, width: float
                           ) -> np.ndarray | None:
