@@ -338,24 +338,33 @@ def rope_points(grey: np.ndarray, centre_ws: np.ndarray, normal_ws: np.ndarray,
     h, w = grey.shape
     reach = max(1, int(side_px / 2))
     off = np.arange(-reach, reach + 1, dtype=float)
-    c = centre_ws[:, None, :] + off[None, :, None] * normal_ws  # (M, O, 2)
-    pts = np.stack((c, c + side_px * normal_ws, c - side_px * normal_ws))  # (3, M, O, 2)
-    within = ((pts[..., 0] >= 0) & (pts[..., 0] <= w - 1) & (pts[..., 1] >= 0)
-              & (pts[..., 1] <= h - 1)).all(axis=2)  # (3, M)
-    inside = within[0] & (within[1] | within[2])
-    if inside.sum() < 4:
+    n_off = len(off)
+    # Offsets of the three sample sets across the line: the band, and beside it either way.
+    off3 = np.concatenate((off, off + side_px, off - side_px))
+    # A set is inside the frame when both its ends are (M, 3).
+    ends = np.array([[-reach, reach], [side_px - reach, side_px + reach],
+                     [-side_px - reach, -side_px + reach]])
+    ex = centre_ws[:, 0, None, None] + ends * normal_ws[0]
+    ey = centre_ws[:, 1, None, None] + ends * normal_ws[1]
+    within = ((ex >= 0) & (ex <= w - 1) & (ey >= 0) & (ey <= h - 1)).all(axis=2)
+    inside = within[:, 0] & (within[:, 1] | within[:, 2])
+    n_in = int(np.count_nonzero(inside))
+    if n_in < 4:
         return np.empty((0, 2)), 0
-    p = np.rint(np.clip(pts[:, inside], 0, (w - 1, h - 1))).astype(int)
-    g = grey[p[..., 1], p[..., 0]].astype(np.float32) - np.float32(black)
-    big = np.float32(np.inf)
-    side = np.minimum(np.where(within[1, inside, None], g[1], big),
-                      np.where(within[2, inside, None], g[2], big))
-    rope = (g[0] < ratio * side) & (g[0] < side - floor)  # (M', O)
-    count = rope.sum(axis=1)
+    c = centre_ws[inside]
+    x = np.rint(c[:, 0, None] + off3 * normal_ws[0])
+    y = np.rint(c[:, 1, None] + off3 * normal_ws[1])
+    g = np.take(grey, (y * w + x).astype(np.intp), mode="clip").astype(np.float32)
+    g -= np.float32(black)
+    g[~within[inside, 1], n_off:2 * n_off] = np.inf  # a set beyond the frame: the other
+    g[~within[inside, 2], 2 * n_off:] = np.inf
+    side = np.minimum(g[:, n_off:2 * n_off], g[:, 2 * n_off:])
+    band = g[:, :n_off]
+    rope = (band < ratio * side) & (band < side - floor)  # (M', O)
+    count = np.count_nonzero(rope, axis=1)
     found = count > 0
-    o = (rope * off).sum(axis=1)[found] / count[found]
-    centres = centre_ws[inside][found] + o[:, None] * normal_ws
-    return centres, int(inside.sum())
+    o = (rope[found] @ off) / count[found]
+    return c[found] + o[:, None] * normal_ws, n_in
 
 
 def strip_ridges(grey: np.ndarray, ridge_px: float) -> np.ndarray:
@@ -585,12 +594,14 @@ class LineDetector:
         stats = local_stats(grey, int(round(p.threshold_window_m * px_per_m)))
         self.floor = floor = min(p.threshold_floor,
                                  p.threshold_floor_frac * float(np.median(stats.mean)))
-        mask = threshold_speckles(grey, stats, p.threshold_k, floor)  # B
-        mask = morphological_filter(mask, p.kernel_px)  # C
         expected = p.patch_length_m * p.patch_width_m * px_per_m**2
+        x0, y0, x1, y1 = self._search_box(grey.shape, np.sqrt(p.area_max_frac * expected))
+        mask = threshold_speckles(grey, stats, p.threshold_k, floor)[y0:y1, x0:x1]  # B
+        mask = morphological_filter(mask, p.kernel_px)  # C
         cents, areas = speckle_contours(  # D, E, F
             mask, (p.area_min_frac * expected, p.area_max_frac * expected), p.compactness_min
         )
+        cents += (x0, y0)
         axes = rope_axes(grey, stats, cents, 0.5 * p.patch_period_m * px_per_m,
                          p.rope_k, floor, p.rope_ratio)
         on_rope = axes.any(axis=1)
@@ -631,6 +642,25 @@ class LineDetector:
         full_area = areas[flags] / (s * s)
         self._adapt_zone(line, full_area)  # J
         return self._fix(line, pts[flags], alt if alt_ok else float("nan"), attitude)
+
+    def _search_box(self, shape: tuple[int, int], margin_ws: float
+                    ) -> tuple[int, int, int, int]:
+        """Working-scale rectangle (x0, y0, x1, y1) steps B-F search: the whole image, or
+        around the confidence zone (step G), which only its centroids can enter, widened
+        by ``margin_ws`` (the largest speckle kept) so that they are whole."""
+        h, w = shape
+        ends = None if self.zone is None else clip_to_frame(
+            self.zone, self.camera.params.width, self.camera.params.height)
+        if ends is None:
+            return 0, 0, w, h
+        e0, e1 = ends
+        und = e0 + np.linspace(0.0, 1.0, 2 + 7 * self.camera.has_distortion)[:, None] * (e1 - e0)
+        s = self.params.scale
+        ws = (self._distorted(und) + 0.5) * s - 0.5
+        r = self.zone_half_width * s + margin_ws
+        lo = np.floor(ws.min(axis=0) - r).astype(int)
+        hi = np.ceil(ws.max(axis=0) + r).astype(int) + 1
+        return max(lo[0], 0), max(lo[1], 0), min(hi[0], w), min(hi[1], h)
 
     # -- step G ------------------------------------------------------------------------
     def _confidence_zone(self, pts: np.ndarray, axes: np.ndarray) -> list[np.ndarray]:
