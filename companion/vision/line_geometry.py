@@ -18,6 +18,7 @@ by the frame) in real, distorted image pixels.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -228,14 +229,19 @@ class LocalStats:
     std: np.ndarray
     black: float  # black level: the darkest coarse cell (the rope, or the veil over it)
 
-    def at(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Mean and std at working-scale points (..., 2), nearest coarse cell."""
+    def at(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and std at working-scale points ``x``, ``y``, nearest coarse cell (points
+        outside the image get some cell)."""
         h, w = self.mean.shape
-        i = np.clip((xy[..., 1] / STATS_DECIMATION).astype(int), 0, h - 1)
-        j = np.clip((xy[..., 0] / STATS_DECIMATION).astype(int), 0, w - 1)
-        return self.mean[i, j], self.std[i, j]
+        i = np.minimum((y * (1.0 / STATS_DECIMATION)).astype(np.intp), h - 1)
+        j = np.minimum((x * (1.0 / STATS_DECIMATION)).astype(np.intp), w - 1)
+        flat = i * w + j
+        return (np.take(self.mean, flat, mode="clip"), np.take(self.std, flat, mode="clip"))
 
 
+_CIRCLE = np.array([np.cos(np.arange(16) * (np.pi / 8)), np.sin(np.arange(16) * (np.pi / 8))])
+_PREV_AXIS = np.roll(np.arange(8), 1)
+_NEXT_AXIS = np.roll(np.arange(8), -1)
 RIDGE_PATCH_FRAC = 0.8  # the ridge opening stays narrower than a patch, which it keeps
 ROPE_STEP_PX = 6.0  # spacing of the rope-support samples, full-resolution pixels
 STATS_DECIMATION = 4  # the statistics vary over a window of a few patch periods
@@ -252,8 +258,8 @@ def local_stats(grey: np.ndarray, window_px: int) -> LocalStats:
     return LocalStats(mean, np.sqrt(np.maximum(var, 0.0)), float(small.min()))
 
 
-def threshold_speckles(grey: np.ndarray, stats: LocalStats, k: float, floor: float
-                       ) -> np.ndarray:
+def threshold_speckles(grey: np.ndarray, stats: LocalStats, k: float, floor: float,
+                       box: tuple[int, int, int, int] | None = None) -> np.ndarray:
     """Step B: white where ``grey > local_mean + max(k * local_std, floor)``.
 
     Mean and standard deviation are taken over a window of about two patch periods, so
@@ -261,11 +267,15 @@ def threshold_speckles(grey: np.ndarray, stats: LocalStats, k: float, floor: flo
     scale) and by a backscatter veil (an offset): the white patches stand out of their
     surroundings (dark rope, seabed) by more than the seabed's own texture. ``floor``
     (grey levels) keeps flat, noisy areas from passing. The threshold map is computed on
-    the coarse grid and interpolated.
+    the coarse grid and interpolated. Only the ``box`` (x0, y0, x1, y1) is compared, when
+    given.
     """
     thr = stats.mean + np.maximum(k * stats.std, floor)
     thr = cv2.resize(np.clip(thr, 0, 255).astype(np.uint8), grey.shape[::-1],
                      interpolation=cv2.INTER_LINEAR)
+    if box is not None:
+        x0, y0, x1, y1 = box
+        grey, thr = grey[y0:y1, x0:x1], thr[y0:y1, x0:x1]
     return cv2.compare(grey, thr, cv2.CMP_GT)
 
 
@@ -286,16 +296,15 @@ def rope_axes(grey: np.ndarray, stats: LocalStats, cents: np.ndarray, radius: fl
     """
     if len(cents) == 0:
         return np.zeros((0, 8), bool)
-    ang = np.arange(16) * (np.pi / 8)
-    xy = cents[:, None, :] + radius * np.stack((np.cos(ang), np.sin(ang)), -1)[None]
+    x = cents[:, 0, None] + radius * _CIRCLE[0]
+    y = cents[:, 1, None] + radius * _CIRCLE[1]
     h, w = grey.shape
-    inside = (xy[..., 0] >= 0) & (xy[..., 0] <= w - 1) & (xy[..., 1] >= 0) & (xy[..., 1] <= h - 1)
-    xi = np.clip(np.rint(xy[..., 0]).astype(int), 0, w - 1)
-    yi = np.clip(np.rint(xy[..., 1]).astype(int), 0, h - 1)
-    mean, std = stats.at(xy)
-    ci = np.clip(np.rint(cents).astype(int), 0, [w - 1, h - 1])
-    centre = grey[ci[:, 1], ci[:, 0]].astype(float)[:, None]
-    g = grey[yi, xi]
+    inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    # Samples outside are not used: their flat indices only need to be valid.
+    g = np.take(grey, (np.rint(y) * w + np.rint(x)).astype(np.intp), mode="clip")
+    mean, std = stats.at(x, y)
+    ci = np.rint(cents).astype(np.intp)
+    centre = np.take(grey, ci[:, 1] * w + ci[:, 0]).astype(float)[:, None]
     dark = inside & (g < mean - np.maximum(k * std, floor)) & (g < ratio * centre)
     a, b = dark[:, :8], dark[:, 8:]
     ia, ib = inside[:, :8], inside[:, 8:]
@@ -309,7 +318,7 @@ def axis_of(d: np.ndarray) -> np.ndarray:
 
 def near_axes(axes: np.ndarray) -> np.ndarray:
     """Flags (N, 8): speckle has a rope pair on that axis or a neighbouring one."""
-    return axes | np.roll(axes, 1, axis=1) | np.roll(axes, -1, axis=1)
+    return axes | axes[:, _PREV_AXIS] | axes[:, _NEXT_AXIS]
 
 
 @functools.cache
@@ -447,7 +456,16 @@ def moments(points: np.ndarray) -> np.ndarray:
 
 
 def fit_line(points: np.ndarray) -> Line | None:
-    return fit_line_moments(moments(points)) if len(points) >= 2 else None
+    """Step H on one set of points: :func:`fit_line_moments` from their centred scatter."""
+    if len(points) < 2:
+        return None
+    c = points.mean(axis=0)
+    q = points - c
+    (cxx, cxy), (_, cyy) = (q.T @ q).tolist()
+    if cxx + cyy <= 1e-9 * len(points):
+        return None
+    theta = 0.5 * math.atan2(2.0 * cxy, cxx - cyy)
+    return Line(c, np.array([math.cos(theta), math.sin(theta)]))
 
 
 def acquire_lines(points: np.ndarray, tol: float, min_inliers: int,
@@ -496,7 +514,14 @@ def acquire_lines(points: np.ndarray, tol: float, min_inliers: int,
 def reject_outliers(points: np.ndarray, line: Line, tol: float) -> np.ndarray:
     """Flags of the points within ``tol`` of a line or 3 median residuals, whichever is more."""
     r = line.distance(points)
-    return r <= max(tol, 3.0 * float(np.median(r)))
+    return r <= max(tol, 3.0 * _median(r))
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of a short 1-D array, without its overhead."""
+    x = np.sort(x)
+    n = len(x)
+    return float(x[n // 2]) if n % 2 else 0.5 * float(x[n // 2 - 1] + x[n // 2])
 
 
 def span(points: np.ndarray, line: Line) -> float:
@@ -525,13 +550,15 @@ def period_match(points: np.ndarray, line: Line, period_px: float, tol: float) -
 
 def clip_to_frame(line: Line, width: float, height: float) -> tuple[np.ndarray, np.ndarray] | None:
     """End points of the visible stretch: the line clipped by the frame rectangle."""
+    c = line.c.tolist()
+    d = line.d.tolist()
     ts = []
     for axis, hi in ((0, width - 1.0), (1, height - 1.0)):
-        if abs(line.d[axis]) > 1e-12:
+        if abs(d[axis]) > 1e-12:
             for bound in (0.0, hi):
-                t = (bound - line.c[axis]) / line.d[axis]
-                p = line.c + t * line.d
-                if -1e-6 <= p[0] <= width - 1 + 1e-6 and -1e-6 <= p[1] <= height - 1 + 1e-6:
+                t = (bound - c[axis]) / d[axis]
+                x, y = c[0] + t * d[0], c[1] + t * d[1]
+                if -1e-6 <= x <= width - 1 + 1e-6 and -1e-6 <= y <= height - 1 + 1e-6:
                     ts.append(t)
     if len(ts) < 2:
         return None
@@ -539,6 +566,17 @@ def clip_to_frame(line: Line, width: float, height: float) -> tuple[np.ndarray, 
     if t1 - t0 < 1.0:
         return None
     return line.c + t0 * line.d, line.c + t1 * line.d
+
+
+def _even(lo: int, hi: int, size: int) -> tuple[int, int]:
+    """An interval of ``[0, size)`` widened by one pixel to an even length if it can be:
+    OpenCV's labelling (step D) takes twice as long on an odd width or height."""
+    if (hi - lo) % 2:
+        if lo > 0:
+            lo -= 1
+        elif hi < size:
+            hi += 1
+    return lo, hi
 
 
 def slant(d: np.ndarray) -> float:
@@ -596,7 +634,7 @@ class LineDetector:
                                  p.threshold_floor_frac * float(np.median(stats.mean)))
         expected = p.patch_length_m * p.patch_width_m * px_per_m**2
         x0, y0, x1, y1 = self._search_box(grey.shape, np.sqrt(p.area_max_frac * expected))
-        mask = threshold_speckles(grey, stats, p.threshold_k, floor)[y0:y1, x0:x1]  # B
+        mask = threshold_speckles(grey, stats, p.threshold_k, floor, (x0, y0, x1, y1))  # B
         mask = morphological_filter(mask, p.kernel_px)  # C
         cents, areas = speckle_contours(  # D, E, F
             mask, (p.area_min_frac * expected, p.area_max_frac * expected), p.compactness_min
@@ -608,9 +646,7 @@ class LineDetector:
         cents, areas, axes = cents[on_rope], areas[on_rope], axes[on_rope]
         if len(cents) < p.min_contours:
             return self._miss()
-        full = (cents + 0.5) / s - 0.5
-        xn = self.camera.normalize(full)
-        pts = np.column_stack((xn[:, 0] * cam.fx + cam.cx, xn[:, 1] * cam.fy + cam.cy))
+        pts = self._undistorted((cents + 0.5) / s - 0.5)
         self.centroids = pts
 
         side_px = p.patch_width_m * px_per_m
@@ -654,13 +690,15 @@ class LineDetector:
         if ends is None:
             return 0, 0, w, h
         e0, e1 = ends
-        und = e0 + np.linspace(0.0, 1.0, 2 + 7 * self.camera.has_distortion)[:, None] * (e1 - e0)
+        und = np.array((e0, e1)) if not self.camera.has_distortion else \
+            e0 + np.linspace(0.0, 1.0, 9)[:, None] * (e1 - e0)
         s = self.params.scale
         ws = (self._distorted(und) + 0.5) * s - 0.5
         r = self.zone_half_width * s + margin_ws
-        lo = np.floor(ws.min(axis=0) - r).astype(int)
-        hi = np.ceil(ws.max(axis=0) + r).astype(int) + 1
-        return max(lo[0], 0), max(lo[1], 0), min(hi[0], w), min(hi[1], h)
+        x0, y0 = np.maximum(np.floor(ws.min(axis=0) - r), 0).astype(int).tolist()
+        x1, y1 = np.minimum(np.ceil(ws.max(axis=0) + r) + 1, (w, h)).astype(int).tolist()
+        (x0, x1), (y0, y1) = _even(x0, x1, w), _even(y0, y1, h)
+        return x0, y0, x1, y1
 
     # -- step G ------------------------------------------------------------------------
     def _confidence_zone(self, pts: np.ndarray, axes: np.ndarray) -> list[np.ndarray]:
@@ -729,13 +767,20 @@ class LineDetector:
                                      self.floor, stats.black)
         if len(rope) < 2:
             return np.empty((0, 2)), 0.0
-        xn = self.camera.normalize((rope + 0.5) / p.scale - 0.5)
-        rope = np.column_stack((xn[:, 0] * cam.fx + cam.cx, xn[:, 1] * cam.fy + cam.cy))
+        rope = self._undistorted((rope + 0.5) / p.scale - 0.5)
         fit = fit_line(rope)
         if fit is None:
             return np.empty((0, 2)), 0.0
         rope = rope[fit.distance(rope) <= p.acquire_tol_px]
         return rope, len(rope) / stations
+
+    def _undistorted(self, px: np.ndarray) -> np.ndarray:
+        """Real (distorted) full-resolution pixels to undistorted pixels."""
+        if not self.camera.has_distortion:
+            return px
+        cam = self.camera.params
+        xn = self.camera.normalize(px)
+        return np.column_stack((xn[:, 0] * cam.fx + cam.cx, xn[:, 1] * cam.fy + cam.cy))
 
     def _distorted(self, und: np.ndarray) -> np.ndarray:
         """Undistorted full-resolution pixels to real (distorted) pixels."""
