@@ -386,12 +386,18 @@ def strip_ridges(grey: np.ndarray, ridge_px: float) -> np.ndarray:
     k = max(1, int(round(ridge_px)) | 1)
     if k < 3:
         return grey
-    return cv2.morphologyEx(grey, cv2.MORPH_OPEN, np.ones((k, k), np.uint8))
+    return cv2.morphologyEx(grey, cv2.MORPH_OPEN, square_kernel(k))
+
+
+@functools.cache
+def square_kernel(side: int) -> np.ndarray:
+    """Square structuring element (cached; read only)."""
+    return np.ones((side, side), np.uint8)
 
 
 def morphological_filter(mask: np.ndarray, kernel_px: int) -> np.ndarray:
     """Step C: two successive erosions, then one dilation (small caustic speckles vanish)."""
-    kernel = np.ones((kernel_px, kernel_px), np.uint8)
+    kernel = square_kernel(kernel_px)
     return cv2.dilate(cv2.erode(mask, kernel, iterations=2), kernel)
 
 
@@ -459,7 +465,7 @@ def fit_line(points: np.ndarray) -> Line | None:
     """Step H on one set of points: :func:`fit_line_moments` from their centred scatter."""
     if len(points) < 2:
         return None
-    c = points.mean(axis=0)
+    c = points.sum(axis=0) / len(points)
     q = points - c
     (cxx, cxy), (_, cyy) = (q.T @ q).tolist()
     if cxx + cyy <= 1e-9 * len(points):
@@ -518,10 +524,12 @@ def reject_outliers(points: np.ndarray, line: Line, tol: float) -> np.ndarray:
 
 
 def _median(x: np.ndarray) -> float:
-    """np.median of a short 1-D array, without its overhead."""
-    x = np.sort(x)
+    """np.median of a 1-D array, without its overhead."""
     n = len(x)
-    return float(x[n // 2]) if n % 2 else 0.5 * float(x[n // 2 - 1] + x[n // 2])
+    if n % 2:
+        return float(np.partition(x, n // 2)[n // 2])
+    x = np.partition(x, (n // 2 - 1, n // 2))
+    return float((x[n // 2 - 1] + x[n // 2]) / 2)  # in the array's precision, as np.median
 
 
 def span(points: np.ndarray, line: Line) -> float:
@@ -545,7 +553,7 @@ def period_match(points: np.ndarray, line: Line, period_px: float, tol: float) -
     if gaps.size == 0:
         return 1.0
     k = np.maximum(np.round(gaps), 1.0)
-    return float(np.mean(np.abs(gaps - k) <= tol))
+    return np.count_nonzero(np.abs(gaps - k) <= tol) / gaps.size
 
 
 def clip_to_frame(line: Line, width: float, height: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -631,7 +639,7 @@ class LineDetector:
         grey = strip_ridges(grey, ridge)
         stats = local_stats(grey, int(round(p.threshold_window_m * px_per_m)))
         self.floor = floor = min(p.threshold_floor,
-                                 p.threshold_floor_frac * float(np.median(stats.mean)))
+                                 p.threshold_floor_frac * _median(stats.mean.ravel()))
         expected = p.patch_length_m * p.patch_width_m * px_per_m**2
         x0, y0, x1, y1 = self._search_box(grey.shape, np.sqrt(p.area_max_frac * expected))
         mask = threshold_speckles(grey, stats, p.threshold_k, floor, (x0, y0, x1, y1))  # B
@@ -815,7 +823,7 @@ class LineDetector:
     def _adapt_zone(self, line: Line, areas_full_px: np.ndarray) -> None:
         p = self.params
         if len(areas_full_px):  # else (the rope alone, :meth:`_follow_rope`) unchanged
-            half = p.zone_gain * float(np.sqrt(np.mean(areas_full_px)))
+            half = p.zone_gain * math.sqrt(float(areas_full_px.sum()) / len(areas_full_px))
             self.zone_half_width = float(np.clip(half, p.zone_min_px, p.zone_max_px))
         self.zone = line
         self.misses = 0
