@@ -14,9 +14,12 @@ import numpy as np
 MEAN_STEADY = 0.03  # a keyframe keeps the mean grey; a lamp or the murk changes it
 
 
-def sharpness(channel: np.ndarray) -> float:
-    """Variance of the full-resolution Laplacian of one uint8 channel (grey levels^2)."""
-    lap = cv2.Laplacian(channel, cv2.CV_16S)
+def sharpness(image_bgr: np.ndarray) -> float:
+    """Variance of the full-resolution Laplacian of the green channel (grey levels^2), on
+    the middle half of the rows: an encoder's bit budget sharpens or blurs the whole frame
+    alike, and half the pixels cost half as much (the measure is on every frame)."""
+    h = image_bgr.shape[0]
+    lap = cv2.Laplacian(cv2.extractChannel(image_bgr[h // 4:h - h // 4], 1), cv2.CV_16S)
     return float(cv2.meanStdDev(lap)[1][0, 0]) ** 2
 
 
@@ -57,7 +60,7 @@ class RefreshDetector:
         """Whether this frame is one a keyframe starved."""
         if self.jump <= 0 or self.settle_frames == 0:
             return False
-        s = sharpness(cv2.extractChannel(image_bgr, 1))
+        s = sharpness(image_bgr)
         self._history = (self._history + [(s, mean_grey)])[-3:]
         if self._keyframe_before():
             self._left = self.settle_frames

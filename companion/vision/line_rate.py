@@ -168,7 +168,8 @@ class LineRateEstimator:
         flow = np.zeros(2)
         if self.centre is not None:
             flow = self._flow((self.centre + 0.5) / s - 0.5, rates, dt, altitude_m)
-        measured = self._measure(altitude_m, flow, self._template_box(line, None))
+        planned = self._template_box(line, None)  # on the line, if there is one
+        measured = self._measure(altitude_m, flow, planned)
         result = LineRate(ok=False)
         found = None
         if measured is not None:
@@ -178,7 +179,8 @@ class LineRateEstimator:
                 ok=True, disp_px=(float(disp[0]), float(disp[1])), correlation=corr,
                 **self._velocity((found + 0.5) / s - 0.5, disp, altitude_m, dt),
             )
-        self._select_template(self._template_box(line, found))
+        self._select_template(planned if planned is not None or found is None
+                              else self._template_box(line, found))
         self._image = self._whole_image() if self.template is not None and self.disp is None \
             else None
         self._altitude = altitude_m
