@@ -228,6 +228,45 @@ def test_rate_while_descending(world):
     assert abs(got.mean() - 0.3) < 0.008
 
 
+def test_rate_matches_on_windows_as_on_the_whole_image(world, monkeypatch):
+    """The matching image made on the search zone and the next template only (the
+    tracking image's windows) gives the rate the whole image gives."""
+    runs = []
+    for whole in (False, True):
+        rate = LineRateEstimator(RateParams(), CAM)
+        det = LineDetector(LineParams(), CAM)
+        if whole:
+            monkeypatch.setattr(rate, "_region", lambda x0, y0, x1, y1, also=None, r=rate:
+                                r._whole_image()[y0:y1, x0:x1])
+        out = []
+        for k in range(8):
+            img = world.render(np.array([0.3, 0.05]) * k / 30, 0.8, seed=k)
+            out.append(rate.update(img, det.update(img, 0.8), 0.8, 1 / 30).disp_px)
+        runs.append(out)
+    assert runs[0] == runs[1]
+
+
+def test_detector_searches_the_zone_box_as_the_whole_image(world, monkeypatch):
+    """Steps B-F on the box around the confidence zone find the zone's centroids the
+    whole image would: the fixes agree."""
+    fixes = []
+    for whole in (False, True):
+        det = LineDetector(LineParams(), CAM)
+        if whole:
+            monkeypatch.setattr(det, "_search_box", lambda shape, margin: (0, 0) + shape[::-1])
+        fixes.append([det.update(world.render(np.array([0.01 * k, 0.0]), 0.8, seed=k), 0.8)
+                      for k in range(6)])
+    for a, b in zip(*fixes, strict=True):
+        assert a.ok and b.ok
+        assert abs(a.offset_m - b.offset_m) < 1e-9 and abs(a.angle_rad - b.angle_rad) < 1e-9
+
+
+def test_search_box_sides_are_even():
+    from companion.vision.line_geometry import _even
+    assert _even(3, 8, 320) == (2, 8) and _even(0, 7, 320) == (0, 8)
+    assert _even(0, 319, 319) == (0, 319) and _even(4, 10, 320) == (4, 10)
+
+
 def test_rate_rejects_flat_template():
     flat = np.full((480, 640, 3), 90, np.uint8)
     rate = LineRateEstimator(RateParams(), CAM)
