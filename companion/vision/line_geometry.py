@@ -603,7 +603,8 @@ class LineDetector:
     ``update(image_bgr, altitude_m)`` runs one cycle and returns a LineFix; ``reset()``
     forgets the confidence zone and the statistical correction (the supervisor asks for
     it when the pattern is found again after a loss). After ``max_misses`` frames without
-    a fix the zone becomes the whole image by itself.
+    a fix the zone becomes the whole image by itself. While there is a zone, steps B-F
+    search only a box around it (:meth:`_search_box`): ``centroids`` are that box's.
     """
 
     def __init__(self, params: LineParams, camera: CameraModel):
