@@ -8,6 +8,7 @@ storage, process signals. Every wait has a deadline; every process is killed in 
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import signal
@@ -129,11 +130,71 @@ CAMERA_PLAN = [
     ("black", 19.5, 20.5), ("white", 22.0, 23.0), ("repeat", 24.5, 25.5),
 ]
 CORRUPT = {"empty", "truncated", "wrongsize", "grey", "float", "black", "white"}
-IN_FLIGHT_S = 0.15  # a frame captured just before a window may still go out
-RESUME_S = 0.5  # the gate reopens within this after a window ends (measured: ~0.06 s)
+CLOSED_BY = {"vanish": "camera lost", "repeat": "gate closed (frozen)"}  # else corrupt
+IN_FLIGHT = 3  # estimates of frames taken before a fault that may still go out after it
+RESUME_FRAMES = 10  # the gate reopens within this many frames after a fault's last one
+VISION_HZ, DELTA_HZ = 20.0, 1.0 / 0.055  # the bridge's caps on the two
+
+EVENT = re.compile(
+    r"fault (?P<fault>\w+)@\S+ (?P<what>began|ended)(?: at t=(?P<t>[\d.]+) \((?:frame "
+    r"(?P<frame>\d+)|no frame after frame (?P<after>-?\d+))\)|: acted from t=(?P<t1>[\d.]+) "
+    r"to (?P<t2>[\d.]+) on (?:frames (?P<f1>\d+)-(?P<f2>\d+) \((?P<n>\d+)\)|\d+ reads))"
+    r"|gate (?P<gate>open|closed) at (?:frame (?P<index>\d+)|no frame) \(t=(?P<gt>[\d.]+)\), "
+    r"reset_counter (?P<rc>\d+), after (?P<frames>\d+) frames \w+(?:: (?P<state>.*))?"
+    r"|status fps=.* dropped=(?P<dropped>\d+)")
+
+
+def service_events(stderr: str) -> list[dict]:
+    """The fault source's and the service's event lines, in the order they were logged."""
+    out = []
+    for line in stderr.splitlines():
+        m = EVENT.search(line)
+        if m:
+            out.append({k: v for k, v in m.groupdict().items() if v is not None})
+    return out
+
+
+def fault_windows(events: list[dict]) -> list[dict]:
+    """Each fault as the frames saw it: its first and last faulted time (t_a, t_b) and
+    frame (i_a, i_b; none for a vanish: i_b = i_a - 1), and where its lines were logged."""
+    faults = []
+    for pos, e in enumerate(events):
+        if e.get("what") == "began":
+            i_a = int(e["frame"]) if "frame" in e else int(e["after"]) + 1
+            faults.append({"kind": e["fault"], "begin": pos, "t_a": float(e["t"]),
+                           "i_a": i_a, "i_b": i_a - 1, "n": 0})
+        elif e.get("what") == "ended":
+            f = faults[-1]
+            assert f["kind"] == e["fault"] and float(e["t1"]) == f["t_a"], (f, e)
+            f.update(end=pos, t_b=float(e["t2"]))
+            if "f1" in e:
+                f.update(i_b=int(e["f2"]), n=int(e["n"]))
+    return faults
+
+
+def gate_events(events: list[dict]) -> list[dict]:
+    out = []
+    for pos, e in enumerate(events):
+        if "gate" in e:
+            out.append({"pos": pos, "open": e["gate"] == "open", "t": float(e["gt"]),
+                        "index": int(e.get("index", -1)), "rc": int(e["rc"]),
+                        "frames": int(e["frames"]), "state": e.get("state", "")})
+    return out
+
+
+def dropped_between(events: list[dict], pos0: int, pos1: int) -> int:
+    """Frames the capture dropped between two logged events (bounded by the status lines
+    around them; the last known count if none follows)."""
+    before = [int(e["dropped"]) for e in events[:pos0] if "dropped" in e] or [0]
+    after = [int(e["dropped"]) for e in events[pos1:] if "dropped" in e]
+    return (after[0] if after else 10**6) - before[-1]
 
 
 def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
+    """Every window is read from events, not from the wall clock (a busy machine reads,
+    processes and sends later, and fewer frames): the fault source logs the frames each
+    fault corrupted (or the reads it failed), the service each opening and closing of the
+    gate with the frame that caused it; each VISION_* message carries its frame's time."""
     port = free_udp_port()
     pr = peer(tmp_path, procs, port, "--attitude-hz", "50")
     plan = ",".join(f"{k}@{a:g}-{b:g}" for k, a, b in CAMERA_PLAN)
@@ -141,58 +202,117 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
                   "--mavlink", f"udpout:127.0.0.1:{port}",
                   config=STATUS + "frame_timeout_s = 0.5\nreopen_backoff_max_s = 0.5\n"
                   "[mavlink]\nheartbeat_rate_hz = 4.0\n")
-    armed = wait_for(lambda: re.search(r"fault plan armed at monotonic ([\d.]+)", svc.stderr),
-                     40.0, 0.1)
-    assert armed, svc.stderr[-3000:]
-    t0 = float(armed.group(1))
-    end = t0 + CAMERA_PLAN[-1][2] + 2.0
-    sleep_until(end, svc)
-    assert svc.proc.poll() is None, "the process exited during the faults"
+    last = CAMERA_PLAN[-1][0]
+    # until the last fault is over and the gate reopened after it (or a minute passed)
+    done = wait_for(lambda: svc.proc.poll() is not None or re.search(
+        rf"fault {last}@\S+ ended(?s:.*)gate open at frame", svc.stderr), 120.0, 0.2)
+    assert done and svc.proc.poll() is None, svc.stderr[-3000:]
+    sleep_until(time.monotonic() + 1.5, svc)  # estimates after the last fault
     stop_cleanly(svc)
 
+    events = service_events(svc.stderr)
+    faults, gates = fault_windows(events), gate_events(events)
+    assert [f["kind"] for f in faults] == [k for k, _, _ in CAMERA_PLAN], faults
+    assert all("end" in f for f in faults), faults
     vse, vpd = pr.messages("VISION_SPEED_ESTIMATE"), pr.messages("VISION_POSITION_DELTA")
     ds = pr.messages("DISTANCE_SENSOR")
     hb = [m for m in pr.messages("HEARTBEAT") if m["src"][1] == 197]
-    hb_in_windows = 0
-    resets = []
-    ok_before = t0 + 1.5  # the gate is open 1.5 s after the source opened
-    for kind, a, b in CAMERA_PLAN:
-        wa, wb = t0 + a + IN_FLIGHT_S, t0 + b
-        # the gate was open and delivering before the window (20 Hz, 18 Hz)
-        gap = between(vse, ok_before, t0 + a)
-        span = t0 + a - ok_before
-        assert len(gap) >= 12 * span, (kind, len(gap), span)
-        assert len(between(vpd, ok_before, t0 + a)) >= 10 * span, kind
-        resets.append([m["fields"]["reset_counter"] for m in gap])
-        # closed while the fault lasts
-        assert not between(vse, wa, wb), kind
-        assert not between(vpd, wa, wb), kind
-        assert all(m["fields"]["signal_quality"] == 1 for m in between(ds, wa, wb)), kind
-        if kind == "vanish":  # no frame: "lost" once frame_timeout_s has passed
-            wa += 0.5
-        in_window = between(hb, wa, wb)
-        hb_in_windows += len(in_window)
-        assert all(m["fields"]["system_status"] != MAV_STATE_ACTIVE for m in in_window), kind
-        ok_before = t0 + b + RESUME_S
-    gap = between(vse, ok_before, end)
-    assert len(gap) >= 12 * (end - ok_before)
-    resets.append([m["fields"]["reset_counter"] for m in gap])
-    assert hb_in_windows >= 20  # HEARTBEAT (4 Hz) said "not delivering" in the windows
-    # exactly one more reset_counter across each gap
-    steps = [after[0] - before[-1] for before, after in pairwise(resets)]
-    assert steps == [1] * len(steps), resets
+
+    def frame_t(m: dict) -> float:  # the frame a VISION_* message was made from
+        return m["fields"]["usec" if m["type"] == "VISION_SPEED_ESTIMATE" else "time_usec"] * 1e-6
+
+    # The gate never delivers a frame it closed on: no VISION_* from a frame taken between
+    # a closing and the next opening (frame times, exact to the microsecond).
+    closed_spans = [(g["t"], h["t"] if h else math.inf) for g, h in
+                    pairwise([*gates, None]) if not g["open"]]
+    for m in vse + vpd:
+        t = frame_t(m)
+        assert not any(a - 1e-6 <= t < b - 1e-6 for a, b in closed_spans), (m, closed_spans)
+
+    hb_closed, hb_expected, skipped_min, skipped_max = 0, 0.0, 0, 0
+    for k, f in enumerate(faults):
+        kind, t_a, t_b, i_a, i_b = f["kind"], f["t_a"], f["t_b"], f["i_a"], f["i_b"]
+        # nothing delivered from a faulted frame, and the gate did not open on one
+        assert not [m for m in vse + vpd if t_a - 1e-6 <= frame_t(m) <= t_b + 1e-6], kind
+        assert not [g for g in gates if g["open"] and f["begin"] < g["pos"] < f["end"]], kind
+        before = [g for g in gates if g["pos"] < f["begin"]]
+        if before and before[-1]["open"]:
+            # open when the fault began: closed by the first faulted frame the service took
+            # (the frames before it the capture dropped), or, for a vanish, once
+            # frame_timeout_s passed without a frame, while the camera was still gone
+            close = next(g for g in gates if g["pos"] > f["begin"])
+            assert not close["open"] and close["pos"] < f["end"], (kind, close)
+            assert close["state"] == CLOSED_BY.get(kind, close["state"]), (kind, close)
+            if kind in CORRUPT:
+                assert close["state"].startswith("gate closed (corrupt"), (kind, close)
+            if kind != "vanish":
+                assert i_a <= close["index"] <= i_b, (kind, close, f)
+                assert close["index"] - i_a <= dropped_between(events, f["begin"],
+                                                               close["pos"]), (kind, close)
+        else:  # closed already (a busy machine's frames too far apart, or too few)
+            close = before[-1] if before else None
+        # reopened after the fault's last frame, within RESUME_FRAMES, before the next one
+        reopen = next((g for g in gates if g["pos"] > f["end"] and g["open"]), None)
+        assert reopen is not None and reopen["index"] > i_b, (kind, reopen)
+        assert reopen["index"] - i_b <= RESUME_FRAMES, (kind, reopen, f)
+        if k + 1 < len(faults):
+            assert reopen["pos"] < faults[k + 1]["begin"], (kind, reopen)
+        # exactly one reset_counter step across the fault (a velocity that restarted)
+        if close is not None:
+            assert reopen["rc"] - close["rc"] == 1, (kind, close, reopen)
+        first_vse = [m for m in vse if frame_t(m) >= reopen["t"] - 1e-6]
+        assert first_vse and first_vse[0]["fields"]["reset_counter"] == reopen["rc"] % 256
+        # DISTANCE_SENSOR and HEARTBEAT said "untrusted" from the fault's first effect they
+        # show (up to IN_FLIGHT of earlier frames before it) to its last faulted frame
+        resumed = first_vse[0]["mono"]
+        for msgs, bad, name in ((ds, lambda m: m["fields"]["signal_quality"] != 1, "DS"),
+                                (hb, lambda m: m["fields"]["system_status"] == MAV_STATE_ACTIVE,
+                                 "HEARTBEAT")):
+            after = [m for m in msgs if m["mono"] >= t_a and m["mono"] <= resumed]
+            first = next((j for j, m in enumerate(after) if not bad(m)), None)
+            assert first is not None, (kind, name, "never untrusted")
+            if name == "DS":
+                assert first <= IN_FLIGHT, (kind, first)
+            late = [m for m in after[first:] if m["mono"] <= t_b and bad(m)]
+            assert not late, (kind, name, late[:3])
+            if name == "HEARTBEAT":
+                closed_hb = [m for m in after[first:] if not bad(m)]
+                hb_closed += len(closed_hb)
+                hb_expected += 4.0 * (closed_hb[-1]["mono"] - after[first]["mono"])
+        if kind in CORRUPT:  # the faulted frames the service took (and skipped)
+            skipped_max += f["n"]
+            c_index = close["index"] if close is not None else 0  # where the closure began
+            skipped_min += reopen["frames"] - max(0, i_a - c_index) - (reopen["index"] - 1 - i_b)
+    # HEARTBEAT (4 Hz) went on saying "not delivering" while the gate was closed
+    assert hb_closed >= 0.5 * hb_expected, (hb_closed, hb_expected)
+
+    # While open, the gate delivered every frame it took, up to the bridge's caps
+    # (20 Hz, 18 Hz); each span from an opening to the next closing, in frame times.
+    stopped = int(re.search(r"stopped after (\d+) frames", svc.stderr).group(1))
+    opens = [(g, h) for g, h in pairwise([*gates, None]) if g["open"]]
+    for g, h in opens:
+        t1 = h["t"] if h else math.inf
+        taken = h["frames"] if h else stopped - sum(x["frames"] for x in gates)
+        span = (h["t"] if h else max(frame_t(m) for m in vse)) - g["t"]
+        n_vse = len([m for m in vse if g["t"] - 1e-6 <= frame_t(m) < t1 - 1e-6])
+        n_vpd = len([m for m in vpd if g["t"] - 1e-6 <= frame_t(m) < t1 - 1e-6])
+        assert n_vse >= 0.6 * min(taken, VISION_HZ * span) - 1, (g, h, n_vse, taken, span)
+        assert n_vpd >= 0.5 * min(taken, DELTA_HZ * span) - 1, (g, h, n_vpd, taken, span)
+        # no reset of the velocity was hidden from the EKF: the counter only steps up
+        rcs = [m["fields"]["reset_counter"] for m in vse
+               if g["t"] - 1e-6 <= frame_t(m) < t1 - 1e-6]
+        assert rcs == sorted(rcs) and (not rcs or rcs[0] == g["rc"] % 256), (g, rcs)
     # and the estimates that resume are right: the clear scenario's surge is 0.15-0.45 m/s
+    t0 = faults[0]["t_a"] - CAMERA_PLAN[0][1]
     bad = [(round(m["mono"] - t0, 2), round(m["fields"]["x"], 2)) for m in vse
            if not 0.0 < m["fields"]["x"] < 0.8]
     assert not bad, f"implausible surge sent (s since plan start, m/s): {bad}"
 
     lines = status_lines(svc)
     skipped = int(status_value(lines[-1], "skipped"))
-    corrupt = [(a, b) for k, a, b in CAMERA_PLAN if k in CORRUPT]
-    corrupt_s = sum(b - a for a, b in corrupt)
-    # a frame is corrupted by the wall clock at its read, which jitters under load: a 1 s
-    # window can hold a frame more at each edge (counting the repeat window's 30 would not)
-    assert 0.6 * 30 * corrupt_s <= skipped <= 30 * corrupt_s + 2 * len(corrupt), skipped
+    # skipped: the corrupted frames the service took, no more than the source corrupted
+    assert max(skipped_min, len(CORRUPT)) <= skipped <= skipped_max, \
+        (skipped_min, skipped, skipped_max)
     assert any(status_value(line, "camera") == "lost" for line in lines)
     assert status_value(lines[-1], "camera") == "ok"
     texts = {m["fields"]["text"] for m in pr.messages("STATUSTEXT")}

@@ -11,7 +11,18 @@ was first opened; without END a fault lasts to the end. Kinds:
 - ``repeat``: the same frame delivered again and again (a frozen sensor).
 
 It rehearses on the bench what a cable fault does at sea, and the fault tests use it: the
-plan's clock origin is logged as ``fault plan armed at monotonic T`` (seconds).
+plan's clock origin is logged as ``fault plan armed at monotonic T`` (seconds), and each
+fault's effect as the frames saw it, one line when it first acts and one when its window
+is over (the windows are wall-clock, a busy machine reads fewer frames in them)::
+
+    fault empty@7-8 began at t=T (frame N)
+    fault empty@7-8 ended: acted from t=T1 to T2 on frames N1-N2 (30)
+    fault vanish@3-5 began at t=T (no frame after frame N)
+    fault vanish@3-5 ended: acted from t=T1 to T2 on 61 reads and opens, no frame
+
+``t`` is monotonic: a frame's capture time for a fault on frames, the time of the read or
+open it failed or stalled otherwise; N counts the frames this source returned (the
+capture's frame index, which the service logs).
 """
 
 from __future__ import annotations
@@ -32,6 +43,17 @@ KINDS = ("vanish", "freeze", "empty", "truncated", "wrongsize", "grey", "float",
          "white", "repeat")
 
 
+@dataclass
+class _Acted:
+    """What one fault did: first and last time it acted, on which frames, how often."""
+
+    first_t: float
+    last_t: float
+    first_frame: int | None
+    last_frame: int | None
+    count: int = 1
+
+
 @dataclass(frozen=True)
 class Fault:
     kind: str
@@ -40,6 +62,25 @@ class Fault:
 
     def active(self, t: float) -> bool:
         return self.start_s <= t < self.end_s
+
+
+def _float_nan(image: np.ndarray) -> np.ndarray:
+    out = image.astype(np.float32)
+    out[::7, ::5] = np.nan
+    return out
+
+
+# What each fault on frames makes of a frame (and of the last good one), in precedence order
+CORRUPTIONS = {
+    "repeat": lambda image, last: last.copy(),
+    "empty": lambda image, last: np.zeros((0, 0, 3), np.uint8),
+    "truncated": lambda image, last: image[: image.shape[0] // 3],
+    "wrongsize": lambda image, last: np.ascontiguousarray(image[::2, ::2]),
+    "grey": lambda image, last: image[:, :, 1].copy(),
+    "float": lambda image, last: _float_nan(image),
+    "black": lambda image, last: np.zeros_like(image),
+    "white": lambda image, last: np.full_like(image, 255),
+}
 
 
 def parse_plan(plan: str) -> list[Fault]:
@@ -78,6 +119,8 @@ class FaultySource:
         self.fps = inner.fps
         self._t0: float | None = None
         self._last: np.ndarray | None = None
+        self._frames = 0  # frames returned: the index of the next one
+        self._acted: dict[int, _Acted] = {}  # by position in the plan, while its window lasts
 
     @property
     def last_t(self) -> float:
@@ -103,46 +146,72 @@ class FaultySource:
         t = self._t()
         return next((f for f in self.faults if f.kind == kind and f.active(t)), None)
 
+    def _name(self, fault: Fault) -> str:
+        return f"{fault.kind}@{fault.start_s:g}-{fault.end_s:g}"
+
+    def _act(self, fault: Fault, t: float, frame: int | None) -> None:
+        """``fault`` acted at ``t`` (on ``frame``, or on a read or open without one)."""
+        i = self.faults.index(fault)
+        acted = self._acted.get(i)
+        if acted is None:
+            self._acted[i] = _Acted(t, t, frame, frame)
+            log.info("fault %s began at t=%.6f (%s)", self._name(fault), t,
+                     f"frame {frame}" if frame is not None
+                     else f"no frame after frame {self._frames - 1}")
+            return
+        acted.last_t, acted.count = t, acted.count + 1
+        if frame is not None:
+            acted.last_frame = frame
+            if acted.first_frame is None:
+                acted.first_frame = frame
+
+    def _settle(self) -> None:
+        """One line for each fault whose window is over, saying what it did."""
+        t = self._t()
+        for i in [i for i in self._acted if not self.faults[i].active(t)]:
+            a = self._acted.pop(i)
+            on = (f"frames {a.first_frame}-{a.last_frame} ({a.count})"
+                  if a.first_frame is not None else f"{a.count} reads and opens, no frame")
+            log.info("fault %s ended: acted from t=%.6f to %.6f on %s",
+                     self._name(self.faults[i]), a.first_t, a.last_t, on)
+
     def open(self) -> None:
-        if self._active("vanish"):
+        self._settle()
+        vanish = self._active("vanish")
+        if vanish:
+            self._act(vanish, time.monotonic(), None)
             raise SourceError(f"{self.inner.name}: no such device (fault injected)")
         self.inner.open()
 
     def read(self) -> np.ndarray | None:
+        self._settle()
         freeze = self._active("freeze")
         if freeze:
+            self._act(freeze, time.monotonic(), None)
             time.sleep(min(freeze.end_s - self._t(), 3600.0))
-        if self._active("vanish"):
+        vanish = self._active("vanish")
+        if vanish:
+            self._act(vanish, time.monotonic(), None)
             time.sleep(1.0 / self.fps)
             return None
         image = self.inner.read()
         if image is None:
             return None
-        return self._corrupt(image)
+        image = self._corrupt(image)
+        self._frames += 1
+        return image
 
     def _corrupt(self, image: np.ndarray) -> np.ndarray:
         t = self._t()
-        kinds = {f.kind for f in self.faults if f.active(t)}
-        if "repeat" in kinds and self._last is not None:
-            return self._last.copy()
-        self._last = image
-        if "empty" in kinds:
-            return np.zeros((0, 0, 3), np.uint8)
-        if "truncated" in kinds:
-            return image[: image.shape[0] // 3]
-        if "wrongsize" in kinds:
-            return np.ascontiguousarray(image[::2, ::2])
-        if "grey" in kinds:
-            return image[:, :, 1].copy()
-        if "float" in kinds:
-            out = image.astype(np.float32)
-            out[::7, ::5] = np.nan
-            return out
-        if "black" in kinds:
-            return np.zeros_like(image)
-        if "white" in kinds:
-            return np.full_like(image, 255)
-        return image
+        active = {f.kind: f for f in reversed(self.faults) if f.active(t)}
+        kind = next((k for k in CORRUPTIONS if k in active
+                     and (k != "repeat" or self._last is not None)), None)
+        if kind != "repeat":
+            self._last = image
+        if kind is None:
+            return image
+        self._act(active[kind], self.inner.last_t, self._frames)
+        return CORRUPTIONS[kind](image, self._last)
 
     def close(self) -> None:
         self.inner.close()

@@ -3,7 +3,13 @@
 Capture runs in its own thread (latest frame wins); this loop processes each new frame,
 hands the estimate to the bridge (which never blocks), pings the systemd watchdog from
 here — so a stalled pipeline, or a source stuck inside its driver, gets restarted — and
-writes a status line every few seconds.
+writes a status line every few seconds. Each time the gate opens ("delivering") or closes
+it logs one line, with the frame (the capture's index and time) that opened or closed it
+and the frames it took in the state it leaves::
+
+    gate open at frame 95 (t=T), reset_counter 1, after 40 frames closed
+    gate closed at frame 210 (t=T), reset_counter 1, after 115 frames open: gate closed (corrupt)
+    gate closed at no frame (t=T), reset_counter 1, after 80 frames open: camera lost
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ log = logging.getLogger("companion")
 EXIT_CONFIG = 2  # as companion.cli: a configuration the service cannot use
 SIM_STATE_HZ = 50.0  # the sitl source renders from the newest: keep it a few ms old
 JUDGING = "gate closed (judging the camera's clock)"
+DELIVERING = "delivering"  # the state while the gate is open
 
 
 class LatencyWindow:
@@ -103,6 +110,8 @@ class Service:
         self.latency = LatencyWindow()
         self.processed = 0
         self.skipped = 0
+        self._gate_open = False
+        self._gate_frames = 0  # frames taken since the gate last opened or closed
         self.web = None
         self.web_server = None
         self._page_start: threading.Thread | None = None
@@ -159,6 +168,7 @@ class Service:
                     # wrong; held closed, and not processed, until it is judged.
                     last_frame_t = now
                     state = JUDGING
+                    self._gate(False, frame.t, frame.index, state, reset_counter)
                     self._hold_closed(frame.t, frame.index, reset_counter, state)
                     if self.web is not None:
                         self.web.state = state
@@ -181,6 +191,7 @@ class Service:
                         self.recorder.write(frame, attitude)
                     self.processed += 1
                     state = self._state(est, m.verdict.reason, self.bridge.nav_allowed())
+                    self._gate(state == DELIVERING, frame.t, frame.index, state, reset_counter)
                     if self.web is not None:
                         self.web.state = state
                         self.web.publish(self.pipeline, frame, m, est, now_latency)
@@ -193,6 +204,7 @@ class Service:
                                  self.source.name, svc.mavlink)
                 elif now - last_frame_t > svc.frame_timeout_s:
                     state = "camera lost" if not self.capture.stats.finished else "end of video"
+                    self._gate(False, now, -1, state, reset_counter)
                     self._hold_closed(now, -1, reset_counter, state)
                     if self.capture.stats.finished:
                         break
@@ -229,6 +241,20 @@ class Service:
         """Watchdog condition: frames flow, or the capture thread is visibly retrying."""
         return got_frame or (self.capture.stats.lost and self.capture.alive(now))
 
+    def _gate(self, open_: bool, t: float, index: int, state: str, reset_counter: int) -> None:
+        """One line when the gate opens or closes; counts the frames (``index`` >= 0) it
+        takes in each state."""
+        if open_ != self._gate_open:
+            at = f"frame {index}" if index >= 0 else "no frame"
+            if open_:
+                log.info("gate open at %s (t=%.6f), reset_counter %d, after %d frames closed",
+                         at, t, reset_counter, self._gate_frames)
+            else:
+                log.info("gate closed at %s (t=%.6f), reset_counter %d, after %d frames "
+                         "open: %s", at, t, reset_counter, self._gate_frames, state)
+            self._gate_open, self._gate_frames = open_, 0
+        self._gate_frames += index >= 0
+
     def _hold_closed(self, t: float, index: int, reset_counter: int, state: str) -> None:
         """The gate closed: a closed estimate for time ``t`` and the link unhealthy."""
         self.bridge.submit(_closed_estimate(t, index, reset_counter))
@@ -240,7 +266,7 @@ class Service:
         if not nav_allowed:
             return "simulated camera: waiting for a simulator"
         if est.speed_ok:
-            return "delivering"
+            return DELIVERING
         return f"gate closed ({reason})" if reason else "gate closed"
 
     def _status_line(self, state: str, interval: float, frames_before: int) -> str:
