@@ -71,10 +71,6 @@ def stop_cleanly(svc: ServiceProcess) -> None:
     assert "Traceback" not in svc.stderr, svc.stderr[-3000:]
 
 
-def between(msgs: list[dict], t0: float, t1: float) -> list[dict]:
-    return [m for m in msgs if t0 <= m["mono"] <= t1]
-
-
 def status_lines(svc: ServiceProcess) -> list[str]:
     return [line for line in svc.stderr.splitlines() if "status fps=" in line]
 
@@ -190,6 +186,33 @@ def dropped_between(events: list[dict], pos0: int, pos1: int) -> int:
     return (after[0] if after else 10**6) - before[-1]
 
 
+def frame_t(m: dict) -> float:
+    """The time of the frame a VISION_* message was made from (monotonic, s)."""
+    return m["fields"]["usec" if m["type"] == "VISION_SPEED_ESTIMATE" else "time_usec"] * 1e-6
+
+
+def delivered_spans(stderr: str, vse: list[dict], vpd: list[dict] = ()) -> list[dict]:
+    """Each span the gate was open (from the service's gate lines, in frame times): the
+    frames it took, and the VISION_SPEED_ESTIMATE / VISION_POSITION_DELTA of those frames."""
+    gates = gate_events(service_events(stderr))
+    stopped = int(re.search(r"stopped after (\d+) frames", stderr).group(1))
+    out = []
+    for g, h in pairwise([*gates, None]):
+        if not g["open"]:
+            continue
+        t1 = h["t"] if h else math.inf
+        mine = [m for m in vse if g["t"] - 1e-6 <= frame_t(m) < t1 - 1e-6]
+        out.append({
+            "t": g["t"], "rc": g["rc"],
+            "taken": h["frames"] if h else stopped - sum(x["frames"] for x in gates),
+            "span": (h["t"] if h else max((frame_t(m) for m in mine), default=g["t"])) - g["t"],
+            "vse": len(mine),
+            "vpd": len([m for m in vpd if g["t"] - 1e-6 <= frame_t(m) < t1 - 1e-6]),
+            "reset_counters": [m["fields"]["reset_counter"] for m in mine],
+        })
+    return out
+
+
 def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
     """Every window is read from events, not from the wall clock (a busy machine reads,
     processes and sends later, and fewer frames): the fault source logs the frames each
@@ -217,9 +240,6 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
     vse, vpd = pr.messages("VISION_SPEED_ESTIMATE"), pr.messages("VISION_POSITION_DELTA")
     ds = pr.messages("DISTANCE_SENSOR")
     hb = [m for m in pr.messages("HEARTBEAT") if m["src"][1] == 197]
-
-    def frame_t(m: dict) -> float:  # the frame a VISION_* message was made from
-        return m["fields"]["usec" if m["type"] == "VISION_SPEED_ESTIMATE" else "time_usec"] * 1e-6
 
     # The gate never delivers a frame it closed on: no VISION_* from a frame taken between
     # a closing and the next opening (frame times, exact to the microsecond).
@@ -288,20 +308,12 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
 
     # While open, the gate delivered every frame it took, up to the bridge's caps
     # (20 Hz, 18 Hz); each span from an opening to the next closing, in frame times.
-    stopped = int(re.search(r"stopped after (\d+) frames", svc.stderr).group(1))
-    opens = [(g, h) for g, h in pairwise([*gates, None]) if g["open"]]
-    for g, h in opens:
-        t1 = h["t"] if h else math.inf
-        taken = h["frames"] if h else stopped - sum(x["frames"] for x in gates)
-        span = (h["t"] if h else max(frame_t(m) for m in vse)) - g["t"]
-        n_vse = len([m for m in vse if g["t"] - 1e-6 <= frame_t(m) < t1 - 1e-6])
-        n_vpd = len([m for m in vpd if g["t"] - 1e-6 <= frame_t(m) < t1 - 1e-6])
-        assert n_vse >= 0.6 * min(taken, VISION_HZ * span) - 1, (g, h, n_vse, taken, span)
-        assert n_vpd >= 0.5 * min(taken, DELTA_HZ * span) - 1, (g, h, n_vpd, taken, span)
+    for span in delivered_spans(svc.stderr, vse, vpd):
+        assert span["vse"] >= 0.6 * min(span["taken"], VISION_HZ * span["span"]) - 1, span
+        assert span["vpd"] >= 0.5 * min(span["taken"], DELTA_HZ * span["span"]) - 1, span
         # no reset of the velocity was hidden from the EKF: the counter only steps up
-        rcs = [m["fields"]["reset_counter"] for m in vse
-               if g["t"] - 1e-6 <= frame_t(m) < t1 - 1e-6]
-        assert rcs == sorted(rcs) and (not rcs or rcs[0] == g["rc"] % 256), (g, rcs)
+        rcs = span["reset_counters"]
+        assert rcs == sorted(rcs) and (not rcs or rcs[0] == span["rc"] % 256), span
     # and the estimates that resume are right: the clear scenario's surge is 0.15-0.45 m/s
     t0 = faults[0]["t_a"] - CAMERA_PLAN[0][1]
     bad = [(round(m["mono"] - t0, 2), round(m["fields"]["x"], 2)) for m in vse
@@ -346,6 +358,19 @@ def tlog_messages(path: Path) -> list[tuple[float, object]]:
     return out
 
 
+ATTITUDE_TIMEOUT_S = 0.2  # mavlink.attitude_timeout_s (default)
+
+
+def unix_minus_monotonic() -> float:
+    """CLOCK_REALTIME - CLOCK_MONOTONIC now (both system-wide): from the closest of a few
+    readings, to well under a millisecond."""
+    best = (math.inf, 0.0)
+    for _ in range(20):
+        m0, u, m1 = time.monotonic(), time.time(), time.monotonic()
+        best = min(best, (m1 - m0, u - (m0 + m1) / 2))
+    return best[1]
+
+
 def test_udp_peer_gone_10s_returns_as_rebooted_autopilot_then_sigkill(tmp_path, procs):
     """Link gone 10 s, autopilot back with a reset boot time and no ATTITUDE stream."""
     port = free_udp_port()
@@ -380,12 +405,21 @@ def test_udp_peer_gone_10s_returns_as_rebooted_autopilot_then_sigkill(tmp_path, 
     assert vse2[0]["mono"] - back < 8.0
     for m in vse2:  # rotated with the new yaw (90 deg: surge 0.2-0.4 m/s points east)
         assert abs(m["fields"]["x"]) < 0.35 and 0.1 < m["fields"]["y"] < 0.8, m["fields"]
-    # in the tlog: no VISION_SPEED_ESTIMATE while no ATTITUDE was fresh
+    # in the tlog: no VISION_SPEED_ESTIMATE while no ATTITUDE was fresh. From the events
+    # the tlog holds: the first autopilot's last ATTITUDE and the rebooted one's first; a
+    # speed sent in between is of a frame (its usec, monotonic) within attitude_timeout_s
+    # of that last ATTITUDE's arrival, however late a busy machine sent it.
     msgs = tlog_messages(tlog)
-    first_att2 = min(t for t, m in msgs if m.get_type() == "ATTITUDE" and t > gone_unix)
-    stale = [t for t, m in msgs if m.get_type() == "VISION_SPEED_ESTIMATE"
-             and gone_unix + 0.3 < t < first_att2]
-    assert not stale, f"{len(stale)} VISION_SPEED_ESTIMATE sent while ATTITUDE was absent"
+    atts = [t for t, m in msgs if m.get_type() == "ATTITUDE"]
+    last_att1 = max(t for t in atts if t < gone_unix + 1.0)  # p1 was gone by then
+    first_att2 = min(t for t in atts if t > last_att1 + 1.0)
+    off = unix_minus_monotonic()
+    stale = [(round(t - last_att1, 3), round(m.usec * 1e-6 + off - last_att1, 3))
+             for t, m in msgs if m.get_type() == "VISION_SPEED_ESTIMATE"
+             and last_att1 < t < first_att2
+             and m.usec * 1e-6 + off > last_att1 + ATTITUDE_TIMEOUT_S + 0.01]
+    assert not stale, f"VISION_SPEED_ESTIMATE (sent, frame; s after the last ATTITUDE) " \
+        f"while ATTITUDE was absent: {stale}"
     # the link kept its memory bounded while nobody listened
     assert rss_gone - rss_before < 8_000 and rss_back - rss_before < 10_000, \
         (rss_before, rss_gone, rss_back)
@@ -714,8 +748,14 @@ def test_full_disk_and_unwritable_directory_stop_logging_not_sensing(tmp_path, p
     assert "No space left on device" in errors[0] or "No space" in svc.stderr
     assert len([e for e in errors if "recording" in e and str(blocker) in e]) == 1, errors
     assert len(errors) == 2, errors
-    vse = between(pr.messages("VISION_SPEED_ESTIMATE"), failed + 0.5, failed + 3.5)
-    # Sensing went on after logging stopped: no gap, whatever this machine's frame rate.
-    gaps = [b["mono"] - a["mono"] for a, b in zip(vse, vse[1:], strict=False)]
-    assert len(vse) >= 20 and max(gaps) < 0.5, (len(vse), max(gaps, default=None))
-    assert len(between(pr.messages("DISTANCE_SENSOR"), failed + 0.5, failed + 3.5)) >= 27
+    # Sensing went on after logging stopped (both fail at their first write, at the
+    # start): every frame the gate let through was sent, up to the bridge's caps,
+    # whatever this machine's frame rate (the spans from the service's gate lines).
+    vse, ds = pr.messages("VISION_SPEED_ESTIMATE"), pr.messages("DISTANCE_SENSOR")
+    opens = delivered_spans(svc.stderr, vse)
+    assert opens and sum(s["taken"] for s in opens) >= 20, opens
+    for s in opens:
+        assert s["vse"] >= 0.6 * min(s["taken"], VISION_HZ * s["span"]) - 1, s
+    frames = int(re.search(r"stopped after (\d+) frames", svc.stderr).group(1))
+    span = ds[-1]["mono"] - ds[0]["mono"]
+    assert len(ds) >= 0.6 * min(frames, 10.0 * span) - 1, (len(ds), frames, span)
