@@ -455,3 +455,55 @@ def test_live_stream_frames_are_stamped_on_its_own_clock():
     steps = np.diff(cam[1:])  # the first frame has PTS 0: no timestamp, its arrival time
     assert np.allclose(steps, 1 / fps, atol=1e-3), steps
     assert np.diff(arrived).min() < 0.005 and np.std(np.diff(arrived)) > 0.005
+
+
+class _Counting:
+    """A source of numbered 4x4 frames, stamped with their read time."""
+
+    name, fps, last_t_camera = "counting", 200.0, 0.0
+
+    def __init__(self) -> None:
+        self.last_t, self.n = 0.0, 0
+
+    def open(self) -> None:
+        pass
+
+    def read(self) -> np.ndarray:
+        self.n += 1
+        self.last_t = self.last_t_camera = time.monotonic()
+        return np.full((4, 4, 3), 1 + self.n % 250, np.uint8)
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_fault_plan_logs_what_each_fault_did_as_the_frames_saw_it(caplog):
+    """One line when a fault first acts and one once its window is over, naming the first
+    and last frame it corrupted (the index of the frames returned) and their times, or
+    the reads it failed: the fault tests place their windows on these, not on the clock."""
+    from companion.runtime.faults import FaultySource
+
+    src = FaultySource(_Counting(), "black@0.05-0.1,vanish@0.15-0.2")
+    caplog.set_level("INFO", logger="companion.runtime.faults")
+    src.open()
+    black, times, index = [], {}, 0
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and "vanish@0.15-0.2 ended" not in caplog.text:
+        image = src.read()
+        if image is None:
+            continue
+        if not image.any():
+            black.append(index)
+        times[index] = src.last_t
+        index += 1
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("fault ")
+             and not r.getMessage().startswith("fault plan")]
+    a, b = black[0], black[-1]
+    assert black == list(range(a, b + 1)), black
+    assert lines[0] == f"fault black@0.05-0.1 began at t={times[a]:.6f} (frame {a})"
+    assert lines[1] == (f"fault black@0.05-0.1 ended: acted from t={times[a]:.6f} to "
+                        f"{times[b]:.6f} on frames {a}-{b} ({b - a + 1})")
+    last = max(i for i, t in times.items() if t < float(lines[2].split("t=")[1].split()[0]))
+    assert lines[2].endswith(f"(no frame after frame {last})"), lines[2]
+    assert lines[3].startswith("fault vanish@0.15-0.2 ended: acted from t=")
+    assert lines[3].endswith("reads and opens, no frame") and len(lines) == 4, lines
