@@ -740,8 +740,10 @@ def test_full_disk_and_unwritable_directory_stop_logging_not_sensing(tmp_path, p
                   "--record", str(blocker / "recordings"))
     assert wait_for(lambda: "tlog /dev/full disabled" in svc.stderr, 40.0, 0.1), \
         svc.stderr[-3000:]
-    failed = time.monotonic()
-    sleep_until(failed + 4.0, svc)
+    # sensing after the failures: until 20 speeds were sent (not a span of the clock)
+    sent = wait_for(lambda: svc.proc.poll() is not None
+                    or len(pr.messages("VISION_SPEED_ESTIMATE")) >= 20, 60.0, 0.1)
+    assert sent, svc.stderr[-3000:]
     stop_cleanly(svc)
     errors = [line for line in svc.stderr.splitlines() if "ERROR" in line]
     assert len([e for e in errors if "tlog" in e]) == 1, errors
