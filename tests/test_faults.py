@@ -252,16 +252,19 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
     hb_closed, hb_expected, skipped_min, skipped_max = 0, 0.0, 0, 0
     for k, f in enumerate(faults):
         kind, t_a, t_b, i_a, i_b = f["kind"], f["t_a"], f["t_b"], f["i_a"], f["i_b"]
-        # nothing delivered from a faulted frame, and the gate did not open on one
+        # nothing delivered from a faulted frame, and the gate did not open on one. (Gate
+        # and fault are ordered by frame, not by line: the capture thread logs a fault
+        # while the service may still be on an earlier frame.)
         assert not [m for m in vse + vpd if t_a - 1e-6 <= frame_t(m) <= t_b + 1e-6], kind
-        assert not [g for g in gates if g["open"] and f["begin"] < g["pos"] < f["end"]], kind
-        before = [g for g in gates if g["pos"] < f["begin"]]
+        assert not [g for g in gates if g["open"] and (i_a <= g["index"] <= i_b
+                                                       or t_a <= g["t"] <= t_b)], kind
+        before = [g for g in gates if g["t"] < t_a - 1e-6]
         if before and before[-1]["open"]:
             # open when the fault began: closed by the first faulted frame the service took
             # (the frames before it the capture dropped), or, for a vanish, once
-            # frame_timeout_s passed without a frame, while the camera was still gone
-            close = next(g for g in gates if g["pos"] > f["begin"])
-            assert not close["open"] and close["pos"] < f["end"], (kind, close)
+            # frame_timeout_s passed without a frame
+            close = gates[gates.index(before[-1]) + 1]
+            assert not close["open"], (kind, close)
             assert close["state"] == CLOSED_BY.get(kind, close["state"]), (kind, close)
             if kind in CORRUPT:
                 assert close["state"].startswith("gate closed (corrupt"), (kind, close)
@@ -272,11 +275,12 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
         else:  # closed already (a busy machine's frames too far apart, or too few)
             close = before[-1] if before else None
         # reopened after the fault's last frame, within RESUME_FRAMES, before the next one
-        reopen = next((g for g in gates if g["pos"] > f["end"] and g["open"]), None)
-        assert reopen is not None and reopen["index"] > i_b, (kind, reopen)
+        reopen = next((g for g in gates if g["open"] and g["index"] > i_b
+                       and g["t"] > t_b), None)
+        assert reopen is not None, (kind, f)
         assert reopen["index"] - i_b <= RESUME_FRAMES, (kind, reopen, f)
         if k + 1 < len(faults):
-            assert reopen["pos"] < faults[k + 1]["begin"], (kind, reopen)
+            assert reopen["index"] < faults[k + 1]["i_a"], (kind, reopen)
         # exactly one reset_counter step across the fault (a velocity that restarted)
         if close is not None:
             assert reopen["rc"] - close["rc"] == 1, (kind, close, reopen)
