@@ -255,7 +255,6 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
         # nothing delivered from a faulted frame, and the gate did not open on one. (Gate
         # and fault are ordered by frame, not by line: the capture thread logs a fault
         # while the service may still be on an earlier frame.)
-        assert not [m for m in vse + vpd if t_a - 1e-6 <= frame_t(m) <= t_b + 1e-6], kind
         assert not [g for g in gates if g["open"] and (i_a <= g["index"] <= i_b
                                                        or t_a <= g["t"] <= t_b)], kind
         before = [g for g in gates if g["t"] < t_a - 1e-6]
@@ -265,10 +264,16 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
             # frame_timeout_s passed without a frame
             close = gates[gates.index(before[-1]) + 1]
             assert not close["open"], (kind, close)
-            assert close["state"] == CLOSED_BY.get(kind, close["state"]), (kind, close)
+            if kind == "vanish":
+                assert close["state"] == CLOSED_BY[kind] and close["t"] > t_a, (kind, close)
             if kind in CORRUPT:
                 assert close["state"].startswith("gate closed (corrupt"), (kind, close)
-            if kind != "vanish":
+            if kind == "repeat" and close["state"] != CLOSED_BY[kind]:
+                # the first repeat the service took, after the capture dropped the frame
+                # it repeats, is a true pair of images (frozen from the next one on)
+                assert close["index"] <= i_a + 1 + dropped_between(
+                    events, f["begin"], close["pos"]), (kind, close)
+            elif kind != "vanish":
                 assert i_a <= close["index"] <= i_b, (kind, close, f)
                 assert close["index"] - i_a <= dropped_between(events, f["begin"],
                                                                close["pos"]), (kind, close)
@@ -281,6 +286,9 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
         assert reopen["index"] - i_b <= RESUME_FRAMES, (kind, reopen, f)
         if k + 1 < len(faults):
             assert reopen["index"] < faults[k + 1]["i_a"], (kind, reopen)
+        delivered_from = close["t"] if kind == "repeat" and close else t_a
+        assert not [m for m in vse + vpd
+                    if delivered_from - 1e-6 <= frame_t(m) <= t_b + 1e-6], (kind, f)
         # exactly one reset_counter step across the fault (a velocity that restarted)
         if close is not None:
             assert reopen["rc"] - close["rc"] == 1, (kind, close, reopen)
