@@ -8,6 +8,7 @@ storage, process signals. Every wait has a deadline; every process is killed in 
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import signal
@@ -70,10 +71,6 @@ def stop_cleanly(svc: ServiceProcess) -> None:
     assert "Traceback" not in svc.stderr, svc.stderr[-3000:]
 
 
-def between(msgs: list[dict], t0: float, t1: float) -> list[dict]:
-    return [m for m in msgs if t0 <= m["mono"] <= t1]
-
-
 def status_lines(svc: ServiceProcess) -> list[str]:
     return [line for line in svc.stderr.splitlines() if "status fps=" in line]
 
@@ -129,11 +126,98 @@ CAMERA_PLAN = [
     ("black", 19.5, 20.5), ("white", 22.0, 23.0), ("repeat", 24.5, 25.5),
 ]
 CORRUPT = {"empty", "truncated", "wrongsize", "grey", "float", "black", "white"}
-IN_FLIGHT_S = 0.15  # a frame captured just before a window may still go out
-RESUME_S = 0.5  # the gate reopens within this after a window ends (measured: ~0.06 s)
+CLOSED_BY = {"vanish": "camera lost", "repeat": "gate closed (frozen)"}  # else corrupt
+IN_FLIGHT = 3  # estimates of frames taken before a fault that may still go out after it
+RESUME_FRAMES = 10  # the gate reopens within this many frames after a fault's last one
+VISION_HZ, DELTA_HZ = 20.0, 1.0 / 0.055  # the bridge's caps on the two
+
+EVENT = re.compile(
+    r"fault (?P<fault>\w+)@\S+ (?P<what>began|ended)(?: at t=(?P<t>[\d.]+) \((?:frame "
+    r"(?P<frame>\d+)|no frame after frame (?P<after>-?\d+))\)|: acted from t=(?P<t1>[\d.]+) "
+    r"to (?P<t2>[\d.]+) on (?:frames (?P<f1>\d+)-(?P<f2>\d+) \((?P<n>\d+)\)|\d+ reads))"
+    r"|gate (?P<gate>open|closed) at (?:frame (?P<index>\d+)|no frame) \(t=(?P<gt>[\d.]+)\), "
+    r"reset_counter (?P<rc>\d+), after (?P<frames>\d+) frames \w+(?:: (?P<state>.*))?"
+    r"|status fps=.* dropped=(?P<dropped>\d+)")
+
+
+def service_events(stderr: str) -> list[dict]:
+    """The fault source's and the service's event lines, in the order they were logged."""
+    out = []
+    for line in stderr.splitlines():
+        m = EVENT.search(line)
+        if m:
+            out.append({k: v for k, v in m.groupdict().items() if v is not None})
+    return out
+
+
+def fault_windows(events: list[dict]) -> list[dict]:
+    """Each fault as the frames saw it: its first and last faulted time (t_a, t_b) and
+    frame (i_a, i_b; none for a vanish: i_b = i_a - 1), and where its lines were logged."""
+    faults = []
+    for pos, e in enumerate(events):
+        if e.get("what") == "began":
+            i_a = int(e["frame"]) if "frame" in e else int(e["after"]) + 1
+            faults.append({"kind": e["fault"], "begin": pos, "t_a": float(e["t"]),
+                           "i_a": i_a, "i_b": i_a - 1, "n": 0})
+        elif e.get("what") == "ended":
+            f = faults[-1]
+            assert f["kind"] == e["fault"] and float(e["t1"]) == f["t_a"], (f, e)
+            f.update(end=pos, t_b=float(e["t2"]))
+            if "f1" in e:
+                f.update(i_b=int(e["f2"]), n=int(e["n"]))
+    return faults
+
+
+def gate_events(events: list[dict]) -> list[dict]:
+    out = []
+    for pos, e in enumerate(events):
+        if "gate" in e:
+            out.append({"pos": pos, "open": e["gate"] == "open", "t": float(e["gt"]),
+                        "index": int(e.get("index", -1)), "rc": int(e["rc"]),
+                        "frames": int(e["frames"]), "state": e.get("state", "")})
+    return out
+
+
+def dropped_between(events: list[dict], pos0: int, pos1: int) -> int:
+    """Frames the capture dropped between two logged events (bounded by the status lines
+    around them; the last known count if none follows)."""
+    before = [int(e["dropped"]) for e in events[:pos0] if "dropped" in e] or [0]
+    after = [int(e["dropped"]) for e in events[pos1:] if "dropped" in e]
+    return (after[0] if after else 10**6) - before[-1]
+
+
+def frame_t(m: dict) -> float:
+    """The time of the frame a VISION_* message was made from (monotonic, s)."""
+    return m["fields"]["usec" if m["type"] == "VISION_SPEED_ESTIMATE" else "time_usec"] * 1e-6
+
+
+def delivered_spans(stderr: str, vse: list[dict], vpd: list[dict] = ()) -> list[dict]:
+    """Each span the gate was open (from the service's gate lines, in frame times): the
+    frames it took, and the VISION_SPEED_ESTIMATE / VISION_POSITION_DELTA of those frames."""
+    gates = gate_events(service_events(stderr))
+    stopped = int(re.search(r"stopped after (\d+) frames", stderr).group(1))
+    out = []
+    for g, h in pairwise([*gates, None]):
+        if not g["open"]:
+            continue
+        t1 = h["t"] if h else math.inf
+        mine = [m for m in vse if g["t"] - 1e-6 <= frame_t(m) < t1 - 1e-6]
+        out.append({
+            "t": g["t"], "rc": g["rc"],
+            "taken": h["frames"] if h else stopped - sum(x["frames"] for x in gates),
+            "span": (h["t"] if h else max((frame_t(m) for m in mine), default=g["t"])) - g["t"],
+            "vse": len(mine),
+            "vpd": len([m for m in vpd if g["t"] - 1e-6 <= frame_t(m) < t1 - 1e-6]),
+            "reset_counters": [m["fields"]["reset_counter"] for m in mine],
+        })
+    return out
 
 
 def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
+    """Every window is read from events, not from the wall clock (a busy machine reads,
+    processes and sends later, and fewer frames): the fault source logs the frames each
+    fault corrupted (or the reads it failed), the service each opening and closing of the
+    gate with the frame that caused it; each VISION_* message carries its frame's time."""
     port = free_udp_port()
     pr = peer(tmp_path, procs, port, "--attitude-hz", "50")
     plan = ",".join(f"{k}@{a:g}-{b:g}" for k, a, b in CAMERA_PLAN)
@@ -141,58 +225,118 @@ def test_camera_faults_close_the_gate_and_estimates_resume(tmp_path, procs):
                   "--mavlink", f"udpout:127.0.0.1:{port}",
                   config=STATUS + "frame_timeout_s = 0.5\nreopen_backoff_max_s = 0.5\n"
                   "[mavlink]\nheartbeat_rate_hz = 4.0\n")
-    armed = wait_for(lambda: re.search(r"fault plan armed at monotonic ([\d.]+)", svc.stderr),
-                     40.0, 0.1)
-    assert armed, svc.stderr[-3000:]
-    t0 = float(armed.group(1))
-    end = t0 + CAMERA_PLAN[-1][2] + 2.0
-    sleep_until(end, svc)
-    assert svc.proc.poll() is None, "the process exited during the faults"
+    last = CAMERA_PLAN[-1][0]
+    # until the last fault is over and the gate reopened after it (or a minute passed)
+    done = wait_for(lambda: svc.proc.poll() is not None or re.search(
+        rf"fault {last}@\S+ ended(?s:.*)gate open at frame", svc.stderr), 120.0, 0.2)
+    assert done and svc.proc.poll() is None, svc.stderr[-3000:]
+    sleep_until(time.monotonic() + 1.5, svc)  # estimates after the last fault
     stop_cleanly(svc)
 
+    events = service_events(svc.stderr)
+    faults, gates = fault_windows(events), gate_events(events)
+    assert [f["kind"] for f in faults] == [k for k, _, _ in CAMERA_PLAN], faults
+    assert all("end" in f for f in faults), faults
     vse, vpd = pr.messages("VISION_SPEED_ESTIMATE"), pr.messages("VISION_POSITION_DELTA")
     ds = pr.messages("DISTANCE_SENSOR")
     hb = [m for m in pr.messages("HEARTBEAT") if m["src"][1] == 197]
-    hb_in_windows = 0
-    resets = []
-    ok_before = t0 + 1.5  # the gate is open 1.5 s after the source opened
-    for kind, a, b in CAMERA_PLAN:
-        wa, wb = t0 + a + IN_FLIGHT_S, t0 + b
-        # the gate was open and delivering before the window (20 Hz, 18 Hz)
-        gap = between(vse, ok_before, t0 + a)
-        span = t0 + a - ok_before
-        assert len(gap) >= 12 * span, (kind, len(gap), span)
-        assert len(between(vpd, ok_before, t0 + a)) >= 10 * span, kind
-        resets.append([m["fields"]["reset_counter"] for m in gap])
-        # closed while the fault lasts
-        assert not between(vse, wa, wb), kind
-        assert not between(vpd, wa, wb), kind
-        assert all(m["fields"]["signal_quality"] == 1 for m in between(ds, wa, wb)), kind
-        if kind == "vanish":  # no frame: "lost" once frame_timeout_s has passed
-            wa += 0.5
-        in_window = between(hb, wa, wb)
-        hb_in_windows += len(in_window)
-        assert all(m["fields"]["system_status"] != MAV_STATE_ACTIVE for m in in_window), kind
-        ok_before = t0 + b + RESUME_S
-    gap = between(vse, ok_before, end)
-    assert len(gap) >= 12 * (end - ok_before)
-    resets.append([m["fields"]["reset_counter"] for m in gap])
-    assert hb_in_windows >= 20  # HEARTBEAT (4 Hz) said "not delivering" in the windows
-    # exactly one more reset_counter across each gap
-    steps = [after[0] - before[-1] for before, after in pairwise(resets)]
-    assert steps == [1] * len(steps), resets
+
+    # The gate never delivers a frame it closed on: no VISION_* from a frame taken between
+    # a closing and the next opening (frame times, exact to the microsecond).
+    closed_spans = [(g["t"], h["t"] if h else math.inf) for g, h in
+                    pairwise([*gates, None]) if not g["open"]]
+    for m in vse + vpd:
+        t = frame_t(m)
+        assert not any(a - 1e-6 <= t < b - 1e-6 for a, b in closed_spans), (m, closed_spans)
+
+    hb_closed, hb_expected, skipped_min, skipped_max = 0, 0.0, 0, 0
+    for k, f in enumerate(faults):
+        kind, t_a, t_b, i_a, i_b = f["kind"], f["t_a"], f["t_b"], f["i_a"], f["i_b"]
+        # nothing delivered from a faulted frame, and the gate did not open on one. (Gate
+        # and fault are ordered by frame, not by line: the capture thread logs a fault
+        # while the service may still be on an earlier frame.)
+        assert not [g for g in gates if g["open"] and (i_a <= g["index"] <= i_b
+                                                       or t_a <= g["t"] <= t_b)], kind
+        before = [g for g in gates if g["t"] < t_a - 1e-6]
+        if before and before[-1]["open"]:
+            # open when the fault began: closed by the first faulted frame the service took
+            # (the frames before it the capture dropped), or, for a vanish, once
+            # frame_timeout_s passed without a frame
+            close = gates[gates.index(before[-1]) + 1]
+            assert not close["open"], (kind, close)
+            if kind == "vanish":
+                assert close["state"] == CLOSED_BY[kind] and close["t"] > t_a, (kind, close)
+            if kind in CORRUPT:
+                assert close["state"].startswith("gate closed (corrupt"), (kind, close)
+            if kind == "repeat" and close["state"] != CLOSED_BY[kind]:
+                # the first repeat the service took, after the capture dropped the frame
+                # it repeats, is a true pair of images (frozen from the next one on)
+                assert close["index"] <= i_a + 1 + dropped_between(
+                    events, f["begin"], close["pos"]), (kind, close)
+            elif kind != "vanish":
+                assert i_a <= close["index"] <= i_b, (kind, close, f)
+                assert close["index"] - i_a <= dropped_between(events, f["begin"],
+                                                               close["pos"]), (kind, close)
+        else:  # closed already (a busy machine's frames too far apart, or too few)
+            close = before[-1] if before else None
+        # reopened after the fault's last frame, within RESUME_FRAMES, before the next one
+        reopen = next((g for g in gates if g["open"] and g["index"] > i_b
+                       and g["t"] > t_b), None)
+        assert reopen is not None, (kind, f)
+        assert reopen["index"] - i_b <= RESUME_FRAMES, (kind, reopen, f)
+        if k + 1 < len(faults):
+            assert reopen["index"] < faults[k + 1]["i_a"], (kind, reopen)
+        delivered_from = close["t"] if kind == "repeat" and close else t_a
+        assert not [m for m in vse + vpd
+                    if delivered_from - 1e-6 <= frame_t(m) <= t_b + 1e-6], (kind, f)
+        # exactly one reset_counter step across the fault (a velocity that restarted)
+        if close is not None:
+            assert reopen["rc"] - close["rc"] == 1, (kind, close, reopen)
+        first_vse = [m for m in vse if frame_t(m) >= reopen["t"] - 1e-6]
+        assert first_vse and first_vse[0]["fields"]["reset_counter"] == reopen["rc"] % 256
+        # DISTANCE_SENSOR and HEARTBEAT said "untrusted" from the fault's first effect they
+        # show (up to IN_FLIGHT of earlier frames before it) to its last faulted frame
+        resumed = first_vse[0]["mono"]
+        for msgs, bad, name in ((ds, lambda m: m["fields"]["signal_quality"] != 1, "DS"),
+                                (hb, lambda m: m["fields"]["system_status"] == MAV_STATE_ACTIVE,
+                                 "HEARTBEAT")):
+            after = [m for m in msgs if m["mono"] >= t_a and m["mono"] <= resumed]
+            first = next((j for j, m in enumerate(after) if not bad(m)), None)
+            assert first is not None, (kind, name, "never untrusted")
+            if name == "DS":
+                assert first <= IN_FLIGHT, (kind, first)
+            late = [m for m in after[first:] if m["mono"] <= t_b and bad(m)]
+            assert not late, (kind, name, late[:3])
+            if name == "HEARTBEAT":
+                closed_hb = [m for m in after[first:] if not bad(m)]
+                hb_closed += len(closed_hb)
+                hb_expected += 4.0 * (closed_hb[-1]["mono"] - after[first]["mono"])
+        if kind in CORRUPT:  # the faulted frames the service took (and skipped)
+            skipped_max += f["n"]
+            c_index = close["index"] if close is not None else 0  # where the closure began
+            skipped_min += reopen["frames"] - max(0, i_a - c_index) - (reopen["index"] - 1 - i_b)
+    # HEARTBEAT (4 Hz) went on saying "not delivering" while the gate was closed
+    assert hb_closed >= 0.5 * hb_expected, (hb_closed, hb_expected)
+
+    # While open, the gate delivered every frame it took, up to the bridge's caps
+    # (20 Hz, 18 Hz); each span from an opening to the next closing, in frame times.
+    for span in delivered_spans(svc.stderr, vse, vpd):
+        assert span["vse"] >= 0.6 * min(span["taken"], VISION_HZ * span["span"]) - 1, span
+        assert span["vpd"] >= 0.5 * min(span["taken"], DELTA_HZ * span["span"]) - 1, span
+        # no reset of the velocity was hidden from the EKF: the counter only steps up
+        rcs = span["reset_counters"]
+        assert rcs == sorted(rcs) and (not rcs or rcs[0] == span["rc"] % 256), span
     # and the estimates that resume are right: the clear scenario's surge is 0.15-0.45 m/s
+    t0 = faults[0]["t_a"] - CAMERA_PLAN[0][1]
     bad = [(round(m["mono"] - t0, 2), round(m["fields"]["x"], 2)) for m in vse
            if not 0.0 < m["fields"]["x"] < 0.8]
     assert not bad, f"implausible surge sent (s since plan start, m/s): {bad}"
 
     lines = status_lines(svc)
     skipped = int(status_value(lines[-1], "skipped"))
-    corrupt = [(a, b) for k, a, b in CAMERA_PLAN if k in CORRUPT]
-    corrupt_s = sum(b - a for a, b in corrupt)
-    # a frame is corrupted by the wall clock at its read, which jitters under load: a 1 s
-    # window can hold a frame more at each edge (counting the repeat window's 30 would not)
-    assert 0.6 * 30 * corrupt_s <= skipped <= 30 * corrupt_s + 2 * len(corrupt), skipped
+    # skipped: the corrupted frames the service took, no more than the source corrupted
+    assert max(skipped_min, len(CORRUPT)) <= skipped <= skipped_max, \
+        (skipped_min, skipped, skipped_max)
     assert any(status_value(line, "camera") == "lost" for line in lines)
     assert status_value(lines[-1], "camera") == "ok"
     texts = {m["fields"]["text"] for m in pr.messages("STATUSTEXT")}
@@ -224,6 +368,19 @@ def tlog_messages(path: Path) -> list[tuple[float, object]]:
         for m in mav.parse_buffer(packet) or []:
             out.append((t, m))
     return out
+
+
+ATTITUDE_TIMEOUT_S = 0.2  # mavlink.attitude_timeout_s (default)
+
+
+def unix_minus_monotonic() -> float:
+    """CLOCK_REALTIME - CLOCK_MONOTONIC now (both system-wide): from the closest of a few
+    readings, to well under a millisecond."""
+    best = (math.inf, 0.0)
+    for _ in range(20):
+        m0, u, m1 = time.monotonic(), time.time(), time.monotonic()
+        best = min(best, (m1 - m0, u - (m0 + m1) / 2))
+    return best[1]
 
 
 def test_udp_peer_gone_10s_returns_as_rebooted_autopilot_then_sigkill(tmp_path, procs):
@@ -260,12 +417,21 @@ def test_udp_peer_gone_10s_returns_as_rebooted_autopilot_then_sigkill(tmp_path, 
     assert vse2[0]["mono"] - back < 8.0
     for m in vse2:  # rotated with the new yaw (90 deg: surge 0.2-0.4 m/s points east)
         assert abs(m["fields"]["x"]) < 0.35 and 0.1 < m["fields"]["y"] < 0.8, m["fields"]
-    # in the tlog: no VISION_SPEED_ESTIMATE while no ATTITUDE was fresh
+    # in the tlog: no VISION_SPEED_ESTIMATE while no ATTITUDE was fresh. From the events
+    # the tlog holds: the first autopilot's last ATTITUDE and the rebooted one's first; a
+    # speed sent in between is of a frame (its usec, monotonic) within attitude_timeout_s
+    # of that last ATTITUDE's arrival, however late a busy machine sent it.
     msgs = tlog_messages(tlog)
-    first_att2 = min(t for t, m in msgs if m.get_type() == "ATTITUDE" and t > gone_unix)
-    stale = [t for t, m in msgs if m.get_type() == "VISION_SPEED_ESTIMATE"
-             and gone_unix + 0.3 < t < first_att2]
-    assert not stale, f"{len(stale)} VISION_SPEED_ESTIMATE sent while ATTITUDE was absent"
+    atts = [t for t, m in msgs if m.get_type() == "ATTITUDE"]
+    last_att1 = max(t for t in atts if t < gone_unix + 1.0)  # p1 was gone by then
+    first_att2 = min(t for t in atts if t > last_att1 + 1.0)
+    off = unix_minus_monotonic()
+    stale = [(round(t - last_att1, 3), round(m.usec * 1e-6 + off - last_att1, 3))
+             for t, m in msgs if m.get_type() == "VISION_SPEED_ESTIMATE"
+             and last_att1 < t < first_att2
+             and m.usec * 1e-6 + off > last_att1 + ATTITUDE_TIMEOUT_S + 0.01]
+    assert not stale, f"VISION_SPEED_ESTIMATE (sent, frame; s after the last ATTITUDE) " \
+        f"while ATTITUDE was absent: {stale}"
     # the link kept its memory bounded while nobody listened
     assert rss_gone - rss_before < 8_000 and rss_back - rss_before < 10_000, \
         (rss_before, rss_gone, rss_back)
@@ -586,16 +752,24 @@ def test_full_disk_and_unwritable_directory_stop_logging_not_sensing(tmp_path, p
                   "--record", str(blocker / "recordings"))
     assert wait_for(lambda: "tlog /dev/full disabled" in svc.stderr, 40.0, 0.1), \
         svc.stderr[-3000:]
-    failed = time.monotonic()
-    sleep_until(failed + 4.0, svc)
+    # sensing after the failures: until 20 speeds were sent (not a span of the clock)
+    sent = wait_for(lambda: svc.proc.poll() is not None
+                    or len(pr.messages("VISION_SPEED_ESTIMATE")) >= 20, 60.0, 0.1)
+    assert sent, svc.stderr[-3000:]
     stop_cleanly(svc)
     errors = [line for line in svc.stderr.splitlines() if "ERROR" in line]
     assert len([e for e in errors if "tlog" in e]) == 1, errors
     assert "No space left on device" in errors[0] or "No space" in svc.stderr
     assert len([e for e in errors if "recording" in e and str(blocker) in e]) == 1, errors
     assert len(errors) == 2, errors
-    vse = between(pr.messages("VISION_SPEED_ESTIMATE"), failed + 0.5, failed + 3.5)
-    # Sensing went on after logging stopped: no gap, whatever this machine's frame rate.
-    gaps = [b["mono"] - a["mono"] for a, b in zip(vse, vse[1:], strict=False)]
-    assert len(vse) >= 20 and max(gaps) < 0.5, (len(vse), max(gaps, default=None))
-    assert len(between(pr.messages("DISTANCE_SENSOR"), failed + 0.5, failed + 3.5)) >= 27
+    # Sensing went on after logging stopped (both fail at their first write, at the
+    # start): every frame the gate let through was sent, up to the bridge's caps,
+    # whatever this machine's frame rate (the spans from the service's gate lines).
+    vse, ds = pr.messages("VISION_SPEED_ESTIMATE"), pr.messages("DISTANCE_SENSOR")
+    opens = delivered_spans(svc.stderr, vse)
+    assert opens and sum(s["taken"] for s in opens) >= 20, opens
+    for s in opens:
+        assert s["vse"] >= 0.6 * min(s["taken"], VISION_HZ * s["span"]) - 1, s
+    frames = int(re.search(r"stopped after (\d+) frames", svc.stderr).group(1))
+    span = ds[-1]["mono"] - ds[0]["mono"]
+    assert len(ds) >= 0.6 * min(frames, 10.0 * span) - 1, (len(ds), frames, span)
