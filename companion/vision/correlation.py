@@ -18,7 +18,7 @@ import math
 
 import cv2
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
+from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
 FOUND, WEAK, BORDER, FLAT = 0, 1, 2, 3  # outcome of a token's search
 _TUKEY_C = 4.685  # biweight constant, in deviations: 95 % efficiency under Gaussian noise
@@ -28,49 +28,64 @@ _MAD_TO_SIGMA = math.sqrt(math.pi / 2)  # mean absolute deviation to sigma, Gaus
 # only when no neighbour before it ties.
 _DY = np.repeat(np.arange(-1, 2), 3)
 _DX = np.tile(np.arange(-1, 2), 3)
+_D3 = np.arange(-1, 2)
 
 
 class _Placements:
-    """r of N templates at chosen placements in their windows.
+    """r of N templates at 3 x 3 blocks of placements in their windows.
 
-    The numerator ``sum T' W`` is one batched product per placement; the window sums
-    ``sum W`` and ``sum W^2`` come from integral images (float64: the term
-    ``sum W^2 - (sum W)^2 / n`` cancels badly in float32 on bright, low-contrast patches).
+    The numerator ``sum T' W`` of a block is one product per token: the window's
+    ``(t + 2) x (t + 2)`` patch under the block, read as a flat row, holds each placement's
+    ``t x t`` patch as a stretch of ``(t - 1) (t + 2) + t`` values with the template's rows
+    padded to that width, so a strided view (no copy) makes the nine dot products one
+    ``einsum``. The window sums ``sum W`` and ``sum W^2`` of every placement come once from
+    integral images (float64: the term ``sum W^2 - (sum W)^2 / n`` cancels badly in
+    float32 on bright, low-contrast patches).
     """
 
     def __init__(self, windows: np.ndarray, templates: np.ndarray) -> None:
         n, side, _ = windows.shape
         t = templates.shape[1]
+        o = side - t + 1
         tz = templates.astype(np.float64)
         tz -= tz.mean(axis=(1, 2), keepdims=True)
-        self.t_norm2 = np.einsum("kij,kij->k", tz, tz)
-        self.tz = tz.astype(np.float32).reshape(n, t * t, 1)
+        t_norm2 = np.einsum("kij,kij->k", tz, tz)
+        self.width = t + 2  # of a block's patch
+        self.length = (t - 1) * self.width + t
+        padded = np.zeros((n, t, self.width), np.float32)
+        padded[:, :, :t] = tz
+        self.tz = padded.reshape(n, -1)[:, :self.length]
         # One integral image of the windows stacked vertically: a box never spans two.
         s1, s2 = cv2.integral2(windows.reshape(n * side, side), sdepth=cv2.CV_64F,
                                sqdepth=cv2.CV_64F)
-        self.s1 = _per_window(s1, n, side)
-        self.s2 = _per_window(s2, n, side)
-        self.views = sliding_window_view(windows, (t, t), axis=(1, 2))
+        box1, box2 = (_per_window(_boxes(c, t), n, side, o) for c in (s1, s2))
+        den = np.sqrt(np.maximum(box2 - box1 * box1 / (t * t), 0.0) * t_norm2[:, None, None])
+        self.inv_den = np.where(den > 1e-6, 1.0 / np.maximum(den, 1e-300), 0.0)
+        self.patches = sliding_window_view(windows, (self.width, self.width), axis=(1, 2))
         self.t = t
 
-    def r(self, k: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        t = self.t
-        w = self.views[k, y, x].reshape(len(k), 1, t * t)
-        num = np.matmul(w, self.tz[k]).ravel()
-        s1 = _box(self.s1, k, y, x, t)
-        var = np.maximum(_box(self.s2, k, y, x, t) - s1 * s1 / (t * t), 0.0)
-        den = np.sqrt(var * self.t_norm2[k])
-        return np.where(den > 1e-6, num / np.maximum(den, 1e-300), 0.0)
+    def block(self, k: np.ndarray, y: np.ndarray, x: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """r at the 3 x 3 placements centred on ``(x, y)`` of tokens ``k``, (K, 3, 3), and
+        the window patches under them, (K, t + 2, t + 2)."""
+        patch = self.patches[k, y - 1, x - 1]
+        s = patch.strides
+        view = as_strided(patch, (len(k), 3, 3, self.length), (s[0], s[1], s[2], s[2]),
+                          writeable=False)
+        num = np.einsum("kyxm,km->kyx", view, self.tz[k])
+        rows, cols = (y[:, None] + _D3)[:, :, None], (x[:, None] + _D3)[:, None, :]
+        return num * self.inv_den[k[:, None, None], rows, cols], patch
 
 
-def _per_window(integral: np.ndarray, n: int, side: int) -> np.ndarray:
-    """(n, side + 1, side + 1) views of a stacked integral image, one per window."""
-    rows = np.arange(n)[:, None] * side + np.arange(side + 1)[None, :]
-    return integral[rows]
+def _boxes(c: np.ndarray, t: int) -> np.ndarray:
+    """Sums of every t x t box from an integral image."""
+    return c[t:, t:] - c[:-t, t:] - c[t:, :-t] + c[:-t, :-t]
 
 
-def _box(c: np.ndarray, k: np.ndarray, y: np.ndarray, x: np.ndarray, t: int) -> np.ndarray:
-    return c[k, y + t, x + t] - c[k, y, x + t] - c[k, y + t, x] + c[k, y, x]
+def _per_window(boxes: np.ndarray, n: int, side: int, o: int) -> np.ndarray:
+    """(n, o, o) placements of each window from the box sums of the stacked windows."""
+    rows = np.vstack((boxes, np.zeros((n * side - len(boxes), boxes.shape[1]))))
+    return rows.reshape(n, side, -1)[:, :o, :o]
 
 
 def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -101,18 +116,18 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
     cut : ndarray (N, t, t) float32
         The patch at the peak (the token's next template), valid where FOUND.
     """
-    windows = np.asarray(windows, np.float32)
+    windows = np.ascontiguousarray(windows, np.float32)
     n, side, _ = windows.shape
     t = templates.shape[1]
     o = side - t + 1
     place = _Placements(windows, np.asarray(templates))
-    r = np.zeros((n, o, o))
-    seen = np.zeros((n, o, o), bool)
     lo = np.asarray(lo, np.int64)
     hi = np.asarray(hi, np.int64)
     cx = np.clip(np.full(n, o // 2), lo[:, 0], hi[:, 0])
     cy = np.clip(np.full(n, o // 2), lo[:, 1], hi[:, 1])
     outcome = np.full(n, BORDER, np.int64)
+    hood = np.zeros((n, 3, 3), np.float32)
+    cut = np.zeros((n, t, t), np.float32)
     active = np.arange(n)
     for _ in range(o * o):  # each step climbs strictly: never more steps than placements
         inside = ((cx[active] > lo[active, 0]) & (cx[active] < hi[active, 0])
@@ -120,34 +135,22 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
         active = active[inside]  # the others stay BORDER
         if not active.size:
             break
-        k = np.repeat(active, 9)
-        y = (cy[active, None] + _DY).ravel()
-        x = (cx[active, None] + _DX).ravel()
-        new = ~seen[k, y, x]
-        r[k[new], y[new], x[new]] = place.r(k[new], y[new], x[new])
-        seen[k[new], y[new], x[new]] = True
-        vals = r[k, y, x].reshape(-1, 9)
+        r, patch = place.block(active, cy[active], cx[active])
+        vals = r.reshape(-1, 9)
         best = vals.argmax(axis=1)
         stay = best == 4
         done = active[stay]
         outcome[done] = np.where(vals[stay, 4] >= min_correlation, FOUND, WEAK)
+        hood[done] = r[stay]
+        cut[done] = patch[stay, 1:t + 1, 1:t + 1]
         moving, step = active[~stay], best[~stay]
         cx[moving] += _DX[step]
         cy[moving] += _DY[step]
         active = moving
-    peak = np.stack([cx, cy], axis=1)
-    hood = np.zeros((n, 3, 3), np.float32)
-    cut = np.zeros((n, t, t), np.float32)
     found = np.flatnonzero(outcome == FOUND)
-    if found.size:
-        ky, kx = cy[found], cx[found]
-        hood[found] = r[found[:, None, None], ky[:, None, None] + _DY.reshape(3, 3),
-                        kx[:, None, None] + _DX.reshape(3, 3)]
-        cut[found] = sliding_window_view(windows, (t, t), axis=(1, 2))[found, ky, kx]
-        c = cut[found].astype(np.float64)
-        flat = c.var(axis=(1, 2)) < min_std * min_std
-        outcome[found[flat]] = FLAT
-    return outcome, peak, hood, cut
+    flat = cut[found].astype(np.float64).var(axis=(1, 2)) < min_std * min_std
+    outcome[found[flat]] = FLAT
+    return outcome, np.stack([cx, cy], axis=1), hood, cut
 
 
 def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
@@ -203,29 +206,40 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     T0 = T0 - T0.mean(axis=1, keepdims=True)
     t_norm = np.sqrt((T0 * T0).sum(axis=1))
     G = np.stack((gx.reshape(n, -1), gy.reshape(n, -1)), axis=2)  # (n, inner^2, 2)
-    grid = np.arange(inner, dtype=np.float32) + m
-    stack = np.asarray(windows, np.float32).reshape(n * side, side)
-    rows = (np.arange(n, dtype=np.float32) * side)[:, None, None]
+    GG = np.stack((G[..., 0] ** 2, G[..., 0] * G[..., 1], G[..., 1] ** 2), axis=2)
+    windows = np.asarray(windows, np.float32)
     p = np.array(start, np.float64)
     for _ in range(iterations):
-        map_x = np.broadcast_to((p[:, 0, None, None] + grid[None, None, :]).astype(np.float32),
-                                (n, inner, inner)).reshape(n * inner, inner)
-        map_y = np.broadcast_to((p[:, 1, None, None] + grid[None, :, None]).astype(np.float32)
-                                + rows, (n, inner, inner)).reshape(n * inner, inner)
-        P = cv2.remap(stack, map_x, map_y, cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_REPLICATE).reshape(n, -1)
+        P = _bilinear(windows, p, inner, m).reshape(n, -1)
         P -= P.mean(axis=1, keepdims=True)
         P *= (t_norm / np.maximum(np.sqrt((P * P).sum(axis=1)), 1e-9))[:, None]
         e = P - T0
-        a = np.abs(e)
-        scale = _MAD_TO_SIGMA * a.mean(axis=1, keepdims=True) + 1e-6
-        w = np.maximum(1.0 - (a / (_TUKEY_C * scale)) ** 2, 0.0) ** 2
-        GwT = (G * w[:, :, None]).transpose(0, 2, 1)  # (n, 2, inner^2)
-        H = GwT @ G
-        ok = np.linalg.det(H) > 1e-9
-        H[~ok] = np.eye(2)
-        step = np.linalg.solve(H, GwT @ e[:, :, None])[..., 0]
+        u = e / (_TUKEY_C * _MAD_TO_SIGMA * np.abs(e).mean(axis=1, keepdims=True) + 1e-6)
+        w = np.maximum(1.0 - u * u, 0.0)
+        w *= w
+        a, b, c = (w[:, None, :] @ GG)[:, 0].T  # the weighted Hessian's entries
+        gx_e, gy_e = ((w * e)[:, None, :] @ G)[:, 0].T
+        det = a * c - b * b
+        ok = det > 1e-9
+        det = np.where(ok, det, 1.0)
+        step = np.stack(((c * gx_e - b * gy_e) / det, (a * gy_e - b * gx_e) / det), axis=1)
         p -= np.where(ok[:, None], step, 0.0)
     far = np.any(np.abs(p - start) > 1.0, axis=1)
     p[far] = np.asarray(start, float)[far]
     return p
+
+
+def _bilinear(windows: np.ndarray, p: np.ndarray, side: int, margin: int) -> np.ndarray:
+    """The windows resampled bilinearly at ``p + margin + [0, side)`` per axis, (N, side,
+    side); beyond a window's edge its border pixels repeat."""
+    base = np.floor(p)
+    f = (p - base).astype(np.float32)
+    corner = base.astype(np.int64) + margin
+    pad = max(0, -int(corner.min()), int(corner.max()) + side + 1 - windows.shape[1])
+    if pad:
+        windows = np.pad(windows, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
+    views = sliding_window_view(windows, (side + 1, side + 1), axis=(1, 2))
+    patch = views[np.arange(len(p)), corner[:, 1] + pad, corner[:, 0] + pad]
+    fx, fy = f[:, 0, None, None], f[:, 1, None, None]
+    rows = patch[:, :, :-1] + fx * (patch[:, :, 1:] - patch[:, :, :-1])
+    return rows[:, :-1] + fy * (rows[:, 1:] - rows[:, :-1])

@@ -115,10 +115,14 @@ def tracking_windows(image: np.ndarray, corners: np.ndarray, size: tuple[int, in
 def window_tails(windows: np.ndarray) -> np.ndarray:
     """Per window (N, h, w): its bright tail (the 99th percentile less the median), its dark
     tail (the median less the 1st percentile) and its median, (N, 3)."""
-    flat = np.asarray(windows, np.float32).reshape(len(windows), -1)
-    if not len(flat):
+    if not len(windows):
         return np.zeros((0, 3))
-    lo, med, hi = np.percentile(flat, [1.0, 50.0, 99.0], axis=1)
+    flat = np.sort(np.asarray(windows, np.float32).reshape(len(windows), -1), axis=1)
+    # The percentiles interpolated linearly between order statistics (numpy's default).
+    at = np.array([0.01, 0.5, 0.99]) * (flat.shape[1] - 1)
+    below = np.floor(at).astype(int)
+    above = np.minimum(below + 1, flat.shape[1] - 1)
+    lo, med, hi = (flat[:, below] + (at - below) * (flat[:, above] - flat[:, below])).T
     return np.stack((hi - med, med - lo, med), axis=1)
 
 
