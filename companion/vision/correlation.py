@@ -55,13 +55,16 @@ class _Placements:
         padded = np.zeros((n, t, self.width), np.float32)
         padded[:, :, :t] = tz
         self.tz = padded.reshape(n, -1)[:, :self.length]
-        # One integral image of the windows stacked vertically: a box never spans two.
-        s1, s2 = cv2.integral2(windows.reshape(n * side, side), sdepth=cv2.CV_64F,
-                               sqdepth=cv2.CV_64F)
-        box1, box2 = (_per_window(_boxes(c, t), n, side, o) for c in (s1, s2))
+        # One integral image of the windows stacked vertically: a box never spans two
+        # (of float64 pixels: OpenCV's float32-to-float64 sums take a slow path).
+        s1, s2 = cv2.integral2(windows.reshape(n * side, side).astype(np.float64),
+                               sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F)
+        box1, box2 = (_boxes(c, n, t, o) for c in (s1, s2))
         den = np.sqrt(np.maximum(box2 - box1 * box1 / (t * t), 0.0) * t_norm2[:, None, None])
         self.inv_den = np.where(den > 1e-6, 1.0 / np.maximum(den, 1e-300), 0.0)
-        self.patches = sliding_window_view(windows, (self.width, self.width), axis=(1, 2))
+        s = windows.strides
+        self.patches = as_strided(windows, (n, o - 2, o - 2, self.width, self.width),
+                                  (s[0], s[1], s[2], s[1], s[2]), writeable=False)
         self.t = t
 
     def block(self, k: np.ndarray, y: np.ndarray, x: np.ndarray
@@ -77,15 +80,14 @@ class _Placements:
         return num * self.inv_den[k[:, None, None], rows, cols], patch
 
 
-def _boxes(c: np.ndarray, t: int) -> np.ndarray:
-    """Sums of every t x t box from an integral image."""
-    return c[t:, t:] - c[:-t, t:] - c[t:, :-t] + c[:-t, :-t]
-
-
-def _per_window(boxes: np.ndarray, n: int, side: int, o: int) -> np.ndarray:
-    """(n, o, o) placements of each window from the box sums of the stacked windows."""
-    rows = np.vstack((boxes, np.zeros((n * side - len(boxes), boxes.shape[1]))))
-    return rows.reshape(n, side, -1)[:, :o, :o]
+def _boxes(integral: np.ndarray, n: int, t: int, o: int) -> np.ndarray:
+    """Sums of the t x t boxes at the (o, o) placements of each of n stacked windows, from
+    their integral image."""
+    side = integral.shape[1] - 1
+    rows, cols = integral.strides
+    top, bottom = (as_strided(integral[y:], (n, o, side + 1), (side * rows, rows, cols),
+                              writeable=False) for y in (0, t))
+    return bottom[..., t:t + o] - bottom[..., :o] - top[..., t:t + o] + top[..., :o]
 
 
 def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -202,23 +204,28 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     T = np.asarray(templates, np.float32)
     gx = 0.5 * (T[:, m:t - m, m + 1:t - m + 1] - T[:, m:t - m, m - 1:t - m - 1])
     gy = 0.5 * (T[:, m + 1:t - m + 1, m:t - m] - T[:, m - 1:t - m - 1, m:t - m])
+    mean = np.full(inner * inner, 1.0 / (inner * inner), np.float32)  # sums as products
     T0 = T[:, m:t - m, m:t - m].reshape(n, -1)
-    T0 = T0 - T0.mean(axis=1, keepdims=True)
+    T0 = T0 - (T0 @ mean)[:, None]
     t_norm = np.sqrt((T0 * T0).sum(axis=1))
     G = np.stack((gx.reshape(n, -1), gy.reshape(n, -1)), axis=2)  # (n, inner^2, 2)
     GG = np.stack((G[..., 0] ** 2, G[..., 0] * G[..., 1], G[..., 1] ** 2), axis=2)
     windows = np.asarray(windows, np.float32)
+    zero = np.zeros_like(T0)
     p = np.array(start, np.float64)
     for _ in range(iterations):
         P = _bilinear(windows, p, inner, m).reshape(n, -1)
-        P -= P.mean(axis=1, keepdims=True)
-        P *= (t_norm / np.maximum(np.sqrt((P * P).sum(axis=1)), 1e-9))[:, None]
-        e = P - T0
-        u = e / (_TUKEY_C * _MAD_TO_SIGMA * np.abs(e).mean(axis=1, keepdims=True) + 1e-6)
-        w = np.maximum(1.0 - u * u, 0.0)
+        P -= (P @ mean)[:, None]
+        e = P * (t_norm / np.maximum(np.sqrt((P * P) @ mean * mean.size), 1e-9))[:, None]
+        e -= T0
+        # Tukey's biweight (1 - u^2)^2 for |u| < 1, u the residual over C sigma.
+        u = e * (1.0 / (_TUKEY_C * _MAD_TO_SIGMA * (np.abs(e) @ mean) + 1e-6))[:, None]
+        w = np.subtract(1.0, u * u, out=u)
+        np.maximum(w, zero, out=w)  # (an array: the scalar's broadcast is slower)
         w *= w
         a, b, c = (w[:, None, :] @ GG)[:, 0].T  # the weighted Hessian's entries
-        gx_e, gy_e = ((w * e)[:, None, :] @ G)[:, 0].T
+        w *= e
+        gx_e, gy_e = (w[:, None, :] @ G)[:, 0].T
         det = a * c - b * b
         ok = det > 1e-9
         det = np.where(ok, det, 1.0)
@@ -231,15 +238,27 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
 
 def _bilinear(windows: np.ndarray, p: np.ndarray, side: int, margin: int) -> np.ndarray:
     """The windows resampled bilinearly at ``p + margin + [0, side)`` per axis, (N, side,
-    side); beyond a window's edge its border pixels repeat."""
+    side); beyond a window's edge its border pixels repeat.
+
+    The patches one pixel larger are read, then interpolated as one flat row (a patch's
+    last column and row, mixed with its neighbour's, are dropped): long rows for numpy's
+    loops.
+    """
     base = np.floor(p)
     f = (p - base).astype(np.float32)
     corner = base.astype(np.int64) + margin
     pad = max(0, -int(corner.min()), int(corner.max()) + side + 1 - windows.shape[1])
     if pad:
         windows = np.pad(windows, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
-    views = sliding_window_view(windows, (side + 1, side + 1), axis=(1, 2))
-    patch = views[np.arange(len(p)), corner[:, 1] + pad, corner[:, 0] + pad]
-    fx, fy = f[:, 0, None, None], f[:, 1, None, None]
-    rows = patch[:, :, :-1] + fx * (patch[:, :, 1:] - patch[:, :, :-1])
-    return rows[:, :-1] + fy * (rows[:, 1:] - rows[:, :-1])
+    n, width = len(p), side + 1
+    views = sliding_window_view(windows, (width, width), axis=(1, 2))
+    flat = views[np.arange(n), corner[:, 1] + pad, corner[:, 0] + pad].reshape(-1)
+    for step, frac in ((1, f[:, :1]), (width, f[:, 1:])):  # along x, then along y
+        diff = np.empty_like(flat)
+        np.subtract(flat[step:], flat[:-step], out=diff[:-step])
+        diff[-step:] = 0.0
+        rows = diff.reshape(n, -1)
+        rows *= frac
+        diff += flat
+        flat = diff
+    return flat.reshape(n, width, width)[:, :side, :side]
