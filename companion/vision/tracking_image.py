@@ -17,10 +17,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-# Grey level to 255 log(1 + I) / log(256): light gain becomes an offset (the LUT: in 8 bits,
-# for the caustics' detail ratio only).
+# Grey level to 255 log(1 + I) / log(256): light gain becomes an offset (the LUT: rounded to
+# 8 bits, for the caustics' detail ratio only).
 _LOG_SCALE = 255.0 / float(np.log(256.0))
-_LOG_LUT = np.round(_LOG_SCALE * np.log1p(np.arange(256))).astype(np.uint8)
+_LOG_TABLE = (_LOG_SCALE * np.log1p(np.arange(256))).astype(np.float32)
+_LOG_LUT = np.round(_LOG_TABLE).astype(np.uint8)
 
 
 def _odd(n: float) -> int:
@@ -34,11 +35,15 @@ def filter_margin(ridge_px: int, highpass_px: int) -> int:
 
 
 def _filter(channel: np.ndarray, ridge_px: int, highpass_px: int) -> np.ndarray:
-    """Steps 2-4 on a uint8 image whose borders are margin (their values are not used)."""
-    img = cv2.log(channel.astype(np.float32) + 1.0) * _LOG_SCALE
+    """Steps 2-4 on a uint8 image whose borders are margin (their values are not used).
+
+    The opening (a min then a max filter) commutes with the log, which is increasing: it
+    runs on the 8-bit channel, before the log (a table).
+    """
     if ridge_px > 1:
         k = _odd(ridge_px)
-        img = cv2.morphologyEx(img, cv2.MORPH_OPEN, np.ones((k, k), np.uint8))
+        channel = cv2.morphologyEx(channel, cv2.MORPH_OPEN, np.ones((k, k), np.uint8))
+    img = cv2.LUT(channel, _LOG_TABLE)
     if highpass_px > 1:
         k = _odd(highpass_px)
         return cv2.subtract(img, cv2.blur(img, (k, k)))
