@@ -152,17 +152,19 @@ def local_variance(img: np.ndarray, window: int) -> np.ndarray:
     return np.maximum(sq - mean * mean, 0.0)
 
 
-def structure_ratio(img: np.ndarray, window: int) -> np.ndarray:
-    """Smaller over larger eigenvalue of the structure tensor summed over a sliding
+def structure_ratio(img: np.ndarray, window: int, at: np.ndarray) -> np.ndarray:
+    """Smaller over larger eigenvalue of the structure tensor summed over a
     ``window`` x ``window`` box (Shi and Tomasi's test for a window that can be tracked in
-    both directions), float32 in [0, 1]."""
+    both directions), float32 in [0, 1], at the pixels of flat indices ``at`` (any shape).
+
+    The gradients and their box sums cover the image; the eigenvalues only ``at``.
+    """
     img = img.astype(np.float32)
     gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT)
     gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT)
     box = {"ksize": (window, window), "normalize": False, "borderType": cv2.BORDER_REFLECT}
-    a = cv2.boxFilter(gx * gx, cv2.CV_32F, **box)
-    b = cv2.boxFilter(gx * gy, cv2.CV_32F, **box)
-    c = cv2.boxFilter(gy * gy, cv2.CV_32F, **box)
+    a, b, c = (cv2.boxFilter(g, cv2.CV_32F, **box).ravel()[at]
+               for g in (gx * gx, gx * gy, gy * gy))
     half_trace = 0.5 * (a + c)
     root = np.sqrt(0.25 * (a - c) ** 2 + b * b)
     return (half_trace - root) / np.maximum(half_trace + root, 1e-12)
@@ -192,6 +194,11 @@ class TokenTracker:
         self._t = params.template_px
         self.caustics: bool | None = None  # whether the caustic filters are on
         self._cells, self._cell_members, self._centres = self._cell_layout()
+        # Each sub-sampled pixel's nearest pixel in the frame halved (the structure test).
+        f, hw = _STRUCTURE_SCALE, (self.height // _STRUCTURE_SCALE, self.width // _STRUCTURE_SCALE)
+        cx, cy = (np.rint((self._centres + 0.5) / f - 0.5).astype(int)).T
+        self._structure_index = (np.clip(cy, 0, hw[0] - 1) * hw[1]
+                                 + np.clip(cx, 0, hw[1] - 1))
         self.reset()
 
     def _cell_layout(self) -> tuple[list[tuple[int, int]], np.ndarray, np.ndarray]:
@@ -373,18 +380,15 @@ class TokenTracker:
         small = self._detection_image(image_bgr)
         var = local_variance(laplacian_8(small), max(1, t // s))
         values = np.append(var.ravel(), -np.inf)  # the last: padding of the cells' lists
-        if p.min_structure_ratio > 0:
-            f = _STRUCTURE_SCALE
-            ratio = structure_ratio(tracked_channel(downscale(image_bgr, f), p.channel),
-                                    max(1, t // f))
-            cx, cy = (np.rint((self._centres[:-1] + 0.5) / f - 0.5).astype(int)).T
-            two_way = ratio[np.clip(cy, 0, ratio.shape[0] - 1),
-                            np.clip(cx, 0, ratio.shape[1] - 1)] >= p.min_structure_ratio
-            values[:-1][~two_way] = -np.inf
         free = [k for k, cell in enumerate(self._cells) if cell not in busy]
         members = self._cell_members[free]
-        # Each free cell's best-variance pixels, best first.
         vals = values[members]
+        if p.min_structure_ratio > 0:  # on the free cells' pixels only
+            f = _STRUCTURE_SCALE
+            ratio = structure_ratio(tracked_channel(downscale(image_bgr, f), p.channel),
+                                    max(1, t // f), self._structure_index[members])
+            vals[ratio < p.min_structure_ratio] = -np.inf
+        # Each free cell's best-variance pixels, best first.
         if vals.shape[1] > _TRIES:
             top = np.argpartition(vals, -_TRIES, axis=1)[:, -_TRIES:]
             members = np.take_along_axis(members, top, axis=1)
