@@ -18,7 +18,6 @@ import math
 
 import cv2
 import numpy as np
-from numpy.lib.stride_tricks import as_strided, sliding_window_view
 
 FOUND, WEAK, BORDER, FLAT = 0, 1, 2, 3  # outcome of a token's search
 _TUKEY_C = 4.685  # biweight constant, in deviations: 95 % efficiency under Gaussian noise
@@ -63,8 +62,8 @@ class _Placements:
         den = np.sqrt(np.maximum(box2 - box1 * box1 / (t * t), 0.0) * t_norm2[:, None, None])
         self.inv_den = np.where(den > 1e-6, 1.0 / np.maximum(den, 1e-300), 0.0)
         s = windows.strides
-        self.patches = as_strided(windows, (n, o - 2, o - 2, self.width, self.width),
-                                  (s[0], s[1], s[2], s[1], s[2]), writeable=False)
+        self.patches = _view(windows, (n, o - 2, o - 2, self.width, self.width),
+                             (s[0], s[1], s[2], s[1], s[2]))
         self.t = t
 
     def block(self, k: np.ndarray, y: np.ndarray, x: np.ndarray
@@ -73,11 +72,18 @@ class _Placements:
         the window patches under them, (K, t + 2, t + 2)."""
         patch = self.patches[k, y - 1, x - 1]
         s = patch.strides
-        view = as_strided(patch, (len(k), 3, 3, self.length), (s[0], s[1], s[2], s[2]),
-                          writeable=False)
+        view = _view(patch, (len(k), 3, 3, self.length), (s[0], s[1], s[2], s[2]))
         num = np.einsum("kyxm,km->kyx", view, self.tz[k])
         rows, cols = (y[:, None] + _D3)[:, :, None], (x[:, None] + _D3)[:, None, :]
         return num * self.inv_den[k[:, None, None], rows, cols], patch
+
+
+def _view(a: np.ndarray, shape: tuple[int, ...], strides: tuple[int, ...]) -> np.ndarray:
+    """A strided view of the C-contiguous ``a`` (numpy's ``as_strided`` without its
+    per-call cost), read-only."""
+    view = np.ndarray(shape, a.dtype, a, 0, strides)
+    view.flags.writeable = False
+    return view
 
 
 def _boxes(integral: np.ndarray, n: int, t: int, o: int) -> np.ndarray:
@@ -85,8 +91,8 @@ def _boxes(integral: np.ndarray, n: int, t: int, o: int) -> np.ndarray:
     their integral image."""
     side = integral.shape[1] - 1
     rows, cols = integral.strides
-    top, bottom = (as_strided(integral[y:], (n, o, side + 1), (side * rows, rows, cols),
-                              writeable=False) for y in (0, t))
+    top, bottom = (_view(integral[y:], (n, o, side + 1), (side * rows, rows, cols))
+                   for y in (0, t))
     return bottom[..., t:t + o] - bottom[..., :o] - top[..., t:t + o] + top[..., :o]
 
 
@@ -201,31 +207,45 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
         return np.zeros((0, 2))
     m = margin
     inner = t - 2 * m
-    T = np.asarray(templates, np.float32)
-    gx = 0.5 * (T[:, m:t - m, m + 1:t - m + 1] - T[:, m:t - m, m - 1:t - m - 1])
-    gy = 0.5 * (T[:, m + 1:t - m + 1, m:t - m] - T[:, m - 1:t - m - 1, m:t - m])
-    mean = np.full(inner * inner, 1.0 / (inner * inner), np.float32)  # sums as products
-    T0 = T[:, m:t - m, m:t - m].reshape(n, -1)
-    T0 = T0 - (T0 @ mean)[:, None]
+    # Every per-pixel array is laid out on the (inner + 1)^2 grid the resampling leaves
+    # (its last row and column are dropped): zero template, gradient and ``valid`` there.
+    grid = (n, inner + 1, inner + 1)
+    T = np.ascontiguousarray(templates, np.float32)
+    flat = T.reshape(-1)
+    T0, gx, gy = (np.zeros(grid, np.float32) for _ in range(3))
+    inside = (slice(None), slice(m, t - m), slice(m, t - m))
+    for g, step in ((gx, 1), (gy, t)):  # central differences
+        diff = np.zeros_like(flat)
+        np.subtract(flat[2 * step:], flat[:-2 * step], out=diff[step:-step])
+        g[:, :inner, :inner] = diff.reshape(T.shape)[inside]
+        g *= 0.5
+    T0[:, :inner, :inner] = T[inside]
+    valid = np.zeros(grid[1:], np.float32)
+    valid[:inner, :inner] = 1.0 / (inner * inner)  # means as products
+    valid = valid.reshape(-1)
+    T0 = T0.reshape(n, -1)
+    T0 -= (T0 @ valid)[:, None]
+    T0 *= valid > 0
     t_norm = np.sqrt((T0 * T0).sum(axis=1))
-    G = np.stack((gx.reshape(n, -1), gy.reshape(n, -1)), axis=2)  # (n, inner^2, 2)
-    GG = np.stack((G[..., 0] ** 2, G[..., 0] * G[..., 1], G[..., 1] ** 2), axis=2)
+    gx, gy = gx.reshape(n, -1), gy.reshape(n, -1)
+    G = np.stack((gx, gy), axis=1)  # (n, 2, pixels)
+    GG = np.stack((gx * gx, gx * gy, gy * gy), axis=1)
     windows = np.asarray(windows, np.float32)
     zero = np.zeros_like(T0)
     p = np.array(start, np.float64)
     for _ in range(iterations):
-        P = _bilinear(windows, p, inner, m).reshape(n, -1)
-        P -= (P @ mean)[:, None]
-        e = P * (t_norm / np.maximum(np.sqrt((P * P) @ mean * mean.size), 1e-9))[:, None]
+        P = _bilinear(windows, p, inner, m)
+        P -= (P @ valid)[:, None]
+        e = P * (t_norm / np.maximum(np.sqrt((P * P) @ valid * (inner * inner)), 1e-9))[:, None]
         e -= T0
         # Tukey's biweight (1 - u^2)^2 for |u| < 1, u the residual over C sigma.
-        u = e * (1.0 / (_TUKEY_C * _MAD_TO_SIGMA * (np.abs(e) @ mean) + 1e-6))[:, None]
+        u = e * (1.0 / (_TUKEY_C * _MAD_TO_SIGMA * (np.abs(e) @ valid) + 1e-6))[:, None]
         w = np.subtract(1.0, u * u, out=u)
         np.maximum(w, zero, out=w)  # (an array: the scalar's broadcast is slower)
         w *= w
-        a, b, c = (w[:, None, :] @ GG)[:, 0].T  # the weighted Hessian's entries
+        a, b, c = (GG @ w[:, :, None])[..., 0].T  # the weighted Hessian's entries
         w *= e
-        gx_e, gy_e = (w[:, None, :] @ G)[:, 0].T
+        gx_e, gy_e = (G @ w[:, :, None])[..., 0].T
         det = a * c - b * b
         ok = det > 1e-9
         det = np.where(ok, det, 1.0)
@@ -237,12 +257,12 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
 
 
 def _bilinear(windows: np.ndarray, p: np.ndarray, side: int, margin: int) -> np.ndarray:
-    """The windows resampled bilinearly at ``p + margin + [0, side)`` per axis, (N, side,
-    side); beyond a window's edge its border pixels repeat.
+    """The windows resampled bilinearly at ``p + margin + [0, side)`` per axis, beyond a
+    window's edge its border pixels repeat: (N, (side + 1)^2), the patch's rows of
+    ``side + 1`` whose last value, and last row, are not the resampling's.
 
     The patches one pixel larger are read, then interpolated as one flat row (a patch's
-    last column and row, mixed with its neighbour's, are dropped): long rows for numpy's
-    loops.
+    last column and row mix with its neighbour's): long rows for numpy's loops.
     """
     base = np.floor(p)
     f = (p - base).astype(np.float32)
@@ -251,7 +271,9 @@ def _bilinear(windows: np.ndarray, p: np.ndarray, side: int, margin: int) -> np.
     if pad:
         windows = np.pad(windows, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
     n, width = len(p), side + 1
-    views = sliding_window_view(windows, (width, width), axis=(1, 2))
+    s = windows.strides
+    views = _view(windows, (n, windows.shape[1] - side, windows.shape[2] - side, width,
+                            width), (s[0], s[1], s[2], s[1], s[2]))
     flat = views[np.arange(n), corner[:, 1] + pad, corner[:, 0] + pad].reshape(-1)
     for step, frac in ((1, f[:, :1]), (width, f[:, 1:])):  # along x, then along y
         diff = np.empty_like(flat)
@@ -261,4 +283,4 @@ def _bilinear(windows: np.ndarray, p: np.ndarray, side: int, margin: int) -> np.
         rows *= frac
         diff += flat
         flat = diff
-    return flat.reshape(n, width, width)[:, :side, :side]
+    return flat.reshape(n, -1)
