@@ -400,19 +400,22 @@ class TokenTracker:
         ok &= ~self._near_spot(cand.reshape(-1, 2), spots).reshape(ok.shape)
         inhibit2 = p.inhibit_px ** 2
         if len(self._pos):
-            d2 = ((cand[:, :, None, :] - self._pos[None, None]) ** 2).sum(axis=3)
-            ok &= d2.min(axis=2) >= inhibit2
-        new = np.zeros((0, 2))  # inhibition among the new tokens, cell by cell
-        for cell_cand, cell_ok in zip(cand, ok, strict=True):
-            if len(self._pos) + len(new) >= p.max_tokens:
+            dx, dy = (cand[..., None, i] - self._pos[:, i] for i in (0, 1))
+            ok &= (dx * dx + dy * dy).min(axis=2) >= inhibit2
+        # Inhibition among the new tokens, cell by cell: in Python, as each cell's first
+        # candidate left mostly wins.
+        room = p.max_tokens - len(self._pos)
+        chosen: list[list[float]] = []
+        for cell_cand, cell_ok in zip(cand.tolist(), ok.tolist(), strict=True):
+            if len(chosen) >= room:
                 break
-            c = cell_cand[cell_ok]
-            if len(new) and len(c):
-                c = c[((c[:, None, :] - new[None]) ** 2).sum(axis=2).min(axis=1) >= inhibit2]
-            if len(c):
-                new = np.vstack((new, c[:1]))
-        if not len(new):
+            for (x, y), good in zip(cell_cand, cell_ok, strict=True):
+                if good and all((x - a) ** 2 + (y - b) ** 2 >= inhibit2 for a, b in chosen):
+                    chosen.append([x, y])
+                    break
+        if not chosen:
             return
+        new = np.array(chosen)
         corners = np.floor(new - (t - 1) / 2 + 0.5).astype(int)
         raw = tracking_windows(image_bgr, corners, (t, t), *self._filters(), channel=p.channel)
         tails = window_tails(raw)
