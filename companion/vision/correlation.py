@@ -59,7 +59,8 @@ class _Placements:
         s1, s2 = cv2.integral2(windows.reshape(n * side, side).astype(np.float64),
                                sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F)
         box1, box2 = (_boxes(c, n, t, o) for c in (s1, s2))
-        den = np.sqrt(np.maximum(box2 - box1 * box1 / (t * t), 0.0) * t_norm2[:, None, None])
+        self.spread = np.maximum(box2 - box1 * box1 / (t * t), 0.0)  # sum (W - mean W)^2
+        den = np.sqrt(self.spread * t_norm2[:, None, None])
         self.inv_den = np.where(den > 1e-6, 1.0 / np.maximum(den, 1e-300), 0.0)
         s = windows.strides
         self.patches = _view(windows, (n, o - 2, o - 2, self.width, self.width),
@@ -156,7 +157,7 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
         cy[moving] += _DY[step]
         active = moving
     found = np.flatnonzero(outcome == FOUND)
-    flat = cut[found].astype(np.float64).var(axis=(1, 2)) < min_std * min_std
+    flat = place.spread[found, cy[found], cx[found]] < min_std * min_std * t * t
     outcome[found[flat]] = FLAT
     return outcome, np.stack([cx, cy], axis=1), hood, cut
 
@@ -203,8 +204,8 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     """
     n, side, _ = windows.shape
     t = templates.shape[1]
-    if n == 0:
-        return np.zeros((0, 2))
+    if n == 0 or iterations == 0:
+        return np.array(start, float).reshape(n, 2)
     m = margin
     inner = t - 2 * m
     # Every per-pixel array is laid out on the (inner + 1)^2 grid the resampling leaves
