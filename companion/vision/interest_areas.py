@@ -433,7 +433,8 @@ class TokenTracker:
         """Sub-images (column, row) holding a token or a laser spot."""
         p = self.params
         cw, ch = self.width / p.grid_cols, self.height / p.grid_rows
-        return {(int(x // cw), int(y // ch)) for x, y in np.vstack((self._pos, spots))}
+        at = np.vstack((self._pos, spots)) // (cw, ch)
+        return set(zip(at[:, 0].astype(int).tolist(), at[:, 1].astype(int).tolist(), strict=True))
 
     def update(self, image_bgr: np.ndarray, exclude_px: np.ndarray | None = None,
                dt: float = 0.0) -> np.ndarray:
@@ -474,7 +475,9 @@ class TokenTracker:
         self._motion = d[len(d) // 2] if len(d) else None
         age = self._age[idx] + 1
         recut = age >= p.template_life
-        self._templates = np.where(recut[:, None, None], templates, self._templates[idx])[keep]
+        kept = self._templates[idx[keep]]
+        kept[recut[keep]] = templates[recut & keep]
+        self._templates = kept
         self._pos = np.where(recut[:, None], placed, cur)[keep]
         self._age = np.where(recut, 0, age)[keep]
         self._vel = (cur - before)[keep]
