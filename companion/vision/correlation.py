@@ -231,7 +231,7 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     gx, gy = gx.reshape(n, -1), gy.reshape(n, -1)
     G = np.stack((gx, gy), axis=1)  # (n, 2, pixels)
     GG = np.stack((gx * gx, gx * gy, gy * gy), axis=1)
-    windows = np.asarray(windows, np.float32)
+    windows = np.ascontiguousarray(windows, np.float32)
     zero = np.zeros_like(T0)
     p = np.array(start, np.float64)
     for _ in range(iterations):

@@ -181,6 +181,12 @@ def parabolic_peaks(patches: np.ndarray) -> np.ndarray:
     return np.where(den < 0, 0.5 * (cm - cp) / safe, 0.0)
 
 
+def _rows(idx: np.ndarray, *arrays: np.ndarray) -> list[np.ndarray]:
+    """``a[idx]`` of each array, the array itself when ``idx`` takes every row in order."""
+    every = len(idx) == len(arrays[0]) and (len(idx) == 0 or idx[-1] == len(idx) - 1)
+    return [a if every else a[idx] for a in arrays]
+
+
 class TokenTracker:
     """Keeps up to one token per sub-image and tracks them from frame to frame.
 
@@ -349,7 +355,7 @@ class TokenTracker:
         hi = np.clip((self.width - t, self.height - t) - corners, -1, n_place - 1)
         idx = np.flatnonzero(np.all(hi - lo >= 2, axis=1))
         outcome, peak, hood, cut = correlation.track(
-            windows[idx], self._templates[idx], lo[idx], hi[idx],
+            *_rows(idx, windows, self._templates, lo, hi),
             self.params.min_correlation, self.params.min_template_std)
         found = outcome == correlation.FOUND
         k = idx[found]
@@ -357,7 +363,7 @@ class TokenTracker:
         # The opening is not shift-invariant below a pixel: with the caustic filters on
         # the image is locked to the pixel grid, and resampling it would chase that.
         steps = 0 if self.caustics else self.params.subpixel_iterations
-        sub = correlation.refine(windows[k], self._templates[k], start, steps)
+        sub = correlation.refine(*_rows(k, windows, self._templates), start, steps)
         centre = corners[k] + (t - 1) / 2
         return k, centre + sub, centre + peak[found], cut[found], snowy[k]
 

@@ -122,7 +122,8 @@ def window_tails(windows: np.ndarray) -> np.ndarray:
     tail (the median less the 1st percentile) and its median, (N, 3)."""
     if not len(windows):
         return np.zeros((0, 3))
-    flat = np.sort(np.asarray(windows, np.float32).reshape(len(windows), -1), axis=1)
+    flat = np.array(windows, np.float32).reshape(len(windows), -1)
+    flat.sort(axis=1)
     # The percentiles interpolated linearly between order statistics (numpy's default).
     at = np.array([0.01, 0.5, 0.99]) * (flat.shape[1] - 1)
     below = np.floor(at).astype(int)
