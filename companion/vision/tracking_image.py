@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from numpy.lib.stride_tricks import as_strided
 
 # Grey level to 255 log(1 + I) / log(256): light gain becomes an offset (the LUT: rounded to
 # 8 bits, for the caustics' detail ratio only).
@@ -95,26 +96,41 @@ def tracking_windows(image: np.ndarray, corners: np.ndarray, size: tuple[int, in
     w, h = size
     m = filter_margin(ridge_px, highpass_px)
     bw, bh = w + 2 * m, h + 2 * m
-    H, W = image.shape[:2]
-    n = len(corners)
-    # Whole pixels are copied (rows of contiguous bytes), the channel taken once after.
-    mosaic = np.empty((bh, n * bw) + image.shape[2:], np.uint8)
-    for i, (x, y) in enumerate(np.asarray(corners, dtype=int).tolist()):
-        x0, y0 = x - m, y - m
-        xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + bw, W), min(y0 + bh, H)
-        block = mosaic[:, i * bw:(i + 1) * bw]
-        if xa == x0 and ya == y0 and xb == x0 + bw and yb == y0 + bh:
-            block[:] = image[ya:yb, xa:xb]
-        elif xa < xb and ya < yb:
-            block[:] = cv2.copyMakeBorder(image[ya:yb, xa:xb], ya - y0, y0 + bh - yb,
-                                          xa - x0, x0 + bw - xb, cv2.BORDER_REPLICATE
-                                          ).reshape(block.shape)
-        else:
-            block[:] = 0  # wholly outside the image: never matched (the caller clips)
-    if mosaic.ndim == 3:
-        mosaic = tracked_channel(mosaic, channel)
+    blocks = _blocks(image, np.asarray(corners, dtype=int).reshape(-1, 2) - m, bw, bh)
+    n = len(blocks)
+    if blocks.ndim == 4:  # the channel taken once, on all the blocks
+        blocks = tracked_channel(blocks.reshape(n * bh, bw, 3), channel).reshape(n, bh, bw)
+    if m == 0:  # the log alone: pixel by pixel, the blocks as they are
+        return _filter(blocks.reshape(n * bh, bw), ridge_px, highpass_px).reshape(n, h, w)
+    mosaic = blocks.transpose(1, 0, 2).reshape(bh, n * bw)
     out = _filter(mosaic, ridge_px, highpass_px).reshape(bh, n, bw).transpose(1, 0, 2)
     return out[:, m:m + h, m:m + w]
+
+
+def _blocks(image: np.ndarray, corners: np.ndarray, bw: int, bh: int) -> np.ndarray:
+    """The image's ``bh`` x ``bw`` blocks at ``corners`` (N, 2) (top-left ``(x, y)``),
+    (N, bh, bw[, 3]) uint8: those inside the image in one gather, the others
+    edge-replicated (zero when wholly outside: never matched, the caller clips)."""
+    H, W = image.shape[:2]
+    x0, y0 = corners[:, 0], corners[:, 1]
+    inside = (x0 >= 0) & (y0 >= 0) & (x0 + bw <= W) & (y0 + bh <= H)
+    blocks = np.empty((len(corners), bh, bw) + image.shape[2:], np.uint8)
+    if inside.any():
+        image = np.ascontiguousarray(image)
+        s = image.strides
+        views = as_strided(image, (H - bh + 1, W - bw + 1, bh, bw) + image.shape[2:],
+                           s[:2] + s, writeable=False)
+        blocks[inside] = views[y0[inside], x0[inside]]
+    for i in np.flatnonzero(~inside).tolist():
+        x, y = int(x0[i]), int(y0[i])
+        xa, ya, xb, yb = max(x, 0), max(y, 0), min(x + bw, W), min(y + bh, H)
+        if xa < xb and ya < yb:
+            blocks[i] = cv2.copyMakeBorder(image[ya:yb, xa:xb], ya - y, y + bh - yb,
+                                           xa - x, x + bw - xb, cv2.BORDER_REPLICATE
+                                           ).reshape(blocks.shape[1:])
+        else:
+            blocks[i] = 0
+    return blocks
 
 
 def window_tails(windows: np.ndarray) -> np.ndarray:
