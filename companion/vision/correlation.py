@@ -129,6 +129,9 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
     n, side, _ = windows.shape
     t = templates.shape[1]
     o = side - t + 1
+    if n == 0:  # every token has left the image
+        return (np.zeros(0, np.int64), np.zeros((0, 2), np.int64),
+                np.zeros((0, 3, 3), np.float32), np.zeros((0, t, t), np.float32))
     place = _Placements(windows, np.asarray(templates))
     lo = np.asarray(lo, np.int64)
     hi = np.asarray(hi, np.int64)
