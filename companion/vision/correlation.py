@@ -18,7 +18,6 @@ import math
 
 import cv2
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 
 FOUND, WEAK, BORDER, FLAT = 0, 1, 2, 3  # outcome of a token's search
 _TUKEY_C = 4.685  # biweight constant, in deviations: 95 % efficiency under Gaussian noise
@@ -28,49 +27,74 @@ _MAD_TO_SIGMA = math.sqrt(math.pi / 2)  # mean absolute deviation to sigma, Gaus
 # only when no neighbour before it ties.
 _DY = np.repeat(np.arange(-1, 2), 3)
 _DX = np.tile(np.arange(-1, 2), 3)
+_D3 = np.arange(-1, 2)
 
 
 class _Placements:
-    """r of N templates at chosen placements in their windows.
+    """r of N templates at 3 x 3 blocks of placements in their windows.
 
-    The numerator ``sum T' W`` is one batched product per placement; the window sums
-    ``sum W`` and ``sum W^2`` come from integral images (float64: the term
-    ``sum W^2 - (sum W)^2 / n`` cancels badly in float32 on bright, low-contrast patches).
+    The numerator ``sum T' W`` of a block is one product per token: the window's
+    ``(t + 2) x (t + 2)`` patch under the block, read as a flat row, holds each placement's
+    ``t x t`` patch as a stretch of ``(t - 1) (t + 2) + t`` values with the template's rows
+    padded to that width, so a strided view (no copy) makes the nine dot products one
+    ``einsum``. The window sums ``sum W`` and ``sum W^2`` of every placement come once from
+    integral images (float64: the term ``sum W^2 - (sum W)^2 / n`` cancels badly in
+    float32 on bright, low-contrast patches).
     """
 
     def __init__(self, windows: np.ndarray, templates: np.ndarray) -> None:
         n, side, _ = windows.shape
         t = templates.shape[1]
+        o = side - t + 1
         tz = templates.astype(np.float64)
         tz -= tz.mean(axis=(1, 2), keepdims=True)
-        self.t_norm2 = np.einsum("kij,kij->k", tz, tz)
-        self.tz = tz.astype(np.float32).reshape(n, t * t, 1)
-        # One integral image of the windows stacked vertically: a box never spans two.
-        s1, s2 = cv2.integral2(windows.reshape(n * side, side), sdepth=cv2.CV_64F,
-                               sqdepth=cv2.CV_64F)
-        self.s1 = _per_window(s1, n, side)
-        self.s2 = _per_window(s2, n, side)
-        self.views = sliding_window_view(windows, (t, t), axis=(1, 2))
+        t_norm2 = np.einsum("kij,kij->k", tz, tz)
+        self.width = t + 2  # of a block's patch
+        self.length = (t - 1) * self.width + t
+        padded = np.zeros((n, t, self.width), np.float32)
+        padded[:, :, :t] = tz
+        self.tz = padded.reshape(n, -1)[:, :self.length]
+        # One integral image of the windows stacked vertically: a box never spans two
+        # (of float64 pixels: OpenCV's float32-to-float64 sums take a slow path).
+        s1, s2 = cv2.integral2(windows.reshape(n * side, side).astype(np.float64),
+                               sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F)
+        box1, box2 = (_boxes(c, n, t, o) for c in (s1, s2))
+        self.spread = np.maximum(box2 - box1 * box1 / (t * t), 0.0)  # sum (W - mean W)^2
+        den = np.sqrt(self.spread * t_norm2[:, None, None])
+        self.inv_den = np.where(den > 1e-6, 1.0 / np.maximum(den, 1e-300), 0.0)
+        s = windows.strides
+        self.patches = _view(windows, (n, o - 2, o - 2, self.width, self.width),
+                             (s[0], s[1], s[2], s[1], s[2]))
         self.t = t
 
-    def r(self, k: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
-        t = self.t
-        w = self.views[k, y, x].reshape(len(k), 1, t * t)
-        num = np.matmul(w, self.tz[k]).ravel()
-        s1 = _box(self.s1, k, y, x, t)
-        var = np.maximum(_box(self.s2, k, y, x, t) - s1 * s1 / (t * t), 0.0)
-        den = np.sqrt(var * self.t_norm2[k])
-        return np.where(den > 1e-6, num / np.maximum(den, 1e-300), 0.0)
+    def block(self, k: np.ndarray, y: np.ndarray, x: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """r at the 3 x 3 placements centred on ``(x, y)`` of tokens ``k``, (K, 3, 3), and
+        the window patches under them, (K, t + 2, t + 2)."""
+        patch = self.patches[k, y - 1, x - 1]
+        s = patch.strides
+        view = _view(patch, (len(k), 3, 3, self.length), (s[0], s[1], s[2], s[2]))
+        num = np.einsum("kyxm,km->kyx", view, self.tz[k])
+        rows, cols = (y[:, None] + _D3)[:, :, None], (x[:, None] + _D3)[:, None, :]
+        return num * self.inv_den[k[:, None, None], rows, cols], patch
 
 
-def _per_window(integral: np.ndarray, n: int, side: int) -> np.ndarray:
-    """(n, side + 1, side + 1) views of a stacked integral image, one per window."""
-    rows = np.arange(n)[:, None] * side + np.arange(side + 1)[None, :]
-    return integral[rows]
+def _view(a: np.ndarray, shape: tuple[int, ...], strides: tuple[int, ...]) -> np.ndarray:
+    """A strided view of the C-contiguous ``a`` (numpy's ``as_strided`` without its
+    per-call cost), read-only."""
+    view = np.ndarray(shape, a.dtype, a, 0, strides)
+    view.flags.writeable = False
+    return view
 
 
-def _box(c: np.ndarray, k: np.ndarray, y: np.ndarray, x: np.ndarray, t: int) -> np.ndarray:
-    return c[k, y + t, x + t] - c[k, y, x + t] - c[k, y + t, x] + c[k, y, x]
+def _boxes(integral: np.ndarray, n: int, t: int, o: int) -> np.ndarray:
+    """Sums of the t x t boxes at the (o, o) placements of each of n stacked windows, from
+    their integral image."""
+    side = integral.shape[1] - 1
+    rows, cols = integral.strides
+    top, bottom = (_view(integral[y:], (n, o, side + 1), (side * rows, rows, cols))
+                   for y in (0, t))
+    return bottom[..., t:t + o] - bottom[..., :o] - top[..., t:t + o] + top[..., :o]
 
 
 def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -101,18 +125,21 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
     cut : ndarray (N, t, t) float32
         The patch at the peak (the token's next template), valid where FOUND.
     """
-    windows = np.asarray(windows, np.float32)
+    windows = np.ascontiguousarray(windows, np.float32)
     n, side, _ = windows.shape
     t = templates.shape[1]
     o = side - t + 1
+    if n == 0:  # every token has left the image
+        return (np.zeros(0, np.int64), np.zeros((0, 2), np.int64),
+                np.zeros((0, 3, 3), np.float32), np.zeros((0, t, t), np.float32))
     place = _Placements(windows, np.asarray(templates))
-    r = np.zeros((n, o, o))
-    seen = np.zeros((n, o, o), bool)
     lo = np.asarray(lo, np.int64)
     hi = np.asarray(hi, np.int64)
     cx = np.clip(np.full(n, o // 2), lo[:, 0], hi[:, 0])
     cy = np.clip(np.full(n, o // 2), lo[:, 1], hi[:, 1])
     outcome = np.full(n, BORDER, np.int64)
+    hood = np.zeros((n, 3, 3), np.float32)
+    cut = np.zeros((n, t, t), np.float32)
     active = np.arange(n)
     for _ in range(o * o):  # each step climbs strictly: never more steps than placements
         inside = ((cx[active] > lo[active, 0]) & (cx[active] < hi[active, 0])
@@ -120,34 +147,22 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
         active = active[inside]  # the others stay BORDER
         if not active.size:
             break
-        k = np.repeat(active, 9)
-        y = (cy[active, None] + _DY).ravel()
-        x = (cx[active, None] + _DX).ravel()
-        new = ~seen[k, y, x]
-        r[k[new], y[new], x[new]] = place.r(k[new], y[new], x[new])
-        seen[k[new], y[new], x[new]] = True
-        vals = r[k, y, x].reshape(-1, 9)
+        r, patch = place.block(active, cy[active], cx[active])
+        vals = r.reshape(-1, 9)
         best = vals.argmax(axis=1)
         stay = best == 4
         done = active[stay]
         outcome[done] = np.where(vals[stay, 4] >= min_correlation, FOUND, WEAK)
+        hood[done] = r[stay]
+        cut[done] = patch[stay, 1:t + 1, 1:t + 1]
         moving, step = active[~stay], best[~stay]
         cx[moving] += _DX[step]
         cy[moving] += _DY[step]
         active = moving
-    peak = np.stack([cx, cy], axis=1)
-    hood = np.zeros((n, 3, 3), np.float32)
-    cut = np.zeros((n, t, t), np.float32)
     found = np.flatnonzero(outcome == FOUND)
-    if found.size:
-        ky, kx = cy[found], cx[found]
-        hood[found] = r[found[:, None, None], ky[:, None, None] + _DY.reshape(3, 3),
-                        kx[:, None, None] + _DX.reshape(3, 3)]
-        cut[found] = sliding_window_view(windows, (t, t), axis=(1, 2))[found, ky, kx]
-        c = cut[found].astype(np.float64)
-        flat = c.var(axis=(1, 2)) < min_std * min_std
-        outcome[found[flat]] = FLAT
-    return outcome, peak, hood, cut
+    flat = place.spread[found, cy[found], cx[found]] < min_std * min_std * t * t
+    outcome[found[flat]] = FLAT
+    return outcome, np.stack([cx, cy], axis=1), hood, cut
 
 
 def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
@@ -192,40 +207,84 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     """
     n, side, _ = windows.shape
     t = templates.shape[1]
-    if n == 0:
-        return np.zeros((0, 2))
+    if n == 0 or iterations == 0:
+        return np.array(start, float).reshape(n, 2)
     m = margin
     inner = t - 2 * m
-    T = np.asarray(templates, np.float32)
-    gx = 0.5 * (T[:, m:t - m, m + 1:t - m + 1] - T[:, m:t - m, m - 1:t - m - 1])
-    gy = 0.5 * (T[:, m + 1:t - m + 1, m:t - m] - T[:, m - 1:t - m - 1, m:t - m])
-    T0 = T[:, m:t - m, m:t - m].reshape(n, -1)
-    T0 = T0 - T0.mean(axis=1, keepdims=True)
+    # Every per-pixel array is laid out on the (inner + 1)^2 grid the resampling leaves
+    # (its last row and column are dropped): zero template, gradient and ``valid`` there.
+    grid = (n, inner + 1, inner + 1)
+    T = np.ascontiguousarray(templates, np.float32)
+    flat = T.reshape(-1)
+    T0, gx, gy = (np.zeros(grid, np.float32) for _ in range(3))
+    inside = (slice(None), slice(m, t - m), slice(m, t - m))
+    for g, step in ((gx, 1), (gy, t)):  # central differences
+        diff = np.zeros_like(flat)
+        np.subtract(flat[2 * step:], flat[:-2 * step], out=diff[step:-step])
+        g[:, :inner, :inner] = diff.reshape(T.shape)[inside]
+        g *= 0.5
+    T0[:, :inner, :inner] = T[inside]
+    valid = np.zeros(grid[1:], np.float32)
+    valid[:inner, :inner] = 1.0 / (inner * inner)  # means as products
+    valid = valid.reshape(-1)
+    T0 = T0.reshape(n, -1)
+    T0 -= (T0 @ valid)[:, None]
+    T0 *= valid > 0
     t_norm = np.sqrt((T0 * T0).sum(axis=1))
-    G = np.stack((gx.reshape(n, -1), gy.reshape(n, -1)), axis=2)  # (n, inner^2, 2)
-    grid = np.arange(inner, dtype=np.float32) + m
-    stack = np.asarray(windows, np.float32).reshape(n * side, side)
-    rows = (np.arange(n, dtype=np.float32) * side)[:, None, None]
+    gx, gy = gx.reshape(n, -1), gy.reshape(n, -1)
+    G = np.stack((gx, gy), axis=1)  # (n, 2, pixels)
+    GG = np.stack((gx * gx, gx * gy, gy * gy), axis=1)
+    windows = np.ascontiguousarray(windows, np.float32)
+    zero = np.zeros_like(T0)
     p = np.array(start, np.float64)
     for _ in range(iterations):
-        map_x = np.broadcast_to((p[:, 0, None, None] + grid[None, None, :]).astype(np.float32),
-                                (n, inner, inner)).reshape(n * inner, inner)
-        map_y = np.broadcast_to((p[:, 1, None, None] + grid[None, :, None]).astype(np.float32)
-                                + rows, (n, inner, inner)).reshape(n * inner, inner)
-        P = cv2.remap(stack, map_x, map_y, cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_REPLICATE).reshape(n, -1)
-        P -= P.mean(axis=1, keepdims=True)
-        P *= (t_norm / np.maximum(np.sqrt((P * P).sum(axis=1)), 1e-9))[:, None]
-        e = P - T0
-        a = np.abs(e)
-        scale = _MAD_TO_SIGMA * a.mean(axis=1, keepdims=True) + 1e-6
-        w = np.maximum(1.0 - (a / (_TUKEY_C * scale)) ** 2, 0.0) ** 2
-        GwT = (G * w[:, :, None]).transpose(0, 2, 1)  # (n, 2, inner^2)
-        H = GwT @ G
-        ok = np.linalg.det(H) > 1e-9
-        H[~ok] = np.eye(2)
-        step = np.linalg.solve(H, GwT @ e[:, :, None])[..., 0]
+        P = _bilinear(windows, p, inner, m)
+        P -= (P @ valid)[:, None]
+        e = P * (t_norm / np.maximum(np.sqrt((P * P) @ valid * (inner * inner)), 1e-9))[:, None]
+        e -= T0
+        # Tukey's biweight (1 - u^2)^2 for |u| < 1, u the residual over C sigma.
+        u = e * (1.0 / (_TUKEY_C * _MAD_TO_SIGMA * (np.abs(e) @ valid) + 1e-6))[:, None]
+        w = np.subtract(1.0, u * u, out=u)
+        np.maximum(w, zero, out=w)  # (an array: the scalar's broadcast is slower)
+        w *= w
+        a, b, c = (GG @ w[:, :, None])[..., 0].T  # the weighted Hessian's entries
+        w *= e
+        gx_e, gy_e = (G @ w[:, :, None])[..., 0].T
+        det = a * c - b * b
+        ok = det > 1e-9
+        det = np.where(ok, det, 1.0)
+        step = np.stack(((c * gx_e - b * gy_e) / det, (a * gy_e - b * gx_e) / det), axis=1)
         p -= np.where(ok[:, None], step, 0.0)
     far = np.any(np.abs(p - start) > 1.0, axis=1)
     p[far] = np.asarray(start, float)[far]
     return p
+
+
+def _bilinear(windows: np.ndarray, p: np.ndarray, side: int, margin: int) -> np.ndarray:
+    """The windows resampled bilinearly at ``p + margin + [0, side)`` per axis, beyond a
+    window's edge its border pixels repeat: (N, (side + 1)^2), the patch's rows of
+    ``side + 1`` whose last value, and last row, are not the resampling's.
+
+    The patches one pixel larger are read, then interpolated as one flat row (a patch's
+    last column and row mix with its neighbour's): long rows for numpy's loops.
+    """
+    base = np.floor(p)
+    f = (p - base).astype(np.float32)
+    corner = base.astype(np.int64) + margin
+    pad = max(0, -int(corner.min()), int(corner.max()) + side + 1 - windows.shape[1])
+    if pad:
+        windows = np.pad(windows, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
+    n, width = len(p), side + 1
+    s = windows.strides
+    views = _view(windows, (n, windows.shape[1] - side, windows.shape[2] - side, width,
+                            width), (s[0], s[1], s[2], s[1], s[2]))
+    flat = views[np.arange(n), corner[:, 1] + pad, corner[:, 0] + pad].reshape(-1)
+    for step, frac in ((1, f[:, :1]), (width, f[:, 1:])):  # along x, then along y
+        diff = np.empty_like(flat)
+        np.subtract(flat[step:], flat[:-step], out=diff[:-step])
+        diff[-step:] = 0.0
+        rows = diff.reshape(n, -1)
+        rows *= frac
+        diff += flat
+        flat = diff
+    return flat.reshape(n, -1)

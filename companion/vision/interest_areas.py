@@ -152,17 +152,19 @@ def local_variance(img: np.ndarray, window: int) -> np.ndarray:
     return np.maximum(sq - mean * mean, 0.0)
 
 
-def structure_ratio(img: np.ndarray, window: int) -> np.ndarray:
-    """Smaller over larger eigenvalue of the structure tensor summed over a sliding
+def structure_ratio(img: np.ndarray, window: int, at: np.ndarray) -> np.ndarray:
+    """Smaller over larger eigenvalue of the structure tensor summed over a
     ``window`` x ``window`` box (Shi and Tomasi's test for a window that can be tracked in
-    both directions), float32 in [0, 1]."""
+    both directions), float32 in [0, 1], at the pixels of flat indices ``at`` (any shape).
+
+    The gradients and their box sums cover the image; the eigenvalues only ``at``.
+    """
     img = img.astype(np.float32)
     gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT)
     gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT)
     box = {"ksize": (window, window), "normalize": False, "borderType": cv2.BORDER_REFLECT}
-    a = cv2.boxFilter(gx * gx, cv2.CV_32F, **box)
-    b = cv2.boxFilter(gx * gy, cv2.CV_32F, **box)
-    c = cv2.boxFilter(gy * gy, cv2.CV_32F, **box)
+    a, b, c = (cv2.boxFilter(g, cv2.CV_32F, **box).ravel()[at]
+               for g in (gx * gx, gx * gy, gy * gy))
     half_trace = 0.5 * (a + c)
     root = np.sqrt(0.25 * (a - c) ** 2 + b * b)
     return (half_trace - root) / np.maximum(half_trace + root, 1e-12)
@@ -179,6 +181,12 @@ def parabolic_peaks(patches: np.ndarray) -> np.ndarray:
     return np.where(den < 0, 0.5 * (cm - cp) / safe, 0.0)
 
 
+def _rows(idx: np.ndarray, *arrays: np.ndarray) -> list[np.ndarray]:
+    """``a[idx]`` of each array, the array itself when ``idx`` takes every row in order."""
+    every = len(idx) == len(arrays[0]) and (len(idx) == 0 or idx[-1] == len(idx) - 1)
+    return [a if every else a[idx] for a in arrays]
+
+
 class TokenTracker:
     """Keeps up to one token per sub-image and tracks them from frame to frame.
 
@@ -192,6 +200,11 @@ class TokenTracker:
         self._t = params.template_px
         self.caustics: bool | None = None  # whether the caustic filters are on
         self._cells, self._cell_members, self._centres = self._cell_layout()
+        # Each sub-sampled pixel's nearest pixel in the frame halved (the structure test).
+        f, hw = _STRUCTURE_SCALE, (self.height // _STRUCTURE_SCALE, self.width // _STRUCTURE_SCALE)
+        cx, cy = (np.rint((self._centres + 0.5) / f - 0.5).astype(int)).T
+        self._structure_index = (np.clip(cy, 0, hw[0] - 1) * hw[1]
+                                 + np.clip(cx, 0, hw[1] - 1))
         self.reset()
 
     def _cell_layout(self) -> tuple[list[tuple[int, int]], np.ndarray, np.ndarray]:
@@ -347,7 +360,7 @@ class TokenTracker:
         hi = np.clip((self.width - t, self.height - t) - corners, -1, n_place - 1)
         idx = np.flatnonzero(np.all(hi - lo >= 2, axis=1))
         outcome, peak, hood, cut = correlation.track(
-            windows[idx], self._templates[idx], lo[idx], hi[idx],
+            *_rows(idx, windows, self._templates, lo, hi),
             self.params.min_correlation, self.params.min_template_std)
         found = outcome == correlation.FOUND
         k = idx[found]
@@ -355,7 +368,7 @@ class TokenTracker:
         # The opening is not shift-invariant below a pixel: with the caustic filters on
         # the image is locked to the pixel grid, and resampling it would chase that.
         steps = 0 if self.caustics else self.params.subpixel_iterations
-        sub = correlation.refine(windows[k], self._templates[k], start, steps)
+        sub = correlation.refine(*_rows(k, windows, self._templates), start, steps)
         centre = corners[k] + (t - 1) / 2
         return k, centre + sub, centre + peak[found], cut[found], snowy[k]
 
@@ -378,18 +391,15 @@ class TokenTracker:
         small = self._detection_image(image_bgr)
         var = local_variance(laplacian_8(small), max(1, t // s))
         values = np.append(var.ravel(), -np.inf)  # the last: padding of the cells' lists
-        if p.min_structure_ratio > 0:
-            f = _STRUCTURE_SCALE
-            ratio = structure_ratio(tracked_channel(downscale(image_bgr, f), p.channel),
-                                    max(1, t // f))
-            cx, cy = (np.rint((self._centres[:-1] + 0.5) / f - 0.5).astype(int)).T
-            two_way = ratio[np.clip(cy, 0, ratio.shape[0] - 1),
-                            np.clip(cx, 0, ratio.shape[1] - 1)] >= p.min_structure_ratio
-            values[:-1][~two_way] = -np.inf
         free = [k for k, cell in enumerate(self._cells) if cell not in busy]
         members = self._cell_members[free]
-        # Each free cell's best-variance pixels, best first.
         vals = values[members]
+        if p.min_structure_ratio > 0:  # on the free cells' pixels only
+            f = _STRUCTURE_SCALE
+            ratio = structure_ratio(tracked_channel(downscale(image_bgr, f), p.channel),
+                                    max(1, t // f), self._structure_index[members])
+            vals[ratio < p.min_structure_ratio] = -np.inf
+        # Each free cell's best-variance pixels, best first.
         if vals.shape[1] > _TRIES:
             top = np.argpartition(vals, -_TRIES, axis=1)[:, -_TRIES:]
             members = np.take_along_axis(members, top, axis=1)
@@ -401,19 +411,22 @@ class TokenTracker:
         ok &= ~self._near_spot(cand.reshape(-1, 2), spots).reshape(ok.shape)
         inhibit2 = p.inhibit_px ** 2
         if len(self._pos):
-            d2 = ((cand[:, :, None, :] - self._pos[None, None]) ** 2).sum(axis=3)
-            ok &= d2.min(axis=2) >= inhibit2
-        new = np.zeros((0, 2))  # inhibition among the new tokens, cell by cell
-        for cell_cand, cell_ok in zip(cand, ok, strict=True):
-            if len(self._pos) + len(new) >= p.max_tokens:
+            dx, dy = (cand[..., None, i] - self._pos[:, i] for i in (0, 1))
+            ok &= (dx * dx + dy * dy).min(axis=2) >= inhibit2
+        # Inhibition among the new tokens, cell by cell: in Python, as each cell's first
+        # candidate left mostly wins.
+        room = p.max_tokens - len(self._pos)
+        chosen: list[list[float]] = []
+        for cell_cand, cell_ok in zip(cand.tolist(), ok.tolist(), strict=True):
+            if len(chosen) >= room:
                 break
-            c = cell_cand[cell_ok]
-            if len(new) and len(c):
-                c = c[((c[:, None, :] - new[None]) ** 2).sum(axis=2).min(axis=1) >= inhibit2]
-            if len(c):
-                new = np.vstack((new, c[:1]))
-        if not len(new):
+            for (x, y), good in zip(cell_cand, cell_ok, strict=True):
+                if good and all((x - a) ** 2 + (y - b) ** 2 >= inhibit2 for a, b in chosen):
+                    chosen.append([x, y])
+                    break
+        if not chosen:
             return
+        new = np.array(chosen)
         corners = np.floor(new - (t - 1) / 2 + 0.5).astype(int)
         raw = tracking_windows(image_bgr, corners, (t, t), *self._filters(), channel=p.channel)
         tails = window_tails(raw)
@@ -431,7 +444,8 @@ class TokenTracker:
         """Sub-images (column, row) holding a token or a laser spot."""
         p = self.params
         cw, ch = self.width / p.grid_cols, self.height / p.grid_rows
-        return {(int(x // cw), int(y // ch)) for x, y in np.vstack((self._pos, spots))}
+        at = np.vstack((self._pos, spots)) // (cw, ch)
+        return set(zip(at[:, 0].astype(int).tolist(), at[:, 1].astype(int).tolist(), strict=True))
 
     def update(self, image_bgr: np.ndarray, exclude_px: np.ndarray | None = None,
                dt: float = 0.0) -> np.ndarray:
@@ -472,7 +486,9 @@ class TokenTracker:
         self._motion = d[len(d) // 2] if len(d) else None
         age = self._age[idx] + 1
         recut = age >= p.template_life
-        self._templates = np.where(recut[:, None, None], templates, self._templates[idx])[keep]
+        kept = self._templates[idx[keep]]
+        kept[recut[keep]] = templates[recut & keep]
+        self._templates = kept
         self._pos = np.where(recut[:, None], placed, cur)[keep]
         self._age = np.where(recut, 0, age)[keep]
         self._vel = (cur - before)[keep]
