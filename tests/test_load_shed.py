@@ -116,3 +116,59 @@ def test_cli_quota_error_is_one_line_exit_2(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0, proc.stderr
     assert "CPU quota of -5 % is out of range" in proc.stderr
+
+
+@pytest.mark.skipif(_writable_cpu_controller() is not None,
+                    reason=_writable_cpu_controller() or "")
+def test_service_on_a_pi_cores_budget_sheds_in_order_and_never_queues(tmp_path):
+    """`companion run --cpu-quota 25` (a Raspberry Pi 4 core's worth) reading a 30 frames/s
+    MJPEG-over-HTTP camera served by another process (outside the quota), which it cannot
+    keep up with: it sheds in the documented order, says so in the status line, and
+    processes the newest frame, so the true capture-to-message latency (frame k captured
+    at ``t0 + k / 30`` by the server, its VISION_SPEED_ESTIMATE's arrival at the autopilot
+    peer) stays within a few frame intervals and does not grow."""
+    import re
+
+    import numpy as np
+    from mav_peer import Peer, free_udp_port, wait_for
+    from service_harness import ServiceProcess
+    from test_stream_mjpeg import MjpegServer
+
+    fps = 30.0
+    server = MjpegServer(fps, frames=300)  # 10 s before the clip starts again
+    autopilot = Peer(tmp_path, "--udpin", f"127.0.0.1:{free_udp_port()}", "--attitude-hz",
+                     "50", "--duration", "200", name="autopilot")
+    svc = ServiceProcess(tmp_path, "--source", server.url, "--mavlink",
+                         f"udpout:{autopilot.address}", "--cpu-quota", "25",
+                         config="[service]\nstatus_interval_s = 2.0\n")
+    try:
+        done = wait_for(lambda: svc.proc.poll() is not None or
+                        len(re.findall(r"status fps", svc.stderr)) >= 20, 150.0, 0.5)
+        assert done and svc.proc.poll() is None, svc.stderr[-3000:]
+    finally:
+        svc.stop()
+        server.stop()
+        autopilot.stop()
+    assert "CPU quota: 25 % of one core" in svc.stderr
+    shed = re.findall(r"CPU: shedding (\w+) .*?; shed now: (\S+)\)", svc.stderr)
+    assert shed, svc.stderr[-3000:]
+    assert [s for s, _ in shed] == list(STEPS[:len(shed)])  # in order, none restored
+    lines = re.findall(r"status fps=(\S+) .*? shed=(\S+)", svc.stderr)
+    assert lines[-1][1] == shed[-1][1] == ",".join(STEPS[:len(shed)])
+    processed = np.array([float(f) for f, _ in lines[8:]])  # judged and settled (16 s)
+    vse = autopilot.messages("VISION_SPEED_ESTIMATE")
+    mono = np.array([m["mono"] for m in vse])
+    stamp = np.array([m["fields"]["usec"] * 1e-6 for m in vse])
+    keep = mono > mono[0] + 16.0
+    k = np.floor((stamp[keep] - server.t0) * fps + 0.1)  # stamps lie just after capture
+    latency_ms = 1e3 * (mono[keep] - (server.t0 + k / fps))
+    p50, p99 = np.percentile(latency_ms, [50, 99])
+    half = len(latency_ms) // 2
+    print(f"\n25 % quota, 30 frames/s camera: processed {np.median(processed):.1f} frames/s "
+          f"({processed.min():.1f}-{processed.max():.1f}), latency p50 {p50:.0f} ms p99 "
+          f"{p99:.0f} ms, shed {lines[-1][1]}")
+    # the newest frame each time: a frame's wait is at most about one processing time, so
+    # the latency is bounded by a few frame intervals whatever the rate (a queue would
+    # grow by the frames dropped: ~0.5 s every second here)
+    assert p99 <= 2.0 * 1e3 / np.median(processed) + 100.0, (p50, p99, processed)
+    assert np.percentile(latency_ms[half:], 50) <= np.percentile(latency_ms[:half], 50) + 15
