@@ -17,12 +17,13 @@ below ``max_speed_sigma_mps``; reopening restarts the velocity and bumps ``reset
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from companion.kalman import IMMEstimator, KalmanFilter
+from companion.kalman import IMMEstimator, KalmanFilter, quadratic_logdet
 from companion.params import param
 from companion.types import Estimate, Measurement
 
@@ -111,8 +112,14 @@ def laser_altitude(m: Measurement) -> float | None:
 
 
 def mahalanobis2(y: np.ndarray, S: np.ndarray) -> float:
-    """``y^T S^-1 y``."""
-    return float(y @ np.linalg.solve(S, y))
+    """``y^T S^-1 y`` (closed form for the fusion's one or two components)."""
+    return quadratic_logdet(y, S)[0]
+
+
+def max_eigenvalue2(C: np.ndarray) -> float:
+    """Largest eigenvalue of a symmetric 2 x 2 ``C``, in closed form."""
+    (a, b), (_, c) = C.tolist()
+    return 0.5 * (a + c) + math.hypot(0.5 * (a - c), b)
 
 
 def white_jerk_q(dt: float, q: float) -> np.ndarray:
@@ -135,6 +142,21 @@ def h_mean_velocity(dt: float) -> np.ndarray:
     H[0, 2] = H[1, 3] = -dt / 2.0
     H[0, 4] = H[1, 5] = dt * dt / 6.0
     return H
+
+
+@functools.lru_cache(maxsize=16)
+def velocity_models(dt: float, q_snap: float, q_jerk: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``F``, ``Q`` of the quiet constant-jerk and the manoeuvre constant-acceleration
+    model (jerk held at zero) of ``[u, v, a_u, a_v, j_u, j_v]``: each one-axis model on
+    both axes (``np.kron`` with the 2 x 2 identity). Cached: the frame interval repeats."""
+    eye2 = np.eye(2)
+    F3 = np.array([[1.0, dt, dt * dt / 2.0], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+    F3m = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]])
+    Q3m = np.zeros((3, 3))
+    Q3m[:2, :2] = white_jerk_q(dt, q_jerk)
+    return (np.kron(F3, eye2), np.kron(white_snap_q(dt, q_snap), eye2), np.kron(F3m, eye2),
+            np.kron(Q3m, eye2))
 
 
 class VelocityFilter:
@@ -175,18 +197,9 @@ class VelocityFilter:
         self.imm.x, self.imm.P = self.filters[0].x.copy(), self.filters[0].P.copy()
 
     def predict(self, dt: float) -> None:
-        quiet, manoeuvre = self.filters
-        quiet.F = np.eye(6)
-        quiet.F[0, 2] = quiet.F[1, 3] = quiet.F[2, 4] = quiet.F[3, 5] = dt
-        quiet.F[0, 4] = quiet.F[1, 5] = dt * dt / 2.0
-        manoeuvre.F = np.diag([1.0, 1.0, 1.0, 1.0, 0.0, 0.0])
-        manoeuvre.F[0, 2] = manoeuvre.F[1, 3] = dt
-        quiet.Q, manoeuvre.Q = np.zeros((6, 6)), np.zeros((6, 6))
-        q_snap = white_snap_q(dt, self.params.snap_noise_mps4**2)
-        q_jerk = white_jerk_q(dt, self.params.maneuver_jerk_noise_mps3**2)
-        for i in (0, 1):
-            quiet.Q[np.ix_([i, i + 2, i + 4], [i, i + 2, i + 4])] = q_snap
-            manoeuvre.Q[np.ix_([i, i + 2], [i, i + 2])] = q_jerk
+        (self.filters[0].F, self.filters[0].Q, self.filters[1].F,
+         self.filters[1].Q) = velocity_models(dt, self.params.snap_noise_mps4**2,
+                                              self.params.maneuver_jerk_noise_mps3**2)
         self.imm.predict()
 
     def update(self, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> None:
@@ -204,7 +217,8 @@ class VelocityFilter:
         it with the bound's inflated covariance, could not switch. Only a measurement no
         model explains is an outlier.
         """
-        return min(mahalanobis2(z - (H @ f.x)[:, 0], H @ f.P @ H.T + R) for f in self.filters)
+        return min(mahalanobis2(z - np.dot(H, f.x)[:, 0], np.dot(np.dot(H, f.P), H.T) + R)
+                   for f in self.filters)
 
 
 class AltitudeFilter:
@@ -236,7 +250,8 @@ class AltitudeFilter:
 
     def distance(self, z: np.ndarray, R: np.ndarray, H: np.ndarray) -> float:
         """Squared Mahalanobis distance of ``z`` from the prediction."""
-        return mahalanobis2(z - (H @ self.kf.x)[:, 0], H @ self.kf.P @ H.T + R)
+        return mahalanobis2(z - np.dot(H, self.kf.x)[:, 0],
+                            np.dot(np.dot(H, self.kf.P), H.T) + R)
 
 
 class Fusion:
@@ -268,8 +283,9 @@ class Fusion:
         """Update ``model`` if the innovation passes the chi-square gate (else a bounded
         update); True if the channel supported the state on this frame."""
         if channel != "altitude":
-            y = z - H @ model.x
-            self._track_consistency(channel, mahalanobis2(y, H @ model.P @ H.T + R) / len(z))
+            y = z - np.dot(H, model.x)
+            S = np.dot(np.dot(H, model.P), H.T) + R
+            self._track_consistency(channel, mahalanobis2(y, S) / len(z))
             R = R * self._inflation.get(channel, 1.0)
         d2 = model.distance(z, R, H)
         self.nis[channel] = d2
@@ -316,19 +332,20 @@ class Fusion:
     def _velocity_channels(self, m: Measurement) -> list[tuple[str, np.ndarray, np.ndarray]]:
         p = self.params
         out = []
-        if m.tokens.ok:
-            cov = np.asarray(m.tokens.cov, float)
-            if not np.all(np.isfinite(cov)):
-                cov = np.eye(2) * p.line_rate_sigma_mps**2
-            out.append(("tokens", np.array([m.tokens.u, m.tokens.v]),
-                        cov + np.eye(2) * p.token_sigma_floor_mps**2))
-        if p.use_line_rate and m.rate.ok and m.verdict.pattern_present:
-            out.append(("line_rate", np.array([m.rate.u, m.rate.v]),
-                        np.eye(2) * p.line_rate_sigma_mps**2))
-        out = [c for c in out if np.all(np.isfinite(c[1]))]
+        tok, rate = m.tokens, m.rate
+        if tok.ok and math.isfinite(tok.u) and math.isfinite(tok.v):
+            (a, b), (c, d) = np.asarray(tok.cov, float).tolist()
+            if not all(map(math.isfinite, (a, b, c, d))):
+                a, b, c, d = p.line_rate_sigma_mps**2, 0.0, 0.0, p.line_rate_sigma_mps**2
+            floor = p.token_sigma_floor_mps**2
+            out.append(("tokens", [tok.u, tok.v], [[a + floor, b], [c, d + floor]]))
+        if p.use_line_rate and rate.ok and m.verdict.pattern_present and \
+                math.isfinite(rate.u) and math.isfinite(rate.v):
+            var = p.line_rate_sigma_mps**2
+            out.append(("line_rate", [rate.u, rate.v], [[var, 0.0], [0.0, var]]))
         return [(c, *self._to_fused_altitude(m, z, R)) for c, z, R in out]
 
-    def _to_fused_altitude(self, m: Measurement, z: np.ndarray, R: np.ndarray
+    def _to_fused_altitude(self, m: Measurement, z: list[float], R: list[list[float]]
                            ) -> tuple[np.ndarray, np.ndarray]:
         """A velocity measured at the frame's laser altitude, at the fused one instead.
 
@@ -342,10 +359,10 @@ class Fusion:
         would not model but only make the filter lag.
         """
         h, laser = self.altitude, laser_altitude(m)
-        if h is None or laser is None:
-            return z, R
-        s = h / laser
-        return z * s, R * (s * s)
+        s = 1.0 if h is None or laser is None else h / laser
+        s2 = s * s
+        return (np.array([z[0] * s, z[1] * s]),
+                np.array([[R[0][0] * s2, R[0][1] * s2], [R[1][0] * s2, R[1][1] * s2]]))
 
     # -- per frame ------------------------------------------------------------------
     def update(self, m: Measurement) -> Estimate:
@@ -385,7 +402,7 @@ class Fusion:
         )
         x = self.velocity.x
         cov_uv = self.velocity.P[:2, :2] + self._scale_covariance(x[:2])
-        sigma = math.sqrt(max(np.linalg.eigvalsh(cov_uv).max(), 0.0))
+        sigma = math.sqrt(max(max_eigenvalue2(cov_uv), 0.0))
         confidence = round(100 * max(0.0, 1 - sigma / p.max_speed_sigma_mps)) if speed_ok else 0
         line_ok = bool(usable and m.verdict.pattern_present and m.line.ok)
         return Estimate(
@@ -413,7 +430,9 @@ class Fusion:
         h = self.altitude
         if h is None or h <= 0:
             return np.zeros((2, 2))
-        return np.outer(uv, uv) * (float(self.alt.P[0, 0]) / (h * h))
+        k = float(self.alt.P[0, 0]) / (h * h)
+        u, v = uv.tolist()
+        return np.array([[u * u * k, u * v * k], [u * v * k, v * v * k]])
 
     def _update_altitude(self, m: Measurement, heave: bool) -> None:
         a = m.altimeter
@@ -459,7 +478,7 @@ class Fusion:
     def _speed_open(self, t: float) -> bool:
         if self._vel_t is None or t - self._vel_t > self.params.max_gap_s:
             return False
-        sigma2 = float(np.linalg.eigvalsh(self.velocity.P[:2, :2]).max())
+        sigma2 = max_eigenvalue2(self.velocity.P[:2, :2])
         return sigma2 <= self.params.max_speed_sigma_mps**2
 
     @property

@@ -4,7 +4,11 @@ Textbook notation (Bar-Shalom, Li & Kirubarajan, *Estimation with Applications t
 and Navigation*, 2001, sections 5.2 and 11.6): state ``x``, covariance ``P``, transition
 ``F``, process noise ``Q``, measurement matrix ``H``, measurement noise ``R``.
 Written here instead of imported from filterpy, whose import pulls scipy.stats in
-(half a second at every start, see docs/decisions.md).
+(half a second at every start, see docs/decisions.md). The fusion's matrices are 6 x 6 at
+most and its measurements of one or two components: numpy's per-call cost, not the
+arithmetic, is what such a filter spends, so products are ``np.dot`` (cheaper than ``@``
+on 2-D arrays) and the innovation covariance of one or two components is inverted in
+closed form (:func:`inv_small`).
 """
 
 from __future__ import annotations
@@ -13,6 +17,43 @@ import math
 import sys
 
 import numpy as np
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+def _nonzero(det: float) -> float:
+    if det == 0.0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return det
+
+
+def inv_small(S: np.ndarray) -> np.ndarray:
+    """Inverse of a square ``S``: closed forms for 1 x 1 and 2 x 2 (the adjugate),
+    ``np.linalg.inv`` beyond."""
+    n = S.shape[0]
+    if n == 1:
+        return np.array([[1.0 / _nonzero(float(S[0, 0]))]])
+    if n == 2:
+        (a, b), (c, d) = S.tolist()
+        det = _nonzero(a * d - b * c)
+        return np.array([[d / det, -b / det], [-c / det, a / det]])
+    return np.linalg.inv(S)
+
+
+def quadratic_logdet(y: np.ndarray, S: np.ndarray) -> tuple[float, float]:
+    """``y^T S^-1 y`` and ``log |det S|`` of a vector ``y`` (m,) or (m, 1) and a square
+    ``S``: closed forms for m <= 2, ``np.linalg`` beyond."""
+    v = y.ravel().tolist()
+    if len(v) == 1:
+        s = _nonzero(float(S[0, 0]))
+        return v[0] * v[0] / s, math.log(abs(s))
+    if len(v) == 2:
+        (a, b), (c, d) = S.tolist()
+        y0, y1 = v
+        det = _nonzero(a * d - b * c)
+        return (d * y0 * y0 - (b + c) * y0 * y1 + a * y1 * y1) / det, math.log(abs(det))
+    y = y.ravel()
+    return float(y @ np.linalg.solve(S, y)), float(np.linalg.slogdet(S)[1])
 
 
 class KalmanFilter:
@@ -40,28 +81,26 @@ class KalmanFilter:
         """``x = F x``, ``P = F P F' + Q`` (with the filter's own F, Q unless given)."""
         F = self.F if F is None else F
         Q = self.Q if Q is None else Q
-        self.x = F @ self.x
-        self.P = F @ self.P @ F.T + Q
+        self.x = np.dot(F, self.x)
+        self.P = np.dot(np.dot(F, self.P), F.T) + Q
 
     def update(self, z: np.ndarray, R: np.ndarray | None = None,
                H: np.ndarray | None = None) -> None:
         """Correct with the measurement ``z`` (m, 1)."""
         R = self.R if R is None else R
         H = self.H if H is None else H
-        self.y = z - H @ self.x
-        PHT = self.P @ H.T
-        self.S = H @ PHT + R
-        K = PHT @ np.linalg.inv(self.S)
-        self.x = self.x + K @ self.y
-        I_KH = self._I - K @ H
-        self.P = I_KH @ self.P @ I_KH.T + K @ R @ K.T
+        self.y = z - np.dot(H, self.x)
+        PHT = np.dot(self.P, H.T)
+        self.S = np.dot(H, PHT) + R
+        K = np.dot(PHT, inv_small(self.S))
+        self.x = self.x + np.dot(K, self.y)
+        I_KH = self._I - np.dot(K, H)
+        self.P = np.dot(np.dot(I_KH, self.P), I_KH.T) + np.dot(np.dot(K, R), K.T)
 
     @property
     def log_likelihood(self) -> float:
-        y = self.y[:, 0]
-        _, logdet = np.linalg.slogdet(self.S)
-        return -0.5 * (float(y @ np.linalg.solve(self.S, y)) + logdet
-                       + len(y) * math.log(2 * math.pi))
+        quadratic, logdet = quadratic_logdet(self.y, self.S)
+        return -0.5 * (quadratic + logdet + len(self.y) * _LOG_2PI)
 
     @property
     def likelihood(self) -> float:
@@ -102,35 +141,38 @@ class IMMEstimator:
 
     def _combine(self) -> None:
         self.x, self.P = _mixture([f.x for f in self.filters], [f.P for f in self.filters],
-                                  self.mu)
+                                  self.mu.tolist())
 
     def predict(self) -> None:
-        cbar = self.mu @ self.M
-        omega = self.M * self.mu[:, None] / cbar[None, :]
+        mu, M = self.mu.tolist(), self.M.tolist()
+        n = len(mu)
+        cbar = [sum(mu[i] * M[i][j] for i in range(n)) for j in range(n)]
         xs = [f.x for f in self.filters]
         Ps = [f.P for f in self.filters]
-        for j, f in enumerate(self.filters):
-            f.x, f.P = _mixture(xs, Ps, omega[:, j])
+        for j, f in enumerate(self.filters):  # omega[:, j]
+            f.x, f.P = _mixture(xs, Ps, [M[i][j] * mu[i] / cbar[j] for i in range(n)])
             f.predict()
-        self.mu = cbar  # the predicted model probabilities
+        self.mu = np.array(cbar)  # the predicted model probabilities
         self._combine()
 
     def update(self, z: np.ndarray) -> None:
-        likelihood = np.empty(len(self.filters))
-        for i, f in enumerate(self.filters):
+        weighted = []
+        for f, mu in zip(self.filters, self.mu.tolist(), strict=True):
             f.update(z)
-            likelihood[i] = f.likelihood
-        self.mu = self.mu * likelihood
-        self.mu /= np.sum(self.mu)
+            weighted.append(mu * f.likelihood)
+        total = sum(weighted)
+        self.mu = np.array([w / total for w in weighted])
         self._combine()
 
 
-def _mixture(xs: list[np.ndarray], Ps: list[np.ndarray], w: np.ndarray
+def _mixture(xs: list[np.ndarray], Ps: list[np.ndarray], w: list[float]
              ) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and covariance of a Gaussian mixture with weights ``w``."""
-    x = sum(wi * xi for wi, xi in zip(w, xs, strict=True))
-    P = np.zeros_like(Ps[0])
-    for wi, xi, Pi in zip(w, xs, Ps, strict=True):
-        d = xi - x
-        P += wi * (d @ d.T + Pi)
+    """Mean and covariance of a Gaussian mixture with weights ``w``: ``x = X w`` of the
+    means' columns ``X``, ``P = sum w_i P_i + D diag(w) D'`` with ``D = X - x``."""
+    X = np.hstack(xs)
+    x = np.dot(X, w)[:, None]
+    D = X - x
+    P = np.dot(D * w, D.T)
+    for wi, Pi in zip(w, Ps, strict=True):
+        P += wi * Pi
     return x, P
