@@ -20,7 +20,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from companion.params import param
@@ -97,13 +96,28 @@ def plane_depth_rate(plane: tuple[float, float, float], v_cam) -> float:
     return float(plane[0] * v_cam[0] + plane[1] * v_cam[1] - v_cam[2])
 
 
+def rotation_matrix(rx: float, ry: float, rz: float) -> np.ndarray:
+    """``exp([r]x)`` of the rotation vector ``r`` (Rodrigues' formula, as ``cv2.Rodrigues``,
+    in plain floats: a 3-vector is not worth OpenCV's call)."""
+    theta = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if theta < 1e-300:
+        return np.eye(3)
+    c, s = math.cos(theta), math.sin(theta)
+    kx, ky, kz = rx / theta, ry / theta, rz / theta
+    c1 = 1.0 - c
+    return np.array([[c + c1 * kx * kx, c1 * kx * ky - s * kz, c1 * kx * kz + s * ky],
+                     [c1 * ky * kx + s * kz, c + c1 * ky * ky, c1 * ky * kz - s * kx],
+                     [c1 * kz * kx - s * ky, c1 * kz * ky + s * kx, c + c1 * kz * kz]])
+
+
 def derotate(xy: np.ndarray, depth: np.ndarray, omega_cam: np.ndarray | None, dt: float
              ) -> tuple[np.ndarray, np.ndarray]:
     """Current normalized points and depths seen from the previous frame's orientation."""
     if omega_cam is None:
         return xy, depth
-    R, _ = cv2.Rodrigues(np.asarray(omega_cam, dtype=float) * dt)
-    rays = xy @ R[:, :2].T
+    wx, wy, wz = np.asarray(omega_cam, dtype=float).tolist()
+    R = rotation_matrix(wx * dt, wy * dt, wz * dt)
+    rays = np.dot(xy, R[:, :2].T)
     rays += R[:, 2]  # R (x, y, 1)
     z = rays[:, 2]
     return rays[:, :2] / z[:, None], depth * z
@@ -150,9 +164,15 @@ def rotation_columns(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
 
 def weighted_residual(Ab: np.ndarray, s: np.ndarray, weights: np.ndarray) -> float:
     """Weighted mean squared residual of ``A_i N s = b_i`` over the tokens."""
-    k = Ab.shape[2] - 1
-    r = Ab[:, :, k] - Ab[:, :, :k] @ s
-    return float(weights @ (r * r).sum(axis=1)) / max(float(weights.sum()), 1e-12)
+    r2 = _squared_residuals(Ab.reshape(-1, Ab.shape[2]), s)
+    return float(np.dot(weights, r2)) / max(float(weights.sum()), 1e-12)
+
+
+def _squared_residuals(Ab2: np.ndarray, s) -> np.ndarray:
+    """Per token ``|b_i - A_i s|^2`` from the rows ``[A | b]`` (2n, k + 1), two per token."""
+    r = np.dot(Ab2, [-float(x) for x in s] + [1.0])
+    r *= r
+    return r[0::2] + r[1::2]
 
 
 def rotation_step(Ab: np.ndarray, columns: np.ndarray, weights: np.ndarray
@@ -164,11 +184,12 @@ def rotation_step(Ab: np.ndarray, columns: np.ndarray, weights: np.ndarray
     ``Ab`` as :func:`translation_system` returns it, ``columns`` (n, 2, m) from
     :func:`rotation_columns`.
     """
-    k = Ab.shape[2] - 1
-    M = np.concatenate((Ab[:, :, :k], columns), axis=2)  # (n, 2, k + m)
-    Mw = M * weights[:, None, None]
-    normal = np.einsum("nij,nik->jk", Mw, M)
-    rhs = np.einsum("nij,ni->j", Mw, Ab[:, :, k])
+    n, _, k1 = Ab.shape
+    k = k1 - 1
+    M = np.concatenate((Ab[:, :, :k], columns), axis=2).reshape(2 * n, -1)  # (2n, k + m)
+    Mw_T = (M * np.repeat(weights, 2)[:, None]).T
+    normal = np.dot(Mw_T, M)
+    rhs = np.dot(Mw_T, Ab[:, :, k].ravel())
     try:
         sol = np.linalg.solve(normal, rhs)
     except np.linalg.LinAlgError:
@@ -255,8 +276,9 @@ def robust_translation(Ab: np.ndarray, iterations: int, min_scale: float, consen
 
     Returns
     -------
-    ``d``, its covariance (None if the weighted normal matrix is singular) and the
-    per-token weights.
+    ``d``, its covariance (None if the weighted normal matrix is singular), the
+    per-token weights and the tokens' normal equations with them (as ``[M | q]`` of
+    ``_solve_sym``, then the weights' sum; the prior left out).
 
     Notes
     -----
@@ -272,10 +294,12 @@ def robust_translation(Ab: np.ndarray, iterations: int, min_scale: float, consen
     prior_terms, dz = None, 0.0
     if prior is not None:
         e, value, sigma = prior
-        prior_terms = (np.outer(e, np.append(e, 1.0)) * [1.0, 1.0, 1.0, value]).ravel()
-        prior_terms = [float(x) / sigma**2 for x in prior_terms]
-        if abs(e[2]) > 0.5:  # the camera looks along the body z: the prior's dz
-            dz = float(value / e[2])
+        e0, e1, e2 = (float(c) for c in e)
+        prior_terms = np.array([e0 * e0, e0 * e1, e0 * e2, e0 * value, e1 * e0, e1 * e1,
+                                e1 * e2, e1 * value, e2 * e0, e2 * e1, e2 * e2, e2 * value,
+                                0.0]) / sigma**2  # e e^T | e value, then no weight
+        if abs(e2) > 0.5:  # the camera looks along the body z: the prior's dz
+            dz = float(value / e2)
     # Start: every token alone gives the rigid-seabed translation (eq. 17 with the prior's
     # dz, else 0: over a few dropped frames a heave's radial flow would split the tokens);
     # the hypothesis most tokens agree with within ``consensus`` wins (exhaustive
@@ -291,9 +315,7 @@ def robust_translation(Ab: np.ndarray, iterations: int, min_scale: float, consen
     r2 = None
     for _ in range(iterations + 1):
         if r2 is None:
-            r = Ab2 @ np.array([-x for x in s] + [1.0])
-            r *= r
-            r2 = r[0::2] + r[1::2]  # squared residual of each token
+            r2 = _squared_residuals(Ab2, s)
         # Scale from the tokens in the fit (a majority of outliers must not inflate it).
         r_in = r2[active]
         half = len(r_in) // 2
@@ -301,25 +323,25 @@ def robust_translation(Ab: np.ndarray, iterations: int, min_scale: float, consen
         scale = max(1.4826 * math.sqrt(r_in[half]), min_scale)
         w_tok = tukey_weights(r2, scale)
         active = w_tok > 0
-        sums = (w_tok @ terms).tolist()
-        if sums[-1] < 1e-9:
+        sums = np.dot(w_tok, terms)
+        token_sums = sums.tolist()
+        if token_sums[12] < 1e-9:
             break
         if prior_terms is not None:
             # A token's residual variance per axis: the median of chi-square with two
             # degrees of freedom is 2 ln 2.
-            var = (scale / 1.4826) ** 2 / (2.0 * math.log(2.0))
-            sums[:12] = [a + var * b for a, b in zip(sums[:12], prior_terms, strict=True)]
+            sums += ((scale / 1.4826) ** 2 / (2.0 * math.log(2.0))) * prior_terms
         if w_prev is not None and np.abs(w_tok - w_prev).max() < 1e-3:
             break  # converged: d already solves with these weights
         w_prev = w_tok
         # One token gives 2 equations: too few for (dx, dy, dz) without the prior.
         enough = prior is not None or np.count_nonzero(active) > 1
-        sol = _solve_sym(sums) if enough else None
+        sol = _solve_sym(sums.tolist()) if enough else None
         if sol is None:
             break  # too few tokens left for the unknowns: keep the last solution
         s = sol
         r2 = None
-    return np.array(s), _fit_covariance(Ab2, s, w_tok, sums, r2), w_tok
+    return np.array(s), _fit_covariance(Ab2, s, w_tok, sums.tolist(), r2), w_tok, token_sums
 
 
 def _normal_terms(Ab: np.ndarray) -> np.ndarray:
@@ -337,10 +359,8 @@ def _fit_covariance(Ab2: np.ndarray, s, w_tok: np.ndarray, sums: list[float],
     inverse times the tokens' residual variance (``r2``, squared residuals, if known);
     None if singular."""
     if r2 is None:
-        r = Ab2 @ np.array([-x for x in s] + [1.0])
-        r *= r
-        r2 = r[0::2] + r[1::2]
-    sigma2 = float(w_tok @ r2) / max(2.0 * sums[-1] - 3, 1.0)
+        r2 = _squared_residuals(Ab2, s)
+    sigma2 = float(np.dot(w_tok, r2)) / max(2.0 * sums[-1] - 3, 1.0)
     sums = list(sums)
     for i in (0, 5, 10):
         sums[i] += 1e-18
@@ -348,8 +368,10 @@ def _fit_covariance(Ab2: np.ndarray, s, w_tok: np.ndarray, sums: list[float],
     return None if inv is None else sigma2 * inv
 
 
-def tokens_alone_dz(Ab: np.ndarray, w_tok: np.ndarray) -> tuple[float, float]:
-    """The ``dz`` of eq. 17 from the tokens alone, with the robust fit's weights, and its
+def tokens_alone_dz(Ab: np.ndarray, w_tok: np.ndarray, sums: list[float]
+                    ) -> tuple[float, float]:
+    """The ``dz`` of eq. 17 from the tokens alone, with the robust fit's weights ``w_tok``
+    and their normal equations ``sums`` (:func:`robust_translation`'s last), and its
     variance (units of ``b``); ``(nan, inf)`` where they do not determine it.
 
     Notes
@@ -360,7 +382,6 @@ def tokens_alone_dz(Ab: np.ndarray, w_tok: np.ndarray) -> tuple[float, float]:
     """
     if np.count_nonzero(w_tok) < 2:
         return float("nan"), float("inf")
-    sums = (w_tok @ _normal_terms(Ab)).tolist()
     sol = _solve_sym(sums)
     cov = None if sol is None else _fit_covariance(Ab.reshape(-1, 4), sol, w_tok, sums)
     if cov is None:
@@ -386,8 +407,8 @@ class TiltCheck:
     def __init__(self, window: int, tolerance: float) -> None:
         self.window = window
         self.tolerance = tolerance
-        self._steps: list[np.ndarray] = []  # per frame: (theta_x, theta_y) from the tokens
-        self._planes: list[np.ndarray] = []  # per frame: the plane's (a, b)
+        self._steps: list[tuple[float, float]] = []  # per frame: (theta_x, theta_y), tokens'
+        self._planes: list[tuple[float, float]] = []  # per frame: the plane's (a, b)
         self._verdict = False
 
     def reset(self) -> None:
@@ -398,24 +419,29 @@ class TiltCheck:
         if self.window == 0 or plane[0] == 0.0 and plane[1] == 0.0:
             self.reset()  # no laser plane: a level seabed assumed, nothing to check
             return False
-        self._steps = (self._steps + [np.asarray(theta_xy, float)])[-self.window:]
-        self._planes = (self._planes + [np.array(plane[:2], float)])[-(self.window + 1):]
+        tx, ty = (float(c) for c in theta_xy)
+        self._steps = (self._steps + [(tx, ty)])[-self.window:]
+        self._planes = (self._planes + [(float(plane[0]), float(plane[1]))])[-(self.window + 1):]
         n = len(self._planes) - 1
         if n < max(1, self.window // 4):
             return False
         # The plane's noise (a few mrad a frame) averaged over the window's two ends.
         m = max(1, n // 4)
-        da, db = np.mean(self._planes[-m:], axis=0) - np.mean(self._planes[:m], axis=0)
-        laser = np.array([-db, da])  # the plane's turn about x and y
+        (a1, b1), (a0, b0) = _column_sums(self._planes[-m:]), _column_sums(self._planes[:m])
+        da, db = a1 / m - a0 / m, b1 / m - b0 / m
         half = (m - 1) // 2
         steps = self._steps[-n:]  # the turns between the planes' frames
-        image = np.sum(steps[half:n - (m - 1 - half)], axis=0)
-        turned, seen = float(np.hypot(*laser)), float(np.hypot(*image))
-        if float(np.hypot(*(image - laser))) >= self.tolerance + turned / 3.0:
+        ix, iy = _column_sums(steps[half:n - (m - 1 - half)])
+        turned, seen = math.hypot(db, da), math.hypot(ix, iy)  # the plane's turn (-db, da)
+        if math.hypot(ix + db, iy - da) >= self.tolerance + turned / 3.0:
             self._verdict = False
         elif turned > self.tolerance and seen > self.tolerance:
             self._verdict = True
         return self._verdict
+
+
+def _column_sums(pairs: list[tuple[float, float]]) -> tuple[float, float]:
+    return sum(p[0] for p in pairs), sum(p[1] for p in pairs)
 
 
 class MotionEstimator:
@@ -561,18 +587,18 @@ class MotionEstimator:
         unsolved = np.zeros(3)  # the translation's change had the roll and pitch been used
         theta = np.array([0.0, 0.0, self._image_rates[2] * dt]) if rates is None \
             else np.zeros(3)
-        Ab, z, s, cov_s, w_tok = fit(theta)
+        Ab, z, s, cov_s, w_tok, sums = fit(theta)
         if rates is not None and p.turn_check_rps > 0:
             step = rotation_step(Ab, rotation_columns(xy_prev, z)[:, :, yaw], w_tok)
             from_image = step is not None and abs(step[0]) > p.turn_check_rps * dt
         if from_image:
-            theta, (Ab, z, s, cov_s, w_tok) = solve(yaw, theta)
+            theta, (Ab, z, s, cov_s, w_tok, sums) = solve(yaw, theta)
         if rates is None and p.tilt_window > 0 and tilt:
             tilted, fit3 = solve(slice(0, 3), np.append(self._image_rates[:2] * dt, theta[2]))
             better = weighted_residual(Ab, s, w_tok) >= p.tilt_evidence * weighted_residual(
                 fit3[0], fit3[2], fit3[4])
             if self._tilt.agrees(tilted[:2], plane) and better:
-                theta, (Ab, z, s, cov_s, w_tok) = tilted, fit3
+                theta, (Ab, z, s, cov_s, w_tok, sums) = tilted, fit3
             elif better:
                 unsolved = s - fit3[2]
         inliers = int(np.count_nonzero(w_tok))
@@ -587,7 +613,7 @@ class MotionEstimator:
         # d is in the previous frame's axes; the mean velocity of the interval lies in
         # the axes of its middle, half the turn on.
         if w_body.any():
-            d_body = cv2.Rodrigues(w_body * (-0.5 * dt))[0] @ d_body
+            d_body = rotation_matrix(*(w_body * (-0.5 * dt)).tolist()) @ d_body
         u, v, w = (d_body / dt).tolist()
         if cov_s is None:
             cov_ls = np.full((2, 2), np.inf)
@@ -601,7 +627,7 @@ class MotionEstimator:
             dz = float(s[2])
             var_dz = float(cov_s[2, 2]) if cov_s is not None else float("inf")
         else:
-            dz, var_dz = tokens_alone_dz(Ab, w_tok)
+            dz, var_dz = tokens_alone_dz(Ab, w_tok, sums)
         v_heave = np.array([v_cam[0], v_cam[1], dz / dt])
         tilt_uv = self.R[:2] @ unsolved / dt
         cov = cov_ls + self.common_floor() * depth**2 + np.outer(tilt_uv, tilt_uv)
