@@ -190,7 +190,10 @@ def window_peaks(score: np.ndarray, red: np.ndarray, radius: int, min_contrast: 
     """
     n, h, w = score.shape
     out: list[tuple[float, float, float] | None | bool] = [None] * n
-    peaks, score_wins, red_wins = [], [], []
+    side = 2 * radius + 1
+    score_wins = np.empty((n, side, side), score.dtype)
+    red_wins = np.empty((n, side, side), np.int64)
+    peaks = []
     for k in range(n):
         _, peak, _, (x, y) = cv2.minMaxLoc(score[k])
         if peak <= 0:
@@ -198,16 +201,17 @@ def window_peaks(score: np.ndarray, red: np.ndarray, radius: int, min_contrast: 
         if not (radius <= x < w - radius and radius <= y < h - radius):
             out[k] = False
             continue
+        m = len(peaks)
+        score_wins[m] = score[k, y - radius:y + radius + 1, x - radius:x + radius + 1]
+        red_wins[m] = red[k, y - radius:y + radius + 1, x - radius:x + radius + 1]
         peaks.append((k, x, y, peak))
-        score_wins.append(score[k, y - radius:y + radius + 1, x - radius:x + radius + 1])
-        red_wins.append(red[k, y - radius:y + radius + 1, x - radius:x + radius + 1])
     if not peaks:
         return out
     m = len(peaks)
-    size = (2 * radius + 1) ** 2
+    size = side * side
     mid = size // 2
-    bg_score = np.partition(np.reshape(score_wins, (m, size)), mid, axis=1)[:, mid].tolist()
-    red_win = np.reshape(red_wins, (m, size)).astype(np.int64)
+    bg_score = np.partition(score_wins[:m].reshape(m, size), mid, axis=1)[:, mid].tolist()
+    red_win = red_wins[:m].reshape(m, size)
     thr = centroid_threshold4(np.sort(red_win, axis=1))
     weight = np.maximum(4 * red_win - thr[:, None], 0)
     moments = (weight @ _centroid_basis(radius)).tolist()
@@ -332,6 +336,16 @@ def segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt((d * d).sum(axis=2))
 
 
+def own_segment_distance(x: float, y: float, ax: float, ay: float, bx: float, by: float
+                         ) -> float:
+    """:func:`segment_distance` of one point to one segment, in plain floats."""
+    abx, aby = bx - ax, by - ay
+    pax, pay = x - ax, y - ay
+    t = min(max((pax * abx + pay * aby) / max(abx * abx + aby * aby, 1e-18), 0.0), 1.0)
+    dx, dy = pax - t * abx, pay - t * aby
+    return math.sqrt(dx * dx + dy * dy)
+
+
 def assign_spots(cost: np.ndarray, gate: float) -> list[int]:
     """Laser -> candidate index (-1 for none) minimizing the summed trajectory distance.
 
@@ -364,6 +378,7 @@ class LaserAltimeter:
         # Each laser's image trajectory (normalized) between the range bounds (eqs. 1-2).
         self._near = self.slopes + self.origins / params.min_range_m
         self._far = self.slopes + self.origins / params.max_range_m
+        self._segments = np.hstack((self._near, self._far)).tolist()  # per laser, floats
         self._last: list[tuple[float, float] | None] = [None] * self.n_lasers
         self._mask, self._boxes = self._trajectory_mask()
         self._roi = cv2.boundingRect(self._mask)  # where the global search looks for peaks
@@ -473,8 +488,11 @@ class LaserAltimeter:
                 if spot is not None:
                     tracked[j] = spot
         if whole:
-            wins = np.stack([image_bgr[y0:y0 + size, x0:x0 + size] for _, x0, y0 in whole])
-            masks = np.stack([self._mask[y0:y0 + size, x0:x0 + size] for _, x0, y0 in whole])
+            wins = np.empty((len(whole), size, size, 3), np.uint8)
+            masks = np.empty((len(whole), size, size), np.uint8)
+            for k, (_, x0, y0) in enumerate(whole):
+                wins[k] = image_bgr[y0:y0 + size, x0:x0 + size]
+                masks[k] = self._mask[y0:y0 + size, x0:x0 + size]
             score = spot_score(wins.reshape(-1, size, 3), p.green_weight, p.blue_weight)
             score = np.bitwise_and(score.reshape(masks.shape), masks)
             found = window_peaks(score, wins[..., 2], p.centroid_radius_px, p.min_contrast)
@@ -499,9 +517,9 @@ class LaserAltimeter:
             js = list(tracked)
             txy = self.camera.normalize(np.array([tracked[j][:2] for j in js]))
             f = 0.5 * (self.camera.params.fx + self.camera.params.fy)
-            cost = segment_distance(txy, self._near[js], self._far[js]).diagonal() * f
-            for k in np.flatnonzero(cost < p.trajectory_gate_px).tolist():
-                spots[js[k]], xy[js[k]] = tracked[js[k]], txy[k]
+            for j, (x, y) in zip(js, txy.tolist(), strict=True):
+                if own_segment_distance(x, y, *self._segments[j]) * f < p.trajectory_gate_px:
+                    spots[j], xy[j] = tracked[j], (x, y)
         missing = [j for j, s in enumerate(spots) if s is None]
         if missing and self._roi[2] > 0:
             score = self._masked_score(image_bgr)
@@ -601,7 +619,8 @@ class LaserAltimeter:
         if g is None:
             return None
         a, b = camera_tilt(g, R_wc)
-        c = float(np.mean(points[:, 2] - a * points[:, 0] - b * points[:, 1]))
+        pts = points.tolist()
+        c = sum(z - a * x - b * y for x, y, z in pts) / len(pts)
         return np.array((a, b, c))
 
     def _spot_points(self, idx: list[int], depth: list[float]) -> np.ndarray:

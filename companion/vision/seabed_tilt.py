@@ -27,15 +27,18 @@ def gradient_of(plane: np.ndarray, R_world_cam: np.ndarray) -> np.ndarray:
     """World-frame gradient ``(gx, gy)`` of the plane ``Z = aX + bY + c`` (camera frame):
     the bed's depth below the camera grows by ``gx`` per metre north, ``gy`` east."""
     a, b = float(plane[0]), float(plane[1])
-    n = R_world_cam @ np.array([-a, -b, 1.0])
-    return -n[:2] / n[2]
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R_world_cam.tolist()
+    n0, n1, n2 = r02 - a * r00 - b * r01, r12 - a * r10 - b * r11, r22 - a * r20 - b * r21
+    return np.array([-n0 / n2, -n1 / n2])
 
 
 def camera_tilt(gradient: np.ndarray, R_world_cam: np.ndarray) -> tuple[float, float]:
     """The camera-frame ``(a, b)`` of a plane with the world ``gradient`` (inverse of
     :func:`gradient_of`)."""
-    n = R_world_cam.T @ np.array([-gradient[0], -gradient[1], 1.0])
-    return float(-n[0] / n[2]), float(-n[1] / n[2])
+    gx, gy = float(gradient[0]), float(gradient[1])
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R_world_cam.tolist()
+    n0, n1, n2 = r20 - gx * r00 - gy * r10, r21 - gx * r01 - gy * r11, r22 - gx * r02 - gy * r12
+    return -n0 / n2, -n1 / n2
 
 
 class ConsecutiveNoise:
@@ -62,7 +65,8 @@ class ConsecutiveNoise:
         """Take a measurement; returns ``R``, None until two have come in a row."""
         last, self._last = self._last, z
         if last is not None:
-            d2 = 0.5 * float(np.mean((z - last) ** 2))
+            d = (z - last).tolist()
+            d2 = 0.5 * (sum(c * c for c in d) / len(d))
             self.R = d2 if self.R is None else self.beta * self.R + (1 - self.beta) * d2
         return self.R
 
