@@ -137,9 +137,10 @@ def translation_system(xy_prev: np.ndarray, xy_cur: np.ndarray, depth: np.ndarra
     return Ab
 
 
-def rotation_columns(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
+def rotation_columns(xy: np.ndarray, depth: np.ndarray, yaw_only: bool = False
+                     ) -> np.ndarray:
     """The image motion, times depth, of small rotations about the camera's x, y and z
-    axes per unit angle, (n, 2, 3).
+    axes per unit angle, (n, 2, 3); ``yaw_only``: about z alone, (n, 2, 1).
 
     Notes
     -----
@@ -151,6 +152,11 @@ def rotation_columns(xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
     terms and the depths, so those two are weakly told from a translation.
     """
     x, y = xy[:, 0], xy[:, 1]
+    if yaw_only:
+        out = np.empty((len(xy), 2, 1))
+        np.multiply(y, depth, out=out[:, 0, 0])
+        np.multiply(x, -depth, out=out[:, 1, 0])
+        return out
     out = np.empty((len(xy), 2, 3))
     out[:, 0, 0] = x * y
     out[:, 1, 0] = 1.0 + y * y
@@ -573,8 +579,8 @@ class MotionEstimator:
             """Passes that solve the rotation about ``axes`` with the translation."""
             out = fit(theta)
             for _ in range(p.turn_iterations):
-                step = rotation_step(out[0], rotation_columns(xy_prev, out[1])[:, :, axes],
-                                     out[4])
+                columns = rotation_columns(xy_prev, out[1], yaw_only=axes == yaw)
+                step = rotation_step(out[0], columns, out[4])
                 if step is None or np.abs(step).max() < TURN_TOL_RAD:
                     break
                 theta = theta.copy()
@@ -589,7 +595,7 @@ class MotionEstimator:
             else np.zeros(3)
         Ab, z, s, cov_s, w_tok, sums = fit(theta)
         if rates is not None and p.turn_check_rps > 0:
-            step = rotation_step(Ab, rotation_columns(xy_prev, z)[:, :, yaw], w_tok)
+            step = rotation_step(Ab, rotation_columns(xy_prev, z, yaw_only=True), w_tok)
             from_image = step is not None and abs(step[0]) > p.turn_check_rps * dt
         if from_image:
             theta, (Ab, z, s, cov_s, w_tok, sums) = solve(yaw, theta)
