@@ -168,7 +168,12 @@ class IMMEstimator:
 def _mixture(xs: list[np.ndarray], Ps: list[np.ndarray], w: list[float]
              ) -> tuple[np.ndarray, np.ndarray]:
     """Mean and covariance of a Gaussian mixture with weights ``w``: ``x = X w`` of the
-    means' columns ``X``, ``P = sum w_i P_i + D diag(w) D'`` with ``D = X - x``."""
+    means' columns ``X``, ``P = sum w_i P_i + D diag(w) D'`` with ``D = X - x``; of two,
+    ``P = w0 P0 + w1 P1 + w0 w1 (w0 + w1) d d'`` with ``d = x0 - x1``."""
+    if len(xs) == 2:
+        (x0, x1), (P0, P1), (w0, w1) = xs, Ps, w
+        d = x0 - x1
+        return w0 * x0 + w1 * x1, w0 * P0 + w1 * P1 + (w0 * w1 * (w0 + w1)) * np.dot(d, d.T)
     X = np.hstack(xs)
     x = np.dot(X, w)[:, None]
     D = X - x
