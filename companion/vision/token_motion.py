@@ -196,11 +196,32 @@ def rotation_step(Ab: np.ndarray, columns: np.ndarray, weights: np.ndarray
     Mw_T = (M * np.repeat(weights, 2)[:, None]).T
     normal = np.dot(Mw_T, M)
     rhs = np.dot(Mw_T, Ab[:, :, k].ravel())
+    if k == 3 and columns.shape[2] == 1:
+        return _one_rotation_step(normal.tolist(), rhs.tolist())
     try:
         sol = np.linalg.solve(normal, rhs)
     except np.linalg.LinAlgError:
         return None
     return sol[k:] if np.all(np.isfinite(sol[k:])) else None
+
+
+def _one_rotation_step(normal: list[list[float]], rhs: list[float]) -> np.ndarray | None:
+    """:func:`rotation_step`'s solution for one rotation beside the translation (4 x 4
+    normal equations), by the Schur complement of the translation's symmetric 3 x 3 block
+    in plain floats: ``theta = (h - g' N^-1 g)^-1 (r_theta - g' N^-1 r_s)``."""
+    (a, b, c, g0), (_, d, e, g1), (_, _, f, g2), (_, _, _, h) = normal
+    inv = _inv_sym3(a, b, c, d, e, f)
+    if inv is None:
+        return None
+    i00, i01, i02, i11, i12, i22 = inv
+    r0, r1, r2, r3 = rhs
+    u0, u1, u2 = (i00 * g0 + i01 * g1 + i02 * g2, i01 * g0 + i11 * g1 + i12 * g2,
+                  i02 * g0 + i12 * g1 + i22 * g2)  # N^-1 g
+    schur = h - (g0 * u0 + g1 * u1 + g2 * u2)
+    if schur == 0.0:
+        return None
+    theta = (r3 - (u0 * r0 + u1 * r1 + u2 * r2)) / schur
+    return np.array([theta]) if math.isfinite(theta) else None
 
 
 def tukey_weights(r2: np.ndarray, scale: float) -> np.ndarray:
