@@ -149,14 +149,18 @@ def velocity_models(dt: float, q_snap: float, q_jerk: float
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``F``, ``Q`` of the quiet constant-jerk and the manoeuvre constant-acceleration
     model (jerk held at zero) of ``[u, v, a_u, a_v, j_u, j_v]``: each one-axis model on
-    both axes (``np.kron`` with the 2 x 2 identity). Cached: the frame interval repeats."""
+    both axes (``np.kron`` with the 2 x 2 identity). Cached, as read-only arrays: the frame
+    interval repeats."""
     eye2 = np.eye(2)
     F3 = np.array([[1.0, dt, dt * dt / 2.0], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
     F3m = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]])
     Q3m = np.zeros((3, 3))
     Q3m[:2, :2] = white_jerk_q(dt, q_jerk)
-    return (np.kron(F3, eye2), np.kron(white_snap_q(dt, q_snap), eye2), np.kron(F3m, eye2),
-            np.kron(Q3m, eye2))
+    models = (np.kron(F3, eye2), np.kron(white_snap_q(dt, q_snap), eye2), np.kron(F3m, eye2),
+              np.kron(Q3m, eye2))
+    for m in models:
+        m.flags.writeable = False
+    return models
 
 
 class VelocityFilter:

@@ -468,6 +468,7 @@ class TiltCheck:
 
 
 def _column_sums(pairs: list[tuple[float, float]]) -> tuple[float, float]:
+    """Sums of the first and of the second members of ``pairs``."""
     return sum(p[0] for p in pairs), sum(p[1] for p in pairs)
 
 
@@ -587,6 +588,8 @@ class MotionEstimator:
         prior = None if heave_w is None else \
             (self._e, float(heave_w) * dt, p.heave_sigma_mps * dt)
 
+        yaw = slice(2, 3)
+
         def fit(theta: np.ndarray):
             """Derotate by the rates and ``theta`` (camera frame, over the interval), fit."""
             w_cam = omega + theta / dt
@@ -609,7 +612,6 @@ class MotionEstimator:
                 out = fit(theta)
             return theta, out
 
-        yaw = slice(2, 3)
         from_image = rates is None and p.turn_iterations > 0
         unsolved = np.zeros(3)  # the translation's change had the roll and pitch been used
         theta = np.array([0.0, 0.0, self._image_rates[2] * dt]) if rates is None \
