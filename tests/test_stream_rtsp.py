@@ -63,7 +63,7 @@ def gst_missing() -> str | None:
 def need(kind: str) -> None:
     if kind == "rtsp" and (why := gst_missing()):
         pytest.skip(why)
-    if kind == "rtp" and shutil.which("ffmpeg") is None:
+    if kind in ("rtp", "mpegts") and shutil.which("ffmpeg") is None:
         pytest.skip("no ffmpeg to send RTP/UDP with an SDP (apt-get install ffmpeg)")
 
 
@@ -121,7 +121,7 @@ class Server:
                 self.port = free_udp_port()
             cmd = [sys.executable, __file__, "--frames", str(self.frames), "--fps",
                    str(self.fps), "--t0", repr(self.t0), "--port", str(self.port),
-                   "--sdp", str(self.sdp)]
+                   "--sdp", str(self.sdp), "--mux", "mpegts" if self.kind == "mpegts" else "rtp"]
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      text=True, start_new_session=True)
         ready, _, _ = select.select([self.proc.stdout], [], [], 60.0)
@@ -134,6 +134,8 @@ class Server:
     def url(self, transport: str = "") -> str:
         if self.kind == "rtp":
             return str(self.sdp)
+        if self.kind == "mpegts":
+            return f"udp://127.0.0.1:{self.port}"
         return f"rtsp{transport}://127.0.0.1:{self.port}/video_stream__dev_video2"
 
     def kill(self) -> None:
@@ -161,8 +163,8 @@ def _codes(images: list[np.ndarray]) -> np.ndarray:
     return np.array([read_code(im) for im in images])
 
 
-@pytest.mark.parametrize("kind,transport", [("rtsp", "u"), ("rtp", "")],
-                         ids=["rtsp-udp", "rtp-sdp"])
+@pytest.mark.parametrize("kind,transport", [("rtsp", "u"), ("rtp", ""), ("mpegts", "")],
+                         ids=["rtsp-udp", "rtp-sdp", "mpegts-udp"])
 def test_h264_stream_frame_times_latency_and_velocity(kind, transport, frames, tmp_path):
     """The source and the capture thread as `companion run` runs them, and the pipeline
     on each newest frame, for ~25 s: the stream's own clock kept (``clock=source``), each
@@ -336,10 +338,13 @@ def test_companion_run_over_a_stream_server_killed_restarted_and_stalled(
     assert reopened >= 2
 
 
-def serve_rtp(frames: str, fps: float, t0: float, port: int, sdp: str) -> None:
-    """ffmpeg sends H.264 over RTP to 127.0.0.1:PORT and writes the SDP; this process
-    feeds it frame k (with its code) at ``t0 + k / fps``: ffmpeg numbers the raw frames at
-    ``fps``, so that the RTP timestamps are the capture times (a late frame keeps its)."""
+def serve_rtp(frames: str, fps: float, t0: float, port: int, sdp: str, mux: str = "rtp"
+              ) -> None:
+    """ffmpeg sends H.264 over RTP to 127.0.0.1:PORT and writes the SDP (``mux`` rtp), or
+    as MPEG-TS over UDP (``mpegts``, as a hardware encoder or a topside relay sends it:
+    its clock in the PES timestamps); this process feeds it frame k (with its code) at
+    ``t0 + k / fps``: ffmpeg numbers the raw frames at ``fps``, so that the timestamps are
+    the capture times (a late frame keeps its)."""
     from test_stream_mjpeg import write_code
 
     images = np.memmap(frames, np.uint8, "r").reshape(-1, H, W, 3)
@@ -349,15 +354,19 @@ def serve_rtp(frames: str, fps: float, t0: float, port: int, sdp: str) -> None:
          "bgr24", "-s", f"{W}x{H}", "-framerate", str(fps), "-i", "pipe:0", "-c:v",
          "libx264", "-preset", "ultrafast", "-tune", "zerolatency", "-threads", "1",
          "-pix_fmt", "yuv420p", "-profile:v", "baseline", "-g", str(round(fps)),
-         "-b:v", "3M", "-flags:v", "+global_header", "-bsf:v", "dump_extra",
-         "-f", "rtp", "-sdp_file", tmp, f"rtp://127.0.0.1:{port}?pkt_size=1200"],
+         "-b:v", "3M",
+         *(["-flags:v", "+global_header", "-bsf:v", "dump_extra", "-f", "rtp", "-sdp_file",
+            tmp, f"rtp://127.0.0.1:{port}?pkt_size=1200"] if mux == "rtp" else
+           ["-f", "mpegts", "-mpegts_flags", "+resend_headers", "-muxdelay", "0",
+            f"udp://127.0.0.1:{port}?pkt_size=1316"])],
         stdin=subprocess.PIPE)
     k = max(0, int((time.monotonic() - t0) * fps) + 1)
 
     def ready() -> None:
-        while not (os.path.exists(tmp) and os.path.getsize(tmp)):
+        while mux == "rtp" and not (os.path.exists(tmp) and os.path.getsize(tmp)):
             time.sleep(0.02)
-        os.replace(tmp, sdp)
+        if mux == "rtp":
+            os.replace(tmp, sdp)
         print(f"READY {port}", flush=True)
 
     threading.Thread(target=ready, daemon=True).start()
@@ -379,7 +388,8 @@ if __name__ == "__main__":
     ap.add_argument("--t0", type=float, required=True)
     ap.add_argument("--port", type=int, required=True)
     ap.add_argument("--sdp", required=True)
+    ap.add_argument("--mux", choices=("rtp", "mpegts"), default="rtp")
     a = ap.parse_args()
     sys.path.insert(0, str(HERE.parent))
     sys.path.insert(0, str(HERE))
-    serve_rtp(a.frames, a.fps, a.t0, a.port, a.sdp)
+    serve_rtp(a.frames, a.fps, a.t0, a.port, a.sdp, a.mux)

@@ -300,8 +300,10 @@ def clock_judged(source: object, t: float) -> bool:
 # capture-to-message latency, measured on loopback (docs/decisions.md, issue 31): FFmpeg's
 # H.264 parser closes a frame when the next one begins (one interval), then transport and
 # decoding (5-22 ms: ffmpeg's RTP sender, GStreamer's RTSP server); MJPEG over HTTP ~3 ms.
+# MPEG-TS over UDP 72 ms (ffmpeg's muxer and FFmpeg's demuxer, 15 frames/s).
 # A camera's own encoder adds its delay to these; V4L2's buffer time is the capture's.
 H264_HIDDEN_S = 0.02
+MPEGTS_HIDDEN_S = 0.072
 MJPEG_HIDDEN_S = 0.003
 # Frames the H.264 decoder holds: one with a single decoder thread (OpenCV 4.7+'s
 # CAP_PROP_N_THREADS); OpenCV 4.6 (Debian's, the vehicle's) gives FFmpeg one frame thread
@@ -320,7 +322,8 @@ def hidden_delay_s(source: object) -> float:
         return 0.0
     if target.lower().startswith(("http://", "https://")):
         return MJPEG_HIDDEN_S
-    return DECODER_FRAMES / max(source.fps, 1.0) + H264_HIDDEN_S
+    transport = MPEGTS_HIDDEN_S if target.lower().startswith("udp://") else H264_HIDDEN_S
+    return DECODER_FRAMES / max(source.fps, 1.0) + transport
 
 
 def is_simulated(spec: str) -> bool:
