@@ -1,28 +1,18 @@
 """Fault injection into a frame source: ``--source SOURCE?faults=PLAN``.
 
-PLAN is a comma-separated list of ``KIND@START[-END]``, times in seconds since the source
-was first opened; without END a fault lasts to the end. Kinds:
+PLAN is a comma-separated list of ``KIND@START[-END]``, seconds since the source was first
+opened (no END: to the end). Kinds: ``vanish`` (reads and reopening fail until END),
+``freeze`` (the driver hangs inside ``read``), ``empty``, ``truncated``, ``wrongsize``,
+``grey``, ``float`` (empty, cut short, wrong size, single-channel, float with NaNs),
+``black``, ``white``, ``repeat`` (the same frame again and again: a frozen sensor).
 
-- ``vanish``: the camera disappears (reads fail, reopening fails) and comes back at END;
-- ``freeze``: the driver hangs inside ``read`` (never returns until END);
-- ``empty``, ``truncated``, ``wrongsize``, ``grey``, ``float``: frames that are empty, cut
-  short, of the wrong size, single-channel, or float with NaNs;
-- ``black``, ``white``: all-black or saturated frames;
-- ``repeat``: the same frame delivered again and again (a frozen sensor).
-
-It rehearses on the bench what a cable fault does at sea, and the fault tests use it: the
-plan's clock origin is logged as ``fault plan armed at monotonic T`` (seconds), and each
-fault's effect as the frames saw it, one line when it first acts and one when its window
-is over (the windows are wall-clock, a busy machine reads fewer frames in them)::
-
-    fault empty@7-8 began at t=T (frame N)
-    fault empty@7-8 ended: acted from t=T1 to T2 on frames N1-N2 (30)
-    fault vanish@3-5 began at t=T (no frame after frame N)
-    fault vanish@3-5 ended: acted from t=T1 to T2 on 61 reads and opens, no frame
-
-``t`` is monotonic: a frame's capture time for a fault on frames, the time of the read or
-open it failed or stalled otherwise; N counts the frames this source returned (the
-capture's frame index, which the service logs).
+It rehearses on the bench what a cable fault does at sea. The plan's origin is logged as
+``fault plan armed at monotonic T``, and each fault as the frames saw it (the windows are
+wall-clock; a busy machine reads fewer frames in them), one line when it first acts and
+one when it is over: ``fault empty@7-8 began at t=T (frame N)``, ``fault empty@7-8 ended:
+acted from t=T1 to T2 on frames N1-N2 (30)``; a vanish names the reads and opens it failed
+(``no frame after frame N``). ``t`` is monotonic: the frame's capture time, or the failed
+read's; N is the capture's frame index, which the service logs.
 """
 
 from __future__ import annotations

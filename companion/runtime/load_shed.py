@@ -1,21 +1,17 @@
 """Shedding work when the CPU cannot keep up with the camera (issue 34, budget mode).
 
-The capture thread already keeps only the newest frame, so a slow loop never queues: it
-drops frames. Dropping is the last resort, though: the velocity's time steps grow and the
-latency is a whole processing time. Before that the service sheds work, in this order
+The capture keeps only the newest frame, so a slow loop drops frames rather than queue
+them; but then the velocity's time steps grow. Before that the service sheds, in order
 (each step adds to the ones before it):
 
-1. ``page``: the commissioning page's images at 2 per second and without overlays (the
-   page's drawing and JPEG run in the same process, on the same cores);
+1. ``page``: the page's images at 2 per second, without overlays (same process);
 2. ``tokens24``: at most 24 tokens, new ones sought half as often;
-3. ``tokens16``: at most 16 tokens (still four times the motion's minimum);
-4. ``line_rate``: the line template's velocity (the second, diagnostic velocity; the
-   fusion lives on the tokens) not computed; the line's position still is.
+3. ``tokens16``: at most 16 tokens (four times the motion's minimum);
+4. ``line_rate``: the line template's velocity (the fusion lives on the tokens).
 
-The load is the loop's duty: the share of the wall time it spends on frames (processing,
-the bridge, the page's publishing) rather than waiting for the next one, over windows of a
-second. Above ``shed_above`` one more step is shed per window (its saving shows in the
-next); below ``restore_below`` for 5 s the last one is restored.
+The load is the loop's duty, the share of the wall time spent on frames rather than
+waiting for one, over one-second windows: above ``shed_above`` one more step per window;
+below ``restore_below`` for 5 s the last step is restored.
 """
 
 from __future__ import annotations

@@ -4,19 +4,13 @@ as a vehicle's camera is (issue 31 item 5).
 ``python -m companion.sitl_trials.camera_server --mavlink tcp:127.0.0.1:5813 --config
 companion.toml --world default --serve mjpeg|rtsp --port N --csv NAME.sitl.csv``
 
-It takes SIM_STATE from its own link to SITL (a serial port of its own, asked for 50 Hz),
-renders each frame as ``--source sitl`` would (:class:`~companion.runtime.sitl_source.
-SitlSource`, at ``[camera] fps``) and serves it:
-
-- ``mjpeg``: multipart/x-mixed-replace JPEG over HTTP at ``/video.mjpg`` (mjpg-streamer's
-  and IP cameras' form; no timestamps in the stream);
-- ``rtsp``: H.264 over RTSP at ``/video_stream__dev_video2`` through GStreamer's RTSP
-  server under Debian's python3 (:mod:`companion.sitl_trials.rtsp_relay`), RTP stamped
-  with each frame's capture time, as BlueOS's camera manager serves a camera.
-
-The companion reads it as a real camera, so the renderer's time is not in its CPU quota.
-The CSV gets the truth of every rendered frame (the companion's estimate columns empty).
-Prints ``READY <url>`` once serving.
+It takes SIM_STATE from its own link to SITL (50 Hz), renders each frame as ``--source
+sitl`` would (:class:`~companion.runtime.sitl_source.SitlSource`) and serves it: ``mjpeg``,
+multipart JPEG over HTTP at ``/video.mjpg`` (no timestamps, as mjpg-streamer); ``rtsp``,
+H.264 at ``/video_stream__dev_video2`` through GStreamer's RTSP server under Debian's
+python3 (:mod:`companion.sitl_trials.rtsp_relay`), RTP stamped with the capture times, as
+BlueOS's camera manager. The companion reads it as a real camera, its CPU quota without
+the renderer; the CSV gets each rendered frame's truth. Prints ``READY <url>``.
 """
 
 from __future__ import annotations
