@@ -82,9 +82,11 @@ def test_recorded_run_replays_to_the_live_numbers(tmp_path):
                 "--yaw-deg", "0")
     notify = NotifySocket(tmp_path)
     rec = tmp_path / "rec"
+    # shedding off: a stretch recorded while tokens were shed replays with all of them
     svc = ServiceProcess(tmp_path, "--source", "synthetic:clear", "--mavlink",
                          f"udpout:127.0.0.1:{port}", "--record", str(rec),
-                         env={"NOTIFY_SOCKET": notify.path})
+                         env={"NOTIFY_SOCKET": notify.path},
+                         config="[service]\nshed_load = false\n")
     try:
         assert wait_for(lambda: notify.states("READY=1"), 30.0), svc.stderr
         time.sleep(4.0)
