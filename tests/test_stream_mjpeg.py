@@ -36,56 +36,35 @@ def read_code(image: np.ndarray) -> int:
 
 
 def serve(fps: float, scenario: str, frames: int) -> None:
-    """Serve ``/video.mjpg``: frame k is taken at ``t0 + k / fps`` (monotonic) and sent
-    then or, when this process is late, as soon as it can; a client that connects gets
-    the frame due then and every one after it (the tests' truth stays whole)."""
-    import http.server
+    """Serve ``/video.mjpg`` with the trials' camera server's HTTP part
+    (:class:`companion.sitl_trials.camera_server.MjpegServer`): frame k is taken at
+    ``t0 + k / fps`` (monotonic) and published then or, when this process is late, as soon
+    as it can; a client gets the newest frame and every one after it (the code in each
+    frame keeps the tests' truth whole)."""
     import threading
 
-    import cv2
-
     from companion.sim import SyntheticScene
+    from companion.sitl_trials import camera_server
 
     scene = SyntheticScene(scenario, seed=0)
     step = max(1, round(scene.fps / fps))  # the scene's motion at the served rate
     images = [scene.render(i * step)[0] for i in range(frames)]
+    out = camera_server.MjpegServer(0)
     t0 = time.monotonic() + 0.2
 
-    class Handler(http.server.BaseHTTPRequestHandler):
-        protocol_version = "HTTP/1.0"
+    def publish() -> None:
+        k = 0
+        while True:
+            delay = t0 + k / fps - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            image = images[k % frames].copy()
+            write_code(image, k)
+            out.publish(k, t0 + k / fps, image)
+            k += 1
 
-        def log_message(self, *args: object) -> None:
-            pass
-
-        def do_GET(self) -> None:  # noqa: N802 - http.server's name
-            if self.path != "/video.mjpg":
-                self.send_error(404)
-                return
-            self.send_response(200)
-            self.send_header("Content-Type", "multipart/x-mixed-replace;boundary=frame")
-            self.send_header("Cache-Control", "no-cache")
-            self.end_headers()
-            k = max(0, int((time.monotonic() - t0) * fps))
-            try:
-                while True:
-                    delay = t0 + k / fps - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
-                    image = images[k % frames].copy()
-                    write_code(image, k)
-                    jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 85])[1]
-                    self.wfile.write(b"--frame\r\nContent-Type: image/jpeg\r\n"
-                                     b"Content-Length: %d\r\n\r\n" % len(jpeg))
-                    self.wfile.write(jpeg.tobytes() + b"\r\n")
-                    self.wfile.flush()
-                    k += 1
-            except (BrokenPipeError, ConnectionResetError):
-                pass
-
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    server.daemon_threads = True
-    print(f"READY {server.server_address[1]} {t0!r}", flush=True)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
+    threading.Thread(target=publish, daemon=True).start()
+    print(f"READY {out.url} {t0!r}", flush=True)
     sys.stdin.read()  # until the test closes our stdin (or dies)
 
 
@@ -104,8 +83,7 @@ class MjpegServer:
         if not line.startswith("READY"):
             self.stop()
             raise RuntimeError(f"MJPEG server did not start: {line!r}")
-        _, port, t0 = line.split()
-        self.url = f"http://127.0.0.1:{port}/video.mjpg"
+        _, self.url, t0 = line.split()
         self.t0 = float(t0)
 
     def stop(self) -> None:

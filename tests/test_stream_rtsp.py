@@ -1,9 +1,10 @@
 """H.264 over RTSP and over RTP/UDP with an SDP, as BlueOS's camera manager serves the
 vehicle's camera, read as a live camera (project issue 31).
 
-Real servers in other processes on loopback: GStreamer's RTSP server (tests/rtsp_server.py
-under Debian's python3 with python3-gi; x264enc, rtph264pay) and ffmpeg sending RTP to a
-UDP port with an SDP file (this file run as a script feeds it). Both serve the project's
+Real servers in other processes on loopback: GStreamer's RTSP server (the trials' relay,
+companion/sitl_trials/rtsp_relay.py, under Debian's python3 with python3-gi; x264enc,
+rtph264pay) and ffmpeg sending RTP to a UDP port with an SDP file; this file run as a
+script feeds either. Both serve the project's
 synthetic frames at 15 frames/s with each frame's number drawn into it as a pixel code
 (tests/test_stream_mjpeg.py); frame k is taken at ``t0 + k / fps`` on the system-wide
 monotonic clock and its RTP timestamp says so. Read back after decoding, the code gives
@@ -110,18 +111,13 @@ class Server:
         self.start()
 
     def start(self) -> None:
-        if self.kind == "rtsp":
-            cmd = [DEBIAN_PYTHON, str(HERE / "rtsp_server.py"), "--frames", str(self.frames),
-                   "--width", str(W), "--height", str(H), "--fps", str(self.fps),
-                   "--t0", repr(self.t0), "--port", str(self.port)]
-        else:
-            if not self.port:
-                from mav_peer import free_udp_port
+        if not self.port and self.kind != "rtsp":
+            from mav_peer import free_udp_port
 
-                self.port = free_udp_port()
-            cmd = [sys.executable, __file__, "--frames", str(self.frames), "--fps",
-                   str(self.fps), "--t0", repr(self.t0), "--port", str(self.port),
-                   "--sdp", str(self.sdp), "--mux", "mpegts" if self.kind == "mpegts" else "rtp"]
+            self.port = free_udp_port()
+        cmd = [sys.executable, __file__, "--frames", str(self.frames), "--fps",
+               str(self.fps), "--t0", repr(self.t0), "--port", str(self.port),
+               "--sdp", str(self.sdp), "--mux", "rtp" if self.kind == "rtp" else self.kind]
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                      text=True, start_new_session=True)
         ready, _, _ = select.select([self.proc.stdout], [], [], 60.0)
@@ -338,46 +334,61 @@ def test_companion_run_over_a_stream_server_killed_restarted_and_stalled(
     assert reopened >= 2
 
 
-def serve_rtp(frames: str, fps: float, t0: float, port: int, sdp: str, mux: str = "rtp"
-              ) -> None:
-    """ffmpeg sends H.264 over RTP to 127.0.0.1:PORT and writes the SDP (``mux`` rtp), or
-    as MPEG-TS over UDP (``mpegts``, as a hardware encoder or a topside relay sends it:
-    its clock in the PES timestamps); this process feeds it frame k (with its code) at
-    ``t0 + k / fps``: ffmpeg numbers the raw frames at ``fps``, so that the timestamps are
-    the capture times (a late frame keeps its)."""
+def serve(frames: str, fps: float, t0: float, port: int, sdp: str, mux: str = "rtp"
+          ) -> None:
+    """Feed frame k (with its code) at ``t0 + k / fps`` to a real server.
+
+    ``rtsp``: GStreamer's RTSP server, the trials' relay
+    (:class:`companion.sitl_trials.camera_server.RtspServer`, under Debian's python3),
+    each buffer stamped with its capture time; a late feeder goes on with the frame due,
+    skipping the ones missed, as a camera does. ``rtp``: ffmpeg sends H.264 over RTP to
+    127.0.0.1:PORT and writes the SDP; ``mpegts``: MPEG-TS over UDP (as a hardware encoder
+    or a topside relay sends it: its clock in the PES timestamps). ffmpeg numbers the raw
+    frames at ``fps``, so a late frame is sent late and keeps its time."""
     from test_stream_mjpeg import write_code
 
     images = np.memmap(frames, np.uint8, "r").reshape(-1, H, W, 3)
-    tmp = sdp + ".tmp"
-    ff = subprocess.Popen(
-        ["ffmpeg", "-hide_banner", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt",
-         "bgr24", "-s", f"{W}x{H}", "-framerate", str(fps), "-i", "pipe:0", "-c:v",
-         "libx264", "-preset", "ultrafast", "-tune", "zerolatency", "-threads", "1",
-         "-pix_fmt", "yuv420p", "-profile:v", "baseline", "-g", str(round(fps)),
-         "-b:v", "3M",
-         *(["-flags:v", "+global_header", "-bsf:v", "dump_extra", "-f", "rtp", "-sdp_file",
-            tmp, f"rtp://127.0.0.1:{port}?pkt_size=1200"] if mux == "rtp" else
-           ["-f", "mpegts", "-mpegts_flags", "+resend_headers", "-muxdelay", "0",
-            f"udp://127.0.0.1:{port}?pkt_size=1316"])],
-        stdin=subprocess.PIPE)
+    if mux == "rtsp":
+        from companion.sitl_trials.camera_server import RtspServer
+
+        relay = RtspServer(port, W, H, fps)
+        print(f"READY {relay.url.split(':')[2].split('/')[0]}", flush=True)
+    else:
+        tmp = sdp + ".tmp"
+        ff = subprocess.Popen(
+            ["ffmpeg", "-hide_banner", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt",
+             "bgr24", "-s", f"{W}x{H}", "-framerate", str(fps), "-i", "pipe:0", "-c:v",
+             "libx264", "-preset", "ultrafast", "-tune", "zerolatency", "-threads", "1",
+             "-pix_fmt", "yuv420p", "-profile:v", "baseline", "-g", str(round(fps)),
+             "-b:v", "3M",
+             *(["-flags:v", "+global_header", "-bsf:v", "dump_extra", "-f", "rtp",
+                "-sdp_file", tmp, f"rtp://127.0.0.1:{port}?pkt_size=1200"] if mux == "rtp"
+               else ["-f", "mpegts", "-mpegts_flags", "+resend_headers", "-muxdelay", "0",
+                     f"udp://127.0.0.1:{port}?pkt_size=1316"])],
+            stdin=subprocess.PIPE)
+
+        def ready() -> None:
+            while mux == "rtp" and not (os.path.exists(tmp) and os.path.getsize(tmp)):
+                time.sleep(0.02)
+            if mux == "rtp":
+                os.replace(tmp, sdp)
+            print(f"READY {port}", flush=True)
+
+        threading.Thread(target=ready, daemon=True).start()
     k = max(0, int((time.monotonic() - t0) * fps) + 1)
-
-    def ready() -> None:
-        while mux == "rtp" and not (os.path.exists(tmp) and os.path.getsize(tmp)):
-            time.sleep(0.02)
-        if mux == "rtp":
-            os.replace(tmp, sdp)
-        print(f"READY {port}", flush=True)
-
-    threading.Thread(target=ready, daemon=True).start()
-    while True:  # a late frame is sent late, numbered on: ffmpeg's clock is the count
+    while True:
         delay = t0 + k / fps - time.monotonic()
         if delay > 0:
             time.sleep(delay)
+        elif mux == "rtsp" and delay < -0.5 / fps:
+            k = int((time.monotonic() - t0) * fps)
         image = images[k % len(images)].copy()
         write_code(image, k)
-        ff.stdin.write(image.tobytes())
-        ff.stdin.flush()
+        if mux == "rtsp":
+            relay.publish(k, t0 + k / fps, image)
+        else:
+            ff.stdin.write(image.tobytes())
+            ff.stdin.flush()
         k += 1
 
 
@@ -388,8 +399,8 @@ if __name__ == "__main__":
     ap.add_argument("--t0", type=float, required=True)
     ap.add_argument("--port", type=int, required=True)
     ap.add_argument("--sdp", required=True)
-    ap.add_argument("--mux", choices=("rtp", "mpegts"), default="rtp")
+    ap.add_argument("--mux", choices=("rtp", "mpegts", "rtsp"), default="rtp")
     a = ap.parse_args()
     sys.path.insert(0, str(HERE.parent))
     sys.path.insert(0, str(HERE))
-    serve_rtp(a.frames, a.fps, a.t0, a.port, a.sdp, a.mux)
+    serve(a.frames, a.fps, a.t0, a.port, a.sdp, a.mux)
