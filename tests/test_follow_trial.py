@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from companion.sim.sitl_world import WORLDS, Anchor
+from companion.sim.sitl_world import Anchor
+from companion.sim.world_file import WORLDS
 from companion.sitl_trials.follow import REACQUIRE_S, murk_figures, track_figures
 from companion.sitl_trials.harness import TrialResult
 

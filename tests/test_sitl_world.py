@@ -11,7 +11,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from companion.config import load_config
 from companion.sim.sitl_scene import SitlScene
-from companion.sim.sitl_world import LOCATION_SCALING_FACTOR, WORLDS, Anchor, sim_pose
+from companion.sim.sitl_world import LOCATION_SCALING_FACTOR, Anchor, sim_pose
+from companion.sim.world_file import WORLDS
 from companion.types import SimState
 from mavlink_bridge import messages
 

@@ -21,7 +21,6 @@ import math
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +29,8 @@ from companion.runtime.service_params import ServiceParams
 from companion.runtime.sources import SourceError
 from companion.sim.render import Truth
 from companion.sim.sitl_scene import SitlScene
-from companion.sim.sitl_world import WORLDS, Anchor, PositionSmoother, SimPose, moved, sim_pose
+from companion.sim.sitl_world import Anchor, PositionSmoother, SimPose, moved, sim_pose
+from companion.sim.world_file import WorldFileError, world_of
 from companion.types import Estimate, LocalPosition, SimState
 from companion.vision.camera import CameraParams, LaserParams
 
@@ -59,14 +59,15 @@ class SitlSource:
                  service: ServiceParams, sim_state: Callable[[], SimState | None],
                  csv_path: Path | None = None) -> None:
         world = spec.partition(":")[2] or "default"
-        if world not in WORLDS:
-            raise SourceError(f"sitl:{world}: unknown world; known: {', '.join(WORLDS)}")
+        try:
+            self.world = world_of(world)
+        except WorldFileError as e:
+            raise SourceError(str(e)) from None
         self.name = f"sitl:{world}"
         self.fps = camera.fps  # the rate it delivers: the configured one, or paced
         self.configured_fps = camera.fps
         self.finished = False
         self.last_t = self.last_t_camera = 0.0
-        self.world = WORLDS[world]
         self._sim_state = sim_state
         self._scene = SitlScene(self.world, Anchor(0.0, 0.0, 0.0), camera, lasers)
         self.anchor: Anchor | None = None
@@ -87,10 +88,7 @@ class SitlSource:
 
     def _anchor(self, state: SimState) -> None:
         self.anchor = Anchor.at(state)
-        scene = self._scene
-        scene.anchor = self.anchor
-        scene.scenario = replace(scene.scenario, path=self.world.line(self.anchor),
-                                 seabed=self.world.seabed(self.anchor))
+        self._scene.anchor_at(self.anchor)
         log.info("world %s anchored at lat %.7f lon %.7f heading %.1f deg", self.world.name,
                  self.anchor.lat_deg, self.anchor.lon_deg, math.degrees(self.anchor.heading_rad))
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from companion.sim import perturb
+from companion.sim import features, perturb
 from companion.sim.codec import H264Stream
 from companion.sim.scenarios import SCENARIOS, Scenario, require_extra
 from companion.sim.seabeds import seabed
@@ -29,12 +29,8 @@ from companion.types import Attitude
 from companion.vision import cv_compat
 from companion.vision.camera import CameraModel, line_errors
 
-ROPE_BGR = np.array([32.0, 36.0, 40.0], np.float32)  # albedo of the dark rope
-BAND_BGR = np.array([235.0, 240.0, 240.0], np.float32)  # white tape bands
-BAND_WIDTH_FACTOR = 1.15  # bands wrap around the rope, a little wider than it
 LIGHT_SIGMA_PX = 330.0  # angular width of the lamps' beam, in pixels
 NAN = float("nan")
-COMPOSITE_ROWS = 32  # the rope is composited in strips of this many rows
 
 
 @dataclass(frozen=True)
@@ -96,22 +92,6 @@ class _Canvas:
                          borderMode=cv2.BORDER_REPLICATE)
 
 
-def _composite(img: np.ndarray, factor: np.ndarray, mask: np.ndarray, x: int, y: int,
-               colour: np.ndarray) -> None:
-    """``img += (factor colour - img) alpha`` with ``alpha = mask / 255``, the mask's
-    top-left corner at image pixel (x, y); strip by strip over each strip's own bounding
-    box (a slanting rope's box is most of the image)."""
-    for r in range(0, mask.shape[0], COMPOSITE_ROWS):
-        strip = mask[r : r + COMPOSITE_ROWS]
-        sx, sy, w, h = cv2.boundingRect(strip)
-        if w == 0 or h == 0:
-            continue
-        x0, y0 = x + sx, y + r + sy
-        roi = img[y0 : y0 + h, x0 : x0 + w]
-        alpha = strip[sy : sy + h, sx : sx + w, None].astype(np.float32) * np.float32(1 / 255)
-        roi += (factor[y0 : y0 + h, x0 : x0 + w] * colour - roi) * alpha
-
-
 class SyntheticScene:
     """A scenario rendered frame by frame; ``render(i)`` is a pure function of (seed, i)."""
 
@@ -164,9 +144,18 @@ class SyntheticScene:
 
     def _line_window(self, pose: Pose) -> np.ndarray:
         """Path abscissae (1 cm apart) covering the field of view with margin."""
-        xi_c = self.scenario.path.to_path(pose.position[:2])[0]
-        reach = 1.2 * pose.altitude_m + 0.4
-        return np.arange(np.floor((xi_c - reach) * 100), np.ceil((xi_c + reach) * 100)) / 100
+        return features.window(self.scenario.path, self._feature_view(pose))
+
+    def _feature_view(self, pose: Pose) -> features.View:
+        """The bed as this frame sees it, for :func:`companion.sim.features.draw`."""
+        return features.View(lambda xy: self._project_canvas(pose, xy), pose.position[:2],
+                             1.2 * pose.altitude_m + 0.4,
+                             float(self._canvas.K[0, 0]) / pose.altitude_m)
+
+    def _line_shown(self, xi: np.ndarray) -> np.ndarray:
+        """Where the line's rope is there to see (all of it here; a world's buried
+        stretches are not)."""
+        return np.ones(np.shape(xi), bool)
 
     def _seabed_3d(self, xy: np.ndarray) -> np.ndarray:
         return np.column_stack((xy, self.scenario.seabed.z(xy[:, 0], xy[:, 1])))
@@ -181,12 +170,14 @@ class SyntheticScene:
         if not usable:
             return False, NAN, NAN
         path = self.scenario.path
-        pts = self.to_camera(pose, self._seabed_3d(path.points(self._line_window(pose))))
+        xi = self._line_window(pose)
+        pts = self.to_camera(pose, self._seabed_3d(path.points(xi)))
         front = pts[:, 2] > 1e-3
         px = np.full((len(pts), 2), np.nan)
         px[front] = self.model.project(pts[front])
         w, h = self.camera.width, self.camera.height
         inside = (px[:, 0] >= 0) & (px[:, 0] <= w - 1) & (px[:, 1] >= 0) & (px[:, 1] <= h - 1)
+        inside &= self._line_shown(xi)
         seg = inside[1:] & inside[:-1]
         length = np.hypot(*(px[1:] - px[:-1])[seg].T).sum()
         if length < h / 3:
@@ -274,34 +265,8 @@ class SyntheticScene:
         """Composite the dark rope and its white bands, anti-aliased, onto the lit image
         (``factor`` is the light reaching each pixel per unit albedo)."""
         path = self.scenario.path
-        xi = self._line_window(pose)
-        half = path.rope_width_m / 2
-        hb = half * BAND_WIDTH_FACTOR
-        k = np.arange(np.ceil(xi[0] / path.band_period_m), np.floor(xi[-1] / path.band_period_m))
-        a = k * path.band_period_m - path.band_length_m / 2
-        b = a + path.band_length_m
-        outline = [path.points(xi, -half), path.points(xi[::-1], half)]
-        corners = [path.points(a, -hb), path.points(b, -hb), path.points(b, hb),
-                   path.points(a, hb)]
-        px = self._project_canvas(pose, np.concatenate(outline + corners))
-        n = 2 * len(xi)
-        rope = px[None, :n]
-        bands = px[n:].reshape(4, len(k), 2).transpose(1, 0, 2)
-        height, width = img.shape[:2]
-        for polys, colour in ((rope, ROPE_BGR), (bands, BAND_BGR)):
-            if polys.size == 0:
-                continue
-            fixed = np.round(polys * 16)
-            # The mask covers the outlines' bounding box in the image (+1 px for the
-            # anti-aliased edge), not the whole image.
-            lo = np.maximum(np.floor(fixed.min((0, 1)) / 16) - 1, 0).astype(int)
-            hi = np.minimum(np.ceil(fixed.max((0, 1)) / 16) + 2, (width, height)).astype(int)
-            if np.any(hi <= lo):
-                continue
-            mask = np.zeros((hi[1] - lo[1], hi[0] - lo[0]), np.uint8)
-            cv2.fillPoly(mask, list((fixed - 16 * lo).astype(np.int32, order="C")), 255,
-                         cv2.LINE_AA, shift=4)
-            _composite(img, factor, mask, lo[0], lo[1], colour)
+        features.draw_rope(img, factor, self._feature_view(pose), features.Rope(
+            path, path.rope_width_m, True, path.band_period_m, path.band_length_m, ends=False))
 
     def _lighting(self, pose: Pose, t: float, scale_bgr: np.ndarray) -> np.ndarray:
         """Light per unit albedo reaching each canvas pixel, HxWx3 float32: the lamps'

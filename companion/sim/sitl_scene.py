@@ -1,16 +1,15 @@
 """The synthetic scene rendered from a pose given at each frame (the closed loop).
 
-The renderer of companion.sim.render (texture, rope and bands, lamps, water, lasers,
-noise) is reused; instead of a closed-form trajectory, the pose comes from the simulator
-(companion.sim.sitl_world.sim_pose), and a sediment cloud of the world replaces the image
-with murk. A world has the default perturbations only (sensor noise, the lamps' fall-off,
-the water's tint): the frame is the warped albedo times the light, the rope, the spots and
-the sensor, rendered in real time beside the companion and the simulator. Hence only the
-texels in view are warped, with OpenCV's fast border path (the bench's scenes keep
-``BORDER_WRAP``: its frames are unchanged to the bit), the light (lamps and water) is
-kept while the altitude stays within ``LIGHT_STEP_M`` of where it was computed, the
-noise comes from a :class:`companion.sim.perturb.NoiseBank`, and the float image is one
-buffer reused frame after frame.
+The renderer of companion.sim.render is reused; the pose comes from the simulator
+(companion.sim.sitl_world.sim_pose), a sediment cloud replaces the image with murk, and
+what lies on the bed is the world's (:func:`companion.sim.features.draw`: clutter, extra
+lines, our line without its buried stretches). A world has the default perturbations
+only: the frame is the warped albedo times the light, the rope, the spots and the sensor,
+rendered in real time. Hence only the texels in view are warped, with OpenCV's fast
+border path (the bench's scenes keep ``BORDER_WRAP``: its frames are unchanged to the
+bit), the light (lamps and water) is kept while the altitude stays within
+``LIGHT_STEP_M`` of where it was computed, the noise comes from a
+:class:`companion.sim.perturb.NoiseBank`, and the float image is one buffer reused.
 """
 
 from __future__ import annotations
@@ -20,7 +19,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
-from companion.sim import perturb
+from companion.sim import features, perturb
 from companion.sim.render import SyntheticScene, Truth
 from companion.sim.scenarios import Perturbations, Scenario
 from companion.sim.sitl_world import Anchor, SimPose, World
@@ -101,11 +100,11 @@ class SitlScene(SyntheticScene):
         scenario = Scenario(
             f"sitl:{world.name}", world.description, fps=camera.fps, camera=camera,
             lasers=lasers, path=world.line(anchor), seabed=world.seabed(anchor),
-            perturbations=Perturbations(),
+            perturbations=Perturbations(), texture=world.texture,
         )
         super().__init__(scenario, seed=seed)
         self.world = world
-        self.anchor = anchor
+        self.anchor_at(anchor)
         self.motion = _HeldMotion()
         self._cloud_entries: dict[int, float] = {}
         w, h = self._canvas.size
@@ -113,6 +112,21 @@ class SitlScene(SyntheticScene):
         self._light: tuple[float, np.ndarray] | None = None  # (altitude, light)
         shape = (camera.height, camera.width, 3)
         self._noise = perturb.NoiseBank(shape, scenario.perturbations.noise_sigma, seed)
+
+    def anchor_at(self, anchor: Anchor) -> None:
+        """Pin the world (line, seabed, what lies on it) at ``anchor``."""
+        self.anchor = anchor
+        self.scenario = replace(self.scenario, path=self.world.line(anchor),
+                                seabed=self.world.seabed(anchor))
+        self._features = self.world.features(anchor)
+
+    def _line_shown(self, xi: np.ndarray) -> np.ndarray:
+        """Our line is not seen where it is buried."""
+        return features.shown(xi, self.world.buried)
+
+    def _draw_line(self, img: np.ndarray, factor: np.ndarray, pose: Pose) -> None:
+        """The world's features, our line last (:meth:`World.features`)."""
+        features.draw(img, factor, self._feature_view(pose), self._features)
 
     def _murk_kind(self, index: int) -> str | None:
         pose = self.motion.current.pose

@@ -3,7 +3,10 @@
 DESIGN.md "Closed loop with ArduSub SITL": the world is fixed in NED relative to the
 anchor (the vehicle's north, east and heading when the source starts); depth is −alt of
 SIM_STATE (the simulator at sea level). Positions from latitude and longitude use
-ArduPilot's flat-earth scaling (Location::get_distance_NE), as the EKF does.
+ArduPilot's flat-earth scaling (Location::get_distance_NE), as the EKF does. The line is
+a :class:`Track` of straights, sharp corners and arcs (arcs as chords whose sagitta is
+under ``ARC_SAGITTA_M``), with buried stretches, extra lines and clutter beside it; the
+built-in worlds are files (:mod:`companion.sim.world_file` has them, docs/worlds.md).
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from functools import cached_property
 
 import numpy as np
 
+from companion.sim import features
 from companion.sim.trajectory import Pose
 from companion.sim.world import Seabed
 from companion.types import SimState
@@ -22,6 +26,7 @@ from companion.vision.camera import rotation_rpy
 # ArduPilot's LOCATION_SCALING_FACTOR: metres per 1e-7 degree of latitude.
 LOCATION_SCALING_FACTOR = 0.011131884502145034
 SURFACE_DEPTH_M = 3.0  # the default world's seabed below the surface
+ARC_SAGITTA_M = 5e-5  # an arc's chords stray from it by less than this
 
 
 @dataclass(frozen=True)
@@ -74,6 +79,10 @@ class PolylinePath:
     def length_m(self) -> float:
         return float(self._geometry[3][-1])
 
+    def tangent(self, xi: float) -> np.ndarray:
+        """The unit direction (north, east) of the segment at ``xi``."""
+        return self._segment(np.array([xi]))[1][0]
+
     def _segment(self, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         v, t, _, s = self._geometry
         xi = np.clip(np.asarray(xi, float), 0.0, s[-1])
@@ -119,25 +128,152 @@ class Cloud:
 
 
 @dataclass(frozen=True)
+class Straight:
+    length_m: float
+
+
+@dataclass(frozen=True)
+class Turn:
+    """A change of direction by ``turn_deg`` (positive to starboard): a sharp corner
+    (``radius_m`` 0) or an arc of that radius."""
+
+    turn_deg: float
+    radius_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class Track:
+    """A line laid from ``start_m`` (metres forward and to starboard of the anchor),
+    heading ``heading_deg`` from the anchor's heading, piece after piece."""
+
+    pieces: tuple[Straight | Turn, ...]
+    start_m: tuple[float, float] = (-1.0, 0.0)
+    heading_deg: float = 0.0
+
+    def vertices(self, anchor: Anchor) -> tuple[tuple[float, float], ...]:
+        """NED vertices: an arc of radius R turning by θ is ⌈|θ|/δ⌉ chords of its points,
+        δ = 2 acos(1 − ARC_SAGITTA_M / R) (each chord's sagitta R (1 − cos(δ/2)))."""
+        h = anchor.heading_rad
+        f, s = self.start_m
+        p = np.array([f * math.cos(h) - s * math.sin(h), f * math.sin(h) + s * math.cos(h)])
+        heading = h + math.radians(self.heading_deg)
+        out = [p]
+        for piece in self.pieces:
+            if isinstance(piece, Straight):
+                p = p + piece.length_m * np.array([math.cos(heading), math.sin(heading)])
+                out.append(p)
+            elif piece.radius_m <= 0.0:
+                heading = heading + math.radians(piece.turn_deg)
+            else:
+                turn = math.radians(piece.turn_deg)
+                step = 2.0 * math.acos(1.0 - ARC_SAGITTA_M / piece.radius_m)
+                n = max(1, math.ceil(abs(turn) / step))
+                d = turn / n
+                chord = 2.0 * piece.radius_m * math.sin(abs(d) / 2)
+                for _ in range(n):
+                    mid = heading + d / 2
+                    p = p + chord * np.array([math.cos(mid), math.sin(mid)])
+                    out.append(p)
+                    heading += d
+        return tuple(tuple(map(float, q)) for q in out)
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """A straight of ``length_m`` centred on our line at ``at_m`` along it, turned
+    ``angle_deg`` (positive to starboard) from our line's direction there."""
+
+    at_m: float
+    angle_deg: float
+    length_m: float
+
+
+@dataclass(frozen=True)
+class Parallel:
+    """Our line moved ``offset_m`` to starboard (negative: port), from ``from_m`` to
+    ``to_m`` along it."""
+
+    offset_m: float
+    from_m: float
+    to_m: float
+
+
+PARALLEL_STEP_M = 0.02  # a parallel's vertices along our line
+
+
+def place(where: Track | Crossing | Parallel, line: PolylinePath, anchor: Anchor
+          ) -> PolylinePath:
+    """The path of an extra line or of clutter, placed by a track of its own or against
+    our ``line``."""
+    if isinstance(where, Track):
+        return PolylinePath(where.vertices(anchor))
+    if isinstance(where, Crossing):
+        t = line.tangent(where.at_m)
+        a = math.atan2(t[1], t[0]) + math.radians(where.angle_deg)
+        d = 0.5 * where.length_m * np.array([math.cos(a), math.sin(a)])
+        q = line.points(np.array([where.at_m]))[0]
+        return PolylinePath((tuple(map(float, q - d)), tuple(map(float, q + d))))
+    xi = np.append(np.arange(where.from_m, where.to_m, PARALLEL_STEP_M), where.to_m)
+    return PolylinePath(tuple(map(tuple, line.points(xi, where.offset_m).tolist())))
+
+
+@dataclass(frozen=True)
+class ExtraLine:
+    """Another line on the bed: patterned like ours, or a plain rope."""
+
+    where: Track | Crossing | Parallel
+    patterned: bool = True
+    width_m: float = 0.04
+
+
+@dataclass(frozen=True)
+class Clutter:
+    """Rope-like dark clutter (a crack, a pipe's shadow): :class:`features.Stripe`."""
+
+    where: Track | Crossing | Parallel
+    width_m: float = 0.03
+    shade: float = 0.35
+    soft_m: float = 0.0
+
+
+# DESIGN.md's line: from 1 m behind the anchor along its heading for 11 m, then 30° to
+# starboard for 10 m more.
+DEFAULT_TRACK = Track((Straight(11.0), Turn(30.0), Straight(10.0)))
+
+
+@dataclass(frozen=True)
 class World:
     name: str
     description: str
     seabed_depth_m: float = SURFACE_DEPTH_M
     slope_deg: float = 0.0  # deepening along the anchor heading
     clouds: tuple[Cloud, ...] = ()
+    track: Track = DEFAULT_TRACK
+    buried: tuple[tuple[float, float], ...] = ()  # (from, to) metres along the line
+    lines: tuple[ExtraLine, ...] = ()
+    clutter: tuple[Clutter, ...] = ()
+    texture: str = "sand"  # companion.sim.seabeds' kinds
+    rope_width_m: float = 0.04
 
     def seabed(self, anchor: Anchor) -> Seabed:
         return Seabed(self.seabed_depth_m, math.radians(self.slope_deg), anchor.heading_rad)
 
     def line(self, anchor: Anchor) -> PolylinePath:
-        """DESIGN.md's line: from 1 m behind the anchor along its heading for 11 m, then
-        30° to starboard for 10 m more."""
-        h = anchor.heading_rad
-        a = np.array([-math.cos(h), -math.sin(h)])
-        b = a + 11.0 * np.array([math.cos(h), math.sin(h)])
-        h2 = h + math.radians(30.0)
-        c = b + 10.0 * np.array([math.cos(h2), math.sin(h2)])
-        return PolylinePath(tuple(tuple(map(float, p)) for p in (a, b, c)))
+        """Our line, in NED from the anchor (its buried stretches included)."""
+        return PolylinePath(self.track.vertices(anchor), self.rope_width_m)
+
+    def features(self, anchor: Anchor) -> tuple[features.Feature, ...]:
+        """What lies on the bed, in drawing order: the clutter, the extra lines, our line
+        (with its buried stretches left out) last."""
+        line = self.line(anchor)
+        out: list[features.Feature] = [
+            features.Stripe(place(c.where, line, anchor), c.width_m, c.shade, c.soft_m)
+            for c in self.clutter]
+        out += [features.Rope(place(x.where, line, anchor), x.width_m, x.patterned)
+                for x in self.lines]
+        out.append(features.Rope(line, line.rope_width_m, True, line.band_period_m,
+                                 line.band_length_m, hidden=self.buried, ends=False))
+        return tuple(out)
 
     def in_cloud(self, anchor: Anchor, north: float, east: float) -> bool:
         along = north * math.cos(anchor.heading_rad) + east * math.sin(anchor.heading_rad)
@@ -153,21 +289,6 @@ class World:
                 if c.lasts_s <= 0.0 or t - entered.setdefault(i, t) < c.lasts_s:
                     return True
         return False
-
-
-WORLDS: dict[str, World] = {
-    w.name: w
-    for w in [
-        World("default", "flat seabed 3.0 m below the surface, the line with its 30° bend"),
-        World("slope", "the default line on a bed deepening 10° along the anchor heading",
-              slope_deg=10.0),
-        World("murk", "the default world with a 1.5 m sediment cloud 9.25-10.75 m ahead "
-              "of the anchor (5 s at 0.3 m/s)", clouds=(Cloud(9.25, 10.75),)),
-        World("murk_passing", "the default world with a sediment cloud 9.25-10.75 m ahead "
-              "of the anchor that clears 5 s after the vehicle meets it (a vehicle that "
-              "stops in it sees again)", clouds=(Cloud(9.25, 10.75, lasts_s=5.0),)),
-    ]
-}
 
 
 @dataclass(frozen=True)

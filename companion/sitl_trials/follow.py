@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.sim.sitl_world import WORLDS, Anchor
+from companion.sim.sitl_world import Anchor
+from companion.sim.world_file import WORLDS
 from companion.sitl_trials.harness import Figure, Session, TrialResult, prepare, yaw_offset
 
 BEND_HALF_WIDTH_M = 1.5  # "outside the bend": further than this along the line from it
