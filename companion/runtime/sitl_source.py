@@ -43,7 +43,8 @@ BUSY_SMOOTHING = 0.1  # weight of the newest frame in the average render time
 CSV_COLUMNS = (
     "time_s,north_m,east_m,depth_m,yaw_rad,u_mps,v_mps,vn_mps,ve_mps,altitude_m,in_cloud,"
     "line_visible,speed_ok,est_u_mps,est_v_mps,altitude_ok,est_altitude_m,reset_counter,"
-    "ekf_north_m,ekf_east_m,ekf_down_m,ekf_vn_mps,ekf_ve_mps,ekf_vd_mps"
+    "ekf_north_m,ekf_east_m,ekf_down_m,ekf_vn_mps,ekf_ve_mps,ekf_vd_mps,"
+    "line_offset_m,est_line_ok,est_line_offset_m"
 ).split(",")
 
 
@@ -169,7 +170,8 @@ class SitlSource:
         e = (ekf.x, ekf.y, ekf.z, ekf.vx, ekf.vy, ekf.vz) if ekf is not None else (nan,) * 6
         row = [t, *p.position, p.yaw, pose.uvw[0], pose.uvw[1], vn, ve, p.altitude_m,
                int(not truth.image_usable), int(truth.line_visible), int(est.speed_ok),
-               est.u, est.v, int(est.altitude_ok), est.altitude_m, est.reset_counter, *e]
+               est.u, est.v, int(est.altitude_ok), est.altitude_m, est.reset_counter, *e,
+               truth.line_offset_m, int(est.line_ok), est.line_offset_m]
         self._writer.writerow([f"{x:.5f}" if isinstance(x, float) else x for x in row])
 
     def close_log(self) -> None:

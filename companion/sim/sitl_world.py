@@ -151,8 +151,7 @@ class Track:
     heading_deg: float = 0.0
 
     def vertices(self, anchor: Anchor) -> tuple[tuple[float, float], ...]:
-        """NED vertices: an arc of radius R turning by θ is ⌈|θ|/δ⌉ chords of its points,
-        δ = 2 acos(1 − ARC_SAGITTA_M / R) (each chord's sagitta R (1 − cos(δ/2)))."""
+        """NED vertices: an arc is :func:`arc_chords` of its points."""
         h = anchor.heading_rad
         f, s = self.start_m
         p = np.array([f * math.cos(h) - s * math.sin(h), f * math.sin(h) + s * math.cos(h)])
@@ -165,17 +164,40 @@ class Track:
             elif piece.radius_m <= 0.0:
                 heading = heading + math.radians(piece.turn_deg)
             else:
-                turn = math.radians(piece.turn_deg)
-                step = 2.0 * math.acos(1.0 - ARC_SAGITTA_M / piece.radius_m)
-                n = max(1, math.ceil(abs(turn) / step))
-                d = turn / n
-                chord = 2.0 * piece.radius_m * math.sin(abs(d) / 2)
+                n, d, chord = arc_chords(piece)
                 for _ in range(n):
                     mid = heading + d / 2
                     p = p + chord * np.array([math.cos(mid), math.sin(mid)])
                     out.append(p)
                     heading += d
         return tuple(tuple(map(float, q)) for q in out)
+
+    def marks(self) -> tuple[tuple[Straight | Turn, float, float], ...]:
+        """Each piece with where it begins and ends along the line (the path's abscissa:
+        an arc's chords summed; a corner begins and ends at one point)."""
+        xi, out = 0.0, []
+        for piece in self.pieces:
+            if isinstance(piece, Straight):
+                length = piece.length_m
+            elif piece.radius_m <= 0.0:
+                length = 0.0
+            else:
+                n, _, chord = arc_chords(piece)
+                length = n * chord
+            out.append((piece, xi, xi + length))
+            xi += length
+        return tuple(out)
+
+
+def arc_chords(arc: Turn) -> tuple[int, float, float]:
+    """(n, δ, c): an arc of radius R turning by θ as n = ⌈|θ|/δ_max⌉ chords each turning
+    δ = θ/n, of length c = 2 R sin(|δ|/2); δ_max = 2 acos(1 − ARC_SAGITTA_M / R) keeps each
+    chord's sagitta R (1 − cos(δ/2)) under ARC_SAGITTA_M."""
+    turn = math.radians(arc.turn_deg)
+    step = 2.0 * math.acos(1.0 - ARC_SAGITTA_M / arc.radius_m)
+    n = max(1, math.ceil(abs(turn) / step))
+    d = turn / n
+    return n, d, 2.0 * arc.radius_m * math.sin(abs(d) / 2)
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,12 @@
-"""Follow: the companion steers the vehicle along the default world's line in GUIDED
-(issue 14): truth cross-track RMS ≤ 3 cm and max ≤ 10 cm including the 30° bend, heading
-error RMS ≤ 3° outside the bend, stop within 0.5 m past the line's end; on the murk world
-(a passing 5 s cloud) it holds in the cloud and resumes by itself, and meets the track
-targets outside the cloud and the re-acquisition after it."""
+"""Follow: the companion steers the vehicle along a world's line in GUIDED (issues 14, 33):
+truth cross-track RMS ≤ 3 cm and max ≤ 10 cm (a corner under 90° included; on arcs of
+radius ≥ 2 m too), ≤ 15 cm within 1.5 m of a 90° corner, heading error RMS ≤ 3° outside
+the corners, stop within 0.5 m past the line's end; through a buried stretch the line
+seen again within 0.3 m after its end and the cross-track under 5 cm within 1 m after
+it; beside extra lines (a crossing, a parallel rope) no frame off ours and nearer
+theirs. Optionally in a water current (SITL's SIM_WIND_*, set once the vehicle holds at
+depth). On the murk world (a passing 5 s cloud) it holds in the cloud and resumes by
+itself, and meets the track targets outside the cloud and the re-acquisition after it."""
 
 from __future__ import annotations
 
@@ -13,11 +17,21 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.sim.sitl_world import Anchor
-from companion.sim.world_file import WORLDS
+from companion.sim import features
+from companion.sim.sitl_world import Anchor, Crossing, PolylinePath, Turn, World, place
+from companion.sim.world_file import world_of
 from companion.sitl_trials.harness import Figure, Session, TrialResult, prepare, yaw_offset
 
 BEND_HALF_WIDTH_M = 1.5  # "outside the bend": further than this along the line from it
+SHARP_CORNER_DEG = 90.0  # a corner this sharp has its own target (15 cm), not the max's
+TRACK_MAX_M = 0.10  # the cross-track max's target
+GAP_LOOK_M = 0.5  # a gap's line loss is looked for from this far before it
+GAP_AFTER_M = 1.0  # the stretch after a gap left out of the track figures (its own)
+GAP_REACQUIRE_M = 0.3  # the line seen again within this after a gap's end
+GAP_SETTLE_M = 0.05  # the cross-track back under this ...
+GAP_SETTLE_WITHIN_M = 1.0  # ... within this after a gap's end
+GAP_SETTLE_SPAN_M = 2.0  # ... and staying under it to this far after the gap's end
+CURRENT_SETTLE_S = 6.0  # the current builds up (SIM_WIND_TC 1 s) while POSHOLD holds
 REACQUIRE_S = 3.0  # after a cloud: the EKF's return to the vision position, not the law's
 TOML = "[follow]\nenabled = true\n"
 
@@ -57,16 +71,77 @@ def blind(rows: list[dict]) -> np.ndarray:
     return out
 
 
-def track_figures(rows: list[dict], world: str, anchor_yaw: float, result: TrialResult
-                  ) -> dict:
+def world_named(world: str | World) -> World:
+    return world if isinstance(world, World) else world_of(world)
+
+
+def _off_line(rows: list[dict], on: np.ndarray, line: PolylinePath, eta: np.ndarray,
+              world: World, anchor: Anchor) -> list[tuple[str, int]]:
+    """For each extra line: how many seen frames were further than TRACK_MAX_M from ours
+    and nearer that one (the vehicle following the other line)."""
+    out = []
+    p = np.array([(r["north_m"], r["east_m"]) for r in rows])
+    for k, x in enumerate(world.lines):
+        other = place(x.where, line, anchor)
+        d = []
+        for q in p:
+            xi, e = other.to_path(q)
+            d.append(abs(e) if 0.0 <= xi <= other.length_m else math.inf)
+        count = int(np.sum(on & (np.abs(eta) > TRACK_MAX_M) & (np.array(d) < np.abs(eta))))
+        kind = "patterned" if x.patterned else "plain"
+        out.append((f"frames following extra line {k + 1} ({kind})", count))
+    return out
+
+
+def _gap_figures(k: int, gap: tuple[float, float], xi: np.ndarray, eta: np.ndarray,
+                 seen: np.ndarray, length_m: float, result: TrialResult) -> None:
+    """Through a buried stretch (a, b): where the line was seen again after b (the
+    vehicle's abscissa at the first seen frame after the last unseen one near the gap;
+    −(b − a) if it was never lost), and from how far after b the cross-track stayed
+    under GAP_SETTLE_M (to GAP_SETTLE_SPAN_M after b)."""
+    a, b = gap
+    width = b - a
+    near = np.flatnonzero((xi >= a - GAP_LOOK_M) & (xi <= b + GAP_AFTER_M))
+    lost = near[~seen[near]]
+    if lost.size == 0:
+        again = -width
+        note = "never lost"
+    else:
+        later = np.flatnonzero(seen[lost[-1]:]) + lost[-1]
+        again = float(xi[later[0]] - b) if later.size else math.nan
+        note = (f"lost at {xi[lost[0]] - a:+.2f} m from its start, seen again at "
+                f"{again:+.2f} m from its end" if later.size else
+                f"lost at {xi[lost[0]] - a:+.2f} m from its start, never seen again")
+    span = (xi >= b) & (xi <= min(b + GAP_SETTLE_SPAN_M, length_m))
+    if xi.max() < min(b + GAP_SETTLE_SPAN_M, length_m) - 0.1:
+        settle = math.nan
+    else:
+        bad = span & (np.abs(eta) >= GAP_SETTLE_M)
+        settle = float(xi[bad].max() - b) if bad.any() else 0.0
+    label = f"gap {k + 1} ({width:.1f} m)"
+    result.figures += [
+        Figure(f"{label}: seen again after its end", again, GAP_REACQUIRE_M, "m"),
+        Figure(f"{label}: cross-track < 5 cm from", settle, GAP_SETTLE_WITHIN_M, "m"),
+    ]
+    worst = float(np.abs(eta[(xi >= a) & (xi <= b + GAP_AFTER_M)]).max(initial=0.0))
+    result.notes.append(f"{label} at {a:.2f}-{b:.2f} m: {note}; cross-track max from its "
+                        f"start to {GAP_AFTER_M:g} m after it {100 * worst:.1f} cm")
+
+
+def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
+                  result: TrialResult, companion_saw: bool = True) -> dict:
     """Cross-track, heading and end figures of the truth against the world's line, over
-    the frames where the vehicle can see (not :func:`blind`).
+    the frames where the vehicle can see (not :func:`blind`), and the figures of its
+    corners, arcs, gaps and extra lines (module docstring).
 
     ``anchor_yaw``: the heading of the companion's first frame, where the world was
-    anchored (the vehicle sits still, disarmed, then).
+    anchored (the vehicle sits still, disarmed, then). ``companion_saw``: the CSV's
+    ``est_line_ok`` is the companion's (the camera rendered inside it); else the gaps'
+    re-acquisition is the truth's ``line_visible``.
     """
-    line = WORLDS[world].line(Anchor(0.0, 0.0, anchor_yaw))
-    corner = float(np.hypot(*np.subtract(line.vertices[1], line.vertices[0])))
+    w = world_named(world)
+    anchor = Anchor(0.0, 0.0, anchor_yaw)
+    line = w.line(anchor)
     xi, eta, head_err = [], [], []
     for r in rows:
         p = np.array([r["north_m"], r["east_m"]])
@@ -78,21 +153,67 @@ def track_figures(rows: list[dict], world: str, anchor_yaw: float, result: Trial
         head_err.append((err + math.pi) % (2 * math.pi) - math.pi)
     xi, eta, head_err = np.array(xi), np.array(eta), np.degrees(head_err)
     on = (xi <= line.length_m) & ~blind(rows)
-    straight = on & (np.abs(xi - corner) > BEND_HALF_WIDTH_M)
+    gaps = np.zeros(len(rows), bool)
+    for a, b in w.buried:
+        gaps |= (xi >= a) & (xi <= b + GAP_AFTER_M)
+    marks = w.track.marks()
+    corners = [(p.turn_deg, x0) for p, x0, _ in marks
+               if isinstance(p, Turn) and p.radius_m <= 0.0]
+    near_corner = np.zeros(len(rows), bool)
+    sharp = np.zeros(len(rows), bool)  # near a corner of SHARP_CORNER_DEG or more
+    for turn, x0 in corners:
+        near = np.abs(xi - x0) <= BEND_HALF_WIDTH_M
+        near_corner |= near
+        sharp |= near & (abs(turn) >= SHARP_CORNER_DEG)
+    track = on & ~gaps
+    straight = track & ~near_corner
     result.figures += [
-        Figure("truth cross-track RMS", 100 * float(np.sqrt(np.mean(eta[on] ** 2))), 3.0, "cm"),
-        Figure("truth cross-track max", 100 * float(np.abs(eta[on]).max()), 10.0, "cm"),
+        Figure("truth cross-track RMS", 100 * float(np.sqrt(np.mean(eta[track] ** 2))), 3.0,
+               "cm"),
+        Figure("truth cross-track max", 100 * float(np.abs(eta[track & ~sharp]).max()),
+               100 * TRACK_MAX_M, "cm"),
         Figure("heading error RMS outside the bend",
                float(np.sqrt(np.mean(head_err[straight] ** 2))), 3.0, "deg"),
         Figure("distance along the line short of its end",
                max(0.0, float(line.length_m - xi.max())), 0.0, "m"),
         Figure("stop past the line's end", float(xi.max() - line.length_m), 0.5, "m"),
     ]
+    for turn, x0 in corners:
+        if abs(turn) >= SHARP_CORNER_DEG:
+            near = track & (np.abs(xi - x0) <= BEND_HALF_WIDTH_M)
+            result.figures.append(Figure(
+                f"cross-track max at the {abs(turn):.0f}° corner",
+                100 * float(np.abs(eta[near]).max(initial=math.nan)), 15.0, "cm"))
+    arcs = [(p, x0, x1) for p, x0, x1 in marks if isinstance(p, Turn) and p.radius_m > 0.0]
+    if arcs:
+        on_arc = np.zeros(len(rows), bool)
+        for _, x0, x1 in arcs:
+            on_arc |= track & (xi >= x0) & (xi <= x1)
+        radius = min(p.radius_m for p, _, _ in arcs)
+        result.figures += [
+            Figure(f"cross-track RMS on the arcs (R ≥ {radius:g} m)",
+                   100 * float(np.sqrt(np.mean(eta[on_arc] ** 2))) if on_arc.any()
+                   else math.nan, 3.0, "cm"),
+            Figure(f"cross-track max on the arcs (R ≥ {radius:g} m)",
+                   100 * float(np.abs(eta[on_arc]).max(initial=math.nan)), 10.0, "cm"),
+        ]
+    seen_col = "est_line_ok" if companion_saw else "line_visible"
+    seen = np.array([r.get(seen_col, math.nan) == 1.0 for r in rows])
+    for k, gap in enumerate(w.buried):
+        _gap_figures(k, gap, xi, eta, seen, line.length_m, result)
+    for label, count in _off_line(rows, on, line, eta, w, anchor):
+        result.figures.append(Figure(label, float(count), 0.0, "", True))
+    for x in w.lines:
+        if isinstance(x.where, Crossing):
+            near = track & (np.abs(xi - x.where.at_m) <= BEND_HALF_WIDTH_M)
+            result.figures.append(Figure(
+                f"cross-track max at the {abs(x.where.angle_deg):g}° crossing",
+                100 * float(np.abs(eta[near]).max(initial=math.nan)), 100 * TRACK_MAX_M, "cm"))
     result.notes.append(
         f"{xi[0]:.2f} → {xi.max():.2f} m along the {line.length_m:.1f} m line; cross-track max "
-        f"in the bend {100 * float(np.abs(eta[on & ~straight]).max(initial=0.0)):.1f} cm; "
-        f"mean speed {speed_of(rows):.3f} m/s")
-    return {"line": line, "xi": xi, "eta": eta}
+        f"in the bends {100 * float(np.abs(eta[track & near_corner]).max(initial=0.0)):.1f} "
+        f"cm; mean speed {speed_of(rows):.3f} m/s")
+    return {"line": line, "xi": xi, "eta": eta, "world": w, "anchor": anchor}
 
 
 def murk_figures(rows: list[dict], texts: list[tuple[float, str]], track: dict,
@@ -137,8 +258,9 @@ def speed_of(rows: list[dict]) -> float:
 
 
 def plot(path: Path, rows: list[dict], track: dict, psi: float, title: str) -> Path | None:
-    """The line, the truth track and the EKF track (rotated by the EKF's north offset);
-    beside it the truth cross-track along the line."""
+    """Our line (buried stretches dotted), the extra lines, the truth track and the EKF
+    track (rotated by the EKF's north offset); beside it the truth cross-track along the
+    line, the corners, gaps and the end marked."""
     try:
         import matplotlib
 
@@ -153,10 +275,18 @@ def plot(path: Path, rows: list[dict], track: dict, psi: float, title: str) -> P
     ekf = ekf @ np.array([[c, s], [-s, c]])
     k = int(np.argmax(ok))
     ekf += truth[k] - ekf[k]
-    line = track["line"]
-    v = np.asarray(line.vertices)
+    line, w = track["line"], track["world"]
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 6), width_ratios=(1, 1.4))
-    ax.plot(v[:, 1], v[:, 0], color="0.6", lw=4, label="line")
+    xs = np.arange(0.0, line.length_m, 0.01)
+    shown = features.shown(xs, w.buried)
+    pts = line.points(xs)
+    ax.plot(np.where(shown, pts[:, 1], np.nan), pts[:, 0], color="0.6", lw=4, label="line")
+    if w.buried:
+        ax.plot(np.where(shown, np.nan, pts[:, 1]), pts[:, 0], color="0.6", lw=1, ls=":",
+                label="buried")
+    for x in w.lines:
+        v = np.asarray(place(x.where, line, track["anchor"]).vertices)
+        ax.plot(v[:, 1], v[:, 0], color="0.8", lw=3)
     ax.plot(truth[:, 1], truth[:, 0], label="truth (SIM_STATE)")
     ax.plot(ekf[ok, 1], ekf[ok, 0], "--", label=f"EKF, rotated {math.degrees(psi):.1f}°")
     ax.set_xlabel("east of the anchor, m")
@@ -166,10 +296,13 @@ def plot(path: Path, rows: list[dict], track: dict, psi: float, title: str) -> P
     ax.legend()
     on = track["xi"] <= line.length_m + 1.0
     bx.plot(track["xi"][on], 100 * track["eta"][on])
-    corner = float(np.hypot(*np.subtract(line.vertices[1], line.vertices[0])))
-    for x in (corner, line.length_m):
-        bx.axvline(x, color="0.6", ls=":")
-    bx.set_xlabel("along the line, m (dotted: the 30° bend, the end)")
+    for p, x0, x1 in w.track.marks():
+        if isinstance(p, Turn):
+            bx.axvspan(x0, x1 + 1e-2, color="0.85")
+    for a, b in w.buried:
+        bx.axvspan(a, b, color="tan", alpha=0.4)
+    bx.axvline(line.length_m, color="0.6", ls=":")
+    bx.set_xlabel("along the line, m (grey: corners and arcs, tan: buried, dotted: the end)")
     bx.set_ylabel("truth cross-track, cm (+ starboard of the line)")
     bx.grid(True, alpha=0.3)
     fig.tight_layout()
@@ -178,28 +311,55 @@ def plot(path: Path, rows: list[dict], track: dict, psi: float, title: str) -> P
     return path
 
 
+def current_name(current_mps: float, current_from_deg: float) -> str:
+    return f"{current_mps:g} m/s from {current_from_deg:03.0f}°" if current_mps else ""
+
+
 def run(ardusub: Path, out: Path, message_set: str = "odometry", instance: int = 5,
-        world: str = "default", **options: object) -> TrialResult:
-    name = f"follow-{world}-{message_set}"
-    result = TrialResult(f"follow[{world},{message_set}]")
+        world: str = "default", current_mps: float = 0.0, current_from_deg: float = 0.0,
+        **options: object) -> TrialResult:
+    """``world``: a built-in world's name or a world file. ``current_mps`` from
+    ``current_from_deg`` (true; SITL's SIM_WIND_SPD and SIM_WIND_DIR, the direction the
+    water comes from): set once the vehicle holds at depth, CURRENT_SETTLE_S before
+    GUIDED (a current from the start would carry the disarmed vehicle off the line)."""
+    w = world_named(world)
+    current = current_name(current_mps, current_from_deg)
+    name = f"follow-{w.name}-{message_set}" + (
+        f"-current{current_mps:g}from{current_from_deg:03.0f}" if current_mps else "")
+    result = TrialResult(f"follow[{w.name},{message_set}{', ' + current if current else ''}]")
+    sim = {"SIM_WIND_DIR": current_from_deg, "SIM_WIND_TC": 1.0} if current_mps else {}
     with Session(ardusub, out, name, world=world, message_set=message_set,
-                 instance=instance, companion_toml=TOML, **options) as s:
+                 instance=instance, companion_toml=TOML, sim_params=sim, **options) as s:
         prepare(s)
         g = s.gcs
+        if current_mps:
+            g.set_param("SIM_WIND_SPD", current_mps)
+            p0 = g.samples[-1]
+            time.sleep(CURRENT_SETTLE_S)
+            p1 = g.samples[-1]
+            dn, de = p1.north - p0.north, p1.east - p0.east
+            result.notes.append(
+                f"current {current}: POSHOLD gave way {100 * math.hypot(dn, de):.1f} cm "
+                f"toward {math.degrees(math.atan2(de, dn)) % 360:.0f}° in "
+                f"{CURRENT_SETTLE_S:g} s (downstream: "
+                f"{(current_from_deg + 180) % 360:.0f}°)")
         time.sleep(2.0)
         t0, t1 = follow_until_stopped(g)
         g.set_mode("POSHOLD")
         texts = [(t, x) for t, x in g.texts if x.startswith("follow:") and t >= t0]
         psi = yaw_offset([x for x in g.samples if t0 <= x.t <= t1 and x.ekf is not None])
         csv_path = s.sitl_csv
+        camera = s.camera
     rows = [r for r in rows_of(csv_path) if t0 <= r["time_s"] <= t1]
     if not rows:
         result.figures.append(Figure("frames while following", 0.0, 1.0, "", False))
         return result
-    track = track_figures(rows, world, rows_of(csv_path)[0]["yaw_rad"], result)
-    if WORLDS[world].clouds:
+    track = track_figures(rows, w, rows_of(csv_path)[0]["yaw_rad"], result,
+                          companion_saw=camera == "sitl")
+    if w.clouds:
         murk_figures(rows, texts, track, result)
     result.notes.append("STATUSTEXT: " + "; ".join(f"{t - t0:.1f} s {x}" for t, x in texts))
-    png = plot(out / f"{name}.png", rows, track, psi, f"follow, {world} world")
+    png = plot(out / f"{name}.png", rows, track, psi,
+               f"follow, {w.name} world" + (f", current {current}" if current else ""))
     result.files += [csv_path] + ([png] if png else [])
     return result

@@ -239,7 +239,8 @@ class Session:
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.name = name
-        self.world = world
+        # a world file by its absolute path: the companion runs in a directory of its own
+        self.world = str(Path(world).resolve()) if world.endswith(".toml") else world
         self.message_set = message_set
         self.instance = instance
         self.sim_params = sim_params or {}
