@@ -165,24 +165,38 @@ def draw_rope(img: np.ndarray, factor: np.ndarray, view: View, rope: Rope) -> No
                 _composite(img, factor, *got, colour)
 
 
+def _darken(img: np.ndarray, mask: np.ndarray, x: int, y: int, loss: float) -> None:
+    """``img *= 1 - loss alpha`` with ``alpha = mask / 255`` (the mask's corner at image
+    pixel (x, y)), strip by strip over each strip's bounding box, as :func:`_composite`."""
+    k = np.float32(loss / 255)
+    for r in range(0, mask.shape[0], COMPOSITE_ROWS):
+        strip = mask[r : r + COMPOSITE_ROWS]
+        sx, sy, w, h = cv2.boundingRect(strip)
+        if w == 0 or h == 0:
+            continue
+        x0, y0 = x + sx, y + r + sy
+        roi = img[y0 : y0 + h, x0 : x0 + w]
+        roi *= (1.0 - k * strip[sy : sy + h, sx : sx + w].astype(np.float32))[..., None]
+
+
 def draw_stripe(img: np.ndarray, view: View, stripe: Stripe) -> None:
     """Darken the image by ``shade`` under the stripe: ``img *= 1 - alpha (1 - shade)``,
-    ``alpha`` the anti-aliased outline blurred by ``soft_m`` at the view's scale."""
-    path = stripe.path
+    ``alpha`` the anti-aliased outline blurred by a Gaussian of ``soft_m`` at the view's
+    scale."""
     half = stripe.width_m / 2
     sigma = stripe.soft_m * view.px_per_m
     pad = int(np.ceil(3 * sigma))
     for xi in _visible_runs(stripe, view):
-        outline = np.concatenate([path.points(xi, -half), path.points(xi[::-1], half)])
+        p = stripe.path.points(xi)
+        right = stripe.path.points(xi, 1.0) - p  # points(xi, lateral) is affine in lateral
+        outline = np.concatenate([p - half * right, (p + half * right)[::-1]])
         got = _mask([view.project(outline)], img.shape, pad)
         if got is None:
             continue
         mask, x, y = got
-        alpha = mask.astype(np.float32) * np.float32(1 / 255)
         if sigma > 0:
-            alpha = cv2.GaussianBlur(alpha, (0, 0), sigma)
-        roi = img[y : y + mask.shape[0], x : x + mask.shape[1]]
-        roi *= (1.0 - np.float32(1.0 - stripe.shade) * alpha)[..., None]
+            mask = cv2.GaussianBlur(mask, (0, 0), sigma)
+        _darken(img, mask, x, y, 1.0 - stripe.shade)
 
 
 def draw(img: np.ndarray, factor: np.ndarray, view: View, features: Sequence[Feature]

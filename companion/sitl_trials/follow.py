@@ -71,6 +71,11 @@ def blind(rows: list[dict]) -> np.ndarray:
     return out
 
 
+def worst(values: np.ndarray) -> float:
+    """The largest magnitude, NaN if there is none (no frame there)."""
+    return float(np.abs(values).max()) if values.size else math.nan
+
+
 def world_named(world: str | World) -> World:
     return world if isinstance(world, World) else world_of(world)
 
@@ -123,9 +128,9 @@ def _gap_figures(k: int, gap: tuple[float, float], xi: np.ndarray, eta: np.ndarr
         Figure(f"{label}: seen again after its end", again, GAP_REACQUIRE_M, "m"),
         Figure(f"{label}: cross-track < 5 cm from", settle, GAP_SETTLE_WITHIN_M, "m"),
     ]
-    worst = float(np.abs(eta[(xi >= a) & (xi <= b + GAP_AFTER_M)]).max(initial=0.0))
     result.notes.append(f"{label} at {a:.2f}-{b:.2f} m: {note}; cross-track max from its "
-                        f"start to {GAP_AFTER_M:g} m after it {100 * worst:.1f} cm")
+                        f"start to {GAP_AFTER_M:g} m after it "
+                        f"{100 * worst(eta[(xi >= a) & (xi <= b + GAP_AFTER_M)]):.1f} cm")
 
 
 def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
@@ -183,7 +188,7 @@ def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
             near = track & (np.abs(xi - x0) <= BEND_HALF_WIDTH_M)
             result.figures.append(Figure(
                 f"cross-track max at the {abs(turn):.0f}° corner",
-                100 * float(np.abs(eta[near]).max(initial=math.nan)), 15.0, "cm"))
+                100 * worst(eta[near]), 15.0, "cm"))
     arcs = [(p, x0, x1) for p, x0, x1 in marks if isinstance(p, Turn) and p.radius_m > 0.0]
     if arcs:
         on_arc = np.zeros(len(rows), bool)
@@ -195,7 +200,7 @@ def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
                    100 * float(np.sqrt(np.mean(eta[on_arc] ** 2))) if on_arc.any()
                    else math.nan, 3.0, "cm"),
             Figure(f"cross-track max on the arcs (R ≥ {radius:g} m)",
-                   100 * float(np.abs(eta[on_arc]).max(initial=math.nan)), 10.0, "cm"),
+                   100 * worst(eta[on_arc]), 10.0, "cm"),
         ]
     seen_col = "est_line_ok" if companion_saw else "line_visible"
     seen = np.array([r.get(seen_col, math.nan) == 1.0 for r in rows])
@@ -208,7 +213,7 @@ def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
             near = track & (np.abs(xi - x.where.at_m) <= BEND_HALF_WIDTH_M)
             result.figures.append(Figure(
                 f"cross-track max at the {abs(x.where.angle_deg):g}° crossing",
-                100 * float(np.abs(eta[near]).max(initial=math.nan)), 100 * TRACK_MAX_M, "cm"))
+                100 * worst(eta[near]), 100 * TRACK_MAX_M, "cm"))
     result.notes.append(
         f"{xi[0]:.2f} → {xi.max():.2f} m along the {line.length_m:.1f} m line; cross-track max "
         f"in the bends {100 * float(np.abs(eta[track & near_corner]).max(initial=0.0)):.1f} "
@@ -297,12 +302,14 @@ def plot(path: Path, rows: list[dict], track: dict, psi: float, title: str) -> P
     on = track["xi"] <= line.length_m + 1.0
     bx.plot(track["xi"][on], 100 * track["eta"][on])
     for p, x0, x1 in w.track.marks():
-        if isinstance(p, Turn):
-            bx.axvspan(x0, x1 + 1e-2, color="0.85")
+        if isinstance(p, Turn) and p.radius_m > 0:
+            bx.axvspan(x0, x1, color="0.85")
+        elif isinstance(p, Turn):
+            bx.axvline(x0, color="0.6", ls="--")
     for a, b in w.buried:
         bx.axvspan(a, b, color="tan", alpha=0.4)
     bx.axvline(line.length_m, color="0.6", ls=":")
-    bx.set_xlabel("along the line, m (grey: corners and arcs, tan: buried, dotted: the end)")
+    bx.set_xlabel("along the line, m (dashed: corners, grey: arcs, tan: buried, dotted: end)")
     bx.set_ylabel("truth cross-track, cm (+ starboard of the line)")
     bx.grid(True, alpha=0.3)
     fig.tight_layout()
