@@ -50,6 +50,10 @@ def test_the_90_degree_corner_has_its_own_window():
     lateral = np.where(np.abs(xi - 6.0) < 1.0, 0.16, 0.02)
     fig, result = figures(rows_on(line, xi, lateral), "corner90")
     assert not fig["cross-track max at the 90° corner"].ok and not result.ok
+    # a vehicle that holds at the corner has no figure there: NaN, a FAIL
+    fig, _ = figures(rows_on(line, np.arange(1.0, 6.1, 0.03), 0.02), "corner90")
+    assert math.isnan(fig["cross-track max at the 90° corner"].value)
+    assert not fig["cross-track max at the 90° corner"].ok
 
 
 def test_the_arcs_of_the_s_curve():

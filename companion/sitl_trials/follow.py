@@ -183,9 +183,16 @@ def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
                max(0.0, float(line.length_m - xi.max())), 0.0, "m"),
         Figure("stop past the line's end", float(xi.max() - line.length_m), 0.5, "m"),
     ]
+    def passed(x: float) -> np.ndarray:
+        """Frames within BEND_HALF_WIDTH_M of ``x``, if the vehicle got that far past it
+        (none otherwise: a figure of a place never passed is NaN, a FAIL)."""
+        if xi.max() < min(x + BEND_HALF_WIDTH_M, line.length_m) - 0.05:
+            return np.zeros(len(rows), bool)
+        return track & (np.abs(xi - x) <= BEND_HALF_WIDTH_M)
+
     for turn, x0 in corners:
         if abs(turn) >= SHARP_CORNER_DEG:
-            near = track & (np.abs(xi - x0) <= BEND_HALF_WIDTH_M)
+            near = passed(x0)
             result.figures.append(Figure(
                 f"cross-track max at the {abs(turn):.0f}° corner",
                 100 * worst(eta[near]), 15.0, "cm"))
@@ -193,7 +200,7 @@ def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
     if arcs:
         on_arc = np.zeros(len(rows), bool)
         for _, x0, x1 in arcs:
-            on_arc |= track & (xi >= x0) & (xi <= x1)
+            on_arc |= track & (xi >= x0) & (xi <= x1) & (xi.max() >= x1 - 0.05)
         radius = min(p.radius_m for p, _, _ in arcs)
         result.figures += [
             Figure(f"cross-track RMS on the arcs (R ≥ {radius:g} m)",
@@ -210,7 +217,7 @@ def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
         result.figures.append(Figure(label, float(count), 0.0, "", True))
     for x in w.lines:
         if isinstance(x.where, Crossing):
-            near = track & (np.abs(xi - x.where.at_m) <= BEND_HALF_WIDTH_M)
+            near = passed(x.where.at_m)
             result.figures.append(Figure(
                 f"cross-track max at the {abs(x.where.angle_deg):g}° crossing",
                 100 * worst(eta[near]), 100 * TRACK_MAX_M, "cm"))
