@@ -137,6 +137,10 @@ def test_a_good_file(tmp_path):
      "missing"),
     ("[[lines]]\nparallel = { offset_m = 0.5, from_m = 3, to_m = 1 }\n",
      "lines[0].parallel.to_m", "above from_m"),
+    ("[[lines]]\nparallel = { offset_m = 0.5, from_m = 3, to_m = 25 }\n",
+     "lines[0].parallel.to_m", "within [0, 21]"),  # the default line is 21 m long
+    ("[[lines]]\ncrossing = { at_m = 30, angle_deg = 45, length_m = 2 }\n",
+     "lines[0].crossing.at_m", "within [0, 21]"),
     ("[[clutter]]\nshade = 2\ncrossing = { at_m = 1, angle_deg = 45, length_m = 2 }\n",
      "clutter[0].shade", "within [0, 1]"),
     ("[[clouds]]\nstart_m = 5\nend_m = 4\n", "clouds[0].end_m", "above start_m"),

@@ -140,7 +140,8 @@ def _interval(t: _Table, key: str, item: Any, i: int) -> tuple[float, float]:
     return float(item[0]), float(item[1])
 
 
-def _where(t: _Table) -> Track | Crossing | Parallel:
+def _where(t: _Table, length_m: float) -> Track | Crossing | Parallel:
+    """A placement; one against our line (``length_m`` long) must lie along it."""
     kinds = [k for k in ("crossing", "parallel", "path") if t.has(k)]
     if len(kinds) != 1:
         raise t.fail("", "give one of crossing = {...}, parallel = {...} or path = [...]")
@@ -149,26 +150,26 @@ def _where(t: _Table) -> Track | Crossing | Parallel:
     c = t.table(kinds[0])
     if kinds[0] == "crossing":
         where: Crossing | Parallel = Crossing(
-            c.number("at_m", lo=0.0), c.number("angle_deg", lo=-180.0, hi=180.0),
+            c.number("at_m", lo=0.0, hi=length_m), c.number("angle_deg", lo=-180.0, hi=180.0),
             c.number("length_m", above=0.0))
     else:
-        where = Parallel(c.number("offset_m"), c.number("from_m", lo=0.0),
-                         c.number("to_m"))
+        where = Parallel(c.number("offset_m"), c.number("from_m", lo=0.0, hi=length_m),
+                         c.number("to_m", lo=0.0, hi=length_m))
         if where.to_m <= where.from_m:
             raise c.fail("to_m", "must be above from_m")
     c.done()
     return where
 
 
-def _extra_line(t: _Table) -> ExtraLine:
-    line = ExtraLine(_where(t), PATTERNS[t.text("pattern", "bands", tuple(PATTERNS))],
+def _extra_line(t: _Table, length_m: float) -> ExtraLine:
+    line = ExtraLine(_where(t, length_m), PATTERNS[t.text("pattern", "bands", tuple(PATTERNS))],
                      t.number("width_m", 0.04, lo=0.005, hi=0.3))
     t.done()
     return line
 
 
-def _clutter(t: _Table) -> Clutter:
-    c = Clutter(_where(t), t.number("width_m", 0.03, lo=0.005, hi=0.3),
+def _clutter(t: _Table, length_m: float) -> Clutter:
+    c = Clutter(_where(t, length_m), t.number("width_m", 0.03, lo=0.005, hi=0.3),
                 t.number("shade", 0.35, lo=0.0, hi=1.0), t.number("soft_m", 0.0, lo=0.0, hi=0.1))
     t.done()
     return c
@@ -191,17 +192,19 @@ def parse_world(data: dict, file: str, name: str) -> World:
     buried = line.raw("buried", [])
     if not isinstance(buried, list):
         raise line.fail("buried", "expected a list of [from_m, to_m]")
+    track = _track(line, DEFAULT_TRACK.start_m, DEFAULT_TRACK)
+    length = track.marks()[-1][2]
     world = World(
         top.text("name", name), top.text("description", ""),
         seabed_depth_m=bed.number("depth_m", SURFACE_DEPTH_M, above=0.0),
         slope_deg=bed.number("slope_deg", 0.0, lo=-45.0, hi=45.0),
         texture=bed.text("texture", "sand", TEXTURES),
         clouds=tuple(_cloud(c) for c in top.tables("clouds")),
-        track=_track(line, DEFAULT_TRACK.start_m, DEFAULT_TRACK),
+        track=track,
         buried=tuple(_interval(line, "buried", b, i) for i, b in enumerate(buried)),
         rope_width_m=line.number("rope_width_m", 0.04, lo=0.005, hi=0.3),
-        lines=tuple(_extra_line(x) for x in top.tables("lines")),
-        clutter=tuple(_clutter(x) for x in top.tables("clutter")),
+        lines=tuple(_extra_line(x, length) for x in top.tables("lines")),
+        clutter=tuple(_clutter(x, length) for x in top.tables("clutter")),
     )
     for t in (bed, line, top):
         t.done()
