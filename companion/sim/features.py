@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -23,7 +23,14 @@ ROPE_BGR = np.array([32.0, 36.0, 40.0], np.float32)  # albedo of the dark rope
 BAND_BGR = np.array([235.0, 240.0, 240.0], np.float32)  # white tape bands
 BAND_WIDTH_FACTOR = 1.15  # bands wrap around the rope, a little wider than it
 COMPOSITE_ROWS = 32  # the rope is composited in strips of this many rows
-INF = float("inf")
+
+
+class BedPath(Protocol):
+    """A path on the bed: LinePath, PolylinePath (``length_m`` too, for ``ends``)."""
+
+    def points(self, xi: np.ndarray, lateral_m: float = 0.0) -> np.ndarray: ...
+
+    def to_path(self, xy_ned: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -43,7 +50,7 @@ class Rope:
     ``ends``: drawn only over [0, length] (an extra line); False for a path drawn as the
     bench's LinePath is, over the whole view."""
 
-    path: Any
+    path: BedPath
     width_m: float = 0.04
     patterned: bool = True
     band_period_m: float = 0.09
@@ -58,7 +65,7 @@ class Stripe:
     edges blurred with a Gaussian of ``soft_m`` (0: as sharp as the rope's); ``hidden``
     and ``ends`` as a rope's."""
 
-    path: Any
+    path: BedPath
     width_m: float = 0.03
     shade: float = 0.35
     soft_m: float = 0.0
@@ -69,7 +76,7 @@ class Stripe:
 Feature = Rope | Stripe
 
 
-def window(path: Any, view: View) -> np.ndarray:
+def window(path: BedPath, view: View) -> np.ndarray:
     """Path abscissae (1 cm apart) covering the field of view with margin."""
     xi_c = path.to_path(view.xy)[0]
     return np.arange(np.floor((xi_c - view.reach_m) * 100),
