@@ -5,7 +5,8 @@ range in RNGFND1_MIN_CM/MAX_CM or RNGFND1_MIN/MAX, whichever the autopilot has),
 odometry on MAVLink (VISO_TYPE=1, VISO_DELAY_MS = pipeline latency) and EKF3 source set 1
 without GPS for the companion's message set (``--messages``): ``position`` (default; the
 integrated position and the velocity: EK3_SRC1_POSXY=6, VELXY=6) or ``odometry`` (body
-odometry: POSXY=0, VELXY=6); POSZ=1, VELZ=0, YAW=1. It prints ``NAME old → new``, asks
+odometry: POSXY=0, VELXY=6); POSZ=1, VELZ=0, YAW=1; GUIDED's velocity loop for the follower
+(PSC_VELXY_FF, PSC_VELXY_I: :data:`VELOCITY_LOOP`). It prints ``NAME old → new``, asks
 unless --yes, first saves the old values (``--save``, the .parm file ``--restore`` reads),
 verifies each write by its PARAM_VALUE; ``--reboot`` then reboots the autopilot when a
 change needs it and waits for it. ``--signing KEYFILE [--config FILE]`` instead installs
@@ -37,6 +38,15 @@ VISO_DELAY_MAX_MS = 120
 # leaves trips the GCS failsafe (FS_GCS_ENABLE disarms). Start as system 1, the vehicle's
 # default, and take the autopilot's own id once heard, as the bridge does.
 OUR_SYSTEM, OUR_COMPONENT = 1, 197
+# GUIDED's horizontal velocity loop (AC_PosControl's PSC_VELXY PID, output a lean angle that
+# ArduSub scales by ANGLE_MAX into lateral/forward thrust, motors.cpp translate_pos_control_rp).
+# Thrust and drag both go with the square (of the output, of the speed), so a steady speed
+# needs an output proportional to it, and an ESC's deadband (±25 µs) gives nothing below
+# ~6 % of it: with no feed-forward (ArduSub's 0) the integrator alone had to supply all of
+# it, and SITL made 5-40 % of a 0.05-0.1 m/s sway or surge within 12 s. FF 4 (cm/s² per
+# cm/s) is that proportion for SITL's vectored BlueROV2 at ANGLE_MAX 45°; I 2 (was 0.5)
+# takes up the rest, near the deadband and while cruising (docs/follow.md "The sway").
+VELOCITY_LOOP = {"PSC_VELXY_FF": 4.0, "PSC_VELXY_I": 2.0}
 
 
 def _fmt(v: float) -> str:
@@ -76,8 +86,9 @@ SOURCES = {
 
 
 def wanted(client: ParamClient, latency_ms: int, range_m: tuple[float, float],
-           message_set: str = "odometry") -> dict:
-    """The values this sensor needs, with the range parameters the autopilot actually has."""
+           message_set: str = "odometry", velocity_loop: dict | None = None) -> dict:
+    """The values this sensor needs, with the range parameters the autopilot actually has,
+    and the follower's velocity loop (``velocity_loop``: name → value; None = none)."""
     delay = min(VISO_DELAY_MAX_MS, max(0, int(latency_ms)))
     if delay != latency_ms:
         print(f"VISO_DELAY_MS: {latency_ms} ms is outside 0..{VISO_DELAY_MAX_MS} (EKF3 needs "
@@ -92,7 +103,7 @@ def wanted(client: ParamClient, latency_ms: int, range_m: tuple[float, float],
         "VISO_TYPE": 1, "VISO_DELAY_MS": delay,
         **SOURCES[message_set], "EK3_SRC1_POSZ": 1, "EK3_SRC1_VELZ": 0, "EK3_SRC1_YAW": 1,
     }
-    return values
+    return values | (velocity_loop or {})
 
 
 def _confirm(n: int) -> bool:
@@ -115,6 +126,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--retries", type=int, default=3)
     ap.add_argument("--messages", choices=sorted(SOURCES), default="position",
                     help="the message set the companion sends ([mavlink]): EKF3 sources")
+    ap.add_argument("--velxy-ff", type=float, default=VELOCITY_LOOP["PSC_VELXY_FF"],
+                    help="PSC_VELXY_FF for GUIDED's velocity loop (the follower's sway and "
+                    "surge); 4 for a BlueROV2-like vectored frame; negative: left as it is")
+    ap.add_argument("--velxy-i", type=float, default=VELOCITY_LOOP["PSC_VELXY_I"],
+                    help="PSC_VELXY_I likewise (ArduSub's default 0.5); negative: left as it is")
     ap.add_argument("--reboot", action="store_true",
                     help="reboot the autopilot after writing parameters that need it, "
                     "and wait for it to come back")
@@ -208,8 +224,10 @@ def reboot_autopilot(link: Link, target: tuple[int, int], wait_s: float) -> bool
 
 def _run(args: argparse.Namespace, client: ParamClient) -> tuple[int, bool]:
     """Exit status and whether a written parameter needs a reboot."""
+    loop = {k: v for k, v in (("PSC_VELXY_FF", args.velxy_ff), ("PSC_VELXY_I", args.velxy_i))
+            if v >= 0}
     want = read_parm(args.restore) if args.restore else wanted(
-        client, args.latency_ms, tuple(args.range_m), args.messages)
+        client, args.latency_ms, tuple(args.range_m), args.messages, loop)
     current: dict[str, tuple[float, int]] = {}
     missing = []
     changes = []

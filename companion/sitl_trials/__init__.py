@@ -7,4 +7,5 @@ module per trial (``run(ardusub, out_dir, **options) -> TrialResult``); add a tr
 adding its module name to ``TRIALS``.
 """
 
-TRIALS = ("readiness", "station", "transect", "altitude", "murk", "follow", "follow_murk")
+TRIALS = ("readiness", "station", "transect", "altitude", "murk", "follow", "follow_murk",
+          "sway")
