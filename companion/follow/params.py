@@ -18,8 +18,9 @@ class FollowParams:
                              lo=0.0, hi=1.0)
     max_sway_mps: float = param(0.2, "sway speed limit, m/s", lo=0.0, hi=1.0)
     max_heave_mps: float = param(0.2, "vertical speed limit, m/s", lo=0.0, hi=1.0)
-    max_yaw_rate_rps: float = param(0.5, "yaw rate limit, rad/s (0.5 = 29 deg/s)",
-                                    lo=0.0, hi=1.0)
+    max_yaw_rate_rps: float = param(
+        0.25, "yaw rate limit, rad/s (0.25 = 14 deg/s: faster turns spoil the vision's sway "
+        "estimate, which the autopilot's sway now follows)", lo=0.0, hi=1.0)
     surge_accel_mps2: float = param(0.15, "surge acceleration limit, m/s^2", lo=0.01, hi=2.0)
     surge_brake_mps2: float = param(
         0.5, "surge deceleration limit (bends, line lost), m/s^2", lo=0.01, hi=2.0)
@@ -32,9 +33,11 @@ class FollowParams:
         0.15, "sway per metre-second of integrated offset, 1/s^2 (removes a steady "
         "cross-track left by the autopilot's own velocity error)", lo=0.0, hi=2.0)
     offset_i_limit_mps: float = param(
-        0.05, "limit on the integral's share of the sway, m/s", lo=0.0, hi=0.5)
+        0.02, "limit on the integral's share of the sway (a trim: the autopilot's own "
+        "velocity loop holds the sway, setup-autopilot's PSC_VELXY_FF/I), m/s",
+        lo=0.0, hi=0.5)
     offset_i_zone_m: float = param(
-        0.05, "the offset is integrated only while smaller than this (no wind-up while "
+        0.10, "the offset is integrated only while smaller than this (no wind-up while "
         "a large offset is being recovered), m", lo=0.0, hi=1.0)
     lookahead_m: float = param(
         1.0, "line-of-sight look-ahead: the heading aims at the line this far ahead, "
