@@ -105,7 +105,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from companion.sim import SCENARIOS, SyntheticScene, write_dataset
+    from companion.sim import SCENARIOS, write_dataset
+    from companion.sim.relief_scene import make_scene
     from companion.sim.scenarios import MissingExtra
 
     if args.scenario == "calibration":
@@ -118,7 +119,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
               f"{', '.join(SCENARIOS)}", file=sys.stderr)
         return EXIT_CONFIG
     try:
-        scene = SyntheticScene(args.scenario, seed=args.seed)
+        scene = make_scene(args.scenario, seed=args.seed)
     except MissingExtra as e:
         print(f"companion: {e}", file=sys.stderr)
         return EXIT_CONFIG
@@ -297,10 +298,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--mode", choices=("attitude", "camera-only", "both"),
                        default="attitude", help="with the attitude (default), camera-only, "
                        "or both, one report part each")
-    bench.add_argument("--family", choices=("1", "2", "all"), default="all",
+    bench.add_argument("--family", choices=("1", "2", "3", "all"), default="all",
                        help="scene family when --scenarios is not given: 1 (the scenes the "
                        "pipeline was tuned on: the bench as it was), 2 (issue 15's unseen "
-                       "scenes, needs the extra 'scenes'), all (default)")
+                       "scenes, needs the extra 'scenes'), 3 (seabeds with relief, issue 32), "
+                       "all (default)")
     _add_cpu_quota(bench)
     bench.set_defaults(func=cmd_bench)
     _add_calibrate(sub)

@@ -4,7 +4,8 @@ Each frame is rendered once (not timed) and handed to the pipeline, then to the 
 encoding of its estimate, then to each velocity peer and each line peer; each is timed
 with ``time.perf_counter``.
 OpenCV runs on one thread (``cv2.setNumThreads(1)``), restored afterwards.
-``--family 1|2|all`` picks the scene families (default all; 1 is the bench as it was),
+``--family 1|2|3|all`` picks the scene families (default all; 1 is the bench as it was,
+3 the seabeds with relief),
 ``--mode attitude|camera-only|both`` (``--camera-only`` = camera-only) what the pipeline
 and the peers are given; with more than one (family, mode) the report has one part each.
 """
@@ -35,6 +36,7 @@ from companion.bench.traces import (
 from companion.config import Config, load_config
 from companion.pipeline import Pipeline
 from companion.sim import SCENARIOS, SyntheticScene
+from companion.sim.relief_scene import make_scene
 from companion.sim.scenarios import MissingExtra, require_extra
 from companion.types import Attitude, Estimate, Frame
 from mavlink_bridge import messages
@@ -42,7 +44,7 @@ from mavlink_bridge import messages
 DEFAULT_SCENARIOS = ("clear", "turbid", "caustics", "light_change", "line_loss", "slope",
                      "fast", "altitude_sweep", "wobble", "murk", "lamp_dimmed",
                      "gravel_drift", "yaw_turns", "sway_steps", "snow_mjpeg")
-FAMILIES = ("1", "2", "all")
+FAMILIES = ("1", "2", "3", "all")
 MODES = ("attitude", "camera-only", "both")
 
 
@@ -103,7 +105,7 @@ def run_scenario(name: str, n_frames: int, seed: int = 0, camera_only: bool = Fa
     pipeline nor the peers get the attitude and rates (a plain video, an autopilot that
     does not stream ATTITUDE); the peers still get the true altitude."""
     rss_before = peak_rss_mb()
-    scene = SyntheticScene(name, seed=seed)
+    scene = make_scene(name, seed=seed)
     rss_after = peak_rss_mb()
     config = scenario_config(scene)
     pipeline = Pipeline(config)
@@ -169,11 +171,12 @@ def peak_rss_mb() -> float:
 
 
 def scenario_names(spec: str, family: str = "1") -> list[str]:
-    """The scenes of ``spec`` (comma-separated), else of ``family`` ("1", "2", "all")."""
+    """The scenes of ``spec`` (comma-separated), else of ``family`` ("1", "2", "3", "all")."""
     if not spec:
         first = [s for s in DEFAULT_SCENARIOS if s in SCENARIOS]
         second = [s for s, sc in SCENARIOS.items() if sc.family == 2]
-        return {"1": first, "2": second, "all": first + second}[family]
+        third = [s for s, sc in SCENARIOS.items() if sc.family == 3]
+        return {"1": first, "2": second, "3": third, "all": first + second + third}[family]
     names = [s.strip() for s in spec.split(",") if s.strip()]
     unknown = [s for s in names if s not in SCENARIOS]
     if unknown:

@@ -59,6 +59,7 @@ class Truth:
     north_m: float = NAN  # camera position, NED
     east_m: float = NAN
     down_m: float = NAN
+    nadir_m: float = NAN  # vertical distance to the bed below the camera (relief scenes)
 
 
 class _Canvas:

@@ -6,8 +6,9 @@ the seabed, marine snow, MJPEG and H.264 at camera bit rates, high-gain noise, s
 vignetting with lamp hotspots, low-texture sand, abrupt manoeuvres and turns, each with
 its own line and trajectory. The second family needs the optional extra ``scenes``
 (scikit-image for the photographs, PyAV for H.264): :func:`require_extra` says so in one
-line. ``Scenario.roll_pitch`` and ``Scenario.light_changes`` tell the bench which of its
-targets apply to a scene.
+line. The third (``family`` 3, issue 32): seabeds with relief (``Scenario.relief``, ray
+cast by companion.sim.relief_scene). ``Scenario.roll_pitch`` and ``Scenario.light_changes``
+tell the bench which of its targets apply to a scene.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from companion.sim.relief import Relief
 from companion.sim.trajectory import Trajectory
 from companion.sim.world import LinePath, Seabed
 from companion.vision.camera import CameraParams, LaserParams
@@ -86,6 +88,7 @@ class Scenario:
     # stones), "fine_sand" (low texture) or "photo:NAME" (a scikit-image photograph).
     texture: str = "sand"
     family: int = 1
+    relief: Relief | None = None  # a height field over the seabed plane (family 3)
 
     @property
     def roll_pitch(self) -> bool:
@@ -106,7 +109,7 @@ class MissingExtra(RuntimeError):
 
 def require_extra(scenario: Scenario) -> None:
     """Raise :class:`MissingExtra`, one line naming the extra, if ``scenario`` needs it."""
-    if scenario.family < 2:
+    if scenario.family != 2:
         return
     missing = [pkg for mod, pkg in (("skimage", "scikit-image"), ("av", "av"))
                if importlib.util.find_spec(mod) is None]
@@ -382,4 +385,39 @@ _FAMILY_2 = [
     ),
 ]
 
-SCENARIOS: dict[str, Scenario] = {s.name: s for s in _FAMILY_1 + _FAMILY_2}
+_F3 = {"family": 3}
+_ALONG = 0.3  # the default line's heading: the relief's features lie across the track
+_FAMILY_3 = [
+    Scenario(
+        "relief_boulders",
+        "boulders of 5-20 cm (12 per m^2, heights 1.8-7 cm) on sand, altitude 0.6-1.0 m",
+        relief=Relief(boulders_per_m2=12.0, seed=1), **_F3,
+    ),
+    Scenario(
+        "relief_ripples_step",
+        "sand ripples 3 cm high, 20 cm apart, across the track, and a 10 cm step down "
+        "(a 15 cm riser) 1.5 m along it",
+        trajectory=Trajectory(altitude_m=0.8, altitude_amp_m=0.1),
+        relief=Relief(ripple_height_m=0.03, ripple_wavelength_m=0.2, ripple_azimuth_rad=_ALONG,
+                      step_height_m=0.10, step_at_m=1.5, step_azimuth_rad=_ALONG), **_F3,
+    ),
+    Scenario(
+        "relief_fast_rocks",
+        "surge ~1.0 m/s with motion blur over gravel strewn with boulders (20 per m^2)",
+        trajectory=Trajectory(surge_mps=1.0, surge_amp_mps=0.15, yaw_amp_rad=float(_deg(6))),
+        perturbations=Perturbations(exposure_s=0.006),
+        texture="gravel", relief=Relief(boulders_per_m2=20.0, seed=2), **_F3,
+    ),
+    Scenario(
+        "relief_slope_change",
+        "the slope along the track grows from 0 to 12 deg over 1 m (the vehicle's altitude "
+        "hold follows it), low ripples and a few boulders, roll/pitch +-3 deg",
+        trajectory=Trajectory(roll_amp_rad=float(_deg(3.0)), pitch_amp_rad=float(_deg(3.0))),
+        relief=Relief(boulders_per_m2=4.0, ripple_height_m=0.015, ripple_wavelength_m=0.3,
+                      ripple_azimuth_rad=_ALONG + 0.5, slope_change_rad=float(_deg(12.0)),
+                      slope_change_at_m=0.8, slope_change_length_m=1.0,
+                      slope_azimuth_rad=_ALONG, seed=3), **_F3,
+    ),
+]
+
+SCENARIOS: dict[str, Scenario] = {s.name: s for s in _FAMILY_1 + _FAMILY_2 + _FAMILY_3}
