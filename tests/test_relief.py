@@ -10,7 +10,7 @@ import pytest
 
 from companion.sim import SCENARIOS, SyntheticScene
 from companion.sim.relief import Relief
-from companion.sim.relief_scene import ReliefScene, make_scene
+from companion.sim.relief_scene import ReliefScene, make_scene, mean_plane_depth
 
 RELIEF = [name for name, sc in SCENARIOS.items() if sc.family == 3]
 
@@ -64,8 +64,8 @@ def test_every_pixel_sees_the_bed_point_its_ray_meets():
 
 
 def _polygon_mean(scene: ReliefScene, pose) -> float:
-    """Mean bed depth over the spots' quadrilateral by uniform points in it (another way
-    than the scene's Jacobian-weighted grid)."""
+    """The bed's least-squares plane over the spots' quadrilateral, by uniform points in
+    it (another way than the scene's Jacobian-weighted grid), below the camera."""
     R_nc = scene.R_cam_ned(pose).T
     quad = (pose.position + scene.laser_points(pose) @ R_nc.T)[:, :2]
     rng = np.random.default_rng(0)
@@ -78,14 +78,16 @@ def _polygon_mean(scene: ReliefScene, pose) -> float:
         cross = (b[0] - a[0]) * (pts[:, 1] - a[1]) - (b[1] - a[1]) * (pts[:, 0] - a[0])
         inside &= cross * turn >= 0
     pts = pts[inside]
-    return float(scene.bed_depth(pts[:, 0], pts[:, 1]).mean())
+    return mean_plane_depth(pts - pose.position[:2], scene.bed_depth(pts[:, 0], pts[:, 1]),
+                            np.ones(len(pts)))
 
 
 @pytest.mark.parametrize("name", ["relief_boulders", "relief_ripples_step",
                                   "relief_slope_change"])
 def test_the_truth_is_the_mean_bed_under_the_lasers(name):
-    """Altitude = camera to the bed's mean over the spots' quadrilateral (to 0.3 mm);
-    nadir = camera to the bed right below."""
+    """Altitude = camera to the bed's mean plane over the spots' quadrilateral (to
+    0.3 mm), which on a tilted flat bed is the plane (the flat scenes' truth) even with
+    roll and pitch; nadir = camera to the bed right below."""
     scene = make_scene(name)
     gaps = []
     for i in range(0, 300, 37):
@@ -96,7 +98,15 @@ def test_the_truth_is_the_mean_bed_under_the_lasers(name):
         below = scene.bed_depth(pose.position[:1], pose.position[1:2])[0]
         assert tr.nadir_m == pytest.approx(below - z, abs=1e-9)
         gaps.append(abs(tr.altitude_m - tr.nadir_m))
-    assert max(gaps) > 0.003  # the relief matters under the lasers
+    assert max(gaps) > 0.002  # the relief matters under the lasers
+
+
+def test_on_a_flat_bed_the_truth_is_the_plane_scene_s():
+    sc = dataclasses.replace(SCENARIOS["slope"], relief=Relief(),
+                             trajectory=SCENARIOS["wobble"].trajectory)
+    flat, plane = ReliefScene(sc), SyntheticScene(sc)
+    for i in range(0, 300, 50):
+        assert flat.truth(i).altitude_m == pytest.approx(plane.truth(i).altitude_m, abs=1e-9)
 
 
 def test_a_laser_spot_on_a_boulder_is_drawn_at_its_true_pixel():
@@ -131,3 +141,30 @@ def test_a_laser_spot_on_a_boulder_is_drawn_at_its_true_pixel():
         if found >= 3:
             break
     assert found >= 3
+
+
+def test_a_spot_on_a_boulder_of_a_steep_bed_is_the_one_left_out():
+    """On a 25 deg bed the four depths spread by 7 cm: the median rule would drop a good
+    spot (the deepest) and keep the one 4 cm up a boulder; the last plane tells them
+    apart, and the plane through the other three is the bed's."""
+    from companion.config import load_config
+    from companion.vision.camera import CameraModel, LaserParams
+    from companion.vision.laser_triangulation import LaserAltimeter, fit_plane, spot_points
+
+    config = load_config(None)
+    lasers = LaserParams()
+    alt = LaserAltimeter(config.altimeter, CameraModel(config.camera), lasers)
+    origins = np.asarray(lasers.origins_m, float)
+    bed = np.array([np.tan(np.radians(25.0)), 0.05, 0.8])  # Z = a X + b Y + c
+    depth = bed[2] + bed[0] * origins[:, 0] + bed[1] * origins[:, 1]  # parallel rays
+    depth[1] -= 0.04  # spot 1 is 4 cm up a boulder
+    idx = [0, 1, 2, 3]
+    assert alt._reject_outliers(idx, depth.tolist()) != idx  # no last plane: a good one goes
+    alt._prior = bed + np.array([0.0, 0.0, 0.01])  # last frame's plane, 1 cm off
+    kept = alt._reject_outliers(idx, depth.tolist())
+    assert kept == idx
+    points = spot_points(depth, origins, np.zeros((4, 2)))
+    odd = alt._odd_spot(kept, points, depth.tolist())
+    assert odd == 1
+    plane, rms = fit_plane(points[[0, 2, 3]])
+    np.testing.assert_allclose(plane, bed, atol=1e-12)

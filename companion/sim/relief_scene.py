@@ -9,9 +9,10 @@ and blend). The lamps' light is render.py's times ``cos i / cos i_plane (s_plane
 and the water's extra attenuation over ``2 (s - s_plane) |d|``. The rope and its bands
 are draped (their outline points raised to the bed), the laser spots are where each laser
 ray meets the bed (the same Newton). Truth: ``altitude_m`` is the vertical distance from
-the camera to the mean bed depth over the quadrilateral of the four laser spots (area
-mean, 12 x 12 samples weighted by the bilinear map's Jacobian), ``nadir_m`` the vertical
-distance to the bed right below the camera, ``slope_rad`` the large-scale slope there.
+the camera to the bed's mean plane over the laser footprint (the area-weighted
+least-squares plane over the quadrilateral of the four spots, 12 x 12 samples weighted by
+the bilinear map's Jacobian: level, it is the area-mean depth; on a flat bed, the plane),
+``nadir_m`` to the bed right below the camera, ``slope_rad`` the large-scale slope there.
 """
 
 from __future__ import annotations
@@ -28,6 +29,14 @@ from companion.sim.trajectory import Pose, VehicleMotion
 
 NEWTON_STEPS = 4  # per pixel: 3 at half resolution, 1 at full
 QUAD_SAMPLES = 12  # per side of the laser footprint's area mean
+
+
+def mean_plane_depth(xy: np.ndarray, depth: np.ndarray, weights: np.ndarray) -> float:
+    """Weighted least-squares plane ``depth = c + a x + b y`` through samples at
+    horizontal offsets ``xy`` (N, 2) from the camera: its ``c``."""
+    A = np.column_stack((np.ones(len(xy)), xy)) * np.sqrt(weights)[:, None]
+    coef, *_ = np.linalg.lstsq(A, depth * np.sqrt(weights), rcond=None)
+    return float(coef[0])
 
 
 class ReliefScene(SyntheticScene):
@@ -90,7 +99,9 @@ class ReliefScene(SyntheticScene):
         return np.array(out)
 
     def footprint_depth(self, pose: Pose) -> float:
-        """Mean bed depth (NED) over the quadrilateral of the four laser spots."""
+        """Depth (NED) below the camera of the bed's mean plane over the laser footprint:
+        the area-weighted least-squares plane of the bed over the quadrilateral of the
+        four spots (through its centroid at the area-mean depth), at the camera's x, y."""
         R_nc = self.R_cam_ned(pose).T
         p = (pose.position + self.laser_points(pose) @ R_nc.T)[:, :2]
         g = (np.arange(QUAD_SAMPLES) + 0.5) / QUAD_SAMPLES
@@ -99,7 +110,8 @@ class ReliefScene(SyntheticScene):
         du = (1 - v) * (p[1] - p[0]) + v * (p[2] - p[3])
         dv = (1 - u) * (p[3] - p[0]) + u * (p[2] - p[1])
         jac = np.abs(du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0])
-        return float(np.sum(jac * self.bed_depth(pts[:, 0], pts[:, 1])) / np.sum(jac))
+        return mean_plane_depth(pts - pose.position[:2], self.bed_depth(pts[:, 0], pts[:, 1]),
+                                jac)
 
     def truth(self, index: int) -> Truth:
         tr = super().truth(index)

@@ -386,6 +386,7 @@ class LaserAltimeter:
         self.tilt = TiltFilter(params.tilt_gradient_noise, params.tilt_noise_window,
                                TILT_MAX_GAP_S)
         self.tilt_noise = ConsecutiveNoise(params.tilt_noise_window)  # unfiltered planes'
+        self._prior: np.ndarray | None = None  # the last frame's plane, for _odd_spot
 
     def _trajectory_mask(self) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
         """255 where a spot can be: within the gate (+ the centroid window) of a trajectory.
@@ -423,6 +424,7 @@ class LaserAltimeter:
 
     def reset(self) -> None:
         self._last = [None] * self.n_lasers
+        self._prior = None
         self.tilt.reset()
         self.tilt_noise.reset()
 
@@ -540,13 +542,23 @@ class LaserAltimeter:
         return spots, xy
 
     def _reject_outliers(self, idx: list[int], depth: list[float]) -> list[int]:
-        """Drop spots whose depth disagrees with the median (a glint, a fish, an edge)."""
+        """Drop spots whose depth disagrees with the median (a glint, a fish, an edge):
+        their depth less the last frame's plane's there, when there is one (a sloping
+        bed spreads the spots' depths; issue 32), else their depth."""
         p = self.params
         if len(idx) < 3:
             return idx
         med = few_median([depth[j] for j in idx])
         bound = p.depth_outlier_rel * med + p.depth_outlier_abs_m
-        return [j for j in idx if abs(depth[j] - med) <= bound]
+        res = self._prior_residuals(self._spot_points(idx, depth)) \
+            if self._prior is not None else [depth[j] for j in idx]
+        mid = few_median(res)
+        return [j for j, r in zip(idx, res, strict=True) if abs(r - mid) <= bound]
+
+    def _prior_residuals(self, points: np.ndarray) -> list[float]:
+        """Depths of ``points`` (camera frame) less the last frame's plane's there."""
+        a, b, c = self._prior.tolist()
+        return [z - a * x - b * y - c for x, y, z in points.tolist()]
 
     def update(self, image_bgr: np.ndarray, attitude: Attitude | None = None,
                t: float | None = None) -> AltimeterFix:
@@ -559,17 +571,19 @@ class LaserAltimeter:
         idx = self._reject_outliers([j for j, z in enumerate(depth) if z > 0], depth)
         if not idx:
             self._last = [None] * self.n_lasers
+            self._prior = None
             self.tilt_noise.forget_last()
             return AltimeterFix(ok=False, spots_px=spots_px)
 
         down = self._down_cam(attitude)
         rms, area_z = 0.0, float("nan")
         points = self._spot_points(idx, depth)
+        relief = -1  # a spot left out as lying on relief, still tracked
         if len(idx) >= 3:
             plane, rms = fit_plane(points)
             if len(idx) == 4 and rms > p.plane_residual_m:
-                med = few_median([depth[j] for j in idx])
-                idx.remove(max(idx, key=lambda j: abs(depth[j] - med)))
+                relief = self._odd_spot(idx, points, depth)
+                idx.remove(relief)
                 points = self._spot_points(idx, depth)
                 plane, rms = fit_plane(points)
             area_z = area_law_depth(xy[idx], self.origins[idx], self.slopes[idx],
@@ -594,8 +608,11 @@ class LaserAltimeter:
         else:
             slope, slope_dir = plane_slope(plane, down)
         altitude = plane_altitude(plane, down)
-        # Track only the spots kept; a rejected or missing one is searched globally next time.
-        self._last = [spots_px[j] if j in idx else None for j in range(self.n_lasers)]
+        # Track only the spots kept (and one on relief); a rejected or missing one is
+        # searched globally next time.
+        self._last = [spots_px[j] if j in idx or j == relief else None
+                      for j in range(self.n_lasers)]
+        self._prior = plane if tilt_known else None
         contrast = min(spots[j][2] for j in idx)
         a, b, c = plane.tolist()
         quality = self._quality(len(idx), rms, area_z, c, contrast)
@@ -606,6 +623,20 @@ class LaserAltimeter:
             slope_rad=slope, slope_dir_rad=slope_dir, area_altitude_m=area_z,
             spots_px=spots_px,
         )
+
+    def _odd_spot(self, idx: list[int], points: np.ndarray, depth: list[float]) -> int:
+        """The spot of four that leaves the bed's plane: the farthest from the last
+        frame's plane moved to this frame's spots (shifted by the median residual), else
+        (no last plane) the farthest from the median depth.
+
+        Four spots' least-squares residuals are all of one size (a plane through four
+        points has one degree of freedom left, the twist), so they cannot tell which spot
+        is off; the last plane can: the bed's plane moves little in a frame, a spot
+        climbing a boulder by its height."""
+        res = self._prior_residuals(points) if self._prior is not None else \
+            [depth[j] for j in idx]
+        mid = few_median(res)
+        return idx[max(range(len(idx)), key=lambda i: abs(res[i] - mid))]
 
     def _filtered_plane(self, plane: np.ndarray | None, points: np.ndarray,
                         attitude: Attitude, t: float) -> np.ndarray | None:
