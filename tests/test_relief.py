@@ -168,3 +168,21 @@ def test_a_spot_on_a_boulder_of_a_steep_bed_is_the_one_left_out():
     assert odd == 1
     plane, rms = fit_plane(points[[0, 2, 3]])
     np.testing.assert_allclose(plane, bed, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["relief_boulders", "relief_slope_change"])
+def test_the_estimates_hold_on_relief(name):
+    """The pipeline over 150 frames of a relief scene, against the defined truth: the
+    fused altitude within 5 mm RMS, no frame-to-frame jump of its error above 2 cm, the
+    fused velocity at most half the best peer's (the peers given the true mean altitude)."""
+    from companion.bench.report import metrics
+    from companion.bench.run import run_scenario
+
+    run = run_scenario(name, 150)
+    m = metrics(run)
+    assert m.altitude_rmse <= 0.005
+    err = run.array("ours", "altitude_m") - run.array("truth", "altitude_m")
+    ok = run.array("ours", "altitude_ok").astype(bool)
+    assert np.abs(np.diff(err[ok])).max() <= 0.02
+    best = min(v.rmse for k, v in m.velocity.items() if k not in ("ours", "tokens", "rate"))
+    assert m.velocity["ours"].rmse <= 0.5 * best

@@ -10,9 +10,9 @@ Truth conventions: velocities ``u, v, w`` are the camera's (= body origin's) FRD
 ``altitude_m`` is the vertical distance from the camera to the seabed plane; the line
 errors are measured in the vehicle's level (yaw-only) frame from the point vertically below
 the camera (so roll and pitch do not change them), DESIGN.md signs, NaN unless
-``line_visible``. Modules: texture, seabeds (periodic world textures), world (plane, line
-path), trajectory (closed-form pose), perturb, codec (image formation, H.264), render (the
-scene), scenarios (two families), dataset (video + config.toml + truth.csv).
+``line_visible``; over relief ``altitude_m`` is to the bed's mean plane under the lasers.
+Modules: texture, seabeds, world, relief, trajectory, perturb, codec, render, relief_scene
+(ray cast), scenarios (three families), dataset (video + config.toml + truth.csv).
 """
 
 from companion.sim.dataset import write_dataset
