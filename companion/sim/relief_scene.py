@@ -116,7 +116,7 @@ class ReliefScene(SyntheticScene):
     def truth(self, index: int) -> Truth:
         tr = super().truth(index)
         pose = self.motion.pose(tr.t)
-        x, y, z = pose.position
+        x, y, z = pose.position.tolist()
         _, gx, gy = self.relief._large(np.array([x]), np.array([y]))
         gn, ge = self.scenario.seabed.gradient
         slope = float(np.arctan(np.hypot(gn - gx[0], ge - gy[0])))
