@@ -11,11 +11,13 @@ such files, shipped in ``companion/sim/worlds``.
 
 from __future__ import annotations
 
+import importlib.util
 import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from companion.sim.scenarios import EXTRA
 from companion.sim.seabeds import PHOTO_TEXEL_M
 from companion.sim.sitl_world import (
     DEFAULT_TRACK,
@@ -132,6 +134,15 @@ def _track(t: _Table, start: tuple[float, float], default: Track | None = None) 
     return Track(pieces, t.pair("start_m", start), t.number("heading_deg", 0.0))
 
 
+def _texture(bed: _Table) -> str:
+    """A texture of companion.sim.seabeds; a photograph needs scikit-image installed."""
+    kind = bed.text("texture", "sand", TEXTURES)
+    if kind.startswith("photo:") and importlib.util.find_spec("skimage") is None:
+        raise bed.fail("texture", f"{kind!r} needs scikit-image: pip install "
+                       f"'rov-vision-companion[{EXTRA}]'")
+    return kind
+
+
 def _interval(t: _Table, key: str, item: Any, i: int) -> tuple[float, float]:
     if not (isinstance(item, list) and len(item) == 2 and all(
             isinstance(x, int | float) and not isinstance(x, bool) for x in item)
@@ -198,7 +209,7 @@ def parse_world(data: dict, file: str, name: str) -> World:
         top.text("name", name), top.text("description", ""),
         seabed_depth_m=bed.number("depth_m", SURFACE_DEPTH_M, above=0.0),
         slope_deg=bed.number("slope_deg", 0.0, lo=-45.0, hi=45.0),
-        texture=bed.text("texture", "sand", TEXTURES),
+        texture=_texture(bed),
         clouds=tuple(_cloud(c) for c in top.tables("clouds")),
         track=track,
         buried=tuple(_interval(line, "buried", b, i) for i, b in enumerate(buried)),
