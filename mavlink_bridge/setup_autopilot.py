@@ -6,7 +6,7 @@ odometry on MAVLink (VISO_TYPE=1, VISO_DELAY_MS = pipeline latency) and EKF3 sou
 without GPS for the companion's message set (``--messages``): ``position`` (default; the
 integrated position and the velocity: EK3_SRC1_POSXY=6, VELXY=6) or ``odometry`` (body
 odometry: POSXY=0, VELXY=6); POSZ=1, VELZ=0, YAW=1; GUIDED's velocity loop for the follower
-(PSC_VELXY_FF, PSC_VELXY_I: :data:`VELOCITY_LOOP`). It prints ``NAME old → new``, asks
+(PSC_VELXY_FF, _I, PSC_POSXY_P: :func:`velocity_loop`). It prints ``NAME old → new``, asks
 unless --yes, first saves the old values (``--save``, the .parm file ``--restore`` reads),
 verifies each write by its PARAM_VALUE; ``--reboot`` then reboots the autopilot when a
 change needs it and waits for it. ``--signing KEYFILE [--config FILE]`` instead installs
@@ -47,6 +47,25 @@ OUR_SYSTEM, OUR_COMPONENT = 1, 197
 # cm/s) is that proportion for SITL's vectored BlueROV2 at ANGLE_MAX 45°; I 2 (was 0.5)
 # takes up the rest, near the deadband and while cruising (docs/follow.md "The sway").
 VELOCITY_LOOP = {"PSC_VELXY_FF": 4.0, "PSC_VELXY_I": 2.0}
+
+
+def velocity_loop(client: ParamClient, ff: float, i: float) -> dict[str, float]:
+    """PSC_VELXY_FF = ``ff`` and PSC_VELXY_I = ``i`` (each only if >= 0), and with a new FF
+    PSC_POSXY_P scaled so that the position loop keeps its stiffness.
+
+    In POSHOLD and GUIDED's position hold the velocity target is POSXY_P x the position
+    error and the feed-forward acts on it too: the acceleration per metre of error is
+    (VELXY_P + VELXY_FF) x POSXY_P, the damping VELXY_P alone. Kept at its value now, so a
+    second run changes nothing (SITL: 2.5 -> 1.39; unscaled, POSHOLD in a 0.2 m/s current
+    at ~450 ms of vision delay oscillated and ran away, 52 cm RMS, against 1.9 cm).
+    """
+    out = {k: v for k, v in (("PSC_VELXY_FF", ff), ("PSC_VELXY_I", i)) if v >= 0}
+    got = [client.read(n) for n in ("PSC_VELXY_P", "PSC_VELXY_FF", "PSC_POSXY_P")]
+    if ff >= 0 and all(g is not None for g in got):
+        (p, _), (ff_now, _), (pos_p, _) = got
+        if p + ff > 0:
+            out["PSC_POSXY_P"] = round(pos_p * (p + ff_now) / (p + ff), 3)
+    return out
 
 
 def _fmt(v: float) -> str:
@@ -128,7 +147,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                     help="the message set the companion sends ([mavlink]): EKF3 sources")
     ap.add_argument("--velxy-ff", type=float, default=VELOCITY_LOOP["PSC_VELXY_FF"],
                     help="PSC_VELXY_FF for GUIDED's velocity loop (the follower's sway and "
-                    "surge); 4 for a BlueROV2-like vectored frame; negative: left as it is")
+                    "surge; PSC_POSXY_P is scaled to keep the position loop's stiffness); 4 "
+                    "for a BlueROV2-like vectored frame; negative: left as it is")
     ap.add_argument("--velxy-i", type=float, default=VELOCITY_LOOP["PSC_VELXY_I"],
                     help="PSC_VELXY_I likewise (ArduSub's default 0.5); negative: left as it is")
     ap.add_argument("--reboot", action="store_true",
@@ -224,10 +244,9 @@ def reboot_autopilot(link: Link, target: tuple[int, int], wait_s: float) -> bool
 
 def _run(args: argparse.Namespace, client: ParamClient) -> tuple[int, bool]:
     """Exit status and whether a written parameter needs a reboot."""
-    loop = {k: v for k, v in (("PSC_VELXY_FF", args.velxy_ff), ("PSC_VELXY_I", args.velxy_i))
-            if v >= 0}
     want = read_parm(args.restore) if args.restore else wanted(
-        client, args.latency_ms, tuple(args.range_m), args.messages, loop)
+        client, args.latency_ms, tuple(args.range_m), args.messages,
+        velocity_loop(client, args.velxy_ff, args.velxy_i))
     current: dict[str, tuple[float, int]] = {}
     missing = []
     changes = []

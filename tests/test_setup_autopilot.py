@@ -19,7 +19,9 @@ TABLE = {
     "RNGFND1_MAX": [7.0, REAL32], "VISO_TYPE": [0, INT8], "EK3_SRC1_POSXY": [3, INT8],
     "EK3_SRC1_VELXY": [3, INT8], "EK3_SRC1_POSZ": [1, INT8], "EK3_SRC1_VELZ": [3, INT8],
     "EK3_SRC1_YAW": [1, INT8], "SYSID_THISMAV": [1, INT16],
-    "PSC_VELXY_FF": [0.0, REAL32], "PSC_VELXY_I": [0.5, REAL32],  # ArduSub's defaults
+    # SITL's sub.parm P 5 and POSXY_P 2.5, ArduSub's FF 0 and I 0.5
+    "PSC_VELXY_P": [5.0, REAL32], "PSC_VELXY_FF": [0.0, REAL32], "PSC_VELXY_I": [0.5, REAL32],
+    "PSC_POSXY_P": [2.5, REAL32],
 }
 FAST = ["--timeout", "0.3", "--retries", "2", "--wait", "5"]
 
@@ -47,7 +49,7 @@ def test_set_verify_restore_round_trip(tmp_path, autopilot, capsys):
     for line in ("RNGFND1_TYPE 0 → 10", "RNGFND1_MIN 0.2 → 0.25", "RNGFND1_MAX 7 → 2.5",
                  "VISO_TYPE 0 → 1", "EK3_SRC1_POSXY 3 → 6", "EK3_SRC1_VELXY 3 → 6",
                  "EK3_SRC1_VELZ 3 → 0", "RNGFND1_ORIENT 25 (unchanged)",
-                 "PSC_VELXY_FF 0 → 4", "PSC_VELXY_I 0.5 → 2"):
+                 "PSC_VELXY_FF 0 → 4", "PSC_VELXY_I 0.5 → 2", "PSC_POSXY_P 2.5 → 1.389"):
         assert line in out
     assert "Reboot the autopilot for these to take effect: RNGFND1_TYPE, VISO_TYPE" in out
     now = params()
@@ -57,10 +59,16 @@ def test_set_verify_restore_round_trip(tmp_path, autopilot, capsys):
         "EK3_SRC1_VELZ": 0}
     assert now["RNGFND1_MIN"][0] == pytest.approx(0.25) and now["RNGFND1_MAX"][0] == 2.5
     assert (now["PSC_VELXY_FF"][0], now["PSC_VELXY_I"][0]) == (4.0, 2.0)
+    # the position loop's stiffness (VELXY_P + FF) x POSXY_P kept: 5 x 2.5 = 9 x 1.389
+    assert (5.0 + 4.0) * now["PSC_POSXY_P"][0] == pytest.approx(5.0 * 2.5, rel=1e-3)
     assert "PSC_VELXY_FF" not in out.split("Reboot the autopilot")[1]  # live, no reboot
     old = read_parm(saved)
     assert old["RNGFND1_TYPE"] == 0 and old["RNGFND1_MAX"] == 7.0 and "VISO_DELAY_MS" not in old
-    assert (old["PSC_VELXY_FF"], old["PSC_VELXY_I"]) == (0.0, 0.5)
+    assert (old["PSC_VELXY_FF"], old["PSC_VELXY_I"], old["PSC_POSXY_P"]) == (0.0, 0.5, 2.5)
+    # a second run finds nothing to change (the scaling is from the values now)
+    rc = setup_autopilot.main(["--mavlink", conn, "--yes", "--latency-ms", "80",
+                               "--range-m", "0.25", "2.5", *FAST])
+    assert "PSC_POSXY_P 1.389 (unchanged)" in capsys.readouterr().out
     # PARAM_SET reused the param_type the autopilot reported
     sets = {m["fields"]["param_id"]: m["fields"]["param_type"] for m in peer.messages("PARAM_SET")}
     assert sets["RNGFND1_TYPE"] == INT8 and sets["RNGFND1_MIN"] == REAL32
@@ -80,10 +88,14 @@ def test_velocity_loop_values_given_or_left_alone(autopilot, capsys, tmp_path):
                                "--velxy-ff", "3.5", "--velxy-i", "-1", *FAST])
     out = capsys.readouterr().out
     assert rc == 2, out
-    assert "PSC_VELXY_FF 0 → 3.5 written" in out and "PSC_VELXY_I" not in out
+    assert "PSC_VELXY_FF 0 → 3.5 written" in out and "PSC_VELXY_I " not in out
     sets = [m["fields"]["param_id"] for m in peer.messages("PARAM_SET")]
     assert "PSC_VELXY_FF" in sets and "PSC_VELXY_I" not in sets
     assert params()["PSC_VELXY_FF"][0] == 3.5 and params()["PSC_VELXY_I"][0] == 0.5
+    assert params()["PSC_POSXY_P"][0] == pytest.approx(2.5 * 5.0 / 8.5, abs=1e-3)
+    setup_autopilot.main(["--mavlink", conn, "--yes", "--velxy-ff", "-1", "--velxy-i", "-1",
+                          *FAST])
+    assert "PSC_" not in capsys.readouterr().out  # negative: the loop left alone
 
 
 @pytest.mark.parametrize("answer", ["n\n", ""])  # "no", and no stdin at all (EOF)
