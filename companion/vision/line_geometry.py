@@ -150,6 +150,15 @@ class LineParams:
         0.5, "smallest fraction of a candidate line's centroid gaps that match the "
         "pattern's period (0 = no check)", lo=0.0, hi=1.0,
     )
+    regularity_min: float = param(
+        0.15, "smallest fraction of the grey profile's variance along a candidate line "
+        "in the confidence zone that lies at the pattern's period (a square wave of "
+        "patches a third of the period long: 0.68; 0 = no check)", lo=0.0, hi=1.0,
+    )
+    acquire_regularity_min: float = param(
+        0.4, "... on a whole-image search (first frame or after a reset), where the "
+        "continuity of the last fix does not help", lo=0.0, hi=1.0,
+    )
     acquire_candidates: int = param(
         5, "candidate lines of step G checked for rope support, best first", lo=1, hi=50,
     )
@@ -245,6 +254,7 @@ _NEXT_AXIS = np.roll(np.arange(8), -1)
 RIDGE_PATCH_FRAC = 0.8  # the ridge opening stays narrower than a patch, which it keeps
 ROPE_STEP_PX = 6.0  # spacing of the rope-support samples, full-resolution pixels
 STATS_DECIMATION = 4  # the statistics vary over a window of a few patch periods
+REGULARITY_STATIONS = 12  # grey samples per pattern period along a candidate line
 
 
 def local_stats(grey: np.ndarray, window_px: int) -> LocalStats:
@@ -556,6 +566,33 @@ def period_match(points: np.ndarray, line: Line, period_px: float, tol: float) -
     return np.count_nonzero(np.abs(gaps - k) <= tol) / gaps.size
 
 
+def band_regularity(profile: np.ndarray, t_px: np.ndarray, period_px: float) -> float:
+    """Fraction of a grey profile's variance at the pattern's period (added to step G).
+
+    ``profile`` (k S,) is the grey level sampled along a candidate line at abscissae
+    ``t_px``, ``S`` = :data:`REGULARITY_STATIONS` evenly spaced samples per period
+    ``period_px`` over ``k`` whole periods. Each period's mean is removed (the light's
+    changes along the line, caustics' broad cells); what is left is projected on the
+    fundamental ``exp(2 pi i t / period_px)``: ``2 |sum g e^(-i phi)|^2 / (k S sum g^2)``.
+    White patches of a third of the period on the dark rope make a square wave whose
+    fundamental holds 68 % of its variance (blur moves the rest of it there); stones,
+    pebbles or cracks that line up by chance spread theirs over all frequencies. 0
+    without variance.
+    """
+    k = len(profile) // REGULARITY_STATIONS
+    if k < 1:
+        return 0.0
+    m = k * REGULARITY_STATIONS
+    g = profile[:m].reshape(k, REGULARITY_STATIONS)
+    g = (g - g.mean(axis=1, keepdims=True)).ravel()
+    power = float(g @ g)
+    if power <= 1e-9:
+        return 0.0
+    phi = (2.0 * np.pi / period_px) * t_px[:m]
+    c, s_ = float(g @ np.cos(phi)), float(g @ np.sin(phi))
+    return 2.0 * (c * c + s_ * s_) / (m * power)
+
+
 def clip_to_frame(line: Line, width: float, height: float) -> tuple[np.ndarray, np.ndarray] | None:
     """End points of the visible stretch: the line clipped by the frame rectangle."""
     c = line.c.tolist()
@@ -660,6 +697,8 @@ class LineDetector:
 
         side_px = p.patch_width_m * px_per_m
         period_px = p.patch_period_m * px_per_m / s  # full-resolution pixels
+        regularity_min = p.regularity_min if self.zone is not None else \
+            p.acquire_regularity_min
         for flags in self._confidence_zone(pts, axes):  # G
             raw = fit_line(pts[flags])  # H
             if raw is None:
@@ -673,7 +712,9 @@ class LineDetector:
                 continue
             rope, support = self._rope_points(grey, stats, raw, side_px)
             used = np.vstack((pts[flags], rope))
-            if support >= p.rope_support_min and span(used, raw) >= p.min_span * cam.height:
+            if support >= p.rope_support_min and span(used, raw) >= p.min_span * cam.height \
+                    and self._regularity(grey, raw, used, period_px, side_px / s) \
+                    >= regularity_min:
                 break
         else:
             found = self._follow_rope(grey, stats, pts, side_px, period_px)
@@ -755,6 +796,8 @@ class LineDetector:
         used = np.vstack((pts[flags], rope))
         if span(used, raw) < p.min_span * self.camera.params.height:
             return None
+        if self._regularity(grey, raw, used, period_px, side_px / p.scale) < p.regularity_min:
+            return None
         return flags, used
 
     def _rope_points(self, grey: np.ndarray, stats: LocalStats, line: Line, side_px: float
@@ -782,6 +825,35 @@ class LineDetector:
             return np.empty((0, 2)), 0.0
         rope = rope[fit.distance(rope) <= p.acquire_tol_px]
         return rope, len(rope) / stations
+
+    def _regularity(self, grey: np.ndarray, line: Line, used: np.ndarray,
+                    period_px: float, width_px: float) -> float:
+        """:func:`band_regularity` of the grey image along ``line`` (undistorted
+        full-resolution pixels) over the whole periods the points ``used`` cover, each
+        station the mean of three samples across the rope (its centre and a quarter of
+        ``width_px`` to either side)."""
+        cam = self.camera.params
+        ends = clip_to_frame(line, cam.width, cam.height)
+        if ends is None:
+            return 0.0
+        t = (used - line.c) @ line.d
+        lo, hi = (ends[0] - line.c) @ line.d, (ends[1] - line.c) @ line.d
+        lo, hi = max(float(t.min()) - 0.5 * period_px, min(lo, hi)), \
+            min(float(t.max()) + 0.5 * period_px, max(lo, hi))
+        k = math.floor((hi - lo) / period_px)
+        if k < 1:
+            return 0.0
+        m = REGULARITY_STATIONS * k
+        ts = 0.5 * (lo + hi) + period_px * (np.arange(m) + 0.5 - 0.5 * m) / REGULARITY_STATIONS
+        q = 0.25 * width_px
+        across = np.array((-q, 0.0, q))
+        und = (line.c + ts[:, None] * line.d)[:, None, :] + across[None, :, None] * line.normal
+        ws = (self._distorted(und.reshape(-1, 2)) + 0.5) * self.params.scale - 0.5
+        h, w = grey.shape
+        x = np.clip(np.rint(ws[:, 0]), 0, w - 1).astype(np.intp)
+        y = np.clip(np.rint(ws[:, 1]), 0, h - 1).astype(np.intp)
+        g = grey[y, x].astype(np.float32).reshape(m, 3).mean(axis=1)
+        return band_regularity(g, ts, period_px)
 
     def _undistorted(self, px: np.ndarray) -> np.ndarray:
         """Real (distorted) full-resolution pixels to undistorted pixels."""
