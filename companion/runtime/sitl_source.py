@@ -21,7 +21,6 @@ import math
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +29,8 @@ from companion.runtime.service_params import ServiceParams
 from companion.runtime.sources import SourceError
 from companion.sim.render import Truth
 from companion.sim.sitl_scene import SitlScene
-from companion.sim.sitl_world import WORLDS, Anchor, PositionSmoother, SimPose, moved, sim_pose
+from companion.sim.sitl_world import Anchor, PositionSmoother, SimPose, moved, sim_pose
+from companion.sim.world_file import WorldFileError, world_of
 from companion.types import Estimate, LocalPosition, SimState
 from companion.vision.camera import CameraParams, LaserParams
 
@@ -43,7 +43,8 @@ BUSY_SMOOTHING = 0.1  # weight of the newest frame in the average render time
 CSV_COLUMNS = (
     "time_s,north_m,east_m,depth_m,yaw_rad,u_mps,v_mps,vn_mps,ve_mps,altitude_m,in_cloud,"
     "line_visible,speed_ok,est_u_mps,est_v_mps,altitude_ok,est_altitude_m,reset_counter,"
-    "ekf_north_m,ekf_east_m,ekf_down_m,ekf_vn_mps,ekf_ve_mps,ekf_vd_mps"
+    "ekf_north_m,ekf_east_m,ekf_down_m,ekf_vn_mps,ekf_ve_mps,ekf_vd_mps,"
+    "line_offset_m,est_line_ok,est_line_offset_m"
 ).split(",")
 
 
@@ -59,14 +60,15 @@ class SitlSource:
                  service: ServiceParams, sim_state: Callable[[], SimState | None],
                  csv_path: Path | None = None) -> None:
         world = spec.partition(":")[2] or "default"
-        if world not in WORLDS:
-            raise SourceError(f"sitl:{world}: unknown world; known: {', '.join(WORLDS)}")
+        try:
+            self.world = world_of(world)
+        except WorldFileError as e:
+            raise SourceError(str(e)) from None
         self.name = f"sitl:{world}"
         self.fps = camera.fps  # the rate it delivers: the configured one, or paced
         self.configured_fps = camera.fps
         self.finished = False
         self.last_t = self.last_t_camera = 0.0
-        self.world = WORLDS[world]
         self._sim_state = sim_state
         self._scene = SitlScene(self.world, Anchor(0.0, 0.0, 0.0), camera, lasers)
         self.anchor: Anchor | None = None
@@ -87,10 +89,7 @@ class SitlSource:
 
     def _anchor(self, state: SimState) -> None:
         self.anchor = Anchor.at(state)
-        scene = self._scene
-        scene.anchor = self.anchor
-        scene.scenario = replace(scene.scenario, path=self.world.line(self.anchor),
-                                 seabed=self.world.seabed(self.anchor))
+        self._scene.anchor_at(self.anchor)
         log.info("world %s anchored at lat %.7f lon %.7f heading %.1f deg", self.world.name,
                  self.anchor.lat_deg, self.anchor.lon_deg, math.degrees(self.anchor.heading_rad))
 
@@ -171,7 +170,8 @@ class SitlSource:
         e = (ekf.x, ekf.y, ekf.z, ekf.vx, ekf.vy, ekf.vz) if ekf is not None else (nan,) * 6
         row = [t, *p.position, p.yaw, pose.uvw[0], pose.uvw[1], vn, ve, p.altitude_m,
                int(not truth.image_usable), int(truth.line_visible), int(est.speed_ok),
-               est.u, est.v, int(est.altitude_ok), est.altitude_m, est.reset_counter, *e]
+               est.u, est.v, int(est.altitude_ok), est.altitude_m, est.reset_counter, *e,
+               truth.line_offset_m, int(est.line_ok), est.line_offset_m]
         self._writer.writerow([f"{x:.5f}" if isinstance(x, float) else x for x in row])
 
     def close_log(self) -> None:
