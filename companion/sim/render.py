@@ -333,6 +333,8 @@ class SyntheticScene:
         factor = self._lighting(pose, t, perturb.water_tint(pose.altitude_m) * lamp * (1 - veil))
         img = cv2.multiply(albedo, factor, dtype=cv2.CV_32F)
         self._draw_line(img, factor, pose)
+        if self.scenario.features:
+            features.draw(img, factor, self._feature_view(pose), self.scenario.features)
         if veil > 0:
             img = cv2.add(img, (*(np.asarray(pt.haze_bgr) * veil * lamp), 0.0))
         if pt.blur_px > 0:

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from companion.sim.features import Feature
 from companion.sim.trajectory import Trajectory
 from companion.sim.world import LinePath, Seabed
 from companion.vision.camera import CameraParams, LaserParams
@@ -86,6 +87,9 @@ class Scenario:
     # stones), "fine_sand" (low texture) or "photo:NAME" (a scikit-image photograph).
     texture: str = "sand"
     family: int = 1
+    # Other lines and line-like clutter on the bed (companion.sim.features), drawn over
+    # the line; the truth is the line's (``path``) alone.
+    features: tuple[Feature, ...] = ()
 
     @property
     def roll_pitch(self) -> bool:
@@ -383,3 +387,71 @@ _FAMILY_2 = [
 ]
 
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in _FAMILY_1 + _FAMILY_2}
+
+# --- Clutter (issues 32 and 33): no line where there is none ------------------------------
+# Second family (unseen scenes). A rope without the pattern, a crack and a pipe's shadow
+# beside the line, the vehicle drifting over each with the line out of view (gravel_drift's
+# excursions, one of them onto the clutter); a dense gravel bed with the line out of view;
+# a second patterned line crossing ours at 45 and 90 degrees while the vehicle keeps to
+# ours (the truth is always our line's).
+
+from companion.sim.clutter import ParallelPath, crossing  # noqa: E402
+from companion.sim.features import Rope, Stripe  # noqa: E402
+
+_LINE = LinePath()
+_CLUTTER = [
+    Scenario(
+        "plain_rope",
+        "a second rope, as dark as ours but without the bands, 0.5 m to starboard; the "
+        "vehicle drifts over it (the line out of view) and away to port",
+        n_frames=450,
+        trajectory=Trajectory(excursions=((1.5, 6.0, 0.65), (8.5, 13.0, -0.9))),
+        features=(Rope(ParallelPath(_LINE, 0.5), patterned=False, ends=False),),
+        **_F2,
+    ),
+    Scenario(
+        "crack",
+        "a crack meandering 0.4 m to port (2.5 cm wide, the bed darkened to 0.3, soft "
+        "edges); the vehicle drifts over it and away to starboard",
+        n_frames=450,
+        trajectory=Trajectory(excursions=((1.5, 6.0, -0.55), (8.5, 13.0, 0.9))),
+        features=(Stripe(ParallelPath(LinePath(amplitudes_m=(0.25, 0.06),
+                                               wavelengths_m=(7.0, 1.6),
+                                               phases_rad=(0.0, 2.0)), -0.4),
+                         width_m=0.025, shade=0.3, soft_m=0.004, ends=False),),
+        **_F2,
+    ),
+    Scenario(
+        "pipe_shadow",
+        "the soft shadow of a pipe (12 cm wide, the light halved) 0.45 m to starboard; the "
+        "vehicle drifts over it and away to port",
+        n_frames=450,
+        trajectory=Trajectory(excursions=((1.5, 6.0, 0.6), (8.5, 13.0, -0.9))),
+        features=(Stripe(ParallelPath(_LINE, 0.45), width_m=0.12, shade=0.5, soft_m=0.02,
+                         ends=False),),
+        **_F2,
+    ),
+    Scenario(
+        "gravel_offline",
+        "off the line over dense gravel (scikit-image's photograph: pale stones packed "
+        "with dark gaps) for two stretches, a third of the frames without the line",
+        n_frames=450,
+        trajectory=Trajectory(excursions=((1.5, 6.0, 0.9), (8.5, 13.0, -0.9))),
+        texture="photo:gravel", **_F2,
+    ),
+    Scenario(
+        "crossing_45",
+        "a second patterned line crossing ours at 45 deg, 1.1 m along it, and another "
+        "from the other side 2.45 m along; the vehicle keeps to ours",
+        features=(Rope(crossing(_LINE, 1.1, 45.0)), Rope(crossing(_LINE, 2.45, -45.0))),
+        **_F2,
+    ),
+    Scenario(
+        "crossing_90",
+        "second patterned lines crossing ours at right angles, 1.1 and 2.45 m along it; "
+        "the vehicle keeps to ours",
+        features=(Rope(crossing(_LINE, 1.1, 90.0)), Rope(crossing(_LINE, 2.45, 90.0))),
+        **_F2,
+    ),
+]
+SCENARIOS.update({s.name: s for s in _CLUTTER})

@@ -151,13 +151,18 @@ class LineParams:
         "pattern's period (0 = no check)", lo=0.0, hi=1.0,
     )
     regularity_min: float = param(
-        0.15, "smallest fraction of the grey profile's variance along a candidate line "
+        0.3, "smallest fraction of the grey profile's variance along a candidate line "
         "in the confidence zone that lies at the pattern's period (a square wave of "
         "patches a third of the period long: 0.68; 0 = no check)", lo=0.0, hi=1.0,
     )
     acquire_regularity_min: float = param(
-        0.4, "... on a whole-image search (first frame or after a reset), where the "
+        0.6, "... on a whole-image search (first frame or after a reset), where the "
         "continuity of the last fix does not help", lo=0.0, hi=1.0,
+    )
+    zone_turn_max_deg: float = param(
+        40.0, "largest angle between a candidate line in the confidence zone and the last "
+        "fix (step G): a line crossing ours, or clutter beside it, is not taken for it",
+        lo=0.0, hi=90.0,
     )
     acquire_candidates: int = param(
         5, "candidate lines of step G checked for rope support, best first", lo=1, hi=50,
@@ -699,9 +704,11 @@ class LineDetector:
         period_px = p.patch_period_m * px_per_m / s  # full-resolution pixels
         regularity_min = p.regularity_min if self.zone is not None else \
             p.acquire_regularity_min
+        turn_cos = math.cos(math.radians(p.zone_turn_max_deg))
         for flags in self._confidence_zone(pts, axes):  # G
             raw = fit_line(pts[flags])  # H
-            if raw is None:
+            if raw is None or self.zone is not None and abs(float(raw.d @ self.zone.d)) \
+                    < turn_cos:
                 continue
             keep = reject_outliers(pts[flags], raw, p.acquire_tol_px)
             idx = np.flatnonzero(flags)
