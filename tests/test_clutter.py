@@ -44,7 +44,7 @@ def test_band_regularity_of_the_pattern_and_of_chance():
     assert band_regularity(np.full(len(t), 100.0), t, PERIOD_PX) == 0.0
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def scene_run(name: str, n_frames: int) -> dict[str, np.ndarray]:
     """The pipeline over the first frames of a bench scene: truth and estimate per frame."""
     from companion.bench.run import scenario_config
