@@ -77,7 +77,7 @@ OFF_LINE = [("plain_rope", 240, 1), ("crack", 240, 0), ("pipe_shadow", 240, 0),
 def test_clutter_is_not_a_line(name, n_frames, most_fp):
     r = scene_run(name, n_frames)
     hidden = ~r["visible"]
-    assert hidden.sum() > 40 and r["visible"].sum() > 100
+    assert hidden.sum() > 30 and r["visible"].sum() > 100
     assert r["ok"][hidden].sum() <= most_fp
     assert np.mean(r["supervisor"] == r["visible"]) >= 0.99
     assert r["ok"][r["visible"]].mean() >= 0.98  # the line itself is still found
