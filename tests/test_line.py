@@ -290,9 +290,11 @@ def _paint(w: World, p0: np.ndarray, a: float, b: float, colour: tuple) -> None:
 def test_detector_follows_the_rope_along_the_last_fix():
     """Step G on the last fix: a frame whose zone keeps a single patch (caustics dim the
     others below the threshold or merge them with the lit seabed) is still reported, from
-    the rope along the last fix; not without a last fix, nor where no rope runs along it.
-    Elsewhere in the frame a rope stub with a patch (an on-rope speckle out of the zone)."""
-    rope, band = (30, 28, 12), (235, 230, 110)
+    the rope along the last fix; not without a last fix, nor where no rope runs along it,
+    nor along a rope whose bands are gone (a second rope without the pattern: no band
+    regularity). Elsewhere in the frame a rope stub with a patch (an on-rope speckle out
+    of the zone)."""
+    rope, band, dim = (30, 28, 12), (235, 230, 110), (65, 63, 28)
     w = World(angle=0.15, lateral=0.04, seed=4)
     nrm = np.array([-w.d[1], w.d[0]])
     det = LineDetector(LineParams(), CAM)
@@ -301,8 +303,14 @@ def test_detector_follows_the_rope_along_the_last_fix():
     pos = np.array([0.06, 0.0])
     one = copy.copy(w)
     one.img = w.img.copy()
-    _paint(one, w.p0, -3.0, 3.0, rope)  # the patches gone but one
+    _paint(one, w.p0, -3.0, 3.0, rope)  # the patches dimmed below the seabed's grey but one
+    for t in np.arange(-3.0, 3.0, 0.09):
+        _paint(one, w.p0, t - 0.015, t + 0.015, dim)
     _paint(one, w.p0, 0.045, 0.075, band)
+    plain = copy.copy(w)  # the bands gone but one
+    plain.img = w.img.copy()
+    _paint(plain, w.p0, -3.0, 3.0, rope)
+    _paint(plain, w.p0, 0.045, 0.075, band)
     gone = World(angle=0.15, lateral=1.5, seed=4)  # the line out of view
     for world_, lateral in ((one, 0.22), (gone, 0.22), (gone, -0.2)):
         _paint(world_, w.p0 + lateral * nrm, -0.1, 0.2, rope)
@@ -314,6 +322,7 @@ def test_detector_follows_the_rope_along_the_last_fix():
     assert abs(fix.offset_m - off) < 0.004 and np.degrees(abs(fix.angle_rad - ang)) < 0.6
     assert not LineDetector(LineParams(), CAM).update(img, 0.8).ok  # no last fix
     assert not copy.deepcopy(det).update(gone.render(pos, 0.8, seed=5), 0.8).ok
+    assert not copy.deepcopy(det).update(plain.render(pos, 0.8, seed=5), 0.8).ok
 
 
 # --- acceptance on the synthetic scene ----------------------------------------------------
