@@ -64,6 +64,9 @@ class LineFix:
     # (body x, level seabed, m) its last pattern patch lies; inf while it runs on out of
     # the frame (a bend's corner or the line's end not yet in view).
     end_ahead_m: float = float("inf")
+    # the middle of the patches in view (body x, y, level seabed, m): which way from a
+    # corner its new leg runs, the line's angle alone being ambiguous across the bow
+    middle_m: tuple[float, float] = (float("nan"), float("nan"))
 
 
 @dataclass(frozen=True)
@@ -170,6 +173,7 @@ class FollowInput:
     heading_rad: float = float("nan")  # autopilot yaw (ATTITUDE), NaN if unknown
     yaw_rate_rps: float = float("nan")  # autopilot body yaw rate r, NaN if unknown
     line_end_ahead_m: float = float("inf")  # LineFix.end_ahead_m
+    line_middle_m: tuple[float, float] = (float("nan"), float("nan"))  # LineFix.middle_m
 
 
 @dataclass(frozen=True)
@@ -184,6 +188,9 @@ class FollowCommand:
     w: float = 0.0  # heave target, m/s, positive down
     yaw_rate_rps: float = 0.0  # positive clockwise from above
     heading_rad: float = float("nan")  # heading to hold (in "hold"), NaN if unknown
+    # what the pilot is told while following ("gap ahead, going on along the line"): the
+    # bridge sends "follow: <notice>" once each time it changes; "" = nothing to tell
+    notice: str = ""
 
 
 @dataclass(frozen=True)

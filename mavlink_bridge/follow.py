@@ -104,7 +104,8 @@ class FollowGate:
     """Decides, in the bridge's I/O thread, whether a follow command goes out.
 
     ``engaged``: the last autopilot HEARTBEAT (fresher than ``heartbeat_timeout_s``) was
-    armed in GUIDED. ``texts`` collects the pilot's STATUSTEXTs (start, stop, why).
+    armed in GUIDED. ``texts`` collects the pilot's STATUSTEXTs (start, stop, why, and
+    each new FollowCommand.notice).
     """
 
     def __init__(self, rate_hz: float, command_timeout_s: float,
@@ -118,6 +119,7 @@ class FollowGate:
         self.last_sent = -math.inf
         self.sending_state = ""  # "" (not sending), "following" or "hold"
         self.hold_position: tuple[float, float, float] | None = None
+        self.notice = ""  # the last command's FollowCommand.notice
         self.texts: list[str] = []
 
     def on_heartbeat(self, custom_mode: int, base_mode: int, now: float) -> None:
@@ -136,6 +138,7 @@ class FollowGate:
             self.texts.append(f"follow: stopped ({why})")
         self.sending_state = ""
         self.hold_position = None
+        self.notice = ""
 
     def due(self, now: float, latest: tuple[float, FollowCommand] | None,
             position: tuple[float, float, float] | None = None) -> FollowCommand | None:
@@ -166,6 +169,9 @@ class FollowGate:
             verb = {"following": "started" if not self.sending_state else "resumed",
                     "hold": "hold"}[cmd.state]
             self.texts.append(f"follow: {verb} ({cmd.reason})")
+        if cmd.notice and cmd.notice != self.notice:
+            self.texts.append(f"follow: {cmd.notice}")
+        self.notice = cmd.notice
         if cmd.state != "hold":
             self.hold_position = None
         elif self.hold_position is None:

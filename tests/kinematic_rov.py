@@ -5,6 +5,9 @@ velocities and yaw rate follow the commands through first-order lags (ArduSub's 
 and yaw loops), the sensor reports with a delay, and the line errors come from a
 least-squares line through the stretch of polyline inside the camera's footprint, the
 way the vision sensor fits the centroids it finds (companion.vision.camera.line_errors).
+The line may have buried stretches the camera does not see, other lines (a crossing, a
+parallel one) it may report instead (:func:`pick`), and ``legs``: one straight leg
+fitted at a time, kept while in view (the detector's confidence zone), as at a corner.
 """
 
 from __future__ import annotations
@@ -31,13 +34,31 @@ def polyline(start: tuple[float, float], heading: float, legs: list[tuple[float,
     return np.array(pts)
 
 
-def sample(vertices: np.ndarray, step: float = 0.01) -> np.ndarray:
-    out = []
-    for a, b in zip(vertices[:-1], vertices[1:], strict=True):
-        n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
-        out.append(a + (b - a) * np.linspace(0.0, 1.0, n, endpoint=False)[:, None])
-    out.append(vertices[-1:])
-    return np.vstack(out)
+def sample_legs(vertices: np.ndarray, step: float = 0.01
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points every ``step`` (at most), their arc length from the start and their leg."""
+    pts, arc, leg, s0 = [], [], [], 0.0
+    for i, (a, b) in enumerate(zip(vertices[:-1], vertices[1:], strict=True)):
+        length = float(np.linalg.norm(b - a))
+        n = max(1, int(np.ceil(length / step)))
+        f = np.linspace(0.0, 1.0, n, endpoint=False)
+        pts.append(a + (b - a) * f[:, None])
+        arc.append(s0 + length * f)
+        leg.append(np.full(n, i))
+        s0 += length
+    return np.vstack(pts), np.concatenate(arc), np.concatenate(leg)
+
+
+def pick(fits: dict, report: str, last: tuple | None) -> tuple | None:
+    """Which line in view the camera reports: ``fits`` maps (line, leg) to (offset, angle,
+    end_ahead, visible length, middle). A leg of the line reported last is kept while in view;
+    among lines, "nearest" (the smallest |offset|) or "longest" (the most of it in view)."""
+    if not fits:
+        return None
+    if last in fits:
+        return last
+    key = (lambda k: abs(fits[k][0])) if report == "nearest" else (lambda k: -fits[k][3])
+    return min(fits, key=key)
 
 
 def cross_track(vertices: np.ndarray, p: np.ndarray) -> tuple[float, int]:
@@ -59,7 +80,8 @@ class Run:
     heading: np.ndarray
     surge: np.ndarray  # true body velocity
     commands: list
-    line_seen: np.ndarray
+    line_seen: np.ndarray  # the camera reported the vehicle's own line
+    reported: np.ndarray  # which line it reported: -1 none, 0 own, i others[i - 1]
 
 
 def simulate(vertices: np.ndarray, start: np.ndarray, heading: float, seconds: float,
@@ -68,45 +90,65 @@ def simulate(vertices: np.ndarray, start: np.ndarray, heading: float, seconds: f
                  0.4, 0.533), noise: tuple[float, float] = (0.002, math.radians(0.3)),
              min_visible_m: float = 0.25, blind: tuple[float, float] | None = None,
              sway_bias: float = 0.0, velocity_gain: tuple[float, float] = (1.0, 1.0),
-             seed: int = 1) -> Run:
+             buried: list[tuple[float, float]] = (), others: list[np.ndarray] = (),
+             report: str = "nearest", legs: bool = False, seed: int = 1) -> Run:
     """Close the loop for ``seconds``; ``blind`` = (t0, t1) when the image is unusable;
     ``sway_bias`` (m/s) is added to the sway the vehicle makes (an autopilot whose
     velocity estimate is off); ``velocity_gain`` scales the surge and sway it makes (an
-    autopilot that reaches only part of its target, as ArduSub SITL's sway in GUIDED)."""
+    autopilot that reaches only part of its target, as ArduSub SITL's sway in GUIDED).
+    ``buried``: (from, to) arc lengths of the line the camera does not see; ``others``:
+    more lines it sees and may report instead (:func:`pick` with ``report``); ``legs``:
+    each straight leg is a line of its own to the camera."""
     rng = np.random.default_rng(seed)
     ctrl = FollowController(params or FollowParams(enabled=True))
-    pts = sample(vertices)
+    lines = []
+    for i, v in enumerate([vertices, *others]):
+        pts, arc, leg = sample_legs(v)
+        keep = np.ones(len(pts), bool)
+        for s0, s1 in buried if i == 0 else ():
+            keep &= (arc < s0) | (arc > s1)
+        lines.append((pts[keep], leg[keep] if legs else np.zeros(keep.sum(), int)))
     dt = 1.0 / fps
     pos, psi = np.asarray(start, float).copy(), heading
     vel = np.zeros(3)  # u, v, r
     pending: deque = deque()
     n_delay = int(round(delay_s / dt))
-    log_t, log_p, log_h, log_u, cmds, seen_log = [], [], [], [], [], []
+    log_t, log_p, log_h, log_u, cmds, seen_log, reported = [], [], [], [], [], [], []
     cmd = None
+    last = None
     for k in range(int(seconds * fps)):
         t = k * dt
         c, s = math.cos(psi), math.sin(psi)
-        rel = pts - pos
-        body = np.column_stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]])
-        inside = body[(np.abs(body[:, 0]) <= half_fov[0]) & (np.abs(body[:, 1]) <= half_fov[1])]
         usable = not (blind and blind[0] <= t < blind[1])
-        ok = usable and len(inside) * 0.01 >= min_visible_m
-        offset = angle = math.nan
-        end_ahead = math.inf
+        fits = {}
+        for i, (pts, leg) in enumerate(lines):
+            rel = pts - pos
+            body = np.column_stack([c * rel[:, 0] + s * rel[:, 1],
+                                    -s * rel[:, 0] + c * rel[:, 1]])
+            inside = (np.abs(body[:, 0]) <= half_fov[0]) & (np.abs(body[:, 1]) <= half_fov[1])
+            for j in np.unique(leg[inside]) if usable else ():
+                seg = body[inside & (leg == j)]
+                if len(seg) * 0.01 < min_visible_m:
+                    continue
+                # the line stops in the view (more than 1.5 periods of 9 cm short of its edge)
+                end = float(seg[:, 0].max())
+                mean = seg.mean(axis=0)
+                _, _, vt = np.linalg.svd(seg - mean, full_matrices=False)
+                fits[(i, int(j))] = (*line_errors(mean, mean + vt[0]),
+                                     end if half_fov[0] - end > 1.5 * 0.09 else math.inf,
+                                     len(seg) * 0.01, (float(mean[0]), float(mean[1])))
+        last = pick(fits, report, last)
+        ok = last is not None
+        offset, angle, end_ahead, _, middle = (fits[last] if ok else (
+            math.nan, math.nan, math.inf, 0.0, (math.nan, math.nan)))
         if ok:
-            # the line stops in the view (more than 1.5 periods of 9 cm short of its edge)
-            last = float(inside[:, 0].max())
-            end_ahead = last if half_fov[0] - last > 1.5 * 0.09 else math.inf
-            mean = inside.mean(axis=0)
-            _, _, vt = np.linalg.svd(inside - mean, full_matrices=False)
-            offset, angle = line_errors(mean, mean + vt[0])
             offset += noise[0] * rng.standard_normal()
             angle += noise[1] * rng.standard_normal()
         pending.append(FollowInput(
             t=t, line_ok=ok, line_offset_m=offset, line_angle_rad=angle, speed_ok=usable,
             u=float(vel[0]), v=float(vel[1]), altitude_ok=usable, altitude_m=1.0,
             image_usable=usable, heading_rad=psi, yaw_rate_rps=float(vel[2]),
-            line_end_ahead_m=end_ahead))
+            line_end_ahead_m=end_ahead, line_middle_m=middle))
         if len(pending) > n_delay:
             cmd = ctrl.update(pending.popleft(), engaged=True)
             cmds.append(cmd)
@@ -121,6 +163,7 @@ def simulate(vertices: np.ndarray, start: np.ndarray, heading: float, seconds: f
         log_p.append(pos.copy())
         log_h.append(psi)
         log_u.append(vel[0])
-        seen_log.append(ok)
+        seen_log.append(ok and last[0] == 0)
+        reported.append(-1 if last is None else last[0])
     return Run(np.array(log_t), np.array(log_p), np.array(log_h), np.array(log_u), cmds,
-               np.array(seen_log))
+               np.array(seen_log), np.array(reported))

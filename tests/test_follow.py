@@ -61,8 +61,10 @@ def test_30_degree_bend_overshoot_below_10_cm_and_slows_down():
 
 
 def test_end_of_line_stops_within_half_a_metre_and_holds():
+    """Without the gap search (gap_max_m = 0): the hold 0.5 s after the line is lost."""
     start = LINE[1] + 7.0 * (LINE[2] - LINE[1]) / np.linalg.norm(LINE[2] - LINE[1])
-    run = simulate(LINE, start, math.radians(30.0), 25.0)
+    run = simulate(LINE, start, math.radians(30.0), 25.0,
+                   FollowParams(enabled=True, gap_max_m=0.0))
     _, _, past_end = truth(run)
     lost = int(np.argmax(~run.line_seen))
     assert 0 < lost < len(run.t) - 1
@@ -83,7 +85,7 @@ def test_the_line_end_coming_into_view_slows_the_vehicle_before_it_is_lost():
     stops, at_loss = [], []
     for end_slow in (0.35, 0.0):
         run = simulate(LINE, start, math.radians(30.0), 25.0,
-                       FollowParams(enabled=True, end_slow_m=end_slow))
+                       FollowParams(enabled=True, end_slow_m=end_slow, gap_max_m=0.0))
         _, _, past_end = truth(run)
         lost = int(np.argmax(~run.line_seen))
         stops.append(past_end.max())
@@ -119,9 +121,11 @@ def test_limits_hold_on_every_command():
     assert np.abs(r).max() <= p.max_yaw_rate_rps + 1e-12
     assert np.abs(v).max() > 0.5 * p.max_sway_mps  # the 0.5 m start uses the sway
     following = np.array([x.state == "following" for x in c])
-    both = following[1:] & following[:-1]
-    assert (np.diff(u)[both] <= p.surge_accel_mps2 * dt + 1e-9).all()
-    assert (np.diff(u)[both] >= -p.surge_brake_mps2 * dt - 1e-9).all()
+    # > 0: speeding up, either way (a step through zero brakes to it, then speeds up)
+    both = following[1:] & following[:-1] & (u[1:] * u[:-1] >= 0)
+    du = np.diff(u) * np.sign(u[1:] + u[:-1])
+    assert (du[both] <= p.surge_accel_mps2 * dt + 1e-9).all()
+    assert (du[both] >= -p.surge_brake_mps2 * dt - 1e-9).all()
     assert (np.abs(np.diff(v)[both]) <= p.sway_accel_mps2 * dt + 1e-9).all()
     assert (np.abs(np.diff(r)[both]) <= p.yaw_accel_rps2 * dt + 1e-9).all()
 

@@ -35,16 +35,26 @@ def predict_errors(offset: float, angle: float, u: float, v: float, r: float,
 
 def sway_target(offset: float, angle: float, u: float, k_offset: float,
                 integral: float = 0.0) -> float:
-    """``v = k e + I + u sin(theta)``: with it, de/dt = -k e cos(theta) + O(theta^2 u).
+    """``v = k e cos(theta) + I + u sin(theta)``: with it, de/dt = -k e cos^2(theta) +
+    O(theta^2 u).
 
     ``I`` is the integral term (``k_i`` times the integrated offset, limited), which
     takes up a steady sway error of the autopilot's velocity loop.
 
     The ``u sin(theta)`` term is the drift across the line that a heading error makes at
     the vehicle's measured surge; feeding it forward keeps the cross-track decoupled from
-    the heading loop, so a bend does not push the vehicle off the line.
+    the heading loop, so a bend does not push the vehicle off the line. ``cos(theta)``
+    (1 on a line ahead) turns the offset's sway away where the sway runs along the line
+    (a corner's new leg across the bow); :func:`surge_across` takes it up there.
     """
-    return k_offset * offset + integral + u * math.sin(angle)
+    return k_offset * offset * math.cos(angle) + integral + u * math.sin(angle)
+
+
+def surge_across(speed: float, offset: float, angle: float, k_offset: float) -> float:
+    """``u = U cos(theta) - k e sin(theta)``: the body surge of a velocity ``U`` along the
+    line plus ``k e`` toward it; U on a line ahead, and at a corner's new leg across the
+    bow (theta near 90 deg) a surge back toward it instead of on past it."""
+    return speed * math.cos(angle) - k_offset * offset * math.sin(angle)
 
 
 def yaw_rate_target(angle: float, line_rate: float, k_angle: float) -> float:

@@ -81,3 +81,21 @@ class FollowParams:
     command_timeout_s: float = param(
         0.5, "a command older than this (vision loop stalled) is replaced by hold, s",
         lo=0.05, hi=2.0)
+    # -- gaps and other lines (issue 33): companion/follow/line_memory.py, docs/follow.md
+    gap_max_m: float = param(
+        1.0, "the line lost ahead after its end was seen (a buried stretch, or its real "
+        "end): go on along its dead-reckoned line up to this far past that end, then back "
+        "to the end and hold; 0 = hold as on any loss, m", lo=0.0, hi=5.0)
+    gap_speed_fraction: float = param(
+        0.4, "surge in a gap and back to the line's end, as a fraction of speed_mps",
+        lo=0.05, hi=1.0)
+    track_offset_tol_m: float = param(
+        0.2, "a fix whose offset is farther than this from the dead-reckoned line's is "
+        "another line (a parallel one 0.5 m away, clutter): taken as not seen, m",
+        lo=0.01, hi=2.0)
+    track_angle_tol_rad: float = param(
+        0.35, "... or whose angle is farther than this from it (0.35 = 20 deg; a crossing "
+        "at 30 deg or more), rad", lo=0.01, hi=1.5)
+    corner_tol_m: float = param(
+        0.15, "... unless that line passes within this of the line's last seen end: a "
+        "corner's new leg, which is taken, m", lo=0.0, hi=1.0)

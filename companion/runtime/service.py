@@ -329,6 +329,7 @@ def follow_input(est: Estimate, m: Measurement, att: Attitude | None) -> FollowI
         image_usable=m.verdict.image_usable, heading_rad=nan if att is None else att.yaw,
         yaw_rate_rps=nan if att is None else att.r,
         line_end_ahead_m=m.line.end_ahead_m if est.line_ok else float("inf"),
+        line_middle_m=m.line.middle_m if est.line_ok else (nan, nan),
     )
 
 

@@ -854,14 +854,18 @@ class LineDetector:
         mid = self._distorted(0.5 * (e0 + e1)[None])[0]
         offset = angle = float("nan")
         ahead = float("inf")
+        middle = (float("nan"), float("nan"))
         if np.isfinite(altitude_m):
             level = level_seabed_points(np.vstack((e0, e1, patches)), self.camera,
                                         altitude_m, attitude)
             offset, angle = line_errors(level[0], level[1])
             ahead = end_ahead(level[:2, 0], level[2:, 0], self.params.patch_period_m)
+            if len(patches):
+                middle = (float(level[2:, 0].mean()), float(level[2:, 1].mean()))
         return LineFix(
             ok=True, alpha_rad=slant(line.d), midpoint_px=(float(mid[0]), float(mid[1])),
             offset_m=offset, angle_rad=angle, n_centroids=len(patches), end_ahead_m=ahead,
+            middle_m=middle,
         )
 
 
