@@ -51,14 +51,16 @@ def sample_legs(vertices: np.ndarray, step: float = 0.01
 
 def pick(fits: dict, report: str, last: tuple | None) -> tuple | None:
     """Which line in view the camera reports: ``fits`` maps (line, leg) to (offset, angle,
-    end_ahead, visible length, middle). A leg of the line reported last is kept while in view;
-    among lines, "nearest" (the smallest |offset|) or "longest" (the most of it in view)."""
+    end_ahead, visible length, middle). Among lines, "nearest" (the smallest |offset|)
+    or "longest" (the most of it in view); of a line's legs, the one reported last while
+    in view (the detector's confidence zone), else its longest."""
     if not fits:
         return None
-    if last in fits:
-        return last
     key = (lambda k: abs(fits[k][0])) if report == "nearest" else (lambda k: -fits[k][3])
-    return min(fits, key=key)
+    line = min(fits, key=key)[0]
+    if last in fits and last[0] == line:
+        return last
+    return max((k for k in fits if k[0] == line), key=lambda k: fits[k][3])
 
 
 def cross_track(vertices: np.ndarray, p: np.ndarray) -> tuple[float, int]:

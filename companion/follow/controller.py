@@ -19,8 +19,8 @@ from companion.follow.law import (
     clip,
     heave_target,
     predict_errors,
-    surge_target,
     surge_across,
+    surge_target,
     sway_target,
     yaw_rate_target,
 )
@@ -99,8 +99,10 @@ class FollowController:
             seen = False  # the stretch before the gap, in view behind: its end refined
         elif seen:
             if self.state in (GAP, BACK):
-                self.notice = (f"line re-acquired {max(0.0, self.memory.past_end()):.1f} m "
-                               "past the gap's start")
+                d = max(0.0, self.memory.past_end())
+                self.notice = (f"line re-acquired {d:.1f} m into the gap"
+                               if self.memory.s_end is not None
+                               else f"own line back after {d:.1f} m")
             self.memory.accept(e_fix, th_fix, inp.line_end_ahead_m, new_leg=verdict == CORNER)
             if verdict == CORNER:
                 self.line_rate.reset()

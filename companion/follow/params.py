@@ -94,8 +94,9 @@ class FollowParams:
         "another line (a parallel one 0.5 m away, clutter): taken as not seen, m",
         lo=0.01, hi=2.0)
     track_angle_tol_rad: float = param(
-        0.35, "... or whose angle is farther than this from it (0.35 = 20 deg; a crossing "
-        "at 30 deg or more), rad", lo=0.01, hi=1.5)
+        0.35, "a fix whose angle is farther than this from the dead-reckoned line's is "
+        "another line too (0.35 = 20 deg; a crossing at 30 deg or more), rad",
+        lo=0.01, hi=1.5)
     corner_tol_m: float = param(
-        0.15, "... unless that line passes within this of the line's last seen end: a "
-        "corner's new leg, which is taken, m", lo=0.0, hi=1.0)
+        0.15, "a fix off the dead-reckoned line that passes within this of the line's last "
+        "seen end is a corner's new leg, and taken, m", lo=0.0, hi=1.0)
