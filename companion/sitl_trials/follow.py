@@ -41,6 +41,10 @@ def rows_of(path: Path) -> list[dict]:
         return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
 
 
+# the companion's holds at the line's end: lost (gap search off), or back at it after one
+STOPPED_TEXTS = ("follow: hold (line lost)", "follow: hold (at the line's end)")
+
+
 def follow_until_stopped(g, timeout_s: float = 150.0, hold_s: float = 8.0
                          ) -> tuple[float, float]:
     """GUIDED, then wait until the companion has been holding for ``hold_s`` on a lost
@@ -53,7 +57,7 @@ def follow_until_stopped(g, timeout_s: float = 150.0, hold_s: float = 8.0
         s = g.samples[-1]
         moved = moved or math.hypot(s.vn, s.ve) > 0.1
         texts = [(t, x) for t, x in g.texts if t >= t0 and x.startswith("follow:")]
-        if moved and texts and texts[-1][1] == "follow: hold (line lost)" and (
+        if moved and texts and texts[-1][1] in STOPPED_TEXTS and (
                 time.monotonic() - texts[-1][0] > hold_s):
             break
         time.sleep(0.1)
@@ -176,8 +180,10 @@ def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
                float(np.sqrt(np.mean(head_err[straight] ** 2))), 3.0, "deg"),
         Figure("distance along the line short of its end",
                max(0.0, float(line.length_m - xi.max())), 0.0, "m"),
-        Figure("stop past the line's end", float(xi.max() - line.length_m), 0.5, "m"),
+        # where it holds: after a gap search past the end (gap_max_m) it comes back
+        Figure("stop past the line's end", float(xi[-1] - line.length_m), 0.5, "m"),
     ]
+    result.notes.append(f"furthest past the line's end {xi.max() - line.length_m:+.2f} m")
     for turn, x0 in corners:
         if abs(turn) >= SHARP_CORNER_DEG:
             near = track & (np.abs(xi - x0) <= BEND_HALF_WIDTH_M)
