@@ -76,7 +76,9 @@ class FollowController:
         u_meas = inp.u if inp.speed_ok and math.isfinite(inp.u) else self.limits["u"].value
         v_meas = inp.v if inp.speed_ok and math.isfinite(inp.v) else self.limits["v"].value
         self.memory.move(u_meas, v_meas, r_meas, dt)
-        verdict = self._judge(inp) if inp.line_ok and inp.image_usable else ""
+        fixed = inp.line_ok and inp.image_usable and math.isfinite(
+            inp.line_offset_m) and math.isfinite(inp.line_angle_rad)
+        verdict = self._judge(inp) if fixed else ""
         seen = verdict in (OWN, CORNER)
         # the fix the way the vehicle goes along its line (a corner's new leg: away from
         # the corner), which may lie beyond +-90 deg of the bow
@@ -112,14 +114,12 @@ class FollowController:
             return self._dead_reckoned(inp, u_meas, v_meas, r_meas, dt, back=True)
         if not seen and self._gap_allowed(verdict):
             if self.memory.past_end() > p.gap_max_m:
-                self.state = BACK
                 self.notice = f"no line within {p.gap_max_m:.1f} m, back to its end"
                 return self._dead_reckoned(inp, u_meas, v_meas, r_meas, dt, back=True)
             if self.state != GAP:
                 self.notice = ("gap ahead, going on along the line"
                                if self.memory.s_end is not None
                                else "another line in view, keeping to ours")
-            self.state = GAP
             return self._dead_reckoned(inp, u_meas, v_meas, r_meas, dt, back=False)
         if not seen and inp.t - self._last_seen >= p.lost_line_timeout_s:
             return self._hold(inp, "line lost" if self._last_seen > -math.inf else "no line")
