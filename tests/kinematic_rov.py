@@ -93,14 +93,16 @@ def simulate(vertices: np.ndarray, start: np.ndarray, heading: float, seconds: f
              min_visible_m: float = 0.25, blind: tuple[float, float] | None = None,
              sway_bias: float = 0.0, velocity_gain: tuple[float, float] = (1.0, 1.0),
              buried: list[tuple[float, float]] = (), others: list[np.ndarray] = (),
-             report: str = "nearest", legs: bool = False, seed: int = 1) -> Run:
+             report: str = "nearest", legs: bool = False,
+             dropout: tuple[float, float] | None = None, seed: int = 1) -> Run:
     """Close the loop for ``seconds``; ``blind`` = (t0, t1) when the image is unusable;
     ``sway_bias`` (m/s) is added to the sway the vehicle makes (an autopilot whose
     velocity estimate is off); ``velocity_gain`` scales the surge and sway it makes (an
     autopilot that reaches only part of its target, as ArduSub SITL's sway in GUIDED).
     ``buried``: (from, to) arc lengths of the line the camera does not see; ``others``:
     more lines it sees and may report instead (:func:`pick` with ``report``); ``legs``:
-    each straight leg is a line of its own to the camera."""
+    each straight leg is a line of its own to the camera; ``dropout`` = (t0, t1) when it
+    reports no line in a usable image (the detector missing it)."""
     rng = np.random.default_rng(seed)
     ctrl = FollowController(params or FollowParams(enabled=True))
     lines = []
@@ -139,7 +141,7 @@ def simulate(vertices: np.ndarray, start: np.ndarray, heading: float, seconds: f
                 fits[(i, int(j))] = (*line_errors(mean, mean + vt[0]),
                                      end if half_fov[0] - end > 1.5 * 0.09 else math.inf,
                                      len(seg) * 0.01, (float(mean[0]), float(mean[1])))
-        last = pick(fits, report, last)
+        last = None if dropout and dropout[0] <= t < dropout[1] else pick(fits, report, last)
         ok = last is not None
         offset, angle, end_ahead, _, middle = (fits[last] if ok else (
             math.nan, math.nan, math.inf, 0.0, (math.nan, math.nan)))

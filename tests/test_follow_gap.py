@@ -115,7 +115,7 @@ def test_a_crossing_at_45_deg_is_not_taken_for_the_line():
     assert xt.max() < 0.02
     assert x.max() > 11.0
     assert pilot_texts(run)[1:3] == ["follow: another line in view, keeping to ours",
-                                     "follow: own line back after 0.7 m"]
+                                     "follow: line back after 0.7 m"]
 
 
 def test_a_parallel_line_half_a_metre_away_over_a_buried_stretch_is_not_taken():
@@ -140,6 +140,18 @@ def test_a_90_deg_corner_is_a_new_leg_not_a_crossing():
         assert {c.reason for c in run.commands} == {"line in view"}
         assert math.degrees(run.heading[-1]) == pytest.approx(turn, abs=2.0)
         assert xt[run.t > 20.0].max() < 0.01
+
+
+def test_a_new_leg_missed_for_a_while_after_the_corner_is_dead_reckoned():
+    """The detector loses the new leg for 0.8 s just after taking it: the follower goes
+    on along it (within gap_max_m of the corner) instead of holding 0.5 s into the loss."""
+    line = polyline((0.0, 0.0), 0.0, [(0.0, 4.0), (math.radians(90.0), 4.0)])
+    run = simulate(line, np.array([1.0, 0.0]), 0.0, 25.0, legs=True, dropout=(13.8, 14.6))
+    xt = np.array([cross_track(line, p)[0] for p in run.pos])
+    assert all(c.state == "following" for c in run.commands)
+    assert xt.max() <= 0.25 and xt[run.t > 20.0].max() < 0.01
+    assert pilot_texts(run)[1:] == ["follow: line lost again, going on along it",
+                                    "follow: line back after 0.0 m"]
 
 
 def test_curves_of_2_m_radius_both_ways_are_kept():

@@ -56,6 +56,8 @@ class FollowController:
         self._last_seen = -math.inf
         self.notice = ""
         self.memory = LineMemory()
+        self._run_m = 0.0  # path run since engaged (odometry), m
+        self._fresh_until_m = -math.inf  # a loss before this is still the gap's
         self.line_rate.reset()
         for lim in self.limits.values():
             lim.reset()
@@ -76,6 +78,7 @@ class FollowController:
         u_meas = inp.u if inp.speed_ok and math.isfinite(inp.u) else self.limits["u"].value
         v_meas = inp.v if inp.speed_ok and math.isfinite(inp.v) else self.limits["v"].value
         self.memory.move(u_meas, v_meas, r_meas, dt)
+        self._run_m += math.hypot(u_meas, v_meas) * dt
         fixed = inp.line_ok and inp.image_usable and math.isfinite(
             inp.line_offset_m) and math.isfinite(inp.line_angle_rad)
         verdict = self._judge(inp) if fixed else ""
@@ -104,8 +107,10 @@ class FollowController:
                 d = max(0.0, self.memory.past_end())
                 self.notice = (f"line re-acquired {d:.1f} m into the gap"
                                if self.memory.s_end is not None
-                               else f"own line back after {d:.1f} m")
+                               else f"line back after {d:.1f} m")
             self.memory.accept(e_fix, th_fix, inp.line_end_ahead_m, new_leg=verdict == CORNER)
+            if verdict == CORNER or self.state in (GAP, BACK):  # the line may flicker yet
+                self._fresh_until_m = self._run_m + p.gap_max_m
             if verdict == CORNER:
                 self.line_rate.reset()
         if self.state == BACK and not seen:
@@ -119,7 +124,8 @@ class FollowController:
             if self.state != GAP:
                 self.notice = ("gap ahead, going on along the line"
                                if self.memory.s_end is not None
-                               else "another line in view, keeping to ours")
+                               else "another line in view, keeping to ours"
+                               if verdict == OTHER else "line lost again, going on along it")
             return self._dead_reckoned(inp, u_meas, v_meas, r_meas, dt, back=False)
         if not seen and inp.t - self._last_seen >= p.lost_line_timeout_s:
             return self._hold(inp, "line lost" if self._last_seen > -math.inf else "no line")
@@ -170,14 +176,18 @@ class FollowController:
     def _judge(self, inp: FollowInput) -> str:
         """A fix is the vehicle's own line (OWN) when it lies within the tolerances of the
         dead-reckoned one, a corner's new leg (CORNER) when it passes through the line's
-        last seen end, else another line (OTHER). Outside following, any line is ours."""
+        last seen end (still in view, or within gap_max_m of a re-acquisition: the end
+        may have been a corner), else another line (OTHER). Outside following, any line
+        is ours."""
         p, mem = self.p, self.memory
         if self.state not in (FOLLOWING, GAP, BACK, HOLD) or not mem.valid:
             return OWN
         d_e, d_th = mem.innovation(inp.line_offset_m, inp.line_angle_rad)
         if abs(d_e) <= p.track_offset_tol_m and abs(d_th) <= p.track_angle_tol_rad:
             return OWN
-        if mem.distance_to_end(inp.line_offset_m, inp.line_angle_rad) <= p.corner_tol_m:
+        near_end = mem.s_end is not None or self._run_m < self._fresh_until_m
+        if near_end and mem.distance_to_end(inp.line_offset_m,
+                                            inp.line_angle_rad) <= p.corner_tol_m:
             return CORNER
         return OTHER
 
@@ -189,9 +199,11 @@ class FollowController:
 
     def _gap_allowed(self, verdict: str) -> bool:
         """Go on along the dead-reckoned line: lost ahead after its end was seen, or only
-        another line in view, while following (or already in a gap)."""
+        another line in view, or within gap_max_m after a re-acquisition or a corner's new
+        leg (the detector's new fix may flicker), while following or in a gap."""
         return (self.p.gap_max_m > 0 and self.memory.valid and self.state in (FOLLOWING, GAP)
-                and (self.memory.s_end is not None or verdict == OTHER or self.state == GAP))
+                and (self.memory.s_end is not None or verdict == OTHER or self.state == GAP
+                     or self._run_m < self._fresh_until_m))
 
     def _dead_reckoned(self, inp: FollowInput, u_meas: float, v_meas: float, r_meas: float,
                        dt: float, *, back: bool) -> FollowCommand:

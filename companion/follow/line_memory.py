@@ -42,6 +42,7 @@ class LineMemory:
         self.phi0 = self.kappa = 0.0
         self.s = 0.0  # the vehicle's foot on the arc, from the anchor, m
         self.s_end: float | None = None  # the line's last seen end, from the anchor, m
+        self.end_point: np.ndarray | None = None  # the last end seen, kept as it runs on
         self._ref: tuple[float, float] | None = None  # (phi, s) the curvature is taken from
 
     def move(self, u: float, v: float, r: float, dt: float) -> None:
@@ -95,9 +96,9 @@ class LineMemory:
                 ) -> tuple[float, float]:
         """A corner's new leg taken the way it runs from the line's last seen end toward
         the middle of its patches in view (body x, y); as it is without them."""
-        if self.s_end is None or not all(map(math.isfinite, middle)):
+        if self.end_point is None or not all(map(math.isfinite, middle)):
             return offset, angle
-        end, _ = self._point(self.s_end)
+        end = self.end_point
         c, s = math.cos(self.psi), math.sin(self.psi)
         d = end - np.array([self.x, self.y])
         end_b = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
@@ -105,10 +106,10 @@ class LineMemory:
         return flipped(offset, angle) if ahead < 0 else (offset, angle)
 
     def distance_to_end(self, offset: float, angle: float) -> float:
-        """How far the line of a fix passes from the last seen end (inf if none)."""
-        if not self.valid or self.s_end is None:
+        """How far the line of a fix passes from the last end seen (inf if none)."""
+        if not self.valid or self.end_point is None:
             return math.inf
-        end, _ = self._point(self.s_end)
+        end = self.end_point
         a, phi = self._anchor_of(offset, angle)
         return abs(float(np.dot(end - a, (-math.sin(phi), math.cos(phi)))))
 
@@ -154,3 +155,5 @@ class LineMemory:
             self.s_end = (end_ahead + offset * math.sin(angle)) / cos_t
         elif self.s_end is not None:  # across the view: the end seen before is kept
             self.s_end -= s_then
+        if self.s_end is not None:
+            self.end_point = self._point(self.s_end)[0]
