@@ -58,6 +58,7 @@ class FollowController:
         self.memory = LineMemory()
         self._run_m = 0.0  # path run since engaged (odometry), m
         self._fresh_until_m = -math.inf  # a loss before this is still the gap's
+        self._flicker = False  # in such a loss (not told again)
         self.line_rate.reset()
         for lim in self.limits.values():
             lim.reset()
@@ -103,7 +104,7 @@ class FollowController:
             self.memory.accept(e_fix, th_fix, inp.line_end_ahead_m)
             seen = False  # the stretch before the gap, in view behind: its end refined
         elif seen:
-            if self.state in (GAP, BACK):
+            if self.state in (GAP, BACK) and not self._flicker:
                 d = max(0.0, self.memory.past_end())
                 self.notice = (f"line re-acquired {d:.1f} m into the gap"
                                if self.memory.s_end is not None
@@ -122,10 +123,14 @@ class FollowController:
                 self.notice = f"no line within {p.gap_max_m:.1f} m, back to its end"
                 return self._dead_reckoned(inp, u_meas, v_meas, r_meas, dt, back=True)
             if self.state != GAP:
-                self.notice = ("gap ahead, going on along the line"
-                               if self.memory.s_end is not None
-                               else "another line in view, keeping to ours"
-                               if verdict == OTHER else "line lost again, going on along it")
+                # a new fix lost again within gap_max_m of being found: said once
+                self._flicker = (self.memory.s_end is None and verdict != OTHER
+                                 and self.notice.startswith(("line re", "line back")))
+                if not self._flicker:
+                    self.notice = ("gap ahead, going on along the line"
+                                   if self.memory.s_end is not None
+                                   else "another line in view, keeping to ours"
+                                   if verdict == OTHER else "line lost again, going on along it")
             return self._dead_reckoned(inp, u_meas, v_meas, r_meas, dt, back=False)
         if not seen and inp.t - self._last_seen >= p.lost_line_timeout_s:
             return self._hold(inp, "line lost" if self._last_seen > -math.inf else "no line")
