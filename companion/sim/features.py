@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -23,7 +23,14 @@ ROPE_BGR = np.array([32.0, 36.0, 40.0], np.float32)  # albedo of the dark rope
 BAND_BGR = np.array([235.0, 240.0, 240.0], np.float32)  # white tape bands
 BAND_WIDTH_FACTOR = 1.15  # bands wrap around the rope, a little wider than it
 COMPOSITE_ROWS = 32  # the rope is composited in strips of this many rows
-INF = float("inf")
+
+
+class BedPath(Protocol):
+    """A path on the bed: LinePath, PolylinePath (``length_m`` too, for ``ends``)."""
+
+    def points(self, xi: np.ndarray, lateral_m: float = 0.0) -> np.ndarray: ...
+
+    def to_path(self, xy_ned: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -43,7 +50,7 @@ class Rope:
     ``ends``: drawn only over [0, length] (an extra line); False for a path drawn as the
     bench's LinePath is, over the whole view."""
 
-    path: Any
+    path: BedPath
     width_m: float = 0.04
     patterned: bool = True
     band_period_m: float = 0.09
@@ -58,7 +65,7 @@ class Stripe:
     edges blurred with a Gaussian of ``soft_m`` (0: as sharp as the rope's); ``hidden``
     and ``ends`` as a rope's."""
 
-    path: Any
+    path: BedPath
     width_m: float = 0.03
     shade: float = 0.35
     soft_m: float = 0.0
@@ -69,7 +76,7 @@ class Stripe:
 Feature = Rope | Stripe
 
 
-def window(path: Any, view: View) -> np.ndarray:
+def window(path: BedPath, view: View) -> np.ndarray:
     """Path abscissae (1 cm apart) covering the field of view with margin."""
     xi_c = path.to_path(view.xy)[0]
     return np.arange(np.floor((xi_c - view.reach_m) * 100),
@@ -165,24 +172,38 @@ def draw_rope(img: np.ndarray, factor: np.ndarray, view: View, rope: Rope) -> No
                 _composite(img, factor, *got, colour)
 
 
+def _darken(img: np.ndarray, mask: np.ndarray, x: int, y: int, loss: float) -> None:
+    """``img *= 1 - loss alpha`` with ``alpha = mask / 255`` (the mask's corner at image
+    pixel (x, y)), strip by strip over each strip's bounding box, as :func:`_composite`."""
+    k = np.float32(loss / 255)
+    for r in range(0, mask.shape[0], COMPOSITE_ROWS):
+        strip = mask[r : r + COMPOSITE_ROWS]
+        sx, sy, w, h = cv2.boundingRect(strip)
+        if w == 0 or h == 0:
+            continue
+        x0, y0 = x + sx, y + r + sy
+        roi = img[y0 : y0 + h, x0 : x0 + w]
+        roi *= (1.0 - k * strip[sy : sy + h, sx : sx + w].astype(np.float32))[..., None]
+
+
 def draw_stripe(img: np.ndarray, view: View, stripe: Stripe) -> None:
     """Darken the image by ``shade`` under the stripe: ``img *= 1 - alpha (1 - shade)``,
-    ``alpha`` the anti-aliased outline blurred by ``soft_m`` at the view's scale."""
-    path = stripe.path
+    ``alpha`` the anti-aliased outline blurred by a Gaussian of ``soft_m`` at the view's
+    scale."""
     half = stripe.width_m / 2
     sigma = stripe.soft_m * view.px_per_m
     pad = int(np.ceil(3 * sigma))
     for xi in _visible_runs(stripe, view):
-        outline = np.concatenate([path.points(xi, -half), path.points(xi[::-1], half)])
+        p = stripe.path.points(xi)
+        right = stripe.path.points(xi, 1.0) - p  # points(xi, lateral) is affine in lateral
+        outline = np.concatenate([p - half * right, (p + half * right)[::-1]])
         got = _mask([view.project(outline)], img.shape, pad)
         if got is None:
             continue
         mask, x, y = got
-        alpha = mask.astype(np.float32) * np.float32(1 / 255)
         if sigma > 0:
-            alpha = cv2.GaussianBlur(alpha, (0, 0), sigma)
-        roi = img[y : y + mask.shape[0], x : x + mask.shape[1]]
-        roi *= (1.0 - np.float32(1.0 - stripe.shade) * alpha)[..., None]
+            mask = cv2.GaussianBlur(mask, (0, 0), sigma)
+        _darken(img, mask, x, y, 1.0 - stripe.shade)
 
 
 def draw(img: np.ndarray, factor: np.ndarray, view: View, features: Sequence[Feature]

@@ -75,6 +75,11 @@ def blind(rows: list[dict]) -> np.ndarray:
     return out
 
 
+def worst(values: np.ndarray) -> float:
+    """The largest magnitude, NaN if there is none (no frame there)."""
+    return float(np.abs(values).max()) if values.size else math.nan
+
+
 def world_named(world: str | World) -> World:
     return world if isinstance(world, World) else world_of(world)
 
@@ -127,9 +132,9 @@ def _gap_figures(k: int, gap: tuple[float, float], xi: np.ndarray, eta: np.ndarr
         Figure(f"{label}: seen again after its end", again, GAP_REACQUIRE_M, "m"),
         Figure(f"{label}: cross-track < 5 cm from", settle, GAP_SETTLE_WITHIN_M, "m"),
     ]
-    worst = float(np.abs(eta[(xi >= a) & (xi <= b + GAP_AFTER_M)]).max(initial=0.0))
     result.notes.append(f"{label} at {a:.2f}-{b:.2f} m: {note}; cross-track max from its "
-                        f"start to {GAP_AFTER_M:g} m after it {100 * worst:.1f} cm")
+                        f"start to {GAP_AFTER_M:g} m after it "
+                        f"{100 * worst(eta[(xi >= a) & (xi <= b + GAP_AFTER_M)]):.1f} cm")
 
 
 def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
@@ -184,24 +189,32 @@ def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
         Figure("stop past the line's end", float(xi[-1] - line.length_m), 0.5, "m"),
     ]
     result.notes.append(f"furthest past the line's end {xi.max() - line.length_m:+.2f} m")
+
+    def passed(x: float) -> np.ndarray:
+        """Frames within BEND_HALF_WIDTH_M of ``x``, if the vehicle got that far past it
+        (none otherwise: a figure of a place never passed is NaN, a FAIL)."""
+        if xi.max() < min(x + BEND_HALF_WIDTH_M, line.length_m) - 0.05:
+            return np.zeros(len(rows), bool)
+        return track & (np.abs(xi - x) <= BEND_HALF_WIDTH_M)
+
     for turn, x0 in corners:
         if abs(turn) >= SHARP_CORNER_DEG:
-            near = track & (np.abs(xi - x0) <= BEND_HALF_WIDTH_M)
+            near = passed(x0)
             result.figures.append(Figure(
                 f"cross-track max at the {abs(turn):.0f}° corner",
-                100 * float(np.abs(eta[near]).max(initial=math.nan)), 15.0, "cm"))
+                100 * worst(eta[near]), 15.0, "cm"))
     arcs = [(p, x0, x1) for p, x0, x1 in marks if isinstance(p, Turn) and p.radius_m > 0.0]
     if arcs:
         on_arc = np.zeros(len(rows), bool)
         for _, x0, x1 in arcs:
-            on_arc |= track & (xi >= x0) & (xi <= x1)
+            on_arc |= track & (xi >= x0) & (xi <= x1) & (xi.max() >= x1 - 0.05)
         radius = min(p.radius_m for p, _, _ in arcs)
         result.figures += [
             Figure(f"cross-track RMS on the arcs (R ≥ {radius:g} m)",
                    100 * float(np.sqrt(np.mean(eta[on_arc] ** 2))) if on_arc.any()
                    else math.nan, 3.0, "cm"),
             Figure(f"cross-track max on the arcs (R ≥ {radius:g} m)",
-                   100 * float(np.abs(eta[on_arc]).max(initial=math.nan)), 10.0, "cm"),
+                   100 * worst(eta[on_arc]), 10.0, "cm"),
         ]
     seen_col = "est_line_ok" if companion_saw else "line_visible"
     seen = np.array([r.get(seen_col, math.nan) == 1.0 for r in rows])
@@ -211,10 +224,10 @@ def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
         result.figures.append(Figure(label, float(count), 0.0, "", True))
     for x in w.lines:
         if isinstance(x.where, Crossing):
-            near = track & (np.abs(xi - x.where.at_m) <= BEND_HALF_WIDTH_M)
+            near = passed(x.where.at_m)
             result.figures.append(Figure(
                 f"cross-track max at the {abs(x.where.angle_deg):g}° crossing",
-                100 * float(np.abs(eta[near]).max(initial=math.nan)), 100 * TRACK_MAX_M, "cm"))
+                100 * worst(eta[near]), 100 * TRACK_MAX_M, "cm"))
     result.notes.append(
         f"{xi[0]:.2f} → {xi.max():.2f} m along the {line.length_m:.1f} m line; cross-track max "
         f"in the bends {100 * float(np.abs(eta[track & near_corner]).max(initial=0.0)):.1f} "
@@ -303,12 +316,14 @@ def plot(path: Path, rows: list[dict], track: dict, psi: float, title: str) -> P
     on = track["xi"] <= line.length_m + 1.0
     bx.plot(track["xi"][on], 100 * track["eta"][on])
     for p, x0, x1 in w.track.marks():
-        if isinstance(p, Turn):
-            bx.axvspan(x0, x1 + 1e-2, color="0.85")
+        if isinstance(p, Turn) and p.radius_m > 0:
+            bx.axvspan(x0, x1, color="0.85")
+        elif isinstance(p, Turn):
+            bx.axvline(x0, color="0.6", ls="--")
     for a, b in w.buried:
         bx.axvspan(a, b, color="tan", alpha=0.4)
     bx.axvline(line.length_m, color="0.6", ls=":")
-    bx.set_xlabel("along the line, m (grey: corners and arcs, tan: buried, dotted: the end)")
+    bx.set_xlabel("along the line, m (dashed: corners, grey: arcs, tan: buried, dotted: end)")
     bx.set_ylabel("truth cross-track, cm (+ starboard of the line)")
     bx.grid(True, alpha=0.3)
     fig.tight_layout()
