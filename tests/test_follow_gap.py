@@ -54,10 +54,15 @@ def test_a_gap_of_up_to_gap_max_is_crossed_and_the_line_re_acquired(length, came
     assert xt[(x > GAP_START) & (x < gap_end)].max() < 0.01  # dead-reckoned
     assert xt[x > gap_end + 1.0].max() < 0.05
     assert x.max() > 11.0  # and on to the line's end
-    assert all(c.state == "following" for c in run.commands if c.t < 35.0)
-    assert run.surge[(x > GAP_START) & (x < gap_end)].min() > 0.4 * 0.3 - 0.01
+    looked = [c.t for c in run.commands if c.state == "hold" and c.t < 35.0]
+    assert looked[-1] - looked[0] == pytest.approx(1.5, abs=0.05)  # gap_look_s, stopped
+    assert {c.reason for c in run.commands if c.state == "hold"} == {"line's end, looking"}
+    in_gap = run.surge[(x > GAP_START + 0.2) & (x < gap_end - 0.2)]
+    assert in_gap.max() == pytest.approx(0.4 * 0.3, abs=0.01)  # gap_speed_fraction
     texts = pilot_texts(run)
-    assert texts[:3] == ["follow: started (line in view)",
+    assert texts[:5] == ["follow: started (line in view)",
+                         "follow: hold (line's end, looking)",
+                         "follow: resumed (on along the line)",
                          "follow: gap ahead, going on along the line",
                          f"follow: line re-acquired {length - 0.1:.1f} m into the gap"]
     assert all(len(t) <= 50 for t in texts)
@@ -70,8 +75,8 @@ def test_a_half_metre_gap_shorter_than_the_view_is_not_even_lost():
 
 
 def test_no_line_within_gap_max_goes_back_to_the_end_and_holds():
-    run, x, xt = gap_run(1.5, 40.0)
-    assert GAP_START + 0.95 < x.max() < GAP_START + 1.1  # 1.0 m on, and no more
+    run, x, xt = gap_run(1.5, 45.0)
+    assert GAP_START + 1.2 < x.max() < GAP_START + 1.35  # 1.0 + 0.25 m on, and no more
     assert abs(x[-1] - GAP_START) < 0.1  # back at the line's last seen end
     assert abs(run.surge[-30:]).max() < 0.01 and xt.max() < 0.01
     last = run.commands[-1]
@@ -80,7 +85,8 @@ def test_no_line_within_gap_max_goes_back_to_the_end_and_holds():
     back = [c.u for c in run.commands if c.reason == "back to the line's end"]
     assert min(back) == pytest.approx(-0.4 * 0.3, abs=1e-6)  # astern at the gap speed
     assert pilot_texts(run) == [
-        "follow: started (line in view)", "follow: gap ahead, going on along the line",
+        "follow: started (line in view)", "follow: hold (line's end, looking)",
+        "follow: resumed (on along the line)", "follow: gap ahead, going on along the line",
         "follow: no line within 1.0 m, back to its end", "follow: hold (at the line's end)"]
 
 
@@ -88,19 +94,20 @@ def test_the_real_end_of_the_line_is_a_gap_that_never_ends():
     line = polyline((0.0, 0.0), 0.0, [(0.0, 6.0)])
     run = simulate(line, np.array([1.0, 0.0]), 0.0, 45.0)
     x = run.pos[:, 0]
-    assert x.max() - 6.0 < 1.1 and abs(x[-1] - 6.0) < 0.1
+    assert x.max() - 6.0 < 1.35 and abs(x[-1] - 6.0) < 0.1
     assert run.commands[-1].reason == "at the line's end"
 
 
 def test_an_unusable_image_in_a_gap_holds_at_once():
-    run, x, _ = gap_run(1.0, 30.0, blind=(17.5, 21.0))  # the gap is entered at 16.8 s
+    # the gap is entered at 16.8 s, looked into until 18.3 s
+    run, x, _ = gap_run(1.0, 30.0, blind=(19.5, 23.0))
     states = [(c.t, c.state, c.reason) for c in run.commands]
-    assert any(r == "gap: dead-reckoned line" for t, _, r in states if t < 17.5)
-    first_hold = next(t for t, s, _ in states if s == "hold")
-    assert first_hold == pytest.approx(17.5, abs=1.5 / 30.0)
-    assert {r for t, _, r in states if 17.5 <= t < 21.0} == {"image unusable"}
+    assert any(r == "on along the line" for t, _, r in states if t < 19.5)
+    first_hold = next(t for t, s, r in states if s == "hold" and r != "line's end, looking")
+    assert first_hold == pytest.approx(19.5, abs=1.5 / 30.0)
+    assert {r for t, _, r in states if 19.5 <= t < 23.0} == {"image unusable"}
     t = run.t
-    assert np.abs(run.surge[(t > 19.0) & (t < 21.0)]).max() < 0.01  # stopped in the gap
+    assert np.abs(run.surge[(t > 21.0) & (t < 23.0)]).max() < 0.01  # stopped in the gap
     assert states[-1][1:] == ("hold", "line lost")  # no line in view when it clears
     assert x.max() < GAP_START + 0.5
 
@@ -208,14 +215,16 @@ def test_the_gap_texts_reach_the_pilot_over_mavlink(tmp_path, peers):
                 time.sleep(1.0 / 30.0)
 
         drive(1.0, line_end_ahead_m=0.0)
-        drive(1.5, line_ok=False, line_offset_m=math.nan, line_angle_rad=math.nan)
+        drive(2.5, line_ok=False, line_offset_m=math.nan, line_angle_rad=math.nan)
         drive(1.0)
-        want = ["follow: started (line in view)", "follow: gap ahead, going on along the line",
-                "follow: line re-acquired 0.2 m into the gap"]
+        want = ["follow: started (line in view)", "follow: hold (line's end, looking)",
+                "follow: resumed (on along the line)",
+                "follow: gap ahead, going on along the line",
+                "follow: line re-acquired 0.3 m into the gap"]
 
         def texts():
             return [m["fields"]["text"] for m in peer.messages("STATUSTEXT")
                     if m["fields"]["text"].startswith("follow:")]
-        assert wait_for(lambda: texts()[:3] == want, 3.0), texts()
+        assert wait_for(lambda: texts()[:5] == want, 3.0), texts()
     finally:
         bridge.close()

@@ -28,10 +28,13 @@ from companion.follow.line_memory import LineMemory
 from companion.follow.params import FollowParams
 from companion.types import FollowCommand, FollowInput
 
-IDLE, FOLLOWING, GAP, BACK, HOLD = "idle", "following", "gap", "back", "hold"
+IDLE, FOLLOWING, LOOK, GAP, BACK, HOLD = "idle", "following", "look", "gap", "back", "hold"
 OWN, CORNER, OTHER = "own", "corner", "other"  # what a fix is (FollowController._judge)
 AT_END = "at the line's end"
 STOP_AT_END_M = 0.05  # back at the line's end within this: hold
+# a gap of gap_max_m is searched this much further: the detector finds a line again only
+# once it runs under the image's centre, 0.03-0.2 m after the gap's end in SITL
+REACQUIRE_MARGIN_M = 0.25
 
 
 class FollowController:
@@ -59,6 +62,7 @@ class FollowController:
         self._run_m = 0.0  # path run since engaged (odometry), m
         self._fresh_until_m = -math.inf  # a loss before this is still the gap's
         self._flicker = False  # in such a loss (not told again)
+        self._look_t0 = -math.inf  # when the vehicle stopped at the line's end to look
         self.line_rate.reset()
         for lim in self.limits.values():
             lim.reset()
@@ -91,7 +95,7 @@ class FollowController:
                          else self.memory.unwrap(inp.line_offset_m, inp.line_angle_rad))
         if seen:
             self._last_seen = inp.t
-        if self.state not in (GAP, BACK):  # the dead-reckoned line is not a doubtful one
+        if self.state not in (LOOK, GAP, BACK):  # the dead-reckoned line is not doubtful
             a = 1.0 if p.confidence_tau_s <= 0 else dt / (p.confidence_tau_s + dt)
             self.confidence += a * (float(seen) - self.confidence)
 
@@ -100,7 +104,7 @@ class FollowController:
                 return self._hold(inp, AT_END)  # until the line runs on ahead again
         elif not inp.image_usable:
             return self._hold(inp, "image unusable")
-        if seen and self.state in (GAP, BACK) and not self._ahead_of_gap(inp):
+        if seen and self.state in (LOOK, GAP, BACK) and not self._ahead_of_gap(inp):
             self.memory.accept(e_fix, th_fix, inp.line_end_ahead_m)
             seen = False  # the stretch before the gap, in view behind: its end refined
         elif seen:
@@ -110,7 +114,7 @@ class FollowController:
                                if self.memory.s_end is not None
                                else f"line back after {d:.1f} m")
             self.memory.accept(e_fix, th_fix, inp.line_end_ahead_m, new_leg=verdict == CORNER)
-            if verdict == CORNER or self.state in (GAP, BACK):  # the line may flicker yet
+            if verdict == CORNER or self.state in (LOOK, GAP, BACK):  # it may flicker yet
                 self._fresh_until_m = self._run_m + p.gap_max_m
             if verdict == CORNER:
                 self.line_rate.reset()
@@ -119,9 +123,13 @@ class FollowController:
                 return self._hold(inp, AT_END)
             return self._dead_reckoned(inp, u_meas, v_meas, r_meas, dt, back=True)
         if not seen and self._gap_allowed(verdict):
-            if self.memory.past_end() > p.gap_max_m:
+            if self.memory.past_end() > p.gap_max_m + REACQUIRE_MARGIN_M:
                 self.notice = f"no line within {p.gap_max_m:.1f} m, back to its end"
                 return self._dead_reckoned(inp, u_meas, v_meas, r_meas, dt, back=True)
+            if self.state == FOLLOWING and self.memory.s_end is not None and p.gap_look_s > 0:
+                self._look_t0 = inp.t  # at the line's end: stop, and look for a new leg
+            if inp.t - self._look_t0 < p.gap_look_s:
+                return self._look(inp)
             if self.state != GAP:
                 # a new fix lost again within gap_max_m of being found: said once
                 self._flicker = (self.memory.s_end is None and verdict != OTHER
@@ -185,7 +193,7 @@ class FollowController:
         may have been a corner), else another line (OTHER). Outside following, any line
         is ours."""
         p, mem = self.p, self.memory
-        if self.state not in (FOLLOWING, GAP, BACK, HOLD) or not mem.valid:
+        if self.state not in (FOLLOWING, LOOK, GAP, BACK, HOLD) or not mem.valid:
             return OWN
         d_e, d_th = mem.innovation(inp.line_offset_m, inp.line_angle_rad)
         if abs(d_e) <= p.track_offset_tol_m and abs(d_th) <= p.track_angle_tol_rad:
@@ -206,8 +214,10 @@ class FollowController:
         """Go on along the dead-reckoned line: lost ahead after its end was seen, or only
         another line in view, or within gap_max_m after a re-acquisition or a corner's new
         leg (the detector's new fix may flicker), while following or in a gap."""
-        return (self.p.gap_max_m > 0 and self.memory.valid and self.state in (FOLLOWING, GAP)
-                and (self.memory.s_end is not None or verdict == OTHER or self.state == GAP
+        return (self.p.gap_max_m > 0 and self.memory.valid
+                and self.state in (FOLLOWING, LOOK, GAP)
+                and (self.memory.s_end is not None or verdict == OTHER
+                     or self.state in (LOOK, GAP)
                      or self._run_m < self._fresh_until_m))
 
     def _dead_reckoned(self, inp: FollowInput, u_meas: float, v_meas: float, r_meas: float,
@@ -219,7 +229,7 @@ class FollowController:
         p = self.p
         self.state = BACK if back else GAP
         self.line_rate.reset()  # its differences would span the gap
-        self.reason = "back to the line's end" if back else "gap: dead-reckoned line"
+        self.reason = "back to the line's end" if back else "on along the line"
         self.hold_heading = math.nan
         r_line = self.memory.kappa * u_meas
         e, th = predict_errors(*self.memory.predict(), u_meas, v_meas, r_meas, r_line,
@@ -236,6 +246,19 @@ class FollowController:
         v_ref = sway_target(e, th + aim, u_meas, p.k_offset, self.integral)
         r_ref = yaw_rate_target(th + aim, r_line, p.k_angle)
         return self._command(inp, u_ref, v_ref, r_ref, dt)
+
+    def _look(self, inp: FollowInput) -> FollowCommand:
+        """Stopped where the line was lost at its seen end (the bridge holds the position
+        of that moment) for ``gap_look_s``: a corner's new leg, in view only around the
+        corner, may be found meanwhile; the dead-reckoned line kept."""
+        if self.state != LOOK:
+            self.hold_heading = inp.heading_rad
+        self.state, self.reason = LOOK, "line's end, looking"
+        self.line_rate.reset()
+        for lim in self.limits.values():
+            lim.reset()
+        u, v = self._braking(inp)
+        return FollowCommand(inp.t, HOLD, self.reason, u=u, v=v, heading_rad=self.hold_heading)
 
     def _hold(self, inp: FollowInput, reason: str) -> FollowCommand:
         """Zero velocity at once and the heading of the moment the hold began.

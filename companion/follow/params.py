@@ -83,9 +83,14 @@ class FollowParams:
         lo=0.05, hi=2.0)
     # -- gaps and other lines (issue 33): companion/follow/line_memory.py, docs/follow.md
     gap_max_m: float = param(
-        1.0, "the line lost ahead after its end was seen (a buried stretch, or its real "
-        "end): go on along its dead-reckoned line up to this far past that end, then back "
-        "to the end and hold; 0 = hold as on any loss, m", lo=0.0, hi=5.0)
+        1.0, "the longest buried stretch crossed: the line lost ahead after its end was "
+        "seen, go on along its dead-reckoned line to this (and 0.25 m more, where the "
+        "detector sees a line again) past that end, then back to the end and hold; 0 = "
+        "hold as on any loss, m", lo=0.0, hi=5.0)
+    gap_look_s: float = param(
+        1.5, "the line lost at its seen end: hold the position this long first, while the "
+        "detector looks for a corner's new leg (in view only around the corner), then go "
+        "on; 0 = go on at once, s", lo=0.0, hi=10.0)
     gap_speed_fraction: float = param(
         0.4, "surge in a gap and back to the line's end, as a fraction of speed_mps",
         lo=0.05, hi=1.0)
