@@ -84,3 +84,27 @@ class FollowParams:
     command_timeout_s: float = param(
         0.5, "a command older than this (vision loop stalled) is replaced by hold, s",
         lo=0.05, hi=2.0)
+    # -- gaps and other lines (issue 33): companion/follow/line_memory.py, docs/follow.md
+    gap_max_m: float = param(
+        1.0, "the longest buried stretch crossed: the line lost ahead after its end was "
+        "seen, go on along its dead-reckoned line to this (and 0.25 m more, where the "
+        "detector sees a line again) past that end, then back to the end and hold; 0 = "
+        "hold as on any loss, m", lo=0.0, hi=5.0)
+    gap_look_s: float = param(
+        1.5, "the line lost at its seen end: hold the position this long first, while the "
+        "detector looks for a corner's new leg (in view only around the corner), then go "
+        "on; 0 = go on at once, s", lo=0.0, hi=10.0)
+    gap_speed_fraction: float = param(
+        0.4, "surge in a gap and back to the line's end, as a fraction of speed_mps",
+        lo=0.05, hi=1.0)
+    track_offset_tol_m: float = param(
+        0.2, "a fix whose offset is farther than this from the dead-reckoned line's is "
+        "another line (a parallel one 0.5 m away, clutter): taken as not seen, m",
+        lo=0.01, hi=2.0)
+    track_angle_tol_rad: float = param(
+        0.35, "a fix whose angle is farther than this from the dead-reckoned line's is "
+        "another line too (0.35 = 20 deg; a crossing at 30 deg or more), rad",
+        lo=0.01, hi=1.5)
+    corner_tol_m: float = param(
+        0.15, "a fix off the dead-reckoned line that passes within this of the line's last "
+        "seen end is a corner's new leg, and taken, m", lo=0.0, hi=1.0)
