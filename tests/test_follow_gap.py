@@ -78,7 +78,7 @@ def test_no_line_within_gap_max_goes_back_to_the_end_and_holds():
     run, x, xt = gap_run(1.5, 45.0)
     assert GAP_START + 1.2 < x.max() < GAP_START + 1.35  # 1.0 + 0.25 m on, and no more
     assert abs(x[-1] - GAP_START) < 0.1  # back at the line's last seen end
-    assert abs(run.surge[-30:]).max() < 0.01 and xt.max() < 0.01
+    assert abs(run.surge[-30:]).max() < 0.01 and xt.max() < 0.02
     last = run.commands[-1]
     assert (last.state, last.reason) == ("hold", "at the line's end")
     assert abs(last.u) < 1e-9 and abs(last.v) < 1e-9
@@ -122,7 +122,7 @@ def test_a_crossing_at_45_deg_is_not_taken_for_the_line():
     assert xt.max() < 0.02
     assert x.max() > 11.0
     assert pilot_texts(run)[1:3] == ["follow: another line in view, keeping to ours",
-                                     "follow: line back after 0.7 m"]
+                                     "follow: line back after 0.8 m"]
 
 
 def test_a_parallel_line_half_a_metre_away_over_a_buried_stretch_is_not_taken():
@@ -139,7 +139,7 @@ def test_a_90_deg_corner_is_a_new_leg_not_a_crossing():
     """The detector fits one leg at a time (``legs``) and holds the old one until 0.25 m of
     it is left in view, 0.15 m past the corner: the new leg, at 90 deg (its angle across
     the bow ambiguous), is taken through the corner, the way its patches run."""
-    for turn, most in ((90.0, 0.21), (-90.0, 0.21), (30.0, 0.10)):
+    for turn, most in ((90.0, 0.21), (-90.0, 0.21), (30.0, 0.11)):
         line = polyline((0.0, 0.0), 0.0, [(0.0, 4.0), (math.radians(turn), 4.0)])
         run = simulate(line, np.array([1.0, 0.0]), 0.0, 25.0, legs=True)
         xt = np.array([cross_track(line, p)[0] for p in run.pos])

@@ -157,7 +157,7 @@ class FollowController:
                 offset_slow=p.offset_slow_m, fraction=p.bend_speed_fraction,
                 confidence_min=p.confidence_min, end_ahead=inp.line_end_ahead_m,
                 end_slow=p.end_slow_m), e, th, p.k_offset)
-            if abs(e) < p.offset_i_zone_m:
+            if abs(e) < p.offset_i_zone_m and abs(th) < p.bend_angle_rad:  # not in a turn
                 self.integral = clip(self.integral + p.k_offset_i * e * dt,
                                      p.offset_i_limit_mps)
             aim = math.atan2(e, p.lookahead_m) if p.lookahead_m > 0 else 0.0
