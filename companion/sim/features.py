@@ -12,7 +12,7 @@ draw through :func:`draw`.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -108,20 +108,27 @@ def _visible_runs(feature: Feature, view: View) -> list[np.ndarray]:
     return _pieces(xi, keep)
 
 
-def _composite(img: np.ndarray, factor: np.ndarray, mask: np.ndarray, x: int, y: int,
-               colour: np.ndarray) -> None:
-    """``img += (factor colour - img) alpha`` with ``alpha = mask / 255``, the mask's
-    top-left corner at image pixel (x, y); strip by strip over each strip's own bounding
-    box (a slanting rope's box is most of the image)."""
+def _strips(mask: np.ndarray, x: int, y: int
+            ) -> Iterator[tuple[tuple[slice, slice], np.ndarray]]:
+    """The mask (its top-left corner at image pixel (x, y)) strip by strip, each cut to
+    its own bounding box (a slanting rope's box is most of the image): the image slices
+    and the strip's mask there."""
     for r in range(0, mask.shape[0], COMPOSITE_ROWS):
         strip = mask[r : r + COMPOSITE_ROWS]
         sx, sy, w, h = cv2.boundingRect(strip)
         if w == 0 or h == 0:
             continue
         x0, y0 = x + sx, y + r + sy
-        roi = img[y0 : y0 + h, x0 : x0 + w]
-        alpha = strip[sy : sy + h, sx : sx + w, None].astype(np.float32) * np.float32(1 / 255)
-        roi += (factor[y0 : y0 + h, x0 : x0 + w] * colour - roi) * alpha
+        yield (slice(y0, y0 + h), slice(x0, x0 + w)), strip[sy : sy + h, sx : sx + w]
+
+
+def _composite(img: np.ndarray, factor: np.ndarray, mask: np.ndarray, x: int, y: int,
+               colour: np.ndarray) -> None:
+    """``img += (factor colour - img) alpha`` with ``alpha = mask / 255``, the mask's
+    top-left corner at image pixel (x, y), over :func:`_strips`."""
+    for at, m in _strips(mask, x, y):
+        roi = img[at]
+        roi += (factor[at] * colour - roi) * (m[..., None].astype(np.float32) * np.float32(1 / 255))
 
 
 def _mask(polys: np.ndarray | list[np.ndarray], shape: tuple[int, ...], pad: int = 0
@@ -174,16 +181,10 @@ def draw_rope(img: np.ndarray, factor: np.ndarray, view: View, rope: Rope) -> No
 
 def _darken(img: np.ndarray, mask: np.ndarray, x: int, y: int, loss: float) -> None:
     """``img *= 1 - loss alpha`` with ``alpha = mask / 255`` (the mask's corner at image
-    pixel (x, y)), strip by strip over each strip's bounding box, as :func:`_composite`."""
+    pixel (x, y)), over :func:`_strips`."""
     k = np.float32(loss / 255)
-    for r in range(0, mask.shape[0], COMPOSITE_ROWS):
-        strip = mask[r : r + COMPOSITE_ROWS]
-        sx, sy, w, h = cv2.boundingRect(strip)
-        if w == 0 or h == 0:
-            continue
-        x0, y0 = x + sx, y + r + sy
-        roi = img[y0 : y0 + h, x0 : x0 + w]
-        roi *= (1.0 - k * strip[sy : sy + h, sx : sx + w].astype(np.float32))[..., None]
+    for at, m in _strips(mask, x, y):
+        img[at] *= (1.0 - k * m.astype(np.float32))[..., None]
 
 
 def draw_stripe(img: np.ndarray, view: View, stripe: Stripe) -> None:
