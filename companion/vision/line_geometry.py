@@ -161,8 +161,15 @@ class LineParams:
     )
     zone_turn_max_deg: float = param(
         40.0, "largest angle between a candidate line in the confidence zone and the last "
-        "fix (step G): a line crossing ours, or clutter beside it, is not taken for it",
+        "fix (step G): a line crossing ours, or clutter beside it, is not taken for it "
+        "(but see corner_frames)",
         lo=0.0, hi=90.0,
+    )
+    corner_frames: int = param(
+        30, "frames after a fix that saw the line stop in view (a corner, an end) during "
+        "which a candidate at any angle, with the zone's regularity_min, is taken: a "
+        "corner's new leg (0.56 of regularity on a whole-image search in SITL)",
+        lo=0, hi=1000,
     )
     acquire_candidates: int = param(
         5, "candidate lines of step G checked for rope support, best first", lo=1, hi=50,
@@ -658,6 +665,7 @@ class LineDetector:
         self.zone: Line | None = None  # centre line of the confidence zone (step G)
         self.zone_half_width = self.params.zone_max_px
         self.misses = 0
+        self.corner_frames = 0  # frames left in which a corner's new leg is looked for
         self._moments: np.ndarray | None = None  # step I b accumulator
         self._line: Line | None = None  # corrected line (step I)
         self.floor = self.params.threshold_floor  # this frame's contrast floor, grey levels
@@ -673,6 +681,7 @@ class LineDetector:
         p = self.params
         cam = self.camera.params
         alt_ok = bool(np.isfinite(altitude_m) and altitude_m > 0)
+        self.corner_frames = max(0, self.corner_frames - 1)
         alt = float(altitude_m) if alt_ok else p.nominal_altitude_m
         s = p.scale
         px_per_m = 0.5 * (cam.fx + cam.fy) * s / alt  # working-scale pixels per seabed metre
@@ -702,9 +711,12 @@ class LineDetector:
 
         side_px = p.patch_width_m * px_per_m
         period_px = p.patch_period_m * px_per_m / s  # full-resolution pixels
-        regularity_min = p.regularity_min if self.zone is not None else \
+        # Just after a fix saw the line stop in view (its end, or a corner), the new leg
+        # may turn any way, and is taken as the zone's continuation, not a fresh search.
+        corner = self.corner_frames > 0
+        regularity_min = p.regularity_min if self.zone is not None or corner else \
             p.acquire_regularity_min
-        turn_cos = math.cos(math.radians(p.zone_turn_max_deg))
+        turn_cos = -1.0 if corner else math.cos(math.radians(p.zone_turn_max_deg))
         for flags in self._confidence_zone(pts, axes):  # G
             raw = fit_line(pts[flags])  # H
             if raw is None or self.zone is not None and abs(float(raw.d @ self.zone.d)) \
@@ -915,8 +927,9 @@ class LineDetector:
         self.flags = np.zeros(len(self.centroids), bool)
         self.zone_half_width = min(self.zone_half_width * p.zone_growth, p.zone_max_px)
         if self.misses >= p.max_misses:
+            corner = self.corner_frames
             self.reset()
-            self.misses = p.max_misses
+            self.misses, self.corner_frames = p.max_misses, corner
         return LineFix(ok=False)
 
     # -- output ------------------------------------------------------------------------
@@ -941,6 +954,8 @@ class LineDetector:
             ahead = end_ahead(level[:2, 0], level[2:, 0], self.params.patch_period_m)
             if len(patches):
                 middle = (float(level[2:, 0].mean()), float(level[2:, 1].mean()))
+        if math.isfinite(ahead):
+            self.corner_frames = self.params.corner_frames
         return LineFix(
             ok=True, alpha_rad=slant(line.d), midpoint_px=(float(mid[0]), float(mid[1])),
             offset_m=offset, angle_rad=angle, n_centroids=len(patches), end_ahead_m=ahead,
