@@ -294,9 +294,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--camera-only", action="store_true",
                        help="neither the pipeline nor the peers get the attitude and rates "
                        "(= --mode camera-only)")
-    bench.add_argument("--mode", choices=("attitude", "camera-only", "both"),
-                       default="attitude", help="with the attitude (default), camera-only, "
-                       "or both, one report part each")
+    bench.add_argument("--mode", choices=("exact", "realistic", "camera-only", "all",
+                                          "attitude", "both"),
+                       default="exact", help="the exact attitude (default; = attitude), "
+                       "the autopilot's as it arrives (realistic), none (camera-only), or "
+                       "all three (both: exact and camera-only), one report part each")
     bench.add_argument("--family", choices=("1", "2", "all"), default="all",
                        help="scene family when --scenarios is not given: 1 (the scenes the "
                        "pipeline was tuned on: the bench as it was), 2 (issue 15's unseen "

@@ -20,6 +20,7 @@ from companion.types import (
     SupervisorVerdict,
     TokenVelocity,
 )
+from companion.vision.attitude_match import AttitudeSource, LatencyFit, match
 from companion.vision.camera import CameraModel
 from companion.vision.interest_areas import TokenTracker
 from companion.vision.laser_triangulation import LaserAltimeter
@@ -47,9 +48,12 @@ class VisionSensor:
         self._t: float | None = None
         self._pattern_was_present = False
         self._rates_prev: tuple[float, float, float] | None = None
+        self._t_prev: float | None = None  # the last frame's capture time (Frame.t)
         self.token_pairs = np.zeros((0, 2, 2))  # last frame's matched tokens (previous, now)
         self._image_rates: tuple[float, float, float] | None = None  # tokens', from the image
         self.shed_rate = False  # the line template's velocity not computed (load shedding)
+        self.latency = LatencyFit()  # of the ATTITUDE history's stamps behind the image
+        self.attitude: Attitude | None = None  # the last frame's, as matched
 
     def _timed(self, stage: str, fn, *args, **kwargs):
         t0 = time.perf_counter()
@@ -58,7 +62,21 @@ class VisionSensor:
         return out
 
     def measure(self, frame: Frame, *, altitude_prior: float | None,
-                heave_w: float | None, attitude: Attitude | None) -> Measurement:
+                heave_w: float | None, attitude: Attitude | None,
+                history: AttitudeSource | None = None) -> Measurement:
+        """One frame; the attitude either given at its time (``attitude``), or matched to
+        its capture time from the autopilot's ATTITUDE ``history``
+        (:mod:`companion.vision.attitude_match`)."""
+        mp = self.config.motion
+        rates_var = None
+        if history is not None:
+            latency = mp.attitude_latency_s if self.latency.latency is None \
+                else self.latency.latency
+            matched = match(history, frame.t, latency, mp.attitude_max_age_s)
+            attitude = None if matched is None else matched.attitude
+            if matched is not None:
+                rates_var = matched.rates_var(mp.rate_noise_rps**2)
+        self.attitude = attitude
         t = frame.t if frame.t_camera is None else frame.t_camera
         dt = 0.0 if self._t is None else max(t - self._t, 0.0)
         self._t = t
@@ -84,6 +102,15 @@ class VisionSensor:
         fresh = attitude is not None and \
             abs(frame.t - attitude.t) <= self.config.motion.attitude_max_age_s
         rates = self._interval_rates(attitude if fresh else None)
+        if rates is not None and history is not None and self._t_prev is not None:
+            # the interval's start matched again: what has arrived since dates it better
+            again = match(history, self._t_prev, latency, mp.attitude_max_age_s)
+            if again is not None:
+                a = again.attitude
+                rates = tuple(0.5 * (x + y) for x, y in
+                              zip((a.p, a.q, a.r), (attitude.p, attitude.q, attitude.r),
+                                  strict=True))
+        self._t_prev = frame.t
         # Camera-only, the line template is derotated by the turn the tokens measured on
         # the last frame (the tokens come after it; a turn changes little in a frame).
         line_rates = rates if rates is not None else self._image_rates
@@ -103,8 +130,13 @@ class VisionSensor:
             "motion", self.motion.update, pairs, dt,
             plane=alt.plane if alt.ok and alt.tilt_known else altitude, heave_w=heave_w,
             rates=rates, tilt=not self.tokens.caustics, tilt_var=alt.tilt_var,
+            rates_var=rates_var,
         )
         self._image_rates = tokens.rates if tokens.ok and tokens.rates_from_image else None
+        turn = self.motion.image_turn
+        if history is not None and mp.latency_estimate and turn is not None and dt > 0:
+            self.latency.add(frame.t - 0.5 * dt, dt, *turn, history,
+                             self.camera.R_body_cam, mp.attitude_max_age_s)
         return Measurement(frame.index, frame.t, dt, verdict, line, rate, alt, tokens,
                            frame.t_camera)
 
@@ -124,6 +156,7 @@ class VisionSensor:
         self.line.reset()
         self._pattern_was_present = False
         self._rates_prev = None
+        self._t_prev = None
         self.token_pairs = np.zeros((0, 2, 2))
         self._image_rates = None
         verdict = verdict or SupervisorVerdict(False, False, reason)
@@ -140,11 +173,12 @@ class Pipeline:
         self.fusion = Fusion(config.fusion)
         self._last_plane: tuple[float, float, float] | None = None
 
-    def process(self, frame: Frame, attitude: Attitude | None = None
-                ) -> tuple[Measurement, Estimate]:
+    def process(self, frame: Frame, attitude: Attitude | None = None,
+                history: AttitudeSource | None = None) -> tuple[Measurement, Estimate]:
+        """One frame, with its ``attitude``, or the ATTITUDE ``history`` to match it from."""
         m = self.sensor.measure(
             frame, altitude_prior=self.fusion.altitude, heave_w=self._heave(),
-            attitude=attitude,
+            attitude=attitude, history=history,
         )
         t0 = time.perf_counter()
         estimate = self.fusion.update(m)

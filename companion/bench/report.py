@@ -29,6 +29,7 @@ OURS = ("ours", "tokens", "rate")  # the fused estimate and the raw channels it 
 RAW = ("tokens", "rate")
 CAMERA_ONLY_VS_DIS = 1.0  # camera-only, no roll/pitch: fused <= this x DIS median flow
 ATTITUDE_VS_BEST_PEER = 0.5  # with attitude: fused <= this x the best peer
+REALISTIC_VS_EXACT = 1.5  # the autopilot's attitude: fused <= this x with the exact one
 SUPERVISOR_AGREEMENT_MIN = 0.98  # in scenes with light changes
 LINE_FP_MAX = 0.005  # of the frames without the line
 LINE_RECALL_MIN = 0.98
@@ -426,3 +427,37 @@ def render(runs: list[ScenarioRun], cpu_quota: float | None = None) -> str:
               + ("camera-only" if runs[0].camera_only else "with attitude") + ")\n\n",
               scene_targets(per)]
     return "".join(parts)
+
+
+def attitude_table(by_mode: dict[str, list[ScenarioRun]]) -> str:
+    """The fused velocity RMSE per scene with the exact attitude, the autopilot's
+    (realistic) and none side by side, and issue 32's targets: realistic <= 1.5x exact and
+    never above camera-only."""
+    modes = [m for m in ("exact", "realistic", "camera-only") if m in by_mode]
+    fused = {m: {r.name: metrics(r).velocity["ours"].rmse for r in by_mode[m]} for m in modes}
+    names = [r.name for r in by_mode[modes[0]]]
+    headers = ["scenario"] + [f"fused {m} mm/s" for m in modes]
+    checks = []
+    if "realistic" in fused and "exact" in fused:
+        checks.append(("realistic <= 1.5x exact", "exact", REALISTIC_VS_EXACT))
+    if "realistic" in fused and "camera-only" in fused:
+        checks.append(("realistic <= camera-only", "camera-only", 1.0))
+    headers += [c[0] for c in checks]
+    rows, passed = [], {c[0]: [] for c in checks}
+    for name in names:
+        row = [name] + [_mm(fused[m].get(name, math.nan)) for m in modes]
+        for label, other, k in checks:
+            c = _compare(fused["realistic"].get(name, math.nan),
+                         k * fused[other].get(name, math.nan))
+            passed[label].append(c.ok)
+            row.append("pass" if c.ok else "fail")
+        rows.append(row)
+    lines = ["## Attitude: exact, the autopilot's (realistic), none\n\n",
+             "Fused velocity RMSE, mm/s. realistic: ATTITUDE as an autopilot gives it "
+             "(companion.sim.autopilot_attitude's defaults), matched to each capture by the "
+             "pipeline.\n\n", table(headers, rows), "\n"]
+    for label, ok in passed.items():
+        failed = [n for n, o in zip(names, ok, strict=True) if not o]
+        lines.append(f"- {label}: {sum(ok)} of {len(ok)} scenes pass"
+                     + (f"; fail: {', '.join(failed)}" if failed else "") + "\n")
+    return "".join(lines)

@@ -5,8 +5,12 @@ encoding of its estimate, then to each velocity peer and each line peer; each is
 with ``time.perf_counter``.
 OpenCV runs on one thread (``cv2.setNumThreads(1)``), restored afterwards.
 ``--family 1|2|all`` picks the scene families (default all; 1 is the bench as it was),
-``--mode attitude|camera-only|both`` (``--camera-only`` = camera-only) what the pipeline
-and the peers are given; with more than one (family, mode) the report has one part each.
+``--mode exact|realistic|camera-only|all`` what the pipeline is given: the scene's exact
+attitude at each frame's time, the autopilot's ATTITUDE as it arrives
+(:mod:`companion.sim.autopilot_attitude`, matched by the pipeline), or none
+(``attitude`` = exact, ``both`` = exact and camera-only, ``--camera-only``); the peers get
+the true rates but camera-only. With more than one (family, mode) the report has one part
+each, and with more than one mode a table of the fused velocity side by side.
 """
 
 from __future__ import annotations
@@ -35,6 +39,11 @@ from companion.bench.traces import (
 from companion.config import Config, load_config
 from companion.pipeline import Pipeline
 from companion.sim import SCENARIOS, SyntheticScene
+from companion.sim.autopilot_attitude import (
+    AutopilotAttitudeParams,
+    AutopilotLink,
+    autopilot_stream,
+)
 from companion.sim.scenarios import MissingExtra, require_extra
 from companion.types import Attitude, Estimate, Frame
 from mavlink_bridge import messages
@@ -43,7 +52,12 @@ DEFAULT_SCENARIOS = ("clear", "turbid", "caustics", "light_change", "line_loss",
                      "fast", "altitude_sweep", "wobble", "murk", "lamp_dimmed",
                      "gravel_drift", "yaw_turns", "sway_steps", "snow_mjpeg")
 FAMILIES = ("1", "2", "all")
-MODES = ("attitude", "camera-only", "both")
+MODES = ("exact", "realistic", "camera-only", "all", "attitude", "both")
+MODE_PASSES = {"exact": ["exact"], "attitude": ["exact"], "realistic": ["realistic"],
+               "camera-only": ["camera-only"], "both": ["exact", "camera-only"],
+               "all": ["exact", "realistic", "camera-only"]}
+MODE_TITLES = {"exact": "with attitude", "realistic": "with the autopilot's attitude",
+               "camera-only": "camera-only"}
 
 
 def scenario_config(scene: SyntheticScene) -> Config:
@@ -97,15 +111,30 @@ class MessageEncoder:
         self._null.close()
 
 
-def run_scenario(name: str, n_frames: int, seed: int = 0, camera_only: bool = False
-                 ) -> ScenarioRun:
+def attitude_config(config: Config, realistic: AutopilotAttitudeParams | None) -> Config:
+    """The gyro's noise as the pipeline is told it: the autopilot model's (``realistic``),
+    else an exact one's (no noise, no bias)."""
+    if realistic is None:
+        return config.replace("motion", rate_noise_rps=1e-5, rate_bias_rps=0.0,
+                              rate_bias_walk=0.0)
+    return config.replace("motion", rate_noise_rps=realistic.rate_noise_rps,
+                          rate_bias_rps=realistic.bias_rps, rate_bias_walk=realistic.bias_walk)
+
+
+def run_scenario(name: str, n_frames: int, seed: int = 0, camera_only: bool = False,
+                 realistic: AutopilotAttitudeParams | None = None) -> ScenarioRun:
     """One scenario through the pipeline and the peers. ``camera_only``: neither the
     pipeline nor the peers get the attitude and rates (a plain video, an autopilot that
-    does not stream ATTITUDE); the peers still get the true altitude."""
+    does not stream ATTITUDE); the peers still get the true altitude. ``realistic``: the
+    pipeline gets the ATTITUDE history the service would hold at each capture (the
+    messages arrived by then), made by the autopilot model, instead of the exact
+    attitude."""
     rss_before = peak_rss_mb()
     scene = SyntheticScene(name, seed=seed)
     rss_after = peak_rss_mb()
-    config = scenario_config(scene)
+    config = attitude_config(scenario_config(scene), realistic)
+    link = None if realistic is None or camera_only else AutopilotLink(
+        autopilot_stream(scene.attitude, n_frames / scene.fps, realistic, seed))
     pipeline = Pipeline(config)
     encoder = MessageEncoder(config)
     peers: list[Peer] = [cls(scene.model) for cls in PEERS.values()]
@@ -122,7 +151,10 @@ def run_scenario(name: str, n_frames: int, seed: int = 0, camera_only: bool = Fa
             frame = Frame(i, i / scene.fps, image)
             attitude = scene.attitude(frame.t)
             t0 = time.perf_counter()
-            m, est = pipeline.process(frame, None if camera_only else attitude)
+            if link is not None:
+                m, est = pipeline.process(frame, history=link.advance(frame.t))
+            else:
+                m, est = pipeline.process(frame, None if camera_only else attitude)
             t1 = time.perf_counter()
             encoder.encode(est, attitude)
             t2 = time.perf_counter()
@@ -182,12 +214,11 @@ def scenario_names(spec: str, family: str = "1") -> list[str]:
     return names
 
 
-def _modes(args: argparse.Namespace) -> list[bool]:
-    """camera_only per pass, from --mode (and --camera-only, which wins)."""
+def _modes(args: argparse.Namespace) -> list[str]:
+    """The passes (exact, realistic, camera-only) from --mode (--camera-only wins)."""
     if getattr(args, "camera_only", False):
-        return [True]
-    mode = getattr(args, "mode", "attitude")
-    return {"attitude": [False], "camera-only": [True], "both": [False, True]}[mode]
+        return ["camera-only"]
+    return MODE_PASSES[getattr(args, "mode", "exact")]
 
 
 def main(args: argparse.Namespace) -> int:
@@ -206,16 +237,20 @@ def main(args: argparse.Namespace) -> int:
     groups: list[tuple[str, list]] = []
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
+    by_mode: dict[str, list[ScenarioRun]] = {}
     try:
-        for camera_only in _modes(args):
-            mode = "camera-only" if camera_only else "with attitude"
+        for mode in _modes(args):
+            title = MODE_TITLES[mode]
             for family in families:
                 runs = []
                 for name in (n for n in names if SCENARIOS[n].family == family):
-                    print(f"bench: {name} ({n_frames} frames, {mode})", file=sys.stderr,
+                    print(f"bench: {name} ({n_frames} frames, {title})", file=sys.stderr,
                           flush=True)
-                    runs.append(run_scenario(name, n_frames, camera_only=camera_only))
-                groups.append((f"family {family}, {mode}", runs))
+                    runs.append(run_scenario(
+                        name, n_frames, camera_only=mode == "camera-only",
+                        realistic=AutopilotAttitudeParams() if mode == "realistic" else None))
+                groups.append((f"family {family}, {title}", runs))
+                by_mode.setdefault(mode, []).extend(runs)
     finally:
         cv2.setNumThreads(threads)
     for title, runs in groups:
@@ -223,6 +258,8 @@ def main(args: argparse.Namespace) -> int:
             sys.stdout.write(f"# Scenes of {title}\n\n")
         sys.stdout.write(report.render(runs, getattr(args, "cpu_quota", None))
                          + ("\n" if len(groups) > 1 else ""))
+    if len(by_mode) > 1:
+        sys.stdout.write(report.attitude_table(by_mode) + "\n")
     web_frames = int(getattr(args, "web_frames", min(n_frames, 50)))
     if web_frames >= 2:
         from companion.web.bench import measure, render

@@ -24,9 +24,11 @@ import numpy as np
 
 from companion.params import param
 from companion.types import TokenVelocity
+from companion.vision.attitude_match import GyroBias
 from companion.vision.camera import CameraModel
 
 FLOOR_CLIP = 9.0  # (3 sigma)^2: the common floor's bound on one second difference
+DYNAMICS_S = 0.5  # the gyro's mean square rates over this long tell a roll or a pitch
 TURN_TOL_RAD = 1e-4  # a turn step below this moves an image corner by < 0.05 px
 _TUKEY_C = 4.685  # biweight constant for 95 % efficiency under Gaussian noise
 
@@ -67,6 +69,28 @@ class MotionParams:
         0.05, "with the autopilot's rates: a turn rate about the optical axis left in the "
         "derotated token motion above this (rad/s) overrules the autopilot's", lo=0.0,
         hi=10.0,
+    )
+    rate_noise_rps: float = param(
+        0.005, "standard deviation of the noise on the autopilot's body rates (ATTITUDE's "
+        "rollspeed, pitchspeed, yawspeed), rad/s: their weight against the image's own "
+        "rotation when both are fused", lo=1e-6, hi=10.0,
+    )
+    rate_bias_rps: float = param(
+        0.002, "standard deviation of the gyro's bias at the start, rad/s per axis (it is "
+        "then estimated from the image's rotation)", lo=0.0, hi=10.0,
+    )
+    rate_bias_walk: float = param(
+        0.0005, "random walk of the gyro's bias, rad/s per sqrt(s)", lo=0.0, hi=10.0,
+    )
+    attitude_latency_s: float = param(
+        0.0, "how much older the autopilot's ATTITUDE is than its stamp shows (the service "
+        "dates it by its time_boot_ms and the fastest link delay), seconds; the frame is "
+        "matched to the attitude stamped this much after its capture", lo=0.0, hi=1.0,
+    )
+    latency_estimate: bool = param(
+        True, "estimate that latency from the image's own rotation (the delay that best "
+        "aligns the gyro's rates with the tokens'); the configured one until the turns "
+        "tell it",
     )
     attitude_max_age_s: float = param(
         0.2, "the autopilot's rates are used for derotation only while the ATTITUDE they "
@@ -203,6 +227,85 @@ def rotation_step(Ab: np.ndarray, columns: np.ndarray, weights: np.ndarray
     except np.linalg.LinAlgError:
         return None
     return sol[k:] if np.all(np.isfinite(sol[k:])) else None
+
+
+@dataclass(frozen=True)
+class FusedRotation:
+    """:func:`gyro_fused_rotation`'s result (camera frame, over the frame interval)."""
+
+    s: np.ndarray  # translation d, units of b
+    theta: np.ndarray  # the rotation beyond the gyro's, fused, rad
+    cov_s: np.ndarray  # covariance of s, the rotation's uncertainty included
+    theta_image: np.ndarray | None  # the same from the image alone (None: undetermined)
+    var_image: np.ndarray | None  # its variances, rad^2
+
+
+def gyro_fused_rotation(Ab: np.ndarray, columns: np.ndarray, weights: np.ndarray,
+                        prior_info: np.ndarray, prior_mean: np.ndarray,
+                        heave: tuple[np.ndarray, float, float] | None = None
+                        ) -> FusedRotation | None:
+    """The rotation ``theta`` left after the gyro's derotation and the translation ``s``
+    of ``A_i s + C_i theta = b_i`` (eq. 17 with :func:`rotation_columns`), with a prior
+    ``theta ~ N(prior_mean, diag(1 / prior_info))`` (rad, rad^-2), the heave ``e . s =
+    value`` (``sigma``) as in :func:`robust_translation`; None if singular.
+
+    Notes
+    -----
+    The tokens' normal equations ``N = sum_i w_i M_i^T M_i``, ``M_i = [A_i | C_i]``, are in
+    units of their residual variance ``sigma_e^2`` (from the image-alone solution): the
+    fused solution is ``(N + sigma_e^2 diag(0, P)) x = r`` with ``P = prior_info``, the
+    image-alone one ``N x = r``, whose covariance ``sigma_e^2 N^-1`` weighs the image's
+    own turn in the bias and the latency (:mod:`companion.vision.attitude_match`). The
+    rotation's uncertainty stays in ``s``'s covariance, so that the fusion trusts the
+    tokens as much as the turn allows.
+    """
+    n, _, _ = Ab.shape
+    m = columns.shape[2]
+    M = np.concatenate((Ab[:, :, :3], columns), axis=2).reshape(2 * n, 3 + m)
+    b = Ab[:, :, 3].ravel()
+    w2 = np.repeat(weights, 2)
+    Mw_T = (M * w2[:, None]).T
+    normal = np.dot(Mw_T, M)
+    rhs = np.dot(Mw_T, b)
+    dof = max(2.0 * float(weights.sum()) - 3 - m, 1.0)
+    try:
+        x_img = np.linalg.solve(normal, rhs)
+    except np.linalg.LinAlgError:
+        x_img = None
+    r = b - np.dot(M, x_img if x_img is not None else np.zeros(3 + m))
+    sigma2 = float(np.dot(w2, r * r)) / dof
+    if heave is not None:
+        e, value, sigma = heave
+        k = sigma2 / sigma**2
+        normal_h = normal.copy()
+        normal_h[:3, :3] += k * np.outer(e, e)
+        rhs_h = rhs.copy()
+        rhs_h[:3] += k * value * np.asarray(e)
+        normal, rhs = normal_h, rhs_h
+        try:
+            x_img = np.linalg.solve(normal, rhs)
+        except np.linalg.LinAlgError:
+            x_img = None
+    theta_img = var_img = None
+    if x_img is not None:
+        try:
+            cov_img = sigma2 * np.linalg.inv(normal)
+            theta_img, var_img = x_img[3:], np.diag(cov_img)[3:].copy()
+        except np.linalg.LinAlgError:
+            pass
+    full = normal.copy()
+    info = sigma2 * np.asarray(prior_info, dtype=float)
+    full[3:, 3:] += np.diag(info)
+    rhs = rhs.copy()
+    rhs[3:] += info * prior_mean
+    try:
+        cov = sigma2 * np.linalg.inv(full)
+    except np.linalg.LinAlgError:
+        return None
+    x = np.dot(cov, rhs) / sigma2
+    if not np.all(np.isfinite(x)):
+        return None
+    return FusedRotation(x[:3], x[3:], cov[:3, :3], theta_img, var_img)
 
 
 def _one_rotation_step(normal: list[list[float]], rhs: list[float]) -> np.ndarray | None:
@@ -487,6 +590,11 @@ class MotionEstimator:
         self._n_d2 = 0
         self._image_rates = np.zeros(3)  # last rotation rates from the image (camera), rad/s
         self._tilt = TiltCheck(params.tilt_window, params.tilt_tolerance_rad)
+        self.bias = GyroBias(params.rate_bias_rps, params.rate_bias_walk)
+        self._g2 = np.zeros(3)  # the gyro's mean square rates (camera frame), (rad/s)^2
+        # the last interval's image-alone turn rate and its variances (camera frame), for
+        # the latency fit; None where it was not solved
+        self.image_turn: tuple[np.ndarray, np.ndarray] | None = None
 
     def common_floor(self) -> np.ndarray:
         """Covariance (2 x 2, (1/s)^2) of the errors shared by all tokens (module docstring)
@@ -538,11 +646,38 @@ class MotionEstimator:
                     acc[i] += a * (new[i] - acc[i])
         self._last = (self._last + [(uv[0], uv[1], dt)])[-2:]
 
+    def _rotation_prior(self, omega: np.ndarray, var: float, dt: float, tilt: bool
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """Information (rad^-2) and mean (rad) of the prior on the rotation beyond the
+        derotation by ``omega`` (the gyro less its bias, camera frame) over ``dt``.
+
+        The gyro's: ``N(0, (var + P_b) dt^2)``. Roll and pitch also the vehicle's: an ROV
+        rests level, so their true rate is ``N(0, s^2)`` with ``s^2 = max(<g^2> - 2 (var
+        + P_b), 0)`` per axis, ``<g^2>`` the gyro's mean square over ``DYNAMICS_S``: zero
+        while the gyro shows nothing above its noise (camera-only's level seabed), no
+        constraint where it rolls. The product of the two normals is the prior; under a
+        drifting light layer roll and pitch are the gyro's alone (the image's are the
+        light's).
+        """
+        vg = var + self.bias.P
+        a = min(dt / DYNAMICS_S, 1.0)
+        self._g2 += a * (omega * omega - self._g2)
+        info = 1.0 / (vg * dt * dt)
+        mean = np.zeros(3)
+        if not tilt:
+            info[:2] = 1e30
+            return info, mean
+        s2 = np.maximum(self._g2[:2] - 2.0 * vg[:2], 1e-12)
+        dyn = 1.0 / (s2 * dt * dt)
+        mean[:2] = -omega[:2] * dt * dyn / (info[:2] + dyn)
+        info[:2] += dyn
+        return info, mean
+
     def update(self, pairs: np.ndarray, dt: float,
                plane: tuple[float, float, float] | float,
                heave_w: float | None = None,
                rates: tuple[float, float, float] | None = None, tilt: bool = True,
-               tilt_var: float = 0.0) -> TokenVelocity:
+               tilt_var: float = 0.0, rates_var: float | None = None) -> TokenVelocity:
         """Body-frame (u, v, w) from this frame's token pairs (see the module docstring).
 
         ``pairs`` (N, 2, 2) pixels (previous, current) as TokenTracker returns them;
@@ -553,7 +688,9 @@ class MotionEstimator:
         angular rates (p, q, r) over the interval, or None (camera-only); ``tilt`` whether
         roll and pitch may be solved from the image (not under a drifting light layer,
         whose flow is of their order); ``tilt_var`` the variance of the plane's ``a`` and
-        ``b``, which the heave's ``a u + b v`` carries into ``altitude_rate_var``.
+        ``b``, which the heave's ``a u + b v`` carries into ``altitude_rate_var``;
+        ``rates_var`` the variance of the rates' noise, (rad/s)^2 (None: the
+        ``rate_noise_rps`` key's).
 
         Notes
         -----
@@ -566,10 +703,13 @@ class MotionEstimator:
         translation joins the covariance, so that the fusion trusts the tokens less while
         the check waits. With the autopilot's rates the image checks them: a turn left after
         derotation above ``turn_check_rps`` is solved for likewise (the image overrules
-        the rates about the optical axis). The result's ``rates`` are the body rates so
-        used.
+        the rates about the optical axis); below it, the rotation is fused: the gyro's
+        (less its estimated bias, :class:`GyroBias`) is a prior on it of the rates' and the
+        bias's variance (:func:`gyro_fused_rotation`), roll and pitch held to it under a
+        drifting light layer. The result's ``rates`` are the body rates so used.
         """
         p = self.params
+        self.image_turn = None
         pairs = np.asarray(pairs, dtype=float).reshape(-1, 2, 2)
         n = len(pairs)
         if n < p.min_tokens or not dt > 0:
@@ -583,7 +723,8 @@ class MotionEstimator:
         xy = self.camera.normalize(pairs.reshape(-1, 2)).reshape(n, 2, 2)
         xy_prev, xy_cur = xy[:, 0], xy[:, 1]
         depth = token_depths(xy_cur, plane)
-        omega = np.zeros(3) if rates is None else self.R.T @ np.asarray(rates, dtype=float)
+        omega = np.zeros(3) if rates is None else \
+            self.R.T @ np.asarray(rates, dtype=float) - self.bias.b
         px_to_b = float(np.partition(depth, n // 2)[n // 2]) / self._f  # a pixel, in b's units
         prior = None if heave_w is None else \
             (self._e, float(heave_w) * dt, p.heave_sigma_mps * dt)
@@ -617,9 +758,19 @@ class MotionEstimator:
         theta = np.array([0.0, 0.0, self._image_rates[2] * dt]) if rates is None \
             else np.zeros(3)
         Ab, z, s, cov_s, w_tok, sums = fit(theta)
-        if rates is not None and p.turn_check_rps > 0:
-            step = rotation_step(Ab, rotation_columns(xy_prev, z, yaw_only=True), w_tok)
-            from_image = step is not None and abs(step[0]) > p.turn_check_rps * dt
+        if rates is not None:
+            var = rates_var if rates_var is not None else p.rate_noise_rps**2
+            info, mean = self._rotation_prior(omega, var, dt, tilt)
+            fused = gyro_fused_rotation(Ab, rotation_columns(xy_prev, z), w_tok, info, mean,
+                                        prior)
+            turn = None if fused is None or fused.theta_image is None else fused.theta_image
+            from_image = p.turn_check_rps > 0 and turn is not None and \
+                abs(turn[2]) > p.turn_check_rps * dt
+            if fused is not None and not from_image:
+                theta, s, cov_s = fused.theta, fused.s, fused.cov_s
+                if turn is not None:
+                    self.bias.update(turn, fused.var_image, dt, var)
+                    self.image_turn = (omega + turn / dt, fused.var_image / dt**2)
         if from_image:
             theta, (Ab, z, s, cov_s, w_tok, sums) = solve(yaw, theta)
         if rates is None and p.tilt_window > 0 and tilt:
