@@ -50,7 +50,8 @@ class VisionSensor:
         self._rates_prev: tuple[float, float, float] | None = None
         self._t_prev: float | None = None  # the last frame's capture time (Frame.t)
         self.token_pairs = np.zeros((0, 2, 2))  # last frame's matched tokens (previous, now)
-        self._image_rates: tuple[float, float, float] | None = None  # tokens', from the image
+        # tokens', from the image (or fused with the matched gyro's)
+        self._image_rates: tuple[float, float, float] | None = None
         self.shed_rate = False  # the line template's velocity not computed (load shedding)
         self.latency = LatencyFit()  # of the ATTITUDE history's stamps behind the image
         self.attitude: Attitude | None = None  # the last frame's, as matched
@@ -113,7 +114,10 @@ class VisionSensor:
         self._t_prev = frame.t
         # Camera-only, the line template is derotated by the turn the tokens measured on
         # the last frame (the tokens come after it; a turn changes little in a frame).
-        line_rates = rates if rates is not None else self._image_rates
+        # With the autopilot's history (noisy, late rates) likewise by the last frame's
+        # turn fused from the gyro and the image.
+        line_rates = self._image_rates if rates is None or (
+            history is not None and self._image_rates is not None) else rates
         if verdict.pattern_present and not self.shed_rate:
             rate = self._timed("rate", self.rate.update, image, line, altitude, dt,
                                rates=line_rates)
@@ -132,7 +136,8 @@ class VisionSensor:
             rates=rates, tilt=not self.tokens.caustics, tilt_var=alt.tilt_var,
             rates_var=rates_var,
         )
-        self._image_rates = tokens.rates if tokens.ok and tokens.rates_from_image else None
+        self._image_rates = tokens.rates if tokens.ok and (
+            tokens.rates_from_image or history is not None) else None
         turn = self.motion.image_turn
         if history is not None and mp.latency_estimate and turn is not None and dt > 0:
             self.latency.add(frame.t - 0.5 * dt, dt, *turn, history,

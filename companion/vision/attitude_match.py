@@ -23,10 +23,11 @@ import numpy as np
 
 from companion.types import Attitude
 
+BIAS_GATE = 3.0  # sigma: an image turn further from the gyro's is no news of its bias
 LATENCY_GRID_S = tuple(0.01 * k for k in range(16))  # candidate delays, 0-150 ms
 LATENCY_WINDOW_S = 30.0  # forgetting time of the delay fit
 LATENCY_MIN_FRAMES = 60  # intervals before the fit may speak
-LATENCY_CONTRAST = 0.3  # (worst - best) / best the delays' misfits must reach
+LATENCY_CONTRAST = 1.0  # (worst - best) / best the delays' misfits must reach
 
 
 class AttitudeSource(Protocol):
@@ -100,11 +101,15 @@ class GyroBias:
     def update(self, theta_img: np.ndarray, var_img: np.ndarray, dt: float,
                noise_var: float) -> None:
         """One interval's image-alone rotation ``theta_img`` beyond the derotation by
-        ``gyro - b`` (variances ``var_img``): it measures ``-b`` error, ``-theta / dt``."""
+        ``gyro - b`` (variances ``var_img``, inf: not seen): it measures the bias's error,
+        ``-theta / dt``; an axis whose innovation exceeds 3 sigma is left out (a turn the
+        image mistook)."""
         self.P += self.walk2 * dt
         R = var_img / (dt * dt) + noise_var
-        K = self.P / (self.P + R)
-        self.b -= K * (theta_img / dt)
+        nu = theta_img / dt
+        use = nu * nu <= BIAS_GATE**2 * (self.P + R)
+        K = np.where(use, self.P / (self.P + R), 0.0)
+        self.b -= K * nu
         self.P *= 1.0 - K
 
 

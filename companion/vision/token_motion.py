@@ -29,6 +29,9 @@ from companion.vision.camera import CameraModel
 
 FLOOR_CLIP = 9.0  # (3 sigma)^2: the common floor's bound on one second difference
 DYNAMICS_S = 0.5  # the gyro's mean square rates over this long tell a roll or a pitch
+DYNAMICS_K = 4.0  # ... once above this many times their noise's variance
+FIXED_INFO = 1e12  # (rad/s)^-2: a rotation rate held to its prior (1 urad/s)
+REFIT_TURN_RAD = 3e-4  # a fused turn beyond this (0.15 px at the corner) is refitted
 TURN_TOL_RAD = 1e-4  # a turn step below this moves an image corner by < 0.05 px
 _TUKEY_C = 4.685  # biweight constant for 95 % efficiency under Gaussian noise
 
@@ -652,11 +655,12 @@ class MotionEstimator:
         derotation by ``omega`` (the gyro less its bias, camera frame) over ``dt``.
 
         The gyro's: ``N(0, (var + P_b) dt^2)``. Roll and pitch also the vehicle's: an ROV
-        rests level, so their true rate is ``N(0, s^2)`` with ``s^2 = max(<g^2> - 2 (var
-        + P_b), 0)`` per axis, ``<g^2>`` the gyro's mean square over ``DYNAMICS_S``: zero
+        rests level, so their true rate is ``N(0, s^2)`` with ``s^2 = max(<g^2> - k (var
+        + P_b), 0)`` per axis (``k = DYNAMICS_K``), ``<g^2>`` the gyro's mean square over
+        ``DYNAMICS_S``: zero
         while the gyro shows nothing above its noise (camera-only's level seabed), no
         constraint where it rolls. The product of the two normals is the prior; under a
-        drifting light layer roll and pitch are the gyro's alone (the image's are the
+        drifting light layer roll and pitch are that prior's alone (the image's are the
         light's).
         """
         vg = var + self.bias.P
@@ -664,13 +668,10 @@ class MotionEstimator:
         self._g2 += a * (omega * omega - self._g2)
         info = 1.0 / (vg * dt * dt)
         mean = np.zeros(3)
-        if not tilt:
-            info[:2] = 1e30
-            return info, mean
-        s2 = np.maximum(self._g2[:2] - 2.0 * vg[:2], 1e-12)
+        s2 = np.maximum(self._g2[:2] - DYNAMICS_K * vg[:2], 1.0 / FIXED_INFO)
         dyn = 1.0 / (s2 * dt * dt)
         mean[:2] = -omega[:2] * dt * dyn / (info[:2] + dyn)
-        info[:2] += dyn
+        info[:2] = np.maximum(dyn, FIXED_INFO / (dt * dt)) if not tilt else info[:2] + dyn
         return info, mean
 
     def update(self, pairs: np.ndarray, dt: float,
@@ -766,12 +767,30 @@ class MotionEstimator:
             turn = None if fused is None or fused.theta_image is None else fused.theta_image
             from_image = p.turn_check_rps > 0 and turn is not None and \
                 abs(turn[2]) > p.turn_check_rps * dt
+            if fused is not None and not from_image and \
+                    np.abs(fused.theta).max() > REFIT_TURN_RAD:
+                # a turn the gyro missed by more than a fraction of a pixel: the tokens
+                # reweighted with it removed, and the rest solved about it
+                first = fused.theta
+                Ab2, z2, _, _, w2, sums2 = fit(first)
+                again = gyro_fused_rotation(Ab2, rotation_columns(xy_prev, z2), w2, info,
+                                            mean - first, prior)
+                if again is not None and again.theta_image is not None:
+                    Ab, z, w_tok, sums = Ab2, z2, w2, sums2
+                    fused = FusedRotation(again.s, first + again.theta, again.cov_s,
+                                          first + again.theta_image, again.var_image)
+                    turn = fused.theta_image
             if fused is not None and not from_image:
                 theta, s, cov_s = fused.theta, fused.s, fused.cov_s
                 if turn is not None:
-                    self.bias.update(turn, fused.var_image, dt, var)
-                    self.image_turn = (omega + turn / dt, fused.var_image / dt**2)
+                    seen = fused.var_image.copy()
+                    if not tilt:
+                        seen[:2] = np.inf  # the image's roll and pitch are the light's
+                    self.bias.update(turn, seen, dt, var)
+                    self.image_turn = (omega + turn / dt, seen / dt**2)
         if from_image:
+            if rates is not None:  # roll and pitch as their prior has them (its mean)
+                theta = np.array([mean[0], mean[1], 0.0])
             theta, (Ab, z, s, cov_s, w_tok, sums) = solve(yaw, theta)
         if rates is None and p.tilt_window > 0 and tilt:
             tilted, fit3 = solve(slice(0, 3), np.append(self._image_rates[:2] * dt, theta[2]))
