@@ -7,15 +7,19 @@ best), so the history is free of the link's jitter and latency. ``at(t)`` interp
 linearly between the two samples around ``t`` (yaw unwrapped) and refuses to answer when
 the nearest sample is further than the timeout from ``t``. ``time_boot_ms`` going backwards
 (by more than ``REBOOT_TOLERANCE_MS``, to ignore reordered datagrams) means the autopilot
-rebooted: the history is cleared.
+rebooted: the history is cleared. ``journal`` (if set) is told every change, so that a
+recording can replay the history exactly; ``snapshot()`` is a frozen copy and the number
+of changes it holds.
 """
 
 from __future__ import annotations
 
 import bisect
+import copy
 import math
 import threading
 from collections import deque
+from collections.abc import Callable
 
 from companion.types import Attitude
 
@@ -30,14 +34,34 @@ def _wrap(a: float) -> float:
 
 class AttitudeHistory:
     def __init__(self) -> None:
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # re-entrant: a change and its journal entry as one
         self._boot: deque[float] = deque(maxlen=MAX_SAMPLES)  # time_boot, seconds, sorted
         self._values: deque[tuple[float, ...]] = deque(maxlen=MAX_SAMPLES)
         self._offsets: deque[tuple[float, float]] = deque()  # (arrival, arrival - time_boot)
         self._last_boot_ms: int | None = None
+        self.changes = 0  # calls of add, check_boot_time and clear so far
+        # told each call: ("add", time_boot_ms, arrival, *rpy, *pqr), ("boot", time_boot_ms)
+        # or ("clear",); None: nobody
+        self.journal: Callable[[tuple], None] | None = None
+
+    def _note(self, entry: tuple) -> None:
+        """Count and journal one change (under the lock, with the change)."""
+        self.changes += 1
+        if self.journal is not None:
+            self.journal(entry)
+
+    def snapshot(self) -> AttitudeHistory:
+        """A frozen copy (its ``changes`` says how many calls made it)."""
+        with self._lock:
+            out = AttitudeHistory()
+            out._boot, out._values = copy.copy(self._boot), copy.copy(self._values)
+            out._offsets, out._last_boot_ms = copy.copy(self._offsets), self._last_boot_ms
+            out.changes = self.changes
+        return out
 
     def clear(self) -> None:
         with self._lock:
+            self._note(("clear",))
             self._boot.clear()
             self._values.clear()
             self._offsets.clear()
@@ -45,6 +69,11 @@ class AttitudeHistory:
 
     def check_boot_time(self, time_boot_ms: int) -> bool:
         """True (and the history cleared) if ``time_boot_ms`` went backwards: a reboot."""
+        with self._lock:
+            self._note(("boot", time_boot_ms))
+            return self._check_boot_time(time_boot_ms)
+
+    def _check_boot_time(self, time_boot_ms: int) -> bool:
         with self._lock:
             last = self._last_boot_ms
             if last is not None and time_boot_ms + REBOOT_TOLERANCE_MS < last:
@@ -60,7 +89,13 @@ class AttitudeHistory:
     def add(self, time_boot_ms: int, arrival: float, rpy: tuple[float, float, float],
             pqr: tuple[float, float, float]) -> bool:
         """Store one ATTITUDE received at ``arrival`` (monotonic s). True if it shows a reboot."""
-        rebooted = self.check_boot_time(time_boot_ms)
+        with self._lock:
+            self._note(("add", time_boot_ms, arrival, *rpy, *pqr))
+            return self._add(time_boot_ms, arrival, rpy, pqr)
+
+    def _add(self, time_boot_ms: int, arrival: float, rpy: tuple[float, float, float],
+             pqr: tuple[float, float, float]) -> bool:
+        rebooted = self._check_boot_time(time_boot_ms)
         boot = time_boot_ms * 1e-3
         with self._lock:
             offsets = self._offsets
@@ -102,3 +137,14 @@ class AttitudeHistory:
         yaw = _wrap(v0[2] + w * _wrap(v1[2] - v0[2]))
         rates = [v0[k] + w * (v1[k] - v0[k]) for k in (3, 4, 5)]
         return Attitude(t, roll, pitch, yaw, *rates)
+
+
+def replay_journal(history: AttitudeHistory, entry: tuple) -> None:
+    """Apply one ``journal`` entry to ``history`` (a recording's replay)."""
+    kind = entry[0]
+    if kind == "add":
+        history.add(int(entry[1]), float(entry[2]), tuple(entry[3:6]), tuple(entry[6:9]))
+    elif kind == "boot":
+        history.check_boot_time(int(entry[1]))
+    elif kind == "clear":
+        history.clear()

@@ -159,6 +159,11 @@ class MavlinkBridge:
             self._health = (bool(delivering), str(text))
         self._wake()
 
+    @property
+    def attitude_history(self) -> AttitudeHistory:
+        """The ATTITUDE history itself: the pipeline matches each frame from a snapshot."""
+        return self._attitude
+
     def attitude_at(self, t: float) -> Attitude | None:
         """The autopilot's attitude at monotonic time ``t``; None if none or stale."""
         return self._attitude.at(t, self.params.attitude_timeout_s)

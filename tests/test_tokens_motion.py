@@ -508,13 +508,16 @@ def test_camera_only_tilt_holds_through_a_reversal():
 
 
 def test_autopilot_rates_are_checked_against_the_image():
-    """Right rates: used as they are. A yaw rate of zero while the vehicle turns at
-    20 deg/s (a stale or wrong ATTITUDE): the image overrules it about the optical axis."""
+    """Right rates: fused with the image's turn, they stay within their noise (the
+    rate_noise_rps key's 3 mrad/s: within 1 mrad/s here). A yaw rate of zero while the
+    vehicle turns at 20 deg/s (a stale or wrong ATTITUDE): the image overrules it about
+    the optical axis."""
     rng = np.random.default_rng(22)
     v, w = np.array([0.25, 0.05, 0.0]), np.array([0.02, -0.03, np.radians(20.0)])
     pairs, plane = _synthetic_pairs(rng, v, w, (0.0, 0.0, 0.8), n=20, noise=0.05)
     right = MotionEstimator(MotionParams(), CAM).update(pairs, DT, plane, 0.0, tuple(w))
-    assert right.ok and not right.rates_from_image and right.rates == pytest.approx(tuple(w))
+    assert right.ok and not right.rates_from_image
+    assert np.abs(np.array(right.rates) - w).max() < 1e-3
     assert np.hypot(right.u - v[0], right.v - v[1]) < 0.002
     wrong = MotionEstimator(MotionParams(), CAM).update(pairs, DT, plane, 0.0,
                                                         (w[0], w[1], 0.0))

@@ -52,6 +52,7 @@ DEFAULT_SCENARIOS = ("clear", "turbid", "caustics", "light_change", "line_loss",
                      "fast", "altitude_sweep", "wobble", "murk", "lamp_dimmed",
                      "gravel_drift", "yaw_turns", "sway_steps", "snow_mjpeg")
 FAMILIES = ("1", "2", "all")
+EXACT_RATE_NOISE_RPS = 1e-5  # the scenes' rates are exact: the key's floor, near enough
 MODES = ("exact", "realistic", "camera-only", "all", "attitude", "both")
 MODE_PASSES = {"exact": ["exact"], "attitude": ["exact"], "realistic": ["realistic"],
                "camera-only": ["camera-only"], "both": ["exact", "camera-only"],
@@ -61,8 +62,11 @@ MODE_TITLES = {"exact": "with attitude", "realistic": "with the autopilot's atti
 
 
 def scenario_config(scene: SyntheticScene) -> Config:
+    """The scene's camera and lasers; its attitude's rates exact (no noise, no bias)."""
     config = load_config(None)
     config = config.replace("camera", **dataclasses.asdict(scene.camera))
+    config = config.replace("motion", rate_noise_rps=EXACT_RATE_NOISE_RPS, rate_bias_rps=0.0,
+                            rate_bias_walk=0.0)
     return config.replace("lasers", **dataclasses.asdict(scene.lasers))
 
 
@@ -113,10 +117,9 @@ class MessageEncoder:
 
 def attitude_config(config: Config, realistic: AutopilotAttitudeParams | None) -> Config:
     """The gyro's noise as the pipeline is told it: the autopilot model's (``realistic``),
-    else an exact one's (no noise, no bias)."""
+    else ``config``'s (:func:`scenario_config`'s exact one)."""
     if realistic is None:
-        return config.replace("motion", rate_noise_rps=1e-5, rate_bias_rps=0.0,
-                              rate_bias_walk=0.0)
+        return config
     return config.replace("motion", rate_noise_rps=realistic.rate_noise_rps,
                           rate_bias_rps=realistic.bias_rps, rate_bias_walk=realistic.bias_walk)
 

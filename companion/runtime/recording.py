@@ -1,15 +1,18 @@
 """Recording of the processed camera stream, so that a dive can be replayed exactly.
 
 A recording is ``NAME.avi`` (lossless FFV1, so replay sees the same pixels), the sidecar
-``NAME.frames.csv`` (per frame: capture time and the autopilot's attitude used for it)
-and ``NAME.config.toml`` (the effective configuration). ``companion replay NAME.avi``
-reads the sidecar when it is there and then reproduces the live numbers.
+``NAME.frames.csv`` (per frame: capture time, the autopilot's attitude matched to it and
+how many changes of the ATTITUDE history it was matched from), ``NAME.attitude.csv``
+(the history's changes, each ATTITUDE as it arrived) and ``NAME.config.toml`` (the
+effective configuration). ``companion replay NAME.avi`` reads them when they are there
+and then reproduces the live numbers.
 """
 
 from __future__ import annotations
 
 import csv
 import logging
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +26,7 @@ from companion.types import Attitude, Frame
 log = logging.getLogger("companion.runtime.recording")
 
 ATTITUDE_FIELDS = ["roll", "pitch", "yaw", "p", "q", "r"]
-SIDECAR_FIELDS = ["index", "t", *ATTITUDE_FIELDS, "t_camera"]
+SIDECAR_FIELDS = ["index", "t", *ATTITUDE_FIELDS, "t_camera", "attitude_changes"]
 
 
 @dataclass(frozen=True)
@@ -33,10 +36,17 @@ class SidecarRow:
     t: float  # capture time, monotonic seconds
     t_camera: float | None  # on the camera's clock (Frame.t_camera); None in older sidecars
     attitude: Attitude | None
+    # changes of the ATTITUDE history the frame was matched from (attitude_path's first
+    # ones); None: the attitude given as it is (older sidecars, a simulation)
+    attitude_changes: int | None = None
 
 
 def sidecar_path(video: Path) -> Path:
     return video.with_suffix(".frames.csv")
+
+
+def attitude_path(video: Path) -> Path:
+    return video.with_suffix(".attitude.csv")
 
 
 class Recorder:
@@ -48,6 +58,8 @@ class Recorder:
         self._csv = None
         self._rows = None
         self._failed = False
+        self._journal = None
+        self._journal_lock = threading.Lock()
         try:
             directory.mkdir(parents=True, exist_ok=True)
             self.video_path.with_suffix(".config.toml").write_text(dump_toml(config))
@@ -64,7 +76,22 @@ class Recorder:
         self._failed = True
         self.close()
 
-    def write(self, frame: Frame, attitude: Attitude | None) -> None:
+    def write_attitude(self, entry: tuple) -> None:
+        """One change of the ATTITUDE history (its ``journal``; the link's thread)."""
+        with self._journal_lock:
+            if self._failed:
+                return
+            try:
+                if self._journal is None:
+                    self._journal = open(attitude_path(self.video_path), "w",  # noqa: SIM115
+                                         newline="")
+                csv.writer(self._journal).writerow([repr(x) if isinstance(x, float) else x
+                                                    for x in entry])
+            except (OSError, ValueError) as e:  # ValueError: closed by a failed write
+                self._fail(e)
+
+    def write(self, frame: Frame, attitude: Attitude | None,
+              attitude_changes: int | None = None) -> None:
         if self._failed or self._rows is None:
             return
         try:
@@ -82,12 +109,22 @@ class Recorder:
             att = [""] * 6 if a is None else [repr(x) for x in (a.roll, a.pitch, a.yaw, a.p,
                                                                  a.q, a.r)]
             t_camera = "" if frame.t_camera is None else repr(frame.t_camera)
-            self._rows.writerow([frame.index, repr(frame.t), *att, t_camera])
+            changes = "" if attitude_changes is None else attitude_changes
+            self._rows.writerow([frame.index, repr(frame.t), *att, t_camera, changes])
             self._csv.flush()
+            if self._journal is not None:
+                with self._journal_lock:
+                    self._journal.flush()
         except (OSError, cv2.error) as e:
             self._fail(e)
 
     def close(self) -> None:
+        if self._journal is not None:
+            try:
+                self._journal.close()
+            except OSError:
+                pass
+            self._journal = None
         if self._writer is not None:
             self._writer.release()
             self._writer = None
@@ -123,5 +160,16 @@ def read_sidecar(video: Path) -> list[SidecarRow] | None:
             if row["roll"]:
                 att = Attitude(t, *(float(row[k]) for k in ATTITUDE_FIELDS))
             t_camera = row.get("t_camera") or None
-            out.append(SidecarRow(t, None if t_camera is None else float(t_camera), att))
+            changes = row.get("attitude_changes") or None
+            out.append(SidecarRow(t, None if t_camera is None else float(t_camera), att,
+                                  None if changes is None else int(changes)))
     return out
+
+
+def read_attitude_journal(video: Path) -> list[tuple] | None:
+    """The ATTITUDE history's changes of a recording, None if it has none."""
+    path = attitude_path(video)
+    if not path.is_file():
+        return None
+    with open(path, newline="") as f:
+        return [(row[0], *(float(x) for x in row[1:])) for row in csv.reader(f) if row]

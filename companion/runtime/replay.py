@@ -3,7 +3,9 @@
 One CSV row per frame, the DESIGN.md columns first. Frame times come from the video's
 frame rate (or camera.fps); when the video is a recording with a ``.frames.csv``
 sidecar, the recorded capture times and attitudes are used for processing, so the
-numbers are those of the live run.
+numbers are those of the live run: with its ``.attitude.csv`` (each ATTITUDE as it
+arrived), the frame is matched to its capture time from the same history the live
+service held (the recorded changes up to the frame's count), as live.
 """
 
 from __future__ import annotations
@@ -20,8 +22,9 @@ import cv2
 
 from companion.config import Config
 from companion.pipeline import Pipeline
-from companion.runtime.recording import read_sidecar, replayed_frame
+from companion.runtime.recording import read_attitude_journal, read_sidecar, replayed_frame
 from companion.types import Estimate, Measurement
+from mavlink_bridge.attitude import AttitudeHistory, replay_journal
 
 CSV_COLUMNS = [
     "frame", "time_s", "supervisor_ok", "line_ok", "line_offset_m", "line_angle_rad",
@@ -81,6 +84,8 @@ def replay(video: Path, config: Config, csv_path: Path, *, tlog_path: Path | Non
     fps = fps if fps and 0 < fps < 1000 else config.camera.fps
     total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
     sidecar = read_sidecar(video)
+    journal = read_attitude_journal(video) if sidecar is not None else None
+    history, applied = AttitudeHistory(), 0
     show = sys.stderr.isatty() if progress is None else progress
     pipeline = Pipeline(config)
     recorder = None
@@ -101,7 +106,16 @@ def replay(video: Path, config: Config, csv_path: Path, *, tlog_path: Path | Non
                     break
                 time_s = index / fps
                 frame, attitude = replayed_frame(sidecar, index, image, time_s)
-                m, e = pipeline.process(frame, attitude)
+                changes = sidecar[index].attitude_changes \
+                    if journal is not None and index < len(sidecar) else None
+                if changes is not None:
+                    for entry in journal[applied:changes]:
+                        replay_journal(history, entry)
+                    applied = max(applied, changes)
+                    m, e = pipeline.process(frame, history=history)
+                    attitude = pipeline.sensor.attitude
+                else:
+                    m, e = pipeline.process(frame, attitude)
                 rows.writerow(csv_row(time_s, m, e))
                 if recorder is not None:
                     recorder.record(e, attitude)

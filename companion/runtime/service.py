@@ -107,6 +107,8 @@ class Service:
             self.source = open_planned_source(svc.source, config.camera, svc)
         self.capture = Capture(self.source, svc)
         self.recorder = Recorder(Path(svc.record_dir), config) if svc.record_dir else None
+        if self.recorder is not None:  # each ATTITUDE as it arrives, for replay
+            self.bridge.attitude_history.journal = self.recorder.write_attitude
         self.notifier = Notifier()
         self.latency = LatencyWindow()
         self.shedder = LoadShedder(svc)
@@ -177,8 +179,9 @@ class Service:
                 elif frame is not None:
                     last_frame_t = now
                     busy_from = time.perf_counter()
-                    attitude = self.bridge.attitude_at(frame.t)
-                    m, est = self.pipeline.process(frame, attitude)
+                    history = self.bridge.attitude_history.snapshot()
+                    m, est = self.pipeline.process(frame, history=history)
+                    attitude = self.pipeline.sensor.attitude  # matched to the capture
                     if not m.verdict.image_usable and m.verdict.reason.startswith("corrupt"):
                         self.skipped += 1
                     self.bridge.submit(est)
@@ -191,7 +194,7 @@ class Service:
                     now_latency = time.monotonic() - frame.t
                     self.latency.add(now_latency)
                     if self.recorder is not None:
-                        self.recorder.write(frame, attitude)
+                        self.recorder.write(frame, attitude, history.changes)
                     self.processed += 1
                     state = self._state(est, m.verdict.reason, self.bridge.nav_allowed())
                     self._gate(state == DELIVERING, frame.t, frame.index, state, reset_counter)

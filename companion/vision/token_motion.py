@@ -74,7 +74,7 @@ class MotionParams:
         hi=10.0,
     )
     rate_noise_rps: float = param(
-        0.005, "standard deviation of the noise on the autopilot's body rates (ATTITUDE's "
+        0.003, "standard deviation of the noise on the autopilot's body rates (ATTITUDE's "
         "rollspeed, pitchspeed, yawspeed), rad/s: their weight against the image's own "
         "rotation when both are fused", lo=1e-6, hi=10.0,
     )
@@ -245,12 +245,16 @@ class FusedRotation:
 
 def gyro_fused_rotation(Ab: np.ndarray, columns: np.ndarray, weights: np.ndarray,
                         prior_info: np.ndarray, prior_mean: np.ndarray,
-                        heave: tuple[np.ndarray, float, float] | None = None
+                        heave: tuple[np.ndarray, float, float] | None = None,
+                        min_var: float = 0.0, heave_var: float | None = None
                         ) -> FusedRotation | None:
     """The rotation ``theta`` left after the gyro's derotation and the translation ``s``
     of ``A_i s + C_i theta = b_i`` (eq. 17 with :func:`rotation_columns`), with a prior
     ``theta ~ N(prior_mean, diag(1 / prior_info))`` (rad, rad^-2), the heave ``e . s =
-    value`` (``sigma``) as in :func:`robust_translation`; None if singular.
+    value`` (``sigma``) as in :func:`robust_translation`, ``min_var`` the floor of the
+    tokens' residual variance per axis (its ``min_scale``'s), ``heave_var`` the variance
+    the heave's prior is weighed against (:func:`robust_translation`'s, from its residual
+    scale; None: the tokens' here); None if singular.
 
     Notes
     -----
@@ -276,10 +280,10 @@ def gyro_fused_rotation(Ab: np.ndarray, columns: np.ndarray, weights: np.ndarray
     except np.linalg.LinAlgError:
         x_img = None
     r = b - np.dot(M, x_img if x_img is not None else np.zeros(3 + m))
-    sigma2 = float(np.dot(w2, r * r)) / dof
+    sigma2 = max(float(np.dot(w2, r * r)) / dof, min_var)
     if heave is not None:
         e, value, sigma = heave
-        k = sigma2 / sigma**2
+        k = (sigma2 if heave_var is None else heave_var) / sigma**2
         normal_h = normal.copy()
         normal_h[:3, :3] += k * np.outer(e, e)
         rhs_h = rhs.copy()
@@ -309,6 +313,16 @@ def gyro_fused_rotation(Ab: np.ndarray, columns: np.ndarray, weights: np.ndarray
     if not np.all(np.isfinite(x)):
         return None
     return FusedRotation(x[:3], x[3:], cov[:3, :3], theta_img, var_img)
+
+
+def residual_variance(Ab: np.ndarray, s, weights: np.ndarray, min_var: float) -> float:
+    """Per-axis residual variance of the tokens in the fit (weight > 0) at ``s``, as
+    :func:`robust_translation` weighs its prior: the median squared residual over
+    ``2 ln 2`` (chi-square, two degrees of freedom), at least ``min_var``."""
+    r2 = _squared_residuals(Ab.reshape(-1, Ab.shape[2]), s)[weights > 0]
+    if len(r2) == 0:
+        return min_var
+    return max(float(np.median(r2)) / (2.0 * math.log(2.0)), min_var)
 
 
 def _one_rotation_step(normal: list[list[float]], rhs: list[float]) -> np.ndarray | None:
@@ -594,7 +608,8 @@ class MotionEstimator:
         self._image_rates = np.zeros(3)  # last rotation rates from the image (camera), rad/s
         self._tilt = TiltCheck(params.tilt_window, params.tilt_tolerance_rad)
         self.bias = GyroBias(params.rate_bias_rps, params.rate_bias_walk)
-        self._g2 = np.zeros(3)  # the gyro's mean square rates (camera frame), (rad/s)^2
+        # the gyro's mean square rates (camera frame), (rad/s)^2; None before the first
+        self._g2: np.ndarray | None = None
         # the last interval's image-alone turn rate and its variances (camera frame), for
         # the latency fit; None where it was not solved
         self.image_turn: tuple[np.ndarray, np.ndarray] | None = None
@@ -664,8 +679,9 @@ class MotionEstimator:
         light's).
         """
         vg = var + self.bias.P
-        a = min(dt / DYNAMICS_S, 1.0)
-        self._g2 += a * (omega * omega - self._g2)
+        a = min(dt / DYNAMICS_S, 1.0) if self._g2 is not None else 1.0
+        g2 = omega * omega if self._g2 is None else self._g2
+        self._g2 = g2 + a * (omega * omega - g2)
         info = 1.0 / (vg * dt * dt)
         mean = np.zeros(3)
         s2 = np.maximum(self._g2[:2] - DYNAMICS_K * vg[:2], 1.0 / FIXED_INFO)
@@ -762,8 +778,10 @@ class MotionEstimator:
         if rates is not None:
             var = rates_var if rates_var is not None else p.rate_noise_rps**2
             info, mean = self._rotation_prior(omega, var, dt, tilt)
+            min_var = (p.min_scale_px * px_to_b / 1.4826) ** 2 / (2.0 * math.log(2.0))
+            heave_var = residual_variance(Ab, s, w_tok, min_var)
             fused = gyro_fused_rotation(Ab, rotation_columns(xy_prev, z), w_tok, info, mean,
-                                        prior)
+                                        prior, min_var, heave_var)
             turn = None if fused is None or fused.theta_image is None else fused.theta_image
             from_image = p.turn_check_rps > 0 and turn is not None and \
                 abs(turn[2]) > p.turn_check_rps * dt
@@ -774,7 +792,7 @@ class MotionEstimator:
                 first = fused.theta
                 Ab2, z2, _, _, w2, sums2 = fit(first)
                 again = gyro_fused_rotation(Ab2, rotation_columns(xy_prev, z2), w2, info,
-                                            mean - first, prior)
+                                            mean - first, prior, min_var, heave_var)
                 if again is not None and again.theta_image is not None:
                     Ab, z, w_tok, sums = Ab2, z2, w2, sums2
                     fused = FusedRotation(again.s, first + again.theta, again.cov_s,
