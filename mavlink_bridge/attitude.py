@@ -39,6 +39,7 @@ class AttitudeHistory:
         self._values: deque[tuple[float, ...]] = deque(maxlen=MAX_SAMPLES)
         self._offsets: deque[tuple[float, float]] = deque()  # (arrival, arrival - time_boot)
         self._last_boot_ms: int | None = None
+        self._offset = 0.0  # min(arrival - time_boot) over _offsets, while there are some
         self.changes = 0  # calls of add, check_boot_time and clear so far
         # told each call: ("add", time_boot_ms, arrival, *rpy, *pqr), ("boot", time_boot_ms)
         # or ("clear",); None: nobody
@@ -56,6 +57,7 @@ class AttitudeHistory:
             out = AttitudeHistory()
             out._boot, out._values = copy.copy(self._boot), copy.copy(self._values)
             out._offsets, out._last_boot_ms = copy.copy(self._offsets), self._last_boot_ms
+            out._offset = self._offset
             out.changes = self.changes
         return out
 
@@ -102,6 +104,7 @@ class AttitudeHistory:
             offsets.append((arrival, arrival - boot))
             while offsets and offsets[0][0] < arrival - OFFSET_WINDOW_S:
                 offsets.popleft()
+            self._offset = min(o for _, o in offsets)
             if self._boot and boot <= self._boot[-1]:
                 return rebooted  # duplicate or reordered sample
             self._boot.append(boot)
@@ -111,14 +114,14 @@ class AttitudeHistory:
     def offset(self) -> float | None:
         """Local monotonic time minus autopilot boot time, seconds (None before a sample)."""
         with self._lock:
-            return min(o for _, o in self._offsets) if self._offsets else None
+            return self._offset if self._offsets else None
 
     def at(self, t: float, timeout: float) -> Attitude | None:
         """Attitude at local time ``t``, or None if no sample lies within ``timeout`` of it."""
         with self._lock:
             if not self._boot:
                 return None
-            offset = min(o for _, o in self._offsets)
+            offset = self._offset
             b = t - offset
             boot = self._boot
             i = bisect.bisect_left(boot, b)

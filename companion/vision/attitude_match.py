@@ -24,7 +24,7 @@ import numpy as np
 from companion.types import Attitude
 
 BIAS_GATE = 3.0  # sigma: an image turn further from the gyro's is no news of its bias
-LATENCY_GRID_S = tuple(0.01 * k for k in range(16))  # candidate delays, 0-150 ms
+LATENCY_GRID_S = tuple(0.02 * k for k in range(8))  # candidate delays, 0-140 ms
 LATENCY_WINDOW_S = 30.0  # forgetting time of the delay fit
 LATENCY_MIN_FRAMES = 60  # intervals before the fit may speak
 LATENCY_CONTRAST = 1.0  # (worst - best) / best the delays' misfits must reach

@@ -30,6 +30,7 @@ from companion.vision.camera import CameraModel
 FLOOR_CLIP = 9.0  # (3 sigma)^2: the common floor's bound on one second difference
 DYNAMICS_S = 0.5  # the gyro's mean square rates over this long tell a roll or a pitch
 DYNAMICS_K = 4.0  # ... once above this many times their noise's variance
+EXACT_TURN_RAD = 1e-6  # a prior this tight about no turn beyond the gyro's: nothing to fuse
 FIXED_INFO = 1e12  # (rad/s)^-2: a rotation rate held to its prior (1 urad/s)
 REFIT_TURN_RAD = 3e-4  # a fused turn beyond this (0.15 px at the corner) is refitted
 TURN_TOL_RAD = 1e-4  # a turn step below this moves an image corner by < 0.05 px
@@ -266,53 +267,61 @@ def gyro_fused_rotation(Ab: np.ndarray, columns: np.ndarray, weights: np.ndarray
     rotation's uncertainty stays in ``s``'s covariance, so that the fusion trusts the
     tokens as much as the turn allows.
     """
-    n, _, _ = Ab.shape
-    m = columns.shape[2]
-    M = np.concatenate((Ab[:, :, :3], columns), axis=2).reshape(2 * n, 3 + m)
+    n = len(Ab)
+    M = np.concatenate((Ab[:, :, :3], columns), axis=2).reshape(2 * n, 6)
     b = Ab[:, :, 3].ravel()
     w2 = np.repeat(weights, 2)
-    Mw_T = (M * w2[:, None]).T
+    Mw_T = M.T * w2
     normal = np.dot(Mw_T, M)
     rhs = np.dot(Mw_T, b)
-    dof = max(2.0 * float(weights.sum()) - 3 - m, 1.0)
-    try:
-        x_img = np.linalg.solve(normal, rhs)
-    except np.linalg.LinAlgError:
-        x_img = None
-    r = b - np.dot(M, x_img if x_img is not None else np.zeros(3 + m))
-    sigma2 = max(float(np.dot(w2, r * r)) / dof, min_var)
+    # By the Schur complement of the translation's block A (normal = [[A, B], [B', D]]):
+    # theta = S^-1 (r_t - B' A^-1 r_s), S = D - B' A^-1 B, then s = A^-1 (r_s - B theta).
+    A, B, D = normal[:3, :3], normal[:3, 3:], normal[3:, 3:]
+    rs, rt = rhs[:3], rhs[3:]
+    Ai = _inv3(A)
+    S = None if Ai is None else D - np.dot(B.T, np.dot(Ai, B))
+    Si = None if S is None else _inv3(S)
+    if Si is None:
+        return None
+    theta0 = np.dot(Si, rt - np.dot(B.T, np.dot(Ai, rs)))
+    s0 = np.dot(Ai, rs - np.dot(B, theta0))
+    # the weighted residual sum of squares of a least-squares solution: b'Wb - x'r
+    dof = max(2.0 * float(weights.sum()) - 9.0, 1.0)
+    sigma2 = max((float(np.dot(w2, b * b)) - float(np.dot(s0, rs)) - float(np.dot(theta0, rt)))
+                 / dof, min_var)
     if heave is not None:
         e, value, sigma = heave
         k = (sigma2 if heave_var is None else heave_var) / sigma**2
-        normal_h = normal.copy()
-        normal_h[:3, :3] += k * np.outer(e, e)
-        rhs_h = rhs.copy()
-        rhs_h[:3] += k * value * np.asarray(e)
-        normal, rhs = normal_h, rhs_h
-        try:
-            x_img = np.linalg.solve(normal, rhs)
-        except np.linalg.LinAlgError:
-            x_img = None
-    theta_img = var_img = None
-    if x_img is not None:
-        try:
-            cov_img = sigma2 * np.linalg.inv(normal)
-            theta_img, var_img = x_img[3:], np.diag(cov_img)[3:].copy()
-        except np.linalg.LinAlgError:
-            pass
-    full = normal.copy()
+        e = np.asarray(e, dtype=float)
+        A = A + k * (e[:, None] * e)
+        rs = rs + (k * value) * e
+        Ai = _inv3(A)
+        S = None if Ai is None else D - np.dot(B.T, np.dot(Ai, B))
+        Si = None if S is None else _inv3(S)
+        if Si is None:
+            return None
+    g = rt - np.dot(B.T, np.dot(Ai, rs))
+    theta_img, var_img = np.dot(Si, g), sigma2 * np.diagonal(Si)
     info = sigma2 * np.asarray(prior_info, dtype=float)
-    full[3:, 3:] += np.diag(info)
-    rhs = rhs.copy()
-    rhs[3:] += info * prior_mean
-    try:
-        cov = sigma2 * np.linalg.inv(full)
-    except np.linalg.LinAlgError:
+    Sf = S + np.diag(info)
+    Sfi = _inv3(Sf)
+    if Sfi is None:
         return None
-    x = np.dot(cov, rhs) / sigma2
-    if not np.all(np.isfinite(x)):
+    theta = np.dot(Sfi, g + info * prior_mean)
+    s = np.dot(Ai, rs - np.dot(B, theta))
+    AiB = np.dot(Ai, B)
+    cov_s = sigma2 * (Ai + np.dot(AiB, np.dot(Sfi, AiB.T)))
+    if not all(math.isfinite(c) for c in (*s.tolist(), *theta.tolist())):
         return None
-    return FusedRotation(x[:3], x[3:], cov[:3, :3], theta_img, var_img)
+    return FusedRotation(s, theta, cov_s, theta_img, var_img)
+
+
+def _inv3(m: np.ndarray) -> np.ndarray | None:
+    """Inverse of the symmetric 3 x 3 ``m`` (:func:`_inv_sym3`); None if singular."""
+    (a, b, c), (_, d, e), (_, _, f) = m.tolist()
+    i = _inv_sym3(a, b, c, d, e, f)
+    return None if i is None else np.array([[i[0], i[1], i[2]], [i[1], i[3], i[4]],
+                                            [i[2], i[4], i[5]]])
 
 
 def residual_variance(Ab: np.ndarray, s, weights: np.ndarray, min_var: float) -> float:
@@ -322,7 +331,9 @@ def residual_variance(Ab: np.ndarray, s, weights: np.ndarray, min_var: float) ->
     r2 = _squared_residuals(Ab.reshape(-1, Ab.shape[2]), s)[weights > 0]
     if len(r2) == 0:
         return min_var
-    return max(float(np.median(r2)) / (2.0 * math.log(2.0)), min_var)
+    half = len(r2) // 2
+    r2.partition(half)
+    return max(float(r2[half]) / (2.0 * math.log(2.0)), min_var)
 
 
 def _one_rotation_step(normal: list[list[float]], rhs: list[float]) -> np.ndarray | None:
@@ -609,7 +620,7 @@ class MotionEstimator:
         self._tilt = TiltCheck(params.tilt_window, params.tilt_tolerance_rad)
         self.bias = GyroBias(params.rate_bias_rps, params.rate_bias_walk)
         # the gyro's mean square rates (camera frame), (rad/s)^2; None before the first
-        self._g2: np.ndarray | None = None
+        self._g2: list[float] | None = None
         # the last interval's image-alone turn rate and its variances (camera frame), for
         # the latency fit; None where it was not solved
         self.image_turn: tuple[np.ndarray, np.ndarray] | None = None
@@ -678,17 +689,19 @@ class MotionEstimator:
         drifting light layer roll and pitch are that prior's alone (the image's are the
         light's).
         """
-        vg = var + self.bias.P
+        w = omega.tolist()
+        vg = [var + P for P in self.bias.P.tolist()]
         a = min(dt / DYNAMICS_S, 1.0) if self._g2 is not None else 1.0
-        g2 = omega * omega if self._g2 is None else self._g2
-        self._g2 = g2 + a * (omega * omega - g2)
-        info = 1.0 / (vg * dt * dt)
-        mean = np.zeros(3)
-        s2 = np.maximum(self._g2[:2] - DYNAMICS_K * vg[:2], 1.0 / FIXED_INFO)
-        dyn = 1.0 / (s2 * dt * dt)
-        mean[:2] = -omega[:2] * dt * dyn / (info[:2] + dyn)
-        info[:2] = np.maximum(dyn, FIXED_INFO / (dt * dt)) if not tilt else info[:2] + dyn
-        return info, mean
+        g2 = [x * x for x in w] if self._g2 is None else self._g2
+        self._g2 = [g + a * (x * x - g) for g, x in zip(g2, w, strict=True)]
+        dt2 = dt * dt
+        info = [1.0 / (v * dt2) for v in vg]
+        mean = [0.0, 0.0, 0.0]
+        for k in (0, 1):
+            dyn = 1.0 / (max(self._g2[k] - DYNAMICS_K * vg[k], 1.0 / FIXED_INFO) * dt2)
+            mean[k] = -w[k] * dt * dyn / (info[k] + dyn)
+            info[k] = max(dyn, FIXED_INFO / dt2) if not tilt else info[k] + dyn
+        return np.array(info), np.array(mean)
 
     def update(self, pairs: np.ndarray, dt: float,
                plane: tuple[float, float, float] | float,
@@ -778,6 +791,14 @@ class MotionEstimator:
         if rates is not None:
             var = rates_var if rates_var is not None else p.rate_noise_rps**2
             info, mean = self._rotation_prior(omega, var, dt, tilt)
+            exact = min(info.tolist()) * EXACT_TURN_RAD**2 >= 1.0 and \
+                max(abs(c) for c in mean.tolist()) <= EXACT_TURN_RAD
+        if rates is not None and exact and p.turn_check_rps > 0:
+            # exact rates (a simulation's): the gyro's turn is the turn, the image only
+            # checked about the optical axis
+            step = rotation_step(Ab, rotation_columns(xy_prev, z, yaw_only=True), w_tok)
+            from_image = step is not None and abs(step[0]) > p.turn_check_rps * dt
+        elif rates is not None and not exact:
             min_var = (p.min_scale_px * px_to_b / 1.4826) ** 2 / (2.0 * math.log(2.0))
             heave_var = residual_variance(Ab, s, w_tok, min_var)
             fused = gyro_fused_rotation(Ab, rotation_columns(xy_prev, z), w_tok, info, mean,
