@@ -681,13 +681,11 @@ class MotionEstimator:
         derotation by ``omega`` (the gyro less its bias, camera frame) over ``dt``.
 
         The gyro's: ``N(0, (var + P_b) dt^2)``. Roll and pitch also the vehicle's: an ROV
-        rests level, so their true rate is ``N(0, s^2)`` with ``s^2 = max(<g^2> - k (var
-        + P_b), 0)`` per axis (``k = DYNAMICS_K``), ``<g^2>`` the gyro's mean square over
-        ``DYNAMICS_S``: zero
-        while the gyro shows nothing above its noise (camera-only's level seabed), no
-        constraint where it rolls. The product of the two normals is the prior; under a
-        drifting light layer roll and pitch are that prior's alone (the image's are the
-        light's).
+        rests level, so while ``<g^2>``, the gyro's mean square over ``DYNAMICS_S``, stays
+        within ``k (var + P_b)`` (``k = DYNAMICS_K``: it shows nothing above its noise)
+        their true rate is held at zero (camera-only's level vehicle); where it rolls, the
+        gyro's prior alone. Under a drifting light layer roll and pitch are the prior's
+        alone (the image's are the light's).
         """
         w = omega.tolist()
         vg = [var + P for P in self.bias.P.tolist()]
@@ -698,9 +696,10 @@ class MotionEstimator:
         info = [1.0 / (v * dt2) for v in vg]
         mean = [0.0, 0.0, 0.0]
         for k in (0, 1):
-            dyn = 1.0 / (max(self._g2[k] - DYNAMICS_K * vg[k], 1.0 / FIXED_INFO) * dt2)
-            mean[k] = -w[k] * dt * dyn / (info[k] + dyn)
-            info[k] = max(dyn, FIXED_INFO / dt2) if not tilt else info[k] + dyn
+            if self._g2[k] <= DYNAMICS_K * vg[k]:  # level: held there
+                mean[k], info[k] = -w[k] * dt, FIXED_INFO / dt2
+            elif not tilt:
+                info[k] = FIXED_INFO / dt2  # the gyro's alone
         return np.array(info), np.array(mean)
 
     def update(self, pairs: np.ndarray, dt: float,
