@@ -24,9 +24,15 @@ import numpy as np
 
 from companion.params import param
 from companion.types import TokenVelocity
+from companion.vision.attitude_match import GyroBias
 from companion.vision.camera import CameraModel
 
 FLOOR_CLIP = 9.0  # (3 sigma)^2: the common floor's bound on one second difference
+DYNAMICS_S = 0.5  # the gyro's mean square rates over this long tell a roll or a pitch
+DYNAMICS_K = 4.0  # ... once above this many times their noise's variance
+EXACT_TURN_RAD = 1e-6  # a prior this tight about no turn beyond the gyro's: nothing to fuse
+FIXED_INFO = 1e12  # (rad/s)^-2: a rotation rate held to its prior (1 urad/s)
+REFIT_TURN_RAD = 3e-4  # a fused turn beyond this (0.15 px at the corner) is refitted
 TURN_TOL_RAD = 1e-4  # a turn step below this moves an image corner by < 0.05 px
 _TUKEY_C = 4.685  # biweight constant for 95 % efficiency under Gaussian noise
 
@@ -67,6 +73,28 @@ class MotionParams:
         0.05, "with the autopilot's rates: a turn rate about the optical axis left in the "
         "derotated token motion above this (rad/s) overrules the autopilot's", lo=0.0,
         hi=10.0,
+    )
+    rate_noise_rps: float = param(
+        0.003, "standard deviation of the noise on the autopilot's body rates (ATTITUDE's "
+        "rollspeed, pitchspeed, yawspeed), rad/s: their weight against the image's own "
+        "rotation when both are fused", lo=1e-6, hi=10.0,
+    )
+    rate_bias_rps: float = param(
+        0.002, "standard deviation of the gyro's bias at the start, rad/s per axis (it is "
+        "then estimated from the image's rotation)", lo=0.0, hi=10.0,
+    )
+    rate_bias_walk: float = param(
+        0.0005, "random walk of the gyro's bias, rad/s per sqrt(s)", lo=0.0, hi=10.0,
+    )
+    attitude_latency_s: float = param(
+        0.0, "how much older the autopilot's ATTITUDE is than its stamp shows (the service "
+        "dates it by its time_boot_ms and the fastest link delay), seconds; the frame is "
+        "matched to the attitude stamped this much after its capture", lo=0.0, hi=1.0,
+    )
+    latency_estimate: bool = param(
+        True, "estimate that latency from the image's own rotation (the delay that best "
+        "aligns the gyro's rates with the tokens'); the configured one until the turns "
+        "tell it",
     )
     attitude_max_age_s: float = param(
         0.2, "the autopilot's rates are used for derotation only while the ATTITUDE they "
@@ -203,6 +231,109 @@ def rotation_step(Ab: np.ndarray, columns: np.ndarray, weights: np.ndarray
     except np.linalg.LinAlgError:
         return None
     return sol[k:] if np.all(np.isfinite(sol[k:])) else None
+
+
+@dataclass(frozen=True)
+class FusedRotation:
+    """:func:`gyro_fused_rotation`'s result (camera frame, over the frame interval)."""
+
+    s: np.ndarray  # translation d, units of b
+    theta: np.ndarray  # the rotation beyond the gyro's, fused, rad
+    cov_s: np.ndarray  # covariance of s, the rotation's uncertainty included
+    theta_image: np.ndarray | None  # the same from the image alone (None: undetermined)
+    var_image: np.ndarray | None  # its variances, rad^2
+
+
+def gyro_fused_rotation(Ab: np.ndarray, columns: np.ndarray, weights: np.ndarray,
+                        prior_info: np.ndarray, prior_mean: np.ndarray,
+                        heave: tuple[np.ndarray, float, float] | None = None,
+                        min_var: float = 0.0, heave_var: float | None = None
+                        ) -> FusedRotation | None:
+    """The rotation ``theta`` left after the gyro's derotation and the translation ``s``
+    of ``A_i s + C_i theta = b_i`` (eq. 17 with :func:`rotation_columns`), with a prior
+    ``theta ~ N(prior_mean, diag(1 / prior_info))`` (rad, rad^-2), the heave ``e . s =
+    value`` (``sigma``) as in :func:`robust_translation`, ``min_var`` the floor of the
+    tokens' residual variance per axis (its ``min_scale``'s), ``heave_var`` the variance
+    the heave's prior is weighed against (:func:`robust_translation`'s, from its residual
+    scale; None: the tokens' here); None if singular.
+
+    Notes
+    -----
+    The tokens' normal equations ``N = sum_i w_i M_i^T M_i``, ``M_i = [A_i | C_i]``, are in
+    units of their residual variance ``sigma_e^2`` (from the image-alone solution): the
+    fused solution is ``(N + sigma_e^2 diag(0, P)) x = r`` with ``P = prior_info``, the
+    image-alone one ``N x = r``, whose covariance ``sigma_e^2 N^-1`` weighs the image's
+    own turn in the bias and the latency (:mod:`companion.vision.attitude_match`). The
+    rotation's uncertainty stays in ``s``'s covariance, so that the fusion trusts the
+    tokens as much as the turn allows.
+    """
+    n = len(Ab)
+    M = np.concatenate((Ab[:, :, :3], columns), axis=2).reshape(2 * n, 6)
+    b = Ab[:, :, 3].ravel()
+    w2 = np.repeat(weights, 2)
+    Mw_T = M.T * w2
+    normal = np.dot(Mw_T, M)
+    rhs = np.dot(Mw_T, b)
+    # By the Schur complement of the translation's block A (normal = [[A, B], [B', D]]):
+    # theta = S^-1 (r_t - B' A^-1 r_s), S = D - B' A^-1 B, then s = A^-1 (r_s - B theta).
+    A, B, D = normal[:3, :3], normal[:3, 3:], normal[3:, 3:]
+    rs, rt = rhs[:3], rhs[3:]
+    Ai = _inv3(A)
+    S = None if Ai is None else D - np.dot(B.T, np.dot(Ai, B))
+    Si = None if S is None else _inv3(S)
+    if Si is None:
+        return None
+    theta0 = np.dot(Si, rt - np.dot(B.T, np.dot(Ai, rs)))
+    s0 = np.dot(Ai, rs - np.dot(B, theta0))
+    # the weighted residual sum of squares of a least-squares solution: b'Wb - x'r
+    dof = max(2.0 * float(weights.sum()) - 9.0, 1.0)
+    sigma2 = max((float(np.dot(w2, b * b)) - float(np.dot(s0, rs)) - float(np.dot(theta0, rt)))
+                 / dof, min_var)
+    if heave is not None:
+        e, value, sigma = heave
+        k = (sigma2 if heave_var is None else heave_var) / sigma**2
+        e = np.asarray(e, dtype=float)
+        A = A + k * (e[:, None] * e)
+        rs = rs + (k * value) * e
+        Ai = _inv3(A)
+        S = None if Ai is None else D - np.dot(B.T, np.dot(Ai, B))
+        Si = None if S is None else _inv3(S)
+        if Si is None:
+            return None
+    g = rt - np.dot(B.T, np.dot(Ai, rs))
+    theta_img, var_img = np.dot(Si, g), sigma2 * np.diagonal(Si)
+    info = sigma2 * np.asarray(prior_info, dtype=float)
+    Sf = S + np.diag(info)
+    Sfi = _inv3(Sf)
+    if Sfi is None:
+        return None
+    theta = np.dot(Sfi, g + info * prior_mean)
+    s = np.dot(Ai, rs - np.dot(B, theta))
+    AiB = np.dot(Ai, B)
+    cov_s = sigma2 * (Ai + np.dot(AiB, np.dot(Sfi, AiB.T)))
+    if not all(math.isfinite(c) for c in (*s.tolist(), *theta.tolist())):
+        return None
+    return FusedRotation(s, theta, cov_s, theta_img, var_img)
+
+
+def _inv3(m: np.ndarray) -> np.ndarray | None:
+    """Inverse of the symmetric 3 x 3 ``m`` (:func:`_inv_sym3`); None if singular."""
+    (a, b, c), (_, d, e), (_, _, f) = m.tolist()
+    i = _inv_sym3(a, b, c, d, e, f)
+    return None if i is None else np.array([[i[0], i[1], i[2]], [i[1], i[3], i[4]],
+                                            [i[2], i[4], i[5]]])
+
+
+def residual_variance(Ab: np.ndarray, s, weights: np.ndarray, min_var: float) -> float:
+    """Per-axis residual variance of the tokens in the fit (weight > 0) at ``s``, as
+    :func:`robust_translation` weighs its prior: the median squared residual over
+    ``2 ln 2`` (chi-square, two degrees of freedom), at least ``min_var``."""
+    r2 = _squared_residuals(Ab.reshape(-1, Ab.shape[2]), s)[weights > 0]
+    if len(r2) == 0:
+        return min_var
+    half = len(r2) // 2
+    r2.partition(half)
+    return max(float(r2[half]) / (2.0 * math.log(2.0)), min_var)
 
 
 def _one_rotation_step(normal: list[list[float]], rhs: list[float]) -> np.ndarray | None:
@@ -487,6 +618,12 @@ class MotionEstimator:
         self._n_d2 = 0
         self._image_rates = np.zeros(3)  # last rotation rates from the image (camera), rad/s
         self._tilt = TiltCheck(params.tilt_window, params.tilt_tolerance_rad)
+        self.bias = GyroBias(params.rate_bias_rps, params.rate_bias_walk)
+        # the gyro's mean square rates (camera frame), (rad/s)^2; None before the first
+        self._g2: list[float] | None = None
+        # the last interval's image-alone turn rate and its variances (camera frame), for
+        # the latency fit; None where it was not solved
+        self.image_turn: tuple[np.ndarray, np.ndarray] | None = None
 
     def common_floor(self) -> np.ndarray:
         """Covariance (2 x 2, (1/s)^2) of the errors shared by all tokens (module docstring)
@@ -538,11 +675,38 @@ class MotionEstimator:
                     acc[i] += a * (new[i] - acc[i])
         self._last = (self._last + [(uv[0], uv[1], dt)])[-2:]
 
+    def _rotation_prior(self, omega: np.ndarray, var: float, dt: float, tilt: bool
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """Information (rad^-2) and mean (rad) of the prior on the rotation beyond the
+        derotation by ``omega`` (the gyro less its bias, camera frame) over ``dt``.
+
+        The gyro's: ``N(0, (var + P_b) dt^2)``. Roll and pitch also the vehicle's: an ROV
+        rests level, so while ``<g^2>``, the gyro's mean square over ``DYNAMICS_S``, stays
+        within ``k (var + P_b)`` (``k = DYNAMICS_K``: it shows nothing above its noise)
+        their true rate is held at zero (camera-only's level vehicle); where it rolls, the
+        gyro's prior alone. Under a drifting light layer roll and pitch are the prior's
+        alone (the image's are the light's).
+        """
+        w = omega.tolist()
+        vg = [var + P for P in self.bias.P.tolist()]
+        a = min(dt / DYNAMICS_S, 1.0) if self._g2 is not None else 1.0
+        g2 = [x * x for x in w] if self._g2 is None else self._g2
+        self._g2 = [g + a * (x * x - g) for g, x in zip(g2, w, strict=True)]
+        dt2 = dt * dt
+        info = [1.0 / (v * dt2) for v in vg]
+        mean = [0.0, 0.0, 0.0]
+        for k in (0, 1):
+            if self._g2[k] <= DYNAMICS_K * vg[k]:  # level: held there
+                mean[k], info[k] = -w[k] * dt, FIXED_INFO / dt2
+            elif not tilt:
+                info[k] = FIXED_INFO / dt2  # the gyro's alone
+        return np.array(info), np.array(mean)
+
     def update(self, pairs: np.ndarray, dt: float,
                plane: tuple[float, float, float] | float,
                heave_w: float | None = None,
                rates: tuple[float, float, float] | None = None, tilt: bool = True,
-               tilt_var: float = 0.0) -> TokenVelocity:
+               tilt_var: float = 0.0, rates_var: float | None = None) -> TokenVelocity:
         """Body-frame (u, v, w) from this frame's token pairs (see the module docstring).
 
         ``pairs`` (N, 2, 2) pixels (previous, current) as TokenTracker returns them;
@@ -553,7 +717,9 @@ class MotionEstimator:
         angular rates (p, q, r) over the interval, or None (camera-only); ``tilt`` whether
         roll and pitch may be solved from the image (not under a drifting light layer,
         whose flow is of their order); ``tilt_var`` the variance of the plane's ``a`` and
-        ``b``, which the heave's ``a u + b v`` carries into ``altitude_rate_var``.
+        ``b``, which the heave's ``a u + b v`` carries into ``altitude_rate_var``;
+        ``rates_var`` the variance of the rates' noise, (rad/s)^2 (None: the
+        ``rate_noise_rps`` key's).
 
         Notes
         -----
@@ -566,10 +732,13 @@ class MotionEstimator:
         translation joins the covariance, so that the fusion trusts the tokens less while
         the check waits. With the autopilot's rates the image checks them: a turn left after
         derotation above ``turn_check_rps`` is solved for likewise (the image overrules
-        the rates about the optical axis). The result's ``rates`` are the body rates so
-        used.
+        the rates about the optical axis); below it, the rotation is fused: the gyro's
+        (less its estimated bias, :class:`GyroBias`) is a prior on it of the rates' and the
+        bias's variance (:func:`gyro_fused_rotation`), roll and pitch held to it under a
+        drifting light layer. The result's ``rates`` are the body rates so used.
         """
         p = self.params
+        self.image_turn = None
         pairs = np.asarray(pairs, dtype=float).reshape(-1, 2, 2)
         n = len(pairs)
         if n < p.min_tokens or not dt > 0:
@@ -583,7 +752,8 @@ class MotionEstimator:
         xy = self.camera.normalize(pairs.reshape(-1, 2)).reshape(n, 2, 2)
         xy_prev, xy_cur = xy[:, 0], xy[:, 1]
         depth = token_depths(xy_cur, plane)
-        omega = np.zeros(3) if rates is None else self.R.T @ np.asarray(rates, dtype=float)
+        omega = np.zeros(3) if rates is None else \
+            self.R.T @ np.asarray(rates, dtype=float) - self.bias.b
         px_to_b = float(np.partition(depth, n // 2)[n // 2]) / self._f  # a pixel, in b's units
         prior = None if heave_w is None else \
             (self._e, float(heave_w) * dt, p.heave_sigma_mps * dt)
@@ -617,10 +787,48 @@ class MotionEstimator:
         theta = np.array([0.0, 0.0, self._image_rates[2] * dt]) if rates is None \
             else np.zeros(3)
         Ab, z, s, cov_s, w_tok, sums = fit(theta)
-        if rates is not None and p.turn_check_rps > 0:
+        if rates is not None:
+            var = rates_var if rates_var is not None else p.rate_noise_rps**2
+            info, mean = self._rotation_prior(omega, var, dt, tilt)
+            exact = min(info.tolist()) * EXACT_TURN_RAD**2 >= 1.0 and \
+                max(abs(c) for c in mean.tolist()) <= EXACT_TURN_RAD
+        if rates is not None and exact and p.turn_check_rps > 0:
+            # exact rates (a simulation's): the gyro's turn is the turn, the image only
+            # checked about the optical axis
             step = rotation_step(Ab, rotation_columns(xy_prev, z, yaw_only=True), w_tok)
             from_image = step is not None and abs(step[0]) > p.turn_check_rps * dt
+        elif rates is not None and not exact:
+            min_var = (p.min_scale_px * px_to_b / 1.4826) ** 2 / (2.0 * math.log(2.0))
+            heave_var = residual_variance(Ab, s, w_tok, min_var)
+            fused = gyro_fused_rotation(Ab, rotation_columns(xy_prev, z), w_tok, info, mean,
+                                        prior, min_var, heave_var)
+            turn = None if fused is None or fused.theta_image is None else fused.theta_image
+            from_image = p.turn_check_rps > 0 and turn is not None and \
+                abs(turn[2]) > p.turn_check_rps * dt
+            if fused is not None and not from_image and \
+                    np.abs(fused.theta).max() > REFIT_TURN_RAD:
+                # a turn the gyro missed by more than a fraction of a pixel: the tokens
+                # reweighted with it removed, and the rest solved about it
+                first = fused.theta
+                Ab2, z2, _, _, w2, sums2 = fit(first)
+                again = gyro_fused_rotation(Ab2, rotation_columns(xy_prev, z2), w2, info,
+                                            mean - first, prior, min_var, heave_var)
+                if again is not None and again.theta_image is not None:
+                    Ab, z, w_tok, sums = Ab2, z2, w2, sums2
+                    fused = FusedRotation(again.s, first + again.theta, again.cov_s,
+                                          first + again.theta_image, again.var_image)
+                    turn = fused.theta_image
+            if fused is not None and not from_image:
+                theta, s, cov_s = fused.theta, fused.s, fused.cov_s
+                if turn is not None:
+                    seen = fused.var_image.copy()
+                    if not tilt:
+                        seen[:2] = np.inf  # the image's roll and pitch are the light's
+                    self.bias.update(turn, seen, dt, var)
+                    self.image_turn = (omega + turn / dt, seen / dt**2)
         if from_image:
+            if rates is not None:  # roll and pitch as their prior has them (its mean)
+                theta = np.array([mean[0], mean[1], 0.0])
             theta, (Ab, z, s, cov_s, w_tok, sums) = solve(yaw, theta)
         if rates is None and p.tilt_window > 0 and tilt:
             tilted, fit3 = solve(slice(0, 3), np.append(self._image_rates[:2] * dt, theta[2]))
