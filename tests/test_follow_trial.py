@@ -35,7 +35,7 @@ def test_a_track_2_cm_off_the_line_stopping_30_cm_past_its_end():
     fig = {f.label: f.value for f in result.figures}
     assert fig["truth cross-track RMS"] == pytest.approx(2.0, abs=0.05)
     assert fig["truth cross-track max"] == pytest.approx(2.0, abs=0.05)
-    assert fig["heading error RMS outside the bend"] == pytest.approx(0.0, abs=1e-6)
+    assert fig["heading error RMS on the straights"] == pytest.approx(0.0, abs=1e-6)
     assert fig["stop past the line's end"] == pytest.approx(0.3, abs=0.06)
     assert fig["distance along the line short of its end"] == 0.0
     assert result.ok

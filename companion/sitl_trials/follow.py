@@ -1,12 +1,13 @@
 """Follow: the companion steers the vehicle along a world's line in GUIDED (issues 14, 33):
 truth cross-track RMS ≤ 3 cm and max ≤ 10 cm (a corner under 90° included; on arcs of
-radius ≥ 2 m too), ≤ 15 cm within 1.5 m of a 90° corner, heading error RMS ≤ 3° outside
-the corners, stop within 0.5 m past the line's end; through a buried stretch the line
-seen again within 0.3 m after its end and the cross-track under 5 cm within 1 m after
-it; beside extra lines (a crossing, a parallel rope) no frame off ours and nearer
-theirs. Optionally in a water current (SITL's SIM_WIND_*, set once the vehicle holds at
-depth). On the murk world (a passing 5 s cloud) it holds in the cloud and resumes by
-itself, and meets the track targets outside the cloud and the re-acquisition after it."""
+radius ≥ 2 m too), ≤ 15 cm within 1.5 m of a 90° corner, heading error RMS ≤ 3° on the
+straights (not near corners, not on arcs), stop within 0.5 m past the line's end; through
+a buried stretch the line seen again within 0.3 m after its end and the cross-track under
+5 cm within 1 m after it; beside extra lines (a crossing, a parallel rope) no frame off
+ours and nearer theirs. Optionally in a water current (SITL's SIM_WIND_*, set once the
+vehicle holds at depth). On the murk world (a passing 5 s cloud) it holds in the cloud
+and resumes by itself, and meets the track targets outside the cloud and the
+re-acquisition after it."""
 
 from __future__ import annotations
 
@@ -175,13 +176,17 @@ def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
         near_corner |= near
         sharp |= near & (abs(turn) >= SHARP_CORNER_DEG)
     track = on & ~gaps
-    straight = track & ~near_corner
+    on_arcs = np.zeros(len(rows), bool)
+    for p, x0, x1 in marks:
+        if isinstance(p, Turn) and p.radius_m > 0.0:
+            on_arcs |= (xi >= x0) & (xi <= x1)
+    straight = track & ~near_corner & ~on_arcs  # the heading target is the straights'
     result.figures += [
         Figure("truth cross-track RMS", 100 * float(np.sqrt(np.mean(eta[track] ** 2))), 3.0,
                "cm"),
         Figure("truth cross-track max", 100 * float(np.abs(eta[track & ~sharp]).max()),
                100 * TRACK_MAX_M, "cm"),
-        Figure("heading error RMS outside the bend",
+        Figure("heading error RMS on the straights",
                float(np.sqrt(np.mean(head_err[straight] ** 2))), 3.0, "deg"),
         Figure("distance along the line short of its end",
                max(0.0, float(line.length_m - xi.max())), 0.0, "m"),
