@@ -228,3 +228,19 @@ def test_the_gap_texts_reach_the_pilot_over_mavlink(tmp_path, peers):
         assert wait_for(lambda: texts()[:5] == want, 3.0), texts()
     finally:
         bridge.close()
+
+
+def test_the_old_leg_behind_a_corner_is_no_new_leg():
+    """At a 90 deg corner both legs pass through the corner: the old one, taken the way
+    from the corner toward its patches, runs back the way the line came in (SITL: the
+    vehicle turned on past the new leg and followed the old one home). Before and after
+    the new leg is taken, only a leg back the way the line came in is refused."""
+    mem = LineMemory()
+    mem.accept(0.0, 0.0, 0.3)  # the line ahead (north), its end 0.3 m on
+    assert mem.backwards(math.pi) and not mem.backwards(math.pi / 2)
+    assert not mem.backwards(-math.pi / 2) and not mem.backwards(0.0)
+    mem.move(0.3, 0.0, 0.0, 1.0)  # at the corner
+    mem.accept(0.0, math.pi / 2, math.inf, new_leg=True)  # the new leg, east
+    assert mem.backwards(math.pi)  # south: the old leg, backwards
+    assert mem.backwards(-math.pi / 2)  # west: the new leg, backwards
+    assert not mem.backwards(math.pi / 2) and not mem.backwards(0.0)

@@ -93,6 +93,8 @@ class FollowController:
         e_fix, th_fix = (self.memory.leg_way(inp.line_offset_m, inp.line_angle_rad,
                                              inp.line_middle_m) if verdict == CORNER
                          else self.memory.unwrap(inp.line_offset_m, inp.line_angle_rad))
+        if verdict == CORNER and self.memory.backwards(th_fix):
+            verdict, seen = OTHER, False  # the old leg behind the corner, taken backwards
         if seen:
             self._last_seen = inp.t
         if self.state not in (LOOK, GAP, BACK):  # the dead-reckoned line is not doubtful

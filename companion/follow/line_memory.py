@@ -44,6 +44,7 @@ class LineMemory:
         self.s_end: float | None = None  # the line's last seen end, from the anchor, m
         self.end_point: np.ndarray | None = None  # the last end seen, kept as it runs on
         self._ref: tuple[float, float] | None = None  # (phi, s) the curvature is taken from
+        self._arrival: float | None = None  # the direction the line came in on, a corner's
 
     def move(self, u: float, v: float, r: float, dt: float) -> None:
         """Dead-reckon the pose over ``dt`` on body velocity (u, v) and yaw rate r."""
@@ -105,6 +106,15 @@ class LineMemory:
         ahead = float(np.dot(np.asarray(middle) - end_b, (math.cos(angle), math.sin(angle))))
         return flipped(offset, angle) if ahead < 0 else (offset, angle)
 
+    def backwards(self, angle: float, tol: float = math.radians(45.0)) -> bool:
+        """Whether a leg at ``angle`` (the way it was taken) runs back the way the line
+        runs in (or ran in before the last corner): the old leg, still in view behind a
+        corner, is no new leg."""
+        came = [self._point(self.s if self.s_end is None else self.s_end)[1]]
+        if self._arrival is not None:
+            came.append(self._arrival)
+        return any(abs(wrap_pi(self.psi + angle - a - math.pi)) < tol for a in came)
+
     def distance_to_end(self, offset: float, angle: float) -> float:
         """How far the line of a fix passes from the last end seen (inf if none)."""
         if not self.valid or self.end_point is None:
@@ -129,6 +139,8 @@ class LineMemory:
         curvature starts afresh)."""
         anchor, phi = self._anchor_of(offset, angle)
         s_then = self.s
+        if self.valid and new_leg:
+            self._arrival = self._point(self.s if self.s_end is None else self.s_end)[1]
         if self.valid and not new_leg:
             _, phi_then = self._point(s_then)
             phi = phi_then + wrap_pi(phi - phi_then)  # continuous, no 2 pi jumps
