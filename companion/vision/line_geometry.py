@@ -30,6 +30,7 @@ from companion.vision.camera import CameraModel, line_errors, rotation_rpy
 from companion.vision.pyramid import downscale
 
 CORRECTIONS = ("forgetting", "affine")
+CORNER_BUDGET = 6  # a corner's lenient search lasts at most this many corner_frames
 
 
 @dataclass(frozen=True)
@@ -167,8 +168,9 @@ class LineParams:
     )
     corner_frames: int = param(
         30, "frames after a fix that saw the line stop in view (a corner, an end) during "
-        "which a candidate at any angle, with the zone's regularity_min, is taken: a "
-        "corner's new leg (0.56 of regularity on a whole-image search in SITL)",
+        "which a candidate at any angle, with the zone's regularity_min and half the "
+        "rope_support_min, is taken: a corner's new leg, from mid-image on (SITL: 0.56 "
+        "of regularity, 0.3 of support)",
         lo=0, hi=1000,
     )
     acquire_candidates: int = param(
@@ -666,6 +668,7 @@ class LineDetector:
         self.zone_half_width = self.params.zone_max_px
         self.misses = 0
         self.corner_frames = 0  # frames left in which a corner's new leg is looked for
+        self.corner_budget = 0  # ... and the most lenient frames left since the end seen
         self._moments: np.ndarray | None = None  # step I b accumulator
         self._line: Line | None = None  # corrected line (step I)
         self.floor = self.params.threshold_floor  # this frame's contrast floor, grey levels
@@ -713,10 +716,13 @@ class LineDetector:
         period_px = p.patch_period_m * px_per_m / s  # full-resolution pixels
         # Just after a fix saw the line stop in view (its end, or a corner), the new leg
         # may turn any way, and is taken as the zone's continuation, not a fresh search.
-        corner = self.corner_frames > 0
+        corner = self.corner_frames > 0 and self.corner_budget > 0
+        self.corner_budget -= corner
         regularity_min = p.regularity_min if self.zone is not None or corner else \
             p.acquire_regularity_min
         turn_cos = -1.0 if corner else math.cos(math.radians(p.zone_turn_max_deg))
+        # A leg that stops in view (a corner's, from mid-image) covers half its line.
+        support_min = p.rope_support_min * (0.5 if corner else 1.0)
         for flags in self._confidence_zone(pts, axes):  # G
             raw = fit_line(pts[flags])  # H
             if raw is None or self.zone is not None and abs(float(raw.d @ self.zone.d)) \
@@ -731,7 +737,7 @@ class LineDetector:
                 continue
             rope, support = self._rope_points(grey, stats, raw, side_px)
             used = np.vstack((pts[flags], rope))
-            if support >= p.rope_support_min and span(used, raw) >= p.min_span * cam.height \
+            if support >= support_min and span(used, raw) >= p.min_span * cam.height \
                     and self._regularity(grey, raw, used, period_px, side_px / s) \
                     >= regularity_min:
                 break
@@ -746,6 +752,8 @@ class LineDetector:
             return self._miss()
         full_area = areas[flags] / (s * s)
         self._adapt_zone(line, full_area)  # J
+        if corner:  # the new leg, half in view until the vehicle is on it: keep looking
+            self.corner_frames = p.corner_frames
         return self._fix(line, pts[flags], alt if alt_ok else float("nan"), attitude)
 
     def _search_box(self, shape: tuple[int, int], margin_ws: float
@@ -927,9 +935,10 @@ class LineDetector:
         self.flags = np.zeros(len(self.centroids), bool)
         self.zone_half_width = min(self.zone_half_width * p.zone_growth, p.zone_max_px)
         if self.misses >= p.max_misses:
-            corner = self.corner_frames
+            corner = self.corner_frames, self.corner_budget
             self.reset()
-            self.misses, self.corner_frames = p.max_misses, corner
+            self.misses = p.max_misses
+            self.corner_frames, self.corner_budget = corner
         return LineFix(ok=False)
 
     # -- output ------------------------------------------------------------------------
@@ -956,6 +965,7 @@ class LineDetector:
                 middle = (float(level[2:, 0].mean()), float(level[2:, 1].mean()))
         if math.isfinite(ahead):
             self.corner_frames = self.params.corner_frames
+            self.corner_budget = CORNER_BUDGET * self.params.corner_frames
         return LineFix(
             ok=True, alpha_rad=slant(line.d), midpoint_px=(float(mid[0]), float(mid[1])),
             offset_m=offset, angle_rad=angle, n_centroids=len(patches), end_ahead_m=ahead,
