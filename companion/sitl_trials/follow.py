@@ -1,13 +1,13 @@
 """Follow: the companion steers the vehicle along a world's line in GUIDED (issues 14, 33):
-truth cross-track RMS ≤ 3 cm and max ≤ 10 cm (a corner under 90° included; on arcs of
-radius ≥ 2 m too), ≤ 15 cm within 1.5 m of a 90° corner, heading error RMS ≤ 3° on the
-straights (not near corners, not on arcs), stop within 0.5 m past the line's end; through
-a buried stretch the line seen again within 0.3 m after its end and the cross-track under
-5 cm within 1 m after it; beside extra lines (a crossing, a parallel rope) no frame off
-ours and nearer theirs. Optionally in a water current (SITL's SIM_WIND_*, set once the
-vehicle holds at depth). On the murk world (a passing 5 s cloud) it holds in the cloud
-and resumes by itself, and meets the track targets outside the cloud and the
-re-acquisition after it."""
+truth cross-track RMS ≤ 3 cm and max ≤ 10 cm (a corner under 90° included, a 90° one's
+window left out: it has its own max; on arcs of radius ≥ 2 m too), ≤ 15 cm within 1.5 m
+of a 90° corner, heading error RMS ≤ 3° on the straights (not near corners, not on arcs),
+stop within 0.5 m past the line's end; through a buried stretch the line seen again
+within 0.3 m after its end and the cross-track under 5 cm within 1 m after it; beside
+extra lines (a crossing, a parallel rope) no frame off ours and nearer theirs. Optionally
+in a water current (SITL's SIM_WIND_*, set once the vehicle holds at depth). On the murk
+world (a passing 5 s cloud) it holds in the cloud and resumes by itself, and meets the
+track targets outside the cloud and the re-acquisition after it."""
 
 from __future__ import annotations
 
@@ -182,8 +182,9 @@ def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
             on_arcs |= (xi >= x0) & (xi <= x1)
     straight = track & ~near_corner & ~on_arcs  # the heading target is the straights'
     result.figures += [
-        Figure("truth cross-track RMS", 100 * float(np.sqrt(np.mean(eta[track] ** 2))), 3.0,
-               "cm"),
+        # A 90° corner has a target of its own (its max, below): left out here, as there
+        Figure("truth cross-track RMS",
+               100 * float(np.sqrt(np.mean(eta[track & ~sharp] ** 2))), 3.0, "cm"),
         Figure("truth cross-track max", 100 * float(np.abs(eta[track & ~sharp]).max()),
                100 * TRACK_MAX_M, "cm"),
         Figure("heading error RMS on the straights",
@@ -194,6 +195,9 @@ def track_figures(rows: list[dict], world: str | World, anchor_yaw: float,
         Figure("stop past the line's end", float(xi[-1] - line.length_m), 0.5, "m"),
     ]
     result.notes.append(f"furthest past the line's end {xi.max() - line.length_m:+.2f} m")
+    if sharp.any():
+        result.notes.append("cross-track RMS with the sharp corners' windows "
+                            f"{100 * float(np.sqrt(np.mean(eta[track] ** 2))):.2f} cm")
 
     def passed(x: float) -> np.ndarray:
         """Frames within BEND_HALF_WIDTH_M of ``x``, if the vehicle got that far past it
