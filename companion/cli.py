@@ -300,11 +300,11 @@ def build_parser() -> argparse.ArgumentParser:
                        default="exact", help="the exact attitude (default; = attitude), "
                        "the autopilot's as it arrives (realistic), none (camera-only), or "
                        "all three (both: exact and camera-only), one report part each")
-    bench.add_argument("--family", choices=("1", "2", "3", "all"), default="all",
+    bench.add_argument("--family", choices=("1", "2", "3", "4", "all"), default="all",
                        help="scene family when --scenarios is not given: 1 (the scenes the "
                        "pipeline was tuned on: the bench as it was), 2 (issue 15's unseen "
                        "scenes, needs the extra 'scenes'), 3 (seabeds with relief, issue 32), "
-                       "all (default)")
+                       "4 (clutter and other lines, issues 32-33), all (default)")
     _add_cpu_quota(bench)
     bench.set_defaults(func=cmd_bench)
     _add_calibrate(sub)

@@ -4,8 +4,8 @@ Each frame is rendered once (not timed) and handed to the pipeline, then to the 
 encoding of its estimate, then to each velocity peer and each line peer; each is timed
 with ``time.perf_counter``.
 OpenCV runs on one thread (``cv2.setNumThreads(1)``), restored afterwards.
-``--family 1|2|3|all`` picks the scene families (default all; 1 is the bench as it was,
-3 the seabeds with relief),
+``--family 1|2|3|4|all`` picks the scene families (default all; 1 is the bench as it was,
+3 the seabeds with relief, 4 clutter and other lines),
 ``--mode exact|realistic|camera-only|all`` what the pipeline is given: the scene's exact
 attitude at each frame's time, the autopilot's ATTITUDE as it arrives
 (:mod:`companion.sim.autopilot_attitude`, matched by the pipeline), or none
@@ -53,7 +53,7 @@ from mavlink_bridge import messages
 DEFAULT_SCENARIOS = ("clear", "turbid", "caustics", "light_change", "line_loss", "slope",
                      "fast", "altitude_sweep", "wobble", "murk", "lamp_dimmed",
                      "gravel_drift", "yaw_turns", "sway_steps", "snow_mjpeg")
-FAMILIES = ("1", "2", "3", "all")
+FAMILIES = ("1", "2", "3", "4", "all")
 EXACT_RATE_NOISE_RPS = 1e-5  # the scenes' rates are exact: the key's floor, near enough
 MODES = ("exact", "realistic", "camera-only", "all", "attitude", "both")
 MODE_PASSES = {"exact": ["exact"], "attitude": ["exact"], "realistic": ["realistic"],
@@ -206,12 +206,14 @@ def peak_rss_mb() -> float:
 
 
 def scenario_names(spec: str, family: str = "1") -> list[str]:
-    """The scenes of ``spec`` (comma-separated), else of ``family`` ("1", "2", "3", "all")."""
+    """The scenes of ``spec`` (comma-separated), else of ``family`` ("1" ... "4", "all")."""
     if not spec:
         first = [s for s in DEFAULT_SCENARIOS if s in SCENARIOS]
         second = [s for s, sc in SCENARIOS.items() if sc.family == 2]
         third = [s for s, sc in SCENARIOS.items() if sc.family == 3]
-        return {"1": first, "2": second, "3": third, "all": first + second + third}[family]
+        fourth = [s for s, sc in SCENARIOS.items() if sc.family == 4]
+        return {"1": first, "2": second, "3": third, "4": fourth,
+                "all": first + second + third + fourth}[family]
     names = [s.strip() for s in spec.split(",") if s.strip()]
     unknown = [s for s in names if s not in SCENARIOS]
     if unknown:

@@ -113,13 +113,13 @@ class MissingExtra(RuntimeError):
 
 def require_extra(scenario: Scenario) -> None:
     """Raise :class:`MissingExtra`, one line naming the extra, if ``scenario`` needs it."""
-    if scenario.family != 2:
+    if scenario.family not in (2, 4):
         return
     missing = [pkg for mod, pkg in (("skimage", "scikit-image"), ("av", "av"))
                if importlib.util.find_spec(mod) is None]
     if missing:
         raise MissingExtra(
-            f"scene {scenario.name!r} (family 2) needs {' and '.join(missing)}: "
+            f"scene {scenario.name!r} (family {scenario.family}) needs {' and '.join(missing)}: "
             f"pip install 'rov-vision-companion[{EXTRA}]'")
 
 
@@ -427,8 +427,8 @@ _FAMILY_3 = [
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in _FAMILY_1 + _FAMILY_2 + _FAMILY_3}
 
 # --- Clutter (issues 32 and 33): no line where there is none ------------------------------
-# Second family (unseen scenes). A rope without the pattern, a crack and a pipe's shadow
-# beside the line, the vehicle drifting over each with the line out of view (gravel_drift's
+# A family of their own (4; unseen scenes). A rope without the pattern, a crack and a pipe's
+# shadow beside the line, the vehicle drifting over each with the line out of view (gravel_drift's
 # excursions, one of them onto the clutter); a dense gravel bed with the line out of view;
 # a second patterned line crossing ours at 45 and 90 degrees while the vehicle keeps to
 # ours (the truth is always our line's).
@@ -437,6 +437,7 @@ from companion.sim.clutter import ParallelPath, crossing  # noqa: E402
 from companion.sim.features import Rope, Stripe  # noqa: E402
 
 _LINE = LinePath()
+_F4 = {"family": 4}
 _CLUTTER = [
     Scenario(
         "plain_rope",
@@ -445,7 +446,7 @@ _CLUTTER = [
         n_frames=450,
         trajectory=Trajectory(excursions=((1.5, 6.0, 0.65), (8.5, 13.0, -0.9))),
         features=(Rope(ParallelPath(_LINE, 0.5), patterned=False, ends=False),),
-        **_F2,
+        **_F4,
     ),
     Scenario(
         "crack",
@@ -457,7 +458,7 @@ _CLUTTER = [
                                                wavelengths_m=(7.0, 1.6),
                                                phases_rad=(0.0, 2.0)), -0.4),
                          width_m=0.025, shade=0.3, soft_m=0.004, ends=False),),
-        **_F2,
+        **_F4,
     ),
     Scenario(
         "pipe_shadow",
@@ -467,7 +468,7 @@ _CLUTTER = [
         trajectory=Trajectory(excursions=((1.5, 6.0, 0.6), (8.5, 13.0, -0.9))),
         features=(Stripe(ParallelPath(_LINE, 0.45), width_m=0.12, shade=0.5, soft_m=0.02,
                          ends=False),),
-        **_F2,
+        **_F4,
     ),
     Scenario(
         "gravel_offline",
@@ -475,21 +476,21 @@ _CLUTTER = [
         "with dark gaps) for two stretches, a third of the frames without the line",
         n_frames=450,
         trajectory=Trajectory(excursions=((1.5, 6.0, 0.9), (8.5, 13.0, -0.9))),
-        texture="photo:gravel", **_F2,
+        texture="photo:gravel", **_F4,
     ),
     Scenario(
         "crossing_45",
         "a second patterned line crossing ours at 45 deg, 1.1 m along it, and another "
         "from the other side 2.45 m along; the vehicle keeps to ours",
         features=(Rope(crossing(_LINE, 1.1, 45.0)), Rope(crossing(_LINE, 2.45, -45.0))),
-        **_F2,
+        **_F4,
     ),
     Scenario(
         "crossing_90",
         "second patterned lines crossing ours at right angles, 1.1 and 2.45 m along it; "
         "the vehicle keeps to ours",
         features=(Rope(crossing(_LINE, 1.1, 90.0)), Rope(crossing(_LINE, 2.45, 90.0))),
-        **_F2,
+        **_F4,
     ),
 ]
 SCENARIOS.update({s.name: s for s in _CLUTTER})
