@@ -171,4 +171,8 @@ def test_service_on_a_pi_cores_budget_sheds_in_order_and_never_queues(tmp_path):
     # the latency is bounded by a few frame intervals whatever the rate (a queue would
     # grow by the frames dropped: ~0.5 s every second here)
     assert p99 <= 2.0 * 1e3 / np.median(processed) + 100.0, (p50, p99, processed)
-    assert np.percentile(latency_ms[half:], 50) <= np.percentile(latency_ms[:half], 50) + 15
+    # not growing: a queue grows by ~0.5 s a second; the halves' medians differ by less
+    # than half a processing interval (CI once: 125 -> 143 ms at ~10 frames/s)
+    growth_ms = max(15.0, 0.5 * 1e3 / np.median(processed))
+    assert np.percentile(latency_ms[half:], 50) <= np.percentile(latency_ms[:half], 50) \
+        + growth_ms
