@@ -674,6 +674,8 @@ class LineDetector:
         self.floor = self.params.threshold_floor  # this frame's contrast floor, grey levels
         self.centroids = np.empty((0, 2))  # last frame's centroids, undistorted pixels
         self.flags = np.zeros(0, bool)  # ... and which were in the zone
+        self._end_ahead = math.inf  # where the last fix's line stopped ahead, m
+        self._end_px: np.ndarray | None = None  # ... its last patch, undistorted px
 
     # -- one cycle ---------------------------------------------------------------------
     def update(self, image_bgr: np.ndarray, altitude_m: float,
@@ -696,7 +698,14 @@ class LineDetector:
         self.floor = floor = min(p.threshold_floor,
                                  p.threshold_floor_frac * _median(stats.mean.ravel()))
         expected = p.patch_length_m * p.patch_width_m * px_per_m**2
-        x0, y0, x1, y1 = self._search_box(grey.shape, np.sqrt(p.area_max_frac * expected))
+        # Just after a fix saw the line stop in view (its end, or a corner), the new leg
+        # may turn any way, and is taken as the zone's continuation, not a fresh search;
+        # once that end is under the camera, beyond the zone too.
+        corner = self.corner_frames > 0 and self.corner_budget > 0
+        self.corner_budget -= corner
+        at_end = corner and self._end_ahead <= p.patch_period_m
+        x0, y0, x1, y1 = (0, 0) + grey.shape[::-1] if at_end else \
+            self._search_box(grey.shape, np.sqrt(p.area_max_frac * expected))
         mask = threshold_speckles(grey, stats, p.threshold_k, floor, (x0, y0, x1, y1))  # B
         mask = morphological_filter(mask, p.kernel_px)  # C
         cents, areas = speckle_contours(  # D, E, F
@@ -714,16 +723,14 @@ class LineDetector:
 
         side_px = p.patch_width_m * px_per_m
         period_px = p.patch_period_m * px_per_m / s  # full-resolution pixels
-        # Just after a fix saw the line stop in view (its end, or a corner), the new leg
-        # may turn any way, and is taken as the zone's continuation, not a fresh search.
-        corner = self.corner_frames > 0 and self.corner_budget > 0
-        self.corner_budget -= corner
         regularity_min = p.regularity_min if self.zone is not None or corner else \
             p.acquire_regularity_min
         turn_cos = -1.0 if corner else math.cos(math.radians(p.zone_turn_max_deg))
         # A leg that stops in view (a corner's, from mid-image) covers half its line.
         support_min = p.rope_support_min * (0.5 if corner else 1.0)
-        for flags in self._confidence_zone(pts, axes):  # G
+        candidates = self._confidence_zone(pts, axes)  # G
+        new_legs = self._new_legs(pts, axes) if at_end else []
+        for k, flags in enumerate(new_legs + candidates):
             raw = fit_line(pts[flags])  # H
             if raw is None or self.zone is not None and abs(float(raw.d @ self.zone.d)) \
                     < turn_cos:
@@ -740,12 +747,16 @@ class LineDetector:
             if support >= support_min and span(used, raw) >= p.min_span * cam.height \
                     and self._regularity(grey, raw, used, period_px, side_px / s) \
                     >= regularity_min:
+                new_leg = k < len(new_legs)
                 break
         else:
             found = self._follow_rope(grey, stats, pts, side_px, period_px)
             if found is None:
                 return self._miss()
             flags, used = found
+            new_leg = False
+        if new_leg:  # a corner's new leg: the old leg's past centroids go
+            self._moments = None
         self.flags = flags
         line = self._correct(used)  # I
         if line is None:
@@ -790,6 +801,33 @@ class LineDetector:
         found = acquire_lines(pts[idx], p.acquire_tol_px, 2, axes[idx], p.acquire_candidates)
         out = []
         for inl in found:
+            flags = np.zeros(len(pts), bool)
+            flags[idx[inl]] = True
+            out.append(flags)
+        return out
+
+    def _new_legs(self, pts: np.ndarray, axes: np.ndarray) -> list[np.ndarray]:
+        """Step G at a corner, once the last fix's line stops within ``patch_period_m``
+        ahead (steps B-F then search the whole image): candidates among the centroids
+        outside the confidence zone (the old leg's) whose line passes within the zone's
+        half-width of the old leg's last patch.
+
+        Without them the old leg, still half in view while the vehicle is over the
+        corner, stays the zone's first candidate until the vehicle has overrun it.
+        Added to seed 000, which follows one straight line.
+        """
+        if self.zone is None or self._end_px is None:
+            return []
+        idx = np.flatnonzero(self.zone.distance(pts) > self.zone_half_width)
+        if len(idx) < 2:
+            return []
+        out = []
+        for inl in acquire_lines(pts[idx], self.params.acquire_tol_px, 2, axes[idx],
+                                 self.params.acquire_candidates):
+            line = fit_line(pts[idx[inl]])
+            if line is None or float(line.distance(self._end_px[None])[0]) > \
+                    self.zone_half_width:
+                continue
             flags = np.zeros(len(pts), bool)
             flags[idx[inl]] = True
             out.append(flags)
@@ -963,6 +1001,8 @@ class LineDetector:
             ahead = end_ahead(level[:2, 0], level[2:, 0], self.params.patch_period_m)
             if len(patches):
                 middle = (float(level[2:, 0].mean()), float(level[2:, 1].mean()))
+                self._end_px = patches[int(np.argmax(level[2:, 0]))]
+        self._end_ahead = ahead
         if math.isfinite(ahead):
             self.corner_frames = self.params.corner_frames
             self.corner_budget = CORNER_BUDGET * self.params.corner_frames
