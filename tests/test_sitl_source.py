@@ -54,8 +54,9 @@ def test_a_rate_beyond_the_renderer_is_paced_with_one_warning(caplog):
     (warning,) = paced_warnings(caplog)
     assert "too slow for [camera] fps 1000" in warning
     assert src.paced and src.fps < 1000.0
-    # each frame is stamped with when its pose was taken, within its read ...
-    assert np.all(before <= t) and np.all(t <= after)
+    # each frame is stamped with when its pose was taken: its slot, which a late read
+    # began less than a (paced) interval after ...
+    assert np.all(before - 1.0 / fps.min() < t) and np.all(t <= after)
     for tk in t[-10:]:
         assert src._truths[tk][0].pose.t == tk
     # ... the frames a paced interval apart at least (the one set by the frame before)

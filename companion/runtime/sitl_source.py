@@ -94,12 +94,14 @@ class SitlSource:
                  self.anchor.lat_deg, self.anchor.lon_deg, math.degrees(self.anchor.heading_rad))
 
     def _wait(self) -> float:
-        """Sleep until the next frame is due; its time: when it was due, or now if late."""
-        delay = self._next_t - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
+        """Sleep until the next frame is due; its time: when it was due, or if late the
+        latest slot of the current interval that has passed (a camera's frames keep to
+        its clock: the slots missed are skipped, the pose is taken at the slot's time)."""
+        now = time.monotonic()
+        if now < self._next_t:
+            time.sleep(self._next_t - now)
             return self._next_t
-        return time.monotonic()
+        return self._next_t + math.floor((now - self._next_t) * self.fps) / self.fps
 
     def _pace(self, t: float, busy_s: float) -> None:
         """Schedule the frame after the one taken at ``t`` that took ``busy_s`` to make:
