@@ -89,7 +89,9 @@ def test_recorded_run_replays_to_the_live_numbers(tmp_path):
                          config="[service]\nshed_load = false\n")
     try:
         assert wait_for(lambda: notify.states("READY=1"), 30.0), svc.stderr
+        # 4 s at the camera's rate, longer on a loaded machine (CI: 38 messages in 4 s)
         time.sleep(4.0)
+        wait_for(lambda: len(peer.messages("VISION_SPEED_ESTIMATE")) > 45, 30.0)
         code, _ = svc.stop(signal.SIGTERM)
     finally:
         svc.stop(signal.SIGKILL)
