@@ -29,7 +29,10 @@ from companion.vision.pyramid import downscale
 from companion.vision.tracking_image import (
     bright_intruder,
     bright_ridge_ratio,
+    channel_windows,
     clip_bright_tail,
+    filter_margin,
+    log_levels,
     tracked_channel,
     tracking_image,
     tracking_windows,
@@ -197,6 +200,7 @@ class TokenTracker:
     def __init__(self, params: TokenParams, camera: CameraModel):
         self.params = params
         self.width, self.height = camera.params.width, camera.params.height
+        self._frame_interval = 1.0 / camera.params.fps  # the camera's, seconds
         self._t = params.template_px
         self.caustics: bool | None = None  # whether the caustic filters are on
         self._cells, self._cell_members, self._centres = self._cell_layout()
@@ -266,11 +270,21 @@ class TokenTracker:
         ones with a bright intruder clipped (:func:`clip_bright_tail`), and which hold one
         (``snow_exclude_asymmetry``)."""
         p = self.params
-        windows = tracking_windows(image_bgr, corners, (side, side), *self._filters(),
-                                   channel=p.channel)
-        tails = window_tails(windows)
-        return (clip_bright_tail(windows, p.snow_clip_k, p.snow_asymmetry, tails),
+        windows, levels = self._tracking_windows(image_bgr, corners, side)
+        tails = window_tails(windows, levels)
+        return (clip_bright_tail(windows, p.snow_clip_k, p.snow_asymmetry, tails, levels),
                 self._intruded(tails))
+
+    def _tracking_windows(self, image_bgr: np.ndarray, corners: np.ndarray, side: int
+                          ) -> tuple[np.ndarray, np.ndarray | None]:
+        """:func:`tracking_windows` at ``corners``, and with the filters off the 8-bit
+        levels they are the log of (their tails then come from level counts)."""
+        filters = self._filters()
+        if filter_margin(*filters) == 0:
+            levels = channel_windows(image_bgr, corners, (side, side), self.params.channel)
+            return log_levels(levels), levels
+        return tracking_windows(image_bgr, corners, (side, side), *filters,
+                                channel=self.params.channel), None
 
     def _intruded(self, tails: np.ndarray) -> np.ndarray:
         a = self.params.snow_exclude_asymmetry
@@ -322,11 +336,15 @@ class TokenTracker:
         scaled to this interval ``dt``, as a frame dropped by a busy computer doubles the
         interval), else the median displacement of the last frame's tokens with the same
         search; while no displacement is known at all (new tokens only), the phase
-        correlation of the last two detection images with the wider search.
+        correlation of the last two detection images with the wider search. The search
+        grows with the interval in camera frames (a change of speed moves the token off
+        its prediction in proportion: a computer that keeps up with a fifth of the
+        frames needs five times the search, or it loses every token each frame).
         """
         p, t = self.params, self._t
         if self._motion is not None:
-            r = p.search_radius_px
+            frames = dt / self._frame_interval if dt > 0 else 1.0
+            r = max(p.search_radius_px, round(p.search_radius_px * frames))
             known = np.isfinite(self._vel[:, 0])
             scale = dt / self._dt if dt > 0 and self._dt > 0 else 1.0
             step = np.where(known[:, None], self._vel, self._motion) * scale
@@ -428,9 +446,9 @@ class TokenTracker:
             return
         new = np.array(chosen)
         corners = np.floor(new - (t - 1) / 2 + 0.5).astype(int)
-        raw = tracking_windows(image_bgr, corners, (t, t), *self._filters(), channel=p.channel)
-        tails = window_tails(raw)
-        templates = clip_bright_tail(raw, p.snow_clip_k, p.snow_asymmetry, tails)
+        raw, levels = self._tracking_windows(image_bgr, corners, t)
+        tails = window_tails(raw, levels)
+        templates = clip_bright_tail(raw, p.snow_clip_k, p.snow_asymmetry, tails, levels)
         flat = templates.reshape(len(new), -1).std(axis=1) < p.min_template_std
         if p.snow_clip_k > 0:  # a particle is no token: it drifts unlike the seabed
             flat |= bright_intruder(tails, p.snow_refuse_asymmetry)

@@ -95,16 +95,35 @@ def tracking_windows(image: np.ndarray, corners: np.ndarray, size: tuple[int, in
     """
     w, h = size
     m = filter_margin(ridge_px, highpass_px)
-    bw, bh = w + 2 * m, h + 2 * m
-    blocks = _blocks(image, np.asarray(corners, dtype=int).reshape(-1, 2) - m, bw, bh)
-    n = len(blocks)
-    if blocks.ndim == 4:  # the channel taken once, on all the blocks
-        blocks = tracked_channel(blocks.reshape(n * bh, bw, 3), channel).reshape(n, bh, bw)
     if m == 0:  # the log alone: pixel by pixel, the blocks as they are
-        return _filter(blocks.reshape(n * bh, bw), ridge_px, highpass_px).reshape(n, h, w)
+        return log_levels(channel_windows(image, corners, size, channel))
+    bw, bh = w + 2 * m, h + 2 * m
+    blocks = channel_windows(image, np.asarray(corners, dtype=int).reshape(-1, 2) - m,
+                             (bw, bh), channel)
+    n = len(blocks)
     mosaic = blocks.transpose(1, 0, 2).reshape(bh, n * bw)
     out = _filter(mosaic, ridge_px, highpass_px).reshape(bh, n, bw).transpose(1, 0, 2)
     return out[:, m:m + h, m:m + w]
+
+
+def channel_windows(image: np.ndarray, corners: np.ndarray, size: tuple[int, int],
+                    channel: str = "green") -> np.ndarray:
+    """Step 1 alone on N windows (as :func:`tracking_windows`): (N, h, w) uint8."""
+    w, h = size
+    blocks = _blocks(image, np.asarray(corners, dtype=int).reshape(-1, 2), w, h)
+    if blocks.ndim == 4:  # the channel taken once, on all the blocks
+        n = len(blocks)
+        blocks = tracked_channel(blocks.reshape(n * h, w, 3), channel).reshape(n, h, w)
+    return blocks
+
+
+def log_levels(levels: np.ndarray) -> np.ndarray:
+    """Step 2 of uint8 ``levels`` (any shape): float32 (the tracking image with both
+    filters off)."""
+    shape = levels.shape
+    if not levels.size:
+        return levels.astype(np.float32)
+    return cv2.LUT(levels.reshape(-1, shape[-1]), _LOG_TABLE).reshape(shape)
 
 
 def _blocks(image: np.ndarray, corners: np.ndarray, bw: int, bh: int) -> np.ndarray:
@@ -133,18 +152,48 @@ def _blocks(image: np.ndarray, corners: np.ndarray, bw: int, bh: int) -> np.ndar
     return blocks
 
 
-def window_tails(windows: np.ndarray) -> np.ndarray:
+def _level_counts(levels: np.ndarray) -> np.ndarray:
+    """Per window (N, h, w) of uint8 levels: how many pixels hold each level, (N, 256)."""
+    n = len(levels)
+    flat = levels.reshape(n, -1).astype(np.intp)
+    flat += (256 * np.arange(n))[:, None]
+    return np.bincount(flat.ravel(), minlength=256 * n).reshape(n, 256)
+
+
+def _order_statistics(counts: np.ndarray, ranks: np.ndarray) -> np.ndarray:
+    """The ``ranks`` (0-based, (R,)) of N windows' values from their level ``counts``
+    (N, L) over values increasing with the level: (N, R) level indices (one search over
+    the windows' cumulative counts laid end to end)."""
+    n, levels = counts.shape
+    total = int(counts[0].sum())
+    cum = counts.cumsum(axis=1)
+    cum += ((total + 1) * np.arange(n))[:, None]
+    queries = ranks[None, :] + ((total + 1) * np.arange(n))[:, None]
+    found = np.searchsorted(cum.ravel(), queries.ravel(), side="right").reshape(n, -1)
+    return found - (levels * np.arange(n))[:, None]
+
+
+def window_tails(windows: np.ndarray, levels: np.ndarray | None = None) -> np.ndarray:
     """Per window (N, h, w): its bright tail (the 99th percentile less the median), its dark
-    tail (the median less the 1st percentile) and its median, (N, 3)."""
+    tail (the median less the 1st percentile) and its median, (N, 3). ``levels``: the
+    uint8 windows the ``windows`` are :func:`log_levels` of, if so (their order statistics
+    are then read from level counts instead of a sort: the same values)."""
     if not len(windows):
         return np.zeros((0, 3))
-    flat = np.array(windows, np.float32).reshape(len(windows), -1)
-    flat.sort(axis=1)
+    size = windows[0].size
     # The percentiles interpolated linearly between order statistics (numpy's default).
-    at = np.array([0.01, 0.5, 0.99]) * (flat.shape[1] - 1)
+    at = np.array([0.01, 0.5, 0.99]) * (size - 1)
     below = np.floor(at).astype(int)
-    above = np.minimum(below + 1, flat.shape[1] - 1)
-    lo, med, hi = (flat[:, below] + (at - below) * (flat[:, above] - flat[:, below])).T
+    above = np.minimum(below + 1, size - 1)
+    if levels is not None:
+        idx = _order_statistics(_level_counts(levels), np.concatenate((below, above)))
+        stats = _LOG_TABLE[idx]
+        lower, upper = stats[:, :3], stats[:, 3:]
+    else:
+        flat = np.array(windows, np.float32).reshape(len(windows), -1)
+        flat.sort(axis=1)
+        lower, upper = flat[:, below], flat[:, above]
+    lo, med, hi = (lower + (at - below) * (upper - lower)).T
     return np.stack((hi - med, med - lo, med), axis=1)
 
 
@@ -155,10 +204,11 @@ def bright_intruder(tails: np.ndarray, asymmetry: float) -> np.ndarray:
 
 
 def clip_bright_tail(windows: np.ndarray, k: float, asymmetry: float,
-                     tails: np.ndarray | None = None) -> np.ndarray:
+                     tails: np.ndarray | None = None, levels: np.ndarray | None = None
+                     ) -> np.ndarray:
     """Windows (N, h, w) whose bright tail outweighs their dark one, clipped at
     ``median + k * 1.4826 MAD``; the others unchanged (a new array either way). ``tails``:
-    the windows' :func:`window_tails`, if already known.
+    the windows' :func:`window_tails`, if already known; ``levels`` as there.
 
     Notes
     -----
@@ -174,11 +224,26 @@ def clip_bright_tail(windows: np.ndarray, k: float, asymmetry: float,
     if k <= 0 or len(out) == 0:
         return out
     flat = out.reshape(len(out), -1)
-    tails = window_tails(out) if tails is None else tails
+    tails = window_tails(out, levels) if tails is None else tails
     bright = bright_intruder(tails, asymmetry)
     if bright.any():  # the deviation only where it is used
         med = tails[bright, 2]
-        mad = 1.4826 * np.median(np.abs(flat[bright] - med[:, None]), axis=1)
+        mad = 1.4826 * (_median_deviation(levels[bright], med) if levels is not None
+                        else np.median(np.abs(flat[bright] - med[:, None]), axis=1))
         top = med + k * np.maximum(mad, 0.5)
         out[bright] = np.minimum(out[bright], top[:, None, None])
     return out
+
+
+def _median_deviation(levels: np.ndarray, med: np.ndarray) -> np.ndarray:
+    """``median(|log_levels(levels) - med|)`` per window (N, h, w), from level counts:
+    the 256 levels' deviations sorted per window (numpy's median of an even count: the
+    mean of the two middle values)."""
+    size = levels[0].size
+    dev = np.abs(_LOG_TABLE.astype(np.float64) - med[:, None])  # (N, 256)
+    order = np.argsort(dev, axis=1, kind="stable")
+    counts = np.take_along_axis(_level_counts(levels), order, axis=1)
+    middle = np.array([(size - 1) // 2, size // 2])
+    sorted_dev = np.take_along_axis(dev, order, axis=1)
+    pair = np.take_along_axis(sorted_dev, _order_statistics(counts, middle), axis=1)
+    return pair.mean(axis=1)
