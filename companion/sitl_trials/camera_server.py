@@ -66,6 +66,9 @@ class SimStateLink:
                 self.state = messages.sim_state(msg, time.monotonic())
 
 
+JPEG_QUALITY = 80  # a BlueOS camera's MJPEG is ~75-80; decoding q90 costs 1.16x q80's
+
+
 class MjpegServer:
     """``/video.mjpg``: each client gets every new frame once, as it is published."""
 
@@ -109,7 +112,7 @@ class MjpegServer:
             return self.frame
 
     def publish(self, k: int, t: float, image: np.ndarray) -> None:
-        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
         if ok:
             with self.cond:
                 self.frame = (k, buf.tobytes())
