@@ -337,14 +337,16 @@ class TokenTracker:
         interval), else the median displacement of the last frame's tokens with the same
         search; while no displacement is known at all (new tokens only), the phase
         correlation of the last two detection images with the wider search. The search
-        grows with the interval in camera frames (a change of speed moves the token off
-        its prediction in proportion: a computer that keeps up with a fifth of the
-        frames needs five times the search, or it loses every token each frame).
+        grows with the interval in camera frames up to the initial search (a change of
+        speed moves the token off its prediction in proportion: a computer that keeps
+        up with a fifth of the frames needs four times the search, or it loses every
+        token each frame; beyond, a window's cost would grow with the stall).
         """
         p, t = self.params, self._t
         if self._motion is not None:
             frames = dt / self._frame_interval if dt > 0 else 1.0
-            r = max(p.search_radius_px, round(p.search_radius_px * frames))
+            r = int(np.clip(round(p.search_radius_px * frames), p.search_radius_px,
+                            max(p.search_radius_px, p.initial_search_radius_px)))
             known = np.isfinite(self._vel[:, 0])
             scale = dt / self._dt if dt > 0 and self._dt > 0 else 1.0
             step = np.where(known[:, None], self._vel, self._motion) * scale
