@@ -1,10 +1,12 @@
 """The capture thread: runs a frame source and hands the newest frame to the service.
 
 The thread keeps only the newest frame ("latest wins"), so a slow pipeline drops frames
-instead of building a queue and the latency stays one frame. A source that stops
-delivering is closed and reopened with exponential backoff; the thread never exits on
-its own. A source stuck inside a blocking read stops the thread's ``alive`` clock, which
-the service uses to stop the systemd watchdog.
+instead of building a queue and the latency stays one frame; a source that hands over
+encoded frames (:mod:`companion.runtime.mjpeg_http`) has only the taken ones decoded, in
+the taker's thread. A source that stops delivering is closed and reopened with
+exponential backoff; the thread never exits on its own. A source stuck inside a blocking
+read stops the thread's ``alive`` clock, which the service uses to stop the systemd
+watchdog.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ class Capture:
         self._deadline = time.monotonic() + 5.0
         self._cond = threading.Condition()
         self._frame: Frame | None = None
+        self._encoded: bytes | None = None  # the newest frame's, when the source's are
         self._taken = True
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="capture", daemon=True)
@@ -76,10 +79,15 @@ class Capture:
                 return None
             self._taken = True
             self._cond.notify_all()
-            return self._frame
+            frame, encoded = self._frame, self._encoded
+        if encoded is None:
+            return frame
+        return Frame(frame.index, frame.t, self.source.decode(encoded), frame.t_camera)
 
-    def _publish(self, image: np.ndarray) -> None:
-        frame = Frame(index=self._index, t=self.source.last_t, image=image,
+    def _publish(self, image: np.ndarray | bytes) -> None:
+        encoded = image if isinstance(image, bytes) else None
+        frame = Frame(index=self._index, t=self.source.last_t,
+                      image=None if encoded is not None else image,
                       t_camera=self.source.last_t_camera)
         self._index += 1
         with self._cond:
@@ -87,7 +95,7 @@ class Capture:
                 self._cond.wait_for(lambda: self._taken or self._stop.is_set())
             elif not self._taken:
                 self.stats.dropped += 1
-            self._frame = frame
+            self._frame, self._encoded = frame, encoded
             self._taken = False
             self.stats.frames += 1
             self._cond.notify_all()
@@ -118,7 +126,8 @@ class Capture:
                     continue
             self._expect(self.service.frame_timeout_s + 1.0 / self.source.fps)
             try:
-                image = self.source.read()
+                image = self.source.read_encoded() if getattr(self.source, "encoded", False) \
+                    else self.source.read()
             except Exception as e:  # noqa: BLE001
                 log.warning("%s: read failed: %s", self.source.name, e)
                 image = None

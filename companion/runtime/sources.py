@@ -4,15 +4,15 @@ A source opens, reads one BGR image at a time (None when none came) and closes; 
 stamps each image with its capture time (``last_t``). A video file plays at its own
 frame rate, as a camera would deliver it, unless the service runs ``--fast``.
 
-A network stream (``rtsp://``, an ``.sdp`` file of RTP/UDP, ``http://``, ``udp://`` ...)
-goes through OpenCV's FFmpeg reader with low-delay options (:func:`stream_options`):
-no input buffering of RTP and UDP, one decoder thread where OpenCV 4.7+ allows it
-(FFmpeg's frame threads hold each frame back by one interval per extra thread: 155 ms
-instead of 89 on a 15 frames/s RTSP stream with two cores; see ``DECODER_FRAMES``), an SDP file's
-protocols allowed, and open and read timeouts so that a vanished server is noticed and reopened
-within ``frame_timeout_s`` (FFmpeg's own wait is 30 s). ``rtspt://`` (TCP) and
-``rtspu://`` (UDP), GStreamer's spellings, choose RTSP's transport; plain ``rtsp://``
-tries TCP first (OpenCV's default).
+A network stream (``rtsp://``, an ``.sdp`` file of RTP/UDP, ``udp://``, ``http://`` but
+MJPEG: :mod:`~companion.runtime.mjpeg_http`) goes through OpenCV's FFmpeg reader with
+low-delay options (:func:`stream_options`): no input buffering of RTP and UDP, one
+decoder thread where OpenCV 4.7+ allows it (FFmpeg's frame threads hold each frame back
+by one interval per extra thread: 155 ms instead of 89 on a 15 frames/s RTSP stream with
+two cores; see ``DECODER_FRAMES``), an SDP file's protocols allowed, and open and read
+timeouts so that a vanished server is noticed and reopened within ``frame_timeout_s``
+(FFmpeg's own wait is 30 s). ``rtspt://`` (TCP) and ``rtspu://`` (UDP), GStreamer's
+spellings, choose RTSP's transport; plain ``rtsp://`` tries TCP first (OpenCV's default).
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from companion.runtime.frame_time import SourceClock
+from companion.runtime.mjpeg_http import MjpegHttpSource
 from companion.runtime.service_params import ServiceParams
 from companion.vision.camera import CameraParams
 
@@ -349,6 +350,9 @@ def open_source(spec: str, camera: CameraParams, service: ServiceParams) -> Fram
         if not index.isdigit():
             raise SourceError(f"{spec}: camera index must be a number, e.g. camera:0")
         return VideoCaptureSource(int(index), camera, service, pixel_format=fmt.upper())
+    if spec.lower().startswith(("http://", "https://")):  # MJPEG read here, else FFmpeg
+        return MjpegHttpSource(spec, camera, service, OPEN_TIMEOUT_S,
+                               lambda: VideoCaptureSource(spec, camera, service))
     if "://" in spec:
         return VideoCaptureSource(spec, camera, service)
     if spec.lower().endswith(".sdp"):
