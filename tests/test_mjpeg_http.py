@@ -59,7 +59,8 @@ def test_a_slow_taker_has_only_its_frames_decoded():
         server.httpd.shutdown()
     assert len(taken) >= 25
     assert len(decoded) == len(taken)  # nothing decoded for the dropped frames
-    assert capture.stats.frames > 2.5 * len(taken) and capture.stats.dropped > 0
+    read = capture.stats.frames + source.skipped  # parts read: a part a newer one
+    assert read > 2.5 * len(taken) and capture.stats.dropped > 0  # replaced is skipped
     for frame in taken:
         assert frame.image.shape == (48, 64, 3)
         level = float(frame.image.mean())
@@ -81,10 +82,16 @@ class _NoLength(http.server.BaseHTTPRequestHandler):
         for k in range(3):
             jpeg = cv2.imencode(".jpg", _image(k))[1].tobytes()
             self.wfile.write(b"----cam\r\nContent-Type: image/jpeg\r\n\r\n" + jpeg + b"\r\n")
+            time.sleep(0.05)  # a camera's interval: each part read on its own
+            if k == 1:  # a broken part: no frame, the stream goes on
+                self.wfile.write(b"----cam\r\nContent-Type: image/jpeg\r\n\r\nnot a jpeg\r\n")
+                time.sleep(0.05)
         self.wfile.write(b"----cam\r\n")
 
 
 def test_parts_delimited_by_the_boundary_alone():
+    """Parts delimited by their boundary ("--" + the header's, itself "--cam"); a part
+    that is no JPEG gives no image, the next one is read."""
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _NoLength)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
@@ -92,9 +99,46 @@ def test_parts_delimited_by_the_boundary_alone():
                              CameraParams(width=64, height=48), ServiceParams())
         source.open()
         assert source.encoded
-        levels = [float(source.read().mean()) for _ in range(3)]
+        images = [source.read() for _ in range(4)]
+        assert images[2] is None  # the broken part
+        levels = [float(images[k].mean()) for k in (0, 1, 3)]
         assert source.read() is None  # the stream ended: closed, to be opened again
         source.close()
     finally:
         server.shutdown()
     np.testing.assert_allclose(levels, [10, 18, 26], atol=1.5)
+
+
+class _Backlog(http.server.BaseHTTPRequestHandler):
+    """Five parts at once (a backlog, as a process that waited for the CPU finds it)."""
+
+    def log_message(self, *args: object) -> None:
+        pass
+
+    def do_GET(self) -> None:  # noqa: N802 - http.server's name
+        self.send_response(200)
+        self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
+        self.end_headers()
+        parts = b""
+        for k in range(5):
+            jpeg = cv2.imencode(".jpg", _image(k))[1].tobytes()
+            parts += (b"--frame\r\nContent-Type: image/jpeg\r\n"
+                      + f"Content-Length: {len(jpeg)}\r\n\r\n".encode() + jpeg + b"\r\n")
+        self.wfile.write(parts)
+        time.sleep(1.0)
+
+
+def test_a_backlog_is_skipped_to_the_newest_part():
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Backlog)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        source = open_source(f"http://127.0.0.1:{server.server_address[1]}/",
+                             CameraParams(width=64, height=48), ServiceParams())
+        source.open()
+        time.sleep(0.3)  # all five have arrived
+        image = source.read()
+        source.close()
+    finally:
+        server.shutdown()
+    assert abs(float(image.mean()) - (10 + 8 * 4)) < 1.5  # the fifth
+    assert source.skipped == 4

@@ -48,6 +48,7 @@ class Capture:
         self._cond = threading.Condition()
         self._frame: Frame | None = None
         self._encoded: bytes | None = None  # the newest frame's, when the source's are
+        self._skipped = 0  # the source's own skipped frames, counted so far
         self._taken = True
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="capture", daemon=True)
@@ -82,7 +83,11 @@ class Capture:
             frame, encoded = self._frame, self._encoded
         if encoded is None:
             return frame
-        return Frame(frame.index, frame.t, self.source.decode(encoded), frame.t_camera)
+        image = self.source.decode(encoded)
+        if image is None:  # not a JPEG: as a failed read (FFmpeg skips such a frame)
+            self.stats.failed_reads += 1
+            return None
+        return Frame(frame.index, frame.t, image, frame.t_camera)
 
     def _publish(self, image: np.ndarray | bytes) -> None:
         encoded = image if isinstance(image, bytes) else None
@@ -132,6 +137,9 @@ class Capture:
                 log.warning("%s: read failed: %s", self.source.name, e)
                 image = None
             now = time.monotonic()
+            skipped = getattr(self.source, "skipped", 0)  # parts a newer one replaced
+            self.stats.dropped += skipped - self._skipped
+            self._skipped = skipped
             if image is not None:
                 self.stats.lost = False
                 last_frame_t = now
