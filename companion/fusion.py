@@ -29,6 +29,7 @@ from companion.types import Estimate, Measurement
 
 H_ALT = np.array([[1.0, 0.0]])
 H_RATE = np.array([[0.0, 1.0]])
+FOOTPRINT_RATE_S = 0.3  # the footprint shift's rate is averaged over about this long, s
 
 
 @dataclass(frozen=True)
@@ -105,10 +106,13 @@ def chi2_quantile(p: float, dof: int) -> float:
 
 
 def laser_altitude(m: Measurement) -> float | None:
-    """The frame's laser altitude (m) where the altimeter gave a usable one, else None."""
+    """The frame's laser altitude (m) where the altimeter gave a usable one, else None:
+    its spots' plane's, the depth scale of the tokens and the template (not shifted to
+    the footprint's swept mean bed, ``footprint_shift_m``)."""
     a = m.altimeter
-    ok = a.ok and a.quality > 0 and math.isfinite(a.altitude_m) and a.altitude_m > 0
-    return a.altitude_m if ok else None
+    h = a.altitude_m - a.footprint_shift_m
+    ok = a.ok and a.quality > 0 and math.isfinite(h) and h > 0
+    return h if ok else None
 
 
 def mahalanobis2(y: np.ndarray, S: np.ndarray) -> float:
@@ -267,6 +271,12 @@ class Fusion:
                       2: chi2_quantile(params.gate_probability, 2)}
         self.velocity = VelocityFilter(params)
         self.alt = AltitudeFilter(params)
+        # the altitude reported: the lasers' at the footprint's swept mean bed, once it
+        # has shifted from the spots' plane (else ``alt`` itself)
+        self.footprint = AltitudeFilter(params)
+        self._footprint_on = False
+        self._shift: float | None = None  # the last frame's footprint shift, m
+        self._shift_rate2 = 0.0  # running mean square of its rate, (m/s)^2
         self.reset_counter = 0
         self._t: float | None = None
         self._vel_t: float | None = None  # time of the last accepted velocity update
@@ -380,6 +390,8 @@ class Fusion:
                 self.velocity.predict(dt)
             if self._alt_t is not None:
                 self.alt.predict(dt)
+                if self._footprint_on:
+                    self.footprint.predict(dt)
         self._t = t
         usable = m.verdict.image_usable
         if not usable:
@@ -406,13 +418,14 @@ class Fusion:
         )
         x = self.velocity.x
         cov_uv = self.velocity.P[:2, :2] + self._scale_covariance(x[:2])
+        reported = self.footprint if self._footprint_on else self.alt
         sigma = math.sqrt(max(max_eigenvalue2(cov_uv), 0.0))
         confidence = round(100 * max(0.0, 1 - sigma / p.max_speed_sigma_mps)) if speed_ok else 0
         line_ok = bool(usable and m.verdict.pattern_present and m.line.ok)
         return Estimate(
             index=m.index, t=m.t, dt=m.dt,
-            u=float(x[0]), v=float(x[1]), altitude_m=float(self.alt.x[0]),
-            cov_uv=cov_uv, var_altitude=float(self.alt.P[0, 0]),
+            u=float(x[0]), v=float(x[1]), altitude_m=float(reported.x[0]),
+            cov_uv=cov_uv, var_altitude=float(reported.P[0, 0]),
             speed_ok=bool(speed_ok), altitude_ok=bool(altitude_ok),
             altitude_quality=int(min(max(self.last_quality, 1), 100)),
             line_ok=line_ok,
@@ -445,16 +458,47 @@ class Fusion:
             return
         var = (self.params.altitude_sigma_m * 100.0 / a.quality) ** 2
         if self._alt_t is None or m.t - self._alt_t > self.params.max_gap_s:
-            self.alt.init(a.altitude_m, var)
+            self.alt.init(laser, var)
             self._alt_t = m.t
-        elif self._gated_update("altitude", self.alt, np.array([a.altitude_m]),
+            self._footprint_on, self._shift, self._shift_rate2 = False, None, 0.0
+        elif self._gated_update("altitude", self.alt, np.array([laser]),
                                 np.array([[var]]), H_ALT, m.t):
             self._alt_t = m.t
         self.last_quality = a.quality
-        if heave:
-            self._update_altitude_rate(m, laser)
+        rate = self._update_altitude_rate(m, laser) if heave else None
+        self._update_footprint(m, var, rate)
 
-    def _update_altitude_rate(self, m: Measurement, laser: float) -> None:
+    def _update_footprint(self, m: Measurement, var: float,
+                          rate: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """The reported altitude over relief: a second filter of the lasers shifted to the
+        footprint's swept mean bed (``footprint_shift_m``), with the tokens' ``rate`` (the
+        large-scale plane's, which knows nothing of the bed's relief under the footprint)
+        weighed less by the mean square of the shift's own rate (the relief's). Until a
+        frame is shifted it is ``alt`` itself (flat beds: the same figures)."""
+        shift = m.altimeter.footprint_shift_m
+        if self._shift is not None and m.dt > 0:
+            a = min(m.dt / FOOTPRINT_RATE_S, 1.0)
+            self._shift_rate2 += a * (((shift - self._shift) / m.dt) ** 2 - self._shift_rate2)
+        self._shift = shift
+        if not self._footprint_on:
+            if shift == 0.0:
+                return
+            self._footprint_on = True
+            self.footprint.kf.x = self.alt.kf.x.copy()
+            self.footprint.kf.P = self.alt.kf.P.copy()
+        z = np.array([m.altimeter.altitude_m])
+        R = np.array([[var]])
+        d2 = self.footprint.distance(z, R, H_ALT)
+        gate = self._gate[1]
+        self.footprint.update(z, R * max(1.0, d2 / gate), H_ALT)
+        if rate is not None:
+            z, R = rate
+            R = R + self._shift_rate2
+            if self.footprint.distance(z, R, H_RATE) <= gate:
+                self.footprint.update(z, R, H_RATE)
+
+    def _update_altitude_rate(self, m: Measurement, laser: float
+                              ) -> tuple[np.ndarray, np.ndarray] | None:
         """The tokens' heave as a measurement of the altitude's rate (eq. 17's dz).
 
         Notes
@@ -467,17 +511,18 @@ class Fusion:
         own prediction again. That variance and the plane's tilt's (its ``a u + b v``,
         large while the tilt filter is young) join R (``altitude_rate_var``).
         Like the velocity it is rescaled to the fused altitude; an innovation beyond the
-        gate is left out.
+        gate is left out. Returns the measurement and its R (None: none).
         """
         sigma = self.params.heave_sigma_mps
         rate, var_tilt = m.tokens.altitude_rate, m.tokens.altitude_rate_var
         if sigma <= 0 or not m.tokens.ok or not math.isfinite(rate + var_tilt):
-            return
+            return None
         scale = self.alt.x[0] / laser
         z = np.array([rate * scale])
         R = np.array([[sigma**2 + var_tilt * scale**2]])
         if self.alt.distance(z, R, H_RATE) <= self._gate[1]:
             self.alt.update(z, R, H_RATE)
+        return z, R
 
     def _speed_open(self, t: float) -> bool:
         if self._vel_t is None or t - self._vel_t > self.params.max_gap_s:

@@ -64,10 +64,12 @@ class VisionSensor:
 
     def measure(self, frame: Frame, *, altitude_prior: float | None,
                 heave_w: float | None, attitude: Attitude | None,
-                history: AttitudeSource | None = None) -> Measurement:
+                history: AttitudeSource | None = None,
+                velocity: tuple[float, float] | None = None) -> Measurement:
         """One frame; the attitude either given at its time (``attitude``), or matched to
         its capture time from the autopilot's ATTITUDE ``history``
-        (:mod:`companion.vision.attitude_match`)."""
+        (:mod:`companion.vision.attitude_match`); ``velocity`` the fused body (u, v), for
+        the lasers' odometry."""
         mp = self.config.motion
         rates_var = None
         if history is not None:
@@ -92,9 +94,12 @@ class VisionSensor:
             verdict = self.supervisor.update(image, None)
             return self._unusable(frame, dt, verdict.reason, verdict)
 
-        alt = self._timed("lasers", self.altimeter.update, image, attitude, t)
-        altitude = alt.altitude_m if alt.ok else (altitude_prior or DEFAULT_ALTITUDE_M)
-        line = self._timed("line", self.line.update, image, altitude, attitude=attitude)
+        alt = self._timed("lasers", self.altimeter.update, image, attitude, t, velocity)
+        # the spots' plane's altitude: the depth scale of the line's and tokens' pixels
+        altitude = alt.altitude_m - alt.footprint_shift_m if alt.ok else \
+            (altitude_prior or DEFAULT_ALTITUDE_M)
+        line = self._timed("line", self.line.update, image, altitude, attitude=attitude,
+                           plane=alt.plane if alt.ok and alt.tilt_known else None)
         verdict = self._timed("supervisor", self.supervisor.update, image, line)
 
         if verdict.pattern_present and not self._pattern_was_present:
@@ -184,6 +189,8 @@ class Pipeline:
         m = self.sensor.measure(
             frame, altitude_prior=self.fusion.altitude, heave_w=self._heave(),
             attitude=attitude, history=history,
+            velocity=tuple(self.fusion.velocity.x[:2].tolist())
+            if self.fusion.speed_initialised else None,
         )
         t0 = time.perf_counter()
         estimate = self.fusion.update(m)

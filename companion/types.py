@@ -97,6 +97,9 @@ class AltimeterFix:
     slope_dir_rad: float = float("nan")  # its orientation in the camera frame
     area_altitude_m: float = float("nan")  # eq. 8 cross-check
     spots_px: tuple[tuple[float, float], ...] = ()  # per laser, NaN where not found
+    # altitude_m less the spots' plane's (the plane's own depth, the tokens' scale): the
+    # footprint's swept mean bed (companion.vision.swept_footprint; issue 32)
+    footprint_shift_m: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ import numpy as np
 
 from companion.params import param
 from companion.types import AltimeterFix, Attitude
-from companion.vision.camera import CameraModel, LaserParams
+from companion.vision.camera import CameraModel, LaserParams, rotation_rpy
 from companion.vision.seabed_tilt import (
     ConsecutiveNoise,
     TiltFilter,
@@ -34,6 +34,7 @@ from companion.vision.seabed_tilt import (
     gradient_of,
     world_from_camera,
 )
+from companion.vision.swept_footprint import SweptFootprint
 
 # Quality for a fix from 4, 3, 2, 1 spots before penalties (ArduSub trusts >= 90).
 _BASE_QUALITY = {4: 100, 3: 95, 2: 70, 1: 50}
@@ -96,6 +97,16 @@ class AltimeterParams:
     )
     tilt_noise_window: int = param(
         30, "frames over which the tilt's measurement noise is averaged", lo=1, hi=10000,
+    )
+    footprint_window_s: float = param(
+        1.0, "with the attitude and the fused velocity, the plane is shifted to the mean "
+        "bed along the footprint's edges the spots swept over this long "
+        "(companion.vision.swept_footprint); 0 = the spots' plane alone, s",
+        lo=0.0, hi=10.0,
+    )
+    footprint_match_m: float = param(
+        0.07, "a spot's past track is a footprint edge where it passes within this of "
+        "another spot now, m", lo=1e-4, hi=1.0,
     )
 
 
@@ -387,6 +398,8 @@ class LaserAltimeter:
                                TILT_MAX_GAP_S)
         self.tilt_noise = ConsecutiveNoise(params.tilt_noise_window)  # unfiltered planes'
         self._prior: np.ndarray | None = None  # the last frame's plane, for _odd_spot
+        self.footprint = SweptFootprint(params.footprint_window_s, params.footprint_match_m)
+        self.footprint_shift_m = 0.0  # the last frame's shift of the plane (down positive)
 
     def _trajectory_mask(self) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
         """255 where a spot can be: within the gate (+ the centroid window) of a trajectory.
@@ -427,6 +440,7 @@ class LaserAltimeter:
         self._prior = None
         self.tilt.reset()
         self.tilt_noise.reset()
+        self.footprint.reset()
 
     def distance_limits(self) -> tuple[float, float]:
         """Depth range over which every spot stays in the image, within the bounds.
@@ -561,9 +575,12 @@ class LaserAltimeter:
         return [z - a * x - b * y - c for x, y, z in points.tolist()]
 
     def update(self, image_bgr: np.ndarray, attitude: Attitude | None = None,
-               t: float | None = None) -> AltimeterFix:
+               t: float | None = None, velocity: tuple[float, float] | None = None
+               ) -> AltimeterFix:
         """Process one frame taken at ``t`` (s); ``attitude`` (roll, pitch) sets the
-        vertical, else camera-level, and with ``t`` lets the tilt be filtered."""
+        vertical, else camera-level, and with ``t`` lets the tilt be filtered; with the
+        body's horizontal ``velocity`` (u, v, m/s) too the plane is shifted to the mean bed
+        the spots swept (:mod:`companion.vision.swept_footprint`)."""
         p = self.params
         spots, xy = self._detect(image_bgr)
         spots_px = tuple((s[0], s[1]) if s is not None else (np.nan, np.nan) for s in spots)
@@ -607,7 +624,12 @@ class LaserAltimeter:
             slope, slope_dir = float("nan"), float("nan")
         else:
             slope, slope_dir = plane_slope(plane, down)
+        self.footprint_shift_m = 0.0
         altitude = plane_altitude(plane, down)
+        if p.footprint_window_s > 0 and attitude is not None and t is not None:
+            swept = idx if relief < 0 else sorted(idx + [relief])
+            self.footprint_shift_m = self._footprint_shift(plane, swept, depth, attitude, t,
+                                                           velocity)
         # Track only the spots kept (and one on relief); a rejected or missing one is
         # searched globally next time.
         self._last = [spots_px[j] if j in idx or j == relief else None
@@ -617,7 +639,8 @@ class LaserAltimeter:
         a, b, c = plane.tolist()
         quality = self._quality(len(idx), rms, area_z, c, contrast)
         return AltimeterFix(
-            ok=True, altitude_m=altitude, quality=quality, n_spots=len(idx), plane=(a, b, c),
+            ok=True, altitude_m=altitude + self.footprint_shift_m, quality=quality,
+            n_spots=len(idx), plane=(a, b, c), footprint_shift_m=self.footprint_shift_m,
             tilt_known=tilt_known,
             tilt_var=tilt_var if tilt_known else 0.0,
             slope_rad=slope, slope_dir_rad=slope_dir, area_altitude_m=area_z,
@@ -653,6 +676,20 @@ class LaserAltimeter:
         pts = points.tolist()
         c = sum(z - a * x - b * y for x, y, z in pts) / len(pts)
         return np.array((a, b, c))
+
+    def _footprint_shift(self, plane: np.ndarray, idx: list[int], depth: list[float],
+                         attitude: Attitude, t: float, velocity: tuple[float, float] | None
+                         ) -> float:
+        """How far the footprint's swept mean bed lies below ``plane`` (camera frame)
+        along the vertical (:class:`SweptFootprint`, fed the spots ``idx`` in the level
+        frame)."""
+        R_lc = rotation_rpy(attitude.roll, attitude.pitch, 0.0) @ self.camera.R_body_cam
+        hits = np.full((self.n_lasers, 3), np.nan)
+        hits[idx] = self._spot_points(idx, depth) @ R_lc.T
+        a, b, c = plane.tolist()
+        n = R_lc @ np.array((-a, -b, 1.0))  # the plane n . p = c in the level frame
+        level = (c / n[2], -n[0] / n[2], -n[1] / n[2])
+        return self.footprint.update(t, hits, attitude.yaw, velocity, level)
 
     def _spot_points(self, idx: list[int], depth: list[float]) -> np.ndarray:
         """:func:`spot_points` of the spots ``idx``."""

@@ -31,6 +31,7 @@ from companion.vision.pyramid import downscale
 
 CORRECTIONS = ("forgetting", "affine")
 CORNER_BUDGET = 6  # a corner's lenient search lasts at most this many corner_frames
+PLANE_MIN_COS = 0.2  # a laser plane this near the rays' grazing: the level bed instead
 
 
 @dataclass(frozen=True)
@@ -677,10 +678,12 @@ class LineDetector:
 
     # -- one cycle ---------------------------------------------------------------------
     def update(self, image_bgr: np.ndarray, altitude_m: float,
-               attitude: Attitude | None = None) -> LineFix:
+               attitude: Attitude | None = None,
+               plane: tuple[float, float, float] | None = None) -> LineFix:
         """One cycle A-J. With the vehicle's ``attitude`` (roll, pitch) the rays are
         levelled before they meet the seabed, so the line errors are those of the level
-        frame (DESIGN.md); without it the camera is taken as level."""
+        frame (DESIGN.md); without it the camera is taken as level. The rays meet the
+        laser ``plane`` (camera frame) when given, else a level bed ``altitude_m`` below."""
         p = self.params
         cam = self.camera.params
         alt_ok = bool(np.isfinite(altitude_m) and altitude_m > 0)
@@ -754,7 +757,8 @@ class LineDetector:
         self._adapt_zone(line, full_area)  # J
         if corner:  # the new leg, half in view until the vehicle is on it: keep looking
             self.corner_frames = p.corner_frames
-        return self._fix(line, pts[flags], alt if alt_ok else float("nan"), attitude)
+        return self._fix(line, pts[flags], alt if alt_ok else float("nan"), attitude,
+                         plane if alt_ok else None)
 
     def _search_box(self, shape: tuple[int, int], margin_ws: float
                     ) -> tuple[int, int, int, int]:
@@ -943,7 +947,8 @@ class LineDetector:
 
     # -- output ------------------------------------------------------------------------
     def _fix(self, line: Line, patches: np.ndarray, altitude_m: float,
-             attitude: Attitude | None) -> LineFix:
+             attitude: Attitude | None, plane: tuple[float, float, float] | None
+             ) -> LineFix:
         """The output of the cycle: errors of the line through the frame, and where it
         ends if it ends in view (:func:`end_ahead`); ``patches`` are the zone's centroids
         (undistorted full-resolution pixels)."""
@@ -958,7 +963,7 @@ class LineDetector:
         middle = (float("nan"), float("nan"))
         if np.isfinite(altitude_m):
             level = level_seabed_points(np.vstack((e0, e1, patches)), self.camera,
-                                        altitude_m, attitude)
+                                        altitude_m, attitude, plane)
             offset, angle = line_errors(level[0], level[1])
             ahead = end_ahead(level[:2, 0], level[2:, 0], self.params.patch_period_m)
             if len(patches):
@@ -992,12 +997,15 @@ def end_ahead(ends_x: np.ndarray, patches_x: np.ndarray, period_m: float) -> flo
 
 
 def level_seabed_points(und_px: np.ndarray, camera: CameraModel, altitude_m: float,
-                        attitude: Attitude | None) -> np.ndarray:
+                        attitude: Attitude | None,
+                        plane: tuple[float, float, float] | None = None) -> np.ndarray:
     """Seabed points (N, 3) seen at undistorted pixels, in the vehicle's level frame.
 
     The camera rays are rotated to the body frame (``R_body_cam``), then to the level
     (yaw-only) frame with ``R_level_body = rotation_rpy(roll, pitch, 0)``, and met with
-    the horizontal plane ``altitude_m`` below the camera. Level attitude when None.
+    the seabed: the laser ``plane`` ``Z = aX + bY + c`` (camera frame, seed 001 eq. 6)
+    when given, so that a sloping bed's points lie where the bed is (issue 32), else the
+    horizontal plane ``altitude_m`` below the camera. Level attitude when None.
     """
     cam = camera.params
     rays = np.column_stack(((und_px[:, 0] - cam.cx) / cam.fx, (und_px[:, 1] - cam.cy) / cam.fy,
@@ -1006,6 +1014,11 @@ def level_seabed_points(und_px: np.ndarray, camera: CameraModel, altitude_m: flo
     if attitude is not None:
         R = rotation_rpy(attitude.roll, attitude.pitch, 0.0) @ R
     level = rays @ R.T
+    if plane is not None:
+        a, b, c = plane
+        den = 1.0 - a * rays[:, 0] - b * rays[:, 1]
+        if c > 0 and bool(np.all(den > PLANE_MIN_COS)):
+            return level * (c / den)[:, None]
     return level * (altitude_m / level[:, 2:3])
 
 
