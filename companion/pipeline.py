@@ -55,6 +55,7 @@ class VisionSensor:
         self.shed_rate = False  # the line template's velocity not computed (load shedding)
         self.latency = LatencyFit()  # of the ATTITUDE history's stamps behind the image
         self.attitude: Attitude | None = None  # the last frame's, as matched
+        self._heave_w: float | None = None  # the last frame's token heave (body w), m/s
 
     def _timed(self, stage: str, fn, *args, **kwargs):
         t0 = time.perf_counter()
@@ -69,7 +70,7 @@ class VisionSensor:
         """One frame; the attitude either given at its time (``attitude``), or matched to
         its capture time from the autopilot's ATTITUDE ``history``
         (:mod:`companion.vision.attitude_match`); ``velocity`` the fused body (u, v), for
-        the lasers' odometry."""
+        the lasers' odometry (with the last frame's token heave)."""
         mp = self.config.motion
         rates_var = None
         if history is not None:
@@ -94,7 +95,9 @@ class VisionSensor:
             verdict = self.supervisor.update(image, None)
             return self._unusable(frame, dt, verdict.reason, verdict)
 
-        alt = self._timed("lasers", self.altimeter.update, image, attitude, t, velocity)
+        odometry = None if velocity is None or self._heave_w is None else \
+            (*velocity, self._heave_w)
+        alt = self._timed("lasers", self.altimeter.update, image, attitude, t, odometry)
         # the spots' plane's altitude: the depth scale of the line's and tokens' pixels
         altitude = alt.altitude_m - alt.footprint_shift_m if alt.ok else \
             (altitude_prior or DEFAULT_ALTITUDE_M)
@@ -139,8 +142,9 @@ class VisionSensor:
             "motion", self.motion.update, pairs, dt,
             plane=alt.plane if alt.ok and alt.tilt_known else altitude, heave_w=heave_w,
             rates=rates, tilt=not self.tokens.caustics, tilt_var=alt.tilt_var,
-            rates_var=rates_var,
+            rates_var=rates_var, known_depth=self.altimeter.swept_depth,
         )
+        self._heave_w = tokens.w if tokens.ok else None
         self._image_rates = tokens.rates if tokens.ok and (
             tokens.rates_from_image or history is not None) else None
         turn = self.motion.image_turn
@@ -169,6 +173,7 @@ class VisionSensor:
         self._t_prev = None
         self.token_pairs = np.zeros((0, 2, 2))
         self._image_rates = None
+        self._heave_w = None
         verdict = verdict or SupervisorVerdict(False, False, reason)
         return Measurement(frame.index, frame.t, dt, verdict, LineFix(ok=False),
                            LineRate(ok=False), AltimeterFix(ok=False), TokenVelocity(ok=False),

@@ -39,6 +39,7 @@ from companion.vision.swept_footprint import SweptFootprint
 # Quality for a fix from 4, 3, 2, 1 spots before penalties (ArduSub trusts >= 90).
 _BASE_QUALITY = {4: 100, 3: 95, 2: 70, 1: 50}
 CENTROID_PIXELS = 13  # fewest pixels a spot's centroid weighs (spot_centroid)
+SWEPT_RADIUS_M = 0.10  # a point's swept depth: the nearest hit within this (a token's half)
 TILT_MAX_GAP_S = 1.0  # longer without a tilt measured (3+ spots): the tilt filter restarts
 
 
@@ -399,7 +400,8 @@ class LaserAltimeter:
         self.tilt_noise = ConsecutiveNoise(params.tilt_noise_window)  # unfiltered planes'
         self._prior: np.ndarray | None = None  # the last frame's plane, for _odd_spot
         self.footprint = SweptFootprint(params.footprint_window_s, params.footprint_match_m)
-        self.footprint_shift_m = 0.0  # the last frame's shift of the plane (down positive)
+        self.footprint_shift_m = 0.0  # the last frame's swept mean bed below the plane, m
+        self._R_level_cam: np.ndarray | None = None  # the last frame's, for swept_depth
 
     def _trajectory_mask(self) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
         """255 where a spot can be: within the gate (+ the centroid window) of a trajectory.
@@ -575,12 +577,12 @@ class LaserAltimeter:
         return [z - a * x - b * y - c for x, y, z in points.tolist()]
 
     def update(self, image_bgr: np.ndarray, attitude: Attitude | None = None,
-               t: float | None = None, velocity: tuple[float, float] | None = None
-               ) -> AltimeterFix:
+               t: float | None = None,
+               velocity: tuple[float, float, float] | None = None) -> AltimeterFix:
         """Process one frame taken at ``t`` (s); ``attitude`` (roll, pitch) sets the
         vertical, else camera-level, and with ``t`` lets the tilt be filtered; with the
-        body's horizontal ``velocity`` (u, v, m/s) too the plane is shifted to the mean bed
-        the spots swept (:mod:`companion.vision.swept_footprint`)."""
+        body's ``velocity`` (u, v, w, m/s) too the altitude is that of the mean bed the
+        spots swept (:mod:`companion.vision.swept_footprint`)."""
         p = self.params
         spots, xy = self._detect(image_bgr)
         spots_px = tuple((s[0], s[1]) if s is not None else (np.nan, np.nan) for s in spots)
@@ -589,6 +591,7 @@ class LaserAltimeter:
         if not idx:
             self._last = [None] * self.n_lasers
             self._prior = None
+            self._R_level_cam = None
             self.tilt_noise.forget_last()
             return AltimeterFix(ok=False, spots_px=spots_px)
 
@@ -625,6 +628,7 @@ class LaserAltimeter:
         else:
             slope, slope_dir = plane_slope(plane, down)
         self.footprint_shift_m = 0.0
+        self._R_level_cam = None
         altitude = plane_altitude(plane, down)
         if p.footprint_window_s > 0 and attitude is not None and t is not None:
             swept = idx if relief < 0 else sorted(idx + [relief])
@@ -678,18 +682,32 @@ class LaserAltimeter:
         return np.array((a, b, c))
 
     def _footprint_shift(self, plane: np.ndarray, idx: list[int], depth: list[float],
-                         attitude: Attitude, t: float, velocity: tuple[float, float] | None
-                         ) -> float:
+                         attitude: Attitude, t: float,
+                         velocity: tuple[float, float, float] | None) -> float:
         """How far the footprint's swept mean bed lies below ``plane`` (camera frame)
         along the vertical (:class:`SweptFootprint`, fed the spots ``idx`` in the level
         frame)."""
-        R_lc = rotation_rpy(attitude.roll, attitude.pitch, 0.0) @ self.camera.R_body_cam
+        R_lc = self._R_level_cam = rotation_rpy(attitude.roll, attitude.pitch, 0.0) \
+            @ self.camera.R_body_cam
         hits = np.full((self.n_lasers, 3), np.nan)
         hits[idx] = self._spot_points(idx, depth) @ R_lc.T
         a, b, c = plane.tolist()
         n = R_lc @ np.array((-a, -b, 1.0))  # the plane n . p = c in the level frame
         level = (c / n[2], -n[0] / n[2], -n[1] / n[2])
-        return self.footprint.update(t, hits, attitude.yaw, velocity, level)
+        world = None if velocity is None else \
+            rotation_rpy(attitude.roll, attitude.pitch, attitude.yaw) @ np.asarray(velocity)
+        return self.footprint.update(t, hits, attitude.yaw, world, level)
+
+    def swept_depth(self, xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Camera-frame depths of the bed at normalized points ``xy`` (n, 2) of this
+        frame, from the spots' swept hits near where the rays meet it at ``depth`` (n,)
+        (:meth:`SweptFootprint.depth_at`, within ``SWEPT_RADIUS_M``); NaN where none."""
+        R = self._R_level_cam
+        if R is None:
+            return np.full(len(xy), np.nan)
+        rays = np.column_stack((xy, np.ones(len(xy)))) @ R.T  # level frame, camera z = 1
+        level = self.footprint.depth_at(rays[:, :2] * depth[:, None], SWEPT_RADIUS_M)
+        return level / rays[:, 2]
 
     def _spot_points(self, idx: list[int], depth: list[float]) -> np.ndarray:
         """:func:`spot_points` of the spots ``idx``."""

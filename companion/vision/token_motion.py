@@ -18,6 +18,7 @@ mean over 6, less the least-squares part, is added.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +36,8 @@ FIXED_INFO = 1e12  # (rad/s)^-2: a rotation rate held to its prior (1 urad/s)
 REFIT_TURN_RAD = 3e-4  # a fused turn beyond this (0.15 px at the corner) is refitted
 TURN_TOL_RAD = 1e-4  # a turn step below this moves an image corner by < 0.05 px
 _TUKEY_C = 4.685  # biweight constant for 95 % efficiency under Gaussian noise
+ANCHOR_SIGMAS = 3.0  # the anchored scale is applied once this many sigmas from 1
+ANCHOR_FRAMES = 8.0  # ... averaged over about this many frames (a plane's error is slow)
 
 
 @dataclass(frozen=True)
@@ -115,6 +118,38 @@ def token_depths(xy: np.ndarray, plane: tuple[float, float, float]) -> np.ndarra
     """Depth of the seabed seen at normalized coordinates ``xy`` (eq. 6)."""
     a, b, c = plane
     return c / (1.0 - a * xy[:, 0] - b * xy[:, 1])
+
+
+def anchored_scale(Ab: np.ndarray, s: np.ndarray, z: np.ndarray, weights: np.ndarray,
+                   z_known: np.ndarray, min_tokens: int) -> tuple[float, float] | None:
+    """How much the fit's translation ``s`` of eq. 17 is too long, from the tokens whose
+    depth is known (``z_known``, NaN where not; the depths ``z`` were the plane's):
+    ``A_i s = k Z_i (x' - x)_i`` by least squares over them (``weights``, those beyond
+    three robust sigmas of the median per-token ``k`` left out). A plane wrong over part
+    of the image (a step tilts it) scales every token's share of ``s``; the tokens on bed
+    the spots swept measure that scale whatever the others' depths. Returns ``k`` and its
+    variance, None where fewer than ``min_tokens`` are known."""
+    use = (weights > 0) & np.isfinite(z_known)
+    if np.count_nonzero(use) < min_tokens:
+        return None
+    b = Ab[use, :, 3] * (z_known[use] / z[use])[:, None]  # the tokens' b at the known depth
+    As = Ab[use, :, :3] @ s
+    w = weights[use]
+    bb = (b * b).sum(axis=1)
+    k_i = (As * b).sum(axis=1) / np.maximum(bb, 1e-30)
+    med = float(np.median(k_i))
+    mad = 1.4826 * float(np.median(np.abs(k_i - med)))
+    keep = np.abs(k_i - med) <= 3.0 * mad + 1e-9
+    if np.count_nonzero(keep) < min_tokens:
+        return None
+    b, As, w, bb = b[keep], As[keep], w[keep], bb[keep]
+    den = float(w @ bb)
+    if den <= 0.0:
+        return None
+    k = float(w @ (As * b).sum(axis=1)) / den
+    r2 = ((As - k * b) ** 2).sum(axis=1)
+    var = float(w @ r2) / max(2.0 * float(w.sum()) - 1.0, 1.0) / den
+    return (k, var) if k > 0 else None
 
 
 def plane_depth_rate(plane: tuple[float, float, float], v_cam) -> float:
@@ -624,6 +659,8 @@ class MotionEstimator:
         # the last interval's image-alone turn rate and its variances (camera frame), for
         # the latency fit; None where it was not solved
         self.image_turn: tuple[np.ndarray, np.ndarray] | None = None
+        self.anchor_scale: float | None = None  # the last frame's (anchored_scale)
+        self._anchor_info, self._anchor_mean = 0.0, 1.0  # its running average
 
     def common_floor(self) -> np.ndarray:
         """Covariance (2 x 2, (1/s)^2) of the errors shared by all tokens (module docstring)
@@ -647,6 +684,20 @@ class MotionEstimator:
             return np.zeros((2, 2))
         g = l1 / (2.0 * half)
         return np.array([[g * (a - l2), g * b], [g * b, g * (c - l2)]])
+
+    def _anchor(self, measured: tuple[float, float] | None) -> float | None:
+        """The anchored scale (:func:`anchored_scale`) averaged over ``ANCHOR_FRAMES``
+        by its information; None while it lies within ``ANCHOR_SIGMAS`` of 1."""
+        beta = 1.0 - 1.0 / ANCHOR_FRAMES
+        info, mean = self._anchor_info * beta, self._anchor_mean
+        if measured is not None and measured[1] > 0:
+            k, var = measured
+            mean = (info * mean + k / var) / (info + 1.0 / var)
+            info += 1.0 / var
+        self._anchor_info, self._anchor_mean = info, mean
+        if info <= 0 or abs(mean - 1.0) * math.sqrt(info) <= ANCHOR_SIGMAS:
+            return None
+        return mean
 
     def _observe(self, uv: tuple[float, float] | None, cov_ls: np.ndarray | None,
                  dt: float) -> None:
@@ -706,7 +757,9 @@ class MotionEstimator:
                plane: tuple[float, float, float] | float,
                heave_w: float | None = None,
                rates: tuple[float, float, float] | None = None, tilt: bool = True,
-               tilt_var: float = 0.0, rates_var: float | None = None) -> TokenVelocity:
+               tilt_var: float = 0.0, rates_var: float | None = None,
+               known_depth: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+               ) -> TokenVelocity:
         """Body-frame (u, v, w) from this frame's token pairs (see the module docstring).
 
         ``pairs`` (N, 2, 2) pixels (previous, current) as TokenTracker returns them;
@@ -719,7 +772,9 @@ class MotionEstimator:
         whose flow is of their order); ``tilt_var`` the variance of the plane's ``a`` and
         ``b``, which the heave's ``a u + b v`` carries into ``altitude_rate_var``;
         ``rates_var`` the variance of the rates' noise, (rad/s)^2 (None: the
-        ``rate_noise_rps`` key's).
+        ``rate_noise_rps`` key's); ``known_depth`` gives, for normalized points and their
+        plane depths, the depths known otherwise (the spots' swept hits; NaN where not),
+        which set the translation's scale (:func:`anchored_scale`).
 
         Notes
         -----
@@ -845,6 +900,11 @@ class MotionEstimator:
             return TokenVelocity(ok=False, n_tokens=n, n_inliers=inliers)
         if rates is None:
             self._image_rates = theta / dt
+        self.anchor_scale = None if known_depth is None else self._anchor(anchored_scale(
+            Ab, s, z, w_tok, known_depth(xy_cur, depth) * (z / depth), p.min_tokens))
+        if self.anchor_scale is not None:
+            s = s / self.anchor_scale
+            cov_s = None if cov_s is None else cov_s / self.anchor_scale**2
         w_body = self.R @ (omega + theta / dt)
         d_body = self.R @ s
         # d is in the previous frame's axes; the mean velocity of the interval lies in
