@@ -39,7 +39,7 @@ from companion.vision.swept_footprint import SweptFootprint
 # Quality for a fix from 4, 3, 2, 1 spots before penalties (ArduSub trusts >= 90).
 _BASE_QUALITY = {4: 100, 3: 95, 2: 70, 1: 50}
 CENTROID_PIXELS = 13  # fewest pixels a spot's centroid weighs (spot_centroid)
-SWEPT_RADIUS_M = 0.10  # a point's swept depth: the nearest hit within this (a token's half)
+SWEPT_RADIUS_M = 0.2  # a token's swept depth: the nearest hit within this, m
 TILT_MAX_GAP_S = 1.0  # longer without a tilt measured (3+ spots): the tilt filter restarts
 
 
@@ -402,6 +402,7 @@ class LaserAltimeter:
         self.footprint = SweptFootprint(params.footprint_window_s, params.footprint_match_m)
         self.footprint_shift_m = 0.0  # the last frame's swept mean bed below the plane, m
         self._R_level_cam: np.ndarray | None = None  # the last frame's, for swept_depth
+        self._relief_t = -math.inf  # when the footprint was last off the spots' plane
 
     def _trajectory_mask(self) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
         """255 where a spot can be: within the gate (+ the centroid window) of a trajectory.
@@ -443,6 +444,7 @@ class LaserAltimeter:
         self.tilt.reset()
         self.tilt_noise.reset()
         self.footprint.reset()
+        self._relief_t = -math.inf
 
     def distance_limits(self) -> tuple[float, float]:
         """Depth range over which every spot stays in the image, within the bounds.
@@ -619,7 +621,11 @@ class LaserAltimeter:
         elif (R := self.tilt_noise.update(plane[:2])) is not None:
             tilt_var = R
         if filtered:
-            plane = self._filtered_plane(plane, points, attitude, t)
+            # over relief (the last frame's footprint off the spots' plane) the spots'
+            # tilt is the relief's, not the bed's: the filter only predicts
+            relief_under = self.footprint_shift_m != 0.0
+            plane = self._filtered_plane(None if relief_under else plane, points, attitude,
+                                         t)
             tilt_var = self.tilt.variance(t)
         tilt_known = plane is not None
         if plane is None:
@@ -634,6 +640,10 @@ class LaserAltimeter:
             swept = idx if relief < 0 else sorted(idx + [relief])
             self.footprint_shift_m = self._footprint_shift(plane, swept, depth, attitude, t,
                                                            velocity)
+            if self.footprint_shift_m != 0.0:
+                self._relief_t = t
+            if t - self._relief_t > p.footprint_window_s:
+                self._R_level_cam = None  # a plane's bed: the plane's depths stand
         # Track only the spots kept (and one on relief); a rejected or missing one is
         # searched globally next time.
         self._last = [spots_px[j] if j in idx or j == relief else None
@@ -701,7 +711,9 @@ class LaserAltimeter:
     def swept_depth(self, xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """Camera-frame depths of the bed at normalized points ``xy`` (n, 2) of this
         frame, from the spots' swept hits near where the rays meet it at ``depth`` (n,)
-        (:meth:`SweptFootprint.depth_at`, within ``SWEPT_RADIUS_M``); NaN where none."""
+        (:meth:`SweptFootprint.depth_at`, within ``SWEPT_RADIUS_M``); NaN where none, and
+        everywhere unless the footprint has left the spots' plane (relief) within the
+        last ``footprint_window_s``."""
         R = self._R_level_cam
         if R is None:
             return np.full(len(xy), np.nan)

@@ -20,18 +20,25 @@ from dataclasses import dataclass
 
 import numpy as np
 
+HEAVE_SIGMA_MPS = 0.02  # the odometry's heave (the tokens' w) is good to this, m/s
+TIE_SIGMA_M = 0.0015  # two spots' hits on one bed point agree to this, m
 SHIFT_FLOOR_M = 0.003  # a flat bed's shifts stay below this (the spots' noise, the heave's)
 
 
-@dataclass(frozen=True)
+@dataclass
 class Sweep:
     """One frame's spot hits: ``t`` (s), their world horizontal positions (n, 2) and their
-    depths below the camera then (n,), NaN for a spot not seen, less how far the camera
-    has heaved down since the odometry started."""
+    depths below the camera then (n,), NaN for a spot not seen, plus how far the camera
+    had heaved down by then by the odometry (the hits' depths below its start); ``ties``
+    to earlier frames (:meth:`SweptFootprint._register`) and the registration's
+    correction ``e`` (m)."""
 
+    serial: int
     t: float
     xy: np.ndarray
     z: np.ndarray
+    ties: list[tuple[int, int, float, float, float]]  # (spot i, serial b, f, depth, d)
+    e: float = 0.0
 
 
 def polyline_nearest(path: np.ndarray, point: np.ndarray) -> tuple[float, float]:
@@ -95,11 +102,12 @@ class SweptFootprint:
 
     def reset(self) -> None:
         self._history: deque[Sweep] = deque()
+        self._serial = 0
         self._pos: np.ndarray | None = None  # the camera's odometry position (world, m)
         self._down = 0.0  # ... and how far it has heaved down, m
         self._t: float | None = None
         self._R = np.eye(2)  # the current level frame to the world's horizontal
-        self._rate: float | None = None  # the heave ramp's rate, m/s (None: no edge)
+        self._registered = False  # a tie has registered the hits' heave
         self._plane = (0.0, 0.0, 0.0)  # the last frame's laser plane (level frame)
         self.edges = 0  # edges used on the last frame
 
@@ -128,7 +136,9 @@ class SweptFootprint:
             self._history.popleft()
         cy, sy = math.cos(yaw), math.sin(yaw)
         R = self._R = np.array(((cy, -sy), (sy, cy)))
-        now = Sweep(t, self._pos + hits[:, :2] @ R.T, hits[:, 2] + self._down)
+        now = Sweep(self._serial, t, self._pos + hits[:, :2] @ R.T, hits[:, 2] + self._down,
+                    [])
+        self._serial += 1
         self._history.append(now)
         c, gx, gy = self._plane = plane
 
@@ -137,8 +147,7 @@ class SweptFootprint:
             return z - self._down - (c + gx * local[:, 0] + gy * local[:, 1])
 
         seen = np.isfinite(now.z)
-        r_now = residual(now.xy, now.z)
-        shifts, rates = [], []
+        edges = []
         for j in np.flatnonzero(seen):
             track = [s for s in self._history if math.isfinite(s.z[j])]
             if len(track) < 2:
@@ -150,20 +159,64 @@ class SweptFootprint:
                     continue
                 d, s0 = polyline_nearest(path[:-1], now.xy[i]) if len(path) > 2 else \
                     (float(np.hypot(*(path[0] - now.xy[i]))), 0.0)
-                if d < self.match_m and (best is None or d < best[0]):
+                if d >= self.match_m:
+                    continue
+                k = min(int(s0), len(track) - 2)
+                f = s0 - k
+                depth = (1 - f) * track[k].z[j] + f * track[k + 1].z[j]
+                now.ties.append((int(i), track[k].serial, f, float(depth), d))
+                if best is None or d < best[0]:
                     best = (d, s0, i)
-            if best is None:
-                continue
-            _, s0, i = best
-            z = np.array([s.z[j] for s in track])
+            if best is not None:
+                edges.append((j, track, path, best))
+        self._register()
+        r_now = residual(now.xy, now.z)
+        shifts = []
+        for j, track, path, (_, s0, i) in edges:
+            z = np.array([s.z[j] + s.e for s in track])
             ts = np.array([s.t for s in track])
-            shift, rate = edge_mean(path, residual(path, z), ts, s0, float(r_now[i]))
-            shifts.append(shift)
-            rates.append(rate)
+            shifts.append(edge_mean(path, residual(path, z), ts, s0, float(r_now[i]))[0])
         self.edges = len(shifts)
-        self._rate = float(np.mean(rates)) if rates else None
         shift = float(np.mean(shifts)) if shifts else 0.0
         return shift if abs(shift) > SHIFT_FLOOR_M else 0.0
+
+    def _register(self) -> None:
+        """The hits' heave registered by least squares: per frame a correction ``e`` to
+        the odometry's heave (now 0), its changes from frame to frame of the odometry's
+        noise (``HEAVE_SIGMA_MPS`` dt), and every tie (a spot's hit where another spot's
+        track passed earlier: the same bed point, seen from two heights) equal at both
+        ends, to ``TIE_SIGMA_M`` plus a tenth of the miss distance."""
+        frames = list(self._history)
+        m = len(frames)
+        index = {s.serial: k for k, s in enumerate(frames)}
+        N = np.zeros((m, m))
+        r = np.zeros(m)
+        for k in range(1, m):
+            w = 1.0 / (HEAVE_SIGMA_MPS * (frames[k].t - frames[k - 1].t)) ** 2
+            N[k, k] += w
+            N[k - 1, k - 1] += w
+            N[k, k - 1] -= w
+            N[k - 1, k] -= w
+        ties = 0
+        for a, s in enumerate(frames):
+            for i, serial, f, depth, d in s.ties:
+                b = index.get(serial)
+                if b is None or b + 1 >= m:
+                    continue
+                row = np.zeros(m)
+                row[a] += 1.0
+                row[b] -= 1.0 - f
+                row[b + 1] -= f
+                w = 1.0 / (TIE_SIGMA_M + 0.1 * d) ** 2
+                N += w * np.outer(row, row)
+                r += w * (depth - s.z[i]) * row
+                ties += 1
+        self._registered = ties > 0
+        e = np.zeros(m)
+        if ties and m > 1:
+            e[:-1] = np.linalg.solve(N[:-1, :-1] + 1e-12 * np.eye(m - 1), r[:-1])
+        for s, ek in zip(frames, e.tolist(), strict=True):
+            s.e = ek
 
     def depth_at(self, xy: np.ndarray, radius: float) -> np.ndarray:
         """The bed's depth below the camera now (m) at level-frame horizontal points
@@ -171,13 +224,12 @@ class SweptFootprint:
         swept within ``radius`` (less the heave since); NaN where none, or before an edge
         has measured the heave's ramp."""
         out = np.full(len(xy), np.nan)
-        if self._rate is None or self._pos is None or not self._history:
+        if not self._registered or self._pos is None:
             return out
         pts = np.vstack([s.xy for s in self._history])
-        z = np.concatenate([s.z for s in self._history])
-        age = np.concatenate([np.full(len(s.z), self._t - s.t) for s in self._history])
+        z = np.concatenate([s.z + s.e for s in self._history])
         keep = np.isfinite(z)
-        pts, z, age = pts[keep], z[keep], age[keep]
+        pts, z = pts[keep], z[keep]
         if not len(z):
             return out
         world = self._pos + xy @ self._R.T
@@ -186,7 +238,6 @@ class SweptFootprint:
         near = d2[np.arange(len(xy)), k] < radius * radius
         c, gx, gy = self._plane
         hit = (pts[k[near]] - self._pos) @ self._R  # the current level frame
-        r = z[k[near]] - self._down - self._rate * age[k[near]] \
-            - (c + gx * hit[:, 0] + gy * hit[:, 1])
+        r = z[k[near]] - self._down - (c + gx * hit[:, 0] + gy * hit[:, 1])
         out[near] = c + gx * xy[near, 0] + gy * xy[near, 1] + r
         return out

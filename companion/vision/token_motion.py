@@ -36,8 +36,8 @@ FIXED_INFO = 1e12  # (rad/s)^-2: a rotation rate held to its prior (1 urad/s)
 REFIT_TURN_RAD = 3e-4  # a fused turn beyond this (0.15 px at the corner) is refitted
 TURN_TOL_RAD = 1e-4  # a turn step below this moves an image corner by < 0.05 px
 _TUKEY_C = 4.685  # biweight constant for 95 % efficiency under Gaussian noise
-ANCHOR_SIGMAS = 3.0  # the anchored scale is applied once this many sigmas from 1
-ANCHOR_FRAMES = 8.0  # ... averaged over about this many frames (a plane's error is slow)
+ANCHOR_SIGMAS = 2.0  # the anchored scale is applied once this many sigmas from 1
+ANCHOR_FRAMES = 4.0  # ... averaged over about this many frames (a plane's error is slow)
 
 
 @dataclass(frozen=True)
