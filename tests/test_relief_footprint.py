@@ -23,11 +23,13 @@ def ripples(x: np.ndarray) -> np.ndarray:
     return 0.015 * np.sin(2 * np.pi * x / 0.2)
 
 
-def sweep(bed, frames: int, heave) -> np.ndarray:
+def sweep(bed, frames: int, heave, w_error: float = 0.0,
+          fp: SweptFootprint | None = None) -> np.ndarray:
     """A camera moving forward at 0.3 m/s over ``bed`` (height along x) while its altitude
-    above the bed's mean is ``heave(t)``: per frame, the spots' plane's altitude, that
-    plus the footprint's shift, and the true area mean altitude over the square."""
-    fp = SweptFootprint(window_s=1.0, match_m=0.07)
+    above the bed's mean is ``heave(t)`` (its odometry's heave off by ``w_error``, m/s):
+    per frame, the spots' plane's altitude, that plus the footprint's shift, and the true
+    area mean altitude over the square."""
+    fp = fp or SweptFootprint(window_s=1.0, match_m=0.07)
     out = []
     for i in range(frames):
         t = i / FPS
@@ -37,7 +39,8 @@ def sweep(bed, frames: int, heave) -> np.ndarray:
         A = np.column_stack((np.ones(4), SPOTS))
         c, gx, gy = np.linalg.lstsq(A, depth, rcond=None)[0]
         w = (heave(t) - heave(t - 1 / FPS)) * FPS  # the camera's heave, down positive
-        shift = fp.update(t, hits, 0.0, np.array((0.3, 0.0, -w)) if i else None, (c, gx, gy))
+        shift = fp.update(t, hits, 0.0, np.array((0.3, 0.0, w_error - w)) if i else None,
+                          (c, gx, gy))
         xs = x0 + np.linspace(-0.07, 0.07, 201)
         out.append((c, c + shift, heave(t) - float(bed(xs).mean())))
     return np.array(out)
@@ -53,6 +56,21 @@ def test_the_swept_edges_give_the_footprints_mean_over_ripples():
     fp = SweptFootprint(1.0, 0.07)
     assert fp.update(0.0, np.column_stack((SPOTS, np.full(4, 0.8))), 0.0, None,
                      (0.8, 0.0, 0.0)) == 0.0  # nothing swept yet: no shift
+
+
+def test_the_ties_register_the_heave_the_odometry_missed():
+    """The odometry's heave 3 cm/s off (a token heave biased over a step): where the back
+    spots now see what the front ones saw, the ties register every hit, so that a point
+    swept 0.7 s ago reads the bed's depth below the camera now to 2 mm (it would be 2 cm
+    off), and the footprint's mean holds."""
+    heave = lambda t: 0.8 + 0.04 * t  # noqa: E731
+    fp = SweptFootprint(window_s=1.0, match_m=0.07)
+    rows = sweep(ripples, 45, heave, w_error=0.03, fp=fp)
+    t = 44 / FPS
+    x_back = -0.07 - 0.3 * 0.7  # a point the back spots hit 0.7 s ago, camera frame
+    got = fp.depth_at(np.array([[x_back, -0.07]]), 0.02)[0]
+    assert got == pytest.approx(heave(t) - ripples(0.3 * t + x_back), abs=0.002)
+    assert np.sqrt(np.mean((rows[30:, 1] - rows[30:, 2]) ** 2)) < 0.0015
 
 
 def test_a_flat_bed_under_a_heaving_camera_is_not_shifted():
