@@ -100,9 +100,10 @@ class AltimeterParams:
         30, "frames over which the tilt's measurement noise is averaged", lo=1, hi=10000,
     )
     footprint_window_s: float = param(
-        1.0, "with the attitude and the fused velocity, the plane is shifted to the mean "
-        "bed along the footprint's edges the spots swept over this long "
-        "(companion.vision.swept_footprint); 0 = the spots' plane alone, s",
+        1.0, "with the attitude and the fused velocity, the altitude is that of the mean "
+        "bed along the footprint's edges the spots swept over this long, and over relief "
+        "their hits anchor the tokens' scale (companion.vision.swept_footprint); 0 = the "
+        "spots' plane alone, s",
         lo=0.0, hi=10.0,
     )
     footprint_match_m: float = param(

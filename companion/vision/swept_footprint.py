@@ -3,13 +3,14 @@
 Four spots sample the bed at the corners of their footprint (Caccia, seed 001, eq. 7), not
 its mean: over 20 cm ripples a 14 cm square's corners read the crests. As the vehicle moves,
 a spot ahead sweeps the bed up to where a spot behind it now is; its past hits, carried
-into the current frame by the odometry (the fused velocity, the attitude's yaw), are that
-edge's profile. Their depths were measured from the camera's height at the time, which
-the vehicle's heave has since changed: over the fraction of a second a sweep takes the
-heave is a ramp in time, and the profile's two ends, tied to the two spots now at them,
-fix it. The profile's residual to the frame's laser plane, less that ramp and averaged
-along the edge, is the edges' mean bed beyond the plane; its mean over the swept edges
-shifts the plane. Added to the paper, which fits each frame's spots alone.
+into the current frame by the odometry (the fused velocity, the attitude), are that edge's
+profile. Their depths were measured from the camera's height then: the odometry's heave
+(the tokens') takes most of it out, and the hits are registered by least squares where one
+spot's hit lies on another's earlier track (one bed point seen from two heights); what is
+left over a sweep, a ramp in time, the profile's two ends fix. The profile's residual to
+the frame's laser plane, averaged along the edge, is the edge's mean bed beyond the plane;
+its mean over the swept edges is the footprint's shift. The registered hits also give the
+bed's depth near them (``depth_at``). Added to the paper, which fits each frame's spots.
 """
 
 from __future__ import annotations
