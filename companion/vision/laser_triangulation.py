@@ -39,6 +39,7 @@ from companion.vision.swept_footprint import SweptFootprint
 # Quality for a fix from 4, 3, 2, 1 spots before penalties (ArduSub trusts >= 90).
 _BASE_QUALITY = {4: 100, 3: 95, 2: 70, 1: 50}
 CENTROID_PIXELS = 13  # fewest pixels a spot's centroid weighs (spot_centroid)
+RELIEF_MAX_M = 0.1  # a spot off the plane by more is not taken for the bed's relief
 SWEPT_RADIUS_M = 0.2  # a token's swept depth: the nearest hit within this, m
 TILT_MAX_GAP_S = 1.0  # longer without a tilt measured (3+ spots): the tilt filter restarts
 
@@ -638,7 +639,10 @@ class LaserAltimeter:
         self._R_level_cam = None
         altitude = plane_altitude(plane, down)
         if p.footprint_window_s > 0 and attitude is not None and t is not None:
-            swept = idx if relief < 0 else sorted(idx + [relief])
+            # the spots left out of the fit (relief, or a boulder beyond the outlier
+            # bound) are the bed too, within RELIEF_MAX_M of the plane
+            swept = [j for j in range(self.n_lasers) if j in idx or j == relief
+                     or self._near_plane(plane, j, depth[j])]
             self.footprint_shift_m = self._footprint_shift(plane, swept, depth, attitude, t,
                                                            velocity)
             if self.footprint_shift_m != 0.0:
@@ -691,6 +695,14 @@ class LaserAltimeter:
         pts = points.tolist()
         c = sum(z - a * x - b * y for x, y, z in pts) / len(pts)
         return np.array((a, b, c))
+
+    def _near_plane(self, plane: np.ndarray, j: int, depth: float) -> bool:
+        """Whether spot ``j`` at ``depth`` lies within ``RELIEF_MAX_M`` of ``plane``."""
+        if not depth > 0:
+            return False
+        (x, y, z), = self._spot_points([j], [depth] * self.n_lasers).tolist()
+        a, b, c = plane.tolist()
+        return abs(z - a * x - b * y - c) <= RELIEF_MAX_M
 
     def _footprint_shift(self, plane: np.ndarray, idx: list[int], depth: list[float],
                          attitude: Attitude, t: float,
