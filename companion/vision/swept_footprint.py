@@ -22,8 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 
 HEAVE_SIGMA_MPS = 0.02  # the odometry's heave (the tokens' w) is good to this, m/s
+TIE_CLOSE_M = 0.02  # ties this close measure the spots' own noise (not the bed's relief)
 TIE_SIGMA_M = 0.0015  # two spots' hits on one bed point agree to this, m
 SHIFT_FLOOR_M = 0.003  # a flat bed's shifts stay below this (the spots' noise, the heave's)
+SHIFT_TIE_K = 2.0  # ... and below this many times the close ties' rms (compressed video)
 
 
 @dataclass
@@ -109,6 +111,7 @@ class SweptFootprint:
         self._t: float | None = None
         self._R = np.eye(2)  # the current level frame to the world's horizontal
         self._registered = False  # a tie has registered the hits' heave
+        self.tie_rms = 0.0  # the close ties' rms residual after the registration, m
         self._plane = (0.0, 0.0, 0.0)  # the last frame's laser plane (level frame)
         self.edges = 0  # edges used on the last frame
 
@@ -179,14 +182,16 @@ class SweptFootprint:
             shifts.append(edge_mean(path, residual(path, z), ts, s0, float(r_now[i]))[0])
         self.edges = len(shifts)
         shift = float(np.mean(shifts)) if shifts else 0.0
-        return shift if abs(shift) > SHIFT_FLOOR_M else 0.0
+        return shift if abs(shift) > max(SHIFT_FLOOR_M, SHIFT_TIE_K * self.tie_rms) else 0.0
 
     def _register(self) -> None:
         """The hits' heave registered by least squares: per frame a correction ``e`` to
         the odometry's heave (now 0), its changes from frame to frame of the odometry's
         noise (``HEAVE_SIGMA_MPS`` dt), and every tie (a spot's hit where another spot's
         track passed earlier: the same bed point, seen from two heights) equal at both
-        ends, to ``TIE_SIGMA_M`` plus a tenth of the miss distance."""
+        ends, to ``TIE_SIGMA_M`` plus a tenth of the miss distance. The ties closer than
+        ``TIE_CLOSE_M`` left with an rms residual (``tie_rms``) measure the spots' noise:
+        a shift below ``SHIFT_TIE_K`` times it is not taken for relief."""
         frames = list(self._history)
         m = len(frames)
         index = {s.serial: k for k, s in enumerate(frames)}
@@ -198,7 +203,7 @@ class SweptFootprint:
             N[k - 1, k - 1] += w
             N[k, k - 1] -= w
             N[k - 1, k] -= w
-        ties = 0
+        ties, rows, values = 0, [], []
         for a, s in enumerate(frames):
             for i, serial, f, depth, d in s.ties:
                 b = index.get(serial)
@@ -212,12 +217,17 @@ class SweptFootprint:
                 N += w * np.outer(row, row)
                 r += w * (depth - s.z[i]) * row
                 ties += 1
+                if d < TIE_CLOSE_M:
+                    rows.append(row)
+                    values.append(depth - s.z[i])
         self._registered = ties > 0
         e = np.zeros(m)
         if ties and m > 1:
             e[:-1] = np.linalg.solve(N[:-1, :-1] + 1e-12 * np.eye(m - 1), r[:-1])
         for s, ek in zip(frames, e.tolist(), strict=True):
             s.e = ek
+        self.tie_rms = float(np.sqrt(np.mean((np.array(rows) @ e - values) ** 2))) \
+            if rows else 0.0
 
     def depth_at(self, xy: np.ndarray, radius: float) -> np.ndarray:
         """The bed's depth below the camera now (m) at level-frame horizontal points
