@@ -26,7 +26,7 @@ import numpy as np
 
 from companion.params import param
 from companion.types import AltimeterFix, Attitude
-from companion.vision.camera import CameraModel, LaserParams
+from companion.vision.camera import CameraModel, LaserParams, rotation_rpy
 from companion.vision.seabed_tilt import (
     ConsecutiveNoise,
     TiltFilter,
@@ -34,10 +34,13 @@ from companion.vision.seabed_tilt import (
     gradient_of,
     world_from_camera,
 )
+from companion.vision.swept_footprint import SweptFootprint
 
 # Quality for a fix from 4, 3, 2, 1 spots before penalties (ArduSub trusts >= 90).
 _BASE_QUALITY = {4: 100, 3: 95, 2: 70, 1: 50}
 CENTROID_PIXELS = 13  # fewest pixels a spot's centroid weighs (spot_centroid)
+RELIEF_MAX_M = 0.1  # a spot off the plane by more is not taken for the bed's relief
+SWEPT_RADIUS_M = 0.2  # a token's swept depth: the nearest hit within this, m
 TILT_MAX_GAP_S = 1.0  # longer without a tilt measured (3+ spots): the tilt filter restarts
 
 
@@ -96,6 +99,17 @@ class AltimeterParams:
     )
     tilt_noise_window: int = param(
         30, "frames over which the tilt's measurement noise is averaged", lo=1, hi=10000,
+    )
+    footprint_window_s: float = param(
+        1.0, "with the attitude and the fused velocity, the altitude is that of the mean "
+        "bed along the footprint's edges the spots swept over this long, and over relief "
+        "their hits anchor the tokens' scale (companion.vision.swept_footprint); 0 = the "
+        "spots' plane alone, s",
+        lo=0.0, hi=10.0,
+    )
+    footprint_match_m: float = param(
+        0.07, "a spot's past track is a footprint edge where it passes within this of "
+        "another spot now, m", lo=1e-4, hi=1.0,
     )
 
 
@@ -387,6 +401,10 @@ class LaserAltimeter:
                                TILT_MAX_GAP_S)
         self.tilt_noise = ConsecutiveNoise(params.tilt_noise_window)  # unfiltered planes'
         self._prior: np.ndarray | None = None  # the last frame's plane, for _odd_spot
+        self.footprint = SweptFootprint(params.footprint_window_s, params.footprint_match_m)
+        self.footprint_shift_m = 0.0  # the last frame's swept mean bed below the plane, m
+        self._R_level_cam: np.ndarray | None = None  # the last frame's, for swept_depth
+        self._relief_t = -math.inf  # when the footprint was last off the spots' plane
 
     def _trajectory_mask(self) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
         """255 where a spot can be: within the gate (+ the centroid window) of a trajectory.
@@ -427,6 +445,8 @@ class LaserAltimeter:
         self._prior = None
         self.tilt.reset()
         self.tilt_noise.reset()
+        self.footprint.reset()
+        self._relief_t = -math.inf
 
     def distance_limits(self) -> tuple[float, float]:
         """Depth range over which every spot stays in the image, within the bounds.
@@ -561,9 +581,12 @@ class LaserAltimeter:
         return [z - a * x - b * y - c for x, y, z in points.tolist()]
 
     def update(self, image_bgr: np.ndarray, attitude: Attitude | None = None,
-               t: float | None = None) -> AltimeterFix:
+               t: float | None = None,
+               velocity: tuple[float, float, float] | None = None) -> AltimeterFix:
         """Process one frame taken at ``t`` (s); ``attitude`` (roll, pitch) sets the
-        vertical, else camera-level, and with ``t`` lets the tilt be filtered."""
+        vertical, else camera-level, and with ``t`` lets the tilt be filtered; with the
+        body's ``velocity`` (u, v, w, m/s) too the altitude is that of the mean bed the
+        spots swept (:mod:`companion.vision.swept_footprint`)."""
         p = self.params
         spots, xy = self._detect(image_bgr)
         spots_px = tuple((s[0], s[1]) if s is not None else (np.nan, np.nan) for s in spots)
@@ -572,6 +595,7 @@ class LaserAltimeter:
         if not idx:
             self._last = [None] * self.n_lasers
             self._prior = None
+            self._R_level_cam = None
             self.tilt_noise.forget_last()
             return AltimeterFix(ok=False, spots_px=spots_px)
 
@@ -599,7 +623,11 @@ class LaserAltimeter:
         elif (R := self.tilt_noise.update(plane[:2])) is not None:
             tilt_var = R
         if filtered:
-            plane = self._filtered_plane(plane, points, attitude, t)
+            # over relief (the last frame's footprint off the spots' plane) the spots'
+            # tilt is the relief's, not the bed's: the filter only predicts
+            relief_under = self.footprint_shift_m != 0.0
+            plane = self._filtered_plane(None if relief_under else plane, points, attitude,
+                                         t)
             tilt_var = self.tilt.variance(t)
         tilt_known = plane is not None
         if plane is None:
@@ -607,7 +635,20 @@ class LaserAltimeter:
             slope, slope_dir = float("nan"), float("nan")
         else:
             slope, slope_dir = plane_slope(plane, down)
+        self.footprint_shift_m = 0.0
+        self._R_level_cam = None
         altitude = plane_altitude(plane, down)
+        if p.footprint_window_s > 0 and attitude is not None and t is not None:
+            # the spots left out of the fit (relief, or a boulder beyond the outlier
+            # bound) are the bed too, within RELIEF_MAX_M of the plane
+            swept = [j for j in range(self.n_lasers) if j in idx or j == relief
+                     or self._near_plane(plane, j, depth[j])]
+            self.footprint_shift_m = self._footprint_shift(plane, swept, depth, attitude, t,
+                                                           velocity)
+            if self.footprint_shift_m != 0.0:
+                self._relief_t = t
+            if t - self._relief_t > p.footprint_window_s:
+                self._R_level_cam = None  # a plane's bed: the plane's depths stand
         # Track only the spots kept (and one on relief); a rejected or missing one is
         # searched globally next time.
         self._last = [spots_px[j] if j in idx or j == relief else None
@@ -617,7 +658,8 @@ class LaserAltimeter:
         a, b, c = plane.tolist()
         quality = self._quality(len(idx), rms, area_z, c, contrast)
         return AltimeterFix(
-            ok=True, altitude_m=altitude, quality=quality, n_spots=len(idx), plane=(a, b, c),
+            ok=True, altitude_m=altitude + self.footprint_shift_m, quality=quality,
+            n_spots=len(idx), plane=(a, b, c), footprint_shift_m=self.footprint_shift_m,
             tilt_known=tilt_known,
             tilt_var=tilt_var if tilt_known else 0.0,
             slope_rad=slope, slope_dir_rad=slope_dir, area_altitude_m=area_z,
@@ -653,6 +695,44 @@ class LaserAltimeter:
         pts = points.tolist()
         c = sum(z - a * x - b * y for x, y, z in pts) / len(pts)
         return np.array((a, b, c))
+
+    def _near_plane(self, plane: np.ndarray, j: int, depth: float) -> bool:
+        """Whether spot ``j`` at ``depth`` lies within ``RELIEF_MAX_M`` of ``plane``."""
+        if not depth > 0:
+            return False
+        (x, y, z), = self._spot_points([j], [depth] * self.n_lasers).tolist()
+        a, b, c = plane.tolist()
+        return abs(z - a * x - b * y - c) <= RELIEF_MAX_M
+
+    def _footprint_shift(self, plane: np.ndarray, idx: list[int], depth: list[float],
+                         attitude: Attitude, t: float,
+                         velocity: tuple[float, float, float] | None) -> float:
+        """How far the footprint's swept mean bed lies below ``plane`` (camera frame)
+        along the vertical (:class:`SweptFootprint`, fed the spots ``idx`` in the level
+        frame)."""
+        R_lc = self._R_level_cam = rotation_rpy(attitude.roll, attitude.pitch, 0.0) \
+            @ self.camera.R_body_cam
+        hits = np.full((self.n_lasers, 3), np.nan)
+        hits[idx] = self._spot_points(idx, depth) @ R_lc.T
+        a, b, c = plane.tolist()
+        n = R_lc @ np.array((-a, -b, 1.0))  # the plane n . p = c in the level frame
+        level = (c / n[2], -n[0] / n[2], -n[1] / n[2])
+        world = None if velocity is None else \
+            rotation_rpy(attitude.roll, attitude.pitch, attitude.yaw) @ np.asarray(velocity)
+        return self.footprint.update(t, hits, attitude.yaw, world, level)
+
+    def swept_depth(self, xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Camera-frame depths of the bed at normalized points ``xy`` (n, 2) of this
+        frame, from the spots' swept hits near where the rays meet it at ``depth`` (n,)
+        (:meth:`SweptFootprint.depth_at`, within ``SWEPT_RADIUS_M``); NaN where none, and
+        everywhere unless the footprint has left the spots' plane (relief) within the
+        last ``footprint_window_s``."""
+        R = self._R_level_cam
+        if R is None:
+            return np.full(len(xy), np.nan)
+        rays = np.column_stack((xy, np.ones(len(xy)))) @ R.T  # level frame, camera z = 1
+        level = self.footprint.depth_at(rays[:, :2] * depth[:, None], SWEPT_RADIUS_M)
+        return level / rays[:, 2]
 
     def _spot_points(self, idx: list[int], depth: list[float]) -> np.ndarray:
         """:func:`spot_points` of the spots ``idx``."""
