@@ -110,7 +110,7 @@ def laser_altitude(m: Measurement) -> float | None:
     its spots' plane's, the depth scale of the tokens and the template (not shifted to
     the footprint's swept mean bed, ``footprint_shift_m``)."""
     a = m.altimeter
-    h = a.altitude_m - a.footprint_shift_m
+    h = a.plane_altitude_m
     ok = a.ok and a.quality > 0 and math.isfinite(h) and h > 0
     return h if ok else None
 

@@ -98,9 +98,7 @@ class VisionSensor:
         odometry = None if velocity is None or self._heave_w is None else \
             (*velocity, self._heave_w)
         alt = self._timed("lasers", self.altimeter.update, image, attitude, t, odometry)
-        # the spots' plane's altitude: the depth scale of the line's and tokens' pixels
-        altitude = alt.altitude_m - alt.footprint_shift_m if alt.ok else \
-            (altitude_prior or DEFAULT_ALTITUDE_M)
+        altitude = alt.plane_altitude_m if alt.ok else (altitude_prior or DEFAULT_ALTITUDE_M)
         line = self._timed("line", self.line.update, image, altitude, attitude=attitude,
                            plane=alt.plane if alt.ok and alt.tilt_known else None)
         verdict = self._timed("supervisor", self.supervisor.update, image, line)

@@ -101,6 +101,12 @@ class AltimeterFix:
     # footprint's swept mean bed (companion.vision.swept_footprint; issue 32)
     footprint_shift_m: float = 0.0
 
+    @property
+    def plane_altitude_m(self) -> float:
+        """The spots' plane's altitude: the depth scale of the line's, the template's and
+        the tokens' pixels (``altitude_m`` unshifted to the footprint's swept mean bed)."""
+        return self.altitude_m - self.footprint_shift_m
+
 
 @dataclass(frozen=True)
 class TokenVelocity:
