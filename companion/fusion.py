@@ -86,6 +86,16 @@ class FusionParams:
         0.15, "speed gate: largest velocity standard deviation that is still sent, m/s",
         lo=1e-4, hi=10,
     )
+    footprint_parallax_weight: float = param(
+        0.5, "over relief, the weight of the image's parallax (companion.vision."
+        "footprint_parallax) in the footprint's mean bed against the spots' swept edges; "
+        "0 = the edges alone", lo=0.0, hi=1.0,
+    )
+    footprint_parallax_min_flow_px: float = param(
+        15.0, "... used only while the translation moves the footprint's bed by this much "
+        "from frame to frame, pixels (the relief's share of the flow is that times dZ/Z)",
+        lo=0.0, hi=1000.0,
+    )
     max_altitude_sigma_m: float = param(
         0.05, "altitude gate: largest altitude standard deviation that is still sent, m",
         lo=1e-5, hi=10,

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 import time
 from collections import defaultdict
+from dataclasses import replace
 
 import numpy as np
 
@@ -21,13 +23,14 @@ from companion.types import (
     TokenVelocity,
 )
 from companion.vision.attitude_match import AttitudeSource, LatencyFit, match
-from companion.vision.camera import CameraModel
+from companion.vision.camera import CameraModel, rotation_rpy
+from companion.vision.footprint_parallax import FootprintParallax
 from companion.vision.interest_areas import TokenTracker
 from companion.vision.laser_triangulation import LaserAltimeter
 from companion.vision.line_geometry import LineDetector
 from companion.vision.line_rate import LineRateEstimator
 from companion.vision.supervisor import Supervisor
-from companion.vision.token_motion import MotionEstimator, plane_depth_rate
+from companion.vision.token_motion import MotionEstimator, plane_depth_rate, rotation_matrix
 
 DEFAULT_ALTITUDE_M = 1.0  # used for the line geometry only until the lasers give one
 
@@ -56,6 +59,9 @@ class VisionSensor:
         self.latency = LatencyFit()  # of the ATTITUDE history's stamps behind the image
         self.attitude: Attitude | None = None  # the last frame's, as matched
         self._heave_w: float | None = None  # the last frame's token heave (body w), m/s
+        self.parallax = FootprintParallax(self.camera,
+                                          config.fusion.footprint_parallax_min_flow_px)
+        self._relief_t = -math.inf  # when the swept footprint last left the spots' plane
 
     def _timed(self, stage: str, fn, *args, **kwargs):
         t0 = time.perf_counter()
@@ -143,6 +149,7 @@ class VisionSensor:
             rates_var=rates_var, known_depth=self.altimeter.swept_depth,
         )
         self._heave_w = tokens.w if tokens.ok else None
+        alt = self._timed("lasers", self._parallax_shift, image, alt, tokens, dt, attitude, t)
         self._image_rates = tokens.rates if tokens.ok and (
             tokens.rates_from_image or history is not None) else None
         turn = self.motion.image_turn
@@ -151,6 +158,35 @@ class VisionSensor:
                              self.camera.R_body_cam, mp.attitude_max_age_s)
         return Measurement(frame.index, frame.t, dt, verdict, line, rate, alt, tokens,
                            frame.t_camera)
+
+    def _parallax_shift(self, image: np.ndarray, alt: AltimeterFix, tokens: TokenVelocity,
+                        dt: float, attitude: Attitude | None, t: float) -> AltimeterFix:
+        """The footprint's shift over relief (the swept one nonzero within the last
+        ``footprint_window_s``): the swept edges' blended with the image's parallax inside
+        the footprint (:class:`FootprintParallax`, with the tokens' motion) by
+        ``footprint_parallax_weight``; elsewhere ``alt`` as it is."""
+        weight = self.config.fusion.footprint_parallax_weight
+        if alt.ok and alt.footprint_shift_m != 0.0:
+            self._relief_t = t
+        if weight <= 0 or not alt.ok or attitude is None or \
+                t - self._relief_t > self.config.altimeter.footprint_window_s:
+            self.parallax.reset()
+            return alt
+        motion = None
+        if tokens.ok and dt > 0:
+            R = self.camera.R_body_cam
+            w_body = np.array(tokens.rates) * dt
+            # the tokens' fit's translation, in the previous frame's axes (the reported
+            # velocity is turned half the interval on)
+            d = R.T @ rotation_matrix(*(0.5 * w_body).tolist()) @ \
+                (np.array((tokens.u, tokens.v, tokens.w)) * dt)
+            motion = (rotation_matrix(*(R.T @ w_body).tolist()), d)
+        R_level_cam = rotation_rpy(attitude.roll, attitude.pitch, 0.0) @ self.camera.R_body_cam
+        got = self.parallax.update(image, alt.spots_px, motion, alt.plane, R_level_cam)
+        if got is None:
+            return alt
+        shift = (1.0 - weight) * alt.footprint_shift_m + weight * got.shift_m
+        return replace(alt, altitude_m=alt.plane_altitude_m + shift, footprint_shift_m=shift)
 
     def _interval_rates(self, attitude: Attitude | None) -> tuple[float, float, float] | None:
         """Body rates over the frame interval: the mean of the rates at its two ends (the
@@ -172,6 +208,7 @@ class VisionSensor:
         self.token_pairs = np.zeros((0, 2, 2))
         self._image_rates = None
         self._heave_w = None
+        self.parallax.reset()
         verdict = verdict or SupervisorVerdict(False, False, reason)
         return Measurement(frame.index, frame.t, dt, verdict, LineFix(ok=False),
                            LineRate(ok=False), AltimeterFix(ok=False), TokenVelocity(ok=False),

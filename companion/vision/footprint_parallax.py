@@ -1,0 +1,109 @@
+"""The bed's mean over the lasers' footprint from the image's parallax (issue 32).
+
+The swept edges (:mod:`companion.vision.swept_footprint`) see the footprint's sides, not
+the boulders inside it that no spot's track touches. The image does: between two frames a
+bed point at depth ``Z`` moves by the translation over ``Z`` (Caccia, seed 001, eq. 11).
+Dense flow (DIS) over the spots' quadrilateral, the previous frame's window shifted by the
+motion the tokens fitted so that the flow left is the relief's, is triangulated per pixel
+with the tokens' rotation and translation (eq. 11 solved for ``Z`` by least squares along
+both image axes): the bed's depth there in the tokens' scale, that of the laser plane.
+Its mean residual to the plane, along the vertical, is the footprint's shift as the image
+sees it. The relief's share of a pixel's flow is the translation's times ``dZ / Z``: with
+less flow than ``min_flow_px`` it is below the flow's own error, and none is given.
+Added to the paper.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from companion.vision.camera import CameraModel
+
+SPOT_MASK_PX = 10  # the spots stay still in the image: their flow is not the bed's
+WINDOW_MARGIN_PX = 16  # the flow's window extends this far beyond the spots
+RELIEF_MAX_M = 0.1  # a pixel's residual beyond this is a failed match, not the bed
+
+
+@dataclass(frozen=True)
+class ParallaxShift:
+    """The footprint's mean bed below the laser plane (m, down positive) the parallax
+    gives, and the translation's flow over the footprint (pixels) it was measured with."""
+
+    shift_m: float
+    flow_px: float
+
+
+class FootprintParallax:
+    """Dense parallax over the lasers' footprint (module docstring)."""
+
+    def __init__(self, camera: CameraModel, min_flow_px: float) -> None:
+        self.camera = camera
+        self.min_flow_px = min_flow_px
+        self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
+        self._prev: np.ndarray | None = None  # the last frame's grey image
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def update(self, image_bgr: np.ndarray, spots_px: tuple[tuple[float, float], ...],
+               motion: tuple[np.ndarray, np.ndarray] | None,
+               plane: tuple[float, float, float], R_level_cam: np.ndarray
+               ) -> ParallaxShift | None:
+        """This frame's shift, or None (no last frame, no ``motion``, a spot missing, too
+        little flow, the window off the image). ``motion``: the rotation (3 x 3) and the
+        translation (m) that take a current camera-frame point into the previous frame
+        (the tokens' fit: ``X_prev = R X + d``); ``plane`` the laser plane ``Z = aX + bY
+        + c`` (camera frame), ``R_level_cam`` the camera frame to the level one (z
+        down)."""
+        cam = self.camera.params
+        fx, fy, cx, cy = cam.fx, cam.fy, cam.cx, cam.cy
+        a, b, c = plane
+        if motion is not None:
+            rotation, translation = motion
+            centre = rotation @ np.array((0.0, 0.0, c)) + translation
+            dx, dy = round(fx * centre[0] / centre[2]), round(fy * centre[1] / centre[2])
+            flow_px = float(np.hypot(dx, dy))
+            if flow_px < self.min_flow_px:
+                motion = None
+        if motion is None:  # the next frame has no pair either: the image is not kept
+            self._prev = None
+            return None
+        grey = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
+        prev, self._prev = self._prev, grey
+        spots = np.asarray(spots_px, float)
+        if prev is None or len(spots) < 4 or not np.all(np.isfinite(spots)):
+            return None
+        m = WINDOW_MARGIN_PX
+        x0, y0 = (np.floor(spots.min(axis=0)).astype(int) - m).tolist()
+        x1, y1 = (np.ceil(spots.max(axis=0)).astype(int) + m).tolist()
+        h, w = grey.shape
+        if min(x0, y0, x0 + dx, y0 + dy) < 0 or max(x1, x1 + dx) > w or max(y1, y1 + dy) > h:
+            return None
+        flow = self._dis.calc(np.ascontiguousarray(grey[y0:y1, x0:x1]),
+                              np.ascontiguousarray(prev[y0 + dy:y1 + dy, x0 + dx:x1 + dx]),
+                              None)
+        mask = np.zeros(flow.shape[:2], np.uint8)
+        cv2.fillConvexPoly(mask, np.round(spots - (x0, y0)).astype(np.int32), 1)
+        for p in np.round(spots - (x0, y0)).astype(int).tolist():
+            cv2.circle(mask, p, SPOT_MASK_PX, 0, -1)
+        rows, cols = np.nonzero(mask)
+        if not len(rows):
+            return None
+        xn, yn = (cols + (x0 - cx)) / fx, (rows + (y0 - cy)) / fy
+        xp = (cols + (x0 + dx - cx) + flow[rows, cols, 0]) / fx
+        yp = (rows + (y0 + dy - cy) + flow[rows, cols, 1]) / fy
+        r = np.column_stack((xn, yn, np.ones_like(xn))) @ rotation.T
+        # eq. 11 for Z: xp (R r Z + d)_z = (R r Z + d)_x, and likewise in y
+        ax, bx = xp * r[:, 2] - r[:, 0], translation[0] - xp * translation[2]
+        ay, by = yp * r[:, 2] - r[:, 1], translation[1] - yp * translation[2]
+        Z = (ax * bx + ay * by) / np.maximum(ax * ax + ay * ay, 1e-18)
+        level = np.column_stack((xn * Z, yn * Z, Z)) @ R_level_cam.T
+        n = R_level_cam @ np.array((-a, -b, 1.0))  # the plane n . p = c in the level frame
+        residual = level[:, 2] - (c - n[0] * level[:, 0] - n[1] * level[:, 1]) / n[2]
+        residual = residual[np.abs(residual) <= RELIEF_MAX_M]
+        if not len(residual):
+            return None
+        return ParallaxShift(float(residual.mean()), flow_px)
