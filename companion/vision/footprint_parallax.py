@@ -24,6 +24,7 @@ from companion.vision.camera import CameraModel
 
 SPOT_MASK_PX = 10  # the spots stay still in the image: their flow is not the bed's
 WINDOW_MARGIN_PX = 16  # the flow's window extends this far beyond the spots
+SAMPLE_PX = 2  # the mean is taken over every this many pixels along each axis
 RELIEF_MAX_M = 0.1  # a pixel's residual beyond this is a failed match, not the bed
 
 
@@ -89,7 +90,8 @@ class FootprintParallax:
         cv2.fillConvexPoly(mask, np.round(spots - (x0, y0)).astype(np.int32), 1)
         for p in np.round(spots - (x0, y0)).astype(int).tolist():
             cv2.circle(mask, p, SPOT_MASK_PX, 0, -1)
-        rows, cols = np.nonzero(mask)
+        rows, cols = np.nonzero(mask[::SAMPLE_PX, ::SAMPLE_PX])
+        rows, cols = rows * SAMPLE_PX, cols * SAMPLE_PX
         if not len(rows):
             return None
         xn, yn = (cols + (x0 - cx)) / fx, (rows + (y0 - cy)) / fy
