@@ -149,7 +149,8 @@ class VisionSensor:
             rates_var=rates_var, known_depth=self.altimeter.swept_depth,
         )
         self._heave_w = tokens.w if tokens.ok else None
-        alt = self._timed("lasers", self._parallax_shift, image, alt, tokens, dt, attitude, t)
+        alt = self._timed("lasers", self._parallax_shift, image, alt, tokens, dt, attitude, t,
+                          velocity)
         self._image_rates = tokens.rates if tokens.ok and (
             tokens.rates_from_image or history is not None) else None
         turn = self.motion.image_turn
@@ -160,11 +161,15 @@ class VisionSensor:
                            frame.t_camera)
 
     def _parallax_shift(self, image: np.ndarray, alt: AltimeterFix, tokens: TokenVelocity,
-                        dt: float, attitude: Attitude | None, t: float) -> AltimeterFix:
+                        dt: float, attitude: Attitude | None, t: float,
+                        velocity: tuple[float, float] | None) -> AltimeterFix:
         """The footprint's shift over relief (the swept one nonzero within the last
         ``footprint_window_s``): the swept edges' blended with the image's parallax inside
-        the footprint (:class:`FootprintParallax`, with the tokens' motion) by
-        ``footprint_parallax_weight``; elsewhere ``alt`` as it is."""
+        the footprint (:class:`FootprintParallax`) by ``footprint_parallax_weight``;
+        elsewhere ``alt`` as it is. The parallax's motion is the tokens' rotation and
+        heave, and the fused horizontal ``velocity`` (the last frame's; the tokens' own
+        without it): a frame's token fit has the scale of the image's mean bed, the
+        filter's is averaged over many frames' beds."""
         weight = self.config.fusion.footprint_parallax_weight
         if alt.ok and alt.footprint_shift_m != 0.0:
             self._relief_t = t
@@ -176,10 +181,11 @@ class VisionSensor:
         if tokens.ok and dt > 0:
             R = self.camera.R_body_cam
             w_body = np.array(tokens.rates) * dt
-            # the tokens' fit's translation, in the previous frame's axes (the reported
-            # velocity is turned half the interval on)
+            u, v = (tokens.u, tokens.v) if velocity is None else velocity
+            # the translation in the previous frame's axes (the velocity is the interval's
+            # middle's, turned half the interval on)
             d = R.T @ rotation_matrix(*(0.5 * w_body).tolist()) @ \
-                (np.array((tokens.u, tokens.v, tokens.w)) * dt)
+                (np.array((u, v, tokens.w)) * dt)
             motion = (rotation_matrix(*(R.T @ w_body).tolist()), d)
         R_level_cam = rotation_rpy(attitude.roll, attitude.pitch, 0.0) @ self.camera.R_body_cam
         got = self.parallax.update(image, alt.spots_px, motion, alt.plane, R_level_cam)

@@ -67,9 +67,9 @@ def test_too_little_flow_gives_none():
 
 def test_the_fast_run_over_rocks_holds_the_footprints_mean():
     """relief_fast_rocks' first 120 frames through the pipeline (1 m/s over boulders, ~27
-    px of flow a frame): the fused altitude within 4.5 mm RMS of the footprint's mean (5.1
-    mm with the swept edges alone, ``footprint_parallax_weight`` 0), no frame-to-frame jump
-    of its error above 2 cm."""
+    px of flow a frame): the fused altitude within 4.5 mm RMS of the footprint's mean (3.5
+    mm; 5.1 with the swept edges alone, ``footprint_parallax_weight`` 0), no frame-to-frame
+    jump of its error above 2 cm."""
     from companion.bench.report import metrics
     from companion.bench.run import run_scenario
 
