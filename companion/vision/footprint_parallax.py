@@ -59,23 +59,23 @@ class FootprintParallax:
         (the tokens' fit: ``X_prev = R X + d``); ``plane`` the laser plane ``Z = aX + bY
         + c`` (camera frame), ``R_level_cam`` the camera frame to the level one (z
         down)."""
-        cam = self.camera.params
-        fx, fy, cx, cy = cam.fx, cam.fy, cam.cx, cam.cy
         a, b, c = plane
-        if motion is not None:
+        spots = np.asarray(spots_px, float)
+        if motion is not None and len(spots) >= 3 and np.all(np.isfinite(spots)):
             rotation, translation = motion
-            centre = rotation @ np.array((0.0, 0.0, c)) + translation
-            dx, dy = round(fx * centre[0] / centre[2]), round(fy * centre[1] / centre[2])
+            # the footprint's centre, on the plane, as the previous frame saw it
+            x, y = self.camera.normalize(spots.mean(axis=0)).ravel().tolist()
+            centre = np.array((x, y, 1.0)) * c / (1.0 - a * x - b * y)
+            dx, dy = np.round(self.camera.project(rotation @ centre + translation).ravel()
+                              - spots.mean(axis=0)).astype(int).tolist()
             flow_px = float(np.hypot(dx, dy))
-            if flow_px < self.min_flow_px:
-                motion = None
-        if motion is None:  # the next frame has no pair either: the image is not kept
-            self._prev = None
+        if motion is None or len(spots) < 3 or not np.all(np.isfinite(spots)) or \
+                flow_px < self.min_flow_px:
+            self._prev = None  # the next frame has no pair either: the image is not kept
             return None
         grey = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
         prev, self._prev = self._prev, grey
-        spots = np.asarray(spots_px, float)
-        if prev is None or len(spots) < 4 or not np.all(np.isfinite(spots)):
+        if prev is None:
             return None
         m = WINDOW_MARGIN_PX
         x0, y0 = (np.floor(spots.min(axis=0)).astype(int) - m).tolist()
@@ -87,16 +87,16 @@ class FootprintParallax:
                               np.ascontiguousarray(prev[y0 + dy:y1 + dy, x0 + dx:x1 + dx]),
                               None)
         mask = np.zeros(flow.shape[:2], np.uint8)
-        cv2.fillConvexPoly(mask, np.round(spots - (x0, y0)).astype(np.int32), 1)
+        cv2.fillConvexPoly(mask, cv2.convexHull(np.round(spots - (x0, y0)).astype(np.int32)), 1)
         for p in np.round(spots - (x0, y0)).astype(int).tolist():
             cv2.circle(mask, p, SPOT_MASK_PX, 0, -1)
         rows, cols = np.nonzero(mask[::SAMPLE_PX, ::SAMPLE_PX])
         rows, cols = rows * SAMPLE_PX, cols * SAMPLE_PX
         if not len(rows):
             return None
-        xn, yn = (cols + (x0 - cx)) / fx, (rows + (y0 - cy)) / fy
-        xp = (cols + (x0 + dx - cx) + flow[rows, cols, 0]) / fx
-        yp = (rows + (y0 + dy - cy) + flow[rows, cols, 1]) / fy
+        here = np.column_stack((cols + x0, rows + y0)).astype(float)
+        there = here + (dx, dy) + flow[rows, cols]
+        (xn, yn), (xp, yp) = self.camera.normalize(here).T, self.camera.normalize(there).T
         r = np.column_stack((xn, yn, np.ones_like(xn))) @ rotation.T
         # eq. 11 for Z: xp (R r Z + d)_z = (R r Z + d)_x, and likewise in y
         ax, bx = xp * r[:, 2] - r[:, 0], translation[0] - xp * translation[2]
@@ -105,7 +105,8 @@ class FootprintParallax:
         level = np.column_stack((xn * Z, yn * Z, Z)) @ R_level_cam.T
         n = R_level_cam @ np.array((-a, -b, 1.0))  # the plane n . p = c in the level frame
         residual = level[:, 2] - (c - n[0] * level[:, 0] - n[1] * level[:, 1]) / n[2]
-        residual = residual[np.abs(residual) <= RELIEF_MAX_M]
-        if not len(residual):
+        keep = np.abs(residual) <= RELIEF_MAX_M
+        if not keep.any():
             return None
-        return ParallaxShift(float(residual.mean()), flow_px)
+        area = level[keep, 2] ** 2  # a pixel's area on the bed
+        return ParallaxShift(float(residual[keep] @ area / area.sum()), flow_px)
