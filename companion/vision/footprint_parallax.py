@@ -66,9 +66,11 @@ class FootprintParallax:
             # the footprint's centre, on the plane, as the previous frame saw it
             x, y = self.camera.normalize(spots.mean(axis=0)).ravel().tolist()
             centre = np.array((x, y, 1.0)) * c / (1.0 - a * x - b * y)
-            dx, dy = np.round(self.camera.project(rotation @ centre + translation).ravel()
-                              - spots.mean(axis=0)).astype(int).tolist()
-            flow_px = float(np.hypot(dx, dy))
+            moved = self.camera.project(np.array((rotation @ centre + translation,
+                                                  centre + translation)))
+            dx, dy = np.round(moved[0] - spots.mean(axis=0)).astype(int).tolist()
+            # the parallax is the translation's: its flow alone, not the turn's
+            flow_px = float(np.hypot(*(moved[1] - self.camera.project(centre).ravel())))
         if motion is None or len(spots) < 3 or not np.all(np.isfinite(spots)) or \
                 flow_px < self.min_flow_px:
             self._prev = None  # the next frame has no pair either: the image is not kept
