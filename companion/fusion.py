@@ -87,7 +87,7 @@ class FusionParams:
         lo=1e-4, hi=10,
     )
     footprint_parallax_weight: float = param(
-        0.5, "over relief, the weight of the image's parallax (companion.vision."
+        0.75, "over relief, the weight of the image's parallax (companion.vision."
         "footprint_parallax) in the footprint's mean bed against the spots' swept edges; "
         "0 = the edges alone", lo=0.0, hi=1.0,
     )

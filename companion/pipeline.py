@@ -26,7 +26,7 @@ from companion.vision.attitude_match import AttitudeSource, LatencyFit, match
 from companion.vision.camera import CameraModel, rotation_rpy
 from companion.vision.footprint_parallax import FootprintParallax
 from companion.vision.interest_areas import TokenTracker
-from companion.vision.laser_triangulation import LaserAltimeter
+from companion.vision.laser_triangulation import LaserAltimeter, ray_depth
 from companion.vision.line_geometry import LineDetector
 from companion.vision.line_rate import LineRateEstimator
 from companion.vision.supervisor import Supervisor
@@ -169,7 +169,8 @@ class VisionSensor:
         elsewhere ``alt`` as it is. The parallax's motion is the tokens' rotation and
         heave, and the fused horizontal ``velocity`` (the last frame's; the tokens' own
         without it): a frame's token fit has the scale of the image's mean bed, the
-        filter's is averaged over many frames' beds."""
+        filter's is averaged over many frames' beds; its second scale is the spots'
+        depths (:func:`ray_depth`)."""
         weight = self.config.fusion.footprint_parallax_weight
         if alt.ok and alt.footprint_shift_m != 0.0:
             self._relief_t = t
@@ -188,7 +189,10 @@ class VisionSensor:
                 (np.array((u, v, tokens.w)) * dt)
             motion = (rotation_matrix(*(R.T @ w_body).tolist()), d)
         R_level_cam = rotation_rpy(attitude.roll, attitude.pitch, 0.0) @ self.camera.R_body_cam
-        got = self.parallax.update(image, alt.spots_px, motion, alt.plane, R_level_cam)
+        xy = self.camera.normalize(np.array(alt.spots_px, float).reshape(-1, 2))
+        spot_depths = ray_depth(xy, self.altimeter.origins, self.altimeter.slopes)
+        got = self.parallax.update(image, alt.spots_px, motion, alt.plane, R_level_cam,
+                                   spot_depths)
         if got is None:
             return alt
         shift = (1.0 - weight) * alt.footprint_shift_m + weight * got.shift_m

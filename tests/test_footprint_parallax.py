@@ -36,8 +36,9 @@ def parallax_shift(plateau_m: float, box, step: float = STEP):
     motion = (np.eye(3), np.array((step, 0.0, 0.0)))
     fp = FootprintParallax(camera, min_flow_px=15.0)
     prev, cur = frames(plateau_m, box)
-    assert fp.update(prev, spots, motion, (0.0, 0.0, DEPTH), np.eye(3)) is None  # no pair
-    return fp.update(cur, spots, motion, (0.0, 0.0, DEPTH), np.eye(3)), spots
+    at = (0.0, 0.0, DEPTH), np.eye(3), np.full(4, DEPTH)  # the plane, level, the spots' depths
+    assert fp.update(prev, spots, motion, *at) is None  # no pair yet
+    return fp.update(cur, spots, motion, *at), spots
 
 
 def test_a_plateau_inside_the_footprint_raises_its_mean():
@@ -53,7 +54,7 @@ def test_a_plateau_inside_the_footprint_raises_its_mean():
     share = mask[215:265, 295:345].sum() / mask.sum()
     expected = -0.032 * share
     assert got is not None and got.flow_px == 24.0
-    assert abs(got.shift_m - expected) < 0.2 * abs(expected)  # -8.5 mm: the edges smear
+    assert abs(got.shift_m - expected) < 0.1 * abs(expected)  # -7.8 mm: the edges smear
     flat, _ = parallax_shift(0.0, box)
     assert abs(flat.shift_m) < 0.0005
 
@@ -67,14 +68,14 @@ def test_too_little_flow_gives_none():
 
 def test_the_fast_run_over_rocks_holds_the_footprints_mean():
     """relief_fast_rocks' first 120 frames through the pipeline (1 m/s over boulders, ~27
-    px of flow a frame): the fused altitude within 4.5 mm RMS of the footprint's mean (3.5
-    mm; 5.1 with the swept edges alone, ``footprint_parallax_weight`` 0), no frame-to-frame
+    px of flow a frame): the fused altitude within 4 mm RMS of the footprint's mean (3.0 mm;
+    5.1 with the swept edges alone, ``footprint_parallax_weight`` 0), no frame-to-frame
     jump of its error above 2 cm."""
     from companion.bench.report import metrics
     from companion.bench.run import run_scenario
 
     run = run_scenario("relief_fast_rocks", 120)
-    assert metrics(run).altitude_rmse <= 0.0045
+    assert metrics(run).altitude_rmse <= 0.004
     err = run.array("ours", "altitude_m") - run.array("truth", "altitude_m")
     ok = run.array("ours", "altitude_ok").astype(bool)
     assert np.abs(np.diff(err[ok])).max() <= 0.02

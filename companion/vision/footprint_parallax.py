@@ -4,17 +4,18 @@ The swept edges (:mod:`companion.vision.swept_footprint`) see the footprint's si
 the boulders inside it that no spot's track touches. The image does: between two frames a
 bed point at depth ``Z`` moves by the translation over ``Z`` (Caccia, seed 001, eq. 11).
 Dense flow (DIS) over the spots' quadrilateral, the previous frame's window shifted by the
-motion the tokens fitted so that the flow left is the relief's, is triangulated per pixel
-with the tokens' rotation and translation (eq. 11 solved for ``Z`` by least squares along
-both image axes): the bed's depth there in the tokens' scale, that of the laser plane.
-Its mean residual to the plane, along the vertical, is the footprint's shift as the image
-sees it. The relief's share of a pixel's flow is the translation's times ``dZ / Z``: with
-less flow than ``min_flow_px`` it is below the flow's own error, and none is given.
-Added to the paper.
+motion's whole pixels, is triangulated per pixel with the given rotation and translation
+(eq. 11 for ``Z`` by least squares along both image axes). The depths' scale is the
+translation's; a second scale sets the median depth in a ring about each spot to the
+spot's own. At each, the mean residual of the footprint's pixels to the laser plane along
+the vertical (area-weighted) is its shift; the shift is their mean. The relief's share of
+a pixel's flow is the translation's times ``dZ / Z``: below ``min_flow_px`` of translation
+it is within the flow's own error, and none is given. Added to the paper.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -23,7 +24,8 @@ import numpy as np
 from companion.vision.camera import CameraModel
 
 SPOT_MASK_PX = 10  # the spots stay still in the image: their flow is not the bed's
-WINDOW_MARGIN_PX = 16  # the flow's window extends this far beyond the spots
+RING_PX = 24  # the dense depths about a spot, out to this, are scaled to its own
+WINDOW_MARGIN_PX = 40  # the flow's window extends this far beyond the spots
 SAMPLE_PX = 2  # the mean is taken over every this many pixels along each axis
 RELIEF_MAX_M = 0.1  # a pixel's residual beyond this is a failed match, not the bed
 
@@ -51,8 +53,8 @@ class FootprintParallax:
 
     def update(self, image_bgr: np.ndarray, spots_px: tuple[tuple[float, float], ...],
                motion: tuple[np.ndarray, np.ndarray] | None,
-               plane: tuple[float, float, float], R_level_cam: np.ndarray
-               ) -> ParallaxShift | None:
+               plane: tuple[float, float, float], R_level_cam: np.ndarray,
+               spot_depths: np.ndarray) -> ParallaxShift | None:
         """This frame's shift, or None (no last frame, no ``motion``, a spot missing, too
         little flow, the window off the image). ``motion``: the rotation (3 x 3) and the
         translation (m) that take a current camera-frame point into the previous frame
@@ -88,27 +90,58 @@ class FootprintParallax:
         flow = self._dis.calc(np.ascontiguousarray(grey[y0:y1, x0:x1]),
                               np.ascontiguousarray(prev[y0 + dy:y1 + dy, x0 + dx:x1 + dx]),
                               None)
+        corners = np.round(spots - (x0, y0)).astype(int)
         mask = np.zeros(flow.shape[:2], np.uint8)
-        cv2.fillConvexPoly(mask, cv2.convexHull(np.round(spots - (x0, y0)).astype(np.int32)), 1)
-        for p in np.round(spots - (x0, y0)).astype(int).tolist():
+        cv2.fillConvexPoly(mask, cv2.convexHull(corners.astype(np.int32)), 1)
+        for p in corners.tolist():
             cv2.circle(mask, p, SPOT_MASK_PX, 0, -1)
-        rows, cols = np.nonzero(mask[::SAMPLE_PX, ::SAMPLE_PX])
-        rows, cols = rows * SAMPLE_PX, cols * SAMPLE_PX
-        if not len(rows):
+
+        def depths(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """Camera-frame points (n, 3) at every ``SAMPLE_PX``-th pixel of ``mask``,
+            at the depth eq. 11 gives their flow: ``xp (R r Z + d)_z = (R r Z + d)_x``,
+            likewise in y, by least squares."""
+            rows, cols = np.nonzero(mask[::SAMPLE_PX, ::SAMPLE_PX])
+            rows, cols = rows * SAMPLE_PX, cols * SAMPLE_PX
+            here = np.column_stack((cols + x0, rows + y0)).astype(float)
+            there = here + (dx, dy) + flow[rows, cols]
+            (xn, yn), (xp, yp) = self.camera.normalize(here).T, self.camera.normalize(there).T
+            r = np.column_stack((xn, yn, np.ones_like(xn))) @ rotation.T
+            ax, bx = xp * r[:, 2] - r[:, 0], translation[0] - xp * translation[2]
+            ay, by = yp * r[:, 2] - r[:, 1], translation[1] - yp * translation[2]
+            Z = (ax * bx + ay * by) / np.maximum(ax * ax + ay * ay, 1e-18)
+            return np.column_stack((xn * Z, yn * Z, Z)), Z
+
+        points, _ = depths(mask)
+        if not len(points):
             return None
-        here = np.column_stack((cols + x0, rows + y0)).astype(float)
-        there = here + (dx, dy) + flow[rows, cols]
-        (xn, yn), (xp, yp) = self.camera.normalize(here).T, self.camera.normalize(there).T
-        r = np.column_stack((xn, yn, np.ones_like(xn))) @ rotation.T
-        # eq. 11 for Z: xp (R r Z + d)_z = (R r Z + d)_x, and likewise in y
-        ax, bx = xp * r[:, 2] - r[:, 0], translation[0] - xp * translation[2]
-        ay, by = yp * r[:, 2] - r[:, 1], translation[1] - yp * translation[2]
-        Z = (ax * bx + ay * by) / np.maximum(ax * ax + ay * ay, 1e-18)
-        level = np.column_stack((xn * Z, yn * Z, Z)) @ R_level_cam.T
         n = R_level_cam @ np.array((-a, -b, 1.0))  # the plane n . p = c in the level frame
-        residual = level[:, 2] - (c - n[0] * level[:, 0] - n[1] * level[:, 1]) / n[2]
-        keep = np.abs(residual) <= RELIEF_MAX_M
-        if not keep.any():
+        level = points @ R_level_cam.T
+        # the footprint's mean residual to the plane, at the depths' scale k
+        shifts = []
+        for k in (1.0, self._ring_scale(depths, corners, mask.shape, spot_depths)):
+            residual = k * level[:, 2] - (c - k * (n[0] * level[:, 0] + n[1] * level[:, 1])) \
+                / n[2]
+            keep = np.abs(residual) <= RELIEF_MAX_M
+            if not keep.any() or not np.isfinite(k):
+                continue
+            area = level[keep, 2] ** 2  # a pixel's area on the bed
+            shifts.append(float(residual[keep] @ area / area.sum()))
+        if not shifts:
             return None
-        area = level[keep, 2] ** 2  # a pixel's area on the bed
-        return ParallaxShift(float(residual[keep] @ area / area.sum()), flow_px)
+        return ParallaxShift(float(np.mean(shifts)), flow_px)
+
+    @staticmethod
+    def _ring_scale(depths, corners: np.ndarray, shape: tuple[int, int],
+                    spot_depths: np.ndarray) -> float:
+        """The dense depths' scale against the spots' own: the spots' depths summed over
+        the sum of the median dense depth in a ring about each (``SPOT_MASK_PX`` to
+        ``RING_PX``); NaN without a spot's depth or its ring."""
+        medians = []
+        for p in corners.tolist():
+            ring = np.zeros(shape, np.uint8)
+            cv2.circle(ring, p, RING_PX, 1, -1)
+            cv2.circle(ring, p, SPOT_MASK_PX, 0, -1)
+            _, Z = depths(ring)
+            medians.append(float(np.median(Z)) if len(Z) else math.nan)
+        total = float(np.sum(medians))
+        return float(np.sum(spot_depths)) / total if total > 0 else math.nan
