@@ -26,7 +26,19 @@ from companion.vision.camera import CameraModel
 SPOT_MASK_PX = 10  # the spots stay still in the image: their flow is not the bed's
 RING_PX = 24  # the dense depths about a spot, out to this, are scaled to its own
 WINDOW_MARGIN_PX = 40  # the flow's window extends this far beyond the spots
-SAMPLE_PX = 2  # the mean is taken over every this many pixels along each axis
+SAMPLE_PX = 3  # the means are taken over every this many pixels along each axis
+
+
+def ring_offsets(inner: float, outer: float, step: int) -> np.ndarray:
+    """(x, y) offsets (n, 2) of the pixels, every ``step``-th along each axis, between
+    ``inner`` and ``outer`` from a centre."""
+    r = int(outer) - int(outer) % step
+    grid = np.mgrid[-r:r + 1:step, -r:r + 1:step].reshape(2, -1).T
+    d = np.hypot(grid[:, 0], grid[:, 1])
+    return grid[(d >= inner) & (d <= outer)]
+
+
+RING = ring_offsets(SPOT_MASK_PX, RING_PX, SAMPLE_PX)
 RELIEF_MAX_M = 0.1  # a pixel's residual beyond this is a failed match, not the bed
 
 
@@ -46,7 +58,8 @@ class FootprintParallax:
         self.camera = camera
         self.min_flow_px = min_flow_px
         self._dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
-        self._prev: np.ndarray | None = None  # the last frame's grey image
+        # the last frame's grey image about the footprint, and its origin (x, y) in pixels
+        self._prev: tuple[np.ndarray, int, int] | None = None
 
     def reset(self) -> None:
         self._prev = None
@@ -77,31 +90,34 @@ class FootprintParallax:
                 flow_px < self.min_flow_px:
             self._prev = None  # the next frame has no pair either: the image is not kept
             return None
-        grey = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY)
-        prev, self._prev = self._prev, grey
-        if prev is None:
-            return None
         m = WINDOW_MARGIN_PX
         x0, y0 = (np.floor(spots.min(axis=0)).astype(int) - m).tolist()
         x1, y1 = (np.ceil(spots.max(axis=0)).astype(int) + m).tolist()
-        h, w = grey.shape
-        if min(x0, y0, x0 + dx, y0 + dy) < 0 or max(x1, x1 + dx) > w or max(y1, y1 + dy) > h:
+        h, w = image_bgr.shape[:2]
+        # grey only about the window, with room for the next frame's motion
+        k = round(2 * flow_px) + m
+        kx0, ky0, kx1, ky1 = max(x0 - k, 0), max(y0 - k, 0), min(x1 + k, w), min(y1 + k, h)
+        grey = cv2.cvtColor(image_bgr[ky0:ky1, kx0:kx1], cv2.COLOR_BGR2GRAY)
+        prev, self._prev = self._prev, (grey, kx0, ky0)
+        if prev is None or min(x0, y0) < 0 or x1 > w or y1 > h:
             return None
-        flow = self._dis.calc(np.ascontiguousarray(grey[y0:y1, x0:x1]),
-                              np.ascontiguousarray(prev[y0 + dy:y1 + dy, x0 + dx:x1 + dx]),
-                              None)
+        before, px0, py0 = prev
+        bx0, by0 = x0 + dx - px0, y0 + dy - py0  # the window, moved, in the last grey
+        bx1, by1 = bx0 + x1 - x0, by0 + y1 - y0
+        if min(bx0, by0) < 0 or bx1 > before.shape[1] or by1 > before.shape[0]:
+            return None
+        flow = self._dis.calc(np.ascontiguousarray(grey[y0 - ky0:y1 - ky0, x0 - kx0:x1 - kx0]),
+                              np.ascontiguousarray(before[by0:by1, bx0:bx1]), None)
         corners = np.round(spots - (x0, y0)).astype(int)
         mask = np.zeros(flow.shape[:2], np.uint8)
         cv2.fillConvexPoly(mask, cv2.convexHull(corners.astype(np.int32)), 1)
         for p in corners.tolist():
             cv2.circle(mask, p, SPOT_MASK_PX, 0, -1)
 
-        def depths(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            """Camera-frame points (n, 3) at every ``SAMPLE_PX``-th pixel of ``mask``,
-            at the depth eq. 11 gives their flow: ``xp (R r Z + d)_z = (R r Z + d)_x``,
+        def depths(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+            """Camera-frame points (n, 3) at the window's pixels ``rows``, ``cols``, at
+            the depth eq. 11 gives their flow: ``xp (R r Z + d)_z = (R r Z + d)_x``,
             likewise in y, by least squares."""
-            rows, cols = np.nonzero(mask[::SAMPLE_PX, ::SAMPLE_PX])
-            rows, cols = rows * SAMPLE_PX, cols * SAMPLE_PX
             here = np.column_stack((cols + x0, rows + y0)).astype(float)
             there = here + (dx, dy) + flow[rows, cols]
             (xn, yn), (xp, yp) = self.camera.normalize(here).T, self.camera.normalize(there).T
@@ -109,13 +125,13 @@ class FootprintParallax:
             ax, bx = xp * r[:, 2] - r[:, 0], translation[0] - xp * translation[2]
             ay, by = yp * r[:, 2] - r[:, 1], translation[1] - yp * translation[2]
             Z = (ax * bx + ay * by) / np.maximum(ax * ax + ay * ay, 1e-18)
-            return np.column_stack((xn * Z, yn * Z, Z)), Z
+            return np.column_stack((xn * Z, yn * Z, Z))
 
-        points, _ = depths(mask)
-        if not len(points):
+        rows, cols = np.nonzero(mask[::SAMPLE_PX, ::SAMPLE_PX])
+        if not len(rows):
             return None
+        level = depths(rows * SAMPLE_PX, cols * SAMPLE_PX) @ R_level_cam.T
         n = R_level_cam @ np.array((-a, -b, 1.0))  # the plane n . p = c in the level frame
-        level = points @ R_level_cam.T
         # the footprint's mean residual to the plane, at the depths' scale k
         shifts = []
         for k in (1.0, self._ring_scale(depths, corners, mask.shape, spot_depths)):
@@ -135,13 +151,11 @@ class FootprintParallax:
                     spot_depths: np.ndarray) -> float:
         """The dense depths' scale against the spots' own: the spots' depths summed over
         the sum of the median dense depth in a ring about each (``SPOT_MASK_PX`` to
-        ``RING_PX``); NaN without a spot's depth or its ring."""
-        medians = []
-        for p in corners.tolist():
-            ring = np.zeros(shape, np.uint8)
-            cv2.circle(ring, p, RING_PX, 1, -1)
-            cv2.circle(ring, p, SPOT_MASK_PX, 0, -1)
-            _, Z = depths(ring)
-            medians.append(float(np.median(Z)) if len(Z) else math.nan)
-        total = float(np.sum(medians))
+        ``RING_PX``); NaN where a ring is off the window."""
+        pixels = corners[:, None, :] + RING[None, :, :]  # (spot, pixel, x y)
+        h, w = shape
+        if pixels.min() < 0 or pixels[..., 0].max() >= w or pixels[..., 1].max() >= h:
+            return math.nan
+        Z = depths(pixels[..., 1].ravel(), pixels[..., 0].ravel())[:, 2]
+        total = float(np.median(Z.reshape(len(corners), -1), axis=1).sum())
         return float(np.sum(spot_depths)) / total if total > 0 else math.nan
