@@ -16,6 +16,7 @@ it is within the flow's own error, and none is given. Added to the paper.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -27,6 +28,7 @@ SPOT_MASK_PX = 10  # the spots stay still in the image: their flow is not the be
 RING_PX = 24  # the dense depths about a spot, out to this, are scaled to its own
 WINDOW_MARGIN_PX = 40  # the flow's window extends this far beyond the spots
 SAMPLE_PX = 3  # the means are taken over every this many pixels along each axis
+RELIEF_MAX_M = 0.1  # a pixel's residual beyond this is a failed match, not the bed
 
 
 def ring_offsets(inner: float, outer: float, step: int) -> np.ndarray:
@@ -39,7 +41,6 @@ def ring_offsets(inner: float, outer: float, step: int) -> np.ndarray:
 
 
 RING = ring_offsets(SPOT_MASK_PX, RING_PX, SAMPLE_PX)
-RELIEF_MAX_M = 0.1  # a pixel's residual beyond this is a failed match, not the bed
 
 
 @dataclass(frozen=True)
@@ -95,8 +96,9 @@ class FootprintParallax:
         x1, y1 = (np.ceil(spots.max(axis=0)).astype(int) + m).tolist()
         h, w = image_bgr.shape[:2]
         # grey only about the window, with room for the next frame's motion
-        k = round(2 * flow_px) + m
-        kx0, ky0, kx1, ky1 = max(x0 - k, 0), max(y0 - k, 0), min(x1 + k, w), min(y1 + k, h)
+        room = round(2 * flow_px) + m
+        kx0, ky0 = max(x0 - room, 0), max(y0 - room, 0)
+        kx1, ky1 = min(x1 + room, w), min(y1 + room, h)
         grey = cv2.cvtColor(image_bgr[ky0:ky1, kx0:kx1], cv2.COLOR_BGR2GRAY)
         prev, self._prev = self._prev, (grey, kx0, ky0)
         if prev is None or min(x0, y0) < 0 or x1 > w or y1 > h:
@@ -147,8 +149,9 @@ class FootprintParallax:
         return ParallaxShift(float(np.mean(shifts)), flow_px)
 
     @staticmethod
-    def _ring_scale(depths, corners: np.ndarray, shape: tuple[int, int],
-                    spot_depths: np.ndarray) -> float:
+    def _ring_scale(depths: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                    corners: np.ndarray, shape: tuple[int, int], spot_depths: np.ndarray
+                    ) -> float:
         """The dense depths' scale against the spots' own: the spots' depths summed over
         the sum of the median dense depth in a ring about each (``SPOT_MASK_PX`` to
         ``RING_PX``); NaN where a ring is off the window."""
