@@ -15,79 +15,92 @@ bed's depth near them (``depth_at``). Added to the paper, which fits each frame'
 
 from __future__ import annotations
 
+import functools
 import math
-from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
 
 HEAVE_SIGMA_MPS = 0.02  # the odometry's heave (the tokens' w) is good to this, m/s
+HEAVE_SIGNS = np.array((1.0, 1.0, -1.0, -1.0))  # a heave term's signs at heave_places
 TIE_CLOSE_M = 0.02  # ties this close measure the spots' own noise (not the bed's relief)
 TIE_SIGMA_M = 0.0015  # two spots' hits on one bed point agree to this, m
 SHIFT_FLOOR_M = 0.003  # a flat bed's shifts stay below this (the spots' noise, the heave's)
 SHIFT_TIE_K = 2.0  # ... and below this many times the close ties' rms (compressed video)
 
 
-@dataclass
-class Sweep:
-    """One frame's spot hits: ``t`` (s), their world horizontal positions (n, 2) and their
-    depths below the camera then (n,), NaN for a spot not seen, plus how far the camera
-    had heaved down by then by the odometry (the hits' depths below its start); ``ties``
-    to earlier frames (:meth:`SweptFootprint._register`) and the registration's
-    correction ``e`` (m)."""
-
-    serial: int
-    t: float
-    xy: np.ndarray
-    z: np.ndarray
-    ties: list[tuple[int, int, float, float, float]]  # (spot i, serial b, f, depth, d)
-    e: float = 0.0
-
-
-def polyline_nearest(path: np.ndarray, point: np.ndarray) -> tuple[float, float]:
-    """Distance from ``point`` (2,) to the polyline ``path`` (m, 2) and where along it
-    the nearest point lies, as a fractional vertex index in ``[0, m - 1]``."""
-    a, b = path[:-1], path[1:]
-    ab = b - a
-    f = np.einsum("ij,ij->i", point - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab),
-                                                          1e-18)
-    f = np.minimum(np.maximum(f, 0.0), 1.0)
-    d = np.hypot(*(a + f[:, None] * ab - point).T)
-    k = int(d.argmin())
-    return float(d[k]), k + float(f[k])
+def tracks_nearest(x: np.ndarray, y: np.ndarray, count: np.ndarray, px: np.ndarray,
+                   py: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distance from each point ``(px, py)`` (n,) to each spot's earlier track, all at
+    once: ``x``, ``y`` (m, n) hold spot ``j``'s ``count[j]`` hits first (the last one,
+    now, left out; a track of one earlier hit is that point). Returns the distances
+    (n_track, n_point), inf where a track has no earlier hit, the nearest segment ``k``
+    and the fraction ``f`` (segment, track, point) along each segment: the nearest point
+    lies at the fractional vertex index ``k + f[k]``."""
+    m = len(x)
+    whole = m > 2 and bool((count == m).all())  # every track every frame: no mask
+    s = m - 2 if whole else m - 1  # segments searched
+    x0, y0 = x[:s, :, None], y[:s, :, None]
+    ax, ay = x[1:s + 1, :, None] - x0, y[1:s + 1, :, None] - y0
+    f = ((px - x0) * ax + (py - y0) * ay) / np.maximum(ax * ax + ay * ay, 1e-18)
+    f = np.minimum(np.maximum(f, 0.0), 1.0 if whole else
+                   np.where(count > 2, 1.0, 0.0)[:, None])  # a track of two: its first hit
+    d = np.hypot(x0 + f * ax - px, y0 + f * ay - py)
+    if not whole:  # beyond each track's last segment
+        d[np.arange(s)[:, None] > np.where(count >= 2, np.maximum(count - 3, 0), -1)] = np.inf
+    return d.min(axis=0), d.argmin(axis=0), f
 
 
-def interpolate(values: np.ndarray, s: float) -> float:
-    """``values`` (m,) linearly at the fractional index ``s``."""
-    k = min(int(s), len(values) - 2)
-    f = s - k
-    return float((1.0 - f) * values[k] + f * values[k + 1])
+@functools.cache
+def heave_places(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where in the flattened (m, m) normal matrix the heave's terms go (per frame ``k``
+    from 1: ``(k, k)``, ``(k-1, k-1)``, ``(k, k-1)``, ``(k-1, k)``), and the
+    regularizer's (the diagonal but the last) with its terms."""
+    k = np.arange(1, m)
+    return (np.column_stack((k * (m + 1), (k - 1) * (m + 1), k * m + k - 1, k * m - m + k)
+                            ).ravel(), np.arange(m - 1) * (m + 1), np.full(m - 1, 1e-12))
 
 
-def edge_mean(path: np.ndarray, r: np.ndarray, t: np.ndarray, s0: float, r_end0: float
-              ) -> tuple[float, float]:
-    """Mean of the residuals ``r`` along ``path`` from the fractional index ``s0`` to its
-    last vertex (the spot now), by arc length, less the ramp in time that takes the
-    residual at ``s0`` to ``r_end0`` (the residual of the spot now there) and the last
-    one to itself; and that ramp's rate (m/s, the camera's heave toward the bed since)."""
-    k = min(int(s0), len(path) - 2)
-    r0, t0 = interpolate(r, s0), interpolate(t, s0)
-    p0 = path[k] + (s0 - k) * (path[k + 1] - path[k])
-    pts = np.vstack((p0, path[k + 1:]))
-    rs = np.concatenate(([r0], r[k + 1:]))
-    ts = np.concatenate(([t0], t[k + 1:]))
-    span = ts[-1] - t0
-    seg = np.hypot(*np.diff(pts, axis=0).T)
-    length = float(seg.sum())
-    if span <= 0.0 or length <= 0.0:
-        return 0.0, 0.0
-    rate = (r0 - r_end0) / span
-    rs = rs - rate * (ts[-1] - ts)
-    return float((seg * 0.5 * (rs[1:] + rs[:-1])).sum() / length), rate
+def edge_means(path: np.ndarray, r: np.ndarray, t: np.ndarray, count: list[int],
+               s0: list[float], r_end0: list[float]) -> list[float]:
+    """Per edge ``e``, the mean of the residuals ``r[e]`` along ``path[e]`` (its first
+    ``count[e]`` vertices, (E, L, 2); ``r``, ``t`` (E, L)) from the fractional index
+    ``s0[e]`` to its last vertex (the spot now), by arc length, less the ramp in time
+    that takes the residual at ``s0`` to ``r_end0[e]`` (the residual of the spot now
+    there) and the last one to itself (the camera's heave toward the bed since). All
+    edges' vertices at once; each sum over its own vertices, as one edge's alone."""
+    heads, starts, ends, rates = [], [], [], []
+    for e, (n, s) in enumerate(zip(count, s0, strict=True)):
+        k = min(int(s), n - 2)
+        f = s - k
+        (x0, y0), (x1, y1) = path[e, k].tolist(), path[e, k + 1].tolist()
+        r_k, r_k1 = r[e, k:k + 2].tolist()
+        t_k, t_k1 = t[e, k:k + 2].tolist()
+        r0, t0 = (1.0 - f) * r_k + f * r_k1, (1.0 - f) * t_k + f * t_k1
+        heads.append(((x0 + f * (x1 - x0), y0 + f * (y1 - y0)), r0, t0))
+        starts.append(k)
+        ends.append(float(t[e, n - 1]))
+        span = ends[-1] - t0
+        rates.append((r0 - r_end0[e]) / span if span > 0.0 else 0.0)
+    at = np.arange(len(path)), starts
+    path[at], r[at], t[at] = zip(*heads, strict=True)  # the edge's first vertex: s0's
+    seg = np.hypot(path[:, 1:, 0] - path[:, :-1, 0], path[:, 1:, 1] - path[:, :-1, 1])
+    r = r - np.array(rates)[:, None] * (np.array(ends)[:, None] - t)
+    area = seg * 0.5 * (r[:, 1:] + r[:, :-1])
+    means = []
+    for e, (n, k) in enumerate(zip(count, starts, strict=True)):
+        length = float(seg[e, k:n - 1].sum())
+        span = ends[e] - heads[e][2]
+        means.append(float(area[e, k:n - 1].sum() / length)
+                     if span > 0.0 and length > 0.0 else 0.0)
+    return means
 
 
 class SweptFootprint:
     """The shift of the laser plane to the footprint's mean bed (module docstring).
+
+    The frames kept are rows of one array (``t``, the heave's weight to the frame
+    before, the hits' world ``xy`` and depths ``z``), frame ``k`` with serial ``first +
+    k``; the ties rows of another, each with its terms of the normal equations.
 
     Parameters
     ----------
@@ -104,14 +117,15 @@ class SweptFootprint:
         self.reset()
 
     def reset(self) -> None:
-        self._history: deque[Sweep] = deque()
-        self._serial = 0
+        self._frames = np.zeros((0, 0))  # per frame kept: t, w, xy (2n), z (n)
+        self._ties = np.zeros((0, 20))  # per tie: serials a, b, b + 1; terms; row; dz; d
+        self._e = np.zeros(0)  # the registration's correction per frame kept, m
+        self._solved = True  # _e is the registration of the frames and ties kept
+        self._first = 0  # the first frame kept's serial
         self._pos: np.ndarray | None = None  # the camera's odometry position (world, m)
         self._down = 0.0  # ... and how far it has heaved down, m
         self._t: float | None = None
         self._R = np.eye(2)  # the current level frame to the world's horizontal
-        self._registered = False  # a tie has registered the hits' heave
-        self.tie_rms = 0.0  # the close ties' rms residual after the registration, m
         self._plane = (0.0, 0.0, 0.0)  # the last frame's laser plane (level frame)
         self.edges = 0  # edges used on the last frame
 
@@ -135,99 +149,159 @@ class SweptFootprint:
             dt = t - self._t
             self._pos = self._pos + dt * velocity[:2]
             self._down += dt * float(velocity[2])
-        self._t = t
-        while self._history and t - self._history[0].t > self.window_s:
-            self._history.popleft()
+        t_last, self._t = self._t, t
         cy, sy = math.cos(yaw), math.sin(yaw)
         R = self._R = np.array(((cy, -sy), (sy, cy)))
-        now = Sweep(self._serial, t, self._pos + hits[:, :2] @ R.T, hits[:, 2] + self._down,
-                    [])
-        self._serial += 1
-        self._history.append(now)
-        c, gx, gy = self._plane = plane
-
-        def residual(xy: np.ndarray, z: np.ndarray) -> np.ndarray:
-            local = (xy - self._pos) @ R  # the current level frame
-            return z - self._down - (c + gx * local[:, 0] + gy * local[:, 1])
-
-        seen = np.isfinite(now.z)
-        edges = []
-        for j in np.flatnonzero(seen):
-            track = [s for s in self._history if math.isfinite(s.z[j])]
-            if len(track) < 2:
-                continue
-            path = np.array([s.xy[j] for s in track])
-            best = None
-            for i in np.flatnonzero(seen):
-                if i == j:
-                    continue
-                d, s0 = polyline_nearest(path[:-1], now.xy[i]) if len(path) > 2 else \
-                    (float(np.hypot(*(path[0] - now.xy[i]))), 0.0)
-                if d >= self.match_m:
-                    continue
-                k = min(int(s0), len(track) - 2)
-                f = s0 - k
-                depth = (1 - f) * track[k].z[j] + f * track[k + 1].z[j]
-                now.ties.append((int(i), track[k].serial, f, float(depth), d))
-                if best is None or d < best[0]:
-                    best = (d, s0, i)
-            if best is not None:
-                edges.append((j, track, path, best))
-        self._register()
-        r_now = residual(now.xy, now.z)
-        shifts = []
-        for j, track, path, (_, s0, i) in edges:
-            z = np.array([s.z[j] + s.e for s in track])
-            ts = np.array([s.t for s in track])
-            shifts.append(edge_mean(path, residual(path, z), ts, s0, float(r_now[i]))[0])
+        n = len(hits)
+        xy_now, z_now = self._pos + hits[:, :2] @ R.T, hits[:, 2] + self._down
+        self._add_frame(t, t_last, xy_now, z_now)
+        frames = self._frames
+        xy = frames[:, 2:2 + 2 * n].reshape(-1, n, 2)
+        z = frames[:, 2 + 2 * n:]
+        self._plane = plane
+        edges = self._tie(xy, z, xy_now, z_now) if len(frames) > 1 else []
+        if not edges:  # no shift: the registration waits for depth_at
+            return 0.0
+        shifts = self._edge_shifts(edges, xy, z, self._residual(xy_now, z_now))
         self.edges = len(shifts)
-        shift = float(np.mean(shifts)) if shifts else 0.0
-        return shift if abs(shift) > max(SHIFT_FLOOR_M, SHIFT_TIE_K * self.tie_rms) else 0.0
+        shift = float(np.mean(shifts))
+        return shift if abs(shift) > SHIFT_FLOOR_M and abs(shift) > SHIFT_TIE_K * self.tie_rms \
+            else 0.0
 
-    def _register(self) -> None:
-        """The hits' heave registered by least squares: per frame a correction ``e`` to
-        the odometry's heave (now 0), its changes from frame to frame of the odometry's
-        noise (``HEAVE_SIGMA_MPS`` dt), and every tie (a spot's hit where another spot's
-        track passed earlier: the same bed point, seen from two heights) equal at both
-        ends, to ``TIE_SIGMA_M`` plus a tenth of the miss distance. The ties closer than
-        ``TIE_CLOSE_M`` left with an rms residual (``tie_rms``) measure the spots' noise:
-        a shift below ``SHIFT_TIE_K`` times it is not taken for relief."""
-        frames = list(self._history)
-        m = len(frames)
-        index = {s.serial: k for k, s in enumerate(frames)}
-        N = np.zeros((m, m))
-        r = np.zeros(m)
-        for k in range(1, m):
-            w = 1.0 / (HEAVE_SIGMA_MPS * (frames[k].t - frames[k - 1].t)) ** 2
-            N[k, k] += w
-            N[k - 1, k - 1] += w
-            N[k, k - 1] -= w
-            N[k - 1, k] -= w
-        ties, rows, values = 0, [], []
-        for a, s in enumerate(frames):
-            for i, serial, f, depth, d in s.ties:
-                b = index.get(serial)
-                if b is None or b + 1 >= m:
-                    continue
-                row = np.zeros(m)
-                row[a] += 1.0
-                row[b] -= 1.0 - f
-                row[b + 1] -= f
-                w = 1.0 / (TIE_SIGMA_M + 0.1 * d) ** 2
-                N += w * np.outer(row, row)
-                r += w * (depth - s.z[i]) * row
-                ties += 1
-                if d < TIE_CLOSE_M:
-                    rows.append(row)
-                    values.append(depth - s.z[i])
-        self._registered = ties > 0
-        e = np.zeros(m)
-        if ties and m > 1:
-            e[:-1] = np.linalg.solve(N[:-1, :-1] + 1e-12 * np.eye(m - 1), r[:-1])
-        for s, ek in zip(frames, e.tolist(), strict=True):
-            s.e = ek
-        self.tie_rms = float(np.sqrt(np.mean((np.array(rows) @ e - values) ** 2))) \
-            if rows else 0.0
+    def _residual(self, xy: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Depths ``z`` at world points ``xy`` (..., L, 2) less the laser plane's there,
+        now (m; the points' level-frame offsets by one product per L points)."""
+        c, gx, gy = self._plane
+        local = (xy - self._pos) @ self._R  # the current level frame
+        return z - self._down - (c + gx * local[..., 0] + gy * local[..., 1])
+
+    def _edge_shifts(self, edges: list[tuple[int, list[int] | None, float, int]],
+                     xy: np.ndarray, z: np.ndarray, r_now: np.ndarray) -> list[float]:
+        """Each edge's mean bed beyond the plane (:func:`edge_means`): its track's hits
+        registered (:meth:`_registration`), their residuals to the plane now, the ramp
+        to ``r_now`` (the residuals of the spots now) at the spot now nearest."""
+        e = self._registration()
+        js = np.array([j for j, *_ in edges])[:, None]
+        tracks = [track for _, track, *_ in edges]
+        if tracks[0] is None:  # every track every frame
+            idx = np.broadcast_to(np.arange(len(z)), (len(edges), len(z)))
+            count = [len(z)] * len(edges)
+        else:  # each track padded with its last frame
+            count = [len(track) for track in tracks]
+            idx = np.array([track + track[-1:] * (max(count) - len(track))
+                            for track in tracks])
+        path = xy[idx, js]
+        lengths = sorted(set(count))
+        if len(lengths) == 1:
+            r = self._residual(path, z[idx, js] + e[idx])
+        else:  # the plane's products per track length, as each track's alone
+            r = np.empty(path.shape[:2])
+            for n in lengths:
+                same = [k for k, c in enumerate(count) if c == n]
+                r[same, :n] = self._residual(path[same, :n], z[idx[same, :n], js[same]]
+                                             + e[idx[same, :n]])
+        return edge_means(path, r, self._frames[idx, 0], count,
+                          [s0 for *_, s0, _ in edges], r_now[[i for *_, i in edges]].tolist())
+
+    def _add_frame(self, t: float, t_last: float | None, xy: np.ndarray, z: np.ndarray
+                   ) -> None:
+        """Drop the frames older than the window (and the ties to them), append this
+        one's row with its heave weight to the frame before (:meth:`_registration`)."""
+        frames = self._frames
+        drop = 0
+        while drop < len(frames) and t - frames[drop, 0] > self.window_s:
+            drop += 1
+        w = 1.0 / (HEAVE_SIGMA_MPS * (t - t_last)) ** 2 if drop < len(frames) else 0.0
+        row = np.concatenate(((t, w), xy.ravel(), z))
+        self._frames = np.vstack((frames[drop:].reshape(-1, len(row)), row))
+        self._solved = False
+        if drop:
+            self._first += drop
+            self._ties = self._ties[self._ties[:, 1] >= self._first]
+
+    def _tie(self, xy: np.ndarray, z: np.ndarray, xy_now: np.ndarray, z_now: np.ndarray
+             ) -> list[tuple[int, list[int] | None, float, int]]:
+        """This frame's ties: where a spot's hit now lies within ``match_m`` of another
+        spot's earlier track, that track's depth there (interpolated between its hits)
+        against the hit's. Appends them to the ties, each with its terms of the normal
+        equations (:meth:`_registration`), and returns the edges: per spot whose track
+        passes a spot now, ``(j, its frames (None: every frame), s0, i)`` for the nearest
+        such spot ``i``, at the fractional index ``s0`` along the track."""
+        m, n = z.shape
+        seen = np.isfinite(z_now)
+        found = np.isfinite(z)
+        order = None  # every spot seen in every frame: each track is every frame
+        if found.all():
+            count, x, y, track_z = np.full(n, m), xy[..., 0], xy[..., 1], z
+        else:
+            order = np.argsort(~found, axis=0, kind="stable")  # each spot's track first
+            count = np.where(seen, found.sum(axis=0), 0)
+            spots = np.arange(n)
+            x, y, track_z = xy[order, spots, 0], xy[order, spots, 1], z[order, spots]
+        d, near, frac = tracks_nearest(x, y, count, xy_now[:, 0], xy_now[:, 1])
+        tie = (d < self.match_m) & seen & ~np.eye(n, dtype=bool)
+        if not tie.any():
+            return []
+        counts, a = count.tolist(), self._first + m - 1
+        rows, best = [], {}
+        for j, i in np.argwhere(tie).tolist():
+            dist, k = float(d[j, i]), int(near[j, i])
+            s0 = k + float(frac[k, j, i])
+            k = min(int(s0), counts[j] - 2)
+            f = s0 - k
+            depth = (1 - f) * track_z[k, j] + f * track_z[k + 1, j]
+            b = self._first + (k if order is None else int(order[k, j]))
+            w = 1.0 / (TIE_SIGMA_M + 0.1 * dist) ** 2  # each row as the dense sum's:
+            row = (1.0, 0.0 - (1.0 - f), 0.0 - f)  # +1 at a, -(1 - f) at b, -f at b + 1
+            dz = depth - z_now[i]
+            rows.append((a, b, b + 1, *(w * (u * v) for u in row for v in row),
+                         *(w * dz * u for u in row), *row, dz, dist))
+            if j not in best or dist < best[j][0]:
+                best[j] = (dist, s0, i)
+        self._ties = np.vstack((self._ties, rows))
+        return [(j, None if order is None else order[:counts[j], j].tolist(), s0, i)
+                for j, (_, s0, i) in best.items()]
+
+    def _registration(self) -> np.ndarray:
+        """The hits' heave registered by least squares (computed once per frame, when
+        asked): per frame a correction ``e`` to the odometry's heave (now 0), its changes
+        from frame to frame of the odometry's noise (``HEAVE_SIGMA_MPS`` dt), and every
+        tie (a spot's hit where another spot's track passed earlier: the same bed point,
+        seen from two heights) equal at both ends, to ``TIE_SIGMA_M`` plus a tenth of
+        the miss distance. The normal equations are summed by one ``np.bincount`` of the
+        terms kept with the frames and the ties, in the order of the dense sum of outer
+        products it replaces."""
+        if self._solved:
+            return self._e
+        ties, m = self._ties, len(self._frames)
+        self._solved, self._e = True, np.zeros(m)
+        if len(ties):
+            cols = ties[:, :3].astype(np.intp) - self._first
+            heave, regular, epsilon = heave_places(m)
+            places = np.concatenate((heave, (cols[:, :, None] * m + cols[:, None, :]).ravel(),
+                                     regular))
+            terms = np.concatenate(((self._frames[1:, 1, None] * HEAVE_SIGNS).ravel(),
+                                    ties[:, 3:12].ravel(), epsilon))
+            N = np.bincount(places, terms, m * m).reshape(m, m)
+            r = np.bincount(cols.ravel(), ties[:, 12:15].ravel(), m)
+            self._e[:-1] = np.linalg.solve(N[:-1, :-1], r[:-1])
+        return self._e
+
+    @property
+    def tie_rms(self) -> float:
+        """The close ties' (within ``TIE_CLOSE_M``) rms residual after the registration,
+        m, 0 without any: they measure the spots' noise, and a shift below
+        ``SHIFT_TIE_K`` times it is not taken for relief. Computed when asked (only a
+        shift above ``SHIFT_FLOOR_M`` needs it)."""
+        close = self._ties[self._ties[:, 19] < TIE_CLOSE_M]
+        if not len(close):
+            return 0.0
+        e = self._registration()
+        m, rows = len(e), len(close)
+        cols = close[:, :3].astype(np.intp) - self._first
+        A = np.bincount((np.arange(rows)[:, None] * m + cols).ravel(), close[:, 15:18].ravel(),
+                        rows * m).reshape(rows, m)  # the rows as the dense ones were built
+        return float(np.sqrt(np.mean((A @ e - close[:, 18]) ** 2)))
 
     def depth_at(self, xy: np.ndarray, radius: float) -> np.ndarray:
         """The bed's depth below the camera now (m) at level-frame horizontal points
@@ -235,18 +309,19 @@ class SweptFootprint:
         swept within ``radius`` (less the heave since); NaN where none, or before an edge
         has measured the heave's ramp."""
         out = np.full(len(xy), np.nan)
-        if not self._registered or self._pos is None:
+        if not len(self._ties) or self._pos is None:
             return out
-        pts = np.vstack([s.xy for s in self._history])
-        z = np.concatenate([s.z + s.e for s in self._history])
+        frames = self._frames
+        n = (frames.shape[1] - 2) // 3
+        pts = frames[:, 2:2 + 2 * n].reshape(-1, 2)
+        z = (frames[:, 2 + 2 * n:] + self._registration()[:, None]).ravel()
         keep = np.isfinite(z)
-        pts, z = pts[keep], z[keep]
-        if not len(z):
-            return out
+        if not keep.all():
+            pts, z = pts[keep], z[keep]
         world = self._pos + xy @ self._R.T
-        d2 = ((world[:, None, :] - pts[None, :, :]) ** 2).sum(axis=2)
+        d2 = (world[:, 0, None] - pts[:, 0]) ** 2 + (world[:, 1, None] - pts[:, 1]) ** 2
         k = d2.argmin(axis=1)
-        near = d2[np.arange(len(xy)), k] < radius * radius
+        near = d2.min(axis=1) < radius * radius
         c, gx, gy = self._plane
         hit = (pts[k[near]] - self._pos) @ self._R  # the current level frame
         r = z[k[near]] - self._down - (c + gx * hit[:, 0] + gy * hit[:, 1])
