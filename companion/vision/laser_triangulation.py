@@ -561,16 +561,18 @@ class LaserAltimeter:
                             spots[k], xy[k] = cands[near[c]], cxy[near[c]]
         return spots, xy
 
-    def _reject_outliers(self, idx: list[int], depth: list[float]) -> list[int]:
+    def _reject_outliers(self, idx: list[int], depth: list[float], spots3: np.ndarray
+                         ) -> list[int]:
         """Drop spots whose depth disagrees with the median (a glint, a fish, an edge):
-        their depth less the last frame's plane's there, when there is one (a sloping
-        bed spreads the spots' depths; issue 32), else their depth."""
+        their depth less the last frame's plane's there (``spots3``: every spot's 3-D
+        point), when there is one (a sloping bed spreads the spots' depths; issue 32),
+        else their depth."""
         p = self.params
         if len(idx) < 3:
             return idx
         med = few_median([depth[j] for j in idx])
         bound = p.depth_outlier_rel * med + p.depth_outlier_abs_m
-        res = self._prior_residuals(self._spot_points(idx, depth)) \
+        res = self._prior_residuals(spots3[idx]) \
             if self._prior is not None else [depth[j] for j in idx]
         mid = few_median(res)
         return [j for j, r in zip(idx, res, strict=True) if abs(r - mid) <= bound]
@@ -590,8 +592,10 @@ class LaserAltimeter:
         p = self.params
         spots, xy = self._detect(image_bgr)
         spots_px = tuple((s[0], s[1]) if s is not None else (np.nan, np.nan) for s in spots)
-        depth = ray_depth(xy, self.origins, self.slopes).tolist()  # NaN where no spot
-        idx = self._reject_outliers([j for j, z in enumerate(depth) if z > 0], depth)
+        ray = ray_depth(xy, self.origins, self.slopes)  # NaN where no spot
+        depth = ray.tolist()
+        spots3 = spot_points(ray, self.origins, self.slopes)  # every spot's, once a frame
+        idx = self._reject_outliers([j for j, z in enumerate(depth) if z > 0], depth, spots3)
         if not idx:
             self._last = [None] * self.n_lasers
             self._prior = None
@@ -601,14 +605,14 @@ class LaserAltimeter:
 
         down = self._down_cam(attitude)
         rms, area_z = 0.0, float("nan")
-        points = self._spot_points(idx, depth)
+        points = spots3[idx]
         relief = -1  # a spot left out as lying on relief, still tracked
         if len(idx) >= 3:
             plane, rms = fit_plane(points)
             if len(idx) == 4 and rms > p.plane_residual_m:
                 relief = self._odd_spot(idx, points, depth)
                 idx.remove(relief)
-                points = self._spot_points(idx, depth)
+                points = spots3[idx]
                 plane, rms = fit_plane(points)
             area_z = area_law_depth(xy[idx], self.origins[idx], self.slopes[idx],
                                     self.camera.params.fx, self.camera.params.fy)
@@ -642,8 +646,8 @@ class LaserAltimeter:
             # the spots left out of the fit (relief, or a boulder beyond the outlier
             # bound) are the bed too, within RELIEF_MAX_M of the plane
             swept = [j for j in range(self.n_lasers) if j in idx or j == relief
-                     or self._near_plane(plane, j, depth[j])]
-            self.footprint_shift_m = self._footprint_shift(plane, swept, depth, attitude, t,
+                     or self._near_plane(plane, spots3[j], depth[j])]
+            self.footprint_shift_m = self._footprint_shift(plane, swept, spots3, attitude, t,
                                                            velocity)
             if self.footprint_shift_m != 0.0:
                 self._relief_t = t
@@ -696,24 +700,25 @@ class LaserAltimeter:
         c = sum(z - a * x - b * y for x, y, z in pts) / len(pts)
         return np.array((a, b, c))
 
-    def _near_plane(self, plane: np.ndarray, j: int, depth: float) -> bool:
-        """Whether spot ``j`` at ``depth`` lies within ``RELIEF_MAX_M`` of ``plane``."""
+    def _near_plane(self, plane: np.ndarray, point: np.ndarray, depth: float) -> bool:
+        """Whether a spot's ``point`` (at ``depth``) lies within ``RELIEF_MAX_M`` of
+        ``plane``."""
         if not depth > 0:
             return False
-        (x, y, z), = self._spot_points([j], [depth] * self.n_lasers).tolist()
+        x, y, z = point.tolist()
         a, b, c = plane.tolist()
         return abs(z - a * x - b * y - c) <= RELIEF_MAX_M
 
-    def _footprint_shift(self, plane: np.ndarray, idx: list[int], depth: list[float],
+    def _footprint_shift(self, plane: np.ndarray, idx: list[int], spots3: np.ndarray,
                          attitude: Attitude, t: float,
                          velocity: tuple[float, float, float] | None) -> float:
         """How far the footprint's swept mean bed lies below ``plane`` (camera frame)
-        along the vertical (:class:`SweptFootprint`, fed the spots ``idx`` in the level
-        frame)."""
+        along the vertical (:class:`SweptFootprint`, fed the spots ``idx`` of ``spots3``,
+        every spot's camera-frame point, in the level frame)."""
         R_lc = self._R_level_cam = rotation_rpy(attitude.roll, attitude.pitch, 0.0) \
             @ self.camera.R_body_cam
         hits = np.full((self.n_lasers, 3), np.nan)
-        hits[idx] = self._spot_points(idx, depth) @ R_lc.T
+        hits[idx] = spots3[idx] @ R_lc.T
         a, b, c = plane.tolist()
         n = R_lc @ np.array((-a, -b, 1.0))  # the plane n . p = c in the level frame
         level = (c / n[2], -n[0] / n[2], -n[1] / n[2])
@@ -733,11 +738,6 @@ class LaserAltimeter:
         rays = np.column_stack((xy, np.ones(len(xy)))) @ R.T  # level frame, camera z = 1
         level = self.footprint.depth_at(rays[:, :2] * depth[:, None], SWEPT_RADIUS_M)
         return level / rays[:, 2]
-
-    def _spot_points(self, idx: list[int], depth: list[float]) -> np.ndarray:
-        """:func:`spot_points` of the spots ``idx``."""
-        return spot_points(np.array([depth[j] for j in idx]), self.origins[idx],
-                           self.slopes[idx])
 
     def _down_cam(self, attitude: Attitude | None) -> np.ndarray:
         """Unit vector of the vertical (down) in the camera frame."""

@@ -17,27 +17,54 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 HEAVE_SIGMA_MPS = 0.02  # the odometry's heave (the tokens' w) is good to this, m/s
-HEAVE_SIGNS = np.array((1.0, 1.0, -1.0, -1.0))  # a heave term's signs at heave_places
 TIE_CLOSE_M = 0.02  # ties this close measure the spots' own noise (not the bed's relief)
 TIE_SIGMA_M = 0.0015  # two spots' hits on one bed point agree to this, m
 SHIFT_FLOOR_M = 0.003  # a flat bed's shifts stay below this (the spots' noise, the heave's)
 SHIFT_TIE_K = 2.0  # ... and below this many times the close ties' rms (compressed video)
 
 
-def tracks_nearest(x: np.ndarray, y: np.ndarray, count: np.ndarray, px: np.ndarray,
-                   py: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Distance from each point ``(px, py)`` (n,) to each spot's earlier track, all at
-    once: ``x``, ``y`` (m, n) hold spot ``j``'s ``count[j]`` hits first (the last one,
-    now, left out; a track of one earlier hit is that point). Returns the distances
-    (n_track, n_point), inf where a track has no earlier hit, the nearest segment ``k``
-    and the fraction ``f`` (segment, track, point) along each segment: the nearest point
-    lies at the fractional vertex index ``k + f[k]``."""
+@dataclass(frozen=True)
+class Tracks:
+    """Every spot's hits in the frames kept, (m, n) per spot column: spot ``j``'s
+    ``count[j]`` hits first, in time order (its last one now when seen now); ``order``
+    the frames they come from (None: every spot in every frame, the frames' own order)."""
+
+    order: np.ndarray | None
+    count: list[int]
+    xy: np.ndarray  # (m, n, 2) world, m
+    z: np.ndarray  # depths below the camera's start, m
+    t: np.ndarray  # s
+
+
+def tracks_of(frames: np.ndarray, n: int) -> Tracks:
+    """:class:`Tracks` of the frames' rows (:class:`SweptFootprint`); a spot not seen
+    now has none."""
+    xy, z = frames[:, 5:5 + 2 * n].reshape(-1, n, 2), frames[:, 5 + 2 * n:]
+    found = np.isfinite(z)
+    m = len(z)
+    if found.all():
+        return Tracks(None, [m] * n, xy, z, np.repeat(frames[:, :1], n, axis=1))
+    order = np.argsort(~found, axis=0, kind="stable")
+    spots = np.arange(n)
+    return Tracks(order, np.where(found[-1], found.sum(axis=0), 0).tolist(), xy[order, spots],
+                  z[order, spots], frames[order, 0])
+
+
+def tracks_nearest(tracks: Tracks, px: np.ndarray, py: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distance from each point ``(px, py)`` (n,) to each spot's track before now, all
+    at once (a track of one earlier hit is that point). Returns the distances (n_track,
+    n_point), inf where a track has no earlier hit, the nearest segment ``k`` and the
+    fraction ``f`` (segment, track, point) along each segment: the nearest point lies
+    at the fractional vertex index ``k + f[k]``."""
+    x, y, count = tracks.xy[..., 0], tracks.xy[..., 1], np.array(tracks.count)
     m = len(x)
-    whole = m > 2 and bool((count == m).all())  # every track every frame: no mask
+    whole = m > 2 and tracks.order is None  # every track every frame: no mask
     s = m - 2 if whole else m - 1  # segments searched
     x0, y0 = x[:s, :, None], y[:s, :, None]
     ax, ay = x[1:s + 1, :, None] - x0, y[1:s + 1, :, None] - y0
@@ -60,45 +87,48 @@ def heave_places(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                             ).ravel(), np.arange(m - 1) * (m + 1), np.full(m - 1, 1e-12))
 
 
-def edge_means(path: np.ndarray, r: np.ndarray, t: np.ndarray, count: list[int],
-               s0: list[float], r_end0: list[float]) -> list[float]:
-    """Per edge ``e``, the mean of the residuals ``r[e]`` along ``path[e]`` (its first
-    ``count[e]`` vertices, (E, L, 2); ``r``, ``t`` (E, L)) from the fractional index
-    ``s0[e]`` to its last vertex (the spot now), by arc length, less the ramp in time
-    that takes the residual at ``s0`` to ``r_end0[e]`` (the residual of the spot now
-    there) and the last one to itself (the camera's heave toward the bed since). All
-    edges' vertices at once; each sum over its own vertices, as one edge's alone."""
-    heads, starts, ends, rates = [], [], [], []
-    for e, (n, s) in enumerate(zip(count, s0, strict=True)):
-        k = min(int(s), n - 2)
+def edge_means(tracks: Tracks, r: np.ndarray, edges: list[tuple[int, float, int]]
+               ) -> list[float]:
+    """Per edge ``(j, s0, i)``, the mean of the residuals ``r[:, j]`` ((m, n), as the
+    tracks) along spot ``j``'s track from the fractional index ``s0`` to its last vertex
+    (the spot now), by arc length, less the ramp in time that takes the residual at
+    ``s0`` to spot ``i``'s now and the last one to itself (the camera's heave toward the
+    bed since). All edges' vertices at once; each sum over its own vertices, as one
+    edge's alone."""
+    x, y, t, count = tracks.xy[..., 0], tracks.xy[..., 1], tracks.t, tracks.count
+    js, starts, firsts, ends, rates, seg0 = [], [], [], [], [], []
+    for j, s, i in edges:
+        k = min(int(s), count[j] - 2)
         f = s - k
-        (x0, y0), (x1, y1) = path[e, k].tolist(), path[e, k + 1].tolist()
-        r_k, r_k1 = r[e, k:k + 2].tolist()
-        t_k, t_k1 = t[e, k:k + 2].tolist()
-        r0, t0 = (1.0 - f) * r_k + f * r_k1, (1.0 - f) * t_k + f * t_k1
-        heads.append(((x0 + f * (x1 - x0), y0 + f * (y1 - y0)), r0, t0))
+        x1, y1 = x[k + 1, j], y[k + 1, j]
+        r0 = (1.0 - f) * r[k, j] + f * r[k + 1, j]
+        t0 = (1.0 - f) * t[k, j] + f * t[k + 1, j]
+        end = t[count[j] - 1, j]
+        js.append(j)
         starts.append(k)
-        ends.append(float(t[e, n - 1]))
-        span = ends[-1] - t0
-        rates.append((r0 - r_end0[e]) / span if span > 0.0 else 0.0)
-    at = np.arange(len(path)), starts
-    path[at], r[at], t[at] = zip(*heads, strict=True)  # the edge's first vertex: s0's
-    seg = np.hypot(path[:, 1:, 0] - path[:, :-1, 0], path[:, 1:, 1] - path[:, :-1, 1])
-    r = r - np.array(rates)[:, None] * (np.array(ends)[:, None] - t)
-    area = seg * 0.5 * (r[:, 1:] + r[:, :-1])
+        firsts.append((r0, t0))
+        ends.append(end)
+        rates.append((r0 - r[count[i] - 1, i]) / (end - t0) if end - t0 > 0.0 else 0.0)
+        seg0.append((x1 - (x[k, j] + f * (x1 - x[k, j])), y1 - (y[k, j] + f * (y1 - y[k, j]))))
+    at = np.arange(len(js)), starts
+    seg = np.hypot(x[1:] - x[:-1], y[1:] - y[:-1]).T[js]
+    seg[at] = np.hypot(*np.array(seg0).T)  # from s0's point
+    rs, ts = r.T[js], t.T[js]
+    rs[at], ts[at] = zip(*firsts, strict=True)
+    rs = rs - np.array(rates)[:, None] * (np.array(ends)[:, None] - ts)
+    area = seg * 0.5 * (rs[:, 1:] + rs[:, :-1])
     means = []
-    for e, (n, k) in enumerate(zip(count, starts, strict=True)):
-        length = float(seg[e, k:n - 1].sum())
-        span = ends[e] - heads[e][2]
-        means.append(float(area[e, k:n - 1].sum() / length)
-                     if span > 0.0 and length > 0.0 else 0.0)
+    for e, (j, k) in enumerate(zip(js, starts, strict=True)):
+        length = float(seg[e, k:count[j] - 1].sum())
+        means.append(float(area[e, k:count[j] - 1].sum() / length)
+                     if ends[e] - firsts[e][1] > 0.0 and length > 0.0 else 0.0)
     return means
 
 
 class SweptFootprint:
     """The shift of the laser plane to the footprint's mean bed (module docstring).
 
-    The frames kept are rows of one array (``t``, the heave's weight to the frame
+    The frames kept are rows of one array (``t``, the heave's terms to the frame
     before, the hits' world ``xy`` and depths ``z``), frame ``k`` with serial ``first +
     k``; the ties rows of another, each with its terms of the normal equations.
 
@@ -117,7 +147,7 @@ class SweptFootprint:
         self.reset()
 
     def reset(self) -> None:
-        self._frames = np.zeros((0, 0))  # per frame kept: t, w, xy (2n), z (n)
+        self._frames = np.zeros((0, 0))  # per frame kept: t, heave terms (4), xy (2n), z (n)
         self._ties = np.zeros((0, 20))  # per tie: serials a, b, b + 1; terms; row; dz; d
         self._e = np.zeros(0)  # the registration's correction per frame kept, m
         self._solved = True  # _e is the registration of the frames and ties kept
@@ -152,104 +182,69 @@ class SweptFootprint:
         t_last, self._t = self._t, t
         cy, sy = math.cos(yaw), math.sin(yaw)
         R = self._R = np.array(((cy, -sy), (sy, cy)))
-        n = len(hits)
         xy_now, z_now = self._pos + hits[:, :2] @ R.T, hits[:, 2] + self._down
         self._add_frame(t, t_last, xy_now, z_now)
-        frames = self._frames
-        xy = frames[:, 2:2 + 2 * n].reshape(-1, n, 2)
-        z = frames[:, 2 + 2 * n:]
         self._plane = plane
-        edges = self._tie(xy, z, xy_now, z_now) if len(frames) > 1 else []
+        if len(self._frames) < 2:
+            return 0.0
+        tracks = tracks_of(self._frames, len(hits))
+        edges = self._tie(tracks, xy_now, z_now)
         if not edges:  # no shift: the registration waits for depth_at
             return 0.0
-        shifts = self._edge_shifts(edges, xy, z, self._residual(xy_now, z_now))
+        e = self._registration()
+        r = self._residual(tracks.xy, tracks.z + (e[:, None] if tracks.order is None
+                                                  else e[tracks.order]))
+        shifts = edge_means(tracks, r, edges)
         self.edges = len(shifts)
         shift = float(np.mean(shifts))
         return shift if abs(shift) > SHIFT_FLOOR_M and abs(shift) > SHIFT_TIE_K * self.tie_rms \
             else 0.0
 
     def _residual(self, xy: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Depths ``z`` at world points ``xy`` (..., L, 2) less the laser plane's there,
-        now (m; the points' level-frame offsets by one product per L points)."""
+        """Depths ``z`` at world points ``xy`` (..., 2) less the laser plane's there, now
+        (m; the points' level-frame offsets by one matrix product)."""
         c, gx, gy = self._plane
         local = (xy - self._pos) @ self._R  # the current level frame
         return z - self._down - (c + gx * local[..., 0] + gy * local[..., 1])
 
-    def _edge_shifts(self, edges: list[tuple[int, list[int] | None, float, int]],
-                     xy: np.ndarray, z: np.ndarray, r_now: np.ndarray) -> list[float]:
-        """Each edge's mean bed beyond the plane (:func:`edge_means`): its track's hits
-        registered (:meth:`_registration`), their residuals to the plane now, the ramp
-        to ``r_now`` (the residuals of the spots now) at the spot now nearest."""
-        e = self._registration()
-        js = np.array([j for j, *_ in edges])[:, None]
-        tracks = [track for _, track, *_ in edges]
-        if tracks[0] is None:  # every track every frame
-            idx = np.broadcast_to(np.arange(len(z)), (len(edges), len(z)))
-            count = [len(z)] * len(edges)
-        else:  # each track padded with its last frame
-            count = [len(track) for track in tracks]
-            idx = np.array([track + track[-1:] * (max(count) - len(track))
-                            for track in tracks])
-        path = xy[idx, js]
-        lengths = sorted(set(count))
-        if len(lengths) == 1:
-            r = self._residual(path, z[idx, js] + e[idx])
-        else:  # the plane's products per track length, as each track's alone
-            r = np.empty(path.shape[:2])
-            for n in lengths:
-                same = [k for k, c in enumerate(count) if c == n]
-                r[same, :n] = self._residual(path[same, :n], z[idx[same, :n], js[same]]
-                                             + e[idx[same, :n]])
-        return edge_means(path, r, self._frames[idx, 0], count,
-                          [s0 for *_, s0, _ in edges], r_now[[i for *_, i in edges]].tolist())
-
     def _add_frame(self, t: float, t_last: float | None, xy: np.ndarray, z: np.ndarray
                    ) -> None:
         """Drop the frames older than the window (and the ties to them), append this
-        one's row with its heave weight to the frame before (:meth:`_registration`)."""
+        one's row with its heave terms to the frame before (:meth:`_registration`)."""
         frames = self._frames
         drop = 0
         while drop < len(frames) and t - frames[drop, 0] > self.window_s:
             drop += 1
         w = 1.0 / (HEAVE_SIGMA_MPS * (t - t_last)) ** 2 if drop < len(frames) else 0.0
-        row = np.concatenate(((t, w), xy.ravel(), z))
-        self._frames = np.vstack((frames[drop:].reshape(-1, len(row)), row))
+        row = np.concatenate(((t, w, w, -w, -w), xy.ravel(), z))
+        self._frames = np.concatenate((frames[drop:].reshape(-1, len(row)), row[None]))
         self._solved = False
         if drop:
             self._first += drop
             self._ties = self._ties[self._ties[:, 1] >= self._first]
 
-    def _tie(self, xy: np.ndarray, z: np.ndarray, xy_now: np.ndarray, z_now: np.ndarray
-             ) -> list[tuple[int, list[int] | None, float, int]]:
+    def _tie(self, tracks: Tracks, xy_now: np.ndarray, z_now: np.ndarray
+             ) -> list[tuple[int, float, int]]:
         """This frame's ties: where a spot's hit now lies within ``match_m`` of another
         spot's earlier track, that track's depth there (interpolated between its hits)
         against the hit's. Appends them to the ties, each with its terms of the normal
         equations (:meth:`_registration`), and returns the edges: per spot whose track
-        passes a spot now, ``(j, its frames (None: every frame), s0, i)`` for the nearest
-        such spot ``i``, at the fractional index ``s0`` along the track."""
-        m, n = z.shape
-        seen = np.isfinite(z_now)
-        found = np.isfinite(z)
-        order = None  # every spot seen in every frame: each track is every frame
-        if found.all():
-            count, x, y, track_z = np.full(n, m), xy[..., 0], xy[..., 1], z
-        else:
-            order = np.argsort(~found, axis=0, kind="stable")  # each spot's track first
-            count = np.where(seen, found.sum(axis=0), 0)
-            spots = np.arange(n)
-            x, y, track_z = xy[order, spots, 0], xy[order, spots, 1], z[order, spots]
-        d, near, frac = tracks_nearest(x, y, count, xy_now[:, 0], xy_now[:, 1])
-        tie = (d < self.match_m) & seen & ~np.eye(n, dtype=bool)
+        passes a spot now, ``(j, s0, i)`` for the nearest such spot ``i``, at the
+        fractional index ``s0`` along the track."""
+        n = len(z_now)
+        d, near, frac = tracks_nearest(tracks, xy_now[:, 0], xy_now[:, 1])
+        tie = (d < self.match_m) & np.isfinite(z_now) & ~np.eye(n, dtype=bool)
         if not tie.any():
             return []
-        counts, a = count.tolist(), self._first + m - 1
+        count, order, z = tracks.count, tracks.order, tracks.z
+        a = self._first + len(z) - 1  # this frame's serial
         rows, best = [], {}
         for j, i in np.argwhere(tie).tolist():
             dist, k = float(d[j, i]), int(near[j, i])
             s0 = k + float(frac[k, j, i])
-            k = min(int(s0), counts[j] - 2)
+            k = min(int(s0), count[j] - 2)
             f = s0 - k
-            depth = (1 - f) * track_z[k, j] + f * track_z[k + 1, j]
+            depth = (1 - f) * z[k, j] + f * z[k + 1, j]
             b = self._first + (k if order is None else int(order[k, j]))
             w = 1.0 / (TIE_SIGMA_M + 0.1 * dist) ** 2  # each row as the dense sum's:
             row = (1.0, 0.0 - (1.0 - f), 0.0 - f)  # +1 at a, -(1 - f) at b, -f at b + 1
@@ -258,9 +253,8 @@ class SweptFootprint:
                          *(w * dz * u for u in row), *row, dz, dist))
             if j not in best or dist < best[j][0]:
                 best[j] = (dist, s0, i)
-        self._ties = np.vstack((self._ties, rows))
-        return [(j, None if order is None else order[:counts[j], j].tolist(), s0, i)
-                for j, (_, s0, i) in best.items()]
+        self._ties = np.concatenate((self._ties, rows))
+        return [(j, s0, i) for j, (_, s0, i) in best.items()]
 
     def _registration(self) -> np.ndarray:
         """The hits' heave registered by least squares (computed once per frame, when
@@ -280,13 +274,12 @@ class SweptFootprint:
             heave, regular, epsilon = heave_places(m)
             places = np.concatenate((heave, (cols[:, :, None] * m + cols[:, None, :]).ravel(),
                                      regular))
-            terms = np.concatenate(((self._frames[1:, 1, None] * HEAVE_SIGNS).ravel(),
-                                    ties[:, 3:12].ravel(), epsilon))
+            terms = np.concatenate((self._frames[1:, 1:5].ravel(), ties[:, 3:12].ravel(),
+                                    epsilon))
             N = np.bincount(places, terms, m * m).reshape(m, m)
             r = np.bincount(cols.ravel(), ties[:, 12:15].ravel(), m)
             self._e[:-1] = np.linalg.solve(N[:-1, :-1], r[:-1])
         return self._e
-
     @property
     def tie_rms(self) -> float:
         """The close ties' (within ``TIE_CLOSE_M``) rms residual after the registration,
@@ -312,9 +305,9 @@ class SweptFootprint:
         if not len(self._ties) or self._pos is None:
             return out
         frames = self._frames
-        n = (frames.shape[1] - 2) // 3
-        pts = frames[:, 2:2 + 2 * n].reshape(-1, 2)
-        z = (frames[:, 2 + 2 * n:] + self._registration()[:, None]).ravel()
+        n = (frames.shape[1] - 5) // 3
+        pts = frames[:, 5:5 + 2 * n].reshape(-1, 2)
+        z = (frames[:, 5 + 2 * n:] + self._registration()[:, None]).ravel()
         keep = np.isfinite(z)
         if not keep.all():
             pts, z = pts[keep], z[keep]
