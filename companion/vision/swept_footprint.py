@@ -62,19 +62,28 @@ def tracks_nearest(tracks: Tracks, px: np.ndarray, py: np.ndarray
     n_point), inf where a track has no earlier hit, the nearest segment ``k`` and the
     fraction ``f`` (segment, track, point) along each segment: the nearest point lies
     at the fractional vertex index ``k + f[k]``."""
-    x, y, count = tracks.xy[..., 0], tracks.xy[..., 1], np.array(tracks.count)
+    x, y = tracks.xy[..., 0], tracks.xy[..., 1]
     m = len(x)
     whole = m > 2 and tracks.order is None  # every track every frame: no mask
     s = m - 2 if whole else m - 1  # segments searched
     x0, y0 = x[:s, :, None], y[:s, :, None]
     ax, ay = x[1:s + 1, :, None] - x0, y[1:s + 1, :, None] - y0
     f = ((px - x0) * ax + (py - y0) * ay) / np.maximum(ax * ax + ay * ay, 1e-18)
-    f = np.minimum(np.maximum(f, 0.0), 1.0 if whole else
-                   np.where(count > 2, 1.0, 0.0)[:, None])  # a track of two: its first hit
+    if whole:
+        f = np.minimum(np.maximum(f, 0.0), 1.0)
+    else:  # a track of two: its first hit
+        count = np.array(tracks.count)
+        f = np.minimum(np.maximum(f, 0.0), np.where(count > 2, 1.0, 0.0)[:, None])
     d = np.hypot(x0 + f * ax - px, y0 + f * ay - py)
     if not whole:  # beyond each track's last segment
         d[np.arange(s)[:, None] > np.where(count >= 2, np.maximum(count - 3, 0), -1)] = np.inf
     return d.min(axis=0), d.argmin(axis=0), f
+
+
+@functools.cache
+def other_spots(n: int) -> np.ndarray:
+    """(n, n): True where the track's spot and the point's differ."""
+    return ~np.eye(n, dtype=bool)
 
 
 @functools.cache
@@ -233,7 +242,7 @@ class SweptFootprint:
         fractional index ``s0`` along the track."""
         n = len(z_now)
         d, near, frac = tracks_nearest(tracks, xy_now[:, 0], xy_now[:, 1])
-        tie = (d < self.match_m) & np.isfinite(z_now) & ~np.eye(n, dtype=bool)
+        tie = (d < self.match_m) & (np.isfinite(z_now) & other_spots(n))
         if not tie.any():
             return []
         count, order, z = tracks.count, tracks.order, tracks.z
@@ -249,8 +258,8 @@ class SweptFootprint:
             w = 1.0 / (TIE_SIGMA_M + 0.1 * dist) ** 2  # each row as the dense sum's:
             row = (1.0, 0.0 - (1.0 - f), 0.0 - f)  # +1 at a, -(1 - f) at b, -f at b + 1
             dz = depth - z_now[i]
-            rows.append((a, b, b + 1, *(w * (u * v) for u in row for v in row),
-                         *(w * dz * u for u in row), *row, dz, dist))
+            rows.append([a, b, b + 1, *[w * (u * v) for u in row for v in row],
+                         *[w * dz * u for u in row], *row, dz, dist])
             if j not in best or dist < best[j][0]:
                 best[j] = (dist, s0, i)
         self._ties = np.concatenate((self._ties, rows))
