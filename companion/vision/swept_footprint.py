@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -28,8 +28,7 @@ SHIFT_FLOOR_M = 0.003  # a flat bed's shifts stay below this (the spots' noise, 
 SHIFT_TIE_K = 2.0  # ... and below this many times the close ties' rms (compressed video)
 
 
-@dataclass(frozen=True)
-class Tracks:
+class Tracks(NamedTuple):
     """Every spot's hits in the frames kept, (m, n) per spot column: spot ``j``'s
     ``count[j]`` hits first, in time order (its last one now when seen now); ``order``
     the frames they come from (None: every spot in every frame, the frames' own order)."""
@@ -205,7 +204,7 @@ class SweptFootprint:
                                                   else e[tracks.order]))
         shifts = edge_means(tracks, r, edges)
         self.edges = len(shifts)
-        shift = float(np.mean(shifts))
+        shift = float(np.add.reduce(np.array(shifts)) / len(shifts))  # np.mean's, unwrapped
         return shift if abs(shift) > SHIFT_FLOOR_M and abs(shift) > SHIFT_TIE_K * self.tie_rms \
             else 0.0
 
@@ -289,6 +288,7 @@ class SweptFootprint:
             r = np.bincount(cols.ravel(), ties[:, 12:15].ravel(), m)
             self._e[:-1] = np.linalg.solve(N[:-1, :-1], r[:-1])
         return self._e
+
     @property
     def tie_rms(self) -> float:
         """The close ties' (within ``TIE_CLOSE_M``) rms residual after the registration,
