@@ -32,7 +32,6 @@ from companion.vision.seabed_tilt import (
     TiltFilter,
     camera_tilt,
     gradient_of,
-    world_from_camera,
 )
 from companion.vision.swept_footprint import SweptFootprint
 
@@ -626,12 +625,16 @@ class LaserAltimeter:
             self.tilt_noise.forget_last()
         elif (R := self.tilt_noise.update(plane[:2])) is not None:
             tilt_var = R
+        # the body to the world (NED) at the attitude, once a frame: the tilt filter's and
+        # the footprint's
+        R_wb = rotation_rpy(attitude.roll, attitude.pitch, attitude.yaw) \
+            if attitude is not None and t is not None else None
         if filtered:
             # over relief (the last frame's footprint off the spots' plane) the spots'
             # tilt is the relief's, not the bed's: the filter only predicts
             relief_under = self.footprint_shift_m != 0.0
-            plane = self._filtered_plane(None if relief_under else plane, points, attitude,
-                                         t)
+            plane = self._filtered_plane(None if relief_under else plane, points,
+                                         R_wb @ self.camera.R_body_cam, t)
             tilt_var = self.tilt.variance(t)
         tilt_known = plane is not None
         if plane is None:
@@ -647,8 +650,8 @@ class LaserAltimeter:
             # bound) are the bed too, within RELIEF_MAX_M of the plane
             swept = [j for j in range(self.n_lasers) if j in idx or j == relief
                      or self._near_plane(plane, spots3[j], depth[j])]
-            self.footprint_shift_m = self._footprint_shift(plane, swept, spots3, attitude, t,
-                                                           velocity)
+            self.footprint_shift_m = self._footprint_shift(plane, swept, spots3, attitude,
+                                                           R_wb, t, velocity)
             if self.footprint_shift_m != 0.0:
                 self._relief_t = t
             if t - self._relief_t > p.footprint_window_s:
@@ -685,12 +688,12 @@ class LaserAltimeter:
         return idx[max(range(len(idx)), key=lambda i: abs(res[i] - mid))]
 
     def _filtered_plane(self, plane: np.ndarray | None, points: np.ndarray,
-                        attitude: Attitude, t: float) -> np.ndarray | None:
+                        R_wc: np.ndarray, t: float) -> np.ndarray | None:
         """The plane through ``points`` (camera frame) with the filtered tilt: this frame's
         own tilt (``plane``, None below 3 spots) is the filter's measurement; the depth at
         the image centre is then refitted with the tilt held (least squares, one unknown).
-        None while no tilt is known."""
-        R_wc = world_from_camera(attitude, self.camera.R_body_cam)
+        ``R_wc``: the camera to the world at the frame's attitude. None while no tilt is
+        known."""
         g = self.tilt.predict(t) if plane is None else \
             self.tilt.update(gradient_of(plane, R_wc), t)
         if g is None:
@@ -710,11 +713,12 @@ class LaserAltimeter:
         return abs(z - a * x - b * y - c) <= RELIEF_MAX_M
 
     def _footprint_shift(self, plane: np.ndarray, idx: list[int], spots3: np.ndarray,
-                         attitude: Attitude, t: float,
+                         attitude: Attitude, R_wb: np.ndarray, t: float,
                          velocity: tuple[float, float, float] | None) -> float:
         """How far the footprint's swept mean bed lies below ``plane`` (camera frame)
         along the vertical (:class:`SweptFootprint`, fed the spots ``idx`` of ``spots3``,
-        every spot's camera-frame point, in the level frame)."""
+        every spot's camera-frame point, in the level frame; ``R_wb`` the body to the
+        world at ``attitude``, for the velocity)."""
         R_lc = self._R_level_cam = rotation_rpy(attitude.roll, attitude.pitch, 0.0) \
             @ self.camera.R_body_cam
         hits = np.full((self.n_lasers, 3), np.nan)
@@ -722,8 +726,7 @@ class LaserAltimeter:
         a, b, c = plane.tolist()
         n = R_lc @ np.array((-a, -b, 1.0))  # the plane n . p = c in the level frame
         level = (c / n[2], -n[0] / n[2], -n[1] / n[2])
-        world = None if velocity is None else \
-            rotation_rpy(attitude.roll, attitude.pitch, attitude.yaw) @ np.asarray(velocity)
+        world = None if velocity is None else R_wb @ np.asarray(velocity)
         return self.footprint.update(t, hits, attitude.yaw, world, level)
 
     def swept_depth(self, xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
