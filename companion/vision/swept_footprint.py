@@ -40,14 +40,14 @@ class Tracks(NamedTuple):
     t: np.ndarray  # s
 
 
-def tracks_of(frames: np.ndarray, n: int) -> Tracks:
-    """:class:`Tracks` of the frames' rows (:class:`SweptFootprint`); a spot not seen
-    now has none."""
+def tracks_of(frames: np.ndarray, n: int, whole: bool) -> Tracks:
+    """:class:`Tracks` of the frames' rows (:class:`SweptFootprint`; ``whole``: every
+    spot seen in every one); a spot not seen now has none."""
     xy, z = frames[:, 5:5 + 2 * n].reshape(-1, n, 2), frames[:, 5 + 2 * n:]
-    found = np.isfinite(z)
     m = len(z)
-    if found.all():
+    if whole:
         return Tracks(None, [m] * n, xy, z, np.repeat(frames[:, :1], n, axis=1))
+    found = np.isfinite(z)
     order = np.argsort(~found, axis=0, kind="stable")
     spots = np.arange(n)
     return Tracks(order, np.where(found[-1], found.sum(axis=0), 0).tolist(), xy[order, spots],
@@ -160,6 +160,7 @@ class SweptFootprint:
         self._e = np.zeros(0)  # the registration's correction per frame kept, m
         self._solved = True  # _e is the registration of the frames and ties kept
         self._first = 0  # the first frame kept's serial
+        self._missed: list[bool] = []  # per frame kept, whether a spot was not seen
         self._pos: np.ndarray | None = None  # the camera's odometry position (world, m)
         self._down = 0.0  # ... and how far it has heaved down, m
         self._t: float | None = None
@@ -195,7 +196,7 @@ class SweptFootprint:
         self._plane = plane
         if len(self._frames) < 2:
             return 0.0
-        tracks = tracks_of(self._frames, len(hits))
+        tracks = tracks_of(self._frames, len(hits), not any(self._missed))
         edges = self._tie(tracks, xy_now, z_now)
         if not edges:  # no shift: the registration waits for depth_at
             return 0.0
@@ -227,7 +228,9 @@ class SweptFootprint:
         row = np.concatenate(((t, w, w, -w, -w), xy.ravel(), z))
         self._frames = np.concatenate((frames[drop:].reshape(-1, len(row)), row[None]))
         self._solved = False
+        self._missed.append(not all(map(math.isfinite, z.tolist())))
         if drop:
+            del self._missed[:drop]
             self._first += drop
             self._ties = self._ties[self._ties[:, 1] >= self._first]
 
@@ -241,13 +244,13 @@ class SweptFootprint:
         fractional index ``s0`` along the track."""
         n = len(z_now)
         d, near, frac = tracks_nearest(tracks, xy_now[:, 0], xy_now[:, 1])
-        tie = (d < self.match_m) & (np.isfinite(z_now) & other_spots(n))
-        if not tie.any():
+        pairs = np.argwhere((d < self.match_m) & (np.isfinite(z_now) & other_spots(n)))
+        if not len(pairs):
             return []
         count, order, z = tracks.count, tracks.order, tracks.z
         a = self._first + len(z) - 1  # this frame's serial
         rows, best = [], {}
-        for j, i in np.argwhere(tie).tolist():
+        for j, i in pairs.tolist():
             dist, k = float(d[j, i]), int(near[j, i])
             s0 = k + float(frac[k, j, i])
             k = min(int(s0), count[j] - 2)
