@@ -159,9 +159,10 @@ def test_a_spot_on_a_boulder_of_a_steep_bed_is_the_one_left_out():
     depth = bed[2] + bed[0] * origins[:, 0] + bed[1] * origins[:, 1]  # parallel rays
     depth[1] -= 0.04  # spot 1 is 4 cm up a boulder
     idx = [0, 1, 2, 3]
-    assert alt._reject_outliers(idx, depth.tolist()) != idx  # no last plane: a good one goes
+    spots3 = spot_points(depth, alt.origins, alt.slopes)
+    assert alt._reject_outliers(idx, depth.tolist(), spots3) != idx  # no last plane: one goes
     alt._prior = bed + np.array([0.0, 0.0, 0.01])  # last frame's plane, 1 cm off
-    kept = alt._reject_outliers(idx, depth.tolist())
+    kept = alt._reject_outliers(idx, depth.tolist(), spots3)
     assert kept == idx
     points = spot_points(depth, origins, np.zeros((4, 2)))
     odd = alt._odd_spot(kept, points, depth.tolist())
