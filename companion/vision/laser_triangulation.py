@@ -32,7 +32,6 @@ from companion.vision.seabed_tilt import (
     TiltFilter,
     camera_tilt,
     gradient_of,
-    world_from_camera,
 )
 from companion.vision.swept_footprint import SweptFootprint
 
@@ -561,16 +560,18 @@ class LaserAltimeter:
                             spots[k], xy[k] = cands[near[c]], cxy[near[c]]
         return spots, xy
 
-    def _reject_outliers(self, idx: list[int], depth: list[float]) -> list[int]:
+    def _reject_outliers(self, idx: list[int], depth: list[float], spots3: np.ndarray
+                         ) -> list[int]:
         """Drop spots whose depth disagrees with the median (a glint, a fish, an edge):
-        their depth less the last frame's plane's there, when there is one (a sloping
-        bed spreads the spots' depths; issue 32), else their depth."""
+        their depth less the last frame's plane's there (``spots3``: every spot's 3-D
+        point), when there is one (a sloping bed spreads the spots' depths; issue 32),
+        else their depth."""
         p = self.params
         if len(idx) < 3:
             return idx
         med = few_median([depth[j] for j in idx])
         bound = p.depth_outlier_rel * med + p.depth_outlier_abs_m
-        res = self._prior_residuals(self._spot_points(idx, depth)) \
+        res = self._prior_residuals(spots3[idx]) \
             if self._prior is not None else [depth[j] for j in idx]
         mid = few_median(res)
         return [j for j, r in zip(idx, res, strict=True) if abs(r - mid) <= bound]
@@ -590,8 +591,10 @@ class LaserAltimeter:
         p = self.params
         spots, xy = self._detect(image_bgr)
         spots_px = tuple((s[0], s[1]) if s is not None else (np.nan, np.nan) for s in spots)
-        depth = ray_depth(xy, self.origins, self.slopes).tolist()  # NaN where no spot
-        idx = self._reject_outliers([j for j, z in enumerate(depth) if z > 0], depth)
+        ray = ray_depth(xy, self.origins, self.slopes)  # NaN where no spot
+        depth = ray.tolist()
+        spots3 = spot_points(ray, self.origins, self.slopes)  # every spot's, once a frame
+        idx = self._reject_outliers([j for j, z in enumerate(depth) if z > 0], depth, spots3)
         if not idx:
             self._last = [None] * self.n_lasers
             self._prior = None
@@ -601,14 +604,14 @@ class LaserAltimeter:
 
         down = self._down_cam(attitude)
         rms, area_z = 0.0, float("nan")
-        points = self._spot_points(idx, depth)
+        points = spots3[idx]
         relief = -1  # a spot left out as lying on relief, still tracked
         if len(idx) >= 3:
             plane, rms = fit_plane(points)
             if len(idx) == 4 and rms > p.plane_residual_m:
                 relief = self._odd_spot(idx, points, depth)
                 idx.remove(relief)
-                points = self._spot_points(idx, depth)
+                points = spots3[idx]
                 plane, rms = fit_plane(points)
             area_z = area_law_depth(xy[idx], self.origins[idx], self.slopes[idx],
                                     self.camera.params.fx, self.camera.params.fy)
@@ -622,12 +625,16 @@ class LaserAltimeter:
             self.tilt_noise.forget_last()
         elif (R := self.tilt_noise.update(plane[:2])) is not None:
             tilt_var = R
+        # the body to the world (NED) at the attitude, once a frame: the tilt filter's and
+        # the footprint's
+        R_wb = rotation_rpy(attitude.roll, attitude.pitch, attitude.yaw) \
+            if attitude is not None and t is not None else None
         if filtered:
             # over relief (the last frame's footprint off the spots' plane) the spots'
             # tilt is the relief's, not the bed's: the filter only predicts
             relief_under = self.footprint_shift_m != 0.0
-            plane = self._filtered_plane(None if relief_under else plane, points, attitude,
-                                         t)
+            plane = self._filtered_plane(None if relief_under else plane, points,
+                                         R_wb @ self.camera.R_body_cam, t)
             tilt_var = self.tilt.variance(t)
         tilt_known = plane is not None
         if plane is None:
@@ -642,9 +649,9 @@ class LaserAltimeter:
             # the spots left out of the fit (relief, or a boulder beyond the outlier
             # bound) are the bed too, within RELIEF_MAX_M of the plane
             swept = [j for j in range(self.n_lasers) if j in idx or j == relief
-                     or self._near_plane(plane, j, depth[j])]
-            self.footprint_shift_m = self._footprint_shift(plane, swept, depth, attitude, t,
-                                                           velocity)
+                     or self._near_plane(plane, spots3[j], depth[j])]
+            self.footprint_shift_m = self._footprint_shift(plane, swept, spots3, attitude,
+                                                           R_wb, t, velocity)
             if self.footprint_shift_m != 0.0:
                 self._relief_t = t
             if t - self._relief_t > p.footprint_window_s:
@@ -681,12 +688,12 @@ class LaserAltimeter:
         return idx[max(range(len(idx)), key=lambda i: abs(res[i] - mid))]
 
     def _filtered_plane(self, plane: np.ndarray | None, points: np.ndarray,
-                        attitude: Attitude, t: float) -> np.ndarray | None:
+                        R_wc: np.ndarray, t: float) -> np.ndarray | None:
         """The plane through ``points`` (camera frame) with the filtered tilt: this frame's
         own tilt (``plane``, None below 3 spots) is the filter's measurement; the depth at
         the image centre is then refitted with the tilt held (least squares, one unknown).
-        None while no tilt is known."""
-        R_wc = world_from_camera(attitude, self.camera.R_body_cam)
+        ``R_wc``: the camera to the world at the frame's attitude. None while no tilt is
+        known."""
         g = self.tilt.predict(t) if plane is None else \
             self.tilt.update(gradient_of(plane, R_wc), t)
         if g is None:
@@ -696,29 +703,30 @@ class LaserAltimeter:
         c = sum(z - a * x - b * y for x, y, z in pts) / len(pts)
         return np.array((a, b, c))
 
-    def _near_plane(self, plane: np.ndarray, j: int, depth: float) -> bool:
-        """Whether spot ``j`` at ``depth`` lies within ``RELIEF_MAX_M`` of ``plane``."""
+    def _near_plane(self, plane: np.ndarray, point: np.ndarray, depth: float) -> bool:
+        """Whether a spot's ``point`` (at ``depth``) lies within ``RELIEF_MAX_M`` of
+        ``plane``."""
         if not depth > 0:
             return False
-        (x, y, z), = self._spot_points([j], [depth] * self.n_lasers).tolist()
+        x, y, z = point.tolist()
         a, b, c = plane.tolist()
         return abs(z - a * x - b * y - c) <= RELIEF_MAX_M
 
-    def _footprint_shift(self, plane: np.ndarray, idx: list[int], depth: list[float],
-                         attitude: Attitude, t: float,
+    def _footprint_shift(self, plane: np.ndarray, idx: list[int], spots3: np.ndarray,
+                         attitude: Attitude, R_wb: np.ndarray, t: float,
                          velocity: tuple[float, float, float] | None) -> float:
         """How far the footprint's swept mean bed lies below ``plane`` (camera frame)
-        along the vertical (:class:`SweptFootprint`, fed the spots ``idx`` in the level
-        frame)."""
+        along the vertical (:class:`SweptFootprint`, fed the spots ``idx`` of ``spots3``,
+        every spot's camera-frame point, in the level frame; ``R_wb`` the body to the
+        world at ``attitude``, for the velocity)."""
         R_lc = self._R_level_cam = rotation_rpy(attitude.roll, attitude.pitch, 0.0) \
             @ self.camera.R_body_cam
         hits = np.full((self.n_lasers, 3), np.nan)
-        hits[idx] = self._spot_points(idx, depth) @ R_lc.T
+        hits[idx] = spots3[idx] @ R_lc.T
         a, b, c = plane.tolist()
         n = R_lc @ np.array((-a, -b, 1.0))  # the plane n . p = c in the level frame
         level = (c / n[2], -n[0] / n[2], -n[1] / n[2])
-        world = None if velocity is None else \
-            rotation_rpy(attitude.roll, attitude.pitch, attitude.yaw) @ np.asarray(velocity)
+        world = None if velocity is None else R_wb @ np.asarray(velocity)
         return self.footprint.update(t, hits, attitude.yaw, world, level)
 
     def swept_depth(self, xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
@@ -733,11 +741,6 @@ class LaserAltimeter:
         rays = np.column_stack((xy, np.ones(len(xy)))) @ R.T  # level frame, camera z = 1
         level = self.footprint.depth_at(rays[:, :2] * depth[:, None], SWEPT_RADIUS_M)
         return level / rays[:, 2]
-
-    def _spot_points(self, idx: list[int], depth: list[float]) -> np.ndarray:
-        """:func:`spot_points` of the spots ``idx``."""
-        return spot_points(np.array([depth[j] for j in idx]), self.origins[idx],
-                           self.slopes[idx])
 
     def _down_cam(self, attitude: Attitude | None) -> np.ndarray:
         """Unit vector of the vertical (down) in the camera frame."""
