@@ -37,7 +37,8 @@ class AttitudeHistory:
         self._lock = threading.RLock()  # re-entrant: a change and its journal entry as one
         self._boot: deque[float] = deque(maxlen=MAX_SAMPLES)  # time_boot, seconds, sorted
         self._values: deque[tuple[float, ...]] = deque(maxlen=MAX_SAMPLES)
-        self._offsets: deque[tuple[float, float]] = deque()  # (arrival, arrival - time_boot)
+        # (arrival, arrival - time_boot) of the window, kept only while no later one is lower
+        self._offsets: deque[tuple[float, float]] = deque()
         self._last_boot_ms: int | None = None
         self._offset = 0.0  # min(arrival - time_boot) over _offsets, while there are some
         self.changes = 0  # calls of add, check_boot_time and clear so far
@@ -100,11 +101,13 @@ class AttitudeHistory:
         rebooted = self._check_boot_time(time_boot_ms)
         boot = time_boot_ms * 1e-3
         with self._lock:
-            offsets = self._offsets
+            offsets = self._offsets  # increasing offsets: the window's minimum first
+            while offsets and offsets[-1][1] >= arrival - boot:
+                offsets.pop()  # never the minimum again while this sample is in the window
             offsets.append((arrival, arrival - boot))
             while offsets and offsets[0][0] < arrival - OFFSET_WINDOW_S:
                 offsets.popleft()
-            self._offset = min(o for _, o in offsets)
+            self._offset = offsets[0][1]
             if self._boot and boot <= self._boot[-1]:
                 return rebooted  # duplicate or reordered sample
             self._boot.append(boot)

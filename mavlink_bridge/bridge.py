@@ -75,6 +75,29 @@ class _Rate:
         return self.last + self.period
 
 
+class _Budget:
+    """At most ``hz`` sends a second on average (bursts of up to ``BURST``), spent the
+    moment a fresh estimate comes: it goes out at once or not at all (the next one
+    supersedes it), never held back to a deadline, which would add up to a frame interval
+    to its latency (25 frames/s under a 20 Hz cap: 0-40 ms)."""
+
+    BURST = 1.5
+
+    def __init__(self, hz: float) -> None:
+        self.hz = hz
+        self.credit = self.BURST
+        self.t = -math.inf
+
+    def take(self, now: float) -> bool:
+        if self.t > -math.inf:
+            self.credit = min(self.BURST, self.credit + (now - self.t) * self.hz)
+        self.t = now
+        if self.credit < 1.0:
+            return False
+        self.credit -= 1.0
+        return True
+
+
 class MavlinkBridge:
     def __init__(self, params: MavlinkParams, connection: str = "udpout:127.0.0.1:14550",
                  tlog_path: Path | str | None = None,
@@ -155,9 +178,13 @@ class MavlinkBridge:
         return self._follow is not None and self._follow.engaged(time.monotonic())
 
     def set_health(self, delivering: bool, text: str) -> None:
+        """The health for HEARTBEAT and STATUSTEXT; the I/O thread is woken only when it
+        changed (each wake costs the loop a switch to that thread and back)."""
+        health = (bool(delivering), str(text))
         with self._lock:
-            self._health = (bool(delivering), str(text))
-        self._wake()
+            changed, self._health = health != self._health, health
+        if changed:
+            self._wake()
 
     @property
     def attitude_history(self) -> AttitudeHistory:
@@ -247,7 +274,7 @@ class MavlinkBridge:
             signing_key=self._key, tlog=self._tlog,
         )
         self._rates = {
-            "heartbeat": _Rate(p.heartbeat_rate_hz), "speed": _Rate(p.vision_rate_hz),
+            "heartbeat": _Rate(p.heartbeat_rate_hz), "speed": _Budget(p.vision_rate_hz),
             "delta": _Rate(min(p.vision_rate_hz, 1.0 / messages.BODY_ODOM_MIN_INTERVAL_S)),
             "distance": _Rate(p.distance_rate_hz), "position": _Rate(p.vision_rate_hz),
             "named": _Rate(p.named_rate_hz), "line_lost": _Rate(p.line_lost_rate_hz),
@@ -327,7 +354,7 @@ class MavlinkBridge:
     def _next_deadline(self, now: float) -> float:
         r = self._rates
         deadline = r["heartbeat"].next()
-        pending = [self._fresh["speed"] and "speed", self._delta.ready() and "delta",
+        pending = [self._delta.ready() and "delta",
                    self._fresh["distance"] and "distance", self._fresh["named"] and "named"]
         for name in filter(None, pending):
             deadline = min(deadline, r[name].next())
@@ -456,7 +483,10 @@ class MavlinkBridge:
         if now - self._first_hb_rx < 1.0:
             return
         hz = self.params.attitude_interval_hz
-        recent = sum(1 for t in self._attitude_rx if t > now - ATTITUDE_REQUEST_PERIOD_S)
+        rx = self._attitude_rx  # the arrival times of the last period: trimmed, counted
+        while rx and rx[0] <= now - ATTITUDE_REQUEST_PERIOD_S:
+            rx.popleft()
+        recent = len(rx)
         if (hz > 0 and recent < 0.5 * hz * ATTITUDE_REQUEST_PERIOD_S
                 and now - self._last_att_request >= ATTITUDE_REQUEST_PERIOD_S):
             self._last_att_request = now
@@ -536,14 +566,14 @@ class MavlinkBridge:
             if self._delta.ready():
                 self._delta.take()
             return
-        if self._fresh["speed"] and r["speed"].ready(now):
+        if self._fresh["speed"]:
             self._fresh["speed"] = False
             if p.send_speed_estimate and fresh and self._speed_sendable(est):
                 att = self.attitude_at(est.t)
                 if att is None:
                     self._bump("speed_no_attitude")
-                elif self._send(messages.speed_estimate(est, att, p.heave_sigma_mps ** 2)):
-                    r["speed"].last = now
+                elif r["speed"].take(now) and self._send(
+                        messages.speed_estimate(est, att, p.heave_sigma_mps ** 2)):
                     self._last_speed_t = est.t
         pos = self._position
         if (p.send_position_estimate and pos.t is not None and r["position"].ready(now)

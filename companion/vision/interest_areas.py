@@ -204,6 +204,8 @@ class TokenTracker:
         self._t = params.template_px
         self.caustics: bool | None = None  # whether the caustic filters are on
         self._cells, self._cell_members, self._centres = self._cell_layout()
+        cw, ch = self.width / params.grid_cols, self.height / params.grid_rows
+        self._cell_centres = (np.array(self._cells) + 0.5) * (cw, ch)
         # Each sub-sampled pixel's nearest pixel in the frame halved (the structure test).
         f, hw = _STRUCTURE_SCALE, (self.height // _STRUCTURE_SCALE, self.width // _STRUCTURE_SCALE)
         cx, cy = (np.rint((self._centres + 0.5) / f - 0.5).astype(int)).T
@@ -412,6 +414,9 @@ class TokenTracker:
         var = local_variance(laplacian_8(small), max(1, t // s))
         values = np.append(var.ravel(), -np.inf)  # the last: padding of the cells' lists
         free = [k for k, cell in enumerate(self._cells) if cell not in busy]
+        room = p.max_tokens - len(self._pos)
+        if p.max_tokens < len(self._cells) and room < len(free):
+            free = self._farthest_first(free)  # a shed limit (load_shed.TOKEN_LIMITS)
         members = self._cell_members[free]
         vals = values[members]
         if p.min_structure_ratio > 0:  # on the free cells' pixels only
@@ -435,7 +440,6 @@ class TokenTracker:
             ok &= (dx * dx + dy * dy).min(axis=2) >= inhibit2
         # Inhibition among the new tokens, cell by cell: in Python, as each cell's first
         # candidate left mostly wins.
-        room = p.max_tokens - len(self._pos)
         chosen: list[list[float]] = []
         for cell_cand, cell_ok in zip(cand.tolist(), ok.tolist(), strict=True):
             if len(chosen) >= room:
@@ -459,6 +463,24 @@ class TokenTracker:
         self._vel = np.vstack((self._vel, np.full((int((~flat).sum()), 2), np.nan)))
         self._snowy = np.concatenate((self._snowy, self._intruded(tails[~flat])))
         self._age = np.concatenate((self._age, np.zeros(int((~flat).sum()), int)))
+
+    def _farthest_first(self, free: list[int]) -> list[int]:
+        """The free sub-images ordered farthest first from the tokens and from those
+        before them in the order (greedy farthest point). With fewer tokens allowed than
+        sub-images (a load-shedding limit) the new ones so spread over the image; row by
+        row they would fill its top, where a static overlay (a camera's OSD text) can hold
+        most of them and its zero motion win the median that predicts new tokens."""
+        centres = self._cell_centres[free]
+        d2 = np.full(len(free), np.inf)
+        if len(self._pos):
+            d2 = (((centres[:, None] - self._pos[None]) ** 2).sum(axis=2)).min(axis=1)
+        order = []
+        for _ in range(len(free)):
+            j = int(np.argmax(d2))
+            order.append(free[j])
+            d2 = np.minimum(d2, ((centres - centres[j]) ** 2).sum(axis=1))
+            d2[j] = -1.0
+        return order
 
     def _busy_cells(self, spots: np.ndarray) -> set[tuple[int, int]]:
         """Sub-images (column, row) holding a token or a laser spot."""
