@@ -53,6 +53,10 @@ class VisionSensor:
         # tokens', from the image (or fused with the matched gyro's)
         self._image_rates: tuple[float, float, float] | None = None
         self.shed_rate = False  # the line template's velocity not computed (load shedding)
+        self.line_every = 1  # the line found on every n-th usable frame, held between (ditto)
+        self.line_held = False  # whether this frame's line is the last one found, held
+        self._line_found: LineFix | None = None  # ... that line, and the frames since
+        self._line_age = 0
         self.latency = LatencyFit()  # of the ATTITUDE history's stamps behind the image
         self.attitude: Attitude | None = None  # the last frame's, as matched
         self._heave_w: float | None = None  # the last frame's token heave (body w), m/s
@@ -99,8 +103,13 @@ class VisionSensor:
             (*velocity, self._heave_w)
         alt = self._timed("lasers", self.altimeter.update, image, attitude, t, odometry)
         altitude = alt.plane_altitude_m if alt.ok else (altitude_prior or DEFAULT_ALTITUDE_M)
-        line = self._timed("line", self.line.update, image, altitude, attitude=attitude,
-                           plane=alt.plane if alt.ok and alt.tilt_known else None)
+        self.line_held = self._line_found is not None and self._line_age + 1 < self.line_every
+        if self.line_held:
+            line, self._line_age = self._line_found, self._line_age + 1
+        else:
+            line = self._timed("line", self.line.update, image, altitude, attitude=attitude,
+                               plane=alt.plane if alt.ok and alt.tilt_known else None)
+            self._line_found, self._line_age = line, 0
         verdict = self._timed("supervisor", self.supervisor.update, image, line)
 
         if verdict.pattern_present and not self._pattern_was_present:
@@ -166,6 +175,7 @@ class VisionSensor:
         self.tokens.reset()
         self.rate.reset()
         self.line.reset()
+        self._line_found, self.line_held = None, False
         self._pattern_was_present = False
         self._rates_prev = None
         self._t_prev = None

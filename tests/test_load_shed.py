@@ -28,17 +28,18 @@ def test_overload_sheds_one_step_a_second_in_order_and_calm_restores_them():
     shedder = LoadShedder(load_config(None).service)
     t, changes = _drive(shedder, 0.5, 3.0, 0.0)
     assert changes == [] and shedder.shed == ()
-    t, changes = _drive(shedder, 0.97, 6.0, t)
-    assert [lvl for _, lvl in changes] == [1, 2, 3, 4]
+    t, changes = _drive(shedder, 0.97, 7.0, t)
+    assert [lvl for _, lvl in changes] == [1, 2, 3, 4, 5, 6]
     steps = [b - a for (a, _), (b, _) in zip(changes, changes[1:], strict=False)]
     assert all(0.9 <= s <= 1.1 for s in steps), changes
-    assert shedder.shed == STEPS == ("page", "tokens24", "tokens16", "line_rate")
+    assert shedder.shed == STEPS == ("page", "tokens24", "tokens16", "line_rate", "refine",
+                                     "line_half")
     # between the two thresholds nothing moves
     t, changes = _drive(shedder, 0.75, 10.0, t)
     assert changes == []
     # calm: one step back per 5 s, the last shed first
-    t, changes = _drive(shedder, 0.3, 21.0, t)
-    assert [lvl for _, lvl in changes] == [3, 2, 1, 0]
+    t, changes = _drive(shedder, 0.3, 33.0, t)
+    assert [lvl for _, lvl in changes] == [5, 4, 3, 2, 1, 0]
     steps = [b - a for (a, _), (b, _) in zip(changes, changes[1:], strict=False)]
     assert all(4.9 <= s <= 5.3 for s in steps), changes  # windows end on frames
 
@@ -64,6 +65,9 @@ def test_token_limits_follow_the_shed_steps():
     assert (fewer.max_tokens, fewer.spawn_interval) == (24, 2 * tokens.spawn_interval)
     assert token_limit(STEPS, tokens.max_tokens) == 16
     assert token_limit(STEPS, 10) == 10  # a configured limit below the steps' stays
+    assert shed_token_params(STEPS[:4], tokens).subpixel_iterations == \
+        tokens.subpixel_iterations > 0
+    assert shed_token_params(STEPS, tokens).subpixel_iterations == 0  # refine: parabola only
 
 
 def test_thresholds_must_leave_a_band():

@@ -14,6 +14,7 @@ and the frames it took in the state it leaves::
 
 from __future__ import annotations
 
+import gc
 import logging
 import signal
 import sys
@@ -27,9 +28,10 @@ import numpy as np
 from companion.config import Config
 from companion.follow import FollowController
 from companion.pipeline import Pipeline
+from companion.runtime import load_shed
 from companion.runtime.capture import Capture
 from companion.runtime.faults import open_planned_source
-from companion.runtime.load_shed import LoadShedder, shed_token_params
+from companion.runtime.load_shed import LoadShedder
 from companion.runtime.recording import Recorder
 from companion.runtime.sdnotify import Notifier
 from companion.runtime.sitl_source import SitlSource, csv_path_for
@@ -185,7 +187,8 @@ class Service:
                     if not m.verdict.image_usable and m.verdict.reason.startswith("corrupt"):
                         self.skipped += 1
                     self.bridge.submit(est)
-                    if self.follow is not None:
+                    if self.follow is not None and not self.pipeline.sensor.line_held:
+                        # (a held line: the follower acts on the lines found only)
                         self.bridge.submit_follow(self.follow.update(
                             follow_input(est, m, attitude), self.bridge.follow_engaged()))
                     if isinstance(self.source, SitlSource):
@@ -207,6 +210,10 @@ class Service:
                                            and self.bridge.nav_allowed(), state)
                     if not ready:
                         ready = True
+                        # The start's objects (modules, the MAVLink dialect's classes:
+                        # ~40k) out of the collector's reach: a full collection took
+                        # 12 ms of CPU, ~50 ms of a frame's wall time in a 25 % quota.
+                        gc.freeze()
                         self.notifier.notify("READY=1", f"STATUS={state}")
                         log.info("first frame processed from %s; sending on %s",
                                  self.source.name, svc.mavlink)
@@ -247,12 +254,7 @@ class Service:
 
     def _shed(self, shed: tuple[str, ...]) -> None:
         """Apply the shed steps (:mod:`companion.runtime.load_shed`) to the stages."""
-        sensor = self.pipeline.sensor
-        sensor.tokens.params = shed_token_params(shed, self.config.tokens)
-        sensor.tokens.keep_at_most(sensor.tokens.params.max_tokens)
-        if "line_rate" in shed and not sensor.shed_rate:
-            sensor.rate.reset()  # its template would be stale when restored
-        sensor.shed_rate = "line_rate" in shed
+        load_shed.apply(shed, self.pipeline.sensor, self.config)
         if self.web is not None:
             self.web.shed_page = "page" in shed
 
