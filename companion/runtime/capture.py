@@ -50,6 +50,7 @@ class Capture:
         self._encoded: bytes | None = None  # the newest frame's, when the source's are
         self._skipped = 0  # the source's own skipped frames, counted so far
         self._taken = True
+        self.decode_s = 0.0  # the last frame taken's decode (the loop's work, not a wait)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="capture", daemon=True)
         self._index = 0
@@ -81,9 +82,12 @@ class Capture:
             self._taken = True
             self._cond.notify_all()
             frame, encoded = self._frame, self._encoded
+        self.decode_s = 0.0
         if encoded is None:
             return frame
+        t0 = time.perf_counter()
         image = self.source.decode(encoded)
+        self.decode_s = time.perf_counter() - t0
         if image is None:  # not a JPEG: as a failed read (FFmpeg skips such a frame)
             self.stats.failed_reads += 1
             return None

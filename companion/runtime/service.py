@@ -180,7 +180,7 @@ class Service:
                         self.web.state = state
                 elif frame is not None:
                     last_frame_t = now
-                    busy_from = time.perf_counter()
+                    busy_from = time.perf_counter() - self.capture.decode_s  # decoded: busy
                     history = self.bridge.attitude_history.snapshot()
                     m, est = self.pipeline.process(frame, history=history)
                     attitude = self.pipeline.sensor.attitude  # matched to the capture
