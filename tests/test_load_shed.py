@@ -130,13 +130,19 @@ def test_service_on_a_pi_cores_budget_sheds_in_order_and_never_queues(tmp_path):
     keep up with: it sheds in the documented order, says so in the status line, and
     processes the newest frame, so the true capture-to-message latency (frame k captured
     at ``t0 + k / 30`` by the server, its VISION_SPEED_ESTIMATE's arrival at the autopilot
-    peer) stays within a few frame intervals and does not grow."""
+    peer) stays within a few frame intervals and does not grow. The clip starts again every
+    10 s, a jump the shed tokens must recover from: the velocity sent is checked against
+    the scene's truth of each frame (the peer is level at yaw 0, so NED x, y are body u, v;
+    16 tokens filling the image's top rows, where the frame code sits, once kept it near 0
+    for ~4 s of every 10: 0.26 m/s RMS)."""
     import re
 
     import numpy as np
     from mav_peer import Peer, free_udp_port, wait_for
     from service_harness import ServiceProcess
     from test_stream_mjpeg import MjpegServer
+
+    from companion.sim import SyntheticScene
 
     fps = 30.0
     server = MjpegServer(fps, frames=300)  # 10 s before the clip starts again
@@ -168,9 +174,14 @@ def test_service_on_a_pi_cores_budget_sheds_in_order_and_never_queues(tmp_path):
     latency_ms = 1e3 * (mono[keep] - (server.t0 + k / fps))
     p50, p99 = np.percentile(latency_ms, [50, 99])
     half = len(latency_ms) // 2
+    scene = SyntheticScene("clear", seed=0)
+    truth = np.array([(t.u, t.v) for t in map(scene.truth, range(300))])
+    sent = np.array([(m["fields"]["x"], m["fields"]["y"]) for m in vse])[keep]
+    rms = float(np.sqrt(np.mean(np.sum((sent - truth[k.astype(int) % 300]) ** 2, axis=1))))
     print(f"\n25 % quota, 30 frames/s camera: processed {np.median(processed):.1f} frames/s "
           f"({processed.min():.1f}-{processed.max():.1f}), latency p50 {p50:.0f} ms p99 "
-          f"{p99:.0f} ms, shed {lines[-1][1]}")
+          f"{p99:.0f} ms, shed {lines[-1][1]}, velocity sent {1e3 * rms:.1f} mm/s RMS")
+    assert rms <= 0.08, rms  # the clip's restarts recovered from (0.26 without)
     # the newest frame each time: a frame's wait is at most about one processing time, so
     # the latency is bounded by a few frame intervals whatever the rate (a queue would
     # grow by the frames dropped: ~0.5 s every second here)

@@ -51,8 +51,9 @@ class ServiceParams:
     )
     shed_load: bool = param(
         True, "when the loop is busy more than shed_above of the time, shed work in the "
-        "documented order (the page's overlays, then fewer tokens, then the line "
-        "template's velocity) instead of dropping frames; restored when it calms down"
+        "documented order (the page's overlays, fewer tokens, the line template's "
+        "velocity, the tokens' sub-pixel refinement, then the line on every other frame) "
+        "instead of dropping frames; restored when it calms down"
     )
     shed_above: float = param(
         0.9, "share of the wall time the loop spends on frames above which one more step "
