@@ -76,12 +76,12 @@ class _Rate:
 
 
 class _Budget:
-    """At most ``hz`` sends a second on average (bursts of up to ``BURST``), spent the
+    """At most ``hz`` sends a second on average (a credit of two at most), spent the
     moment a fresh estimate comes: it goes out at once or not at all (the next one
     supersedes it), never held back to a deadline, which would add up to a frame interval
     to its latency (25 frames/s under a 20 Hz cap: 0-40 ms)."""
 
-    BURST = 1.5
+    BURST = 2.0
 
     def __init__(self, hz: float) -> None:
         self.hz = hz

@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from companion.config import load_config
@@ -191,3 +192,63 @@ def test_service_on_a_pi_cores_budget_sheds_in_order_and_never_queues(tmp_path):
     growth_ms = max(15.0, 0.5 * 1e3 / np.median(processed))
     assert np.percentile(latency_ms[half:], 50) <= np.percentile(latency_ms[:half], 50) \
         + growth_ms
+
+
+def test_a_shed_token_limit_spreads_new_tokens_over_the_image():
+    """16 tokens of 40 sub-images: taken farthest first, not row by row from the top (where
+    a static overlay, the test camera's frame code or a camera's OSD, would hold them)."""
+    from companion.sim import SyntheticScene
+    from companion.vision.camera import CameraModel
+    from companion.vision.interest_areas import TokenTracker
+
+    scene = SyntheticScene("clear", seed=0)
+    config = load_config(None)
+    tracker = TokenTracker(shed_token_params(STEPS[:3], config.tokens),
+                           CameraModel(config.camera))
+    tracker.update(scene.render(0)[0])
+    rows = set((tracker.positions[:, 1] // (480 / config.tokens.grid_rows)).astype(int))
+    assert 12 <= len(tracker.positions) <= 16
+    assert rows == set(range(config.tokens.grid_rows)), rows  # every row of the grid
+
+
+def test_line_half_finds_the_line_on_every_other_frame_and_holds_it():
+    from companion.bench.run import scenario_config
+    from companion.pipeline import Pipeline
+    from companion.runtime import load_shed
+    from companion.sim import SyntheticScene
+    from companion.types import Frame
+
+    scene = SyntheticScene("clear", seed=0)
+    config = scenario_config(scene)
+    pipeline = Pipeline(config)
+    load_shed.apply(STEPS, pipeline.sensor, config)
+    calls = []
+    found = pipeline.sensor.line.update
+    pipeline.sensor.line.update = lambda *a, **k: calls.append(1) or found(*a, **k)
+    held, errors = [], []
+    for i in range(40):
+        image, truth = scene.render(i)
+        m, est = pipeline.process(Frame(i, i / scene.fps, image), scene.attitude(i / scene.fps))
+        held.append(pipeline.sensor.line_held)
+        if i >= 10:
+            assert est.line_ok
+            errors.append(est.line_offset_m - truth.line_offset_m)
+    assert held == [False, True] * 20 and len(calls) == 20
+    assert np.sqrt(np.mean(np.square(errors))) < 0.02  # held a frame: still within 2 cm
+    load_shed.apply((), pipeline.sensor, config)  # restored: found on every frame again
+    for i in range(40, 44):
+        pipeline.process(Frame(i, i / scene.fps, scene.render(i)[0]),
+                         scene.attitude(i / scene.fps))
+        assert not pipeline.sensor.line_held
+    assert len(calls) == 24
+
+
+def test_the_speed_budget_sends_at_once_or_not_at_all():
+    """VISION_SPEED_ESTIMATE's vision_rate_hz as a budget spent when an estimate comes:
+    25 estimates a second under 20 Hz go four in five, 30 two in three, none held back."""
+    from mavlink_bridge.bridge import _Budget
+
+    for fps, share in ((25.0, 0.8), (30.0, 2 / 3), (15.0, 1.0)):
+        budget = _Budget(20.0)
+        sent = [budget.take(k / fps) for k in range(int(10 * fps))]
+        assert np.mean(sent) == pytest.approx(share, abs=0.02), fps
