@@ -3,9 +3,10 @@
 ``submit()`` only appends to a bounded queue and pokes the I/O thread, so a stalled link
 never delays the vision loop. The I/O thread owns the :class:`Link`: it reads, drains the
 queue (VISION_POSITION_DELTA accumulates every frame, otherwise the newest estimate wins)
-and sends each message type once its minimum interval has elapsed. The autopilot is the
-first HEARTBEAT not from a GCS, onboard controller, gimbal or ADS-B unit nor with
-MAV_AUTOPILOT_INVALID. A HEARTBEAT gap or time_boot_ms going backwards (a reboot) clears
+and sends each message type once its minimum interval has elapsed (VISION_SPEED_ESTIMATE
+at once, its rate a budget, :class:`_Budget`). The autopilot is the first HEARTBEAT not
+from a GCS, onboard controller, gimbal or ADS-B unit nor with MAV_AUTOPILOT_INVALID.
+A HEARTBEAT gap or time_boot_ms going backwards (a reboot) clears
 the attitude history; ATTITUDE is re-requested while it arrives at under half the rate.
 With ``sim_state_hz`` it also requests SIM_STATE (only a simulator sends it) and
 LOCAL_POSITION_NED; with ``require_simulator`` (a simulated camera) no VISION_* or
