@@ -138,7 +138,6 @@ def test_service_on_a_pi_cores_budget_sheds_in_order_and_never_queues(tmp_path):
     for ~4 s of every 10: 0.26 m/s RMS)."""
     import re
 
-    import numpy as np
     from mav_peer import Peer, free_udp_port, wait_for
     from service_harness import ServiceProcess
     from test_stream_mjpeg import MjpegServer
