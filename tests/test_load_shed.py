@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from companion.config import load_config
@@ -28,17 +29,18 @@ def test_overload_sheds_one_step_a_second_in_order_and_calm_restores_them():
     shedder = LoadShedder(load_config(None).service)
     t, changes = _drive(shedder, 0.5, 3.0, 0.0)
     assert changes == [] and shedder.shed == ()
-    t, changes = _drive(shedder, 0.97, 6.0, t)
-    assert [lvl for _, lvl in changes] == [1, 2, 3, 4]
+    t, changes = _drive(shedder, 0.97, 7.0, t)
+    assert [lvl for _, lvl in changes] == [1, 2, 3, 4, 5, 6]
     steps = [b - a for (a, _), (b, _) in zip(changes, changes[1:], strict=False)]
     assert all(0.9 <= s <= 1.1 for s in steps), changes
-    assert shedder.shed == STEPS == ("page", "tokens24", "tokens16", "line_rate")
+    assert shedder.shed == STEPS == ("page", "tokens24", "tokens16", "line_rate", "refine",
+                                     "line_half")
     # between the two thresholds nothing moves
     t, changes = _drive(shedder, 0.75, 10.0, t)
     assert changes == []
     # calm: one step back per 5 s, the last shed first
-    t, changes = _drive(shedder, 0.3, 21.0, t)
-    assert [lvl for _, lvl in changes] == [3, 2, 1, 0]
+    t, changes = _drive(shedder, 0.3, 33.0, t)
+    assert [lvl for _, lvl in changes] == [5, 4, 3, 2, 1, 0]
     steps = [b - a for (a, _), (b, _) in zip(changes, changes[1:], strict=False)]
     assert all(4.9 <= s <= 5.3 for s in steps), changes  # windows end on frames
 
@@ -64,6 +66,9 @@ def test_token_limits_follow_the_shed_steps():
     assert (fewer.max_tokens, fewer.spawn_interval) == (24, 2 * tokens.spawn_interval)
     assert token_limit(STEPS, tokens.max_tokens) == 16
     assert token_limit(STEPS, 10) == 10  # a configured limit below the steps' stays
+    assert shed_token_params(STEPS[:4], tokens).subpixel_iterations == \
+        tokens.subpixel_iterations > 0
+    assert shed_token_params(STEPS, tokens).subpixel_iterations == 0  # refine: parabola only
 
 
 def test_thresholds_must_leave_a_band():
@@ -126,13 +131,18 @@ def test_service_on_a_pi_cores_budget_sheds_in_order_and_never_queues(tmp_path):
     keep up with: it sheds in the documented order, says so in the status line, and
     processes the newest frame, so the true capture-to-message latency (frame k captured
     at ``t0 + k / 30`` by the server, its VISION_SPEED_ESTIMATE's arrival at the autopilot
-    peer) stays within a few frame intervals and does not grow."""
+    peer) stays within a few frame intervals and does not grow. The clip starts again every
+    10 s, a jump the shed tokens must recover from: the velocity sent is checked against
+    the scene's truth of each frame (the peer is level at yaw 0, so NED x, y are body u, v;
+    16 tokens filling the image's top rows, where the frame code sits, once kept it near 0
+    for ~4 s of every 10: 0.26 m/s RMS)."""
     import re
 
-    import numpy as np
     from mav_peer import Peer, free_udp_port, wait_for
     from service_harness import ServiceProcess
     from test_stream_mjpeg import MjpegServer
+
+    from companion.sim import SyntheticScene
 
     fps = 30.0
     server = MjpegServer(fps, frames=300)  # 10 s before the clip starts again
@@ -164,9 +174,14 @@ def test_service_on_a_pi_cores_budget_sheds_in_order_and_never_queues(tmp_path):
     latency_ms = 1e3 * (mono[keep] - (server.t0 + k / fps))
     p50, p99 = np.percentile(latency_ms, [50, 99])
     half = len(latency_ms) // 2
+    scene = SyntheticScene("clear", seed=0)
+    truth = np.array([(t.u, t.v) for t in map(scene.truth, range(300))])
+    sent = np.array([(m["fields"]["x"], m["fields"]["y"]) for m in vse])[keep]
+    rms = float(np.sqrt(np.mean(np.sum((sent - truth[k.astype(int) % 300]) ** 2, axis=1))))
     print(f"\n25 % quota, 30 frames/s camera: processed {np.median(processed):.1f} frames/s "
           f"({processed.min():.1f}-{processed.max():.1f}), latency p50 {p50:.0f} ms p99 "
-          f"{p99:.0f} ms, shed {lines[-1][1]}")
+          f"{p99:.0f} ms, shed {lines[-1][1]}, velocity sent {1e3 * rms:.1f} mm/s RMS")
+    assert rms <= 0.08, rms  # the clip's restarts recovered from (0.26 without)
     # the newest frame each time: a frame's wait is at most about one processing time, so
     # the latency is bounded by a few frame intervals whatever the rate (a queue would
     # grow by the frames dropped: ~0.5 s every second here)
@@ -176,3 +191,63 @@ def test_service_on_a_pi_cores_budget_sheds_in_order_and_never_queues(tmp_path):
     growth_ms = max(15.0, 0.5 * 1e3 / np.median(processed))
     assert np.percentile(latency_ms[half:], 50) <= np.percentile(latency_ms[:half], 50) \
         + growth_ms
+
+
+def test_a_shed_token_limit_spreads_new_tokens_over_the_image():
+    """16 tokens of 40 sub-images: taken farthest first, not row by row from the top (where
+    a static overlay, the test camera's frame code or a camera's OSD, would hold them)."""
+    from companion.sim import SyntheticScene
+    from companion.vision.camera import CameraModel
+    from companion.vision.interest_areas import TokenTracker
+
+    scene = SyntheticScene("clear", seed=0)
+    config = load_config(None)
+    tracker = TokenTracker(shed_token_params(STEPS[:3], config.tokens),
+                           CameraModel(config.camera))
+    tracker.update(scene.render(0)[0])
+    rows = set((tracker.positions[:, 1] // (480 / config.tokens.grid_rows)).astype(int))
+    assert 12 <= len(tracker.positions) <= 16
+    assert rows == set(range(config.tokens.grid_rows)), rows  # every row of the grid
+
+
+def test_line_half_finds_the_line_on_every_other_frame_and_holds_it():
+    from companion.bench.run import scenario_config
+    from companion.pipeline import Pipeline
+    from companion.runtime import load_shed
+    from companion.sim import SyntheticScene
+    from companion.types import Frame
+
+    scene = SyntheticScene("clear", seed=0)
+    config = scenario_config(scene)
+    pipeline = Pipeline(config)
+    load_shed.apply(STEPS, pipeline.sensor, config)
+    calls = []
+    found = pipeline.sensor.line.update
+    pipeline.sensor.line.update = lambda *a, **k: calls.append(1) or found(*a, **k)
+    held, errors = [], []
+    for i in range(40):
+        image, truth = scene.render(i)
+        m, est = pipeline.process(Frame(i, i / scene.fps, image), scene.attitude(i / scene.fps))
+        held.append(pipeline.sensor.line_held)
+        if i >= 10:
+            assert est.line_ok
+            errors.append(est.line_offset_m - truth.line_offset_m)
+    assert held == [False, True] * 20 and len(calls) == 20
+    assert np.sqrt(np.mean(np.square(errors))) < 0.02  # held a frame: still within 2 cm
+    load_shed.apply((), pipeline.sensor, config)  # restored: found on every frame again
+    for i in range(40, 44):
+        pipeline.process(Frame(i, i / scene.fps, scene.render(i)[0]),
+                         scene.attitude(i / scene.fps))
+        assert not pipeline.sensor.line_held
+    assert len(calls) == 24
+
+
+def test_the_speed_budget_sends_at_once_or_not_at_all():
+    """VISION_SPEED_ESTIMATE's vision_rate_hz as a budget spent when an estimate comes:
+    25 estimates a second under 20 Hz go four in five, 30 two in three, none held back."""
+    from mavlink_bridge.bridge import _Budget
+
+    for fps, share in ((25.0, 0.8), (30.0, 2 / 3), (15.0, 1.0)):
+        budget = _Budget(20.0)
+        sent = [budget.take(k / fps) for k in range(int(10 * fps))]
+        assert np.mean(sent) == pytest.approx(share, abs=0.02), fps
