@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import time
 from collections import defaultdict
 from dataclasses import replace
@@ -23,10 +22,10 @@ from companion.types import (
     TokenVelocity,
 )
 from companion.vision.attitude_match import AttitudeSource, LatencyFit, match
-from companion.vision.camera import CameraModel, rotation_rpy
+from companion.vision.camera import CameraModel
 from companion.vision.footprint_parallax import FootprintParallax
 from companion.vision.interest_areas import TokenTracker
-from companion.vision.laser_triangulation import LaserAltimeter, ray_depth
+from companion.vision.laser_triangulation import LaserAltimeter
 from companion.vision.line_geometry import LineDetector
 from companion.vision.line_rate import LineRateEstimator
 from companion.vision.supervisor import Supervisor
@@ -65,7 +64,6 @@ class VisionSensor:
         self._heave_w: float | None = None  # the last frame's token heave (body w), m/s
         self.parallax = FootprintParallax(self.camera,
                                           config.fusion.footprint_parallax_min_flow_px)
-        self._relief_t = -math.inf  # when the swept footprint last left the spots' plane
 
     def _timed(self, stage: str, fn, *args, **kwargs):
         t0 = time.perf_counter()
@@ -158,8 +156,7 @@ class VisionSensor:
             rates_var=rates_var, known_depth=self.altimeter.swept_depth,
         )
         self._heave_w = tokens.w if tokens.ok else None
-        alt = self._timed("lasers", self._parallax_shift, image, alt, tokens, dt, attitude, t,
-                          velocity)
+        alt = self._timed("lasers", self._parallax_shift, image, alt, tokens, dt, velocity)
         self._image_rates = tokens.rates if tokens.ok and (
             tokens.rates_from_image or history is not None) else None
         turn = self.motion.image_turn
@@ -170,21 +167,18 @@ class VisionSensor:
                            frame.t_camera)
 
     def _parallax_shift(self, image: np.ndarray, alt: AltimeterFix, tokens: TokenVelocity,
-                        dt: float, attitude: Attitude | None, t: float,
-                        velocity: tuple[float, float] | None) -> AltimeterFix:
-        """The footprint's shift over relief (the swept one nonzero within the last
-        ``footprint_window_s``): the swept edges' blended with the image's parallax inside
+                        dt: float, velocity: tuple[float, float] | None) -> AltimeterFix:
+        """The footprint's shift over relief (:attr:`LaserAltimeter.level_rotation` set):
+        the swept edges' blended with the image's parallax inside
         the footprint (:class:`FootprintParallax`) by ``footprint_parallax_weight``;
         elsewhere ``alt`` as it is. The parallax's motion is the tokens' rotation and
         heave, and the fused horizontal ``velocity`` (the last frame's; the tokens' own
         without it): a frame's token fit has the scale of the image's mean bed, the
         filter's is averaged over many frames' beds; its second scale is the spots'
-        depths (:func:`ray_depth`)."""
+        depths along their rays."""
         weight = self.config.fusion.footprint_parallax_weight
-        if alt.ok and alt.footprint_shift_m != 0.0:
-            self._relief_t = t
-        if weight <= 0 or not alt.ok or attitude is None or \
-                t - self._relief_t > self.config.altimeter.footprint_window_s:
+        R_level_cam = self.altimeter.level_rotation
+        if weight <= 0 or not alt.ok or R_level_cam is None:
             self.parallax.reset()
             return alt
         motion = None
@@ -197,11 +191,8 @@ class VisionSensor:
             d = R.T @ rotation_matrix(*(0.5 * w_body).tolist()) @ \
                 (np.array((u, v, tokens.w)) * dt)
             motion = (rotation_matrix(*(R.T @ w_body).tolist()), d)
-        R_level_cam = rotation_rpy(attitude.roll, attitude.pitch, 0.0) @ self.camera.R_body_cam
-        xy = self.camera.normalize(np.array(alt.spots_px, float).reshape(-1, 2))
-        spot_depths = ray_depth(xy, self.altimeter.origins, self.altimeter.slopes)
         got = self.parallax.update(image, alt.spots_px, motion, alt.plane, R_level_cam,
-                                   spot_depths)
+                                   self.altimeter.spot_depths)
         if got is None:
             return alt
         shift = (1.0 - weight) * alt.footprint_shift_m + weight * got.shift_m

@@ -402,7 +402,11 @@ class LaserAltimeter:
         self._prior: np.ndarray | None = None  # the last frame's plane, for _odd_spot
         self.footprint = SweptFootprint(params.footprint_window_s, params.footprint_match_m)
         self.footprint_shift_m = 0.0  # the last frame's swept mean bed below the plane, m
-        self._R_level_cam: np.ndarray | None = None  # the last frame's, for swept_depth
+        # the last frame's camera-to-level rotation while the footprint is over relief (off the
+        # spots' plane within footprint_window_s), else None; and each spot's depth along its
+        # ray (NaN: not seen)
+        self.level_rotation: np.ndarray | None = None
+        self.spot_depths = np.full(self.n_lasers, np.nan)
         self._relief_t = -math.inf  # when the footprint was last off the spots' plane
 
     def _trajectory_mask(self) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
@@ -591,14 +595,14 @@ class LaserAltimeter:
         p = self.params
         spots, xy = self._detect(image_bgr)
         spots_px = tuple((s[0], s[1]) if s is not None else (np.nan, np.nan) for s in spots)
-        ray = ray_depth(xy, self.origins, self.slopes)  # NaN where no spot
+        ray = self.spot_depths = ray_depth(xy, self.origins, self.slopes)  # NaN: no spot
         depth = ray.tolist()
         spots3 = spot_points(ray, self.origins, self.slopes)  # every spot's, once a frame
         idx = self._reject_outliers([j for j, z in enumerate(depth) if z > 0], depth, spots3)
         if not idx:
             self._last = [None] * self.n_lasers
             self._prior = None
-            self._R_level_cam = None
+            self.level_rotation = None
             self.tilt_noise.forget_last()
             return AltimeterFix(ok=False, spots_px=spots_px)
 
@@ -643,7 +647,7 @@ class LaserAltimeter:
         else:
             slope, slope_dir = plane_slope(plane, down)
         self.footprint_shift_m = 0.0
-        self._R_level_cam = None
+        self.level_rotation = None
         altitude = plane_altitude(plane, down)
         if p.footprint_window_s > 0 and attitude is not None and t is not None:
             # the spots left out of the fit (relief, or a boulder beyond the outlier
@@ -655,7 +659,7 @@ class LaserAltimeter:
             if self.footprint_shift_m != 0.0:
                 self._relief_t = t
             if t - self._relief_t > p.footprint_window_s:
-                self._R_level_cam = None  # a plane's bed: the plane's depths stand
+                self.level_rotation = None  # a plane's bed: the plane's depths stand
         # Track only the spots kept (and one on relief); a rejected or missing one is
         # searched globally next time.
         self._last = [spots_px[j] if j in idx or j == relief else None
@@ -719,7 +723,7 @@ class LaserAltimeter:
         along the vertical (:class:`SweptFootprint`, fed the spots ``idx`` of ``spots3``,
         every spot's camera-frame point, in the level frame; ``R_wb`` the body to the
         world at ``attitude``, for the velocity)."""
-        R_lc = self._R_level_cam = rotation_rpy(attitude.roll, attitude.pitch, 0.0) \
+        R_lc = self.level_rotation = rotation_rpy(attitude.roll, attitude.pitch, 0.0) \
             @ self.camera.R_body_cam
         hits = np.full((self.n_lasers, 3), np.nan)
         hits[idx] = spots3[idx] @ R_lc.T
@@ -735,7 +739,7 @@ class LaserAltimeter:
         (:meth:`SweptFootprint.depth_at`, within ``SWEPT_RADIUS_M``); NaN where none, and
         everywhere unless the footprint has left the spots' plane (relief) within the
         last ``footprint_window_s``."""
-        R = self._R_level_cam
+        R = self.level_rotation
         if R is None:
             return np.full(len(xy), np.nan)
         rays = np.column_stack((xy, np.ones(len(xy)))) @ R.T  # level frame, camera z = 1
