@@ -12,7 +12,8 @@ explains them best (seed 000 §V-C's "maximum difference" filter) and count as l
 gate beyond it; a channel rejected ``max_rejections`` times running is re-initialised, one
 whose innovations outgrow its covariance has it scaled up. The gate (DESIGN.md): speed
 goes out only while the image is usable, data is fresher than ``max_gap_s`` and the sigma
-below ``max_speed_sigma_mps``; reopening restarts the velocity and bumps ``reset_counter``.
+below ``max_speed_sigma_mps``; reopening restarts the velocity and bumps ``reset_counter``,
+and a restarted velocity goes out from its ``restart_frames``-th frame.
 """
 
 from __future__ import annotations
@@ -85,6 +86,11 @@ class FusionParams:
     max_speed_sigma_mps: float = param(
         0.15, "speed gate: largest velocity standard deviation that is still sent, m/s",
         lo=1e-4, hi=10,
+    )
+    restart_frames: int = param(
+        3, "speed gate: a velocity restarted from one frame pair (after a gap, or a "
+        "channel re-initialised) is sent from this many frames on (the first pairs' "
+        "errors are one measurement's, not yet averaged)", lo=1, hi=100,
     )
     footprint_parallax_weight: float = param(
         0.75, "over relief, the weight of the image's parallax (companion.vision."
@@ -290,6 +296,7 @@ class Fusion:
         self.reset_counter = 0
         self._t: float | None = None
         self._vel_t: float | None = None  # time of the last accepted velocity update
+        self._vel_frames = 0  # frames that updated the velocity since its restart
         self._alt_t: float | None = None
         self._vel_ever_open = False
         self._rejections = {"tokens": 0, "line_rate": 0, "altitude": 0}
@@ -334,6 +341,7 @@ class Fusion:
         model.init(*((float(z[0]), float(R[0, 0])) if channel == "altitude" else (z, R)))
         if channel != "altitude":
             self.reset_counter += 1
+            self._vel_frames = 0  # (the caller counts this frame)
         self._accepted_t[channel] = t
         return True
 
@@ -410,15 +418,20 @@ class Fusion:
             pair_ok = not m.verdict.after_settling  # nor is a pair with one trusted
             self._update_altitude(m, heave=pair_ok)
             H = h_mean_velocity(m.dt)
+            updated = False
             for channel, z, R in self._velocity_channels(m) if pair_ok else ():
                 if self._vel_t is None or m.t - self._vel_t > p.max_gap_s:
                     self.velocity.init(z, R)
+                    self._vel_frames = 0
                     if self._vel_ever_open:
                         self.reset_counter += 1
                     self._rejections[channel] = 0
                     self._accepted_t[channel] = self._vel_t = m.t
+                    updated = True
                 elif self._gated_update(channel, self.velocity, z, R, H, m.t):
                     self._vel_t = m.t
+                    updated = True
+            self._vel_frames += updated
 
         speed_ok = usable and self._speed_open(m.t)
         self._vel_ever_open |= speed_ok
@@ -536,6 +549,8 @@ class Fusion:
 
     def _speed_open(self, t: float) -> bool:
         if self._vel_t is None or t - self._vel_t > self.params.max_gap_s:
+            return False
+        if self._vel_frames < self.params.restart_frames:
             return False
         sigma2 = max_eigenvalue2(self.velocity.P[:2, :2])
         return sigma2 <= self.params.max_speed_sigma_mps**2

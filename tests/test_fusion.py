@@ -192,7 +192,9 @@ def test_thruster_step_is_followed_without_a_reset():
     f, est = simulate(150, make)
     errs = [e.u - u_of(i * DT) for i, e in enumerate(est) if 55 <= i <= 100]
     assert np.sqrt(np.mean(np.square(errs))) < 0.01
-    assert all(e.speed_ok for e in est[1:]) and est[-1].reset_counter == 0
+    k = FusionParams().restart_frames  # the gate opens on the k-th frame pair
+    assert all(e.speed_ok for e in est[k - 1:]) and est[-1].reset_counter == 0
+    assert not any(e.speed_ok for e in est[:k - 1])
 
 
 def test_a_smooth_sway_is_followed_without_the_lag_of_constant_acceleration():

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from companion.config import load_config
-from companion.fusion import Fusion
+from companion.fusion import Fusion, FusionParams
 from companion.pipeline import Pipeline
 from companion.sim import SyntheticScene
 from companion.types import Frame
@@ -142,8 +142,15 @@ def test_no_speed_during_murk_and_one_reset_per_reacquisition(scenes):
     resets = [e.reset_counter for _, _, e in rows]
     assert resets[-1] == gaps >= 1
     assert all(b - a in (0, 1) for a, b in zip(resets, resets[1:], strict=False))
-    after = [e.speed_ok for (_, _, e), ok in zip(rows, usable, strict=False) if ok]
-    assert np.mean(after) >= 0.95  # speed flows again right after each gap
+    # Speed flows again right after each gap, from the restart's restart_frames-th frame:
+    # the first pairs' errors are one measurement's.
+    k = FusionParams().restart_frames
+    since = np.zeros(len(rows), int)  # usable frames since the last gap, this one counted
+    for i in range(len(rows)):
+        since[i] = (since[i - 1] + 1 if i else 1) if usable[i] else 0
+    ok = np.array([e.speed_ok for _, _, e in rows])
+    assert not ok[(since > 0) & (since < k)].any()
+    assert np.mean(ok[since > k]) >= 0.95
 
 
 def test_measurement_timing_uses_real_intervals(scenes):
