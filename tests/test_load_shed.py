@@ -98,15 +98,39 @@ def test_quota_holds_a_busy_process_to_its_share_and_the_group_goes_at_exit():
         "while time.monotonic() - t0 < 2.0: pass\n"
         "share = (time.process_time() - c0) / (time.monotonic() - t0)\n"
         "mine = q.path.name in open('/proc/self/cgroup').read()\n"
-        "print(share, mine)\n"
+        "th = cpu_quota.throttling(cpu_quota.own_cpu_stat())\n"
+        "print(share, mine, th.throttled / th.periods)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True).stdout.split()
-    path, version, quota, share, inside = out
+    path, version, quota, share, inside, throttled = out
     assert int(quota) == 2500  # of a 10 ms period
     assert float(share) <= 0.30, share  # 25 % of a core, never more
     assert inside == "True"  # the kernel lists the process in the group
+    assert float(throttled) >= 0.9  # busy: nearly every 10 ms period ran out of quota
     assert not os.path.exists(path), "the cgroup outlived its process"
+
+
+def test_throttling_is_read_from_the_process_own_cgroup(tmp_path):
+    """``/proc/self/cgroup`` names the group; v1 counts ns, v2 us; a group without a quota
+    (no bandwidth counters) or a missing file gives None."""
+    v1 = tmp_path / "cpu,cpuacct" / "svc"
+    v2 = tmp_path / "system.slice" / "companion.service"
+    for d in (v1, v2):
+        d.mkdir(parents=True)
+    (v1 / "cpu.stat").write_text("nr_periods 200\nnr_throttled 150\nthrottled_time 900000000\n")
+    (v2 / "cpu.stat").write_text("usage_usec 5\nnr_periods 40\nnr_throttled 10\n"
+                                 "throttled_usec 250000\n")
+    proc = tmp_path / "cgroup"
+    proc.write_text("4:memory:/x\n2:cpu,cpuacct:/svc\n0::/system.slice/companion.service\n")
+    assert cpu_quota.own_cpu_stat(tmp_path, proc) == v1 / "cpu.stat"
+    assert cpu_quota.throttling(v1 / "cpu.stat") == cpu_quota.Throttling(200, 150, 0.9)
+    proc.write_text("0::/system.slice/companion.service\n")
+    assert cpu_quota.own_cpu_stat(tmp_path, proc) == v2 / "cpu.stat"
+    assert cpu_quota.throttling(v2 / "cpu.stat") == cpu_quota.Throttling(40, 10, 0.25)
+    (v2 / "cpu.stat").write_text("usage_usec 5\nuser_usec 3\n")  # no cpu controller
+    assert cpu_quota.own_cpu_stat(tmp_path, proc) is None
+    assert cpu_quota.own_cpu_stat(tmp_path, tmp_path / "none") is None
 
 
 def test_quota_out_of_range_is_one_line():
@@ -163,9 +187,12 @@ def test_service_on_a_pi_cores_budget_sheds_in_order_and_never_queues(tmp_path):
     shed = re.findall(r"CPU: shedding (\w+) .*?; shed now: (\S+)\)", svc.stderr)
     assert shed, svc.stderr[-3000:]
     assert [s for s, _ in shed] == list(STEPS[:len(shed)])  # in order, none restored
-    lines = re.findall(r"status fps=(\S+) .*? shed=(\S+)", svc.stderr)
+    lines = re.findall(r"status fps=(\S+) .*? shed=(\S+) throttled=(\d+)%", svc.stderr)
     assert lines[-1][1] == shed[-1][1] == ",".join(STEPS[:len(shed)])
-    processed = np.array([float(f) for f, _ in lines[8:]])  # judged and settled (16 s)
+    processed = np.array([float(f) for f, _, _ in lines[8:]])  # judged and settled (16 s)
+    # the group's own cpu.stat: the share of 10 ms periods that ran out of quota
+    throttled = np.array([int(p) for _, _, p in lines[8:]])
+    assert np.all((throttled >= 0) & (throttled <= 100)), throttled
     vse = autopilot.messages("VISION_SPEED_ESTIMATE")
     mono = np.array([m["mono"] for m in vse])
     stamp = np.array([m["fields"]["usec"] * 1e-6 for m in vse])
@@ -180,7 +207,8 @@ def test_service_on_a_pi_cores_budget_sheds_in_order_and_never_queues(tmp_path):
     rms = float(np.sqrt(np.mean(np.sum((sent - truth[k.astype(int) % 300]) ** 2, axis=1))))
     print(f"\n25 % quota, 30 frames/s camera: processed {np.median(processed):.1f} frames/s "
           f"({processed.min():.1f}-{processed.max():.1f}), latency p50 {p50:.0f} ms p99 "
-          f"{p99:.0f} ms, shed {lines[-1][1]}, velocity sent {1e3 * rms:.1f} mm/s RMS")
+          f"{p99:.0f} ms, shed {lines[-1][1]}, throttled {np.median(throttled):.0f} % of the "
+          f"periods, velocity sent {1e3 * rms:.1f} mm/s RMS")
     assert rms <= 0.08, rms  # the clip's restarts recovered from (0.26 without)
     # the newest frame each time: a frame's wait is at most about one processing time, so
     # the latency is bounded by a few frame intervals whatever the rate (a queue would

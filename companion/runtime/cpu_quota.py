@@ -10,6 +10,8 @@ The period is 10 ms, not the kernel's default 100 ms: with 100 ms a process at 2
 at full speed for 25 ms and then stands still for 75 ms, which is a fast computer that
 stops, not a slow one; a 30 frames/s pipeline would see every third frame wait 75 ms. At
 10 ms the stalls are shorter than a frame interval, as on a slow core that never stops.
+:func:`throttling` reads the process's own group's ``cpu.stat`` (this quota's or any other,
+systemd's ``CPUQuota=``): the periods that ran out of quota, for the status line.
 """
 
 from __future__ import annotations
@@ -50,6 +52,50 @@ def quota_us(percent: float, period_us: int = PERIOD_US) -> int:
     if not 0.0 < percent <= 100.0 * (os.cpu_count() or 1):
         raise QuotaUnavailable(f"a CPU quota of {percent:g} % is out of range")
     return max(1000, round(period_us * percent / 100.0))
+
+
+@dataclass(frozen=True)
+class Throttling:
+    """A CPU cgroup's bandwidth counters (``cpu.stat``): periods elapsed with work to do,
+    periods whose quota ran out, the time its threads stood throttled (summed over CPUs)."""
+
+    periods: int
+    throttled: int
+    throttled_s: float
+
+
+def own_cpu_stat(root: Path = CGROUP_ROOT, proc_cgroup: Path = Path("/proc/self/cgroup")
+                 ) -> Path | None:
+    """The ``cpu.stat`` of this process's CPU cgroup (v1 ``cpu`` or v2) when it keeps
+    bandwidth counters (a quota is set on it); None elsewhere."""
+    try:
+        lines = proc_cgroup.read_text().splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        _, controllers, group = line.split(":", 2)
+        if controllers and "cpu" not in controllers.split(","):
+            continue
+        bases = [root / controllers] if controllers else [root, root / "unified"]
+        for base in bases:
+            stat = base / group.lstrip("/") / "cpu.stat"
+            if throttling(stat) is not None:
+                return stat
+    return None
+
+
+def throttling(stat: Path) -> Throttling | None:
+    """The counters of one ``cpu.stat`` (v1 ``throttled_time`` ns, v2 ``throttled_usec``);
+    None if unreadable or without bandwidth counters."""
+    try:
+        fields = dict(line.split() for line in stat.read_text().splitlines() if line)
+        if "throttled_usec" in fields:
+            throttled_s = int(fields["throttled_usec"]) * 1e-6
+        else:
+            throttled_s = int(fields["throttled_time"]) * 1e-9
+        return Throttling(int(fields["nr_periods"]), int(fields["nr_throttled"]), throttled_s)
+    except (OSError, KeyError, ValueError):
+        return None
 
 
 def _mounts(root: Path) -> list[tuple[int, Path]]:

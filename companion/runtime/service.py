@@ -28,7 +28,7 @@ import numpy as np
 from companion.config import Config
 from companion.follow import FollowController
 from companion.pipeline import Pipeline
-from companion.runtime import load_shed
+from companion.runtime import cpu_quota, load_shed
 from companion.runtime.capture import Capture
 from companion.runtime.faults import open_planned_source
 from companion.runtime.load_shed import LoadShedder
@@ -114,6 +114,9 @@ class Service:
         self.notifier = Notifier()
         self.latency = LatencyWindow()
         self.shedder = LoadShedder(svc)
+        self._cpu_stat = cpu_quota.own_cpu_stat()  # a quota's counters, for the status line
+        self._throttling = None if self._cpu_stat is None else \
+            cpu_quota.throttling(self._cpu_stat)
         self.processed = 0
         self.skipped = 0
         self._gate_open = False
@@ -302,7 +305,7 @@ class Service:
             f"viso_delay_ms={p50 + 1e3 * hidden_delay_s(self.source):.0f} "
             f"state=\"{state}\" dropped={cs.dropped} skipped={self.skipped} "
             f"camera={'lost' if cs.lost else 'ok'} clock={clock_of(self.source)} "
-            f"shed={','.join(self.shedder.shed) or '-'} "
+            f"shed={','.join(self.shedder.shed) or '-'} throttled={self._throttled()} "
             f"link={'up' if st.get('link_up') else 'down'} "
             f"sent={sent_s or '-'}"
         )
@@ -312,6 +315,18 @@ class Service:
             line += " stage_ms=" + ",".join(f"{k}:{v:.2f}" for k, v in per.items())
             line += f" reopens={cs.reopens} bridge={st}"
         return line
+
+
+    def _throttled(self) -> str:
+        """The share of the CPU quota's periods since the last status line that ran out of
+        quota (``cpu.stat``), as ``NN%``; ``-`` without a quota. Under a 10 ms period most
+        do whenever a frame is being processed: overload shows in ``fps`` and ``shed``."""
+        before = self._throttling
+        now = None if self._cpu_stat is None else cpu_quota.throttling(self._cpu_stat)
+        self._throttling = now
+        if now is None or before is None or now.periods <= before.periods:
+            return "-"
+        return f"{100 * (now.throttled - before.throttled) / (now.periods - before.periods):.0f}%"
 
 
 def latest_file(where: str, pattern: str, is_dir: bool = False) -> Path | None:
