@@ -107,7 +107,9 @@ def test_quota_holds_a_busy_process_to_its_share_and_the_group_goes_at_exit():
     assert int(quota) == 2500  # of a 10 ms period
     assert float(share) <= 0.30, share  # 25 % of a core, never more
     assert inside == "True"  # the kernel lists the process in the group
-    assert float(throttled) >= 0.9  # busy: nearly every 10 ms period ran out of quota
+    # busy: most 10 ms periods ran out of quota (99 % here; 90 % at a load of 22, when the
+    # machine's other work keeps the group from using its 2.5 ms in some periods)
+    assert float(throttled) >= 0.5, throttled
     assert not os.path.exists(path), "the cgroup outlived its process"
 
 
