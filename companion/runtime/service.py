@@ -316,7 +316,6 @@ class Service:
             line += f" reopens={cs.reopens} bridge={st}"
         return line
 
-
     def _throttled(self) -> str:
         """The share of the CPU quota's periods since the last status line that ran out of
         quota (``cpu.stat``), as ``NN%``; ``-`` without a quota. Under a 10 ms period most
