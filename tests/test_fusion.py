@@ -137,6 +137,20 @@ def test_gate_closes_on_murk_and_reset_counter_counts_reacquisitions():
     assert est[-1].reset_counter == 3
 
 
+def test_a_restart_from_one_wrong_pair_is_not_sent():
+    """After a gap the velocity restarts from the first pair; when that one is wrong (a
+    clip restart's, a drop's) the next ones are rejected against it until the channel is
+    re-initialised. Rejected frames do not count toward ``restart_frames``: nothing of the
+    wrong restart goes out, and the speed is back within the rejections' count."""
+    p = FusionParams(line_rate_sigma_mps=0.03)
+    gap = set(range(40, 50))
+    f, est = simulate(120, lambda i, t, rng: measurement(
+        i, t, rng, usable=i not in gap, line=False, outlier=(i == 50)), p)
+    sent = [(i, e) for i, e in enumerate(est) if i >= 50 and e.speed_ok]
+    assert all(abs(e.u - truth(i * DT)[0]) < 0.05 for i, e in sent)
+    assert sent[0][0] <= 50 + 2 * p.max_rejections
+
+
 def test_speed_keeps_flowing_without_the_line():
     f, est = simulate(200, lambda i, t, rng: measurement(i, t, rng, line=(i < 50)))
     assert all(e.speed_ok for e in est[50:])
