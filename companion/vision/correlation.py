@@ -288,3 +288,68 @@ def _bilinear(windows: np.ndarray, p: np.ndarray, side: int, margin: int) -> np.
         diff += flat
         flat = diff
     return flat.reshape(n, -1)
+
+
+def refine_lk(windows: np.ndarray, templates: np.ndarray, cuts: np.ndarray,
+              start: np.ndarray, iterations: int) -> np.ndarray:
+    """Sub-pixel template placements as :func:`refine`, without its robust weights: by
+    OpenCV's Lucas-Kanade (``cv2.calcOpticalFlowPyrLK``, one level, from ``start``).
+
+    ``cuts`` (N, t, t) are the window patches at the integer peaks (:func:`track`'s).
+
+    Notes
+    -----
+    The same translation step (the template's gradient against the window resampled
+    bilinearly, Baker & Matthews' forward-additive form), the matching in C for all
+    tokens in one call: the templates and windows are laid one above the other in two
+    8-bit images of one column. The gain and offset ``TM_CCOEFF_NORMED`` ignores are taken
+    out of each window first (its mean and deviation at the peak mapped onto its
+    template's), and each token is stretched to the 8 bits by its template's range
+    (quantization below 1/200 of it). On this page's textures its sub-pixel bias equals
+    :func:`refine`'s; without the biweight, the windows with a bright intruder go there.
+    """
+    n, side, _ = windows.shape
+    t = templates.shape[1]
+    if n == 0 or iterations == 0:
+        return np.array(start, float).reshape(n, 2)
+    T = templates.reshape(n, -1)
+    C = cuts.reshape(n, -1)
+    t_mean, c_mean = T.mean(axis=1), C.mean(axis=1)
+    t_std, c_std = T.std(axis=1), C.std(axis=1)
+    lo, hi = T.min(axis=1), T.max(axis=1)
+    stretch = 200.0 / np.maximum(hi - lo, 1e-6)  # template levels to 8 bits: [28, 228]
+    base = 28.5 - stretch * lo  # (+ 0.5: the truncation below rounds)
+    gain = stretch * t_std / np.maximum(c_std, 1e-6)
+    offset = stretch * t_mean + base - gain * c_mean
+    prev = np.zeros((n, side, side), np.uint8)
+    o = (side - t) // 2
+    prev[:, o:o + t, o:o + t] = _bytes(templates, stretch, base)
+    nxt = _bytes(windows, gain, offset)
+    c = (t - 1) / 2
+    rows = np.arange(n) * side
+    p0 = np.empty((n, 2), np.float32)
+    p0[:, 0] = o + c
+    p0[:, 1] = rows + o + c
+    p1 = np.array(start, np.float32) + c
+    p1[:, 1] += rows
+    m = 2  # template rows and columns left out at each side, as in refine
+    p1, status, _ = cv2.calcOpticalFlowPyrLK(
+        prev.reshape(n * side, side), nxt.reshape(n * side, side), p0, p1, None,
+        winSize=(t - 2 * m, t - 2 * m), maxLevel=0,
+        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, 0.01),
+        flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    p = p1.astype(np.float64) - c
+    p[:, 1] -= rows
+    start = np.asarray(start, float)
+    far = (status[:, 0] == 0) | np.any(np.abs(p - start) > 1.0, axis=1)
+    p[far] = start[far]
+    return p
+
+
+def _bytes(a: np.ndarray, gain: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """``gain * a + offset`` per row of ``a`` (N, ...), saturated to uint8 (truncated)."""
+    shape = (-1,) + (1,) * (a.ndim - 1)
+    v = a * gain.reshape(shape).astype(np.float32)
+    v += offset.reshape(shape).astype(np.float32)
+    np.clip(v, 0.0, 255.0, out=v)
+    return v.astype(np.uint8)
