@@ -390,16 +390,7 @@ class TokenTracker:
         # The opening is not shift-invariant below a pixel: with the caustic filters on
         # the image is locked to the pixel grid, and resampling it would chase that.
         steps = 0 if self.caustics else self.params.subpixel_iterations
-        sub = start
-        if steps:  # Tukey's weights where a bright intruder may lie, else OpenCV's LK
-            robust = snowy[k] | self._snowy[k]
-            sub = np.empty_like(start)
-            plain = np.flatnonzero(~robust)
-            sub[plain] = correlation.refine_lk(windows[k[plain]], self._templates[k[plain]],
-                                               cut[found][plain], start[plain], steps)
-            hard = np.flatnonzero(robust)
-            sub[hard] = correlation.refine(windows[k[hard]], self._templates[k[hard]],
-                                           start[hard], steps)
+        sub = correlation.refine(*_rows(k, windows, self._templates), start, steps)
         centre = corners[k] + (t - 1) / 2
         return k, centre + sub, centre + peak[found], cut[found], snowy[k]
 
