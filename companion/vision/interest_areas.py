@@ -44,6 +44,7 @@ _LAPLACIAN_8 = np.ones((3, 3), np.float32)
 _LAPLACIAN_8[1, 1] = -8.0
 
 _TRIES = 32  # best-variance pixels tried per sub-image
+_HEAD = 4  # of which first tested against the tokens' inhibition, the others if needed
 # The structure tensor is summed on the frame halved: a joint is a structure of the
 # template's size, and a quarter of the pixels cost a quarter.
 _STRUCTURE_SCALE = 2
@@ -155,19 +156,23 @@ def local_variance(img: np.ndarray, window: int) -> np.ndarray:
     return np.maximum(sq - mean * mean, 0.0)
 
 
-def structure_ratio(img: np.ndarray, window: int, at: np.ndarray) -> np.ndarray:
-    """Smaller over larger eigenvalue of the structure tensor summed over a
-    ``window`` x ``window`` box (Shi and Tomasi's test for a window that can be tracked in
-    both directions), float32 in [0, 1], at the pixels of flat indices ``at`` (any shape).
+def structure_ratio(img: np.ndarray, blocks: int, at: np.ndarray) -> np.ndarray:
+    """Smaller over larger eigenvalue of the structure tensor summed over a box (Shi and
+    Tomasi's test for a window that can be tracked in both directions), float32 in [0, 1],
+    at the 2 x 2 pixel blocks of the uint8 ``img`` of flat indices ``at`` (any shape, on
+    the grid of its blocks), each box ``blocks`` x ``blocks`` of them.
 
-    The gradients and their box sums cover the image; the eigenvalues only ``at``.
+    The gradient products are summed over the blocks (an exact area halving of integer
+    products) and boxed on that grid, a quarter of the pixels; the eigenvalues only ``at``.
     """
-    img = img.astype(np.float32)
-    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT)
-    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT)
-    box = {"ksize": (window, window), "normalize": False, "borderType": cv2.BORDER_REFLECT}
-    a, b, c = (cv2.boxFilter(g, cv2.CV_32F, **box).ravel()[at]
-               for g in (gx * gx, gx * gy, gy * gy))
+    gx = cv2.Sobel(img, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT)
+    gy = cv2.Sobel(img, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT)
+    h, w = img.shape[0] // 2, img.shape[1] // 2
+    box = {"ksize": (blocks, blocks), "normalize": False, "borderType": cv2.BORDER_REFLECT}
+    a, b, c = (4 * cv2.boxFilter(cv2.resize(cv2.multiply(g, f, dtype=cv2.CV_32F)[:2 * h, :2 * w],
+                                            (w, h), interpolation=cv2.INTER_AREA),
+                                 cv2.CV_32F, **box).ravel()[at]
+               for g, f in ((gx, gx), (gx, gy), (gy, gy)))
     half_trace = 0.5 * (a + c)
     root = np.sqrt(0.25 * (a - c) ** 2 + b * b)
     return (half_trace - root) / np.maximum(half_trace + root, 1e-12)
@@ -206,9 +211,11 @@ class TokenTracker:
         self._cells, self._cell_members, self._centres = self._cell_layout()
         cw, ch = self.width / params.grid_cols, self.height / params.grid_rows
         self._cell_centres = (np.array(self._cells) + 0.5) * (cw, ch)
-        # Each sub-sampled pixel's nearest pixel in the frame halved (the structure test).
-        f, hw = _STRUCTURE_SCALE, (self.height // _STRUCTURE_SCALE, self.width // _STRUCTURE_SCALE)
-        cx, cy = (np.rint((self._centres + 0.5) / f - 0.5).astype(int)).T
+        # Each sub-sampled pixel's nearest 2 x 2 block of the frame halved (the structure
+        # test; the block's top-left pixel is the nearest even one).
+        f = _STRUCTURE_SCALE
+        hw = (self.height // f // 2, self.width // f // 2)
+        cx, cy = (np.rint(((self._centres + 0.5) / f - 1.0) / 2).astype(int)).T
         self._structure_index = (np.clip(cy, 0, hw[0] - 1) * hw[1]
                                  + np.clip(cx, 0, hw[1] - 1))
         self.reset()
@@ -422,7 +429,7 @@ class TokenTracker:
         if p.min_structure_ratio > 0:  # on the free cells' pixels only
             f = _STRUCTURE_SCALE
             ratio = structure_ratio(tracked_channel(downscale(image_bgr, f), p.channel),
-                                    max(1, t // f), self._structure_index[members])
+                                    max(1, t // (2 * f)), self._structure_index[members])
             vals[ratio < p.min_structure_ratio] = -np.inf
         # Each free cell's best-variance pixels, best first.
         if vals.shape[1] > _TRIES:
@@ -435,16 +442,21 @@ class TokenTracker:
         ok = np.take_along_axis(vals, order, axis=1) > p.min_variance
         ok &= ~self._near_spot(cand.reshape(-1, 2), spots).reshape(ok.shape)
         inhibit2 = p.inhibit_px ** 2
-        if len(self._pos):
-            dx, dy = (cand[..., None, i] - self._pos[:, i] for i in (0, 1))
-            ok &= (dx * dx + dy * dy).min(axis=2) >= inhibit2
-        # Inhibition among the new tokens, cell by cell: in Python, as each cell's first
-        # candidate left mostly wins.
+        # Inhibition by the tokens on each cell's first candidates (mostly the winner is
+        # among them), on the others of a cell only if it gets that far; among the new
+        # tokens, cell by cell: in Python, as each cell's first candidate left mostly wins.
+        head = min(_HEAD, ok.shape[1])
+        ok[:, :head] &= self._far_from_tokens(cand[:, :head], inhibit2)
         chosen: list[list[float]] = []
-        for cell_cand, cell_ok in zip(cand.tolist(), ok.tolist(), strict=True):
+        for cell, (cell_cand, cell_ok) in enumerate(zip(cand.tolist(), ok.tolist(),
+                                                        strict=True)):
             if len(chosen) >= room:
                 break
-            for (x, y), good in zip(cell_cand, cell_ok, strict=True):
+            for j, ((x, y), good) in enumerate(zip(cell_cand, cell_ok, strict=True)):
+                if j == head:
+                    cell_ok[head:] = (ok[cell, head:] & self._far_from_tokens(
+                        cand[cell, head:], inhibit2)).tolist()
+                    good = cell_ok[j]
                 if good and all((x - a) ** 2 + (y - b) ** 2 >= inhibit2 for a, b in chosen):
                     chosen.append([x, y])
                     break
@@ -463,6 +475,13 @@ class TokenTracker:
         self._vel = np.vstack((self._vel, np.full((int((~flat).sum()), 2), np.nan)))
         self._snowy = np.concatenate((self._snowy, self._intruded(tails[~flat])))
         self._age = np.concatenate((self._age, np.zeros(int((~flat).sum()), int)))
+
+    def _far_from_tokens(self, cand: np.ndarray, inhibit2: float) -> np.ndarray:
+        """Which candidate places (..., 2) lie at least sqrt(``inhibit2``) from every token."""
+        if not len(self._pos):
+            return np.ones(cand.shape[:-1], bool)
+        dx, dy = (cand[..., None, i] - self._pos[:, i] for i in (0, 1))
+        return (dx * dx + dy * dy).min(axis=-1) >= inhibit2
 
     def _farthest_first(self, free: list[int]) -> list[int]:
         """The free sub-images ordered farthest first from the tokens and from those
