@@ -281,8 +281,8 @@ class TokenTracker:
         p = self.params
         windows, levels = self._tracking_windows(image_bgr, corners, side)
         tails = window_tails(windows, levels)
-        return (clip_bright_tail(windows, p.snow_clip_k, p.snow_asymmetry, tails, levels),
-                self._intruded(tails))
+        return (clip_bright_tail(windows, p.snow_clip_k, p.snow_asymmetry, tails, levels,
+                                 in_place=True), self._intruded(tails))
 
     def _tracking_windows(self, image_bgr: np.ndarray, corners: np.ndarray, side: int
                           ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -466,7 +466,8 @@ class TokenTracker:
         corners = np.floor(new - (t - 1) / 2 + 0.5).astype(int)
         raw, levels = self._tracking_windows(image_bgr, corners, t)
         tails = window_tails(raw, levels)
-        templates = clip_bright_tail(raw, p.snow_clip_k, p.snow_asymmetry, tails, levels)
+        templates = clip_bright_tail(raw, p.snow_clip_k, p.snow_asymmetry, tails, levels,
+                                     in_place=True)
         flat = templates.reshape(len(new), -1).std(axis=1) < p.min_template_std
         if p.snow_clip_k > 0:  # a particle is no token: it drifts unlike the seabed
             flat |= bright_intruder(tails, p.snow_refuse_asymmetry)

@@ -153,10 +153,12 @@ def _blocks(image: np.ndarray, corners: np.ndarray, bw: int, bh: int) -> np.ndar
 
 
 def _level_counts(levels: np.ndarray) -> np.ndarray:
-    """Per window (N, h, w) of uint8 levels: how many pixels hold each level, (N, 256)."""
+    """Per window (N, h, w) of uint8 levels: how many pixels hold each level, (N, 256)
+    (one count of the levels keyed by window: 16 bits while the keys fit)."""
     n = len(levels)
-    flat = levels.reshape(n, -1).astype(np.intp)
-    flat += (256 * np.arange(n))[:, None]
+    key = np.uint16 if n <= 256 else np.intp
+    flat = levels.reshape(n, -1).astype(key)
+    flat += (256 * np.arange(n, dtype=key))[:, None]
     return np.bincount(flat.ravel(), minlength=256 * n).reshape(n, 256)
 
 
@@ -204,11 +206,12 @@ def bright_intruder(tails: np.ndarray, asymmetry: float) -> np.ndarray:
 
 
 def clip_bright_tail(windows: np.ndarray, k: float, asymmetry: float,
-                     tails: np.ndarray | None = None, levels: np.ndarray | None = None
-                     ) -> np.ndarray:
+                     tails: np.ndarray | None = None, levels: np.ndarray | None = None,
+                     in_place: bool = False) -> np.ndarray:
     """Windows (N, h, w) whose bright tail outweighs their dark one, clipped at
-    ``median + k * 1.4826 MAD``; the others unchanged (a new array either way). ``tails``:
-    the windows' :func:`window_tails`, if already known; ``levels`` as there.
+    ``median + k * 1.4826 MAD``; the others unchanged (a new array, or with ``in_place``
+    the float32 ``windows`` themselves). ``tails``: the windows' :func:`window_tails`, if
+    already known; ``levels`` as there.
 
     Notes
     -----
@@ -220,7 +223,7 @@ def clip_bright_tail(windows: np.ndarray, k: float, asymmetry: float,
     median as its 1st lies below holds a bright intruder, and clipping it keeps the
     texture while flattening the particle. ``k`` = 0 turns this off.
     """
-    out = np.array(windows, dtype=np.float32, copy=True)
+    out = windows if in_place else np.array(windows, dtype=np.float32, copy=True)
     if k <= 0 or len(out) == 0:
         return out
     flat = out.reshape(len(out), -1)
