@@ -218,6 +218,14 @@ class TokenTracker:
         cx, cy = (np.rint(((self._centres + 0.5) / f - 1.0) / 2).astype(int)).T
         self._structure_index = (np.clip(cy, 0, hw[0] - 1) * hw[1]
                                  + np.clip(cx, 0, hw[1] - 1))
+        # Each sub-image's members' blocks: first and last row, first and last column.
+        by, bx = np.divmod(self._structure_index[self._cell_members], hw[1])
+        real = self._cell_members < len(self._centres) - 1
+        big = np.iinfo(np.int64).max
+        self._cell_blocks = np.stack((np.where(real, by, big).min(axis=1),
+                                      np.where(real, by, -1).max(axis=1),
+                                      np.where(real, bx, big).min(axis=1),
+                                      np.where(real, bx, -1).max(axis=1)), axis=1)
         self.reset()
 
     def _cell_layout(self) -> tuple[list[tuple[int, int]], np.ndarray, np.ndarray]:
@@ -404,16 +412,17 @@ class TokenTracker:
     def _spawn(self, image_bgr: np.ndarray, spots: np.ndarray, busy: set[tuple[int, int]]
                ) -> None:
         """Seek a new token in every sub-image holding no token and no laser spot (``busy``
-        holds the others).
+        holds the others), up to ``max_tokens``.
 
         The band-pass (eqs. 9-10) and its local variance are computed on the spawning
         frames only, on the detection image; in each free sub-image the sub-sampled pixel
         of highest variance above the threshold wins, skipping places too near another
         token (inhibition) or a spot, and places whose window has texture in one direction
-        only (:func:`structure_ratio`, on the frame halved). The templates are then cut from
-        the tracking image;
-        a flat one, or one holding a bright intruder (marine snow), is refused and its
-        sub-image waits for the next search.
+        only (:func:`structure_ratio`, on the frame halved). The sub-images are searched in
+        order, as many at a time as tokens may still be added (with ~40 tokens kept, a
+        few of the free ones). The templates are then cut from the tracking image; a flat
+        one, or one holding a bright intruder (marine snow), is refused and its sub-image
+        waits for the next search.
         """
         p = self.params
         s, t = p.subsample, self._t
@@ -424,42 +433,12 @@ class TokenTracker:
         room = p.max_tokens - len(self._pos)
         if p.max_tokens < len(self._cells) and room < len(free):
             free = self._farthest_first(free)  # a shed limit (load_shed.TOKEN_LIMITS)
-        members = self._cell_members[free]
-        vals = values[members]
-        if p.min_structure_ratio > 0:  # on the free cells' pixels only
-            f = _STRUCTURE_SCALE
-            ratio = structure_ratio(tracked_channel(downscale(image_bgr, f), p.channel),
-                                    max(1, t // (2 * f)), self._structure_index[members])
-            vals[ratio < p.min_structure_ratio] = -np.inf
-        # Each free cell's best-variance pixels, best first.
-        if vals.shape[1] > _TRIES:
-            top = np.argpartition(vals, -_TRIES, axis=1)[:, -_TRIES:]
-            members = np.take_along_axis(members, top, axis=1)
-            vals = np.take_along_axis(vals, top, axis=1)
-        order = np.argsort(-vals, axis=1, kind="stable")
-        members = np.take_along_axis(members, order, axis=1)
-        cand = self._centres[members]  # (cells, tries, 2)
-        ok = np.take_along_axis(vals, order, axis=1) > p.min_variance
-        ok &= ~self._near_spot(cand.reshape(-1, 2), spots).reshape(ok.shape)
-        inhibit2 = p.inhibit_px ** 2
-        # Inhibition by the tokens on each cell's first candidates (mostly the winner is
-        # among them), on the others of a cell only if it gets that far; among the new
-        # tokens, cell by cell: in Python, as each cell's first candidate left mostly wins.
-        head = min(_HEAD, ok.shape[1])
-        ok[:, :head] &= self._far_from_tokens(cand[:, :head], inhibit2)
+        half = tracked_channel(downscale(image_bgr, _STRUCTURE_SCALE), p.channel) \
+            if p.min_structure_ratio > 0 else None
         chosen: list[list[float]] = []
-        for cell, (cell_cand, cell_ok) in enumerate(zip(cand.tolist(), ok.tolist(),
-                                                        strict=True)):
-            if len(chosen) >= room:
-                break
-            for j, ((x, y), good) in enumerate(zip(cell_cand, cell_ok, strict=True)):
-                if j == head:
-                    cell_ok[head:] = (ok[cell, head:] & self._far_from_tokens(
-                        cand[cell, head:], inhibit2)).tolist()
-                    good = cell_ok[j]
-                if good and all((x - a) ** 2 + (y - b) ** 2 >= inhibit2 for a, b in chosen):
-                    chosen.append([x, y])
-                    break
+        while free and len(chosen) < room:
+            chunk, free = free[:room - len(chosen)], free[room - len(chosen):]
+            chosen += self._choose(chunk, values, half, spots, chosen, room - len(chosen))
         if not chosen:
             return
         new = np.array(chosen)
@@ -476,6 +455,70 @@ class TokenTracker:
         self._vel = np.vstack((self._vel, np.full((int((~flat).sum()), 2), np.nan)))
         self._snowy = np.concatenate((self._snowy, self._intruded(tails[~flat])))
         self._age = np.concatenate((self._age, np.zeros(int((~flat).sum()), int)))
+
+    def _choose(self, free: list[int], values: np.ndarray, half: np.ndarray | None,
+                spots: np.ndarray, chosen: list[list[float]], room: int
+                ) -> list[list[float]]:
+        """The new tokens' places in the sub-images ``free``, in order (see :meth:`_spawn`):
+        sub-sampled pixels' band-pass ``values``, the frame ``half``-ed (None: no structure
+        test), the places ``chosen`` already this frame, at most ``room`` more."""
+        p, t = self.params, self._t
+        members = self._cell_members[free]
+        vals = values[members]
+        if half is not None:  # on the free cells' pixels only, each cell on its crop
+            for row, k in enumerate(free):
+                if self._cell_blocks[k, 0] > self._cell_blocks[k, 1]:
+                    continue  # no member: nothing to test
+                crop, at = self._structure_crop(half, k)
+                vals[row, structure_ratio(crop, max(1, t // (2 * _STRUCTURE_SCALE)), at)
+                     < p.min_structure_ratio] = -np.inf
+        # Each free cell's best-variance pixels, best first.
+        if vals.shape[1] > _TRIES:
+            top = np.argpartition(vals, -_TRIES, axis=1)[:, -_TRIES:]
+            members = np.take_along_axis(members, top, axis=1)
+            vals = np.take_along_axis(vals, top, axis=1)
+        order = np.argsort(-vals, axis=1, kind="stable")
+        members = np.take_along_axis(members, order, axis=1)
+        cand = self._centres[members]  # (cells, tries, 2)
+        ok = np.take_along_axis(vals, order, axis=1) > p.min_variance
+        ok &= ~self._near_spot(cand.reshape(-1, 2), spots).reshape(ok.shape)
+        inhibit2 = p.inhibit_px ** 2
+        # Inhibition by the tokens on each cell's first candidates (mostly the winner is
+        # among them), on the others of a cell only if it gets that far; among the new
+        # tokens, cell by cell: in Python, as each cell's first candidate left mostly wins.
+        head = min(_HEAD, ok.shape[1])
+        ok[:, :head] &= self._far_from_tokens(cand[:, :head], inhibit2)
+        new: list[list[float]] = []
+        for cell, (cell_cand, cell_ok) in enumerate(zip(cand.tolist(), ok.tolist(),
+                                                        strict=True)):
+            if len(new) >= room:
+                break
+            for j, ((x, y), good) in enumerate(zip(cell_cand, cell_ok, strict=True)):
+                if j == head:
+                    cell_ok[head:] = (ok[cell, head:] & self._far_from_tokens(
+                        cand[cell, head:], inhibit2)).tolist()
+                    good = cell_ok[j]
+                if good and all((x - a) ** 2 + (y - b) ** 2 >= inhibit2
+                                for a, b in chosen + new):
+                    new.append([x, y])
+                    break
+        return new
+
+    def _structure_crop(self, half: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray]:
+        """The frame halved cropped around a sub-image's structure boxes, even-aligned, with
+        the margin the gradient reads (the crop's values there equal the whole frame's), and
+        its members' block indices in the crop (the padding's: its first block)."""
+        y0, y1, x0, x1 = self._cell_blocks[cell]
+        r = max(1, self._t // (2 * _STRUCTURE_SCALE)) // 2 + 1  # the box's reach, blocks
+        ya, xa = max(0, y0 - r), max(0, x0 - r)
+        yb = min(half.shape[0] // 2, y1 + r + 1)
+        xb = min(half.shape[1] // 2, x1 + r + 1)
+        crop = half[2 * ya:2 * yb + 1, 2 * xa:2 * xb + 1]
+        blocks = self._structure_index[self._cell_members[cell]]
+        by, bx = np.divmod(blocks, half.shape[1] // 2)
+        at = (by - ya) * (crop.shape[1] // 2) + (bx - xa)
+        at[self._cell_members[cell] == len(self._centres) - 1] = 0
+        return crop, at
 
     def _far_from_tokens(self, cand: np.ndarray, inhibit2: float) -> np.ndarray:
         """Which candidate places (..., 2) lie at least sqrt(``inhibit2``) from every token."""
