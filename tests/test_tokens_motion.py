@@ -14,6 +14,7 @@ from companion.vision.interest_areas import (
     TokenTracker,
     laplacian_8,
     local_variance,
+    structure_ratio,
 )
 from companion.vision.laser_triangulation import AltimeterParams, LaserAltimeter
 from companion.vision.pyramid import downscale
@@ -84,6 +85,32 @@ def _half_grating(rng):
     stripes = 110 + 90 * np.sin(2 * np.pi * x / 24)
     tex[:, :620] = stripes[None, :620]
     return tex
+
+
+def test_structure_ratio_on_blocks_and_crops_equals_the_whole_frame_s_box():
+    """The structure tensor boxed on 2 x 2 blocks equals the 16 x 16 box of the frame
+    halved at the blocks' top-left pixels, and each sub-image's crop the whole frame's."""
+    rng = np.random.default_rng(3)
+    half = np.clip(_texture(rng, (240, 320)) + rng.normal(0, 20, (240, 320)), 0, 255
+                   ).astype(np.uint8)
+    img = half.astype(np.float32)
+    g = [cv2.Sobel(img, cv2.CV_32F, dx, 1 - dx, ksize=3, borderType=cv2.BORDER_REFLECT)
+         for dx in (1, 0)]
+    box = {"ksize": (16, 16), "normalize": False, "borderType": cv2.BORDER_REFLECT}
+    a, b, c = (cv2.boxFilter(u * v, cv2.CV_32F, **box)[::2, ::2]
+               for u, v in ((g[0], g[0]), (g[0], g[1]), (g[1], g[1])))
+    root = np.sqrt(0.25 * (a - c) ** 2 + b * b)
+    ref = (0.5 * (a + c) - root) / np.maximum(0.5 * (a + c) + root, 1e-12)
+    inner = np.s_[4:-4, 4:-4]  # blocks whose box lies inside the frame
+    at = np.arange(120 * 160).reshape(120, 160)[inner]
+    np.testing.assert_array_equal(structure_ratio(half, 8, at), ref[inner])
+    tr = TokenTracker(TokenParams(), CAM)
+    whole = structure_ratio(half, 8, np.arange(120 * 160))
+    for cell in range(len(tr._cells)):
+        crop, at = tr._structure_crop(half, cell)
+        real = tr._cell_members[cell] < len(tr._centres) - 1
+        np.testing.assert_array_equal(structure_ratio(crop, 8, at)[real],
+                                      whole[tr._structure_index[tr._cell_members[cell]]][real])
 
 
 @pytest.mark.parametrize("ratio", [0.0, TokenParams().min_structure_ratio])
