@@ -55,9 +55,9 @@ class _Placements:
         padded[:, :, :t] = tz
         self.tz = padded.reshape(n, -1)[:, :self.length]
         # One integral image of the windows stacked vertically: a box never spans two
-        # (of float64 pixels: OpenCV's float32-to-float64 sums take a slow path).
-        s1, s2 = cv2.integral2(windows.reshape(n * side, side).astype(np.float64),
-                               sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F)
+        # (the float32 pixels summed and squared in float64 by OpenCV: no float64 copy).
+        s1, s2 = cv2.integral2(windows.reshape(n * side, side), sdepth=cv2.CV_64F,
+                               sqdepth=cv2.CV_64F)
         box1, box2 = (_boxes(c, n, t, o) for c in (s1, s2))
         self.spread = np.maximum(box2 - box1 * box1 / (t * t), 0.0)  # sum (W - mean W)^2
         den = np.sqrt(self.spread * t_norm2[:, None, None])
