@@ -166,7 +166,7 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
 
 
 def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
-           iterations: int, margin: int = 2) -> np.ndarray:
+           iterations: int, margin: int = 2, rows: np.ndarray | None = None) -> np.ndarray:
     """Sub-pixel template placements by Gauss-Newton on the squared difference.
 
     Parameters
@@ -181,6 +181,9 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     margin : int
         Template rows and columns left out at each side (their central difference would
         read beyond the template).
+    rows : ndarray (N,), optional
+        Which of the windows and templates are refined (default: all, in order): the
+        windows are then read in place, not copied.
 
     Returns
     -------
@@ -205,8 +208,8 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     S. Baker and I. Matthews, "Lucas-Kanade 20 years on: a unifying framework", IJCV 56(3),
     2004, section 3.2.
     """
-    n, side, _ = windows.shape
-    t = templates.shape[1]
+    rows = np.arange(len(windows)) if rows is None else np.asarray(rows)
+    n, t = len(rows), templates.shape[1]
     if n == 0 or iterations == 0:
         return np.array(start, float).reshape(n, 2)
     m = margin
@@ -214,7 +217,7 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     # Every per-pixel array is laid out on the (inner + 1)^2 grid the resampling leaves
     # (its last row and column are dropped): zero template, gradient and ``valid`` there.
     grid = (n, inner + 1, inner + 1)
-    T = np.ascontiguousarray(templates, np.float32)
+    T = np.ascontiguousarray(templates[rows], np.float32)
     flat = T.reshape(-1)
     T0, gx, gy = (np.zeros(grid, np.float32) for _ in range(3))
     inside = (slice(None), slice(m, t - m), slice(m, t - m))
@@ -238,7 +241,7 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     zero = np.zeros_like(T0)
     p = np.array(start, np.float64)
     for _ in range(iterations):
-        P = _bilinear(windows, p, inner, m)
+        P = _bilinear(windows, rows, p, inner, m)
         P -= (P @ valid)[:, None]
         e = P * (t_norm / np.maximum(np.sqrt((P * P) @ valid * (inner * inner)), 1e-9))[:, None]
         e -= T0
@@ -260,9 +263,10 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     return p
 
 
-def _bilinear(windows: np.ndarray, p: np.ndarray, side: int, margin: int) -> np.ndarray:
-    """The windows resampled bilinearly at ``p + margin + [0, side)`` per axis, beyond a
-    window's edge its border pixels repeat: (N, (side + 1)^2), the patch's rows of
+def _bilinear(windows: np.ndarray, rows: np.ndarray, p: np.ndarray, side: int, margin: int
+              ) -> np.ndarray:
+    """The windows ``rows`` (N,) resampled bilinearly at ``p + margin + [0, side)`` per axis,
+    beyond a window's edge its border pixels repeat: (N, (side + 1)^2), the patch's rows of
     ``side + 1`` whose last value, and last row, are not the resampling's.
 
     The patches one pixel larger are read, then interpolated as one flat row (a patch's
@@ -276,9 +280,9 @@ def _bilinear(windows: np.ndarray, p: np.ndarray, side: int, margin: int) -> np.
         windows = np.pad(windows, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
     n, width = len(p), side + 1
     s = windows.strides
-    views = _view(windows, (n, windows.shape[1] - side, windows.shape[2] - side, width,
-                            width), (s[0], s[1], s[2], s[1], s[2]))
-    flat = views[np.arange(n), corner[:, 1] + pad, corner[:, 0] + pad].reshape(-1)
+    views = _view(windows, (len(windows), windows.shape[1] - side, windows.shape[2] - side,
+                            width, width), (s[0], s[1], s[2], s[1], s[2]))
+    flat = views[rows, corner[:, 1] + pad, corner[:, 0] + pad].reshape(-1)
     for step, frac in ((1, f[:, :1]), (width, f[:, 1:])):  # along x, then along y
         diff = np.empty_like(flat)
         np.subtract(flat[step:], flat[:-step], out=diff[:-step])

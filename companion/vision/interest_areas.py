@@ -405,7 +405,7 @@ class TokenTracker:
         # The opening is not shift-invariant below a pixel: with the caustic filters on
         # the image is locked to the pixel grid, and resampling it would chase that.
         steps = 0 if self.caustics else self.params.subpixel_iterations
-        sub = correlation.refine(*_rows(k, windows, self._templates), start, steps)
+        sub = correlation.refine(windows, self._templates, start, steps, rows=k)
         centre = corners[k] + (t - 1) / 2
         return k, centre + sub, centre + peak[found], cut[found], snowy[k]
 
