@@ -67,16 +67,14 @@ class _Placements:
                              (s[0], s[1], s[2], s[1], s[2]))
         self.t = t
 
-    def block(self, k: np.ndarray, y: np.ndarray, x: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray]:
-        """r at the 3 x 3 placements centred on ``(x, y)`` of tokens ``k``, (K, 3, 3), and
-        the window patches under them, (K, t + 2, t + 2)."""
+    def block(self, k: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """r at the 3 x 3 placements centred on ``(x, y)`` of tokens ``k``, (K, 3, 3)."""
         patch = self.patches[k, y - 1, x - 1]
         s = patch.strides
         view = _view(patch, (len(k), 3, 3, self.length), (s[0], s[1], s[2], s[2]))
         num = np.einsum("kyxm,km->kyx", view, self.tz[k])
         rows, cols = (y[:, None] + _D3)[:, :, None], (x[:, None] + _D3)[:, None, :]
-        return num * self.inv_den[k[:, None, None], rows, cols], patch
+        return num * self.inv_den[k[:, None, None], rows, cols]
 
 
 def _view(a: np.ndarray, shape: tuple[int, ...], strides: tuple[int, ...]) -> np.ndarray:
@@ -139,7 +137,6 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
     cy = np.clip(np.full(n, o // 2), lo[:, 1], hi[:, 1])
     outcome = np.full(n, BORDER, np.int64)
     hood = np.zeros((n, 3, 3), np.float32)
-    cut = np.zeros((n, t, t), np.float32)
     active = np.arange(n)
     for _ in range(o * o):  # each step climbs strictly: never more steps than placements
         inside = ((cx[active] > lo[active, 0]) & (cx[active] < hi[active, 0])
@@ -147,14 +144,13 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
         active = active[inside]  # the others stay BORDER
         if not active.size:
             break
-        r, patch = place.block(active, cy[active], cx[active])
+        r = place.block(active, cy[active], cx[active])
         vals = r.reshape(-1, 9)
         best = vals.argmax(axis=1)
         stay = best == 4
         done = active[stay]
         outcome[done] = np.where(vals[stay, 4] >= min_correlation, FOUND, WEAK)
         hood[done] = r[stay]
-        cut[done] = patch[stay, 1:t + 1, 1:t + 1]
         moving, step = active[~stay], best[~stay]
         cx[moving] += _DX[step]
         cy[moving] += _DY[step]
@@ -162,6 +158,9 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
     found = np.flatnonzero(outcome == FOUND)
     flat = place.spread[found, cy[found], cx[found]] < min_std * min_std * t * t
     outcome[found[flat]] = FLAT
+    cut = np.empty((n, t, t), np.float32)  # the patches at the peaks: the found ones'
+    s = windows.strides
+    cut[found] = _view(windows, (n, o, o, t, t), s + s[1:])[found, cy[found], cx[found]]
     return outcome, np.stack([cx, cy], axis=1), hood, cut
 
 
