@@ -362,8 +362,8 @@ class TokenTracker:
         p, t = self.params, self._t
         if self._motion is not None:
             frames = dt / self._frame_interval if dt > 0 else 1.0
-            r = int(np.clip(round(p.search_radius_px * frames), p.search_radius_px,
-                            max(p.search_radius_px, p.initial_search_radius_px)))
+            r = min(max(round(p.search_radius_px * frames), p.search_radius_px),
+                    max(p.search_radius_px, p.initial_search_radius_px))
             known = np.isfinite(self._vel[:, 0])
             scale = dt / self._dt if dt > 0 and self._dt > 0 else 1.0
             step = np.where(known[:, None], self._vel, self._motion) * scale

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from numpy.lib.stride_tricks import as_strided
 
 # Grey level to 255 log(1 + I) / log(256): light gain becomes an offset (the LUT: rounded to
 # 8 bits, for the caustics' detail ratio only).
@@ -137,8 +136,9 @@ def _blocks(image: np.ndarray, corners: np.ndarray, bw: int, bh: int) -> np.ndar
     if inside.any():
         image = np.ascontiguousarray(image)
         s = image.strides
-        views = as_strided(image, (H - bh + 1, W - bw + 1, bh, bw) + image.shape[2:],
-                           s[:2] + s, writeable=False)
+        # a strided view: numpy's as_strided without its per-call cost
+        views = np.ndarray((H - bh + 1, W - bw + 1, bh, bw) + image.shape[2:], np.uint8,
+                           image, 0, s[:2] + s)
         blocks[inside] = views[y0[inside], x0[inside]]
     for i in np.flatnonzero(~inside).tolist():
         x, y = int(x0[i]), int(y0[i])
