@@ -45,6 +45,7 @@ _LAPLACIAN_8[1, 1] = -8.0
 
 _TRIES = 32  # best-variance pixels tried per sub-image
 _HEAD = 4  # of which first tested against the tokens' inhibition, the others if needed
+_CROPS = 6  # up to this many sub-images searched at once, the structure test on crops
 # The structure tensor is summed on the frame halved: a joint is a structure of the
 # template's size, and a quarter of the pixels cost a quarter.
 _STRUCTURE_SCALE = 2
@@ -419,8 +420,9 @@ class TokenTracker:
         of highest variance above the threshold wins, skipping places too near another
         token (inhibition) or a spot, and places whose window has texture in one direction
         only (:func:`structure_ratio`, on the frame halved). The sub-images are searched in
-        order, as many at a time as tokens may still be added (with ~40 tokens kept, a
-        few of the free ones). The templates are then cut from the tracking image; a flat
+        order, as many at a time as tokens may still be added when that is a few (with ~40
+        tokens kept, 2 of ~16 free ones, their structure on crops), else all at once. The
+        templates are then cut from the tracking image; a flat
         one, or one holding a bright intruder (marine snow), is refused and its sub-image
         waits for the next search.
         """
@@ -436,8 +438,9 @@ class TokenTracker:
         half = tracked_channel(downscale(image_bgr, _STRUCTURE_SCALE), p.channel) \
             if p.min_structure_ratio > 0 else None
         chosen: list[list[float]] = []
-        while free and len(chosen) < room:
-            chunk, free = free[:room - len(chosen)], free[room - len(chosen):]
+        while free and len(chosen) < room:  # many at once: all of them, as one pass
+            n = len(free) if room - len(chosen) > _CROPS else room - len(chosen)
+            chunk, free = free[:n], free[n:]
             chosen += self._choose(chunk, values, half, spots, chosen, room - len(chosen))
         if not chosen:
             return
@@ -465,13 +468,16 @@ class TokenTracker:
         p, t = self.params, self._t
         members = self._cell_members[free]
         vals = values[members]
-        if half is not None:  # on the free cells' pixels only, each cell on its crop
+        blocks = max(1, t // (2 * _STRUCTURE_SCALE))
+        if half is not None and len(free) > _CROPS:  # on the free cells' pixels only
+            ratio = structure_ratio(half, blocks, self._structure_index[members])
+            vals[ratio < p.min_structure_ratio] = -np.inf
+        elif half is not None:  # a few cells: each on its crop
             for row, k in enumerate(free):
                 if self._cell_blocks[k, 0] > self._cell_blocks[k, 1]:
                     continue  # no member: nothing to test
                 crop, at = self._structure_crop(half, k)
-                vals[row, structure_ratio(crop, max(1, t // (2 * _STRUCTURE_SCALE)), at)
-                     < p.min_structure_ratio] = -np.inf
+                vals[row, structure_ratio(crop, blocks, at) < p.min_structure_ratio] = -np.inf
         # Each free cell's best-variance pixels, best first.
         if vals.shape[1] > _TRIES:
             top = np.argpartition(vals, -_TRIES, axis=1)[:, -_TRIES:]
