@@ -1,5 +1,6 @@
 """The tokens on a computer that keeps up with a fraction of the frames (issue 34), and the
-windows' tails read from level counts equal to the sort's."""
+windows' tails read from level counts equal to the sort's, their green gathered from the
+image's plane equal to the edge-replicated image's."""
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from companion.sim import SyntheticScene
 from companion.types import Frame
 from companion.vision.tracking_image import (
     bright_intruder,
+    channel_windows,
     clip_bright_tail,
     log_levels,
     window_tails,
@@ -31,6 +33,22 @@ def test_tails_and_clipping_from_level_counts_equal_the_sorts(low, high):
             clip_bright_tail(windows, 2.0, asymmetry))
     if (low, high) == (90, 110):  # a narrow texture: the intruders are told and clipped
         assert bright_intruder(tails, 1.5)[[3, 5]].all()
+
+
+def test_windows_gathered_from_the_green_plane_equal_the_edge_replicated_image():
+    rng = np.random.default_rng(2)
+    image = rng.integers(0, 256, (48, 64, 3)).astype(np.uint8)
+    corners = np.array([[5, 7], [0, 0], [-6, 3], [50, 40], [-30, -30], [24, 8]])
+    pad = 40
+    green = np.pad(image[:, :, 1], pad, mode="edge")
+    for channel in ("green", "grey"):
+        got = channel_windows(image, corners, (20, 16), channel)
+        if channel == "green":
+            want = [green[y + pad:y + pad + 16, x + pad:x + pad + 20] for x, y in corners]
+            want[4] = np.zeros((16, 20), np.uint8)  # wholly outside
+            np.testing.assert_array_equal(got, np.stack(want))
+        else:
+            assert got.shape == (6, 16, 20)
 
 
 def _fused(step: int, frames: int = 150) -> tuple[float, float]:

@@ -107,9 +107,12 @@ def tracking_windows(image: np.ndarray, corners: np.ndarray, size: tuple[int, in
 
 def channel_windows(image: np.ndarray, corners: np.ndarray, size: tuple[int, int],
                     channel: str = "green") -> np.ndarray:
-    """Step 1 alone on N windows (as :func:`tracking_windows`): (N, h, w) uint8."""
+    """Step 1 alone on N windows (as :func:`tracking_windows`): (N, h, w) uint8. The green
+    is gathered straight from the BGR image's plane (a third of the bytes, no pass)."""
     w, h = size
-    blocks = _blocks(image, np.asarray(corners, dtype=int).reshape(-1, 2), w, h)
+    corners = np.asarray(corners, dtype=int).reshape(-1, 2)
+    green = image.ndim == 3 and channel == "green"
+    blocks = _blocks(image, corners, w, h, plane=1 if green else None)
     if blocks.ndim == 4:  # the channel taken once, on all the blocks
         n = len(blocks)
         blocks = tracked_channel(blocks.reshape(n * h, w, 3), channel).reshape(n, h, w)
@@ -125,21 +128,26 @@ def log_levels(levels: np.ndarray) -> np.ndarray:
     return cv2.LUT(levels.reshape(-1, shape[-1]), _LOG_TABLE).reshape(shape)
 
 
-def _blocks(image: np.ndarray, corners: np.ndarray, bw: int, bh: int) -> np.ndarray:
+def _blocks(image: np.ndarray, corners: np.ndarray, bw: int, bh: int,
+            plane: int | None = None) -> np.ndarray:
     """The image's ``bh`` x ``bw`` blocks at ``corners`` (N, 2) (top-left ``(x, y)``),
-    (N, bh, bw[, 3]) uint8: those inside the image in one gather, the others
-    edge-replicated (zero when wholly outside: never matched, the caller clips)."""
+    (N, bh, bw[, 3]) uint8, or of its channel ``plane`` alone (N, bh, bw): those inside the
+    image in one gather, the others edge-replicated (zero when wholly outside: never
+    matched, the caller clips)."""
     H, W = image.shape[:2]
     x0, y0 = corners[:, 0], corners[:, 1]
     inside = (x0 >= 0) & (y0 >= 0) & (x0 + bw <= W) & (y0 + bh <= H)
-    blocks = np.empty((len(corners), bh, bw) + image.shape[2:], np.uint8)
+    pixel = image.shape[2:] if plane is None else ()
+    blocks = np.empty((len(corners), bh, bw) + pixel, np.uint8)
+    image = np.ascontiguousarray(image)
     if inside.any():
-        image = np.ascontiguousarray(image)
         s = image.strides
         # a strided view: numpy's as_strided without its per-call cost
-        views = np.ndarray((H - bh + 1, W - bw + 1, bh, bw) + image.shape[2:], np.uint8,
-                           image, 0, s[:2] + s)
+        views = np.ndarray((H - bh + 1, W - bw + 1, bh, bw) + pixel, np.uint8, image,
+                           plane or 0, s[:2] + (s[:2] if plane is not None else s))
         blocks[inside] = views[y0[inside], x0[inside]]
+    if plane is not None:
+        image = image[:, :, plane]
     for i in np.flatnonzero(~inside).tolist():
         x, y = int(x0[i]), int(y0[i])
         xa, ya, xb, yb = max(x, 0), max(y, 0), min(x + bw, W), min(y + bh, H)
