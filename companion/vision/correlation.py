@@ -55,9 +55,9 @@ class _Placements:
         padded[:, :, :t] = tz
         self.tz = padded.reshape(n, -1)[:, :self.length]
         # One integral image of the windows stacked vertically: a box never spans two
-        # (of float64 pixels: OpenCV's float32-to-float64 sums take a slow path).
-        s1, s2 = cv2.integral2(windows.reshape(n * side, side).astype(np.float64),
-                               sdepth=cv2.CV_64F, sqdepth=cv2.CV_64F)
+        # (the float32 pixels summed and squared in float64 by OpenCV: no float64 copy).
+        s1, s2 = cv2.integral2(windows.reshape(n * side, side), sdepth=cv2.CV_64F,
+                               sqdepth=cv2.CV_64F)
         box1, box2 = (_boxes(c, n, t, o) for c in (s1, s2))
         self.spread = np.maximum(box2 - box1 * box1 / (t * t), 0.0)  # sum (W - mean W)^2
         den = np.sqrt(self.spread * t_norm2[:, None, None])
@@ -67,16 +67,14 @@ class _Placements:
                              (s[0], s[1], s[2], s[1], s[2]))
         self.t = t
 
-    def block(self, k: np.ndarray, y: np.ndarray, x: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray]:
-        """r at the 3 x 3 placements centred on ``(x, y)`` of tokens ``k``, (K, 3, 3), and
-        the window patches under them, (K, t + 2, t + 2)."""
+    def block(self, k: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """r at the 3 x 3 placements centred on ``(x, y)`` of tokens ``k``, (K, 3, 3)."""
         patch = self.patches[k, y - 1, x - 1]
         s = patch.strides
         view = _view(patch, (len(k), 3, 3, self.length), (s[0], s[1], s[2], s[2]))
         num = np.einsum("kyxm,km->kyx", view, self.tz[k])
         rows, cols = (y[:, None] + _D3)[:, :, None], (x[:, None] + _D3)[:, None, :]
-        return num * self.inv_den[k[:, None, None], rows, cols], patch
+        return num * self.inv_den[k[:, None, None], rows, cols]
 
 
 def _view(a: np.ndarray, shape: tuple[int, ...], strides: tuple[int, ...]) -> np.ndarray:
@@ -139,7 +137,6 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
     cy = np.clip(np.full(n, o // 2), lo[:, 1], hi[:, 1])
     outcome = np.full(n, BORDER, np.int64)
     hood = np.zeros((n, 3, 3), np.float32)
-    cut = np.zeros((n, t, t), np.float32)
     active = np.arange(n)
     for _ in range(o * o):  # each step climbs strictly: never more steps than placements
         inside = ((cx[active] > lo[active, 0]) & (cx[active] < hi[active, 0])
@@ -147,14 +144,13 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
         active = active[inside]  # the others stay BORDER
         if not active.size:
             break
-        r, patch = place.block(active, cy[active], cx[active])
+        r = place.block(active, cy[active], cx[active])
         vals = r.reshape(-1, 9)
         best = vals.argmax(axis=1)
         stay = best == 4
         done = active[stay]
         outcome[done] = np.where(vals[stay, 4] >= min_correlation, FOUND, WEAK)
         hood[done] = r[stay]
-        cut[done] = patch[stay, 1:t + 1, 1:t + 1]
         moving, step = active[~stay], best[~stay]
         cx[moving] += _DX[step]
         cy[moving] += _DY[step]
@@ -162,11 +158,14 @@ def track(windows: np.ndarray, templates: np.ndarray, lo: np.ndarray, hi: np.nda
     found = np.flatnonzero(outcome == FOUND)
     flat = place.spread[found, cy[found], cx[found]] < min_std * min_std * t * t
     outcome[found[flat]] = FLAT
+    cut = np.empty((n, t, t), np.float32)  # the patches at the peaks: the found ones'
+    s = windows.strides
+    cut[found] = _view(windows, (n, o, o, t, t), s + s[1:])[found, cy[found], cx[found]]
     return outcome, np.stack([cx, cy], axis=1), hood, cut
 
 
 def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
-           iterations: int, margin: int = 2) -> np.ndarray:
+           iterations: int, margin: int = 2, rows: np.ndarray | None = None) -> np.ndarray:
     """Sub-pixel template placements by Gauss-Newton on the squared difference.
 
     Parameters
@@ -181,6 +180,9 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     margin : int
         Template rows and columns left out at each side (their central difference would
         read beyond the template).
+    rows : ndarray (N,), optional
+        Which of the windows and templates are refined (default: all, in order): the
+        windows are then read in place, not copied.
 
     Returns
     -------
@@ -205,8 +207,8 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     S. Baker and I. Matthews, "Lucas-Kanade 20 years on: a unifying framework", IJCV 56(3),
     2004, section 3.2.
     """
-    n, side, _ = windows.shape
-    t = templates.shape[1]
+    rows = np.arange(len(windows)) if rows is None else np.asarray(rows)
+    n, t = len(rows), templates.shape[1]
     if n == 0 or iterations == 0:
         return np.array(start, float).reshape(n, 2)
     m = margin
@@ -214,7 +216,7 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     # Every per-pixel array is laid out on the (inner + 1)^2 grid the resampling leaves
     # (its last row and column are dropped): zero template, gradient and ``valid`` there.
     grid = (n, inner + 1, inner + 1)
-    T = np.ascontiguousarray(templates, np.float32)
+    T = np.ascontiguousarray(templates[rows], np.float32)
     flat = T.reshape(-1)
     T0, gx, gy = (np.zeros(grid, np.float32) for _ in range(3))
     inside = (slice(None), slice(m, t - m), slice(m, t - m))
@@ -238,7 +240,7 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     zero = np.zeros_like(T0)
     p = np.array(start, np.float64)
     for _ in range(iterations):
-        P = _bilinear(windows, p, inner, m)
+        P = _bilinear(windows, rows, p, inner, m)
         P -= (P @ valid)[:, None]
         e = P * (t_norm / np.maximum(np.sqrt((P * P) @ valid * (inner * inner)), 1e-9))[:, None]
         e -= T0
@@ -260,9 +262,10 @@ def refine(windows: np.ndarray, templates: np.ndarray, start: np.ndarray,
     return p
 
 
-def _bilinear(windows: np.ndarray, p: np.ndarray, side: int, margin: int) -> np.ndarray:
-    """The windows resampled bilinearly at ``p + margin + [0, side)`` per axis, beyond a
-    window's edge its border pixels repeat: (N, (side + 1)^2), the patch's rows of
+def _bilinear(windows: np.ndarray, rows: np.ndarray, p: np.ndarray, side: int, margin: int
+              ) -> np.ndarray:
+    """The windows ``rows`` (N,) resampled bilinearly at ``p + margin + [0, side)`` per axis,
+    beyond a window's edge its border pixels repeat: (N, (side + 1)^2), the patch's rows of
     ``side + 1`` whose last value, and last row, are not the resampling's.
 
     The patches one pixel larger are read, then interpolated as one flat row (a patch's
@@ -276,9 +279,9 @@ def _bilinear(windows: np.ndarray, p: np.ndarray, side: int, margin: int) -> np.
         windows = np.pad(windows, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
     n, width = len(p), side + 1
     s = windows.strides
-    views = _view(windows, (n, windows.shape[1] - side, windows.shape[2] - side, width,
-                            width), (s[0], s[1], s[2], s[1], s[2]))
-    flat = views[np.arange(n), corner[:, 1] + pad, corner[:, 0] + pad].reshape(-1)
+    views = _view(windows, (len(windows), windows.shape[1] - side, windows.shape[2] - side,
+                            width, width), (s[0], s[1], s[2], s[1], s[2]))
+    flat = views[rows, corner[:, 1] + pad, corner[:, 0] + pad].reshape(-1)
     for step, frac in ((1, f[:, :1]), (width, f[:, 1:])):  # along x, then along y
         diff = np.empty_like(flat)
         np.subtract(flat[step:], flat[:-step], out=diff[:-step])

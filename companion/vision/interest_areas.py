@@ -44,6 +44,8 @@ _LAPLACIAN_8 = np.ones((3, 3), np.float32)
 _LAPLACIAN_8[1, 1] = -8.0
 
 _TRIES = 32  # best-variance pixels tried per sub-image
+_HEAD = 4  # of which first tested against the tokens' inhibition, the others if needed
+_CROPS = 6  # up to this many sub-images searched at once, the structure test on crops
 # The structure tensor is summed on the frame halved: a joint is a structure of the
 # template's size, and a quarter of the pixels cost a quarter.
 _STRUCTURE_SCALE = 2
@@ -155,19 +157,23 @@ def local_variance(img: np.ndarray, window: int) -> np.ndarray:
     return np.maximum(sq - mean * mean, 0.0)
 
 
-def structure_ratio(img: np.ndarray, window: int, at: np.ndarray) -> np.ndarray:
-    """Smaller over larger eigenvalue of the structure tensor summed over a
-    ``window`` x ``window`` box (Shi and Tomasi's test for a window that can be tracked in
-    both directions), float32 in [0, 1], at the pixels of flat indices ``at`` (any shape).
+def structure_ratio(img: np.ndarray, blocks: int, at: np.ndarray) -> np.ndarray:
+    """Smaller over larger eigenvalue of the structure tensor summed over a box (Shi and
+    Tomasi's test for a window that can be tracked in both directions), float32 in [0, 1],
+    at the 2 x 2 pixel blocks of the uint8 ``img`` of flat indices ``at`` (any shape, on
+    the grid of its blocks), each box ``blocks`` x ``blocks`` of them.
 
-    The gradients and their box sums cover the image; the eigenvalues only ``at``.
+    The gradient products are summed over the blocks (an exact area halving of integer
+    products) and boxed on that grid, a quarter of the pixels; the eigenvalues only ``at``.
     """
-    img = img.astype(np.float32)
-    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT)
-    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT)
-    box = {"ksize": (window, window), "normalize": False, "borderType": cv2.BORDER_REFLECT}
-    a, b, c = (cv2.boxFilter(g, cv2.CV_32F, **box).ravel()[at]
-               for g in (gx * gx, gx * gy, gy * gy))
+    gx = cv2.Sobel(img, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REFLECT)
+    gy = cv2.Sobel(img, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REFLECT)
+    h, w = img.shape[0] // 2, img.shape[1] // 2
+    box = {"ksize": (blocks, blocks), "normalize": False, "borderType": cv2.BORDER_REFLECT}
+    a, b, c = (4 * cv2.boxFilter(cv2.resize(cv2.multiply(g, f, dtype=cv2.CV_32F)[:2 * h, :2 * w],
+                                            (w, h), interpolation=cv2.INTER_AREA),
+                                 cv2.CV_32F, **box).ravel()[at]
+               for g, f in ((gx, gx), (gx, gy), (gy, gy)))
     half_trace = 0.5 * (a + c)
     root = np.sqrt(0.25 * (a - c) ** 2 + b * b)
     return (half_trace - root) / np.maximum(half_trace + root, 1e-12)
@@ -206,11 +212,21 @@ class TokenTracker:
         self._cells, self._cell_members, self._centres = self._cell_layout()
         cw, ch = self.width / params.grid_cols, self.height / params.grid_rows
         self._cell_centres = (np.array(self._cells) + 0.5) * (cw, ch)
-        # Each sub-sampled pixel's nearest pixel in the frame halved (the structure test).
-        f, hw = _STRUCTURE_SCALE, (self.height // _STRUCTURE_SCALE, self.width // _STRUCTURE_SCALE)
-        cx, cy = (np.rint((self._centres + 0.5) / f - 0.5).astype(int)).T
+        # Each sub-sampled pixel's nearest 2 x 2 block of the frame halved (the structure
+        # test; the block's top-left pixel is the nearest even one).
+        f = _STRUCTURE_SCALE
+        hw = (self.height // f // 2, self.width // f // 2)
+        cx, cy = (np.rint(((self._centres + 0.5) / f - 1.0) / 2).astype(int)).T
         self._structure_index = (np.clip(cy, 0, hw[0] - 1) * hw[1]
                                  + np.clip(cx, 0, hw[1] - 1))
+        # Each sub-image's members' blocks: first and last row, first and last column.
+        by, bx = np.divmod(self._structure_index[self._cell_members], hw[1])
+        real = self._cell_members < len(self._centres) - 1
+        big = np.iinfo(np.int64).max
+        self._cell_blocks = np.stack((np.where(real, by, big).min(axis=1),
+                                      np.where(real, by, -1).max(axis=1),
+                                      np.where(real, bx, big).min(axis=1),
+                                      np.where(real, bx, -1).max(axis=1)), axis=1)
         self.reset()
 
     def _cell_layout(self) -> tuple[list[tuple[int, int]], np.ndarray, np.ndarray]:
@@ -274,8 +290,8 @@ class TokenTracker:
         p = self.params
         windows, levels = self._tracking_windows(image_bgr, corners, side)
         tails = window_tails(windows, levels)
-        return (clip_bright_tail(windows, p.snow_clip_k, p.snow_asymmetry, tails, levels),
-                self._intruded(tails))
+        return (clip_bright_tail(windows, p.snow_clip_k, p.snow_asymmetry, tails, levels,
+                                 in_place=True), self._intruded(tails))
 
     def _tracking_windows(self, image_bgr: np.ndarray, corners: np.ndarray, side: int
                           ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -347,8 +363,8 @@ class TokenTracker:
         p, t = self.params, self._t
         if self._motion is not None:
             frames = dt / self._frame_interval if dt > 0 else 1.0
-            r = int(np.clip(round(p.search_radius_px * frames), p.search_radius_px,
-                            max(p.search_radius_px, p.initial_search_radius_px)))
+            r = min(max(round(p.search_radius_px * frames), p.search_radius_px),
+                    max(p.search_radius_px, p.initial_search_radius_px))
             known = np.isfinite(self._vel[:, 0])
             scale = dt / self._dt if dt > 0 and self._dt > 0 else 1.0
             step = np.where(known[:, None], self._vel, self._motion) * scale
@@ -390,23 +406,25 @@ class TokenTracker:
         # The opening is not shift-invariant below a pixel: with the caustic filters on
         # the image is locked to the pixel grid, and resampling it would chase that.
         steps = 0 if self.caustics else self.params.subpixel_iterations
-        sub = correlation.refine(*_rows(k, windows, self._templates), start, steps)
+        sub = correlation.refine(windows, self._templates, start, steps, rows=k)
         centre = corners[k] + (t - 1) / 2
         return k, centre + sub, centre + peak[found], cut[found], snowy[k]
 
     def _spawn(self, image_bgr: np.ndarray, spots: np.ndarray, busy: set[tuple[int, int]]
                ) -> None:
         """Seek a new token in every sub-image holding no token and no laser spot (``busy``
-        holds the others).
+        holds the others), up to ``max_tokens``.
 
         The band-pass (eqs. 9-10) and its local variance are computed on the spawning
         frames only, on the detection image; in each free sub-image the sub-sampled pixel
         of highest variance above the threshold wins, skipping places too near another
         token (inhibition) or a spot, and places whose window has texture in one direction
-        only (:func:`structure_ratio`, on the frame halved). The templates are then cut from
-        the tracking image;
-        a flat one, or one holding a bright intruder (marine snow), is refused and its
-        sub-image waits for the next search.
+        only (:func:`structure_ratio`, on the frame halved). The sub-images are searched in
+        order, as many at a time as tokens may still be added when that is a few (with ~40
+        tokens kept, 2 of ~16 free ones, their structure on crops), else all at once. The
+        templates are then cut from the tracking image; a flat
+        one, or one holding a bright intruder (marine snow), is refused and its sub-image
+        waits for the next search.
         """
         p = self.params
         s, t = p.subsample, self._t
@@ -417,13 +435,49 @@ class TokenTracker:
         room = p.max_tokens - len(self._pos)
         if p.max_tokens < len(self._cells) and room < len(free):
             free = self._farthest_first(free)  # a shed limit (load_shed.TOKEN_LIMITS)
+        half = tracked_channel(downscale(image_bgr, _STRUCTURE_SCALE), p.channel) \
+            if p.min_structure_ratio > 0 else None
+        chosen: list[list[float]] = []
+        while free and len(chosen) < room:  # many at once: all of them, as one pass
+            n = len(free) if room - len(chosen) > _CROPS else room - len(chosen)
+            chunk, free = free[:n], free[n:]
+            chosen += self._choose(chunk, values, half, spots, chosen, room - len(chosen))
+        if not chosen:
+            return
+        new = np.array(chosen)
+        corners = np.floor(new - (t - 1) / 2 + 0.5).astype(int)
+        raw, levels = self._tracking_windows(image_bgr, corners, t)
+        tails = window_tails(raw, levels)
+        templates = clip_bright_tail(raw, p.snow_clip_k, p.snow_asymmetry, tails, levels,
+                                     in_place=True)
+        flat = templates.reshape(len(new), -1).std(axis=1) < p.min_template_std
+        if p.snow_clip_k > 0:  # a particle is no token: it drifts unlike the seabed
+            flat |= bright_intruder(tails, p.snow_refuse_asymmetry)
+        self._templates = np.concatenate((self._templates, templates[~flat]))
+        self._pos = np.vstack((self._pos, corners[~flat] + (t - 1) / 2))
+        self._vel = np.vstack((self._vel, np.full((int((~flat).sum()), 2), np.nan)))
+        self._snowy = np.concatenate((self._snowy, self._intruded(tails[~flat])))
+        self._age = np.concatenate((self._age, np.zeros(int((~flat).sum()), int)))
+
+    def _choose(self, free: list[int], values: np.ndarray, half: np.ndarray | None,
+                spots: np.ndarray, chosen: list[list[float]], room: int
+                ) -> list[list[float]]:
+        """The new tokens' places in the sub-images ``free``, in order (see :meth:`_spawn`):
+        sub-sampled pixels' band-pass ``values``, the frame ``half``-ed (None: no structure
+        test), the places ``chosen`` already this frame, at most ``room`` more."""
+        p, t = self.params, self._t
         members = self._cell_members[free]
         vals = values[members]
-        if p.min_structure_ratio > 0:  # on the free cells' pixels only
-            f = _STRUCTURE_SCALE
-            ratio = structure_ratio(tracked_channel(downscale(image_bgr, f), p.channel),
-                                    max(1, t // f), self._structure_index[members])
+        blocks = max(1, t // (2 * _STRUCTURE_SCALE))
+        if half is not None and len(free) > _CROPS:  # on the free cells' pixels only
+            ratio = structure_ratio(half, blocks, self._structure_index[members])
             vals[ratio < p.min_structure_ratio] = -np.inf
+        elif half is not None:  # a few cells: each on its crop
+            for row, k in enumerate(free):
+                if self._cell_blocks[k, 0] > self._cell_blocks[k, 1]:
+                    continue  # no member: nothing to test
+                crop, at = self._structure_crop(half, k)
+                vals[row, structure_ratio(crop, blocks, at) < p.min_structure_ratio] = -np.inf
         # Each free cell's best-variance pixels, best first.
         if vals.shape[1] > _TRIES:
             top = np.argpartition(vals, -_TRIES, axis=1)[:, -_TRIES:]
@@ -435,34 +489,49 @@ class TokenTracker:
         ok = np.take_along_axis(vals, order, axis=1) > p.min_variance
         ok &= ~self._near_spot(cand.reshape(-1, 2), spots).reshape(ok.shape)
         inhibit2 = p.inhibit_px ** 2
-        if len(self._pos):
-            dx, dy = (cand[..., None, i] - self._pos[:, i] for i in (0, 1))
-            ok &= (dx * dx + dy * dy).min(axis=2) >= inhibit2
-        # Inhibition among the new tokens, cell by cell: in Python, as each cell's first
-        # candidate left mostly wins.
-        chosen: list[list[float]] = []
-        for cell_cand, cell_ok in zip(cand.tolist(), ok.tolist(), strict=True):
-            if len(chosen) >= room:
+        # Inhibition by the tokens on each cell's first candidates (mostly the winner is
+        # among them), on the others of a cell only if it gets that far; among the new
+        # tokens, cell by cell: in Python, as each cell's first candidate left mostly wins.
+        head = min(_HEAD, ok.shape[1])
+        ok[:, :head] &= self._far_from_tokens(cand[:, :head], inhibit2)
+        new: list[list[float]] = []
+        for cell, (cell_cand, cell_ok) in enumerate(zip(cand.tolist(), ok.tolist(),
+                                                        strict=True)):
+            if len(new) >= room:
                 break
-            for (x, y), good in zip(cell_cand, cell_ok, strict=True):
-                if good and all((x - a) ** 2 + (y - b) ** 2 >= inhibit2 for a, b in chosen):
-                    chosen.append([x, y])
+            for j, ((x, y), good) in enumerate(zip(cell_cand, cell_ok, strict=True)):
+                if j == head:
+                    cell_ok[head:] = (ok[cell, head:] & self._far_from_tokens(
+                        cand[cell, head:], inhibit2)).tolist()
+                    good = cell_ok[j]
+                if good and all((x - a) ** 2 + (y - b) ** 2 >= inhibit2
+                                for a, b in chosen + new):
+                    new.append([x, y])
                     break
-        if not chosen:
-            return
-        new = np.array(chosen)
-        corners = np.floor(new - (t - 1) / 2 + 0.5).astype(int)
-        raw, levels = self._tracking_windows(image_bgr, corners, t)
-        tails = window_tails(raw, levels)
-        templates = clip_bright_tail(raw, p.snow_clip_k, p.snow_asymmetry, tails, levels)
-        flat = templates.reshape(len(new), -1).std(axis=1) < p.min_template_std
-        if p.snow_clip_k > 0:  # a particle is no token: it drifts unlike the seabed
-            flat |= bright_intruder(tails, p.snow_refuse_asymmetry)
-        self._templates = np.concatenate((self._templates, templates[~flat]))
-        self._pos = np.vstack((self._pos, corners[~flat] + (t - 1) / 2))
-        self._vel = np.vstack((self._vel, np.full((int((~flat).sum()), 2), np.nan)))
-        self._snowy = np.concatenate((self._snowy, self._intruded(tails[~flat])))
-        self._age = np.concatenate((self._age, np.zeros(int((~flat).sum()), int)))
+        return new
+
+    def _structure_crop(self, half: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray]:
+        """The frame halved cropped around a sub-image's structure boxes, even-aligned, with
+        the margin the gradient reads (the crop's values there equal the whole frame's), and
+        its members' block indices in the crop (the padding's: its first block)."""
+        y0, y1, x0, x1 = self._cell_blocks[cell]
+        r = max(1, self._t // (2 * _STRUCTURE_SCALE)) // 2 + 1  # the box's reach, blocks
+        ya, xa = max(0, y0 - r), max(0, x0 - r)
+        yb = min(half.shape[0] // 2, y1 + r + 1)
+        xb = min(half.shape[1] // 2, x1 + r + 1)
+        crop = half[2 * ya:2 * yb + 1, 2 * xa:2 * xb + 1]
+        blocks = self._structure_index[self._cell_members[cell]]
+        by, bx = np.divmod(blocks, half.shape[1] // 2)
+        at = (by - ya) * (crop.shape[1] // 2) + (bx - xa)
+        at[self._cell_members[cell] == len(self._centres) - 1] = 0
+        return crop, at
+
+    def _far_from_tokens(self, cand: np.ndarray, inhibit2: float) -> np.ndarray:
+        """Which candidate places (..., 2) lie at least sqrt(``inhibit2``) from every token."""
+        if not len(self._pos):
+            return np.ones(cand.shape[:-1], bool)
+        dx, dy = (cand[..., None, i] - self._pos[:, i] for i in (0, 1))
+        return (dx * dx + dy * dy).min(axis=-1) >= inhibit2
 
     def _farthest_first(self, free: list[int]) -> list[int]:
         """The free sub-images ordered farthest first from the tokens and from those

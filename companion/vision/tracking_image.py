@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from numpy.lib.stride_tricks import as_strided
 
 # Grey level to 255 log(1 + I) / log(256): light gain becomes an offset (the LUT: rounded to
 # 8 bits, for the caustics' detail ratio only).
@@ -108,9 +107,12 @@ def tracking_windows(image: np.ndarray, corners: np.ndarray, size: tuple[int, in
 
 def channel_windows(image: np.ndarray, corners: np.ndarray, size: tuple[int, int],
                     channel: str = "green") -> np.ndarray:
-    """Step 1 alone on N windows (as :func:`tracking_windows`): (N, h, w) uint8."""
+    """Step 1 alone on N windows (as :func:`tracking_windows`): (N, h, w) uint8. The green
+    is gathered straight from the BGR image's plane (a third of the bytes, no pass)."""
     w, h = size
-    blocks = _blocks(image, np.asarray(corners, dtype=int).reshape(-1, 2), w, h)
+    corners = np.asarray(corners, dtype=int).reshape(-1, 2)
+    green = image.ndim == 3 and channel == "green"
+    blocks = _blocks(image, corners, w, h, plane=1 if green else None)
     if blocks.ndim == 4:  # the channel taken once, on all the blocks
         n = len(blocks)
         blocks = tracked_channel(blocks.reshape(n * h, w, 3), channel).reshape(n, h, w)
@@ -126,20 +128,26 @@ def log_levels(levels: np.ndarray) -> np.ndarray:
     return cv2.LUT(levels.reshape(-1, shape[-1]), _LOG_TABLE).reshape(shape)
 
 
-def _blocks(image: np.ndarray, corners: np.ndarray, bw: int, bh: int) -> np.ndarray:
+def _blocks(image: np.ndarray, corners: np.ndarray, bw: int, bh: int,
+            plane: int | None = None) -> np.ndarray:
     """The image's ``bh`` x ``bw`` blocks at ``corners`` (N, 2) (top-left ``(x, y)``),
-    (N, bh, bw[, 3]) uint8: those inside the image in one gather, the others
-    edge-replicated (zero when wholly outside: never matched, the caller clips)."""
+    (N, bh, bw[, 3]) uint8, or of its channel ``plane`` alone (N, bh, bw): those inside the
+    image in one gather, the others edge-replicated (zero when wholly outside: never
+    matched, the caller clips)."""
     H, W = image.shape[:2]
     x0, y0 = corners[:, 0], corners[:, 1]
     inside = (x0 >= 0) & (y0 >= 0) & (x0 + bw <= W) & (y0 + bh <= H)
-    blocks = np.empty((len(corners), bh, bw) + image.shape[2:], np.uint8)
+    pixel = image.shape[2:] if plane is None else ()
+    blocks = np.empty((len(corners), bh, bw) + pixel, np.uint8)
+    image = np.ascontiguousarray(image)
     if inside.any():
-        image = np.ascontiguousarray(image)
         s = image.strides
-        views = as_strided(image, (H - bh + 1, W - bw + 1, bh, bw) + image.shape[2:],
-                           s[:2] + s, writeable=False)
+        # a strided view: numpy's as_strided without its per-call cost
+        views = np.ndarray((H - bh + 1, W - bw + 1, bh, bw) + pixel, np.uint8, image,
+                           plane or 0, s[:2] + (s[:2] if plane is not None else s))
         blocks[inside] = views[y0[inside], x0[inside]]
+    if plane is not None:
+        image = image[:, :, plane]
     for i in np.flatnonzero(~inside).tolist():
         x, y = int(x0[i]), int(y0[i])
         xa, ya, xb, yb = max(x, 0), max(y, 0), min(x + bw, W), min(y + bh, H)
@@ -153,10 +161,12 @@ def _blocks(image: np.ndarray, corners: np.ndarray, bw: int, bh: int) -> np.ndar
 
 
 def _level_counts(levels: np.ndarray) -> np.ndarray:
-    """Per window (N, h, w) of uint8 levels: how many pixels hold each level, (N, 256)."""
+    """Per window (N, h, w) of uint8 levels: how many pixels hold each level, (N, 256)
+    (one count of the levels keyed by window: 16 bits while the keys fit)."""
     n = len(levels)
-    flat = levels.reshape(n, -1).astype(np.intp)
-    flat += (256 * np.arange(n))[:, None]
+    key = np.uint16 if n <= 256 else np.intp
+    flat = levels.reshape(n, -1).astype(key)
+    flat += (256 * np.arange(n, dtype=key))[:, None]
     return np.bincount(flat.ravel(), minlength=256 * n).reshape(n, 256)
 
 
@@ -204,11 +214,12 @@ def bright_intruder(tails: np.ndarray, asymmetry: float) -> np.ndarray:
 
 
 def clip_bright_tail(windows: np.ndarray, k: float, asymmetry: float,
-                     tails: np.ndarray | None = None, levels: np.ndarray | None = None
-                     ) -> np.ndarray:
+                     tails: np.ndarray | None = None, levels: np.ndarray | None = None,
+                     in_place: bool = False) -> np.ndarray:
     """Windows (N, h, w) whose bright tail outweighs their dark one, clipped at
-    ``median + k * 1.4826 MAD``; the others unchanged (a new array either way). ``tails``:
-    the windows' :func:`window_tails`, if already known; ``levels`` as there.
+    ``median + k * 1.4826 MAD``; the others unchanged (a new array, or with ``in_place``
+    the float32 ``windows`` themselves). ``tails``: the windows' :func:`window_tails`, if
+    already known; ``levels`` as there.
 
     Notes
     -----
@@ -220,7 +231,7 @@ def clip_bright_tail(windows: np.ndarray, k: float, asymmetry: float,
     median as its 1st lies below holds a bright intruder, and clipping it keeps the
     texture while flattening the particle. ``k`` = 0 turns this off.
     """
-    out = np.array(windows, dtype=np.float32, copy=True)
+    out = windows if in_place else np.array(windows, dtype=np.float32, copy=True)
     if k <= 0 or len(out) == 0:
         return out
     flat = out.reshape(len(out), -1)
