@@ -10,10 +10,10 @@ rescaled to the fused one; frames an H.264 keyframe starved are predicted throug
 Measurements are gated on their innovation's Mahalanobis distance from the model that
 explains them best (seed 000 §V-C's "maximum difference" filter) and count as lying on the
 gate beyond it; a channel rejected ``max_rejections`` times running is re-initialised, one
-whose innovations outgrow its covariance has it scaled up. The gate (DESIGN.md): speed
-goes out only while the image is usable, data is fresher than ``max_gap_s`` and the sigma
-below ``max_speed_sigma_mps``; reopening restarts the velocity and bumps ``reset_counter``,
-and a restarted velocity goes out from its ``restart_frames``-th frame.
+whose innovations outgrow its covariance has it scaled up. The gate (DESIGN.md): speed goes
+out while the image is usable, data fresher than ``max_gap_s``, the sigma below
+``max_speed_sigma_mps``, from a restart's ``restart_frames``-th frame; reopening restarts
+the velocity and bumps ``reset_counter``.
 """
 
 from __future__ import annotations

@@ -80,5 +80,7 @@ def test_a_fifth_of_the_frames_keeps_the_velocity():
     assert avail >= 0.9, avail
     assert rmse <= 3.0, rmse
     avail, rmse = _fused(7)
-    assert avail >= 0.8, avail
+    # 22 frames processed, two restarts (the start, one lost track): each sends from its
+    # third pair ([fusion] restart_frames; 0.86 when the first pair went out unchecked)
+    assert avail >= 0.6, avail
     assert rmse <= 6.0, rmse
