@@ -5,15 +5,14 @@ quiet constant-jerk and a manoeuvre constant-acceleration model (no single proce
 fits both a smooth sway and a thruster's step). Altitude ``[h, h_dot]`` is a constant-
 velocity ``KalmanFilter`` of the lasers and the tokens' heave. A frame pair measures the
 mean velocity over [t - dt, t], hence the row ``u - a_u dt/2 + j_u dt^2/6``: the fused
-velocity is the frame's. Both velocity channels, scaled by the frame's laser altitude, are
-rescaled to the fused one; frames an H.264 keyframe starved are predicted through.
+velocity is the frame's. Both velocity channels are rescaled from the frame's laser
+altitude to the fused one; frames an H.264 keyframe starved are predicted through.
 Measurements are gated on their innovation's Mahalanobis distance from the model that
 explains them best (seed 000 §V-C's "maximum difference" filter) and count as lying on the
 gate beyond it; a channel rejected ``max_rejections`` times running is re-initialised, one
-whose innovations outgrow its covariance has it scaled up. The gate (DESIGN.md): speed goes
-out while the image is usable, data fresher than ``max_gap_s``, the sigma below
-``max_speed_sigma_mps``, from a restart's ``restart_frames``-th frame; reopening restarts
-the velocity and bumps ``reset_counter``.
+whose innovations outgrow its covariance scaled up. The gate (DESIGN.md): speed goes out
+while the image is usable, data fresher than ``max_gap_s``, sigma below ``max_speed_sigma_mps``,
+from a restart's ``restart_frames``-th frame; reopening bumps ``reset_counter``.
 """
 
 from __future__ import annotations
