@@ -28,6 +28,7 @@ from companion.params import param
 from companion.types import Attitude, LineFix
 from companion.vision.camera import CameraModel, line_errors, rotation_rpy
 from companion.vision.pyramid import downscale
+from companion.vision.rope_cut import SCAN_WIDTHS, cross_sections, near_border
 
 CORRECTIONS = ("forgetting", "affine")
 CORNER_BUDGET = 6  # a corner's lenient search lasts at most this many corner_frames
@@ -270,6 +271,7 @@ RIDGE_PATCH_FRAC = 0.8  # the ridge opening stays narrower than a patch, which i
 ROPE_STEP_PX = 6.0  # spacing of the rope-support samples, full-resolution pixels
 STATS_DECIMATION = 4  # the statistics vary over a window of a few patch periods
 REGULARITY_STATIONS = 12  # grey samples per pattern period along a candidate line
+BAND_WIDTH_FACTOR = 1.15  # the patches' bands are this much wider than the rope
 
 
 def local_stats(grey: np.ndarray, window_px: int) -> LocalStats:
@@ -746,8 +748,8 @@ class LineDetector:
             if period_match(pts[flags], raw, period_px, p.period_tol) < p.period_match_min:
                 continue
             rope, support = self._rope_points(grey, stats, raw, side_px)
-            used = np.vstack((pts[flags], rope))
-            if support >= support_min and span(used, raw) >= p.min_span * cam.height \
+            used, seen = self._border_cut(grey, stats, raw, pts[flags], rope, side_px)
+            if support >= support_min and span(seen, raw) >= p.min_span * cam.height \
                     and self._regularity(grey, raw, used, period_px, side_px / s) \
                     >= regularity_min:
                 new_leg = k < len(new_legs)
@@ -862,8 +864,8 @@ class LineDetector:
         flags = raw.distance(pts) <= p.acquire_tol_px
         if period_match(pts[flags], raw, period_px, p.period_tol) < p.period_match_min:
             return None
-        used = np.vstack((pts[flags], rope))
-        if span(used, raw) < p.min_span * self.camera.params.height:
+        used, seen = self._border_cut(grey, stats, raw, pts[flags], rope, side_px)
+        if span(seen, raw) < p.min_span * self.camera.params.height:
             return None
         if self._regularity(grey, raw, used, period_px, side_px / p.scale) < p.regularity_min:
             return None
@@ -894,6 +896,60 @@ class LineDetector:
             return np.empty((0, 2)), 0.0
         rope = rope[fit.distance(rope) <= p.acquire_tol_px]
         return rope, len(rope) / stations
+
+    def _border_cut(self, grey: np.ndarray, stats: LocalStats, line: Line,
+                    patches: np.ndarray, rope: np.ndarray, side_px: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """The points to fit (step H) and those of the axis in view (``min_span``), where
+        the frame's border cuts the rope along ``line`` (:mod:`companion.vision.rope_cut`).
+
+        ``patches`` and ``rope`` (undistorted full-resolution pixels) are the candidate's
+        centroids and rope centres. Where no section across the line at its rope stations
+        ends at the border, both are these points. Else the rope centres within a scan of
+        the border are replaced by the sections' axis points, the patches whose band the
+        border cuts are left out, the points beyond ``acquire_tol_px`` of the line fitted
+        through the rest dropped, and of the axis points only those inside the frame
+        count towards the span: a rope along the edge with less than ``min_span`` of its
+        axis in view is not reported, and one reported lies on its axis.
+        """
+        p = self.params
+        used = np.vstack((patches, rope))
+        cam = self.camera.params
+        ends = clip_to_frame(line, cam.width, cam.height)
+        if ends is None:
+            return used, used
+        e0, e1 = ends
+        n = max(2, int(np.hypot(*(e1 - e0)) / ROPE_STEP_PX))
+        stations = self._working(e0 + np.linspace(0.0, 1.0, n)[:, None] * (e1 - e0))
+        scan = SCAN_WIDTHS * side_px
+        near = near_border(stations, line.normal, scan, grey.shape)
+        if not near.any():
+            return used, used
+        sec = cross_sections(grey, stations[near], line.normal, side_px, p.rope_ratio,
+                             self.floor, stats.black)
+        if not sec.cut.any():
+            return used, used
+        band = 0.5 * BAND_WIDTH_FACTOR * side_px + 1.0
+        patches = patches[~near_border(self._working(patches), line.normal, band, grey.shape)]
+        rope = rope[~near_border(self._working(rope), line.normal, scan, grey.shape)]
+        real = (sec.centre + 0.5) / p.scale - 0.5  # distorted full-resolution pixels
+        axis = self._undistorted(real)
+        x, y = real[:, 0], real[:, 1]
+        in_view = (x >= 0) & (x <= cam.width - 1) & (y >= 0) & (y <= cam.height - 1)
+        used = np.vstack((patches, rope, axis))
+        close = np.ones(len(used), bool)
+        for _ in range(2):  # the line through them, then through those near it
+            fit = fit_line(used[close])
+            if fit is None:
+                return used, used
+            close = reject_outliers(used, fit, p.acquire_tol_px) if _ == 0 else \
+                fit.distance(used) <= p.acquire_tol_px
+        seen = close & np.concatenate((np.ones(len(patches) + len(rope), bool), in_view))
+        return used[close], used[seen]
+
+    def _working(self, und: np.ndarray) -> np.ndarray:
+        """Undistorted full-resolution pixels to (distorted) working-scale pixels."""
+        return (self._distorted(und) + 0.5) * self.params.scale - 0.5
 
     def _regularity(self, grey: np.ndarray, line: Line, used: np.ndarray,
                     period_px: float, width_px: float) -> float:
