@@ -28,7 +28,13 @@ from companion.params import param
 from companion.types import Attitude, LineFix
 from companion.vision.camera import CameraModel, line_errors, rotation_rpy
 from companion.vision.pyramid import downscale
-from companion.vision.rope_cut import SCAN_WIDTHS, cross_sections, near_border
+from companion.vision.rope_cut import (
+    IN_VIEW_MARGIN_PX,
+    MIN_CUT_SECTIONS,
+    SCAN_WIDTHS,
+    cross_sections,
+    near_border,
+)
 
 CORRECTIONS = ("forgetting", "affine")
 CORNER_BUDGET = 6  # a corner's lenient search lasts at most this many corner_frames
@@ -560,7 +566,9 @@ def _median(x: np.ndarray) -> float:
 
 
 def span(points: np.ndarray, line: Line) -> float:
-    """Extent of the points along the line, pixels."""
+    """Extent of the points along the line, pixels (0 without two points)."""
+    if len(points) < 2:
+        return 0.0
     t = (points - line.c) @ line.d
     return float(t.max() - t.min())
 
@@ -750,8 +758,8 @@ class LineDetector:
             rope, support = self._rope_points(grey, stats, raw, side_px)
             used, seen = self._border_cut(grey, stats, raw, pts[flags], rope, side_px)
             if support >= support_min and span(seen, raw) >= p.min_span * cam.height \
-                    and self._regularity(grey, raw, used, period_px, side_px / s) \
-                    >= regularity_min:
+                    and self._regularity(grey, raw, np.vstack((pts[flags], rope)), period_px,
+                                         side_px / s) >= regularity_min:
                 new_leg = k < len(new_legs)
                 break
         else:
@@ -867,7 +875,8 @@ class LineDetector:
         used, seen = self._border_cut(grey, stats, raw, pts[flags], rope, side_px)
         if span(seen, raw) < p.min_span * self.camera.params.height:
             return None
-        if self._regularity(grey, raw, used, period_px, side_px / p.scale) < p.regularity_min:
+        if self._regularity(grey, raw, np.vstack((pts[flags], rope)), period_px,
+                            side_px / p.scale) < p.regularity_min:
             return None
         return flags, used
 
@@ -904,13 +913,14 @@ class LineDetector:
         the frame's border cuts the rope along ``line`` (:mod:`companion.vision.rope_cut`).
 
         ``patches`` and ``rope`` (undistorted full-resolution pixels) are the candidate's
-        centroids and rope centres. Where no section across the line at its rope stations
-        ends at the border, both are these points. Else the rope centres within a scan of
-        the border are replaced by the sections' axis points, the patches whose band the
-        border cuts are left out, the points beyond ``acquire_tol_px`` of the line fitted
-        through the rest dropped, and of the axis points only those inside the frame
-        count towards the span: a rope along the edge with less than ``min_span`` of its
-        axis in view is not reported, and one reported lies on its axis.
+        centroids and rope centres: both sets are these points unless at least
+        :data:`MIN_CUT_SECTIONS` sections across the line at its rope stations end at the
+        border. Then the rope centres within a scan of the border give way to the
+        sections' axis points, the patches whose band the border cuts are left out, the
+        points beyond ``acquire_tol_px`` of the line through the rest are dropped, and of
+        the axis points only those :data:`IN_VIEW_MARGIN_PX` inside the frame count
+        towards the span: a rope along the edge with less than ``min_span`` of its axis in
+        view is not reported, and one reported lies on its axis.
         """
         p = self.params
         used = np.vstack((patches, rope))
@@ -927,7 +937,7 @@ class LineDetector:
             return used, used
         sec = cross_sections(grey, stations[near], line.normal, side_px, p.rope_ratio,
                              self.floor, stats.black)
-        if not sec.cut.any():
+        if np.count_nonzero(sec.cut) < MIN_CUT_SECTIONS:
             return used, used
         band = 0.5 * BAND_WIDTH_FACTOR * side_px + 1.0
         patches = patches[~near_border(self._working(patches), line.normal, band, grey.shape)]
@@ -935,15 +945,15 @@ class LineDetector:
         real = (sec.centre + 0.5) / p.scale - 0.5  # distorted full-resolution pixels
         axis = self._undistorted(real)
         x, y = real[:, 0], real[:, 1]
-        in_view = (x >= 0) & (x <= cam.width - 1) & (y >= 0) & (y <= cam.height - 1)
+        m = IN_VIEW_MARGIN_PX
+        in_view = (x >= m) & (x <= cam.width - 1 - m) & (y >= m) & (y <= cam.height - 1 - m)
         used = np.vstack((patches, rope, axis))
-        close = np.ones(len(used), bool)
-        for _ in range(2):  # the line through them, then through those near it
-            fit = fit_line(used[close])
-            if fit is None:
-                return used, used
-            close = reject_outliers(used, fit, p.acquire_tol_px) if _ == 0 else \
-                fit.distance(used) <= p.acquire_tol_px
+        fit = fit_line(used)  # the line through them, then through those near it
+        close = np.zeros(len(used), bool) if fit is None else \
+            reject_outliers(used, fit, p.acquire_tol_px)
+        fit = fit_line(used[close])
+        close = np.zeros(len(used), bool) if fit is None else \
+            fit.distance(used) <= p.acquire_tol_px
         seen = close & np.concatenate((np.ones(len(patches) + len(rope), bool), in_view))
         return used[close], used[seen]
 
@@ -959,7 +969,7 @@ class LineDetector:
         ``width_px`` to either side)."""
         cam = self.camera.params
         ends = clip_to_frame(line, cam.width, cam.height)
-        if ends is None:
+        if ends is None or len(used) < 2:
             return 0.0
         t = (used - line.c) @ line.d
         lo, hi = (ends[0] - line.c) @ line.d, (ends[1] - line.c) @ line.d

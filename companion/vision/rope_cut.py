@@ -20,6 +20,11 @@ SCAN_WIDTHS = 1.5  # a station is scanned this many rope widths to either side
 MIN_CUT_FRAC = 0.25  # a cut section shows at least this fraction of the rope's width
 MIN_WIDTH_FRAC = 0.6  # a whole section is at least this fraction of the rope's width wide
 MAX_WIDTH_FRAC = 1.4  # ... and a section at most this many widths
+# An axis point is in view this far inside the frame (full-resolution pixels): its noise
+# (~0.5 px across) moves a rope's exit from the frame by 1/tan of the angle it meets the
+# border at, 7-15 px where it runs along the edge.
+IN_VIEW_MARGIN_PX = 1.0
+MIN_CUT_SECTIONS = 3  # a rope along the border is cut at station after station (6 px)
 
 
 @dataclass(frozen=True)
