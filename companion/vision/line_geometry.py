@@ -32,6 +32,7 @@ from companion.vision.rope_cut import (
     IN_VIEW_MARGIN_PX,
     MIN_CUT_SECTIONS,
     SCAN_WIDTHS,
+    axis_in_view,
     cross_sections,
     near_border,
 )
@@ -102,8 +103,10 @@ class LineParams:
         2, "fewest contours for a fix (step E); the fit needs one pair (step H)", lo=2, hi=50
     )
     min_span: float = param(
-        0.3, "shortest stretch of line between the outermost centroids used, as a fraction "
-        "of the image height: a line just cutting a corner is not reported", lo=0.0, hi=1.0,
+        0.333, "shortest stretch of line between the outermost centroids and rope centres "
+        "used (where the frame's border cuts the rope, of its axis in view), as a fraction "
+        "of the image height: a line just cutting a corner or running along the edge is not "
+        "reported", lo=0.0, hi=1.0,
     )
     acquire_inliers: int = param(
         3, "fewest collinear centroids to acquire the line on a whole-image search "
@@ -919,8 +922,10 @@ class LineDetector:
         sections' axis points, the patches whose band the border cuts are left out, the
         points beyond ``acquire_tol_px`` of the line through the rest are dropped, and of
         the axis points only those :data:`IN_VIEW_MARGIN_PX` inside the frame count
-        towards the span: a rope along the edge with less than ``min_span`` of its axis in
-        view is not reported, and one reported lies on its axis.
+        towards the span, with where the line through the points leaves that frame
+        (:func:`~companion.vision.rope_cut.axis_in_view`): a rope along the edge with less
+        than ``min_span`` of its axis in view is not reported, and one reported lies on
+        its axis.
         """
         p = self.params
         used = np.vstack((patches, rope))
@@ -955,7 +960,16 @@ class LineDetector:
         close = np.zeros(len(used), bool) if fit is None else \
             fit.distance(used) <= p.acquire_tol_px
         seen = close & np.concatenate((np.ones(len(patches) + len(rope), bool), in_view))
-        return used[close], used[seen]
+        if fit is None or not seen.any():
+            return used[close], used[seen]
+        inner = clip_to_frame(Line(fit.c - m, fit.d), cam.width - 2 * m, cam.height - 2 * m)
+        if inner is None:
+            return used[close], used[seen]
+        t = (used - fit.c) @ fit.d
+        lo, hi = axis_in_view(t[seen], t[close & ~seen],
+                              sorted(float((e + m - fit.c) @ fit.d) for e in inner))
+        ends = fit.c + np.array([[lo], [hi]]) * fit.d
+        return used[close], np.vstack((used[seen], ends))
 
     def _working(self, und: np.ndarray) -> np.ndarray:
         """Undistorted full-resolution pixels to (distorted) working-scale pixels."""

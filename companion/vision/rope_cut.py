@@ -126,3 +126,23 @@ def _run_ends(rope: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndarr
     before = np.where(gap & (idx < start[:, None]), idx, -1).max(axis=1)
     after = np.where(gap & (idx > start[:, None]), idx, n).min(axis=1)
     return before + 1, after - 1
+
+
+def axis_in_view(t_in: np.ndarray, t_out: np.ndarray, t_frame: list[float]
+                 ) -> tuple[float, float]:
+    """Extent along the axis of its stretch in view, from the abscissae of its points in
+    view ``t_in`` and out of view ``t_out``: that of ``t_in``, carried on to where the
+    line leaves the frame (``t_frame``, its two ends) but not past the next point out
+    of view. The axis leaves the frame where its sections are not measured (across a
+    patch), and where it meets the border at a grazing angle a point's noise moves its
+    exit by 1/tan of that angle; the line through all points does not.
+    """
+    lo, hi = float(t_in.min()), float(t_in.max())
+    a, b = t_frame
+    beyond = t_out[t_out > hi]
+    if beyond.size:
+        hi = max(hi, min(b, float(beyond.min())))
+    before = t_out[t_out < lo]
+    if before.size:
+        lo = min(lo, max(a, float(before.max())))
+    return lo, hi
