@@ -179,9 +179,9 @@ class LineParams:
     )
     corner_frames: int = param(
         30, "frames after a fix that saw the line stop in view (a corner, an end) during "
-        "which a candidate at any angle, with the zone's regularity_min and half the "
-        "rope_support_min, is taken: a corner's new leg, from mid-image on (SITL: 0.56 "
-        "of regularity, 0.3 of support)",
+        "which a candidate at any angle, with half the rope_support_min (and the zone's "
+        "regularity_min while there is a zone), is taken: a corner's new leg, from "
+        "mid-image on (SITL: 0.56 of regularity, 0.3 of support)",
         lo=0, hi=1000,
     )
     acquire_candidates: int = param(
@@ -739,7 +739,9 @@ class LineDetector:
 
         side_px = p.patch_width_m * px_per_m
         period_px = p.patch_period_m * px_per_m / s  # full-resolution pixels
-        regularity_min = p.regularity_min if self.zone is not None or corner else \
+        # A corner's leniency on the regularity lasts while the zone does: after a reset a
+        # whole-image search over gravel finds chance lines (issue 32, gravel_offline).
+        regularity_min = p.regularity_min if self.zone is not None else \
             p.acquire_regularity_min
         turn_cos = -1.0 if corner else math.cos(math.radians(p.zone_turn_max_deg))
         # A leg that stops in view (a corner's, from mid-image) covers half its line.
