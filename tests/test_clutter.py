@@ -67,10 +67,11 @@ def scene_run(name: str, n_frames: int) -> dict[str, np.ndarray]:
 
 
 # Scene, frames (the first excursion: onto the clutter and back), most false positives.
-# The one allowed in plain_rope and gravel_offline is our own line at the frame's edge, its
-# centre line in view over 0.27-0.30 of the image height (the truth's "in view" is a third).
-OFF_LINE = [("plain_rope", 240, 1), ("crack", 240, 0), ("pipe_shadow", 240, 0),
-            ("gravel_offline", 300, 1)]
+# Our own line at the frame's edge with less than a third of the image height of its axis in
+# view is not reported since companion/vision/rope_cut.py (plain_rope frame 92, gravel_offline
+# frame 280 were, with 0.30 and 0.27 of it in view).
+OFF_LINE = [("plain_rope", 240, 0), ("crack", 240, 0), ("pipe_shadow", 240, 0),
+            ("gravel_offline", 300, 0)]
 
 
 @pytest.mark.parametrize("name, n_frames, most_fp", OFF_LINE)

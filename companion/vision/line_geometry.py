@@ -761,7 +761,8 @@ class LineDetector:
             if period_match(pts[flags], raw, period_px, p.period_tol) < p.period_match_min:
                 continue
             rope, support = self._rope_points(grey, stats, raw, side_px)
-            used, seen = self._border_cut(grey, stats, raw, pts[flags], rope, side_px)
+            used, seen = self._border_cut(grey, stats, raw, pts[flags], rope, side_px,
+                                          period_px)
             if support >= support_min and span(seen, raw) >= p.min_span * cam.height \
                     and self._regularity(grey, raw, np.vstack((pts[flags], rope)), period_px,
                                          side_px / s) >= regularity_min:
@@ -877,7 +878,8 @@ class LineDetector:
         flags = raw.distance(pts) <= p.acquire_tol_px
         if period_match(pts[flags], raw, period_px, p.period_tol) < p.period_match_min:
             return None
-        used, seen = self._border_cut(grey, stats, raw, pts[flags], rope, side_px)
+        used, seen = self._border_cut(grey, stats, raw, pts[flags], rope, side_px,
+                                      period_px)
         if span(seen, raw) < p.min_span * self.camera.params.height:
             return None
         if self._regularity(grey, raw, np.vstack((pts[flags], rope)), period_px,
@@ -912,7 +914,7 @@ class LineDetector:
         return rope, len(rope) / stations
 
     def _border_cut(self, grey: np.ndarray, stats: LocalStats, line: Line,
-                    patches: np.ndarray, rope: np.ndarray, side_px: float
+                    patches: np.ndarray, rope: np.ndarray, side_px: float, period_px: float
                     ) -> tuple[np.ndarray, np.ndarray]:
         """The points to fit (step H) and those of the axis in view (``min_span``), where
         the frame's border cuts the rope along ``line`` (:mod:`companion.vision.rope_cut`).
@@ -925,7 +927,8 @@ class LineDetector:
         points beyond ``acquire_tol_px`` of the line through the rest are dropped, and of
         the axis points only those :data:`IN_VIEW_MARGIN_PX` inside the frame count
         towards the span, with where the line through the points leaves that frame
-        (:func:`~companion.vision.rope_cut.axis_in_view`): a rope along the edge with less
+        (:func:`~companion.vision.rope_cut.axis_in_view`; ``period_px`` full-resolution
+        pixels): a rope along the edge with less
         than ``min_span`` of its axis in view is not reported, and one reported lies on
         its axis.
         """
@@ -969,7 +972,8 @@ class LineDetector:
             return used[close], used[seen]
         t = (used - fit.c) @ fit.d
         lo, hi = axis_in_view(t[seen], t[close & ~seen],
-                              sorted(float((e + m - fit.c) @ fit.d) for e in inner))
+                              sorted(float((e + m - fit.c) @ fit.d) for e in inner),
+                              0.5 * period_px)
         ends = fit.c + np.array([[lo], [hi]]) * fit.d
         return used[close], np.vstack((used[seen], ends))
 

@@ -128,21 +128,27 @@ def _run_ends(rope: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return before + 1, after - 1
 
 
-def axis_in_view(t_in: np.ndarray, t_out: np.ndarray, t_frame: list[float]
-                 ) -> tuple[float, float]:
+def axis_in_view(t_in: np.ndarray, t_out: np.ndarray, t_frame: list[float],
+                 reach: float) -> tuple[float, float]:
     """Extent along the axis of its stretch in view, from the abscissae of its points in
-    view ``t_in`` and out of view ``t_out``: that of ``t_in``, carried on to where the
-    line leaves the frame (``t_frame``, its two ends) but not past the next point out
-    of view. The axis leaves the frame where its sections are not measured (across a
-    patch), and where it meets the border at a grazing angle a point's noise moves its
-    exit by 1/tan of that angle; the line through all points does not.
+    view ``t_in`` and out of view ``t_out``: that of ``t_in``, each end carried on to
+    where the line leaves the frame (``t_frame``, its two ends), but not past the next
+    point out of view, and without one only if the frame is within ``reach`` (a patch
+    and its neighbouring stations leave gaps of up to about half a pattern period). The
+    axis leaves the frame where its sections are not measured (across a patch), and
+    where it meets the border at a grazing angle a point's noise moves its exit by
+    1/tan of that angle; the line through all points does not.
     """
     lo, hi = float(t_in.min()), float(t_in.max())
     a, b = t_frame
     beyond = t_out[t_out > hi]
     if beyond.size:
         hi = max(hi, min(b, float(beyond.min())))
+    elif b - hi <= reach:
+        hi = max(hi, b)
     before = t_out[t_out < lo]
     if before.size:
         lo = min(lo, max(a, float(before.max())))
+    elif lo - a <= reach:
+        lo = min(lo, a)
     return lo, hi
