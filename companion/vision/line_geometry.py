@@ -29,11 +29,13 @@ from companion.types import Attitude, LineFix
 from companion.vision.camera import CameraModel, line_errors, rotation_rpy
 from companion.vision.pyramid import downscale
 from companion.vision.rope_cut import (
+    CARRY_MIN_SINE,
     IN_VIEW_MARGIN_PX,
     MIN_CUT_SECTIONS,
     SCAN_WIDTHS,
     axis_in_view,
     cross_sections,
+    crossing_sine,
     near_border,
 )
 
@@ -971,9 +973,11 @@ class LineDetector:
         if inner is None:
             return used[close], used[seen]
         t = (used - fit.c) @ fit.d
-        lo, hi = axis_in_view(t[seen], t[close & ~seen],
-                              sorted(float((e + m - fit.c) @ fit.d) for e in inner),
-                              0.5 * period_px)
+        exits = sorted(((float((e + m - fit.c) @ fit.d), e + m) for e in inner),
+                       key=lambda x: x[0])
+        reach = [0.5 * period_px if crossing_sine(e, fit.d, cam.width - 1, cam.height - 1)
+                 >= CARRY_MIN_SINE else 0.0 for _, e in exits]
+        lo, hi = axis_in_view(t[seen], t[close & ~seen], [x for x, _ in exits], reach)
         ends = fit.c + np.array([[lo], [hi]]) * fit.d
         return used[close], np.vstack((used[seen], ends))
 

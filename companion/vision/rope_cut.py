@@ -25,6 +25,10 @@ MAX_WIDTH_FRAC = 1.4  # ... and a section at most this many widths
 # border at, 7-15 px where it runs along the edge.
 IN_VIEW_MARGIN_PX = 1.0
 MIN_CUT_SECTIONS = 3  # a rope along the border is cut at station after station (6 px)
+# An end of the axis in view without a point out of view beyond it is carried to the border
+# only where the axis crosses it at least this steeply (sine of the angle): the exit of a
+# line grazing the border is not known from the line.
+CARRY_MIN_SINE = 0.5
 
 
 @dataclass(frozen=True)
@@ -129,26 +133,35 @@ def _run_ends(rope: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 def axis_in_view(t_in: np.ndarray, t_out: np.ndarray, t_frame: list[float],
-                 reach: float) -> tuple[float, float]:
+                 reach: list[float]) -> tuple[float, float]:
     """Extent along the axis of its stretch in view, from the abscissae of its points in
     view ``t_in`` and out of view ``t_out``: that of ``t_in``, each end carried on to
-    where the line leaves the frame (``t_frame``, its two ends), but not past the next
-    point out of view, and without one only if the frame is within ``reach`` (a patch
-    and its neighbouring stations leave gaps of up to about half a pattern period). The
-    axis leaves the frame where its sections are not measured (across a patch), and
-    where it meets the border at a grazing angle a point's noise moves its exit by
-    1/tan of that angle; the line through all points does not.
+    where the line leaves the frame (``t_frame``, its two ends, in order), but not past
+    the next point out of view, and without one only if the frame is within that end's
+    ``reach`` (a patch and its neighbouring stations leave gaps of up to about half a
+    pattern period). The axis leaves the frame where its sections are not measured
+    (across a patch), and where it meets the border at a grazing angle a point's noise
+    moves its exit by 1/tan of that angle; the line through all points does not.
     """
     lo, hi = float(t_in.min()), float(t_in.max())
     a, b = t_frame
     beyond = t_out[t_out > hi]
     if beyond.size:
         hi = max(hi, min(b, float(beyond.min())))
-    elif b - hi <= reach:
+    elif b - hi <= reach[1]:
         hi = max(hi, b)
     before = t_out[t_out < lo]
     if before.size:
         lo = min(lo, max(a, float(before.max())))
-    elif lo - a <= reach:
+    elif lo - a <= reach[0]:
         lo = min(lo, a)
     return lo, hi
+
+
+def crossing_sine(end: np.ndarray, direction: np.ndarray, width: float, height: float
+                  ) -> float:
+    """Sine of the angle a line of unit ``direction`` meets the frame's border at, at its
+    ``end`` on that border (a frame ``width`` x ``height``, pixels from 0)."""
+    dx = min(abs(float(end[0])), abs(float(end[0]) - width))
+    dy = min(abs(float(end[1])), abs(float(end[1]) - height))
+    return abs(float(direction[0])) if dx <= dy else abs(float(direction[1]))
