@@ -5,7 +5,7 @@ The drawn world of tests/test_line.py (a straight patterned rope 4 cm wide, 0.8 
 an exact camera): the vehicle drifts to starboard until the rope runs along the image's
 left edge, its axis leaving the frame part way up, and holds there. Before
 companion/vision/rope_cut.py the fit took the inner part of the rope's width for the
-rope (24 mm / 3.2 deg off with 124 px of the axis in view, and reported).
+rope (25.6 mm / 3.2 deg off with 124 px of the axis in view, and reported).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import pytest
 from test_line import CAM, World
 
 from companion.vision.line_geometry import LineDetector, LineParams
-from companion.vision.rope_cut import cross_sections
+from companion.vision.rope_cut import axis_in_view, cross_sections, crossing_sine
 
 Z = 0.8  # m
 ANGLE = 0.15  # rad: the rope's slant, so that its axis crosses the left edge
@@ -94,3 +94,18 @@ def test_cross_sections_find_the_axis_beyond_the_border():
     grey[:, 0:2] = 30  # 2 px of a band shown: less than a quarter of its width
     sec = cross_sections(grey, stations[:1], np.array([1.0, 0.0]), 14.0, 0.6, 8.0, 0.0)
     assert len(sec.station) == 0
+
+
+def test_axis_in_view_carried_to_the_border():
+    """The axis points in view cover 0-100 px along the line. Towards an exit at 120 px
+    with an axis point out of view at 130 px, the stretch ends at the exit; with the next
+    point out of view at 110 px, there; with none, at the exit if within the reach (a
+    patch's gap), else at the last point. A steep crossing carries, a grazing one not."""
+    t_in = np.arange(0.0, 101.0, 6.25)
+    assert axis_in_view(t_in, np.array([130.0]), [-50.0, 120.0], [0.0, 0.0]) == (0.0, 120.0)
+    assert axis_in_view(t_in, np.array([110.0]), [-50.0, 120.0], [0.0, 0.0]) == (0.0, 110.0)
+    assert axis_in_view(t_in, np.empty(0), [-20.0, 120.0], [30.0, 30.0]) == (-20.0, 120.0)
+    assert axis_in_view(t_in, np.empty(0), [-50.0, 140.0], [30.0, 30.0]) == (0.0, 100.0)
+    d = np.array([np.cos(0.1), np.sin(0.1)])  # 6 deg off the x axis
+    assert crossing_sine(np.array([0.0, 200.0]), d, 639.0, 479.0) == pytest.approx(np.cos(0.1))
+    assert crossing_sine(np.array([300.0, 0.0]), d, 639.0, 479.0) == pytest.approx(np.sin(0.1))
