@@ -944,8 +944,8 @@ class LineDetector:
         n = max(2, int(np.hypot(*(e1 - e0)) / ROPE_STEP_PX))
         stations = self._working(e0 + np.linspace(0.0, 1.0, n)[:, None] * (e1 - e0))
         scan = SCAN_WIDTHS * side_px
-        near = near_border(stations, line.normal, scan, grey.shape)
-        if not near.any():
+        near = near_border(stations, line.normal, scan, grey.shape, along=True)
+        if np.count_nonzero(near) < MIN_CUT_SECTIONS:
             return used, used
         sec = cross_sections(grey, stations[near], line.normal, side_px, p.rope_ratio,
                              self.floor, stats.black)

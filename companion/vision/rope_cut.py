@@ -41,13 +41,20 @@ class CrossSections:
 
 
 def near_border(points: np.ndarray, normal: np.ndarray, reach: float,
-                shape: tuple[int, int]) -> np.ndarray:
-    """Flags (N,): ``points`` ± ``reach`` along ``normal`` leave the image of ``shape``."""
+                shape: tuple[int, int], along: bool = False) -> np.ndarray:
+    """Flags (N,): ``points`` ± ``reach`` along ``normal`` leave the image of ``shape``;
+    ``along``: across a border the line meets at a sine below :data:`CARRY_MIN_SINE` (it
+    runs along it; near a steep exit the section's cut is the exit, not a cut width)."""
     h, w = shape
+    sides = abs(float(normal[1])) < CARRY_MIN_SINE or not along  # |d_x| = |n_y|
+    ends = abs(float(normal[0])) < CARRY_MIN_SINE or not along
     out = np.zeros(len(points), bool)
     for sign in (-1.0, 1.0):
         q = points + sign * reach * normal
-        out |= (q[:, 0] < 0) | (q[:, 0] > w - 1) | (q[:, 1] < 0) | (q[:, 1] > h - 1)
+        if sides:
+            out |= (q[:, 0] < 0) | (q[:, 0] > w - 1)
+        if ends:
+            out |= (q[:, 1] < 0) | (q[:, 1] > h - 1)
     return out
 
 
@@ -82,7 +89,11 @@ def cross_sections(grey: np.ndarray, stations: np.ndarray, normal: np.ndarray,
     g = cv2.remap(grey, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     g = g.astype(np.float32) - np.float32(black)
     rope_level = np.where(inside, g, np.inf).min(axis=1)
-    bed = np.nanmedian(np.where(inside, g, np.nan), axis=1)
+    # The median of each station's samples in the frame (np.nanmedian's, without its cost).
+    ordered = np.sort(np.where(inside, g, np.inf), axis=1)
+    count = np.count_nonzero(inside, axis=1)
+    rows = np.arange(len(g))
+    bed = 0.5 * (ordered[rows, (count - 1) // 2] + ordered[rows, count // 2])
     level = 0.5 * (rope_level + bed)
     dark = inside & (g < level[:, None])
     near = dark & (np.abs(off) <= width)
