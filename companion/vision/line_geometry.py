@@ -930,9 +930,8 @@ class LineDetector:
         the axis points only those :data:`IN_VIEW_MARGIN_PX` inside the frame count
         towards the span, with where the line through the points leaves that frame
         (:func:`~companion.vision.rope_cut.axis_in_view`; ``period_px`` full-resolution
-        pixels): a rope along the edge with less
-        than ``min_span`` of its axis in view is not reported, and one reported lies on
-        its axis.
+        pixels): a rope along the edge with less than ``min_span`` of its axis in view is
+        not reported, and one reported lies on its axis.
         """
         p = self.params
         used = np.vstack((patches, rope))
