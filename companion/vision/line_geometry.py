@@ -28,6 +28,16 @@ from companion.params import param
 from companion.types import Attitude, LineFix
 from companion.vision.camera import CameraModel, line_errors, rotation_rpy
 from companion.vision.pyramid import downscale
+from companion.vision.rope_cut import (
+    CARRY_MIN_SINE,
+    IN_VIEW_MARGIN_PX,
+    MIN_CUT_SECTIONS,
+    SCAN_WIDTHS,
+    axis_in_view,
+    cross_sections,
+    crossing_sine,
+    near_border,
+)
 
 CORRECTIONS = ("forgetting", "affine")
 CORNER_BUDGET = 6  # a corner's lenient search lasts at most this many corner_frames
@@ -95,8 +105,10 @@ class LineParams:
         2, "fewest contours for a fix (step E); the fit needs one pair (step H)", lo=2, hi=50
     )
     min_span: float = param(
-        0.3, "shortest stretch of line between the outermost centroids used, as a fraction "
-        "of the image height: a line just cutting a corner is not reported", lo=0.0, hi=1.0,
+        0.333, "shortest stretch of line between the outermost centroids and rope centres "
+        "used (where the frame's border cuts the rope, of its axis in view), as a fraction "
+        "of the image height: a line just cutting a corner or running along the edge is not "
+        "reported", lo=0.0, hi=1.0,
     )
     acquire_inliers: int = param(
         3, "fewest collinear centroids to acquire the line on a whole-image search "
@@ -169,9 +181,9 @@ class LineParams:
     )
     corner_frames: int = param(
         30, "frames after a fix that saw the line stop in view (a corner, an end) during "
-        "which a candidate at any angle, with the zone's regularity_min and half the "
-        "rope_support_min, is taken: a corner's new leg, from mid-image on (SITL: 0.56 "
-        "of regularity, 0.3 of support)",
+        "which a candidate at any angle, with half the rope_support_min (and the zone's "
+        "regularity_min while there is a zone), is taken: a corner's new leg, from "
+        "mid-image on (SITL: 0.56 of regularity, 0.3 of support)",
         lo=0, hi=1000,
     )
     acquire_candidates: int = param(
@@ -270,6 +282,7 @@ RIDGE_PATCH_FRAC = 0.8  # the ridge opening stays narrower than a patch, which i
 ROPE_STEP_PX = 6.0  # spacing of the rope-support samples, full-resolution pixels
 STATS_DECIMATION = 4  # the statistics vary over a window of a few patch periods
 REGULARITY_STATIONS = 12  # grey samples per pattern period along a candidate line
+BAND_WIDTH_FACTOR = 1.15  # the patches' bands are this much wider than the rope
 
 
 def local_stats(grey: np.ndarray, window_px: int) -> LocalStats:
@@ -558,7 +571,9 @@ def _median(x: np.ndarray) -> float:
 
 
 def span(points: np.ndarray, line: Line) -> float:
-    """Extent of the points along the line, pixels."""
+    """Extent of the points along the line, pixels (0 without two points)."""
+    if len(points) < 2:
+        return 0.0
     t = (points - line.c) @ line.d
     return float(t.max() - t.min())
 
@@ -726,7 +741,9 @@ class LineDetector:
 
         side_px = p.patch_width_m * px_per_m
         period_px = p.patch_period_m * px_per_m / s  # full-resolution pixels
-        regularity_min = p.regularity_min if self.zone is not None or corner else \
+        # A corner's leniency on the regularity lasts while the zone does: after a reset a
+        # whole-image search over gravel finds chance lines (issue 32, gravel_offline).
+        regularity_min = p.regularity_min if self.zone is not None else \
             p.acquire_regularity_min
         turn_cos = -1.0 if corner else math.cos(math.radians(p.zone_turn_max_deg))
         # A leg that stops in view (a corner's, from mid-image) covers half its line.
@@ -746,10 +763,11 @@ class LineDetector:
             if period_match(pts[flags], raw, period_px, p.period_tol) < p.period_match_min:
                 continue
             rope, support = self._rope_points(grey, stats, raw, side_px)
-            used = np.vstack((pts[flags], rope))
-            if support >= support_min and span(used, raw) >= p.min_span * cam.height \
-                    and self._regularity(grey, raw, used, period_px, side_px / s) \
-                    >= regularity_min:
+            used, seen = self._border_cut(grey, stats, raw, pts[flags], rope, side_px,
+                                          period_px)
+            if support >= support_min and span(seen, raw) >= p.min_span * cam.height \
+                    and self._regularity(grey, raw, np.vstack((pts[flags], rope)), period_px,
+                                         side_px / s) >= regularity_min:
                 new_leg = k < len(new_legs)
                 break
         else:
@@ -862,10 +880,12 @@ class LineDetector:
         flags = raw.distance(pts) <= p.acquire_tol_px
         if period_match(pts[flags], raw, period_px, p.period_tol) < p.period_match_min:
             return None
-        used = np.vstack((pts[flags], rope))
-        if span(used, raw) < p.min_span * self.camera.params.height:
+        used, seen = self._border_cut(grey, stats, raw, pts[flags], rope, side_px,
+                                      period_px)
+        if span(seen, raw) < p.min_span * self.camera.params.height:
             return None
-        if self._regularity(grey, raw, used, period_px, side_px / p.scale) < p.regularity_min:
+        if self._regularity(grey, raw, np.vstack((pts[flags], rope)), period_px,
+                            side_px / p.scale) < p.regularity_min:
             return None
         return flags, used
 
@@ -895,6 +915,75 @@ class LineDetector:
         rope = rope[fit.distance(rope) <= p.acquire_tol_px]
         return rope, len(rope) / stations
 
+    def _border_cut(self, grey: np.ndarray, stats: LocalStats, line: Line,
+                    patches: np.ndarray, rope: np.ndarray, side_px: float, period_px: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """The points to fit (step H) and those of the axis in view (``min_span``), where
+        the frame's border cuts the rope along ``line`` (:mod:`companion.vision.rope_cut`).
+
+        ``patches`` and ``rope`` (undistorted full-resolution pixels) are the candidate's
+        centroids and rope centres: both sets are these points unless at least
+        :data:`MIN_CUT_SECTIONS` sections across the line at its rope stations end at the
+        border. Then the rope centres within a scan of the border give way to the
+        sections' axis points, the patches whose band the border cuts are left out, the
+        points beyond ``acquire_tol_px`` of the line through the rest are dropped, and of
+        the axis points only those :data:`IN_VIEW_MARGIN_PX` inside the frame count
+        towards the span, with where the line through the points leaves that frame
+        (:func:`~companion.vision.rope_cut.axis_in_view`; ``period_px`` full-resolution
+        pixels): a rope along the edge with less than ``min_span`` of its axis in view is
+        not reported, and one reported lies on its axis.
+        """
+        p = self.params
+        used = np.vstack((patches, rope))
+        cam = self.camera.params
+        ends = clip_to_frame(line, cam.width, cam.height)
+        if ends is None:
+            return used, used
+        e0, e1 = ends
+        n = max(2, int(np.hypot(*(e1 - e0)) / ROPE_STEP_PX))
+        stations = self._working(e0 + np.linspace(0.0, 1.0, n)[:, None] * (e1 - e0))
+        scan = SCAN_WIDTHS * side_px
+        near = near_border(stations, line.normal, scan, grey.shape, along=True)
+        if np.count_nonzero(near) < MIN_CUT_SECTIONS:
+            return used, used
+        sec = cross_sections(grey, stations[near], line.normal, side_px, p.rope_ratio,
+                             self.floor, stats.black)
+        if np.count_nonzero(sec.cut) < MIN_CUT_SECTIONS:
+            return used, used
+        band = 0.5 * BAND_WIDTH_FACTOR * side_px + 1.0
+        patches = patches[~near_border(self._working(patches), line.normal, band, grey.shape)]
+        rope = rope[~near_border(self._working(rope), line.normal, scan, grey.shape)]
+        real = (sec.centre + 0.5) / p.scale - 0.5  # distorted full-resolution pixels
+        axis = self._undistorted(real)
+        x, y = real[:, 0], real[:, 1]
+        m = IN_VIEW_MARGIN_PX
+        in_view = (x >= m) & (x <= cam.width - 1 - m) & (y >= m) & (y <= cam.height - 1 - m)
+        used = np.vstack((patches, rope, axis))
+        fit = fit_line(used)  # the line through them, then through those near it
+        close = np.zeros(len(used), bool) if fit is None else \
+            reject_outliers(used, fit, p.acquire_tol_px)
+        fit = fit_line(used[close])
+        close = np.zeros(len(used), bool) if fit is None else \
+            fit.distance(used) <= p.acquire_tol_px
+        seen = close & np.concatenate((np.ones(len(patches) + len(rope), bool), in_view))
+        if fit is None or not seen.any():
+            return used[close], used[seen]
+        inner = clip_to_frame(Line(fit.c - m, fit.d), cam.width - 2 * m, cam.height - 2 * m)
+        if inner is None:
+            return used[close], used[seen]
+        t = (used - fit.c) @ fit.d
+        exits = sorted(((float((e + m - fit.c) @ fit.d), e + m) for e in inner),
+                       key=lambda x: x[0])
+        reach = [0.5 * period_px if crossing_sine(e, fit.d, cam.width - 1, cam.height - 1)
+                 >= CARRY_MIN_SINE else 0.0 for _, e in exits]
+        lo, hi = axis_in_view(t[seen], t[close & ~seen], [x for x, _ in exits], reach)
+        ends = fit.c + np.array([[lo], [hi]]) * fit.d
+        return used[close], np.vstack((used[seen], ends))
+
+    def _working(self, und: np.ndarray) -> np.ndarray:
+        """Undistorted full-resolution pixels to (distorted) working-scale pixels."""
+        return (self._distorted(und) + 0.5) * self.params.scale - 0.5
+
     def _regularity(self, grey: np.ndarray, line: Line, used: np.ndarray,
                     period_px: float, width_px: float) -> float:
         """:func:`band_regularity` of the grey image along ``line`` (undistorted
@@ -903,7 +992,7 @@ class LineDetector:
         ``width_px`` to either side)."""
         cam = self.camera.params
         ends = clip_to_frame(line, cam.width, cam.height)
-        if ends is None:
+        if ends is None or len(used) < 2:
             return 0.0
         t = (used - line.c) @ line.d
         lo, hi = (ends[0] - line.c) @ line.d, (ends[1] - line.c) @ line.d
