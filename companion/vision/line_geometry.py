@@ -199,8 +199,9 @@ class Line:
     c: np.ndarray
     d: np.ndarray
 
-    @property
+    @functools.cached_property
     def normal(self) -> np.ndarray:
+        """Unit normal (kept: a line's normal is asked for several times a cycle)."""
         return np.array([-self.d[1], self.d[0]])
 
     def distance(self, points: np.ndarray) -> np.ndarray:
@@ -449,13 +450,16 @@ def speckle_contours(mask: np.ndarray, area_range: tuple[float, float], compactn
     if not sized.any():
         return np.empty((0, 2)), np.empty(0)
     contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
-    first = np.array([c[0, 0] for c in contours])
+    # Outer contours (no parent) without a hole (no child), then those of the right size.
+    outer = ((hierarchy[0, :, 3] < 0) & (hierarchy[0, :, 2] < 0)).nonzero()[0].tolist()
+    if not outer:
+        return np.empty((0, 2)), np.empty(0)
+    first = np.array([contours[i][0, 0] for i in outer])
     k = labels[first[:, 1], first[:, 0]]
-    child, parent = hierarchy[0, :, 2], hierarchy[0, :, 3]
-    # Outer contours (no parent) of the right size without a hole (no child).
-    cand = np.flatnonzero((parent < 0) & (child < 0) & sized[k])
-    keep = [k[i] for i in cand.tolist()
-            if 4.0 * np.pi * area[k[i]] >= compactness_min * cv2.arcLength(contours[i], True) ** 2]
+    ok = sized[k]
+    by_area = area.tolist()
+    keep = [j for i, j, good in zip(outer, k.tolist(), ok.tolist(), strict=True) if good
+            and 4.0 * np.pi * by_area[j] >= compactness_min * cv2.arcLength(contours[i], True) ** 2]
     keep.sort()
     return cents[keep].reshape(-1, 2), area[keep]
 
@@ -574,10 +578,10 @@ def period_match(points: np.ndarray, line: Line, period_px: float, tol: float) -
     count. Blobs of the seabed that line up by chance have gaps of any length.
     """
     t = np.sort((points - line.c) @ line.d)
-    gaps = np.diff(t) / period_px
+    gaps = (t[1:] - t[:-1]) / period_px
     if gaps.size == 0:
         return 1.0
-    k = np.maximum(np.round(gaps), 1.0)
+    k = np.maximum(np.rint(gaps), 1.0)
     return np.count_nonzero(np.abs(gaps - k) <= tol) / gaps.size
 
 
@@ -599,13 +603,19 @@ def band_regularity(profile: np.ndarray, t_px: np.ndarray, period_px: float) -> 
         return 0.0
     m = k * REGULARITY_STATIONS
     g = profile[:m].reshape(k, REGULARITY_STATIONS)
-    g = (g - g.mean(axis=1, keepdims=True)).ravel()
+    g = (g - _row_means(g, keepdims=True)).ravel()
     power = float(g @ g)
     if power <= 1e-9:
         return 0.0
     phi = (2.0 * np.pi / period_px) * t_px[:m]
     c, s_ = float(g @ np.cos(phi)), float(g @ np.sin(phi))
     return 2.0 * (c * c + s_ * s_) / (m * power)
+
+
+def _row_means(a: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """``a.mean(axis=1)`` of a 2-D array, the same sum and division without its wrapper."""
+    s = np.add.reduce(a, axis=1, keepdims=keepdims)
+    return np.true_divide(s, np.intp(a.shape[1]), out=s, casting="unsafe")
 
 
 def clip_to_frame(line: Line, width: float, height: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -626,6 +636,19 @@ def clip_to_frame(line: Line, width: float, height: float) -> tuple[np.ndarray, 
     if t1 - t0 < 1.0:
         return None
     return line.c + t0 * line.d, line.c + t1 * line.d
+
+
+@functools.cache
+def _unit_steps(n: int) -> np.ndarray:
+    """``n`` evenly spaced fractions from 0 to 1 as a column (n, 1) (cached; read only)."""
+    return np.linspace(0.0, 1.0, n)[:, None]
+
+
+@functools.cache
+def _centred_steps(m: int) -> np.ndarray:
+    """Station offsets ``k + 1/2 - m/2``, k < m, of :meth:`LineDetector._regularity`
+    (cached; read only)."""
+    return np.arange(m) + 0.5 - 0.5 * m
 
 
 def _even(lo: int, hi: int, size: int) -> tuple[int, int]:
@@ -734,19 +757,20 @@ class LineDetector:
         candidates = self._confidence_zone(pts, axes)  # G
         new_legs = self._new_legs(pts, axes) if at_end else []
         for k, flags in enumerate(new_legs + candidates):
-            raw = fit_line(pts[flags])  # H
+            inliers = pts[flags]
+            raw = fit_line(inliers)  # H
             if raw is None or self.zone is not None and abs(float(raw.d @ self.zone.d)) \
                     < turn_cos:
                 continue
-            keep = reject_outliers(pts[flags], raw, p.acquire_tol_px)
-            idx = np.flatnonzero(flags)
-            flags[idx[~keep]] = False
-            if flags.sum() < 2:
+            keep = reject_outliers(inliers, raw, p.acquire_tol_px)
+            flags[flags.nonzero()[0][~keep]] = False
+            inliers = inliers[keep]
+            if len(inliers) < 2:
                 continue
-            if period_match(pts[flags], raw, period_px, p.period_tol) < p.period_match_min:
+            if period_match(inliers, raw, period_px, p.period_tol) < p.period_match_min:
                 continue
             rope, support = self._rope_points(grey, stats, raw, side_px)
-            used = np.vstack((pts[flags], rope))
+            used = np.concatenate((inliers, rope))
             if support >= support_min and span(used, raw) >= p.min_span * cam.height \
                     and self._regularity(grey, raw, used, period_px, side_px / s) \
                     >= regularity_min:
@@ -777,20 +801,31 @@ class LineDetector:
         around the confidence zone (step G), which only its centroids can enter, widened
         by ``margin_ws`` (the largest speckle kept) so that they are whole."""
         h, w = shape
-        ends = None if self.zone is None else clip_to_frame(
-            self.zone, self.camera.params.width, self.camera.params.height)
+        ends = None if self.zone is None else self._visible(self.zone)
         if ends is None:
             return 0, 0, w, h
         e0, e1 = ends
         und = np.array((e0, e1)) if not self.camera.has_distortion else \
-            e0 + np.linspace(0.0, 1.0, 9)[:, None] * (e1 - e0)
+            e0 + _unit_steps(9) * (e1 - e0)
         s = self.params.scale
         ws = (self._distorted(und) + 0.5) * s - 0.5
         r = self.zone_half_width * s + margin_ws
-        x0, y0 = np.maximum(np.floor(ws.min(axis=0) - r), 0).astype(int).tolist()
-        x1, y1 = np.minimum(np.ceil(ws.max(axis=0) + r) + 1, (w, h)).astype(int).tolist()
+        (x0, y0), (x1, y1) = (ws.min(axis=0) - r).tolist(), (ws.max(axis=0) + r).tolist()
+        x0, y0 = max(math.floor(x0), 0), max(math.floor(y0), 0)
+        x1, y1 = min(math.ceil(x1) + 1, w), min(math.ceil(y1) + 1, h)
         (x0, x1), (y0, y1) = _even(x0, x1, w), _even(y0, y1, h)
         return x0, y0, x1, y1
+
+    def _visible(self, line: Line) -> tuple[np.ndarray, np.ndarray] | None:
+        """:func:`clip_to_frame` by this camera's frame, kept on the line: a candidate is
+        clipped for its rope and its regularity, the fix for its output and again as
+        the next cycle's zone (step K) for the search box."""
+        cam = self.camera.params
+        key = f"_visible_{cam.width}x{cam.height}"
+        memo = line.__dict__
+        if key not in memo:
+            memo[key] = clip_to_frame(line, cam.width, cam.height)
+        return memo[key]
 
     # -- step G ------------------------------------------------------------------------
     def _confidence_zone(self, pts: np.ndarray, axes: np.ndarray) -> list[np.ndarray]:
@@ -801,7 +836,7 @@ class LineDetector:
         if self.zone is None:
             return acquire_lines(pts, p.acquire_tol_px, p.acquire_inliers, axes,
                                  p.acquire_candidates)
-        idx = np.flatnonzero(self.zone.distance(pts) <= self.zone_half_width)
+        idx = (self.zone.distance(pts) <= self.zone_half_width).nonzero()[0]
         found = acquire_lines(pts[idx], p.acquire_tol_px, 2, axes[idx], p.acquire_candidates)
         out = []
         for inl in found:
@@ -876,13 +911,12 @@ class LineDetector:
         same coordinates, and their fraction of the stations (the rope support). A
         dark band under a caustic-lit patch chain gives scattered centres."""
         p = self.params
-        cam = self.camera.params
-        ends = clip_to_frame(line, cam.width, cam.height)
+        ends = self._visible(line)
         if ends is None:
             return np.empty((0, 2)), 0.0
         e0, e1 = ends
         n = max(2, int(np.hypot(*(e1 - e0)) / ROPE_STEP_PX))
-        und = e0 + np.linspace(0.0, 1.0, n)[:, None] * (e1 - e0)
+        und = e0 + _unit_steps(n) * (e1 - e0)
         ws = (self._distorted(und) + 0.5) * p.scale - 0.5
         rope, stations = rope_points(grey, ws, line.normal, side_px, p.rope_ratio,
                                      self.floor, stats.black)
@@ -901,8 +935,7 @@ class LineDetector:
         full-resolution pixels) over the whole periods the points ``used`` cover, each
         station the mean of three samples across the rope (its centre and a quarter of
         ``width_px`` to either side)."""
-        cam = self.camera.params
-        ends = clip_to_frame(line, cam.width, cam.height)
+        ends = self._visible(line)
         if ends is None:
             return 0.0
         t = (used - line.c) @ line.d
@@ -913,15 +946,15 @@ class LineDetector:
         if k < 1:
             return 0.0
         m = REGULARITY_STATIONS * k
-        ts = 0.5 * (lo + hi) + period_px * (np.arange(m) + 0.5 - 0.5 * m) / REGULARITY_STATIONS
+        ts = 0.5 * (lo + hi) + period_px * _centred_steps(m) / REGULARITY_STATIONS
         q = 0.25 * width_px
         across = np.array((-q, 0.0, q))
         und = (line.c + ts[:, None] * line.d)[:, None, :] + across[None, :, None] * line.normal
         ws = (self._distorted(und.reshape(-1, 2)) + 0.5) * self.params.scale - 0.5
         h, w = grey.shape
-        x = np.clip(np.rint(ws[:, 0]), 0, w - 1).astype(np.intp)
-        y = np.clip(np.rint(ws[:, 1]), 0, h - 1).astype(np.intp)
-        g = grey[y, x].astype(np.float32).reshape(m, 3).mean(axis=1)
+        x = np.minimum(np.maximum(np.rint(ws[:, 0]), 0), w - 1).astype(np.intp)
+        y = np.minimum(np.maximum(np.rint(ws[:, 1]), 0), h - 1).astype(np.intp)
+        g = _row_means(grey[y, x].astype(np.float32).reshape(m, 3))
         return band_regularity(g, ts, period_px)
 
     def _undistorted(self, px: np.ndarray) -> np.ndarray:
@@ -966,7 +999,7 @@ class LineDetector:
         p = self.params
         if len(areas_full_px):  # else (the rope alone, :meth:`_follow_rope`) unchanged
             half = p.zone_gain * math.sqrt(float(areas_full_px.sum()) / len(areas_full_px))
-            self.zone_half_width = float(np.clip(half, p.zone_min_px, p.zone_max_px))
+            self.zone_half_width = float(min(max(half, p.zone_min_px), p.zone_max_px))
         self.zone = line
         self.misses = 0
 
@@ -990,8 +1023,7 @@ class LineDetector:
         """The output of the cycle: errors of the line through the frame, and where it
         ends if it ends in view (:func:`end_ahead`); ``patches`` are the zone's centroids
         (undistorted full-resolution pixels)."""
-        cam = self.camera.params
-        ends = clip_to_frame(line, cam.width, cam.height)
+        ends = self._visible(line)
         if ends is None:
             return self._miss()
         e0, e1 = ends
@@ -999,14 +1031,16 @@ class LineDetector:
         offset = angle = float("nan")
         ahead = float("inf")
         middle = (float("nan"), float("nan"))
-        if np.isfinite(altitude_m):
-            level = level_seabed_points(np.vstack((e0, e1, patches)), self.camera,
-                                        altitude_m, attitude, plane)
+        if math.isfinite(altitude_m):
+            und = np.empty((len(patches) + 2, 2))
+            und[0], und[1], und[2:] = e0, e1, patches
+            level = level_seabed_points(und, self.camera, altitude_m, attitude, plane)
             offset, angle = line_errors(level[0], level[1])
             ahead = end_ahead(level[:2, 0], level[2:, 0], self.params.patch_period_m)
-            if len(patches):
-                middle = (float(level[2:, 0].mean()), float(level[2:, 1].mean()))
-                self._end_px = patches[int(np.argmax(level[2:, 0]))]
+            if len(patches):  # the means as np.mean makes them
+                middle = (float(np.add.reduce(level[2:, 0])) / len(patches),
+                          float(np.add.reduce(level[2:, 1])) / len(patches))
+                self._end_px = patches[int(level[2:, 0].argmax())]
         self._end_ahead = ahead
         if math.isfinite(ahead):
             self.corner_frames = self.params.corner_frames
@@ -1032,8 +1066,8 @@ def end_ahead(ends_x: np.ndarray, patches_x: np.ndarray, period_m: float) -> flo
     """
     if len(patches_x) == 0:
         return float("inf")
-    last = float(np.max(patches_x))
-    return last if float(np.max(ends_x)) - last > 1.5 * period_m else float("inf")
+    last = float(patches_x.max())
+    return last if float(ends_x.max()) - last > 1.5 * period_m else float("inf")
 
 
 def level_seabed_points(und_px: np.ndarray, camera: CameraModel, altitude_m: float,
@@ -1048,8 +1082,10 @@ def level_seabed_points(und_px: np.ndarray, camera: CameraModel, altitude_m: flo
     horizontal plane ``altitude_m`` below the camera. Level attitude when None.
     """
     cam = camera.params
-    rays = np.column_stack(((und_px[:, 0] - cam.cx) / cam.fx, (und_px[:, 1] - cam.cy) / cam.fy,
-                            np.ones(len(und_px))))
+    rays = np.empty((len(und_px), 3))
+    rays[:, 0] = (und_px[:, 0] - cam.cx) / cam.fx
+    rays[:, 1] = (und_px[:, 1] - cam.cy) / cam.fy
+    rays[:, 2] = 1.0
     R = camera.R_body_cam
     if attitude is not None:
         R = rotation_rpy(attitude.roll, attitude.pitch, 0.0) @ R
@@ -1057,7 +1093,7 @@ def level_seabed_points(und_px: np.ndarray, camera: CameraModel, altitude_m: flo
     if plane is not None:
         a, b, c = plane
         den = 1.0 - a * rays[:, 0] - b * rays[:, 1]
-        if c > 0 and bool(np.all(den > PLANE_MIN_COS)):
+        if c > 0 and bool((den > PLANE_MIN_COS).all()):
             return level * (c / den)[:, None]
     return level * (altitude_m / level[:, 2:3])
 
