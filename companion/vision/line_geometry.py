@@ -275,13 +275,26 @@ REGULARITY_STATIONS = 12  # grey samples per pattern period along a candidate li
 
 def local_stats(grey: np.ndarray, window_px: int) -> LocalStats:
     """Box-filter mean and standard deviation over ``window_px``, on a 4x coarser grid."""
-    h, w = grey.shape
-    small = cv2.resize(grey, (w // STATS_DECIMATION, h // STATS_DECIMATION),
-                       interpolation=cv2.INTER_AREA).astype(np.float32)
+    small = block_means(grey)
     win = (max(3, (window_px // STATS_DECIMATION) | 1),) * 2
     mean = cv2.blur(small, win)
     var = cv2.blur(small * small, win) - mean * mean
     return LocalStats(mean, np.sqrt(np.maximum(var, 0.0)), float(small.min()))
+
+
+def block_means(grey: np.ndarray) -> np.ndarray:
+    """The uint8 image averaged over 4 x 4 blocks (an area resize), float32 grey levels.
+
+    OpenCV's area resize of uint8 by 4 rounds each block's mean half to even, and is
+    several times slower than by 2; the mean is taken instead by two halvings in float32,
+    which are exact (sums of 4 multiples of 1/4), and rounded the same way.
+    """
+    h, w = grey.shape
+    d = STATS_DECIMATION
+    if h % d or w % d:
+        return cv2.resize(grey, (w // d, h // d), interpolation=cv2.INTER_AREA).astype(np.float32)
+    half = cv2.resize(grey.astype(np.float32), (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    return np.rint(cv2.resize(half, (w // d, h // d), interpolation=cv2.INTER_AREA))
 
 
 def threshold_speckles(grey: np.ndarray, stats: LocalStats, k: float, floor: float,
@@ -297,12 +310,31 @@ def threshold_speckles(grey: np.ndarray, stats: LocalStats, k: float, floor: flo
     given.
     """
     thr = stats.mean + np.maximum(k * stats.std, floor)
-    thr = cv2.resize(np.clip(thr, 0, 255).astype(np.uint8), grey.shape[::-1],
-                     interpolation=cv2.INTER_LINEAR)
-    if box is not None:
-        x0, y0, x1, y1 = box
-        grey, thr = grey[y0:y1, x0:x1], thr[y0:y1, x0:x1]
-    return cv2.compare(grey, thr, cv2.CMP_GT)
+    thr = np.clip(thr, 0, 255).astype(np.uint8)
+    h, w = grey.shape
+    if box is None:
+        box = (0, 0, w, h)
+    x0, y0, x1, y1 = box
+    return cv2.compare(grey[y0:y1, x0:x1], upsampled(thr, (h, w), box), cv2.CMP_GT)
+
+
+def upsampled(coarse: np.ndarray, shape: tuple[int, int], box: tuple[int, int, int, int]
+              ) -> np.ndarray:
+    """The bilinear resize of the coarse grid to ``shape`` (h, w), on the ``box`` (x0, y0,
+    x1, y1) only: when the grid divides the shape by STATS_DECIMATION, the grid's cells
+    around the box (one more on each side, which the interpolation reaches) are resized
+    instead of the whole grid, which gives the same pixels."""
+    h, w = shape
+    x0, y0, x1, y1 = box
+    d = STATS_DECIMATION
+    ch, cw = coarse.shape
+    if (ch * d, cw * d) != (h, w):
+        return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)[y0:y1, x0:x1]
+    a0, b0 = max(x0 // d - 1, 0), max(y0 // d - 1, 0)
+    a1, b1 = min(-(-x1 // d) + 1, cw), min(-(-y1 // d) + 1, ch)
+    up = cv2.resize(coarse[b0:b1, a0:a1], ((a1 - a0) * d, (b1 - b0) * d),
+                    interpolation=cv2.INTER_LINEAR)
+    return up[y0 - d * b0:y1 - d * b0, x0 - d * a0:x1 - d * a0]
 
 
 def rope_axes(grey: np.ndarray, stats: LocalStats, cents: np.ndarray, radius: float,
@@ -322,13 +354,13 @@ def rope_axes(grey: np.ndarray, stats: LocalStats, cents: np.ndarray, radius: fl
     """
     if len(cents) == 0:
         return np.zeros((0, 8), bool)
-    x = cents[:, 0, None] + radius * _CIRCLE[0]
-    y = cents[:, 1, None] + radius * _CIRCLE[1]
+    xy = cents[:, :, None] + radius * _CIRCLE  # x and y at once (N, 2, 16)
     h, w = grey.shape
-    inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    inside = ((xy >= 0) & (xy <= _frame_limits(w, h)[:, 0])).all(axis=1)
     # Samples outside are not used: their flat indices only need to be valid.
-    g = np.take(grey, (np.rint(y) * w + np.rint(x)).astype(np.intp), mode="clip")
-    mean, std = stats.at(x, y)
+    r = np.rint(xy)
+    g = np.take(grey, (r[:, 1] * w + r[:, 0]).astype(np.intp), mode="clip")
+    mean, std = stats.at(xy[:, 0], xy[:, 1])
     ci = np.rint(cents).astype(np.intp)
     centre = np.take(grey, ci[:, 1] * w + ci[:, 0]).astype(float)[:, None]
     dark = inside & (g < mean - np.maximum(k * std, floor)) & (g < ratio * centre)
@@ -379,20 +411,21 @@ def rope_points(grey: np.ndarray, centre_ws: np.ndarray, normal_ws: np.ndarray,
     # A set is inside the frame when both its ends are (M, 3).
     ends = np.array([[-reach, reach], [side_px - reach, side_px + reach],
                      [-side_px - reach, -side_px + reach]])
-    ex = centre_ws[:, 0, None, None] + ends * normal_ws[0]
-    ey = centre_ws[:, 1, None, None] + ends * normal_ws[1]
-    within = ((ex >= 0) & (ex <= w - 1) & (ey >= 0) & (ey <= h - 1)).all(axis=2)
+    # x and y at once: the sets' ends (M, 2, 3, 2), the samples (M', 2, 3 O).
+    e = centre_ws[:, :, None, None] + normal_ws[:, None, None] * ends
+    within = ((e >= 0) & (e <= _frame_limits(w, h))).all(axis=(1, 3))
     inside = within[:, 0] & (within[:, 1] | within[:, 2])
     n_in = int(np.count_nonzero(inside))
     if n_in < 4:
         return np.empty((0, 2)), 0
     c = centre_ws[inside]
-    x = np.rint(c[:, 0, None] + off3 * normal_ws[0])
-    y = np.rint(c[:, 1, None] + off3 * normal_ws[1])
-    g = np.take(grey, (y * w + x).astype(np.intp), mode="clip").astype(np.float32)
+    xy = np.rint(c[:, :, None] + normal_ws[:, None] * off3)
+    g = np.take(grey, (xy[:, 1] * w + xy[:, 0]).astype(np.intp), mode="clip").astype(np.float32)
     g -= np.float32(black)
-    g[~within[inside, 1], n_off:2 * n_off] = np.inf  # a set beyond the frame: the other
-    g[~within[inside, 2], 2 * n_off:] = np.inf
+    within = within[inside]
+    for k in (1, 2):  # a set beyond the frame: the other
+        if not within[:, k].all():
+            g[~within[:, k], k * n_off:(k + 1) * n_off] = np.inf
     side = np.minimum(g[:, n_off:2 * n_off], g[:, 2 * n_off:])
     band = g[:, :n_off]
     rope = (band < ratio * side) & (band < side - floor)  # (M', O)
@@ -400,6 +433,13 @@ def rope_points(grey: np.ndarray, centre_ws: np.ndarray, normal_ws: np.ndarray,
     found = count > 0
     o = (rope[found] @ off) / count[found]
     return c[found] + o[:, None] * normal_ws, n_in
+
+
+@functools.cache
+def _frame_limits(w: int, h: int) -> np.ndarray:
+    """The largest x and y of a w x h image, shaped (2, 1, 1) for :func:`rope_points`
+    (cached; read only)."""
+    return np.array([w - 1.0, h - 1.0])[:, None, None]
 
 
 def strip_ridges(grey: np.ndarray, ridge_px: float) -> np.ndarray:
@@ -472,17 +512,17 @@ def fit_line_moments(s: np.ndarray) -> Line | None:
     The direction is the principal eigenvector of the scatter matrix, so vertical lines
     are as well conditioned as horizontal ones.
     """
-    n, sx, sy, sxx, sxy, syy = s
+    n, sx, sy, sxx, sxy, syy = s.tolist()  # Python floats: the same double arithmetic
     if n <= 0:
         return None
-    c = np.array([sx / n, sy / n])
-    cxx = sxx / n - c[0] ** 2
-    cxy = sxy / n - c[0] * c[1]
-    cyy = syy / n - c[1] ** 2
-    theta = 0.5 * np.arctan2(2.0 * cxy, cxx - cyy)
+    cx, cy = sx / n, sy / n
+    cxx = sxx / n - cx ** 2
+    cxy = sxy / n - cx * cy
+    cyy = syy / n - cy ** 2
+    theta = 0.5 * math.atan2(2.0 * cxy, cxx - cyy)
     if cxx + cyy <= 1e-9:
         return None
-    return Line(c, np.array([np.cos(theta), np.sin(theta)]))
+    return Line(np.array([cx, cy]), np.array([math.cos(theta), math.sin(theta)]))
 
 
 def moments(points: np.ndarray) -> np.ndarray:
@@ -711,7 +751,7 @@ class LineDetector:
         laser ``plane`` (camera frame) when given, else a level bed ``altitude_m`` below."""
         p = self.params
         cam = self.camera.params
-        alt_ok = bool(np.isfinite(altitude_m) and altitude_m > 0)
+        alt_ok = bool(math.isfinite(altitude_m) and altitude_m > 0)
         self.corner_frames = max(0, self.corner_frames - 1)
         alt = float(altitude_m) if alt_ok else p.nominal_altitude_m
         s = p.scale
@@ -952,9 +992,8 @@ class LineDetector:
         und = (line.c + ts[:, None] * line.d)[:, None, :] + across[None, :, None] * line.normal
         ws = (self._distorted(und.reshape(-1, 2)) + 0.5) * self.params.scale - 0.5
         h, w = grey.shape
-        x = np.minimum(np.maximum(np.rint(ws[:, 0]), 0), w - 1).astype(np.intp)
-        y = np.minimum(np.maximum(np.rint(ws[:, 1]), 0), h - 1).astype(np.intp)
-        g = _row_means(grey[y, x].astype(np.float32).reshape(m, 3))
+        xy = np.minimum(np.maximum(np.rint(ws), 0), _frame_limits(w, h)[:, 0, 0]).astype(np.intp)
+        g = _row_means(grey[xy[:, 1], xy[:, 0]].astype(np.float32).reshape(m, 3))
         return band_regularity(g, ts, period_px)
 
     def _undistorted(self, px: np.ndarray) -> np.ndarray:
