@@ -113,6 +113,8 @@ def detail_rms(grey: np.ndarray) -> float:
 
 
 _NOISE_KERNEL = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+NOISE_GAIN = float(np.sqrt(np.pi / 2) / 6)  # Immerkaer's mean |response| to sigma
+QUANTISATION = float(np.sqrt(1.0 / 12.0))  # RMS of a uniform rounding error, levels
 NOISE_CROP = (120, 160)  # full-resolution rows x columns at the centre for the noise
 
 
@@ -130,8 +132,9 @@ def noise_sigma(grey: np.ndarray) -> float:
     J. Immerkaer, "Fast noise variance estimation", Computer Vision and Image
     Understanding 64(2), 1996.
     """
-    r = cv2.filter2D(grey.astype(np.float32), -1, _NOISE_KERNEL)[1:-1, 1:-1]
-    return float(np.sqrt(np.pi / 2) / 6 * cv2.mean(np.abs(r))[0])
+    # uint8 in, float32 out: the kernel's integer sums are exact whatever the order
+    r = cv2.filter2D(grey, cv2.CV_32F, _NOISE_KERNEL)[1:-1, 1:-1]
+    return float(NOISE_GAIN * cv2.mean(np.abs(r))[0])
 
 
 def detail_floor(image: np.ndarray) -> float:
@@ -145,7 +148,7 @@ def detail_floor(image: np.ndarray) -> float:
     ch, cw = min(NOISE_CROP[0], h), min(NOISE_CROP[1], w)
     y0, x0 = (h - ch) // 2, (w - cw) // 2
     crop = cv2.cvtColor(image[y0:y0 + ch, x0:x0 + cw], cv2.COLOR_BGR2GRAY)
-    return float(np.hypot(noise_sigma(crop) / 4.0, np.sqrt(1.0 / 12.0)))
+    return float(np.hypot(noise_sigma(crop) / 4.0, QUANTISATION))
 
 
 def square(grey: np.ndarray, centre: tuple[float, float], side: int) -> np.ndarray:
@@ -167,6 +170,12 @@ def corrupt_reason(image: object) -> str | None:
     return None
 
 
+def same_pixels(a: np.ndarray, b: np.ndarray) -> bool:
+    """``np.array_equal`` of two uint8 images in one pass without a temporary (the
+    largest absolute difference is 0)."""
+    return a.shape == b.shape and cv2.norm(a, b, cv2.NORM_INF) == 0
+
+
 def all_one_value(image: np.ndarray, small: np.ndarray) -> bool:
     """Whether every pixel of ``image`` has one value, tested on its thumbnail ``small``
     first: only a constant thumbnail needs the full-resolution pass."""
@@ -175,6 +184,15 @@ def all_one_value(image: np.ndarray, small: np.ndarray) -> bool:
         return False
     lo, hi, _, _ = cv2.minMaxLoc(image.reshape(image.shape[0], -1))
     return lo == hi
+
+
+def saturated(grey: np.ndarray, mean: float, fraction: float) -> bool:
+    """Whether more than ``fraction`` of a uint8 image's pixels are at 255. None is
+    counted when its ``mean`` grey level rules it out: each such pixel adds 255 to the
+    sum, so a fraction f of them needs a mean of at least 255 f."""
+    if mean < 255.0 * fraction * (1.0 - 1e-9):
+        return False
+    return bool(np.count_nonzero(grey == 255) > fraction * grey.size)
 
 
 class Supervisor:
@@ -265,8 +283,8 @@ class Supervisor:
         # each frame (cv2.VideoCapture.read does); were a buffer rewritten in place, its
         # stale thumbnail would still tell a new content apart.
         frozen = (self._small_previous is not None
-                  and np.array_equal(small, self._small_previous)
-                  and np.array_equal(image, self._previous))
+                  and same_pixels(small, self._small_previous)
+                  and same_pixels(image, self._previous))
         self._small_previous, self._previous = small, image
         if frozen:
             return SupervisorVerdict(False, False, "frozen")
@@ -275,7 +293,7 @@ class Supervisor:
         self._mean = mean
         if mean < p.dark_mean:
             return SupervisorVerdict(False, False, "dark")
-        if mean > p.bright_mean or np.count_nonzero(grey == 255) > p.saturated_fraction * grey.size:
+        if mean > p.bright_mean or saturated(grey, mean, p.saturated_fraction):
             return SupervisorVerdict(False, False, "bright")
 
         self._grey = grey
