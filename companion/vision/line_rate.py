@@ -15,6 +15,7 @@ each raw displacement, so ``LineRate.disp_px`` (full-res px/frame) is the transl
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -28,6 +29,7 @@ from companion.vision.token_motion import derotate
 from companion.vision.tracking_image import tracking_image, tracking_windows
 
 MATCHING_IMAGES = ("invariant", "grey")
+_ONE = np.ones(1)  # the unit depth :func:`derotate` is given (read only)
 
 
 @dataclass(frozen=True)
@@ -137,6 +139,9 @@ class LineRateEstimator:
         self.params = params
         self.camera = camera
         self._window: np.ndarray | None = None  # Hanning window of the phase correlation
+        cam = camera.params
+        self._focal = np.array([cam.fx, cam.fy])
+        self._principal = np.array([cam.cx, cam.cy])
         self.reset()
 
     def reset(self) -> None:
@@ -151,7 +156,24 @@ class LineRateEstimator:
         self._whole: np.ndarray | None = None  # ... and its whole matching image, if made
         self._made: tuple[tuple[int, int, int, int], np.ndarray] | None = None  # a window
         self._altitude = float("nan")  # ... and its altitude
-        self.search: tuple[np.ndarray, float] | None = None  # last zone: centre, radius (px)
+        self._search: tuple[np.ndarray, float] | None = None  # last zone, working scale
+
+    @property
+    def search(self) -> tuple[np.ndarray, float] | None:
+        """The last search zone, full-resolution pixels: centre and radius (for the
+        commissioning view: made when asked for, not on every frame)."""
+        if self._search is None:
+            return None
+        at, radius = self._search
+        s = self.params.scale
+        return (at + 0.5) / s - 0.5, radius
+
+    def _normalized(self, px: np.ndarray) -> np.ndarray:
+        """``CameraModel.normalize`` of pixels (N, 2), without distortion as one
+        subtraction and division (the same arithmetic)."""
+        if self.camera.has_distortion:
+            return self.camera.normalize(px)
+        return (px - self._principal) / self._focal
 
     def update(self, image_bgr: np.ndarray, line: LineFix, altitude_m: float, dt: float,
                rates: tuple[float, float, float] | None = None) -> LineRate:
@@ -227,21 +249,20 @@ class LineRateEstimator:
         """Image displacement (full-res px) of the seabed point seen at ``at_px`` in the
         previous frame that is not due to the horizontal translation: the camera's
         rotation over ``dt`` and the change of altitude since the previous frame."""
-        xn = self.camera.normalize(at_px[None])
+        xn = self._normalized(at_px[None])
         now = xn
         if rates is not None and dt > 0:
             omega = self.camera.R_body_cam.T @ np.asarray(rates, float)
             # derotate maps current rays to the previous orientation; the inverse rotation
             # maps a previous ray to where it appears now.
-            now, _ = derotate(xn, np.ones(1), -omega, dt)
+            now, _ = derotate(xn, _ONE, -omega, dt)
         z0, z1 = self._altitude, altitude_m
-        if np.isfinite(z0) and np.isfinite(z1) and z0 > 0 and z1 > 0:
+        if math.isfinite(z0) and math.isfinite(z1) and z0 > 0 and z1 > 0:
             now = now * (z0 / z1)  # eq. 11 of seed 001 with dx = dy = 0: x' = x Z / Z'
-        cam = self.camera.params
         if self.camera.has_distortion:
             ends = self.camera.project(np.column_stack((np.vstack((xn, now)), np.ones(2))))
             return ends[1] - ends[0]
-        return (now[0] - xn[0]) * np.array([cam.fx, cam.fy])
+        return (now[0] - xn[0]) * self._focal
 
     def _measure(self, altitude_m: float, flow: np.ndarray,
                  planned: tuple[int, int, int, int] | None
@@ -251,7 +272,7 @@ class LineRateEstimator:
         template's image. The radius stays below half a patch period. The matching
         image is made on the search zone and the ``planned`` box of the next template."""
         p = self.params
-        self.search = None
+        self._search = None
         if self.template is None or self.centre is None:
             return None
         s = p.scale
@@ -260,11 +281,11 @@ class LineRateEstimator:
             radius, predicted = p.initial_search_px, self._phase_shift()
         else:
             radius, predicted = p.search_px, self.disp + flow
-        if np.isfinite(altitude_m) and altitude_m > 0:
+        if math.isfinite(altitude_m) and altitude_m > 0:
             period_px = p.patch_period_m * 0.5 * (cam.fx + cam.fy) / altitude_m
             radius = min(radius, 0.45 * period_px)
         at = self.centre + predicted * s
-        self.search = ((at + 0.5) / s - 0.5, radius)  # full-res, for the commissioning view
+        self._search = (at, radius)
         hit = match(lambda *box: self._region(*box, also=planned), self.template, at,
                     max(2, int(radius * s)), self._grey.shape)
         if hit is None or hit[1] < p.min_correlation:
@@ -303,9 +324,10 @@ class LineRateEstimator:
 
     def _velocity(self, at_px: np.ndarray, disp: np.ndarray, altitude_m: float, dt: float
                   ) -> dict[str, float]:
-        if not (dt > 0 and np.isfinite(altitude_m) and altitude_m > 0):
+        if not (dt > 0 and math.isfinite(altitude_m) and altitude_m > 0):
             return {}
-        xn = self.camera.normalize(np.array([at_px - disp / 2, at_px + disp / 2]))
+        half = disp / 2
+        xn = self._normalized(np.array([at_px - half, at_px + half]))
         v_cam = -(xn[1] - xn[0]) * altitude_m / dt
         v_body = self.camera.R_body_cam @ np.array([v_cam[0], v_cam[1], 0.0])
         return {"u": float(v_body[0]), "v": float(v_body[1])}
@@ -345,14 +367,15 @@ class LineRateEstimator:
         """Template centre on the line (full-res pixels), per the time-scale correction."""
         if not line.ok:
             return None
-        mid = np.asarray(line.midpoint_px, float)
-        d = np.array([np.cos(line.alpha_rad), np.sin(line.alpha_rad)])
+        mx, my = float(line.midpoint_px[0]), float(line.midpoint_px[1])
+        dx, dy = math.cos(line.alpha_rad), math.sin(line.alpha_rad)
         y = height / 2 + self.params.below_middle * height
-        if abs(d[1]) > 1e-6:
-            x = mid[0] + (y - mid[1]) * d[0] / d[1]
+        if abs(dy) > 1e-6:
+            x = mx + (y - my) * dx / dy
             # The line cuts top and bottom when it crosses y = 0 and y = H inside the frame.
-            x_top = mid[0] + (0 - mid[1]) * d[0] / d[1]
-            x_bot = mid[0] + (height - 1 - mid[1]) * d[0] / d[1]
+            x_top = mx + (0 - my) * dx / dy
+            x_bot = mx + (height - 1 - my) * dx / dy
             if 0 <= x_top <= width - 1 and 0 <= x_bot <= width - 1:
                 return np.array([x, y])
-        return mid  # a side border is cut: glide with the centre of the visible stretch
+        # a side border is cut: glide with the centre of the visible stretch
+        return np.array([mx, my])
