@@ -809,7 +809,7 @@ class LineDetector:
                 continue
             if period_match(inliers, raw, period_px, p.period_tol) < p.period_match_min:
                 continue
-            rope, support = self._rope_points(grey, stats, raw, side_px)
+            rope, support = self._rope_points(grey, stats, raw, side_px, support_min)
             used = np.concatenate((inliers, rope))
             if support >= support_min and span(used, raw) >= p.min_span * cam.height \
                     and self._regularity(grey, raw, used, period_px, side_px / s) \
@@ -930,7 +930,8 @@ class LineDetector:
         p = self.params
         if self.zone is None:
             return None
-        rope, support = self._rope_points(grey, stats, self.zone, side_px)
+        rope, support = self._rope_points(grey, stats, self.zone, side_px,
+                                          p.rope_support_min)
         raw = fit_line(rope)
         if raw is None or support < p.rope_support_min:
             return None
@@ -944,12 +945,14 @@ class LineDetector:
             return None
         return flags, used
 
-    def _rope_points(self, grey: np.ndarray, stats: LocalStats, line: Line, side_px: float
-                     ) -> tuple[np.ndarray, float]:
+    def _rope_points(self, grey: np.ndarray, stats: LocalStats, line: Line, side_px: float,
+                     support_min: float = 0.0) -> tuple[np.ndarray, float]:
         """:func:`rope_points` along a line in undistorted full-resolution pixels: the
         rope centres within ``acquire_tol_px`` of the line fitted through them, in the
         same coordinates, and their fraction of the stations (the rope support). A
-        dark band under a caustic-lit patch chain gives scattered centres."""
+        dark band under a caustic-lit patch chain gives scattered centres. When the
+        centres found cannot reach ``support_min`` (the fit only removes some), none
+        are fitted: no centre and no support are returned."""
         p = self.params
         ends = self._visible(line)
         if ends is None:
@@ -960,7 +963,7 @@ class LineDetector:
         ws = (self._distorted(und) + 0.5) * p.scale - 0.5
         rope, stations = rope_points(grey, ws, line.normal, side_px, p.rope_ratio,
                                      self.floor, stats.black)
-        if len(rope) < 2:
+        if len(rope) < 2 or len(rope) / stations < support_min:
             return np.empty((0, 2)), 0.0
         rope = self._undistorted((rope + 0.5) / p.scale - 0.5)
         fit = fit_line(rope)
