@@ -21,12 +21,14 @@ from companion.vision.line_geometry import (
     LineParams,
     acquire_lines,
     affine_average,
+    block_means,
     fit_line,
     grey_image,
     local_stats,
     morphological_filter,
     speckle_contours,
     threshold_speckles,
+    upsampled,
 )
 from companion.vision.line_rate import LineRateEstimator, RateParams
 
@@ -101,6 +103,23 @@ def test_threshold_ignores_global_light_change(world):
     a, b = (m > 0 for m in masks)
     assert a.sum() > 500
     assert (a ^ b).sum() < 0.15 * a.sum()
+
+
+def test_block_means_and_box_upsampling_are_opencvs_pixel_for_pixel():
+    """The cheaper forms of steps B's coarse grid give OpenCV's own results exactly: the
+    4 x 4 area mean (by float halvings) and the bilinear threshold map (on the box)."""
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        h, w = 4 * int(rng.integers(2, 70)), 4 * int(rng.integers(2, 90))
+        grey = rng.integers(0, 256, (h, w), dtype=np.uint8)
+        area = cv2.resize(grey, (w // 4, h // 4), interpolation=cv2.INTER_AREA)
+        assert np.array_equal(block_means(grey), area.astype(np.float32))
+        x0, x1 = sorted(rng.integers(0, w + 1, 2))
+        y0, y1 = sorted(rng.integers(0, h + 1, 2))
+        full = cv2.resize(area, (w, h), interpolation=cv2.INTER_LINEAR)
+        assert np.array_equal(upsampled(area, (h, w), (x0, y0, x1, y1)), full[y0:y1, x0:x1])
+    odd = rng.integers(0, 256, (61, 83), dtype=np.uint8)  # not a multiple of 4: resized
+    assert np.array_equal(block_means(odd), cv2.resize(odd, (20, 15), interpolation=cv2.INTER_AREA))
 
 
 def test_morphology_removes_small_speckles():

@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 
 from companion.types import LineFix
-from companion.vision.supervisor import Supervisor, SupervisorParams, roi_stats
+from companion.vision.supervisor import (
+    Supervisor,
+    SupervisorParams,
+    roi_stats,
+    same_pixels,
+    saturated,
+)
 
 LINE = LineFix(ok=True, alpha_rad=np.pi / 2, midpoint_px=(320.0, 240.0), n_centroids=5)
 
@@ -182,3 +188,20 @@ def test_lamp_dimmed_scene_keeps_speed_altitude_and_line():
     black = [r for r in rows if 255 <= r[0] < 270]
     assert all(not r[3].image_usable and r[3].reason == "dark" for r in black)
     assert not any(r[4].speed_ok or r[4].altitude_ok or r[4].line_ok for r in black)
+
+
+def test_frozen_and_saturation_shortcuts_decide_as_the_plain_tests():
+    """One-pass equality is np.array_equal; the saturation count skipped on a mean that
+    rules it out decides as the count."""
+    rng = np.random.default_rng(3)
+    a = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    b = a.copy()
+    assert same_pixels(a, b)
+    b[77, 5, 2] ^= 1
+    assert not same_pixels(a, b) and not same_pixels(a, a[:, :80])
+    for frac in (0.05, 0.3, 0.5, 0.9):
+        for share in (0.0, 0.04, 0.06, 0.29, 0.31, 0.49, 0.51, 0.89, 0.91, 1.0):
+            grey = rng.integers(0, 200, (120, 160), dtype=np.uint8)
+            grey.ravel()[: int(share * grey.size)] = 255
+            plain = np.count_nonzero(grey == 255) > frac * grey.size
+            assert saturated(grey, cv2.mean(grey)[0], frac) == plain
