@@ -310,7 +310,7 @@ def threshold_speckles(grey: np.ndarray, stats: LocalStats, k: float, floor: flo
     given.
     """
     thr = stats.mean + np.maximum(k * stats.std, floor)
-    thr = np.clip(thr, 0, 255).astype(np.uint8)
+    thr = np.minimum(np.maximum(thr, 0, out=thr), 255, out=thr).astype(np.uint8)  # np.clip
     h, w = grey.shape
     if box is None:
         box = (0, 0, w, h)
@@ -420,8 +420,8 @@ def rope_points(grey: np.ndarray, centre_ws: np.ndarray, normal_ws: np.ndarray,
         return np.empty((0, 2)), 0
     c = centre_ws[inside]
     xy = np.rint(c[:, :, None] + normal_ws[:, None] * off3)
-    g = np.take(grey, (xy[:, 1] * w + xy[:, 0]).astype(np.intp), mode="clip").astype(np.float32)
-    g -= np.float32(black)
+    g = np.subtract(np.take(grey, (xy[:, 1] * w + xy[:, 0]).astype(np.intp), mode="clip"),
+                    np.float32(black), dtype=np.float32)
     within = within[inside]
     for k in (1, 2):  # a set beyond the frame: the other
         if not within[:, k].all():
@@ -429,7 +429,7 @@ def rope_points(grey: np.ndarray, centre_ws: np.ndarray, normal_ws: np.ndarray,
     side = np.minimum(g[:, n_off:2 * n_off], g[:, 2 * n_off:])
     band = g[:, :n_off]
     rope = (band < ratio * side) & (band < side - floor)  # (M', O)
-    count = np.count_nonzero(rope, axis=1)
+    count = rope.sum(axis=1)
     found = count > 0
     o = (rope[found] @ off) / count[found]
     return c[found] + o[:, None] * normal_ws, n_in
