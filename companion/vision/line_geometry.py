@@ -211,8 +211,9 @@ class Line:
     c: np.ndarray
     d: np.ndarray
 
-    @property
+    @functools.cached_property
     def normal(self) -> np.ndarray:
+        """Unit normal (kept: a line's normal is asked for several times a cycle)."""
         return np.array([-self.d[1], self.d[0]])
 
     def distance(self, points: np.ndarray) -> np.ndarray:
@@ -287,13 +288,26 @@ BAND_WIDTH_FACTOR = 1.15  # the patches' bands are this much wider than the rope
 
 def local_stats(grey: np.ndarray, window_px: int) -> LocalStats:
     """Box-filter mean and standard deviation over ``window_px``, on a 4x coarser grid."""
-    h, w = grey.shape
-    small = cv2.resize(grey, (w // STATS_DECIMATION, h // STATS_DECIMATION),
-                       interpolation=cv2.INTER_AREA).astype(np.float32)
+    small = block_means(grey)
     win = (max(3, (window_px // STATS_DECIMATION) | 1),) * 2
     mean = cv2.blur(small, win)
     var = cv2.blur(small * small, win) - mean * mean
     return LocalStats(mean, np.sqrt(np.maximum(var, 0.0)), float(small.min()))
+
+
+def block_means(grey: np.ndarray) -> np.ndarray:
+    """The uint8 image averaged over 4 x 4 blocks (an area resize), float32 grey levels.
+
+    OpenCV's area resize of uint8 by 4 rounds each block's mean half to even, and is
+    several times slower than by 2; the mean is taken instead by two halvings in float32,
+    which are exact (sums of 4 multiples of 1/4), and rounded the same way.
+    """
+    h, w = grey.shape
+    d = STATS_DECIMATION
+    if h % d or w % d:
+        return cv2.resize(grey, (w // d, h // d), interpolation=cv2.INTER_AREA).astype(np.float32)
+    half = cv2.resize(grey.astype(np.float32), (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    return np.rint(cv2.resize(half, (w // d, h // d), interpolation=cv2.INTER_AREA))
 
 
 def threshold_speckles(grey: np.ndarray, stats: LocalStats, k: float, floor: float,
@@ -309,12 +323,31 @@ def threshold_speckles(grey: np.ndarray, stats: LocalStats, k: float, floor: flo
     given.
     """
     thr = stats.mean + np.maximum(k * stats.std, floor)
-    thr = cv2.resize(np.clip(thr, 0, 255).astype(np.uint8), grey.shape[::-1],
-                     interpolation=cv2.INTER_LINEAR)
-    if box is not None:
-        x0, y0, x1, y1 = box
-        grey, thr = grey[y0:y1, x0:x1], thr[y0:y1, x0:x1]
-    return cv2.compare(grey, thr, cv2.CMP_GT)
+    thr = np.minimum(np.maximum(thr, 0, out=thr), 255, out=thr).astype(np.uint8)  # np.clip
+    h, w = grey.shape
+    if box is None:
+        box = (0, 0, w, h)
+    x0, y0, x1, y1 = box
+    return cv2.compare(grey[y0:y1, x0:x1], upsampled(thr, (h, w), box), cv2.CMP_GT)
+
+
+def upsampled(coarse: np.ndarray, shape: tuple[int, int], box: tuple[int, int, int, int]
+              ) -> np.ndarray:
+    """The bilinear resize of the coarse grid to ``shape`` (h, w), on the ``box`` (x0, y0,
+    x1, y1) only: when the grid divides the shape by STATS_DECIMATION, the grid's cells
+    around the box (one more on each side, which the interpolation reaches) are resized
+    instead of the whole grid, which gives the same pixels."""
+    h, w = shape
+    x0, y0, x1, y1 = box
+    d = STATS_DECIMATION
+    ch, cw = coarse.shape
+    if (ch * d, cw * d) != (h, w):
+        return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)[y0:y1, x0:x1]
+    a0, b0 = max(x0 // d - 1, 0), max(y0 // d - 1, 0)
+    a1, b1 = min(-(-x1 // d) + 1, cw), min(-(-y1 // d) + 1, ch)
+    up = cv2.resize(coarse[b0:b1, a0:a1], ((a1 - a0) * d, (b1 - b0) * d),
+                    interpolation=cv2.INTER_LINEAR)
+    return up[y0 - d * b0:y1 - d * b0, x0 - d * a0:x1 - d * a0]
 
 
 def rope_axes(grey: np.ndarray, stats: LocalStats, cents: np.ndarray, radius: float,
@@ -334,13 +367,13 @@ def rope_axes(grey: np.ndarray, stats: LocalStats, cents: np.ndarray, radius: fl
     """
     if len(cents) == 0:
         return np.zeros((0, 8), bool)
-    x = cents[:, 0, None] + radius * _CIRCLE[0]
-    y = cents[:, 1, None] + radius * _CIRCLE[1]
+    xy = cents[:, :, None] + radius * _CIRCLE  # x and y at once (N, 2, 16)
     h, w = grey.shape
-    inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    inside = ((xy >= 0) & (xy <= _frame_limits(w, h)[:, 0])).all(axis=1)
     # Samples outside are not used: their flat indices only need to be valid.
-    g = np.take(grey, (np.rint(y) * w + np.rint(x)).astype(np.intp), mode="clip")
-    mean, std = stats.at(x, y)
+    r = np.rint(xy)
+    g = np.take(grey, (r[:, 1] * w + r[:, 0]).astype(np.intp), mode="clip")
+    mean, std = stats.at(xy[:, 0], xy[:, 1])
     ci = np.rint(cents).astype(np.intp)
     centre = np.take(grey, ci[:, 1] * w + ci[:, 0]).astype(float)[:, None]
     dark = inside & (g < mean - np.maximum(k * std, floor)) & (g < ratio * centre)
@@ -391,27 +424,35 @@ def rope_points(grey: np.ndarray, centre_ws: np.ndarray, normal_ws: np.ndarray,
     # A set is inside the frame when both its ends are (M, 3).
     ends = np.array([[-reach, reach], [side_px - reach, side_px + reach],
                      [-side_px - reach, -side_px + reach]])
-    ex = centre_ws[:, 0, None, None] + ends * normal_ws[0]
-    ey = centre_ws[:, 1, None, None] + ends * normal_ws[1]
-    within = ((ex >= 0) & (ex <= w - 1) & (ey >= 0) & (ey <= h - 1)).all(axis=2)
+    # x and y at once: the sets' ends (M, 2, 3, 2), the samples (M', 2, 3 O).
+    e = centre_ws[:, :, None, None] + normal_ws[:, None, None] * ends
+    within = ((e >= 0) & (e <= _frame_limits(w, h))).all(axis=(1, 3))
     inside = within[:, 0] & (within[:, 1] | within[:, 2])
     n_in = int(np.count_nonzero(inside))
     if n_in < 4:
         return np.empty((0, 2)), 0
     c = centre_ws[inside]
-    x = np.rint(c[:, 0, None] + off3 * normal_ws[0])
-    y = np.rint(c[:, 1, None] + off3 * normal_ws[1])
-    g = np.take(grey, (y * w + x).astype(np.intp), mode="clip").astype(np.float32)
-    g -= np.float32(black)
-    g[~within[inside, 1], n_off:2 * n_off] = np.inf  # a set beyond the frame: the other
-    g[~within[inside, 2], 2 * n_off:] = np.inf
+    xy = np.rint(c[:, :, None] + normal_ws[:, None] * off3)
+    g = np.subtract(np.take(grey, (xy[:, 1] * w + xy[:, 0]).astype(np.intp), mode="clip"),
+                    np.float32(black), dtype=np.float32)
+    within = within[inside]
+    for k in (1, 2):  # a set beyond the frame: the other
+        if not within[:, k].all():
+            g[~within[:, k], k * n_off:(k + 1) * n_off] = np.inf
     side = np.minimum(g[:, n_off:2 * n_off], g[:, 2 * n_off:])
     band = g[:, :n_off]
     rope = (band < ratio * side) & (band < side - floor)  # (M', O)
-    count = np.count_nonzero(rope, axis=1)
+    count = rope.sum(axis=1)
     found = count > 0
     o = (rope[found] @ off) / count[found]
     return c[found] + o[:, None] * normal_ws, n_in
+
+
+@functools.cache
+def _frame_limits(w: int, h: int) -> np.ndarray:
+    """The largest x and y of a w x h image, shaped (2, 1, 1) for :func:`rope_points`
+    (cached; read only)."""
+    return np.array([w - 1.0, h - 1.0])[:, None, None]
 
 
 def strip_ridges(grey: np.ndarray, ridge_px: float) -> np.ndarray:
@@ -462,13 +503,16 @@ def speckle_contours(mask: np.ndarray, area_range: tuple[float, float], compactn
     if not sized.any():
         return np.empty((0, 2)), np.empty(0)
     contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
-    first = np.array([c[0, 0] for c in contours])
+    # Outer contours (no parent) without a hole (no child), then those of the right size.
+    outer = ((hierarchy[0, :, 3] < 0) & (hierarchy[0, :, 2] < 0)).nonzero()[0].tolist()
+    if not outer:
+        return np.empty((0, 2)), np.empty(0)
+    first = np.array([contours[i][0, 0] for i in outer])
     k = labels[first[:, 1], first[:, 0]]
-    child, parent = hierarchy[0, :, 2], hierarchy[0, :, 3]
-    # Outer contours (no parent) of the right size without a hole (no child).
-    cand = np.flatnonzero((parent < 0) & (child < 0) & sized[k])
-    keep = [k[i] for i in cand.tolist()
-            if 4.0 * np.pi * area[k[i]] >= compactness_min * cv2.arcLength(contours[i], True) ** 2]
+    ok = sized[k]
+    by_area = area.tolist()
+    keep = [j for i, j, good in zip(outer, k.tolist(), ok.tolist(), strict=True) if good
+            and 4.0 * np.pi * by_area[j] >= compactness_min * cv2.arcLength(contours[i], True) ** 2]
     keep.sort()
     return cents[keep].reshape(-1, 2), area[keep]
 
@@ -481,17 +525,17 @@ def fit_line_moments(s: np.ndarray) -> Line | None:
     The direction is the principal eigenvector of the scatter matrix, so vertical lines
     are as well conditioned as horizontal ones.
     """
-    n, sx, sy, sxx, sxy, syy = s
+    n, sx, sy, sxx, sxy, syy = s.tolist()  # Python floats: the same double arithmetic
     if n <= 0:
         return None
-    c = np.array([sx / n, sy / n])
-    cxx = sxx / n - c[0] ** 2
-    cxy = sxy / n - c[0] * c[1]
-    cyy = syy / n - c[1] ** 2
-    theta = 0.5 * np.arctan2(2.0 * cxy, cxx - cyy)
+    cx, cy = sx / n, sy / n
+    cxx = sxx / n - cx ** 2
+    cxy = sxy / n - cx * cy
+    cyy = syy / n - cy ** 2
+    theta = 0.5 * math.atan2(2.0 * cxy, cxx - cyy)
     if cxx + cyy <= 1e-9:
         return None
-    return Line(c, np.array([np.cos(theta), np.sin(theta)]))
+    return Line(np.array([cx, cy]), np.array([math.cos(theta), math.sin(theta)]))
 
 
 def moments(points: np.ndarray) -> np.ndarray:
@@ -589,10 +633,10 @@ def period_match(points: np.ndarray, line: Line, period_px: float, tol: float) -
     count. Blobs of the seabed that line up by chance have gaps of any length.
     """
     t = np.sort((points - line.c) @ line.d)
-    gaps = np.diff(t) / period_px
+    gaps = (t[1:] - t[:-1]) / period_px
     if gaps.size == 0:
         return 1.0
-    k = np.maximum(np.round(gaps), 1.0)
+    k = np.maximum(np.rint(gaps), 1.0)
     return np.count_nonzero(np.abs(gaps - k) <= tol) / gaps.size
 
 
@@ -614,13 +658,19 @@ def band_regularity(profile: np.ndarray, t_px: np.ndarray, period_px: float) -> 
         return 0.0
     m = k * REGULARITY_STATIONS
     g = profile[:m].reshape(k, REGULARITY_STATIONS)
-    g = (g - g.mean(axis=1, keepdims=True)).ravel()
+    g = (g - _row_means(g, keepdims=True)).ravel()
     power = float(g @ g)
     if power <= 1e-9:
         return 0.0
     phi = (2.0 * np.pi / period_px) * t_px[:m]
     c, s_ = float(g @ np.cos(phi)), float(g @ np.sin(phi))
     return 2.0 * (c * c + s_ * s_) / (m * power)
+
+
+def _row_means(a: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """``a.mean(axis=1)`` of a 2-D array, the same sum and division without its wrapper."""
+    s = np.add.reduce(a, axis=1, keepdims=keepdims)
+    return np.true_divide(s, np.intp(a.shape[1]), out=s, casting="unsafe")
 
 
 def clip_to_frame(line: Line, width: float, height: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -641,6 +691,19 @@ def clip_to_frame(line: Line, width: float, height: float) -> tuple[np.ndarray, 
     if t1 - t0 < 1.0:
         return None
     return line.c + t0 * line.d, line.c + t1 * line.d
+
+
+@functools.cache
+def _unit_steps(n: int) -> np.ndarray:
+    """``n`` evenly spaced fractions from 0 to 1 as a column (n, 1) (cached; read only)."""
+    return np.linspace(0.0, 1.0, n)[:, None]
+
+
+@functools.cache
+def _centred_steps(m: int) -> np.ndarray:
+    """Station offsets ``k + 1/2 - m/2``, k < m, of :meth:`LineDetector._regularity`
+    (cached; read only)."""
+    return np.arange(m) + 0.5 - 0.5 * m
 
 
 def _even(lo: int, hi: int, size: int) -> tuple[int, int]:
@@ -703,7 +766,7 @@ class LineDetector:
         laser ``plane`` (camera frame) when given, else a level bed ``altitude_m`` below."""
         p = self.params
         cam = self.camera.params
-        alt_ok = bool(np.isfinite(altitude_m) and altitude_m > 0)
+        alt_ok = bool(math.isfinite(altitude_m) and altitude_m > 0)
         self.corner_frames = max(0, self.corner_frames - 1)
         alt = float(altitude_m) if alt_ok else p.nominal_altitude_m
         s = p.scale
@@ -751,18 +814,19 @@ class LineDetector:
         candidates = self._confidence_zone(pts, axes)  # G
         new_legs = self._new_legs(pts, axes) if at_end else []
         for k, flags in enumerate(new_legs + candidates):
-            raw = fit_line(pts[flags])  # H
+            inliers = pts[flags]
+            raw = fit_line(inliers)  # H
             if raw is None or self.zone is not None and abs(float(raw.d @ self.zone.d)) \
                     < turn_cos:
                 continue
-            keep = reject_outliers(pts[flags], raw, p.acquire_tol_px)
-            idx = np.flatnonzero(flags)
-            flags[idx[~keep]] = False
-            if flags.sum() < 2:
+            keep = reject_outliers(inliers, raw, p.acquire_tol_px)
+            flags[flags.nonzero()[0][~keep]] = False
+            inliers = inliers[keep]
+            if len(inliers) < 2:
                 continue
-            if period_match(pts[flags], raw, period_px, p.period_tol) < p.period_match_min:
+            if period_match(inliers, raw, period_px, p.period_tol) < p.period_match_min:
                 continue
-            rope, support = self._rope_points(grey, stats, raw, side_px)
+            rope, support = self._rope_points(grey, stats, raw, side_px, support_min)
             used, seen = self._border_cut(grey, stats, raw, pts[flags], rope, side_px,
                                           period_px)
             if support >= support_min and span(seen, raw) >= p.min_span * cam.height \
@@ -795,20 +859,31 @@ class LineDetector:
         around the confidence zone (step G), which only its centroids can enter, widened
         by ``margin_ws`` (the largest speckle kept) so that they are whole."""
         h, w = shape
-        ends = None if self.zone is None else clip_to_frame(
-            self.zone, self.camera.params.width, self.camera.params.height)
+        ends = None if self.zone is None else self._visible(self.zone)
         if ends is None:
             return 0, 0, w, h
         e0, e1 = ends
         und = np.array((e0, e1)) if not self.camera.has_distortion else \
-            e0 + np.linspace(0.0, 1.0, 9)[:, None] * (e1 - e0)
+            e0 + _unit_steps(9) * (e1 - e0)
         s = self.params.scale
         ws = (self._distorted(und) + 0.5) * s - 0.5
         r = self.zone_half_width * s + margin_ws
-        x0, y0 = np.maximum(np.floor(ws.min(axis=0) - r), 0).astype(int).tolist()
-        x1, y1 = np.minimum(np.ceil(ws.max(axis=0) + r) + 1, (w, h)).astype(int).tolist()
+        (x0, y0), (x1, y1) = (ws.min(axis=0) - r).tolist(), (ws.max(axis=0) + r).tolist()
+        x0, y0 = max(math.floor(x0), 0), max(math.floor(y0), 0)
+        x1, y1 = min(math.ceil(x1) + 1, w), min(math.ceil(y1) + 1, h)
         (x0, x1), (y0, y1) = _even(x0, x1, w), _even(y0, y1, h)
         return x0, y0, x1, y1
+
+    def _visible(self, line: Line) -> tuple[np.ndarray, np.ndarray] | None:
+        """:func:`clip_to_frame` by this camera's frame, kept on the line: a candidate is
+        clipped for its rope and its regularity, the fix for its output and again as
+        the next cycle's zone (step K) for the search box."""
+        cam = self.camera.params
+        key = f"_visible_{cam.width}x{cam.height}"
+        memo = line.__dict__
+        if key not in memo:
+            memo[key] = clip_to_frame(line, cam.width, cam.height)
+        return memo[key]
 
     # -- step G ------------------------------------------------------------------------
     def _confidence_zone(self, pts: np.ndarray, axes: np.ndarray) -> list[np.ndarray]:
@@ -819,7 +894,7 @@ class LineDetector:
         if self.zone is None:
             return acquire_lines(pts, p.acquire_tol_px, p.acquire_inliers, axes,
                                  p.acquire_candidates)
-        idx = np.flatnonzero(self.zone.distance(pts) <= self.zone_half_width)
+        idx = (self.zone.distance(pts) <= self.zone_half_width).nonzero()[0]
         found = acquire_lines(pts[idx], p.acquire_tol_px, 2, axes[idx], p.acquire_candidates)
         out = []
         for inl in found:
@@ -873,7 +948,8 @@ class LineDetector:
         p = self.params
         if self.zone is None:
             return None
-        rope, support = self._rope_points(grey, stats, self.zone, side_px)
+        rope, support = self._rope_points(grey, stats, self.zone, side_px,
+                                          p.rope_support_min)
         raw = fit_line(rope)
         if raw is None or support < p.rope_support_min:
             return None
@@ -889,24 +965,25 @@ class LineDetector:
             return None
         return flags, used
 
-    def _rope_points(self, grey: np.ndarray, stats: LocalStats, line: Line, side_px: float
-                     ) -> tuple[np.ndarray, float]:
+    def _rope_points(self, grey: np.ndarray, stats: LocalStats, line: Line, side_px: float,
+                     support_min: float = 0.0) -> tuple[np.ndarray, float]:
         """:func:`rope_points` along a line in undistorted full-resolution pixels: the
         rope centres within ``acquire_tol_px`` of the line fitted through them, in the
         same coordinates, and their fraction of the stations (the rope support). A
-        dark band under a caustic-lit patch chain gives scattered centres."""
+        dark band under a caustic-lit patch chain gives scattered centres. When the
+        centres found cannot reach ``support_min`` (the fit only removes some), none
+        are fitted: no centre and no support are returned."""
         p = self.params
-        cam = self.camera.params
-        ends = clip_to_frame(line, cam.width, cam.height)
+        ends = self._visible(line)
         if ends is None:
             return np.empty((0, 2)), 0.0
         e0, e1 = ends
         n = max(2, int(np.hypot(*(e1 - e0)) / ROPE_STEP_PX))
-        und = e0 + np.linspace(0.0, 1.0, n)[:, None] * (e1 - e0)
+        und = e0 + _unit_steps(n) * (e1 - e0)
         ws = (self._distorted(und) + 0.5) * p.scale - 0.5
         rope, stations = rope_points(grey, ws, line.normal, side_px, p.rope_ratio,
                                      self.floor, stats.black)
-        if len(rope) < 2:
+        if len(rope) < 2 or len(rope) / stations < support_min:
             return np.empty((0, 2)), 0.0
         rope = self._undistorted((rope + 0.5) / p.scale - 0.5)
         fit = fit_line(rope)
@@ -990,8 +1067,7 @@ class LineDetector:
         full-resolution pixels) over the whole periods the points ``used`` cover, each
         station the mean of three samples across the rope (its centre and a quarter of
         ``width_px`` to either side)."""
-        cam = self.camera.params
-        ends = clip_to_frame(line, cam.width, cam.height)
+        ends = self._visible(line)
         if ends is None or len(used) < 2:
             return 0.0
         t = (used - line.c) @ line.d
@@ -1002,15 +1078,14 @@ class LineDetector:
         if k < 1:
             return 0.0
         m = REGULARITY_STATIONS * k
-        ts = 0.5 * (lo + hi) + period_px * (np.arange(m) + 0.5 - 0.5 * m) / REGULARITY_STATIONS
+        ts = 0.5 * (lo + hi) + period_px * _centred_steps(m) / REGULARITY_STATIONS
         q = 0.25 * width_px
         across = np.array((-q, 0.0, q))
         und = (line.c + ts[:, None] * line.d)[:, None, :] + across[None, :, None] * line.normal
         ws = (self._distorted(und.reshape(-1, 2)) + 0.5) * self.params.scale - 0.5
         h, w = grey.shape
-        x = np.clip(np.rint(ws[:, 0]), 0, w - 1).astype(np.intp)
-        y = np.clip(np.rint(ws[:, 1]), 0, h - 1).astype(np.intp)
-        g = grey[y, x].astype(np.float32).reshape(m, 3).mean(axis=1)
+        xy = np.minimum(np.maximum(np.rint(ws), 0), _frame_limits(w, h)[:, 0, 0]).astype(np.intp)
+        g = _row_means(grey[xy[:, 1], xy[:, 0]].astype(np.float32).reshape(m, 3))
         return band_regularity(g, ts, period_px)
 
     def _undistorted(self, px: np.ndarray) -> np.ndarray:
@@ -1055,7 +1130,7 @@ class LineDetector:
         p = self.params
         if len(areas_full_px):  # else (the rope alone, :meth:`_follow_rope`) unchanged
             half = p.zone_gain * math.sqrt(float(areas_full_px.sum()) / len(areas_full_px))
-            self.zone_half_width = float(np.clip(half, p.zone_min_px, p.zone_max_px))
+            self.zone_half_width = float(min(max(half, p.zone_min_px), p.zone_max_px))
         self.zone = line
         self.misses = 0
 
@@ -1079,8 +1154,7 @@ class LineDetector:
         """The output of the cycle: errors of the line through the frame, and where it
         ends if it ends in view (:func:`end_ahead`); ``patches`` are the zone's centroids
         (undistorted full-resolution pixels)."""
-        cam = self.camera.params
-        ends = clip_to_frame(line, cam.width, cam.height)
+        ends = self._visible(line)
         if ends is None:
             return self._miss()
         e0, e1 = ends
@@ -1088,14 +1162,16 @@ class LineDetector:
         offset = angle = float("nan")
         ahead = float("inf")
         middle = (float("nan"), float("nan"))
-        if np.isfinite(altitude_m):
-            level = level_seabed_points(np.vstack((e0, e1, patches)), self.camera,
-                                        altitude_m, attitude, plane)
+        if math.isfinite(altitude_m):
+            und = np.empty((len(patches) + 2, 2))
+            und[0], und[1], und[2:] = e0, e1, patches
+            level = level_seabed_points(und, self.camera, altitude_m, attitude, plane)
             offset, angle = line_errors(level[0], level[1])
             ahead = end_ahead(level[:2, 0], level[2:, 0], self.params.patch_period_m)
-            if len(patches):
-                middle = (float(level[2:, 0].mean()), float(level[2:, 1].mean()))
-                self._end_px = patches[int(np.argmax(level[2:, 0]))]
+            if len(patches):  # the means as np.mean makes them
+                middle = (float(np.add.reduce(level[2:, 0])) / len(patches),
+                          float(np.add.reduce(level[2:, 1])) / len(patches))
+                self._end_px = patches[int(level[2:, 0].argmax())]
         self._end_ahead = ahead
         if math.isfinite(ahead):
             self.corner_frames = self.params.corner_frames
@@ -1121,8 +1197,8 @@ def end_ahead(ends_x: np.ndarray, patches_x: np.ndarray, period_m: float) -> flo
     """
     if len(patches_x) == 0:
         return float("inf")
-    last = float(np.max(patches_x))
-    return last if float(np.max(ends_x)) - last > 1.5 * period_m else float("inf")
+    last = float(patches_x.max())
+    return last if float(ends_x.max()) - last > 1.5 * period_m else float("inf")
 
 
 def level_seabed_points(und_px: np.ndarray, camera: CameraModel, altitude_m: float,
@@ -1137,8 +1213,10 @@ def level_seabed_points(und_px: np.ndarray, camera: CameraModel, altitude_m: flo
     horizontal plane ``altitude_m`` below the camera. Level attitude when None.
     """
     cam = camera.params
-    rays = np.column_stack(((und_px[:, 0] - cam.cx) / cam.fx, (und_px[:, 1] - cam.cy) / cam.fy,
-                            np.ones(len(und_px))))
+    rays = np.empty((len(und_px), 3))
+    rays[:, 0] = (und_px[:, 0] - cam.cx) / cam.fx
+    rays[:, 1] = (und_px[:, 1] - cam.cy) / cam.fy
+    rays[:, 2] = 1.0
     R = camera.R_body_cam
     if attitude is not None:
         R = rotation_rpy(attitude.roll, attitude.pitch, 0.0) @ R
@@ -1146,7 +1224,7 @@ def level_seabed_points(und_px: np.ndarray, camera: CameraModel, altitude_m: flo
     if plane is not None:
         a, b, c = plane
         den = 1.0 - a * rays[:, 0] - b * rays[:, 1]
-        if c > 0 and bool(np.all(den > PLANE_MIN_COS)):
+        if c > 0 and bool((den > PLANE_MIN_COS).all()):
             return level * (c / den)[:, None]
     return level * (altitude_m / level[:, 2:3])
 
