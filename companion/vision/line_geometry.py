@@ -878,12 +878,11 @@ class LineDetector:
         """:func:`clip_to_frame` by this camera's frame, kept on the line: a candidate is
         clipped for its rope and its regularity, the fix for its output and again as
         the next cycle's zone (step K) for the search box."""
-        cam = self.camera.params
-        key = f"_visible_{cam.width}x{cam.height}"
-        memo = line.__dict__
-        if key not in memo:
-            memo[key] = clip_to_frame(line, cam.width, cam.height)
-        return memo[key]
+        memo = line.__dict__  # as the cached normal: one camera per detector, so one frame
+        if "visible" not in memo:
+            cam = self.camera.params
+            memo["visible"] = clip_to_frame(line, cam.width, cam.height)
+        return memo["visible"]
 
     # -- step G ------------------------------------------------------------------------
     def _confidence_zone(self, pts: np.ndarray, axes: np.ndarray) -> list[np.ndarray]:
